@@ -1,0 +1,407 @@
+"""The csm table file: layout, writing, opening and evaluation.
+
+A table file uses the safetensors layout, so any safetensors reader can open it:
+
+- bytes ``0..8``: ``N``, the header length, unsigned 64-bit little-endian;
+- bytes ``8..8+N``: a UTF-8 JSON header, padded with spaces to a multiple of 8 bytes;
+- then the data buffer: every tensor, raw little-endian, back to back, at the offsets the header gives
+  (relative to the start of the buffer).
+
+The JSON header maps each tensor name to ``{"dtype", "shape", "data_offsets": [begin, end]}``, and
+``__metadata__["csm"]`` holds the csm metadata as a JSON string (safetensors metadata values are strings).
+The metadata's ``checksum`` is ``"sha256:" + hex(sha256(C))``, where ``C`` is the canonical JSON of the
+metadata without ``checksum``, then the canonical JSON of the tensor index, then the data buffer. Canonical
+JSON is ``json.dumps(obj, sort_keys=True, separators=(",", ":"))``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import struct
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import numpy.typing as npt
+
+from .errors import InputError, TableChecksumError, TableFormatError, TableVersionError
+from .interpolation import Axis, evaluate_group
+
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "Joint",
+    "Table",
+    "TermGroup",
+    "Terms",
+    "open_table",
+    "packed_size",
+    "write_table",
+]
+
+FORMAT = "csm-table"
+FORMAT_VERSION = 1
+QUANTITIES = ("G", "J", "C")
+JOINT_TYPES = ("revolute", "continuous", "prismatic")
+_DTYPES = {"F64": np.dtype("<f8"), "F32": np.dtype("<f4")}
+_MAX_HEADER = 100 * 1024 * 1024
+
+
+def packed_size(quantity: str, n: int) -> int:
+    """Number of stored values of one quantity for ``n`` joints.
+
+    ``G`` has ``n``; ``J`` is the upper triangle of the mass matrix, row-major (``numpy.triu_indices``);
+    ``C`` is, for each joint ``i`` in turn, the upper triangle of the symmetric matrix ``C_i``.
+    """
+    tri = n * (n + 1) // 2
+    return {"G": n, "J": tri, "C": n * tri}[quantity]
+
+
+@dataclass(frozen=True)
+class Joint:
+    """A joint of the table's model, in table order.
+
+    Attributes:
+        name: joint name from the URDF.
+        type: ``revolute``, ``continuous`` or ``prismatic``.
+        lower: lower position limit [rad or m].
+        upper: upper position limit [rad or m].
+        effort: effort limit [N m or N].
+        velocity: velocity limit [rad/s or m/s].
+    """
+
+    name: str
+    type: str
+    lower: float
+    upper: float
+    effort: float
+    velocity: float
+
+    def __post_init__(self) -> None:
+        if self.type not in JOINT_TYPES:
+            raise ValueError(f"joint {self.name!r} type {self.type!r} not one of {JOINT_TYPES}")
+
+
+@dataclass(frozen=True)
+class TermGroup:
+    """Entries of one quantity sampled on the same axes.
+
+    Attributes:
+        quantity: ``G``, ``J`` or ``C``.
+        entries: indices into the quantity's packed vector (see :func:`packed_size`).
+        axes: grid axes, in the order of the leading dimensions of ``values``.
+        tensor: name of the tensor in the file.
+        values: samples, shape ``(*points, len(entries))``; read-only, usually memory-mapped.
+    """
+
+    quantity: str
+    entries: np.ndarray
+    axes: tuple[Axis, ...]
+    tensor: str
+    values: np.ndarray
+
+    def to_json(self) -> dict:
+        """The group as stored in a table header."""
+        return {
+            "quantity": self.quantity,
+            "entries": [int(i) for i in self.entries],
+            "axes": [a.to_json() for a in self.axes],
+            "tensor": self.tensor,
+        }
+
+
+class Terms(NamedTuple):
+    """The CSM coefficients at a batch of configurations.
+
+    Attributes:
+        G: gravity torque [N m], shape ``(B, n)``.
+        J: joint-space mass matrix [kg m^2], shape ``(B, n, n)``.
+        C: velocity-product matrices [kg m^2], shape ``(B, n, n, n)``; the velocity torque of joint ``i``
+            is ``qd @ C[b, i] @ qd``.
+    """
+
+    G: np.ndarray
+    J: np.ndarray
+    C: np.ndarray
+
+
+def _canonical(obj: Any) -> bytes:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
+
+
+def _digest(meta: dict, index: dict, chunks) -> str:
+    h = hashlib.sha256()
+    h.update(_canonical({k: v for k, v in meta.items() if k != "checksum"}))
+    h.update(_canonical(index))
+    for c in chunks:
+        h.update(c)
+    return "sha256:" + h.hexdigest()
+
+
+def write_table(path: str | os.PathLike, meta: dict, tensors: dict[str, np.ndarray]) -> str:
+    """Write a table file atomically: to a temporary file beside ``path``, then renamed into place.
+
+    Args:
+        path: destination file.
+        meta: csm metadata; ``checksum`` is filled in here.
+        tensors: name -> array; float64 or float32, written little-endian in name order.
+
+    Returns:
+        The table checksum, ``sha256:<hex>``.
+    """
+    path = Path(path)
+    index: dict[str, dict] = {}
+    arrays = []
+    offset = 0
+    for name in sorted(tensors):
+        a = np.ascontiguousarray(tensors[name])
+        code = {np.dtype("float64"): "F64", np.dtype("float32"): "F32"}.get(a.dtype)
+        if code is None:
+            raise TableFormatError(f"tensor {name!r} dtype {a.dtype} not one of float64, float32")
+        a = a.astype(_DTYPES[code], copy=False)
+        index[name] = {"dtype": code, "shape": list(a.shape), "data_offsets": [offset, offset + a.nbytes]}
+        offset += a.nbytes
+        arrays.append(a)
+    meta = dict(meta)
+    meta["checksum"] = _digest(meta, index, (memoryview(a).cast("B") for a in arrays))
+    header = dict(index)
+    header["__metadata__"] = {"csm": json.dumps(meta, sort_keys=True)}
+    raw = json.dumps(header, sort_keys=True).encode()
+    raw += b" " * (-(len(raw) + 8) % 8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(struct.pack("<Q", len(raw)))
+            f.write(raw)
+            for a in arrays:
+                f.write(memoryview(a).cast("B"))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return meta["checksum"]
+
+
+def _read_header(path: Path) -> tuple[int, dict]:
+    try:
+        size = path.stat().st_size
+        with path.open("rb") as f:
+            head = f.read(8)
+            if len(head) < 8:
+                raise TableFormatError(f"{path}: {size} bytes, too short for a table header")
+            (n,) = struct.unpack("<Q", head)
+            if n > min(size - 8, _MAX_HEADER):
+                raise TableFormatError(f"{path}: header length {n} exceeds the file ({size} bytes)")
+            raw = f.read(n)
+    except OSError as e:
+        raise TableFormatError(f"{path}: cannot read table: {e.strerror or e}") from e
+    try:
+        header = json.loads(raw)
+        meta = json.loads(header.pop("__metadata__")["csm"])
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as e:
+        raise TableFormatError(f"{path}: not a csm table (no valid csm header: {e})") from e
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise TableFormatError(f"{path}: not a csm table (format {meta.get('format')!r}, expected {FORMAT!r})")
+    if meta.get("version") != FORMAT_VERSION:
+        raise TableVersionError(
+            f"{path}: table format version {meta.get('version')!r} unsupported; this reader reads "
+            f"version {FORMAT_VERSION}"
+        )
+    return 8 + n, {"index": header, "meta": meta, "size": size}
+
+
+class Table:
+    """A read-only, memory-mapped csm table. Build one with :func:`open_table`.
+
+    Attributes:
+        path: the file.
+        meta: the csm metadata (robot, joints, terms, provenance, checksum).
+        robot: robot name.
+        joints: the model's joints, in table order.
+        dof: number of joints ``n``.
+        checksum: ``sha256:<hex>`` identity of the table.
+        groups: the sampled term groups.
+    """
+
+    def __init__(self, path: Path, meta: dict, groups: tuple[TermGroup, ...]):
+        self.path = path
+        self.meta = meta
+        self.robot: str = meta["robot"]
+        self.joints = tuple(Joint(**j) for j in meta["joints"])
+        self.dof = len(self.joints)
+        self.checksum: str = meta["checksum"]
+        self.groups = groups
+        n = self.dof
+        self._triu = np.triu_indices(n)
+        self._tri = n * (n + 1) // 2
+        # Off-diagonal pairs appear twice in qd^T C_i qd.
+        self._pair_weight = np.where(self._triu[0] == self._triu[1], 1.0, 2.0)
+
+    def __repr__(self) -> str:
+        return f"Table({str(self.path)!r}, robot={self.robot!r}, dof={self.dof}, checksum={self.checksum[:19]}…)"
+
+    @property
+    def nbytes(self) -> int:
+        """Size of the sampled data [bytes]."""
+        return sum(g.values.nbytes for g in self.groups)
+
+    def _as_states(self, name: str, x: npt.ArrayLike) -> tuple[np.ndarray, bool]:
+        try:
+            a = np.asarray(x, dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise InputError(f"{name} must be numbers, got {type(x).__name__}: {e}") from e
+        single = a.ndim == 1
+        if single:
+            a = a[None, :]
+        if a.ndim != 2 or a.shape[1] != self.dof:
+            raise InputError(
+                f"{name} has shape {np.shape(x)}, expected ({self.dof},) or (B, {self.dof}) for {self.robot!r}"
+            )
+        if not np.all(np.isfinite(a)):
+            b, j = np.argwhere(~np.isfinite(a))[0]
+            raise InputError(f"{name}[{b}, {j}] (joint {self.joints[j].name!r}) is {a[b, j]}, expected finite")
+        return a, single
+
+    def _packed(self, q: np.ndarray) -> dict[str, np.ndarray]:
+        n = self.dof
+        out = {k: np.zeros((q.shape[0], packed_size(k, n))) for k in QUANTITIES}
+        for g in self.groups:
+            out[g.quantity][:, g.entries] = evaluate_group(g.axes, g.values, q)
+        return out
+
+    def _unpack_j(self, jp: np.ndarray) -> np.ndarray:
+        n = self.dof
+        j = np.empty((jp.shape[0], n, n))
+        j[:, self._triu[0], self._triu[1]] = jp
+        j[:, self._triu[1], self._triu[0]] = jp
+        return j
+
+    def terms(self, q: npt.ArrayLike) -> Terms:
+        """Interpolate G, J and C.
+
+        Args:
+            q: joint positions [rad or m], shape ``(n,)`` or ``(B, n)``.
+
+        Returns:
+            :class:`Terms` with a leading batch axis, even for one state.
+        """
+        qa, _ = self._as_states("q", q)
+        p = self._packed(qa)
+        n, b = self.dof, qa.shape[0]
+        cp = p["C"].reshape(b, n, self._tri)
+        c = np.empty((b, n, n, n))
+        c[:, :, self._triu[0], self._triu[1]] = cp
+        c[:, :, self._triu[1], self._triu[0]] = cp
+        return Terms(p["G"], self._unpack_j(p["J"]), c)
+
+    def torque(self, q: npt.ArrayLike, qd: npt.ArrayLike, qdd: npt.ArrayLike) -> np.ndarray:
+        """Inverse dynamics ``tau = G(q) + J(q) qdd + [qd^T C_i(q) qd]_i``.
+
+        Args:
+            q: joint positions [rad or m], shape ``(n,)`` or ``(B, n)``.
+            qd: joint velocities [rad/s or m/s], same shape.
+            qdd: joint accelerations [rad/s^2 or m/s^2], same shape.
+
+        Returns:
+            tau: joint torques [N m] (forces [N] for prismatic joints), the shape of ``q``.
+        """
+        qa, single = self._as_states("q", q)
+        qda, _ = self._as_states("qd", qd)
+        qdda, _ = self._as_states("qdd", qdd)
+        if not (qa.shape == qda.shape == qdda.shape):
+            raise InputError(f"q, qd, qdd batch shapes differ: {qa.shape}, {qda.shape}, {qdda.shape}")
+        p = self._packed(qa)
+        b, n = qa.shape
+        tau = p["G"] + np.einsum("bij,bj->bi", self._unpack_j(p["J"]), qdda)
+        pairs = qda[:, self._triu[0]] * qda[:, self._triu[1]] * self._pair_weight
+        tau += np.einsum("bip,bp->bi", p["C"].reshape(b, n, self._tri), pairs)
+        return tau[0] if single else tau
+
+    @classmethod
+    def from_arrays(cls, meta: dict, tensors: dict[str, np.ndarray]) -> Table:
+        """An in-memory table, before it is written (used to verify a build)."""
+        meta = {**meta, "checksum": meta.get("checksum", "sha256:unwritten")}
+        return cls(Path("<memory>"), meta, _groups(Path("<memory>"), meta, tensors))
+
+    def info(self) -> dict:
+        """The metadata as a JSON-ready dict, with the data size."""
+        return {**self.meta, "nbytes": self.nbytes}
+
+
+def open_table(path: str | os.PathLike, *, verify_checksum: bool = True) -> Table:
+    """Open a table file read-only, after checking it can be trusted.
+
+    The header, sizes and offsets are always checked. With ``verify_checksum`` the checksum is recomputed
+    over the whole file (streamed through the page cache; nothing is copied into the process).
+
+    Args:
+        path: the table file.
+        verify_checksum: recompute and compare the checksum.
+
+    Returns:
+        The open :class:`Table`; its arrays are read-only memory maps.
+
+    Raises:
+        TableFormatError: not a csm table, or header, sizes and offsets disagree with the file.
+        TableVersionError: unsupported format version.
+        TableChecksumError: contents do not match the checksum.
+    """
+    path = Path(path)
+    start, h = _read_header(path)
+    index, meta, size = h["index"], h["meta"], h["size"]
+    try:
+        spans = sorted((tuple(v["data_offsets"]), k) for k, v in index.items())
+        end = 0
+        for (b, e), name in spans:
+            if b != end or e < b:
+                raise TableFormatError(f"{path}: tensor {name!r} offsets [{b}, {e}] leave a gap or overlap at {end}")
+            end = e
+        if start + end != size:
+            raise TableFormatError(
+                f"{path}: file is {size} bytes but the header describes {start + end} (truncated or padded)"
+            )
+        mm = np.memmap(path, dtype=np.uint8, mode="r") if size > start else np.zeros(0, np.uint8)
+        arrays = {}
+        for name, v in index.items():
+            dt = _DTYPES.get(v["dtype"])
+            if dt is None:
+                raise TableFormatError(f"{path}: tensor {name!r} dtype {v['dtype']!r} not one of {list(_DTYPES)}")
+            b, e = v["data_offsets"]
+            shape = tuple(int(s) for s in v["shape"])
+            if math.prod(shape) * dt.itemsize != e - b:
+                raise TableFormatError(f"{path}: tensor {name!r} shape {shape} does not fill [{b}, {e}]")
+            arrays[name] = mm[start + b : start + e].view(dt).reshape(shape)
+        if verify_checksum:
+            step = 1 << 24
+            got = _digest(meta, index, (mm[i : i + step] for i in range(start, size, step)))
+            if got != meta.get("checksum"):
+                raise TableChecksumError(f"{path}: checksum {got} does not match header {meta.get('checksum')}")
+        return Table(path, meta, _groups(path, meta, arrays))
+    except (KeyError, TypeError, ValueError) as e:
+        raise TableFormatError(f"{path}: malformed csm header: {e!r}") from e
+
+
+def _groups(path: Path, meta: dict, arrays: dict[str, np.ndarray]) -> tuple[TermGroup, ...]:
+    n = len(meta["joints"])
+    groups = []
+    for g in meta["terms"]:
+        axes = tuple(Axis.from_json(a) for a in g["axes"])
+        entries = np.asarray(g["entries"], dtype=np.int64)
+        values = arrays[g["tensor"]]
+        expect = (*(a.points for a in axes), len(entries))
+        if values.shape != expect:
+            raise TableFormatError(f"{path}: tensor {g['tensor']!r} shape {values.shape}, expected {expect}")
+        if g["quantity"] not in QUANTITIES or np.any(entries >= packed_size(g["quantity"], n)):
+            raise TableFormatError(f"{path}: term group {g['tensor']!r} has bad quantity or entries")
+        if any(not 0 <= a.joint < n for a in axes):
+            raise TableFormatError(f"{path}: term group {g['tensor']!r} has an axis outside joints 0..{n - 1}")
+        groups.append(TermGroup(g["quantity"], entries, axes, g["tensor"], values))
+    return tuple(groups)

@@ -1,0 +1,171 @@
+"""Building a table: detect dependencies, sample each group on its grid, verify, write atomically."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import os
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import pinocchio as pin
+
+from client.table import FORMAT, FORMAT_VERSION, Table, write_table
+
+from .errors import BuildError, VerificationError
+from .grid import MODES, GroupPlan, detect_dependencies, plan_groups
+from .model import RobotModel
+from .sampler import Sampler, sample_points
+from .verify import VerifyResult, verify_table
+
+__all__ = ["DEFAULT_POINTS", "DEFAULT_TOLERANCE", "BuildReport", "build_table"]
+
+DEFAULT_POINTS = 17
+# Declared tolerance, as a fraction of max(1, effort limit) per joint.
+DEFAULT_TOLERANCE = {"exact": 1e-9, "grid": 0.05}
+
+
+class BuildReport(NamedTuple):
+    """What a build produced.
+
+    Attributes:
+        path: the table file.
+        checksum: ``sha256:<hex>``.
+        groups: number of term groups.
+        axes: joints that appear as an axis of some group.
+        points: configurations sampled with Pinocchio.
+        nbytes: size of the sampled data [bytes].
+        seconds: wall-clock build time [s].
+        verification: error against Pinocchio.
+    """
+
+    path: Path
+    checksum: str
+    groups: int
+    axes: tuple[str, ...]
+    points: int
+    nbytes: int
+    seconds: float
+    verification: VerifyResult
+
+
+def _grid(axes, ref: np.ndarray) -> np.ndarray:
+    qs = np.tile(ref, (int(np.prod([a.points for a in axes], dtype=np.int64)), 1))
+    if axes:
+        mesh = np.array(list(itertools.product(*(a.nodes for a in axes))))
+        for c, a in enumerate(axes):
+            qs[:, a.joint] = mesh[:, c]
+    return qs
+
+
+def build_table(
+    robot: RobotModel,
+    out: str | os.PathLike,
+    *,
+    mode: str = "exact",
+    points: int = DEFAULT_POINTS,
+    workers: int | None = None,
+    tolerance: float | None = None,
+    verify_samples: int = 1000,
+    seed: int = 0,
+    progress: bool = False,
+    command: str = "",
+) -> BuildReport:
+    """Build a table for ``robot`` and write it to ``out``.
+
+    Args:
+        robot: the model.
+        out: destination file; written to a temporary file and renamed into place.
+        mode: ``exact`` (harmonic and polynomial axes, reproduces RNEA to round-off) or ``grid``
+            (classic CSM: multilinear on ``points`` nodes per axis).
+        points: nodes per axis in grid mode.
+        workers: sampling processes; ``None`` means every core.
+        tolerance: declared tolerance as a fraction of ``max(1, effort limit)`` per joint; defaults to
+            :data:`DEFAULT_TOLERANCE` for the mode.
+        verify_samples: random states checked against Pinocchio before writing.
+        seed: seed of the dependency probe and the verification states.
+        progress: show a progress bar on stderr.
+        command: the command line, recorded in the header.
+
+    Raises:
+        BuildError: invalid option.
+        VerificationError: the table misses its tolerance; nothing is written.
+    """
+    if mode not in MODES:
+        raise BuildError(f"mode {mode!r} not one of {MODES}")
+    if verify_samples < 1:
+        raise BuildError(f"verify_samples {verify_samples} must be at least 1")
+    tol = DEFAULT_TOLERANCE[mode] if tolerance is None else float(tolerance)
+    if not tol > 0:
+        raise BuildError(f"tolerance {tolerance} must be positive")
+    t0 = time.perf_counter()
+    sampler = Sampler(robot)
+    deps = detect_dependencies(sampler, robot.joints, seed=seed)
+    plans = plan_groups(deps, robot.joints, mode, points)
+    ref = np.array([min(max(0.0, j.lower), j.upper) for j in robot.joints])
+
+    # One sampling pass per distinct set of axes: groups of G, J and C that share axes share samples.
+    by_axes: dict[tuple, list[GroupPlan]] = {}
+    for p in plans:
+        by_axes.setdefault(p.axes, []).append(p)
+    total = sum(int(np.prod([a.points for a in axes], dtype=np.int64)) for axes in by_axes)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, unit="pt", desc=f"sampling {robot.name}", leave=False)
+    offsets = np.cumsum([0, robot.dof, robot.dof * (robot.dof + 1) // 2])
+    tensors: dict[str, np.ndarray] = {}
+    try:
+        for axes, group_plans in by_axes.items():
+            samples = sample_points(robot, _grid(axes, ref), workers, bar.update if bar else None)
+            shape = tuple(a.points for a in axes)
+            for p in group_plans:
+                cols = offsets["GJC".index(p.quantity)] + np.asarray(p.entries)
+                tensors[p.tensor] = np.ascontiguousarray(samples[:, cols].reshape(*shape, len(p.entries)))
+    finally:
+        if bar:
+            bar.close()
+
+    effort = np.array([max(1.0, j.effort) for j in robot.joints])
+    meta = {
+        "format": FORMAT,
+        "version": FORMAT_VERSION,
+        "robot": robot.name,
+        "dof": robot.dof,
+        "joints": [dataclasses.asdict(j) for j in robot.joints],
+        "gravity": [float(g) for g in robot.model.gravity.linear],
+        "dtype": "float64",
+        "mode": mode,
+        "terms": [
+            {"quantity": p.quantity, "entries": list(p.entries), "axes": [a.to_json() for a in p.axes],
+             "tensor": p.tensor}
+            for p in plans
+        ],
+        "tolerance": {"relative": tol, "absolute": (tol * effort).tolist()},
+        "source": {"urdf": robot.source_name, "urdf_sha256": robot.source_sha256, "pin_version": pin.__version__},
+        "build": {
+            "time": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "command": command,
+            "points_sampled": total,
+            "workers": workers or os.cpu_count() or 1,
+        },
+    }
+    check = verify_table(Table.from_arrays(meta, tensors), robot, samples=verify_samples, seed=seed)
+    meta["verification"] = check.to_json()
+    seconds = time.perf_counter() - t0
+    meta["build"]["seconds"] = round(seconds, 3)
+    if not check.ok:
+        worst = int(np.argmax(check.max_abs / check.tolerance))
+        raise VerificationError(
+            f"table for {robot.name!r} misses its tolerance at joint {robot.joints[worst].name!r}: "
+            f"max error {check.max_abs[worst]:.3g} > {check.tolerance[worst]:.3g} "
+            f"({tol:g} x max(1, effort limit)); not written. Use more --points or a larger --tolerance."
+        )
+    checksum = write_table(out, meta, tensors)
+    axes_used = tuple(robot.joints[j].name for j in sorted({a.joint for p in plans for a in p.axes}))
+    return BuildReport(Path(out), checksum, len(plans), axes_used, total,
+                       sum(t.nbytes for t in tensors.values()), seconds, check)

@@ -1,0 +1,163 @@
+"""Command line: ``python -m tablegen build|verify|info``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+
+import numpy as np
+
+from client.errors import CsmError
+from client.table import open_table
+
+from .errors import TablegenError
+
+__all__ = ["main"]
+
+
+def _fmt_bytes(n: int) -> str:
+    for unit in ("B", "KB", "MB", "GB"):
+        if n < 1000 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    raise AssertionError
+
+
+def _print_verification(v: dict, joints: list[dict]) -> None:
+    print(f"verification: {v['samples']} random states (seed {v['seed']}, |qdd| <= {v['qdd_max']:g})")
+    print(f"  {'joint':<16} {'max |err|':>12} {'median |err|':>13} {'max/effort':>11} {'tolerance':>11}")
+    for j, mx, md, rel, tol in zip(joints, v["max_abs"], v["median_abs"], v["relative"], v["tolerance"]):
+        print(f"  {j['name']:<16} {mx:12.3e} {md:13.3e} {rel:11.3e} {tol:11.3e}")
+    print(f"  max error {max(v['max_abs']):.3e} N m: {'within' if v['ok'] else 'OVER'} tolerance")
+
+
+def _axes_text(axes: list[dict]) -> str:
+    if not axes:
+        return "constant"
+    return ", ".join(f"{a['name']}[{a['rule']} {a['points']}{' periodic' if a['periodic'] else ''}]" for a in axes)
+
+
+def cmd_build(args: argparse.Namespace) -> int:
+    from .build import build_table
+    from .model import load_urdf
+
+    robot = load_urdf(args.urdf, args.name)
+    rep = build_table(
+        robot,
+        args.output,
+        mode=args.mode,
+        points=args.points,
+        workers=args.workers,
+        tolerance=args.tolerance,
+        verify_samples=args.verify_samples,
+        seed=args.seed,
+        progress=not args.no_progress,
+        command=" ".join(shlex.quote(a) for a in ["python", "-m", "tablegen", *sys.argv[1:]]),
+    )
+    t = open_table(rep.path)
+    print(f"wrote {rep.path} for {robot.name!r} ({robot.dof} joints, {args.mode} mode)")
+    print(f"  axes: {', '.join(rep.axes) or 'none'} ({rep.groups} term groups)")
+    print(f"  points sampled: {rep.points}")
+    print(f"  size: {_fmt_bytes(rep.nbytes)} of data")
+    print(f"  build time: {rep.seconds:.2f} s")
+    print(f"  checksum: {rep.checksum}")
+    _print_verification(t.meta["verification"], t.meta["joints"])
+    return 0
+
+
+def cmd_verify(args: argparse.Namespace) -> int:
+    from .model import load_urdf
+    from .verify import verify_table
+
+    table = open_table(args.table)
+    robot = load_urdf(args.urdf, table.robot)
+    if robot.source_sha256 != table.meta["source"]["urdf_sha256"]:
+        print(f"note: {args.urdf} is not the URDF the table was built from (sha256 differs)", file=sys.stderr)
+    res = verify_table(table, robot, samples=args.samples, seed=args.seed, qdd_max=args.qdd_max)
+    if args.json:
+        print(json.dumps(res.to_json(), indent=2))
+    else:
+        print(f"{table.path}: {table.robot}, {table.checksum}")
+        _print_verification(res.to_json(), table.meta["joints"])
+    return 0 if res.ok else 1
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    table = open_table(args.table, verify_checksum=not args.no_checksum)
+    m = table.meta
+    if args.json:
+        print(json.dumps(table.info(), indent=2))
+        return 0
+    print(f"{table.path}")
+    print(f"  robot: {m['robot']}  ({m['dof']} joints, {m['mode']} mode, format {m['format']} v{m['version']})")
+    print(f"  checksum: {m['checksum']}" + ("" if args.no_checksum else " (verified)"))
+    print(f"  data: {_fmt_bytes(table.nbytes)}, {m['dtype']}, {len(table.groups)} term groups")
+    print(f"  gravity: {m['gravity']} m/s^2")
+    print(f"  source: {m['source']['urdf']} sha256 {m['source']['urdf_sha256']}, pin {m['source']['pin_version']}")
+    b = m["build"]
+    print(f"  built: {b['time']} in {b.get('seconds', float('nan')):.2f} s, {b['points_sampled']} points")
+    print(f"  command: {b['command']}")
+    tol = m["tolerance"]
+    print(f"  tolerance: {tol['relative']:g} x max(1, effort limit)")
+    print("  joints:")
+    for j in m["joints"]:
+        print(f"    {j['name']:<16} {j['type']:<10} [{j['lower']:+.4f}, {j['upper']:+.4f}]  "
+              f"effort {j['effort']:g}  velocity {j['velocity']:g}")
+    print("  terms:")
+    for g in m["terms"]:
+        print(f"    {g['quantity']} {len(g['entries']):>3} entries  {_axes_text(g['axes'])}")
+    if "verification" in m:
+        _print_verification(m["verification"], m["joints"])
+    return 0
+
+
+def parser() -> argparse.ArgumentParser:
+    """The argument parser."""
+    from .build import DEFAULT_POINTS
+    from .verify import DEFAULT_QDD_MAX
+
+    p = argparse.ArgumentParser(prog="python -m tablegen", description="Build, verify and inspect csm tables.")
+    sub = p.add_subparsers(dest="command", required=True)
+    b = sub.add_parser("build", help="sample a URDF into a table file")
+    b.add_argument("urdf", help="robot description (URDF)")
+    b.add_argument("-o", "--output", required=True, help="table file to write")
+    b.add_argument("--name", help="robot name to serve under (default: the URDF's)")
+    b.add_argument("--mode", choices=("exact", "grid"), default="exact",
+                   help="exact: harmonic/polynomial axes, RNEA to round-off (default); grid: classic multilinear")
+    b.add_argument("--points", type=int, default=DEFAULT_POINTS, help=f"grid mode nodes per axis ({DEFAULT_POINTS})")
+    b.add_argument("--workers", type=int, default=None, help="sampling processes (default: all cores)")
+    b.add_argument("--tolerance", type=float, default=None,
+                   help="declared tolerance, fraction of max(1, effort limit) (exact 1e-9, grid 0.05)")
+    b.add_argument("--verify-samples", type=int, default=1000, help="random states checked before writing")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b.set_defaults(func=cmd_build)
+    v = sub.add_parser("verify", help="compare a table with Pinocchio rnea at random states")
+    v.add_argument("table")
+    v.add_argument("--urdf", required=True)
+    v.add_argument("--samples", type=int, default=10000)
+    v.add_argument("--seed", type=int, default=1)
+    v.add_argument("--qdd-max", type=float, default=DEFAULT_QDD_MAX,
+                   help=f"accelerations uniform in [-QDD_MAX, QDD_MAX] rad/s^2 ({DEFAULT_QDD_MAX:g})")
+    v.add_argument("--json", action="store_true")
+    v.set_defaults(func=cmd_verify)
+    i = sub.add_parser("info", help="print a table's metadata")
+    i.add_argument("table")
+    i.add_argument("--json", action="store_true")
+    i.add_argument("--no-checksum", action="store_true", help="skip recomputing the checksum")
+    i.set_defaults(func=cmd_info)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status."""
+    args = parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (TablegenError, CsmError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130

@@ -1,0 +1,104 @@
+"""Comparing a table's torques with Pinocchio's RNEA at random states."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from client.table import Table
+
+from .errors import VerificationError
+from .model import RobotModel
+
+__all__ = ["DEFAULT_QDD_MAX", "VerifyResult", "random_states", "verify_table"]
+
+# Accelerations are drawn uniformly from [-DEFAULT_QDD_MAX, DEFAULT_QDD_MAX] [rad/s^2 or m/s^2].
+DEFAULT_QDD_MAX = 10.0
+
+
+class VerifyResult(NamedTuple):
+    """Error of a table against Pinocchio, per joint.
+
+    Attributes:
+        samples: number of random states.
+        seed: random seed.
+        qdd_max: acceleration bound [rad/s^2 or m/s^2].
+        max_abs: largest absolute error [N m or N], shape ``(n,)``.
+        median_abs: median absolute error [N m or N], shape ``(n,)``.
+        relative: ``max_abs / max(1, effort limit)``, shape ``(n,)``.
+        tolerance: the table's declared tolerance [N m or N], shape ``(n,)``.
+    """
+
+    samples: int
+    seed: int
+    qdd_max: float
+    max_abs: np.ndarray
+    median_abs: np.ndarray
+    relative: np.ndarray
+    tolerance: np.ndarray
+
+    @property
+    def ok(self) -> bool:
+        """Whether every joint is within the declared tolerance."""
+        return bool(np.all(self.max_abs <= self.tolerance))
+
+    def to_json(self) -> dict:
+        """JSON-ready summary."""
+        return {
+            "samples": self.samples,
+            "seed": self.seed,
+            "qdd_max": self.qdd_max,
+            "max_abs": self.max_abs.tolist(),
+            "median_abs": self.median_abs.tolist(),
+            "relative": self.relative.tolist(),
+            "tolerance": self.tolerance.tolist(),
+            "ok": self.ok,
+        }
+
+
+def random_states(table: Table, samples: int, seed: int = 0, qdd_max: float = DEFAULT_QDD_MAX):
+    """Seeded random states within the table's range.
+
+    q is uniform over each joint's range, qd uniform within its velocity limit, qdd uniform in
+    ``[-qdd_max, qdd_max]``.
+
+    Returns:
+        ``(q, qd, qdd)``, each of shape ``(samples, n)``.
+    """
+    rng = np.random.default_rng(seed)
+    lo = np.array([j.lower for j in table.joints])
+    hi = np.array([j.upper for j in table.joints])
+    vel = np.array([j.velocity for j in table.joints])
+    n = table.dof
+    return (
+        rng.uniform(lo, hi, size=(samples, n)),
+        rng.uniform(-vel, vel, size=(samples, n)),
+        rng.uniform(-qdd_max, qdd_max, size=(samples, n)),
+    )
+
+
+def declared_tolerance(table: Table) -> np.ndarray:
+    """The table's tolerance per joint [N m or N]."""
+    return np.asarray(table.meta["tolerance"]["absolute"], dtype=np.float64)
+
+
+def verify_table(
+    table: Table, robot: RobotModel, samples: int = 1000, seed: int = 0, qdd_max: float = DEFAULT_QDD_MAX
+) -> VerifyResult:
+    """Compare ``table.torque`` with ``pin.rnea`` at ``samples`` random states.
+
+    Raises:
+        VerificationError: the model's joints are not the table's.
+    """
+    names = [j.name for j in robot.joints]
+    if names != [j.name for j in table.joints]:
+        raise VerificationError(f"model joints {names} differ from table joints {[j.name for j in table.joints]}")
+    q, qd, qdd = random_states(table, samples, seed, qdd_max)
+    tau = table.torque(q, qd, qdd)
+    data = robot.model.createData()
+    ref = np.stack([robot.rnea(q[i], qd[i], qdd[i], data) for i in range(samples)])
+    err = np.abs(tau - ref)
+    effort = np.array([max(1.0, j.effort) for j in table.joints])
+    mx = err.max(axis=0)
+    return VerifyResult(samples, seed, qdd_max, mx, np.median(err, axis=0), mx / effort, declared_tolerance(table))
