@@ -8,6 +8,7 @@ from __future__ import annotations
 
 __all__ = [
     "ChecksumMismatchError",
+    "ConfigError",
     "CsmError",
     "InputError",
     "QueryTimeoutError",
@@ -48,6 +49,10 @@ class InputError(CsmError, ValueError):
 
 class RangeError(InputError):
     """A joint position lies outside the range a table covers."""
+
+
+class ConfigError(CsmError, ValueError):
+    """A Zenoh configuration file or option is invalid."""
 
 
 class ServiceError(CsmError):

@@ -54,11 +54,15 @@ class Axis:
         if self.rule not in RULES:
             raise ValueError(f"axis rule {self.rule!r} not one of {RULES}")
         if self.points < (1 if self.periodic else 2):
-            raise ValueError(f"axis for joint {self.name!r} has {self.points} points, too few for {self.rule}")
+            raise ValueError(
+                f"axis for joint {self.name!r} has {self.points} points, too few for {self.rule}"
+            )
         if not self.upper > self.lower:
             raise ValueError(f"axis for joint {self.name!r} has empty range [{self.lower}, {self.upper}]")
         if self.rule == "harmonic" and (not self.periodic or self.points % 2 == 0):
-            raise ValueError(f"harmonic axis for joint {self.name!r} must be periodic with an odd point count")
+            raise ValueError(
+                f"harmonic axis for joint {self.name!r} must be periodic with an odd point count"
+            )
         if self.rule == "polynomial" and self.periodic:
             raise ValueError(f"polynomial axis for joint {self.name!r} cannot be periodic")
 
@@ -196,7 +200,7 @@ def evaluate_group(axes: tuple[Axis, ...], values: np.ndarray, q: np.ndarray) ->
         sl = slice(s, s + step)
         flat = np.zeros((min(step, b - s), 1), dtype=np.int64)
         weight = np.ones((flat.shape[0], 1), dtype=np.float64)
-        for axis, (idx, w) in zip(axes, per_axis):
+        for axis, (idx, w) in zip(axes, per_axis, strict=True):
             flat = (flat[:, :, None] * axis.points + idx[sl, None, :]).reshape(flat.shape[0], -1)
             weight = (weight[:, :, None] * w[sl, None, :]).reshape(flat.shape[0], -1)
         out[sl] = np.einsum("bp,bpe->be", weight, flat_values[flat])

@@ -29,7 +29,8 @@ from typing import Any, NamedTuple
 import numpy as np
 import numpy.typing as npt
 
-from .errors import InputError, TableChecksumError, TableFormatError, TableVersionError
+from ._states import as_batch, as_states
+from .errors import TableChecksumError, TableFormatError, TableVersionError
 from .interpolation import Axis, evaluate_group
 
 __all__ = [
@@ -209,7 +210,9 @@ def _read_header(path: Path) -> tuple[int, dict]:
     except (ValueError, KeyError, TypeError, UnicodeDecodeError) as e:
         raise TableFormatError(f"{path}: not a csm table (no valid csm header: {e})") from e
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise TableFormatError(f"{path}: not a csm table (format {meta.get('format')!r}, expected {FORMAT!r})")
+        raise TableFormatError(
+            f"{path}: not a csm table (format {meta.get('format')!r}, expected {FORMAT!r})"
+        )
     if meta.get("version") != FORMAT_VERSION:
         raise TableVersionError(
             f"{path}: table format version {meta.get('version')!r} unsupported; this reader reads "
@@ -240,35 +243,21 @@ class Table:
         self.checksum: str = meta["checksum"]
         self.groups = groups
         n = self.dof
+        self._names = [j.name for j in self.joints]
         self._triu = np.triu_indices(n)
         self._tri = n * (n + 1) // 2
         # Off-diagonal pairs appear twice in qd^T C_i qd.
         self._pair_weight = np.where(self._triu[0] == self._triu[1], 1.0, 2.0)
 
     def __repr__(self) -> str:
-        return f"Table({str(self.path)!r}, robot={self.robot!r}, dof={self.dof}, checksum={self.checksum[:19]}…)"
+        return (
+            f"Table({str(self.path)!r}, robot={self.robot!r}, dof={self.dof}, checksum={self.checksum[:19]}…)"
+        )
 
     @property
     def nbytes(self) -> int:
         """Size of the sampled data [bytes]."""
         return sum(g.values.nbytes for g in self.groups)
-
-    def _as_states(self, name: str, x: npt.ArrayLike) -> tuple[np.ndarray, bool]:
-        try:
-            a = np.asarray(x, dtype=np.float64)
-        except (TypeError, ValueError) as e:
-            raise InputError(f"{name} must be numbers, got {type(x).__name__}: {e}") from e
-        single = a.ndim == 1
-        if single:
-            a = a[None, :]
-        if a.ndim != 2 or a.shape[1] != self.dof:
-            raise InputError(
-                f"{name} has shape {np.shape(x)}, expected ({self.dof},) or (B, {self.dof}) for {self.robot!r}"
-            )
-        if not np.all(np.isfinite(a)):
-            b, j = np.argwhere(~np.isfinite(a))[0]
-            raise InputError(f"{name}[{b}, {j}] (joint {self.joints[j].name!r}) is {a[b, j]}, expected finite")
-        return a, single
 
     def _packed(self, q: np.ndarray) -> dict[str, np.ndarray]:
         n = self.dof
@@ -291,16 +280,17 @@ class Table:
             q: joint positions [rad or m], shape ``(n,)`` or ``(B, n)``.
 
         Returns:
-            :class:`Terms` with a leading batch axis, even for one state.
+            :class:`Terms`, with a leading batch axis when ``q`` is a batch.
         """
-        qa, _ = self._as_states("q", q)
+        qa, single = as_states("q", q, self.dof, self._names)
         p = self._packed(qa)
         n, b = self.dof, qa.shape[0]
         cp = p["C"].reshape(b, n, self._tri)
         c = np.empty((b, n, n, n))
         c[:, :, self._triu[0], self._triu[1]] = cp
         c[:, :, self._triu[1], self._triu[0]] = cp
-        return Terms(p["G"], self._unpack_j(p["J"]), c)
+        t = Terms(p["G"], self._unpack_j(p["J"]), c)
+        return Terms(*(a[0] for a in t)) if single else t
 
     def torque(self, q: npt.ArrayLike, qd: npt.ArrayLike, qdd: npt.ArrayLike) -> np.ndarray:
         """Inverse dynamics ``tau = G(q) + J(q) qdd + [qd^T C_i(q) qd]_i``.
@@ -313,11 +303,7 @@ class Table:
         Returns:
             tau: joint torques [N m] (forces [N] for prismatic joints), the shape of ``q``.
         """
-        qa, single = self._as_states("q", q)
-        qda, _ = self._as_states("qd", qd)
-        qdda, _ = self._as_states("qdd", qdd)
-        if not (qa.shape == qda.shape == qdda.shape):
-            raise InputError(f"q, qd, qdd batch shapes differ: {qa.shape}, {qda.shape}, {qdda.shape}")
+        qa, qda, qdda, single = as_batch(q, qd, qdd, self.dof, self._names)
         p = self._packed(qa)
         b, n = qa.shape
         tau = p["G"] + np.einsum("bij,bj->bi", self._unpack_j(p["J"]), qdda)
@@ -362,7 +348,9 @@ def open_table(path: str | os.PathLike, *, verify_checksum: bool = True) -> Tabl
         end = 0
         for (b, e), name in spans:
             if b != end or e < b:
-                raise TableFormatError(f"{path}: tensor {name!r} offsets [{b}, {e}] leave a gap or overlap at {end}")
+                raise TableFormatError(
+                    f"{path}: tensor {name!r} offsets [{b}, {e}] leave a gap or overlap at {end}"
+                )
             end = e
         if start + end != size:
             raise TableFormatError(
@@ -373,7 +361,9 @@ def open_table(path: str | os.PathLike, *, verify_checksum: bool = True) -> Tabl
         for name, v in index.items():
             dt = _DTYPES.get(v["dtype"])
             if dt is None:
-                raise TableFormatError(f"{path}: tensor {name!r} dtype {v['dtype']!r} not one of {list(_DTYPES)}")
+                raise TableFormatError(
+                    f"{path}: tensor {name!r} dtype {v['dtype']!r} not one of {list(_DTYPES)}"
+                )
             b, e = v["data_offsets"]
             shape = tuple(int(s) for s in v["shape"])
             if math.prod(shape) * dt.itemsize != e - b:
@@ -383,7 +373,9 @@ def open_table(path: str | os.PathLike, *, verify_checksum: bool = True) -> Tabl
             step = 1 << 24
             got = _digest(meta, index, (mm[i : i + step] for i in range(start, size, step)))
             if got != meta.get("checksum"):
-                raise TableChecksumError(f"{path}: checksum {got} does not match header {meta.get('checksum')}")
+                raise TableChecksumError(
+                    f"{path}: checksum {got} does not match header {meta.get('checksum')}"
+                )
         return Table(path, meta, _groups(path, meta, arrays))
     except (KeyError, TypeError, ValueError) as e:
         raise TableFormatError(f"{path}: malformed csm header: {e!r}") from e
@@ -402,6 +394,8 @@ def _groups(path: Path, meta: dict, arrays: dict[str, np.ndarray]) -> tuple[Term
         if g["quantity"] not in QUANTITIES or np.any(entries >= packed_size(g["quantity"], n)):
             raise TableFormatError(f"{path}: term group {g['tensor']!r} has bad quantity or entries")
         if any(not 0 <= a.joint < n for a in axes):
-            raise TableFormatError(f"{path}: term group {g['tensor']!r} has an axis outside joints 0..{n - 1}")
+            raise TableFormatError(
+                f"{path}: term group {g['tensor']!r} has an axis outside joints 0..{n - 1}"
+            )
         groups.append(TermGroup(g["quantity"], entries, axes, g["tensor"], values))
     return tuple(groups)

@@ -141,12 +141,20 @@ def build_table(
         "dtype": "float64",
         "mode": mode,
         "terms": [
-            {"quantity": p.quantity, "entries": list(p.entries), "axes": [a.to_json() for a in p.axes],
-             "tensor": p.tensor}
+            {
+                "quantity": p.quantity,
+                "entries": list(p.entries),
+                "axes": [a.to_json() for a in p.axes],
+                "tensor": p.tensor,
+            }
             for p in plans
         ],
         "tolerance": {"relative": tol, "absolute": (tol * effort).tolist()},
-        "source": {"urdf": robot.source_name, "urdf_sha256": robot.source_sha256, "pin_version": pin.__version__},
+        "source": {
+            "urdf": robot.source_name,
+            "urdf_sha256": robot.source_sha256,
+            "pin_version": pin.__version__,
+        },
         "build": {
             "time": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "command": command,
@@ -167,5 +175,13 @@ def build_table(
         )
     checksum = write_table(out, meta, tensors)
     axes_used = tuple(robot.joints[j].name for j in sorted({a.joint for p in plans for a in p.axes}))
-    return BuildReport(Path(out), checksum, len(plans), axes_used, total,
-                       sum(t.nbytes for t in tensors.values()), seconds, check)
+    return BuildReport(
+        Path(out),
+        checksum,
+        len(plans),
+        axes_used,
+        total,
+        sum(t.nbytes for t in tensors.values()),
+        seconds,
+        check,
+    )

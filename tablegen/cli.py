@@ -7,8 +7,6 @@ import json
 import shlex
 import sys
 
-import numpy as np
-
 from client.errors import CsmError
 from client.table import open_table
 
@@ -28,7 +26,9 @@ def _fmt_bytes(n: int) -> str:
 def _print_verification(v: dict, joints: list[dict]) -> None:
     print(f"verification: {v['samples']} random states (seed {v['seed']}, |qdd| <= {v['qdd_max']:g})")
     print(f"  {'joint':<16} {'max |err|':>12} {'median |err|':>13} {'max/effort':>11} {'tolerance':>11}")
-    for j, mx, md, rel, tol in zip(joints, v["max_abs"], v["median_abs"], v["relative"], v["tolerance"]):
+    for j, mx, md, rel, tol in zip(
+        joints, v["max_abs"], v["median_abs"], v["relative"], v["tolerance"], strict=True
+    ):
         print(f"  {j['name']:<16} {mx:12.3e} {md:13.3e} {rel:11.3e} {tol:11.3e}")
     print(f"  max error {max(v['max_abs']):.3e} N m: {'within' if v['ok'] else 'OVER'} tolerance")
 
@@ -36,7 +36,9 @@ def _print_verification(v: dict, joints: list[dict]) -> None:
 def _axes_text(axes: list[dict]) -> str:
     if not axes:
         return "constant"
-    return ", ".join(f"{a['name']}[{a['rule']} {a['points']}{' periodic' if a['periodic'] else ''}]" for a in axes)
+    return ", ".join(
+        f"{a['name']}[{a['rule']} {a['points']}{' periodic' if a['periodic'] else ''}]" for a in axes
+    )
 
 
 def cmd_build(args: argparse.Namespace) -> int:
@@ -91,11 +93,14 @@ def cmd_info(args: argparse.Namespace) -> int:
         print(json.dumps(table.info(), indent=2))
         return 0
     print(f"{table.path}")
-    print(f"  robot: {m['robot']}  ({m['dof']} joints, {m['mode']} mode, format {m['format']} v{m['version']})")
+    print(
+        f"  robot: {m['robot']}  ({m['dof']} joints, {m['mode']} mode, format {m['format']} v{m['version']})"
+    )
     print(f"  checksum: {m['checksum']}" + ("" if args.no_checksum else " (verified)"))
     print(f"  data: {_fmt_bytes(table.nbytes)}, {m['dtype']}, {len(table.groups)} term groups")
     print(f"  gravity: {m['gravity']} m/s^2")
-    print(f"  source: {m['source']['urdf']} sha256 {m['source']['urdf_sha256']}, pin {m['source']['pin_version']}")
+    src = m["source"]
+    print(f"  source: {src['urdf']} sha256 {src['urdf_sha256']}, pin {src['pin_version']}")
     b = m["build"]
     print(f"  built: {b['time']} in {b.get('seconds', float('nan')):.2f} s, {b['points_sampled']} points")
     print(f"  command: {b['command']}")
@@ -103,8 +108,10 @@ def cmd_info(args: argparse.Namespace) -> int:
     print(f"  tolerance: {tol['relative']:g} x max(1, effort limit)")
     print("  joints:")
     for j in m["joints"]:
-        print(f"    {j['name']:<16} {j['type']:<10} [{j['lower']:+.4f}, {j['upper']:+.4f}]  "
-              f"effort {j['effort']:g}  velocity {j['velocity']:g}")
+        print(
+            f"    {j['name']:<16} {j['type']:<10} [{j['lower']:+.4f}, {j['upper']:+.4f}]  "
+            f"effort {j['effort']:g}  velocity {j['velocity']:g}"
+        )
     print("  terms:")
     for g in m["terms"]:
         print(f"    {g['quantity']} {len(g['entries']):>3} entries  {_axes_text(g['axes'])}")
@@ -118,18 +125,30 @@ def parser() -> argparse.ArgumentParser:
     from .build import DEFAULT_POINTS
     from .verify import DEFAULT_QDD_MAX
 
-    p = argparse.ArgumentParser(prog="python -m tablegen", description="Build, verify and inspect csm tables.")
+    p = argparse.ArgumentParser(
+        prog="python -m tablegen", description="Build, verify and inspect csm tables."
+    )
     sub = p.add_subparsers(dest="command", required=True)
     b = sub.add_parser("build", help="sample a URDF into a table file")
     b.add_argument("urdf", help="robot description (URDF)")
     b.add_argument("-o", "--output", required=True, help="table file to write")
     b.add_argument("--name", help="robot name to serve under (default: the URDF's)")
-    b.add_argument("--mode", choices=("exact", "grid"), default="exact",
-                   help="exact: harmonic/polynomial axes, RNEA to round-off (default); grid: classic multilinear")
-    b.add_argument("--points", type=int, default=DEFAULT_POINTS, help=f"grid mode nodes per axis ({DEFAULT_POINTS})")
+    b.add_argument(
+        "--mode",
+        choices=("exact", "grid"),
+        default="exact",
+        help="exact: harmonic/polynomial axes, RNEA to round-off (default); grid: classic multilinear",
+    )
+    b.add_argument(
+        "--points", type=int, default=DEFAULT_POINTS, help=f"grid mode nodes per axis ({DEFAULT_POINTS})"
+    )
     b.add_argument("--workers", type=int, default=None, help="sampling processes (default: all cores)")
-    b.add_argument("--tolerance", type=float, default=None,
-                   help="declared tolerance, fraction of max(1, effort limit) (exact 1e-9, grid 0.05)")
+    b.add_argument(
+        "--tolerance",
+        type=float,
+        default=None,
+        help="declared tolerance, fraction of max(1, effort limit) (exact 1e-9, grid 0.05)",
+    )
     b.add_argument("--verify-samples", type=int, default=1000, help="random states checked before writing")
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -139,8 +158,12 @@ def parser() -> argparse.ArgumentParser:
     v.add_argument("--urdf", required=True)
     v.add_argument("--samples", type=int, default=10000)
     v.add_argument("--seed", type=int, default=1)
-    v.add_argument("--qdd-max", type=float, default=DEFAULT_QDD_MAX,
-                   help=f"accelerations uniform in [-QDD_MAX, QDD_MAX] rad/s^2 ({DEFAULT_QDD_MAX:g})")
+    v.add_argument(
+        "--qdd-max",
+        type=float,
+        default=DEFAULT_QDD_MAX,
+        help=f"accelerations uniform in [-QDD_MAX, QDD_MAX] rad/s^2 ({DEFAULT_QDD_MAX:g})",
+    )
     v.add_argument("--json", action="store_true")
     v.set_defaults(func=cmd_verify)
     i = sub.add_parser("info", help="print a table's metadata")

@@ -84,10 +84,24 @@ def axis_for(joint: Joint, index: int, quantity: str, mode: str, points: int) ->
     full_turn = joint.type == "continuous" or (revolute and joint.upper - joint.lower >= 2 * math.pi - 1e-9)
     if mode == "exact":
         if revolute:
-            return Axis(index, "harmonic", _EXACT_POINTS["revolute"][quantity], joint.lower,
-                        joint.lower + 2 * math.pi, True, joint.name)
-        return Axis(index, "polynomial", _EXACT_POINTS["prismatic"][quantity], joint.lower, joint.upper,
-                    False, joint.name)
+            return Axis(
+                index,
+                "harmonic",
+                _EXACT_POINTS["revolute"][quantity],
+                joint.lower,
+                joint.lower + 2 * math.pi,
+                True,
+                joint.name,
+            )
+        return Axis(
+            index,
+            "polynomial",
+            _EXACT_POINTS["prismatic"][quantity],
+            joint.lower,
+            joint.upper,
+            False,
+            joint.name,
+        )
     if mode == "grid":
         if full_turn:
             return Axis(index, "linear", points, joint.lower, joint.lower + 2 * math.pi, True, joint.name)

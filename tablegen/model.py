@@ -121,7 +121,9 @@ class RobotModel:
     def rnea(self, q: npt.ArrayLike, qd: npt.ArrayLike, qdd: npt.ArrayLike, data: pin.Data | None = None):
         """Reference inverse dynamics from Pinocchio: joint torques [N m or N], shape ``(n,)``."""
         data = data or self.model.createData()
-        return np.array(pin.rnea(self.model, data, self.pin_q(q), np.asarray(qd, float), np.asarray(qdd, float)))
+        return np.array(
+            pin.rnea(self.model, data, self.pin_q(q), np.asarray(qd, float), np.asarray(qdd, float))
+        )
 
 
 def load_urdf(path: str | Path, name: str | None = None) -> RobotModel:

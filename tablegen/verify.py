@@ -93,7 +93,9 @@ def verify_table(
     """
     names = [j.name for j in robot.joints]
     if names != [j.name for j in table.joints]:
-        raise VerificationError(f"model joints {names} differ from table joints {[j.name for j in table.joints]}")
+        raise VerificationError(
+            f"model joints {names} differ from table joints {[j.name for j in table.joints]}"
+        )
     q, qd, qdd = random_states(table, samples, seed, qdd_max)
     tau = table.torque(q, qd, qdd)
     data = robot.model.createData()
@@ -101,4 +103,6 @@ def verify_table(
     err = np.abs(tau - ref)
     effort = np.array([max(1.0, j.effort) for j in table.joints])
     mx = err.max(axis=0)
-    return VerifyResult(samples, seed, qdd_max, mx, np.median(err, axis=0), mx / effort, declared_tolerance(table))
+    return VerifyResult(
+        samples, seed, qdd_max, mx, np.median(err, axis=0), mx / effort, declared_tolerance(table)
+    )

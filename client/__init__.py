@@ -1,0 +1,57 @@
+"""The csm client: query csm servers, open tables in-process, and replay recordings.
+
+This package needs numpy, eclipse-zenoh and mcap; it never imports Pinocchio.
+"""
+
+from .client import Client
+from .config import zenoh_config
+from .errors import (
+    ChecksumMismatchError,
+    ConfigError,
+    CsmError,
+    InputError,
+    QueryTimeoutError,
+    RangeError,
+    RecordingError,
+    RemoteError,
+    ServiceError,
+    TableChecksumError,
+    TableError,
+    TableFormatError,
+    TableVersionError,
+)
+from .interpolation import RULES, Axis
+from .replay import RecordingFile, ReplayReport, iter_records, replay
+from .table import FORMAT, FORMAT_VERSION, Joint, Table, TermGroup, Terms, open_table, write_table
+
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "RULES",
+    "Axis",
+    "ChecksumMismatchError",
+    "Client",
+    "ConfigError",
+    "CsmError",
+    "InputError",
+    "Joint",
+    "QueryTimeoutError",
+    "RangeError",
+    "RecordingError",
+    "RecordingFile",
+    "RemoteError",
+    "ReplayReport",
+    "ServiceError",
+    "Table",
+    "TableChecksumError",
+    "TableError",
+    "TableFormatError",
+    "TableVersionError",
+    "TermGroup",
+    "Terms",
+    "iter_records",
+    "open_table",
+    "replay",
+    "write_table",
+    "zenoh_config",
+]

@@ -1,0 +1,183 @@
+"""Command line: ``python -m client torque|terms|info|replay``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+from .errors import CsmError
+
+__all__ = ["main"]
+
+
+def _floats(values: list[str]) -> list[float]:
+    out = []
+    for v in values:
+        for part in v.replace(",", " ").split():
+            try:
+                out.append(float(part))
+            except ValueError:
+                raise argparse.ArgumentTypeError(f"{part!r} is not a number") from None
+    return out
+
+
+def _add_session_args(p: argparse.ArgumentParser, robot_required: bool = True) -> None:
+    p.add_argument("-e", "--connect", action="append", help="endpoint to connect to, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("-l", "--listen", action="append", help="endpoint to listen on")
+    p.add_argument(
+        "-m", "--mode", choices=("peer", "client"), default="peer", help="Zenoh session mode (peer)"
+    )
+    p.add_argument("-c", "--config", help="Zenoh json5 configuration file")
+    p.add_argument("--no-multicast-scouting", action="store_true", help="disable multicast discovery")
+    p.add_argument("--robot", required=robot_required, help="robot name, e.g. puma560")
+    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for a server and a reply (2)")
+    p.add_argument("--checksum", help="pin the table checksum; replies from another table are errors")
+
+
+def _client(args: argparse.Namespace):
+    from .client import Client
+
+    return Client(
+        args.robot,
+        args.connect,
+        mode=args.mode,
+        config=args.config,
+        listen=args.listen,
+        multicast_scouting=False if args.no_multicast_scouting else None,
+        timeout=args.timeout,
+        checksum=args.checksum,
+    )
+
+
+def _print_vec(label: str, v: np.ndarray, names: list[str], unit: str) -> None:
+    print(f"{label} [{unit}]:")
+    for n, x in zip(names, v, strict=True):
+        print(f"  {n:<16} {x: .9g}")
+
+
+def cmd_torque(args: argparse.Namespace) -> int:
+    with _client(args) as c:
+        q = np.array(_floats(args.q))
+        qd = np.array(_floats(args.qd)) if args.qd else np.zeros_like(q)
+        qdd = np.array(_floats(args.qdd)) if args.qdd else np.zeros_like(q)
+        tau = c.torque(q, qd, qdd)
+        if args.json:
+            print(json.dumps({"robot": c.robot, "tau": tau.tolist(), "checksum": c.checksum}))
+        else:
+            _print_vec("tau", tau, c.joint_names, "N m")
+            print(f"table {c.checksum}")
+    return 0
+
+
+def cmd_terms(args: argparse.Namespace) -> int:
+    with _client(args) as c:
+        t = c.terms(np.array(_floats(args.q)))
+        if args.json:
+            print(
+                json.dumps(
+                    {
+                        "robot": c.robot,
+                        "G": t.G.tolist(),
+                        "J": t.J.tolist(),
+                        "C": t.C.tolist(),
+                        "checksum": c.checksum,
+                    }
+                )
+            )
+        else:
+            np.set_printoptions(precision=6, suppress=True, linewidth=120)
+            _print_vec("G", t.G, c.joint_names, "N m")
+            print(f"J [kg m^2]:\n{t.J}")
+            for i, name in enumerate(c.joint_names):
+                print(f"C_{i + 1} ({name}) [kg m^2]:\n{t.C[i]}")
+            print(f"table {c.checksum}")
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    with _client(args) as c:
+        print(json.dumps(c.info(), indent=2))
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from .replay import replay
+    from .table import open_table
+
+    if bool(args.table) == bool(args.connect):
+        raise CsmError("replay needs exactly one of --table FILE or --connect ENDPOINT")
+    if args.table:
+        evaluator = open_table(args.table)
+        report = replay(args.logs, evaluator, robot=args.robot)
+    else:
+        if not args.robot:
+            raise CsmError("replay against a live server needs --robot")
+        with _client(args) as evaluator:
+            report = replay(args.logs, evaluator, robot=args.robot)
+    ok = report.ok(args.tolerance)
+    if args.json:
+        print(json.dumps({**report.to_json(), "tolerance": args.tolerance, "ok": ok}, indent=2))
+        return 0 if ok else 1
+    for f in report.files:
+        state = f"TRUNCATED ({f.detail}); read what was complete" if f.truncated else "complete"
+        print(f"{f.path}: {f.records} records, {state}")
+    print(f"compared {report.compared} queries against {evaluator.checksum}")
+    print(f"  max deviation {report.max_deviation:.3e}" + (f" at {report.worst}" if report.worst else ""))
+    print(
+        f"  recorded errors reproduced {report.errors_reproduced}, differing {report.errors_differ}, "
+        f"skipped {report.skipped}, from another table {report.other_table}"
+    )
+    if report.truncated:
+        print(f"  {len(report.truncated)} truncated file(s)")
+    print("OK" if ok else f"FAIL: deviation over {args.tolerance:g} or errors differ")
+    return 0 if ok else 1
+
+
+def parser() -> argparse.ArgumentParser:
+    """The argument parser."""
+    p = argparse.ArgumentParser(
+        prog="python -m client", description="Query csm servers and replay recordings."
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    t = sub.add_parser("torque", help="inverse dynamics tau(q, qd, qdd)")
+    _add_session_args(t)
+    t.add_argument("--q", nargs="+", required=True, help="joint positions [rad or m]")
+    t.add_argument("--qd", nargs="+", help="joint velocities [rad/s or m/s] (default 0)")
+    t.add_argument("--qdd", nargs="+", help="joint accelerations [rad/s^2 or m/s^2] (default 0)")
+    t.add_argument("--json", action="store_true", help="machine-readable output")
+    t.set_defaults(func=cmd_torque)
+    m = sub.add_parser("terms", help="G, J and C at q")
+    _add_session_args(m)
+    m.add_argument("--q", nargs="+", required=True, help="joint positions [rad or m]")
+    m.add_argument("--json", action="store_true")
+    m.set_defaults(func=cmd_terms)
+    i = sub.add_parser("info", help="the server's metadata for a robot")
+    _add_session_args(i)
+    i.set_defaults(func=cmd_info)
+    r = sub.add_parser("replay", help="re-evaluate recorded queries against a table or a live server")
+    r.add_argument("logs", nargs="+", help="MCAP files or directories")
+    r.add_argument("--table", help="table file to evaluate against (offline)")
+    _add_session_args(r, robot_required=False)
+    r.add_argument("--tolerance", type=float, default=1e-9, help="largest accepted deviation (1e-9)")
+    r.add_argument("--json", action="store_true")
+    r.set_defaults(func=cmd_replay)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status."""
+    p = parser()
+    args = p.parse_args(argv)
+    try:
+        return args.func(args)
+    except argparse.ArgumentTypeError as e:
+        p.error(str(e))
+    except CsmError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return 2

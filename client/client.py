@@ -1,0 +1,190 @@
+"""The Zenoh client: torques and model terms from a csm server."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import numpy.typing as npt
+import zenoh
+
+from . import wire
+from ._states import as_batch, as_states
+from .config import zenoh_config
+from .errors import ChecksumMismatchError, InputError, QueryTimeoutError, RemoteError, ServiceError
+from .table import Terms
+
+__all__ = ["Client"]
+
+_BINARY = zenoh.Encoding.ZENOH_SERIALIZED
+
+
+def _as_list(v: str | Sequence[str] | None) -> list[str] | None:
+    return [v] if isinstance(v, str) else list(v) if v else None
+
+
+class Client:
+    """Queries one robot's csm server.
+
+    Example:
+        >>> with Client("puma560", connect="tcp/127.0.0.1:7447") as c:  # doctest: +SKIP
+        ...     tau = c.torque(q, qd, qdd)
+
+    Args:
+        robot: robot name the server serves.
+        connect: endpoint(s) to connect to, e.g. ``tcp/127.0.0.1:7447``.
+        mode: Zenoh session mode, ``peer`` (default) or ``client``.
+        config: Zenoh json5 configuration file.
+        listen: endpoint(s) to listen on.
+        multicast_scouting: enable or disable multicast discovery (``None``: Zenoh's default).
+        timeout: per-query timeout, and how long to wait for a server at start [s].
+        checksum: pin the table; a reply from any other table raises :class:`ChecksumMismatchError`.
+        session: an open Zenoh session to use instead of opening one (it is not closed by :meth:`close`).
+
+    Raises:
+        QueryTimeoutError: no server for ``robot`` answered within ``timeout``.
+        ChecksumMismatchError: the server's table is not the pinned one.
+        ServiceError: the session could not be opened.
+    """
+
+    def __init__(
+        self,
+        robot: str,
+        connect: str | Sequence[str] | None = None,
+        *,
+        mode: str = "peer",
+        config: str | None = None,
+        listen: str | Sequence[str] | None = None,
+        multicast_scouting: bool | None = None,
+        timeout: float = 1.0,
+        checksum: str | None = None,
+        session: zenoh.Session | None = None,
+    ):
+        if timeout <= 0:
+            raise InputError(f"timeout {timeout} s must be positive")
+        self.robot = robot
+        self.timeout = float(timeout)
+        self.pinned = checksum
+        self._own_session = session is None
+        if session is None:
+            conf = zenoh_config(config, mode, _as_list(listen), _as_list(connect), multicast_scouting)
+            try:
+                session = zenoh.open(conf)
+            except zenoh.ZError as e:
+                raise ServiceError(
+                    f"cannot open Zenoh session ({connect or 'default endpoints'}): {e}"
+                ) from e
+        self.session = session
+        try:
+            self._queriers = {
+                k: session.declare_querier(f"csm/{robot}/{k}", timeout=self.timeout)
+                for k in ("torque", "terms", "info")
+            }
+            self._wait_for_server()
+            self.meta = self.info()
+        except BaseException:
+            self.close()
+            raise
+        self.dof = int(self.meta["dof"])
+        self.joint_names = [j["name"] for j in self.meta["joints"]]
+        self.checksum: str = self.meta["checksum"]
+        self._check(self.checksum)
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Undeclare the queriers and close the session, if this client opened it."""
+        for q in getattr(self, "_queriers", {}).values():
+            try:
+                q.undeclare()
+            except zenoh.ZError:
+                pass
+        self._queriers = {}
+        session = getattr(self, "session", None)
+        if self._own_session and session is not None and not session.is_closed():
+            session.close()
+
+    def _wait_for_server(self) -> None:
+        deadline = time.monotonic() + self.timeout
+        q = self._queriers["torque"]
+        while not q.matching_status.matching:
+            if time.monotonic() > deadline:
+                raise QueryTimeoutError(
+                    f"no csm server for robot {self.robot!r} (key csm/{self.robot}/torque) reachable within "
+                    f"{self.timeout:g} s"
+                )
+            time.sleep(0.005)
+
+    def _check(self, checksum: str) -> None:
+        if self.pinned is not None and checksum != self.pinned:
+            raise ChecksumMismatchError(
+                f"reply from table {checksum} but the client pinned {self.pinned} for robot {self.robot!r}"
+            )
+
+    def _get(self, kind: str, payload: bytes | None, encoding=None) -> bytes:
+        t0 = time.monotonic()
+        try:
+            replies = self._queriers[kind].get(payload=payload, encoding=encoding)
+            for reply in replies:
+                if reply.ok is not None:
+                    return reply.ok.payload.to_bytes()
+                raise RemoteError(reply.err.payload.to_string())
+        except zenoh.ZError as e:
+            raise ServiceError(f"query csm/{self.robot}/{kind} failed: {e}") from e
+        waited = time.monotonic() - t0
+        raise QueryTimeoutError(
+            f"no reply from csm/{self.robot}/{kind} after {waited:.3f} s (timeout {self.timeout:g} s)"
+        )
+
+    def info(self) -> dict:
+        """The server's metadata for this robot: table header, checksum, server and recorder health."""
+        return json.loads(self._get("info", None))
+
+    def torque(self, q: npt.ArrayLike, qd: npt.ArrayLike, qdd: npt.ArrayLike) -> np.ndarray:
+        """Inverse dynamics from the server.
+
+        Args:
+            q: joint positions [rad or m], shape ``(n,)`` or ``(B, n)``.
+            qd: joint velocities [rad/s or m/s], same shape.
+            qdd: joint accelerations [rad/s^2 or m/s^2], same shape.
+
+        Returns:
+            tau: joint torques [N m] (forces [N] for prismatic joints), the shape of ``q``.
+
+        Raises:
+            InputError: malformed state (checked before sending).
+            RemoteError: the server refused the query.
+            QueryTimeoutError: no reply in time.
+            ChecksumMismatchError: the reply came from another table than the pinned one.
+        """
+        qa, qda, qdda, single = as_batch(q, qd, qdd, self.dof, self.joint_names)
+        body = self._get("torque", wire.encode_torque_request(qa, qda, qdda), _BINARY)
+        checksum, (tau,) = wire.decode_reply("torque", body)
+        self._check(checksum)
+        self.checksum = checksum
+        tau = tau.reshape(qa.shape)
+        return tau[0] if single else tau
+
+    def terms(self, q: npt.ArrayLike) -> Terms:
+        """G, J and C from the server.
+
+        Args:
+            q: joint positions [rad or m], shape ``(n,)`` or ``(B, n)``.
+
+        Returns:
+            :class:`Terms` (G [N m], J and C [kg m^2]), with a leading batch axis when ``q`` is a batch.
+        """
+        qa, single = as_states("q", q, self.dof, self.joint_names)
+        body = self._get("terms", wire.encode_terms_request(qa), _BINARY)
+        checksum, (g, j, c) = wire.decode_reply("terms", body)
+        self._check(checksum)
+        self.checksum = checksum
+        b, n = qa.shape
+        t = Terms(g.reshape(b, n), j.reshape(b, n, n), c.reshape(b, n, n, n))
+        return Terms(*(a[0] for a in t)) if single else t

@@ -1,0 +1,287 @@
+"""The wire format of csm queries and replies.
+
+Binary payloads use zenoh's serialization (``zenoh.ext.z_serialize``), so zenoh-cpp and zenoh-c decode
+them with their own ``ext`` deserializers:
+
+- a float64 sequence is a LEB128 element count, then that many little-endian float64s;
+- a string is a LEB128 byte count, then UTF-8 bytes;
+- a tuple is its elements back to back.
+
+Queries (``n`` joints, ``B >= 1`` states):
+
+- ``csm/<robot>/torque``: one sequence of ``3 n B`` floats, state after state, each ``[q, qd, qdd]``.
+- ``csm/<robot>/terms``: one sequence of ``n B`` floats, the ``q`` of each state.
+
+Replies:
+
+- torque: ``(checksum: str, tau: seq of n B)``.
+- terms: ``(checksum: str, G: seq of n B, J: seq of n^2 B, C: seq of n^3 B)``, row-major per state.
+
+JSON queries (encoding ``application/json``, or a payload that starts with ``{``) are
+``{"q": [...], "qd": [...], "qdd": [...]}`` with lists of lists for a batch; replies mirror the shape:
+``{"tau": ..., "checksum": ...}`` and ``{"G": ..., "J": ..., "C": ..., "checksum": ...}``.
+Errors are ``reply_err`` with a UTF-8 message.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import NamedTuple
+
+import numpy as np
+
+from .errors import InputError
+
+__all__ = [
+    "DEFAULT_MAX_BATCH",
+    "DEFAULT_MAX_PAYLOAD",
+    "Request",
+    "decode_floats",
+    "decode_request",
+    "decode_string",
+    "encode_floats",
+    "encode_string",
+    "encode_terms_request",
+    "encode_torque_request",
+    "is_json_encoding",
+]
+
+DEFAULT_MAX_BATCH = 100_000
+DEFAULT_MAX_PAYLOAD = 64 * 1024 * 1024
+_F8 = np.dtype("<f8")
+
+
+def _leb128(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        b = n & 0x7F
+        n >>= 7
+        if n:
+            out.append(b | 0x80)
+        else:
+            out.append(b)
+            return bytes(out)
+
+
+def _read_leb128(buf: memoryview, pos: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        if pos >= len(buf):
+            raise InputError(f"payload ends inside a length prefix at byte {pos}")
+        b = buf[pos]
+        pos += 1
+        value |= (b & 0x7F) << shift
+        if not b & 0x80:
+            return value, pos
+        shift += 7
+        if shift > 63:
+            raise InputError("length prefix longer than 64 bits")
+
+
+def encode_floats(a: np.ndarray) -> bytes:
+    """A float64 sequence in zenoh serialization."""
+    a = np.ascontiguousarray(a, dtype=_F8).ravel()
+    return _leb128(a.size) + a.tobytes()
+
+
+def encode_string(s: str) -> bytes:
+    """A string in zenoh serialization."""
+    b = s.encode()
+    return _leb128(len(b)) + b
+
+
+def decode_floats(buf: memoryview, pos: int = 0) -> tuple[np.ndarray, int]:
+    """Read a float64 sequence at ``pos``; returns ``(array, next position)``."""
+    count, pos = _read_leb128(buf, pos)
+    end = pos + 8 * count
+    if end > len(buf):
+        raise InputError(
+            f"sequence says {count} float64 values ({8 * count} bytes) but only {len(buf) - pos} bytes follow"
+        )
+    return np.frombuffer(buf[pos:end], dtype=_F8), end
+
+
+def decode_string(buf: memoryview, pos: int = 0) -> tuple[str, int]:
+    """Read a string at ``pos``; returns ``(text, next position)``."""
+    count, pos = _read_leb128(buf, pos)
+    end = pos + count
+    if end > len(buf):
+        raise InputError(f"string says {count} bytes but only {len(buf) - pos} follow")
+    try:
+        return bytes(buf[pos:end]).decode(), end
+    except UnicodeDecodeError as e:
+        raise InputError(f"string is not UTF-8: {e}") from e
+
+
+def encode_torque_request(q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> bytes:
+    """Binary torque query for states of shape ``(B, n)``."""
+    return encode_floats(np.stack([q, qd, qdd], axis=1))
+
+
+def encode_terms_request(q: np.ndarray) -> bytes:
+    """Binary terms query for configurations of shape ``(B, n)``."""
+    return encode_floats(q)
+
+
+class Request(NamedTuple):
+    """A decoded query.
+
+    Attributes:
+        q: joint positions [rad or m], shape ``(B, n)``.
+        qd: joint velocities [rad/s or m/s], ``(B, n)``; ``None`` for terms queries.
+        qdd: joint accelerations [rad/s^2 or m/s^2], ``(B, n)``; ``None`` for terms queries.
+        single: whether a JSON query gave one state rather than a batch (binary queries are batches).
+        json: whether the query was JSON, so the reply must be JSON too.
+    """
+
+    q: np.ndarray
+    qd: np.ndarray | None
+    qdd: np.ndarray | None
+    single: bool
+    json: bool
+
+
+def is_json_encoding(encoding: str) -> bool:
+    """Whether a zenoh encoding string names JSON."""
+    base = encoding.split(";", 1)[0].strip().lower()
+    return base in ("application/json", "text/json", "text/json5")
+
+
+def _check_values(name: str, a: np.ndarray, n: int) -> None:
+    if not np.all(np.isfinite(a)):
+        b, j = np.argwhere(~np.isfinite(a))[0]
+        raise InputError(f"{name}[{b}][{j}] is {a[b, j]}, expected a finite number")
+    if a.shape[1] != n:
+        raise InputError(f"{name} has {a.shape[1]} values per state, expected {n}")
+
+
+def _json_states(name: str, value, n: int, max_batch: int) -> tuple[np.ndarray, bool]:
+    if value is None:
+        raise InputError(
+            f"JSON query has no {name!r}; expected a list of {n} numbers or a list of such lists"
+        )
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise InputError(f"{name!r} is not a list of numbers or a list of such lists: {e}") from e
+    single = a.ndim == 1
+    if single:
+        a = a[None, :]
+    if a.ndim != 2:
+        raise InputError(f"{name!r} has shape {a.shape}, expected ({n},) or (B, {n})")
+    if a.shape[0] == 0:
+        raise InputError(f"{name!r} is an empty batch; expected 1 to {max_batch} states")
+    if a.shape[0] > max_batch:
+        raise InputError(f"{name!r} has {a.shape[0]} states, more than the limit of {max_batch}")
+    _check_values(name, a, n)
+    return a, single
+
+
+def decode_request(
+    kind: str,
+    payload: bytes | memoryview,
+    encoding: str,
+    n: int,
+    max_batch: int = DEFAULT_MAX_BATCH,
+    max_payload: int = DEFAULT_MAX_PAYLOAD,
+) -> Request:
+    """Decode and validate a ``torque`` or ``terms`` query for a robot with ``n`` joints.
+
+    Raises:
+        InputError: the payload is malformed, the wrong size, non-finite, or over a limit; the message
+            names what was wrong and what was expected.
+    """
+    buf = memoryview(payload)
+    if len(buf) > max_payload:
+        raise InputError(f"payload is {len(buf)} bytes, more than the limit of {max_payload}")
+    if len(buf) == 0:
+        raise InputError(f"empty payload; expected a {kind} query (see the wire format)")
+    looks_json = bytes(buf[:1]).lstrip()[:1] == b"{" or bytes(buf[:64]).lstrip()[:1] == b"{"
+    if is_json_encoding(encoding) or (looks_json and not _plausible_binary(buf, kind, n)):
+        return _decode_json(kind, buf, n, max_batch)
+    per_state = 3 * n if kind == "torque" else n
+    values, end = decode_floats(buf)
+    if end != len(buf):
+        raise InputError(f"{len(buf) - end} bytes after the float64 sequence; expected nothing")
+    if values.size == 0 or values.size % per_state:
+        raise InputError(
+            f"{kind} query has {values.size} float64 values, expected a positive multiple of {per_state} "
+            f"({'q, qd, qdd' if kind == 'torque' else 'q'} for {n} joints per state)"
+        )
+    b = values.size // per_state
+    if b > max_batch:
+        raise InputError(f"{kind} query has {b} states, more than the limit of {max_batch}")
+    if kind == "terms":
+        q = values.reshape(b, n)
+        _check_values("q", q, n)
+        return Request(q, None, None, False, False)
+    s = values.reshape(b, 3, n)
+    for i, name in enumerate(("q", "qd", "qdd")):
+        _check_values(name, s[:, i], n)
+    return Request(s[:, 0], s[:, 1], s[:, 2], False, False)
+
+
+def _plausible_binary(buf: memoryview, kind: str, n: int) -> bool:
+    try:
+        values, end = decode_floats(buf)
+    except InputError:
+        return False
+    per_state = 3 * n if kind == "torque" else n
+    return end == len(buf) and values.size > 0 and values.size % per_state == 0
+
+
+def _decode_json(kind: str, buf: memoryview, n: int, max_batch: int) -> Request:
+    try:
+        doc = json.loads(bytes(buf))
+    except (ValueError, UnicodeDecodeError) as e:
+        raise InputError(f"invalid JSON query: {e}") from e
+    if not isinstance(doc, dict):
+        raise InputError(f'JSON query must be an object like {{"q": [...]}}, got {type(doc).__name__}')
+    names = ("q", "qd", "qdd") if kind == "torque" else ("q",)
+    unknown = sorted(set(doc) - set(names))
+    if unknown:
+        raise InputError(f"JSON {kind} query has unknown fields {unknown}; expected {list(names)}")
+    arrays = [_json_states(name, doc.get(name), n, max_batch) for name in names]
+    shapes = {a.shape for a, _ in arrays}
+    singles = {s for _, s in arrays}
+    if len(shapes) > 1 or len(singles) > 1:
+        raise InputError(f"{', '.join(names)} must have the same shape, got {[a.shape for a, _ in arrays]}")
+    q = arrays[0][0]
+    single = arrays[0][1]
+    if kind == "terms":
+        return Request(q, None, None, single, True)
+    return Request(q, arrays[1][0], arrays[2][0], single, True)
+
+
+def encode_torque_reply(checksum: str, tau: np.ndarray) -> bytes:
+    """Binary torque reply."""
+    return encode_string(checksum) + encode_floats(tau)
+
+
+def encode_terms_reply(checksum: str, g: np.ndarray, j: np.ndarray, c: np.ndarray) -> bytes:
+    """Binary terms reply."""
+    return encode_string(checksum) + encode_floats(g) + encode_floats(j) + encode_floats(c)
+
+
+def decode_reply(kind: str, payload: bytes | memoryview) -> tuple[str, list[np.ndarray]]:
+    """Decode a binary reply into its checksum and float arrays (flat).
+
+    Raises:
+        InputError: malformed reply.
+    """
+    buf = memoryview(payload)
+    checksum, pos = decode_string(buf)
+    arrays = []
+    for _ in range(1 if kind == "torque" else 3):
+        a, pos = decode_floats(buf, pos)
+        arrays.append(a)
+    if pos != len(buf):
+        raise InputError(f"{len(buf) - pos} unexpected bytes at the end of a {kind} reply")
+    return checksum, arrays
+
+
+def json_reply(kind: str, checksum: str, single: bool, **arrays: np.ndarray) -> bytes:
+    """JSON reply; arrays have a leading batch axis, dropped when the query was a single state."""
+    doc = {k: (v[0] if single else v).tolist() for k, v in arrays.items()}
+    doc["checksum"] = checksum
+    return json.dumps(doc).encode()

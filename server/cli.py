@@ -1,0 +1,138 @@
+"""Command line: ``python -m server TABLE [TABLE ...] [--listen ...] [--record DIR]``."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from client.config import zenoh_config
+from client.errors import ConfigError as ClientConfigError
+from client.errors import TableError
+from client.table import open_table
+
+from .errors import ConfigError, ServerError
+from .recorder import Recorder, RecorderConfig
+from .service import Limits, RobotService
+
+__all__ = ["main", "serve"]
+
+log = logging.getLogger("csm.server")
+
+
+def parser() -> argparse.ArgumentParser:
+    """The argument parser."""
+    p = argparse.ArgumentParser(prog="python -m server", description="Serve csm tables over Zenoh.")
+    p.add_argument("tables", nargs="+", help="table files; each is served under its robot's name")
+    p.add_argument("-l", "--listen", action="append", help="endpoint to listen on, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("-e", "--connect", action="append", help="endpoint to connect to (a router or peer)")
+    p.add_argument("-m", "--mode", choices=("peer", "client", "router"), help="Zenoh session mode (peer)")
+    p.add_argument("-c", "--config", help="Zenoh json5 configuration file")
+    p.add_argument("--no-multicast-scouting", action="store_true", help="disable multicast discovery")
+    p.add_argument("--record", type=Path, help="directory to record every query and reply to (MCAP)")
+    p.add_argument(
+        "--rotate-mb", type=float, default=256.0, help="start a new recording past this size (256)"
+    )
+    p.add_argument(
+        "--rotate-s", type=float, default=3600.0, help="start a new recording after this long (3600)"
+    )
+    p.add_argument(
+        "--flush-ms", type=float, default=50.0, help="hand recorded data to the OS this often (50)"
+    )
+    p.add_argument(
+        "--max-batch", type=int, default=Limits.max_batch, help=f"states per query ({Limits.max_batch})"
+    )
+    p.add_argument(
+        "--max-payload",
+        type=int,
+        default=Limits.max_payload,
+        help=f"query payload bytes ({Limits.max_payload})",
+    )
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    return p
+
+
+def serve(args: argparse.Namespace, stop: threading.Event) -> int:
+    """Open tables, declare queryables, serve until ``stop`` is set, then shut down cleanly."""
+    tables = []
+    for path in args.tables:
+        try:
+            tables.append(open_table(path))
+        except TableError as e:
+            raise ConfigError(f"refusing to serve: {e}") from e
+    names = [t.robot for t in tables]
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise ConfigError(f"several tables for robot(s) {dupes}; serve one table per robot name")
+    if args.max_batch < 1 or args.max_payload < 16:
+        raise ConfigError(
+            f"--max-batch {args.max_batch} and --max-payload {args.max_payload} must be positive"
+        )
+    try:
+        conf = zenoh_config(
+            args.config, args.mode, args.listen, args.connect, False if args.no_multicast_scouting else None
+        )
+    except ClientConfigError as e:
+        raise ConfigError(str(e)) from e
+    recorder = None
+    if args.record:
+        recorder = Recorder(
+            RecorderConfig(
+                args.record,
+                rotate_bytes=int(args.rotate_mb * 1e6),
+                rotate_seconds=args.rotate_s,
+                flush_seconds=args.flush_ms / 1e3,
+            )
+        )
+    started = time.time()
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as e:
+        if recorder:
+            recorder.close()
+        raise ConfigError(f"cannot open Zenoh session: {e}") from e
+    services = []
+    try:
+        limits = Limits(args.max_batch, args.max_payload)
+        for t in tables:
+            services.append(
+                RobotService(
+                    session, t, recorder, limits, lambda: {"uptime_s": round(time.time() - started, 3)}
+                )
+            )
+            log.info("serving %s (%s) on csm/%s/{torque,terms,info}", t.robot, t.checksum, t.robot)
+        print(
+            f"ready: serving {', '.join(names)} on {', '.join(args.listen or ['default endpoints'])}",
+            flush=True,
+        )
+        stop.wait()
+        log.info("stopping")
+    finally:
+        for s in services:
+            s.close()
+        session.close()
+        if recorder:
+            recorder.close()
+            for f in recorder.files:
+                log.info("recorded %s", f)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the server until SIGINT or SIGTERM; returns the exit status."""
+    args = parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        return serve(args, stop)
+    except ServerError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2

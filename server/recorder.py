@@ -1,0 +1,219 @@
+"""Recording every query and reply to MCAP, off the query path, with rotation and a flush policy."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from mcap.writer import CompressionType, Writer
+
+from client._recording import MESSAGE_ENCODING, SCHEMA_BYTES, SCHEMA_ENCODING, SCHEMA_NAME, topic
+
+from .errors import RecorderError
+
+__all__ = ["Recorder", "RecorderConfig"]
+
+log = logging.getLogger("csm.server.recorder")
+_STOP = object()
+
+
+def _plain(obj):
+    # numpy arrays in records become lists here, on the recorder thread, not on the query path.
+    return obj.tolist()
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    """Recording options.
+
+    Attributes:
+        directory: where files go, named ``csm_<UTC time>_<pid>_<n>.mcap``.
+        rotate_bytes: start a new file past this size [bytes].
+        rotate_seconds: start a new file after this long [s].
+        flush_seconds: close the open chunk and hand it to the OS at least this often [s]; bounds what a
+            crash of the server can lose.
+        queue_size: records waiting to be written; past that, records are dropped and counted.
+        chunk_size: MCAP chunk size [bytes].
+        compression: chunk compression, `zstd`, `lz4` or `none`.
+    """
+
+    directory: Path
+    rotate_bytes: int = 256 * 1024 * 1024
+    rotate_seconds: float = 3600.0
+    flush_seconds: float = 0.05
+    queue_size: int = 100_000
+    chunk_size: int = 1024 * 1024
+    compression: str = "zstd"
+
+
+class Recorder:
+    """Writes query records to rotating MCAP files from a background thread.
+
+    :meth:`submit` never blocks: the query path hands over a dict and returns. If the disk fills or a
+    write fails, recording stops with a logged error, :attr:`status` says so, and serving goes on.
+    """
+
+    def __init__(self, config: RecorderConfig):
+        self.config = config
+        try:
+            config.directory.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise RecorderError(f"cannot create recording directory {str(config.directory)!r}: {e}") from e
+        if not os.access(config.directory, os.W_OK):
+            raise RecorderError(f"recording directory {str(config.directory)!r} is not writable")
+        self._queue: queue.Queue = queue.Queue(config.queue_size)
+        self._lock = threading.Lock()
+        self.recorded = 0
+        self.dropped = 0
+        self.error: str | None = None
+        self.files: list[Path] = []
+        self._file = None
+        self._writer: Writer | None = None
+        self._channels: dict[tuple[str, str], int] = {}
+        self._schema = 0
+        self._opened_at = 0.0
+        self._seq = 0
+        self._thread = threading.Thread(target=self._run, name="csm-recorder", daemon=True)
+        self._thread.start()
+
+    def submit(self, record: dict) -> None:
+        """Queue one record; never blocks. Dropped (and counted) if the queue is full or recording failed."""
+        if self.error is not None:
+            with self._lock:
+                self.dropped += 1
+            return
+        try:
+            self._queue.put_nowait(record)
+        except queue.Full:
+            with self._lock:
+                self.dropped += 1
+
+    @property
+    def status(self) -> dict:
+        """Health of the recorder, as served in ``info``."""
+        return {
+            "recording": self.error is None,
+            "directory": str(self.config.directory),
+            "file": str(self.files[-1]) if self.files else None,
+            "files": len(self.files),
+            "recorded": self.recorded,
+            "dropped": self.dropped,
+            "queued": self._queue.qsize(),
+            "error": self.error,
+        }
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Write what is queued, finish the file (summary and footer) and stop the thread."""
+        if self._thread.is_alive():
+            self._queue.put(_STOP)
+            self._thread.join(timeout)
+
+    # -- writer thread ---------------------------------------------------------------------------------
+
+    def _open(self) -> None:
+        self._seq += 1
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        path = self.config.directory / f"csm_{stamp}_{os.getpid()}_{self._seq:04d}.mcap"
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+        self._file = open(path, "wb")
+        self._writer = Writer(
+            self._file, chunk_size=self.config.chunk_size, compression=comp[self.config.compression]
+        )
+        self._writer.start(profile="", library="csm")
+        self._schema = self._writer.register_schema(SCHEMA_NAME, SCHEMA_ENCODING, SCHEMA_BYTES)
+        self._channels = {}
+        self._opened_at = time.monotonic()
+        self.files.append(path)
+        log.info("recording to %s", path)
+
+    def _finish(self) -> None:
+        if self._writer is not None:
+            try:
+                self._writer.finish()
+            finally:
+                self._file.close()
+                self._writer = self._file = None
+
+    def _channel(self, robot: str, kind: str) -> int:
+        key = (robot, kind)
+        if key not in self._channels:
+            self._channels[key] = self._writer.register_channel(
+                topic(robot, kind), MESSAGE_ENCODING, self._schema
+            )
+        return self._channels[key]
+
+    def _write(self, record: dict) -> None:
+        if self._writer is None:
+            self._open()
+        data = json.dumps(record, separators=(",", ":"), default=_plain).encode()
+        self._writer.add_message(
+            self._channel(record["robot"], record["kind"]),
+            log_time=record["received_ns"],
+            data=data,
+            publish_time=record.get("replied_ns", record["received_ns"]),
+            sequence=self.recorded & 0xFFFFFFFF,
+        )
+        self.recorded += 1
+        if (
+            self._file.tell() >= self.config.rotate_bytes
+            or time.monotonic() - self._opened_at >= self.config.rotate_seconds
+        ):
+            self._finish()
+
+    def _flush(self) -> None:
+        if self._writer is not None:
+            self._writer.flush()
+            self._file.flush()
+
+    def _fail(self, e: BaseException) -> None:
+        self.error = f"recording stopped: {e}"
+        log.error("%s; serving continues without recording", self.error)
+        try:
+            self._finish()
+        except Exception:  # the disk is what failed; the file is as complete as it will get
+            if self._file is not None:
+                try:
+                    self._file.close()
+                except OSError:
+                    pass
+            self._writer = self._file = None
+
+    def _run(self) -> None:
+        last_flush = time.monotonic()
+        while True:
+            try:
+                item = self._queue.get(timeout=self.config.flush_seconds)
+            except queue.Empty:
+                item = None
+            if item is _STOP:
+                break
+            if self.error is None:
+                try:
+                    if item is not None:
+                        self._write(item)
+                    if time.monotonic() - last_flush >= self.config.flush_seconds:
+                        self._flush()
+                        last_flush = time.monotonic()
+                except Exception as e:
+                    self._fail(e)
+        if self.error is None:
+            try:
+                while True:
+                    item = self._queue.get_nowait()
+                    if item is not _STOP:
+                        self._write(item)
+            except queue.Empty:
+                pass
+            except Exception as e:
+                self._fail(e)
+                return
+            try:
+                self._finish()
+            except Exception as e:
+                self._fail(e)

@@ -1,0 +1,186 @@
+"""Zenoh queryables of one robot: `csm/<robot>/torque`, `csm/<robot>/terms` and `csm/<robot>/info`."""
+
+from __future__ import annotations
+
+import base64
+import json
+import logging
+import time
+from dataclasses import dataclass
+
+import zenoh
+
+from client import wire
+from client.errors import CsmError
+from client.table import Table
+
+from .recorder import Recorder
+
+__all__ = ["Limits", "RobotService", "key_prefix"]
+
+log = logging.getLogger("csm.server")
+_JSON = zenoh.Encoding.APPLICATION_JSON
+_BINARY = zenoh.Encoding.ZENOH_SERIALIZED
+_TEXT = zenoh.Encoding.TEXT_PLAIN
+
+
+def key_prefix(robot: str) -> str:
+    """Key expression prefix of a robot's queryables."""
+    return f"csm/{robot}"
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Per-query limits.
+
+    Attributes:
+        max_batch: states per query.
+        max_payload: query payload size [bytes].
+    """
+
+    max_batch: int = wire.DEFAULT_MAX_BATCH
+    max_payload: int = wire.DEFAULT_MAX_PAYLOAD
+
+
+class RobotService:
+    """Serves one table on Zenoh and records each query.
+
+    Evaluation runs on the Zenoh callback thread; recording only queues a dict for the recorder thread.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        table: Table,
+        recorder: Recorder | None = None,
+        limits: Limits | None = None,
+        extra_info=None,
+    ):
+        self.table = table
+        self.recorder = recorder
+        self.limits = limits or Limits()
+        self.prefix = key_prefix(table.robot)
+        self.served = 0
+        self.failed = 0
+        self._extra_info = extra_info
+        self._queryables = [
+            session.declare_queryable(f"{self.prefix}/{kind}", self._handler(kind), complete=True)
+            for kind in ("torque", "terms", "info")
+        ]
+
+    def close(self) -> None:
+        """Undeclare the queryables."""
+        for q in self._queryables:
+            try:
+                q.undeclare()
+            except zenoh.ZError:  # the session is already closed
+                pass
+        self._queryables = []
+
+    def info(self) -> dict:
+        """Metadata and health served on ``info``."""
+        doc = self.table.info()
+        doc["server"] = {
+            "served": self.served,
+            "failed": self.failed,
+            "limits": {"max_batch": self.limits.max_batch, "max_payload": self.limits.max_payload},
+        }
+        doc["recorder"] = self.recorder.status if self.recorder else None
+        if self._extra_info:
+            doc["server"].update(self._extra_info())
+        return doc
+
+    def _handler(self, kind: str):
+        key = f"{self.prefix}/{kind}"
+
+        def handle(query: zenoh.Query) -> None:
+            received = time.time_ns()
+            with query:
+                self._answer(kind, key, query, received)
+
+        return handle
+
+    def _answer(self, kind: str, key: str, query: zenoh.Query, received: int) -> None:
+        record = None
+        payload = query.payload
+        raw = payload.to_bytes() if payload is not None else b""
+        encoding = str(query.encoding) if query.encoding is not None else ""
+        req = None
+        try:
+            if kind == "info":
+                query.reply(key, json.dumps(self.info()).encode(), encoding=_JSON)
+                record = {"request": None, "reply": None, "error": None, "encoding": "json"}
+            else:
+                req = wire.decode_request(
+                    kind, raw, encoding, self.table.dof, self.limits.max_batch, self.limits.max_payload
+                )
+                body, reply_doc = self._evaluate(kind, req)
+                query.reply(key, body, encoding=_JSON if req.json else _BINARY)
+                record = {
+                    "request": _request_doc(req),
+                    "reply": reply_doc,
+                    "error": None,
+                    "encoding": "json" if req.json else "binary",
+                }
+            self.served += 1
+        except CsmError as e:
+            self._fail(query, kind, str(e))
+            record = self._error_record(req, raw, str(e))
+        except Exception as e:
+            log.exception("internal error answering %s", key)
+            msg = f"internal server error: {type(e).__name__}: {e}"
+            self._fail(query, kind, msg)
+            record = self._error_record(req, raw, msg)
+        if self.recorder is not None and record is not None:
+            replied = time.time_ns()
+            record.update(
+                robot=self.table.robot,
+                kind=kind,
+                key=key,
+                checksum=self.table.checksum,
+                received_ns=received,
+                replied_ns=replied,
+                latency_us=(replied - received) / 1e3,
+            )
+            self.recorder.submit(record)
+
+    def _fail(self, query: zenoh.Query, kind: str, message: str) -> None:
+        self.failed += 1
+        query.reply_err(f"csm {self.table.robot}/{kind}: {message}".encode(), encoding=_TEXT)
+
+    @staticmethod
+    def _error_record(req, raw: bytes, message: str) -> dict:
+        rec = {
+            "request": _request_doc(req) if req is not None else None,
+            "reply": None,
+            "error": message,
+            "encoding": "json" if req is not None and req.json else "binary",
+        }
+        if req is None:
+            rec["request_raw"] = base64.b64encode(raw[:4096]).decode()
+        return rec
+
+    def _evaluate(self, kind: str, req: wire.Request) -> tuple[bytes, dict]:
+        t = self.table
+        if kind == "torque":
+            tau = t.torque(req.q, req.qd, req.qdd)
+            body = (
+                wire.json_reply(kind, t.checksum, req.single, tau=tau)
+                if req.json
+                else wire.encode_torque_reply(t.checksum, tau)
+            )
+            return body, {"tau": tau}
+        terms = t.terms(req.q)
+        if req.json:
+            body = wire.json_reply(kind, t.checksum, req.single, G=terms.G, J=terms.J, C=terms.C)
+        else:
+            body = wire.encode_terms_reply(t.checksum, terms.G, terms.J, terms.C)
+        return body, {"G": terms.G, "J": terms.J, "C": terms.C}
+
+
+def _request_doc(req: wire.Request) -> dict:
+    doc = {"q": req.q}
+    if req.qd is not None:
+        doc["qd"] = req.qd
+        doc["qdd"] = req.qdd
+    return doc
