@@ -1,0 +1,131 @@
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "data"
+TEST_DATA = Path(__file__).resolve().parent / "data"
+PUMA_URDF = DATA / "puma560.urdf"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run_cli(module: str, *args: str, timeout: float = 120, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", module, *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=ROOT,
+        **kw,
+    )
+
+
+class ServerProcess:
+    """A `python -m server` subprocess on a loopback endpoint, with multicast scouting off."""
+
+    def __init__(self, tables, port: int | None = None, record: Path | None = None, extra=()):
+        self.port = port or free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        cmd = [sys.executable, "-m", "server", *map(str, tables), "--listen", self.endpoint,
+               "--no-multicast-scouting", "--log-level", "INFO", *extra]
+        if record:
+            cmd += ["--record", str(record)]
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.stdout: list[str] = []
+        self.stderr: list[str] = []
+        self._ready = threading.Event()
+        threading.Thread(target=self._pump, args=(self.proc.stdout, self.stdout, True), daemon=True).start()
+        threading.Thread(target=self._pump, args=(self.proc.stderr, self.stderr, False), daemon=True).start()
+
+    def _pump(self, stream, sink, watch):
+        for line in stream:
+            sink.append(line)
+            if watch and line.startswith("ready:"):
+                self._ready.set()
+
+    def wait_ready(self, timeout: float = 30) -> ServerProcess:
+        deadline = time.monotonic() + timeout
+        while not self._ready.wait(0.05):
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"server did not start (rc={self.proc.poll()}):\n{''.join(self.stderr)}")
+        return self
+
+    def stop(self, sig=signal.SIGTERM, timeout: float = 15) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+                raise AssertionError(f"server ignored {sig!r} for {timeout} s") from None
+        time.sleep(0.05)  # let the pump threads drain
+        return self.proc.returncode
+
+
+@pytest.fixture
+def server_factory():
+    started: list[ServerProcess] = []
+
+    def start(*args, **kw) -> ServerProcess:
+        s = ServerProcess(*args, **kw)
+        started.append(s)
+        return s.wait_ready()
+
+    yield start
+    for s in started:
+        if s.proc.poll() is None:
+            s.proc.kill()
+            s.proc.wait()
+
+
+@pytest.fixture(scope="session")
+def puma_table(tmp_path_factory) -> Path:
+    from tablegen import build_table, load_urdf
+
+    out = tmp_path_factory.mktemp("tables") / "puma560.csm"
+    build_table(load_urdf(PUMA_URDF), out, workers=1)
+    return out
+
+
+@pytest.fixture(scope="session")
+def puma_robot():
+    from tablegen import load_urdf
+
+    return load_urdf(PUMA_URDF)
+
+
+@pytest.fixture(scope="session")
+def sample_robot():
+    import hashlib
+
+    import pinocchio as pin
+
+    from tablegen import RobotModel
+
+    m = pin.buildSampleModelManipulator()
+    return RobotModel.from_pinocchio(m, "sample_manipulator", "buildSampleModelManipulator",
+                                     hashlib.sha256(b"buildSampleModelManipulator").hexdigest())
+
+
+def zenoh_peer_config(connect: str):
+    from client import zenoh_config
+
+    return zenoh_config(mode="peer", connect=[connect], multicast_scouting=False)
+
+
+os.environ.setdefault("PYTHONUNBUFFERED", "1")

@@ -1,0 +1,218 @@
+"""Building tables with Pinocchio: exactness, dependency detection, grids, and the tablegen CLI."""
+
+import itertools
+import json
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+
+from client import open_table
+from tablegen import (
+    BuildError,
+    ModelError,
+    Sampler,
+    VerificationError,
+    build_table,
+    detect_dependencies,
+    load_urdf,
+    verify_table,
+)
+
+from .chains import chain_urdf, chains
+from .conftest import PUMA_URDF, run_cli
+
+
+def exact_bound(table):
+    return 1e-9 * np.array([max(1.0, j.effort) for j in table.joints])
+
+
+def test_exact_puma_reproduces_rnea(puma_table, puma_robot):
+    table = open_table(puma_table)
+    res = verify_table(table, puma_robot, samples=2000, seed=11)
+    assert res.ok
+    assert np.all(res.max_abs <= exact_bound(table))
+    assert table.nbytes < 1_000_000
+
+
+def test_exact_sample_manipulator_reproduces_rnea(sample_robot, tmp_path):
+    build_table(sample_robot, tmp_path / "s.csm", workers=1, verify_samples=100)
+    table = open_table(tmp_path / "s.csm")
+    assert table.robot == "sample_manipulator"
+    res = verify_table(table, sample_robot, samples=2000, seed=5)
+    assert np.all(res.max_abs <= exact_bound(table)), res.max_abs
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(urdf=chains())
+def test_exact_random_chains_reproduce_rnea(urdf, tmp_path_factory):
+    d = tmp_path_factory.mktemp("chain")
+    (d / "c.urdf").write_text(urdf)
+    robot = load_urdf(d / "c.urdf")
+    build_table(robot, d / "c.csm", workers=1, verify_samples=50)
+    table = open_table(d / "c.csm")
+    res = verify_table(table, robot, samples=300, seed=2)
+    assert np.all(res.max_abs <= exact_bound(table)), (res.max_abs, urdf)
+
+
+def test_terms_match_pinocchio_at_random_configurations(puma_table, puma_robot):
+    import pinocchio as pin
+
+    table = open_table(puma_table)
+    q = np.random.default_rng(8).uniform(-3, 3, size=(20, 6))
+    terms = table.terms(q)
+    s = Sampler(puma_robot)
+    data = puma_robot.model.createData()
+    for i in range(len(q)):
+        np.testing.assert_allclose(terms.G[i], pin.computeGeneralizedGravity(puma_robot.model, data, q[i]),
+                                   atol=1e-12)
+        m = pin.crba(puma_robot.model, data, q[i])
+        np.testing.assert_allclose(terms.J[i], np.triu(m) + np.triu(m, 1).T, atol=1e-12)
+        qd = np.random.default_rng(i).normal(size=6)
+        vel = pin.rnea(puma_robot.model, data, q[i], qd, np.zeros(6)) - terms.G[i]
+        np.testing.assert_allclose(np.einsum("ijk,j,k->i", terms.C[i], qd, qd), vel, atol=1e-11)
+        np.testing.assert_allclose(terms.C[i], terms.C[i].transpose(0, 2, 1))
+    assert s.width == 153
+
+
+def test_dependencies_of_the_puma(puma_robot):
+    deps = detect_dependencies(Sampler(puma_robot), puma_robot.joints)
+    n = 6
+    g, jc = deps[:n], deps[n:]
+    # J and C never depend on q1; G drops q1 (axis 1 parallel to gravity) and q6 (wrist symmetric).
+    assert not jc[:, 0].any()
+    assert not g[:, 0].any() and not g[:, 5].any()
+    assert g[1, 1] and g[1, 2]
+    # Serial structure: J_ij depends only on q_k with k > min(i, j).
+    tri = np.triu_indices(n)
+    for e, (i, j) in enumerate(zip(*tri, strict=True)):
+        assert not deps[n + e, : min(i, j) + 1].any()
+
+
+def test_grid_mode_reproduces_pinocchio_at_grid_nodes(puma_robot, tmp_path):
+    build_table(puma_robot, tmp_path / "g.csm", mode="grid", points=4, tolerance=1.0, workers=1)
+    table = open_table(tmp_path / "g.csm")
+    assert {a.rule for g in table.groups for a in g.axes} == {"linear"}
+    s = Sampler(puma_robot)
+    big = max(table.groups, key=lambda g: len(g.axes))
+    ref = np.array([min(max(0.0, j.lower), j.upper) for j in table.joints])
+    for node in itertools.islice(itertools.product(*(a.nodes for a in big.axes)), 0, None, 7):
+        q = ref.copy()
+        for a, x in zip(big.axes, node, strict=True):
+            q[a.joint] = x
+        t = table.terms(q)
+        direct = s(q)
+        tri = np.triu_indices(6)
+        np.testing.assert_allclose(t.G, direct[:6], atol=1e-12)
+        np.testing.assert_allclose(t.J[tri], direct[6:27], atol=1e-12)
+
+
+def test_grid_mode_error_shrinks_with_points(puma_robot, tmp_path):
+    errs = []
+    for pts in (5, 9):
+        rep = build_table(puma_robot, tmp_path / f"g{pts}.csm", mode="grid", points=pts, tolerance=1.0,
+                          workers=1, verify_samples=300)
+        errs.append(rep.verification.max_abs.max())
+    assert errs[1] < errs[0] / 2
+
+
+def test_grid_table_refuses_positions_outside_its_range(puma_robot, tmp_path):
+    from client import RangeError
+
+    build_table(puma_robot, tmp_path / "g.csm", mode="grid", points=3, tolerance=1.0, workers=1)
+    table = open_table(tmp_path / "g.csm")
+    q = np.zeros(6)
+    q[1] = -1.5  # joint_2 range is [-45, 225] deg
+    with pytest.raises(RangeError, match=r"joint 'joint_2' q=-1\.5 outside table range"):
+        table.torque(q, np.zeros(6), np.zeros(6))
+
+
+def test_build_refuses_a_table_over_its_tolerance_and_writes_nothing(puma_robot, tmp_path):
+    out = tmp_path / "g.csm"
+    out.write_bytes(b"previous")
+    with pytest.raises(VerificationError, match=r"misses its tolerance at joint 'joint_\d'.*not written"):
+        build_table(puma_robot, out, mode="grid", points=3, workers=1)
+    assert out.read_bytes() == b"previous"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["g.csm"]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [(dict(mode="spline"), "mode 'spline' not one of"), (dict(mode="grid", points=1), "--points 1 too few"),
+     (dict(tolerance=0), "tolerance 0 must be positive")],
+)
+def test_build_rejects_bad_options(puma_robot, tmp_path, kwargs, match):
+    with pytest.raises(BuildError, match=match):
+        build_table(puma_robot, tmp_path / "x.csm", workers=1, **kwargs)
+
+
+FLOATING = """<?xml version="1.0"?><robot name="drone"><link name="a"/><link name="b">
+<inertial><mass value="1"/><inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/></inertial></link>
+<joint name="free" type="floating"><parent link="a"/><child link="b"/></joint></robot>"""
+
+
+def test_unsupported_models_fail_clearly(tmp_path):
+    (tmp_path / "f.urdf").write_text(FLOATING)
+    with pytest.raises(ModelError, match=r"joint 'free' is JointModel\w+ with 6 DOF; tables support fixed-base"):
+        load_urdf(tmp_path / "f.urdf")
+    (tmp_path / "bad.urdf").write_text("<robot")
+    with pytest.raises(ModelError, match="cannot parse URDF"):
+        load_urdf(tmp_path / "bad.urdf")
+    with pytest.raises(ModelError, match="cannot read URDF"):
+        load_urdf(tmp_path / "missing.urdf")
+
+
+def test_continuous_joints_take_angles(tmp_path):
+    (tmp_path / "c.urdf").write_text(chain_urdf(4, 3, ["continuous", "revolute", "continuous"], [False] * 3))
+    robot = load_urdf(tmp_path / "c.urdf")
+    assert robot.model.nq == 5 and robot.dof == 3
+    build_table(robot, tmp_path / "c.csm", workers=1, verify_samples=50)
+    table = open_table(tmp_path / "c.csm")
+    assert [j.type for j in table.joints] == ["continuous", "revolute", "continuous"]
+    q = np.array([7.0, 0.3, -9.0])  # beyond one turn: continuous joints wrap
+    tau = table.torque(q, [0.1, 0.2, 0.3], [1, 2, 3])
+    np.testing.assert_allclose(tau, robot.rnea(q, [0.1, 0.2, 0.3], [1, 2, 3]), atol=1e-10)
+
+
+# -- command line ----------------------------------------------------------------------------------------
+
+
+def test_cli_build_info_verify(tmp_path):
+    out = tmp_path / "p.csm"
+    r = run_cli("tablegen", "build", PUMA_URDF, "-o", out, "--workers", "2", "--verify-samples", "200")
+    assert r.returncode == 0, r.stderr
+    for text in ("axes: joint_2, joint_3, joint_4, joint_5", "points sampled:", "size:", "build time:",
+                 "max error", "within tolerance"):
+        assert text in r.stdout
+    info = run_cli("tablegen", "info", out)
+    assert info.returncode == 0, info.stderr
+    assert "robot: puma560" in info.stdout and "(verified)" in info.stdout
+    assert "J   6 entries  joint_2[harmonic 5 periodic]" in info.stdout
+    assert "python -m tablegen build" in info.stdout
+    meta = json.loads(run_cli("tablegen", "info", out, "--json").stdout)
+    assert meta["robot"] == "puma560" and meta["source"]["urdf_sha256"] and meta["source"]["pin_version"]
+    v = run_cli("tablegen", "verify", out, "--urdf", PUMA_URDF, "--samples", "500", "--json")
+    assert v.returncode == 0, v.stderr
+    res = json.loads(v.stdout)
+    assert res["ok"] and res["samples"] == 500 and max(res["max_abs"]) < 1e-9
+
+
+def test_cli_verify_fails_against_another_model(tmp_path, puma_table):
+    heavier = PUMA_URDF.read_text().replace('<mass value="4.8"/>', '<mass value="4.9"/>')
+    (tmp_path / "heavy.urdf").write_text(heavier)
+    v = run_cli("tablegen", "verify", puma_table, "--urdf", tmp_path / "heavy.urdf", "--samples", "100")
+    assert v.returncode == 1
+    assert "OVER tolerance" in v.stdout
+    assert "not the URDF the table was built from" in v.stderr
+
+
+def test_cli_errors_are_clear(tmp_path):
+    r = run_cli("tablegen", "build", tmp_path / "none.urdf", "-o", tmp_path / "x.csm")
+    assert r.returncode == 2 and "error: cannot read URDF" in r.stderr
+    (tmp_path / "junk.csm").write_bytes(b"\x00" * 64)
+    r = run_cli("tablegen", "info", tmp_path / "junk.csm")
+    assert r.returncode == 2 and "error:" in r.stderr and "junk.csm" in r.stderr
+    r = run_cli("tablegen", "build", PUMA_URDF, "-o", tmp_path / "g.csm", "--mode", "grid", "--points", "3",
+                "--workers", "1")
+    assert r.returncode == 2 and "misses its tolerance" in r.stderr
+    assert not (tmp_path / "g.csm").exists()
