@@ -184,6 +184,9 @@ def write_table(path: str | os.PathLike, meta: dict, tensors: dict[str, np.ndarr
                 f.write(memoryview(a).cast("B"))
             f.flush()
             os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; tables are shared read-only files
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -24,7 +24,8 @@ def chain_urdf(seed: int, n: int, types: list[str], fixed_between: list[bool], n
         if fixed_between[i]:
             lines += [
                 f'  <joint name="fix_{i}" type="fixed"><parent link="{parent}"/><child link="spacer_{i}"/>',
-                f'    <origin xyz="{f(rng.uniform(-0.2, 0.2, 3))}" rpy="{f(rng.uniform(-3, 3, 3))}"/></joint>',
+                f'    <origin xyz="{f(rng.uniform(-0.2, 0.2, 3))}" rpy="{f(rng.uniform(-3, 3, 3))}"/>',
+                "  </joint>",
                 f'  <link name="spacer_{i}">{_inertial(rng, f)}</link>',
             ]
             parent = f"spacer_{i}"

@@ -40,16 +40,30 @@ class ServerProcess:
     def __init__(self, tables, port: int | None = None, record: Path | None = None, extra=()):
         self.port = port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
-        cmd = [sys.executable, "-m", "server", *map(str, tables), "--listen", self.endpoint,
-               "--no-multicast-scouting", "--log-level", "INFO", *extra]
+        cmd = [
+            sys.executable,
+            "-m",
+            "server",
+            *map(str, tables),
+            "--listen",
+            self.endpoint,
+            "--no-multicast-scouting",
+            "--log-level",
+            "INFO",
+            *extra,
+        ]
         if record:
             cmd += ["--record", str(record)]
         self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.stdout: list[str] = []
         self.stderr: list[str] = []
         self._ready = threading.Event()
-        threading.Thread(target=self._pump, args=(self.proc.stdout, self.stdout, True), daemon=True).start()
-        threading.Thread(target=self._pump, args=(self.proc.stderr, self.stderr, False), daemon=True).start()
+        self._pumps = [
+            threading.Thread(target=self._pump, args=(self.proc.stdout, self.stdout, True), daemon=True),
+            threading.Thread(target=self._pump, args=(self.proc.stderr, self.stderr, False), daemon=True),
+        ]
+        for t in self._pumps:
+            t.start()
 
     def _pump(self, stream, sink, watch):
         for line in stream:
@@ -73,8 +87,20 @@ class ServerProcess:
                 self.proc.kill()
                 self.proc.wait()
                 raise AssertionError(f"server ignored {sig!r} for {timeout} s") from None
-        time.sleep(0.05)  # let the pump threads drain
+        self._close_pipes()
         return self.proc.returncode
+
+    def _close_pipes(self) -> None:
+        for t in self._pumps:
+            t.join(5)
+        self.proc.stdout.close()
+        self.proc.stderr.close()
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self._close_pipes()
 
 
 @pytest.fixture
@@ -88,9 +114,7 @@ def server_factory():
 
     yield start
     for s in started:
-        if s.proc.poll() is None:
-            s.proc.kill()
-            s.proc.wait()
+        s.kill()
 
 
 @pytest.fixture(scope="session")
@@ -118,8 +142,12 @@ def sample_robot():
     from tablegen import RobotModel
 
     m = pin.buildSampleModelManipulator()
-    return RobotModel.from_pinocchio(m, "sample_manipulator", "buildSampleModelManipulator",
-                                     hashlib.sha256(b"buildSampleModelManipulator").hexdigest())
+    return RobotModel.from_pinocchio(
+        m,
+        "sample_manipulator",
+        "buildSampleModelManipulator",
+        hashlib.sha256(b"buildSampleModelManipulator").hexdigest(),
+    )
 
 
 def zenoh_peer_config(connect: str):

@@ -112,8 +112,10 @@ def test_tensor_product_of_rules_is_exact():
     )
 
     def f(q):
-        return (np.cos(2 * q[..., 0]) + 0.3 * np.sin(q[..., 0])) * (1 + q[..., 1] - 2 * q[..., 1] ** 2) * (
-            0.5 + np.cos(q[..., 2] - 0.2)
+        return (
+            (np.cos(2 * q[..., 0]) + 0.3 * np.sin(q[..., 0]))
+            * (1 + q[..., 1] - 2 * q[..., 1] ** 2)
+            * (0.5 + np.cos(q[..., 2] - 0.2))
         )
 
     nodes = np.array(list(itertools.product(*(a.nodes for a in axes))))

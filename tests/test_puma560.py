@@ -44,7 +44,13 @@ def test_dh_frames_reproduce_forward_kinematics():
         t = np.eye(4)
         for i in range(6):
             ct, st, ca, sa = np.cos(q[i]), np.sin(q[i]), np.cos(alpha[i]), np.sin(alpha[i])
-            t = t @ np.array([[ct, -st * ca, st * sa, a[i] * ct], [st, ct * ca, -ct * sa, a[i] * st],
-                              [0, sa, ca, d[i]], [0, 0, 0, 1]])
+            t = t @ np.array(
+                [
+                    [ct, -st * ca, st * sa, a[i] * ct],
+                    [st, ct * ca, -ct * sa, a[i] * st],
+                    [0, sa, ca, d[i]],
+                    [0, 0, 0, 1],
+                ]
+            )
         pin.framesForwardKinematics(model, data, q)
         np.testing.assert_allclose(data.oMf[fid].homogeneous, t, atol=1e-12)

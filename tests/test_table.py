@@ -107,8 +107,12 @@ def test_truncated_file_is_refused(tmp_path, puma_table):
 
 @pytest.mark.parametrize(
     "payload",
-    [b"\xff" * 8 + b"{}", struct.pack("<Q", 2) + b"{}", struct.pack("<Q", 4) + b"nope" + b"\0" * 8,
-     struct.pack("<Q", 40) + json.dumps({"__metadata__": {"csm": '{"format":"x"}'}}).encode()[:40]],
+    [
+        b"\xff" * 8 + b"{}",
+        struct.pack("<Q", 2) + b"{}",
+        struct.pack("<Q", 4) + b"nope" + b"\0" * 8,
+        struct.pack("<Q", 40) + json.dumps({"__metadata__": {"csm": '{"format":"x"}'}}).encode()[:40],
+    ],
 )
 def test_wrong_magic_is_refused(tmp_path, payload):
     bad = tmp_path / "bad.csm"

@@ -64,8 +64,9 @@ def test_terms_match_pinocchio_at_random_configurations(puma_table, puma_robot):
     s = Sampler(puma_robot)
     data = puma_robot.model.createData()
     for i in range(len(q)):
-        np.testing.assert_allclose(terms.G[i], pin.computeGeneralizedGravity(puma_robot.model, data, q[i]),
-                                   atol=1e-12)
+        np.testing.assert_allclose(
+            terms.G[i], pin.computeGeneralizedGravity(puma_robot.model, data, q[i]), atol=1e-12
+        )
         m = pin.crba(puma_robot.model, data, q[i])
         np.testing.assert_allclose(terms.J[i], np.triu(m) + np.triu(m, 1).T, atol=1e-12)
         qd = np.random.default_rng(i).normal(size=6)
@@ -110,8 +111,15 @@ def test_grid_mode_reproduces_pinocchio_at_grid_nodes(puma_robot, tmp_path):
 def test_grid_mode_error_shrinks_with_points(puma_robot, tmp_path):
     errs = []
     for pts in (5, 9):
-        rep = build_table(puma_robot, tmp_path / f"g{pts}.csm", mode="grid", points=pts, tolerance=1.0,
-                          workers=1, verify_samples=300)
+        rep = build_table(
+            puma_robot,
+            tmp_path / f"g{pts}.csm",
+            mode="grid",
+            points=pts,
+            tolerance=1.0,
+            workers=1,
+            verify_samples=300,
+        )
         errs.append(rep.verification.max_abs.max())
     assert errs[1] < errs[0] / 2
 
@@ -138,8 +146,11 @@ def test_build_refuses_a_table_over_its_tolerance_and_writes_nothing(puma_robot,
 
 @pytest.mark.parametrize(
     ("kwargs", "match"),
-    [(dict(mode="spline"), "mode 'spline' not one of"), (dict(mode="grid", points=1), "--points 1 too few"),
-     (dict(tolerance=0), "tolerance 0 must be positive")],
+    [
+        (dict(mode="spline"), "mode 'spline' not one of"),
+        (dict(mode="grid", points=1), "--points 1 too few"),
+        (dict(tolerance=0), "tolerance 0 must be positive"),
+    ],
 )
 def test_build_rejects_bad_options(puma_robot, tmp_path, kwargs, match):
     with pytest.raises(BuildError, match=match):
@@ -153,7 +164,9 @@ FLOATING = """<?xml version="1.0"?><robot name="drone"><link name="a"/><link nam
 
 def test_unsupported_models_fail_clearly(tmp_path):
     (tmp_path / "f.urdf").write_text(FLOATING)
-    with pytest.raises(ModelError, match=r"joint 'free' is JointModel\w+ with 6 DOF; tables support fixed-base"):
+    with pytest.raises(
+        ModelError, match=r"joint 'free' is JointModel\w+ with 6 DOF; tables support fixed-base"
+    ):
         load_urdf(tmp_path / "f.urdf")
     (tmp_path / "bad.urdf").write_text("<robot")
     with pytest.raises(ModelError, match="cannot parse URDF"):
@@ -181,8 +194,14 @@ def test_cli_build_info_verify(tmp_path):
     out = tmp_path / "p.csm"
     r = run_cli("tablegen", "build", PUMA_URDF, "-o", out, "--workers", "2", "--verify-samples", "200")
     assert r.returncode == 0, r.stderr
-    for text in ("axes: joint_2, joint_3, joint_4, joint_5", "points sampled:", "size:", "build time:",
-                 "max error", "within tolerance"):
+    for text in (
+        "axes: joint_2, joint_3, joint_4, joint_5",
+        "points sampled:",
+        "size:",
+        "build time:",
+        "max error",
+        "within tolerance",
+    ):
         assert text in r.stdout
     info = run_cli("tablegen", "info", out)
     assert info.returncode == 0, info.stderr
@@ -212,7 +231,18 @@ def test_cli_errors_are_clear(tmp_path):
     (tmp_path / "junk.csm").write_bytes(b"\x00" * 64)
     r = run_cli("tablegen", "info", tmp_path / "junk.csm")
     assert r.returncode == 2 and "error:" in r.stderr and "junk.csm" in r.stderr
-    r = run_cli("tablegen", "build", PUMA_URDF, "-o", tmp_path / "g.csm", "--mode", "grid", "--points", "3",
-                "--workers", "1")
+    r = run_cli(
+        "tablegen",
+        "build",
+        PUMA_URDF,
+        "-o",
+        tmp_path / "g.csm",
+        "--mode",
+        "grid",
+        "--points",
+        "3",
+        "--workers",
+        "1",
+    )
     assert r.returncode == 2 and "misses its tolerance" in r.stderr
     assert not (tmp_path / "g.csm").exists()

@@ -17,6 +17,7 @@ from client import InputError, wire
 def test_float_sequences_are_zenoh_serialized(values):
     assert wire.encode_floats(np.array(values, dtype=np.float64)) == z_serialize(values).to_bytes()
     got, end = wire.decode_floats(memoryview(z_serialize(values).to_bytes()))
+    assert end == len(z_serialize(values).to_bytes())
     assert got.tolist() == values
 
 
@@ -27,7 +28,11 @@ def test_replies_decode_with_zenoh():
     g, j, c = np.ones(2), np.arange(4.0), np.arange(8.0)
     body = wire.encode_terms_reply("x", g, j, c)
     assert z_deserialize(tuple[str, list[float], list[float], list[float]], ZBytes(body)) == (
-        "x", g.tolist(), j.tolist(), c.tolist())
+        "x",
+        g.tolist(),
+        j.tolist(),
+        c.tolist(),
+    )
     assert wire.decode_reply("terms", body)[0] == "x"
 
 
@@ -56,7 +61,12 @@ def test_json_requests_single_and_batch():
     [
         ("torque", b"", "", "empty payload"),
         ("torque", b"\x05" + b"\0" * 8, "", r"says 5 float64 values \(40 bytes\) but only 8 bytes follow"),
-        ("torque", wire.encode_floats(np.zeros(5)), "", r"5 float64 values, expected a positive multiple of 6"),
+        (
+            "torque",
+            wire.encode_floats(np.zeros(5)),
+            "",
+            r"5 float64 values, expected a positive multiple of 6",
+        ),
         ("torque", wire.encode_floats(np.zeros(6)) + b"x", "", "1 bytes after the float64 sequence"),
         ("terms", wire.encode_floats(np.array([1.0, np.nan])), "", r"q\[0\]\[1\] is nan"),
         ("torque", wire.encode_floats(np.array([0, 0, np.inf, 0, 0, 0])), "", r"qd\[0\]\[0\] is inf"),
@@ -64,7 +74,12 @@ def test_json_requests_single_and_batch():
         ("torque", b"{nope", "application/json", "invalid JSON query"),
         ("torque", b"[1, 2]", "application/json", "must be an object"),
         ("torque", b'{"q": [1, 2], "qd": [0, 0]}', "application/json", r"no 'qdd'"),
-        ("torque", b'{"q": [1, 2], "qd": [0, 0], "qdd": [0, 0], "x": 1}', "application/json", "unknown fields"),
+        (
+            "torque",
+            b'{"q": [1, 2], "qd": [0, 0], "qdd": [0, 0], "x": 1}',
+            "application/json",
+            "unknown fields",
+        ),
         ("terms", b'{"q": [1, 2, 3]}', "application/json", "has 3 values per state, expected 2"),
         ("terms", b'{"q": ["a", 2]}', "application/json", "not a list of numbers"),
         ("terms", b'{"q": [[[1, 2]]]}', "application/json", r"shape \(1, 1, 2\)"),

@@ -1,0 +1,58 @@
+"""Regenerate the golden files in this folder: ``python tests/data/make_golden.py``.
+
+- ``tiny.csm``: exact table of ``tiny.urdf``;
+- ``small.mcap``: a recording made by a real server answering a few queries, one of them malformed;
+- ``expected.json``: torques from Pinocchio at fixed states, and what ``small.mcap`` holds.
+"""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parents[1]))
+
+from client import Client, iter_records, open_table  # noqa: E402
+from tablegen import build_table, load_urdf  # noqa: E402
+from tests.conftest import ServerProcess  # noqa: E402
+
+
+def main() -> None:
+    robot = load_urdf(HERE / "tiny.urdf")
+    build_table(robot, HERE / "tiny.csm", workers=1, command="python tests/data/make_golden.py")
+    states = np.array([[0.3, 0.1, 0.5, -0.2, 1.0, 2.0], [-1.5, 0.25, -0.4, 0.3, 0.0, -3.0]])
+    q, qd, qdd = states[:, :2], states[:, 2:4], states[:, 4:]
+    tau = np.stack([robot.rnea(q[i], qd[i], qdd[i]) for i in range(2)])
+    rec = HERE / "rec"
+    for f in rec.glob("*.mcap"):
+        f.unlink()
+    server = ServerProcess([HERE / "tiny.csm"], record=rec).wait_ready()
+    try:
+        with Client("tiny", server.endpoint, multicast_scouting=False, timeout=10) as c:
+            c.torque(q[0], qd[0], qdd[0])
+            c.torque(q, qd, qdd)
+            c.terms(q[1])
+            try:
+                c.torque([0.0, 0.5], [0, 0], [0, 0])  # slide q=0.5 is outside [-0.1, 0.3] only in grid
+            except Exception:
+                pass
+            c.info()
+    finally:
+        server.stop()
+    (path,) = rec.glob("*.mcap")
+    path.rename(HERE / "small.mcap")
+    rec.rmdir()
+    records = list(iter_records(HERE / "small.mcap"))
+    expected = {
+        "checksum": open_table(HERE / "tiny.csm").checksum,
+        "states": states.tolist(),
+        "tau": tau.tolist(),
+        "records": [{"kind": r["kind"], "error": r["error"], "reply": r["reply"]} for r in records],
+    }
+    (HERE / "expected.json").write_text(json.dumps(expected, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

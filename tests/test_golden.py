@@ -1,0 +1,54 @@
+"""Golden files: a table and a recording written earlier must still read the same."""
+
+import json
+
+import numpy as np
+
+from client import iter_records, open_table, replay
+from tablegen import load_urdf
+
+from .conftest import TEST_DATA
+
+EXPECTED = json.loads((TEST_DATA / "expected.json").read_text())
+
+
+def test_golden_table_opens_and_reproduces_pinocchio():
+    table = open_table(TEST_DATA / "tiny.csm")
+    assert table.checksum == EXPECTED["checksum"]
+    assert [j.type for j in table.joints] == ["revolute", "prismatic"]
+    s = np.array(EXPECTED["states"])
+    tau = table.torque(s[:, :2], s[:, 2:4], s[:, 4:])
+    np.testing.assert_allclose(tau, EXPECTED["tau"], rtol=0, atol=1e-12)
+    robot = load_urdf(TEST_DATA / "tiny.urdf")
+    np.testing.assert_allclose(tau[0], robot.rnea(s[0, :2], s[0, 2:4], s[0, 4:]), atol=1e-12)
+
+
+def test_golden_recording_holds_the_expected_records():
+    records = list(iter_records(TEST_DATA / "small.mcap"))
+    got = [{"kind": r["kind"], "error": r["error"], "reply": r["reply"]} for r in records]
+    assert got == EXPECTED["records"]
+    assert all(r["checksum"] == EXPECTED["checksum"] for r in records)
+
+
+def test_golden_recording_replays_with_zero_deviation():
+    report = replay([TEST_DATA / "small.mcap"], open_table(TEST_DATA / "tiny.csm"))
+    assert report.compared == 3 and report.max_deviation == 0.0
+    assert report.errors_reproduced == 1 and report.errors_differ == 0 and report.skipped == 2
+    assert not report.truncated
+
+
+def test_every_truncation_of_the_golden_recording_reads_a_complete_prefix(tmp_path):
+    raw = (TEST_DATA / "small.mcap").read_bytes()
+    expected = EXPECTED["records"]
+    table = open_table(TEST_DATA / "tiny.csm")
+    seen = []
+    for cut in range(16, len(raw) - 1, 97):
+        path = tmp_path / f"cut{cut}.mcap"
+        path.write_bytes(raw[:cut])
+        got = [{"kind": r["kind"], "error": r["error"], "reply": r["reply"]} for r in iter_records(path)]
+        assert got == expected[: len(got)]
+        report = replay([path], table)
+        assert report.truncated and report.truncated[0].detail
+        assert report.max_deviation == 0.0 and report.errors_differ == 0
+        seen.append(len(got))
+    assert seen == sorted(seen) and seen[0] == 0 and seen[-1] == len(expected)
