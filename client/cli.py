@@ -63,7 +63,7 @@ def cmd_torque(args: argparse.Namespace) -> int:
         q = np.array(_floats(args.q))
         qd = np.array(_floats(args.qd)) if args.qd else np.zeros_like(q)
         qdd = np.array(_floats(args.qdd)) if args.qdd else np.zeros_like(q)
-        tau = c.torque(q, qd, qdd)
+        tau = c.torque(q, qd, qdd, rigid=args.rigid)
         if args.json:
             print(json.dumps({"robot": c.robot, "tau": tau.tolist(), "checksum": c.checksum}))
         else:
@@ -147,6 +147,9 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--q", nargs="+", required=True, help="joint positions [rad or m]")
     t.add_argument("--qd", nargs="+", help="joint velocities [rad/s or m/s] (default 0)")
     t.add_argument("--qdd", nargs="+", help="joint accelerations [rad/s^2 or m/s^2] (default 0)")
+    t.add_argument(
+        "--rigid", action="store_true", help="rigid-body torque only (no rotor inertia, no friction)"
+    )
     t.add_argument("--json", action="store_true", help="machine-readable output")
     t.set_defaults(func=cmd_torque)
     m = sub.add_parser("terms", help="G, J and C at q")

@@ -13,6 +13,7 @@ import zenoh
 from . import wire
 from ._states import as_batch, as_states
 from .config import zenoh_config
+from .drives import Drives
 from .errors import ChecksumMismatchError, InputError, QueryTimeoutError, RemoteError, ServiceError
 from .table import Terms
 
@@ -127,10 +128,10 @@ class Client:
                 f"reply from table {checksum} but the client pinned {self.pinned} for robot {self.robot!r}"
             )
 
-    def _get(self, kind: str, payload: bytes | None, encoding=None) -> bytes:
+    def _get(self, kind: str, payload: bytes | None, encoding=None, parameters: str | None = None) -> bytes:
         t0 = time.monotonic()
         try:
-            replies = self._queriers[kind].get(payload=payload, encoding=encoding)
+            replies = self._queriers[kind].get(payload=payload, encoding=encoding, parameters=parameters)
             for reply in replies:
                 if reply.ok is not None:
                     return reply.ok.payload.to_bytes()
@@ -146,13 +147,16 @@ class Client:
         """The server's metadata for this robot: table header, checksum, server and recorder health."""
         return json.loads(self._get("info", None))
 
-    def torque(self, q: npt.ArrayLike, qd: npt.ArrayLike, qdd: npt.ArrayLike) -> np.ndarray:
-        """Inverse dynamics from the server.
+    def torque(
+        self, q: npt.ArrayLike, qd: npt.ArrayLike, qdd: npt.ArrayLike, *, rigid: bool = False
+    ) -> np.ndarray:
+        """Inverse dynamics from the server, rotor inertia and friction included.
 
         Args:
             q: joint positions [rad or m], shape ``(n,)`` or ``(B, n)``.
             qd: joint velocities [rad/s or m/s], same shape.
             qdd: joint accelerations [rad/s^2 or m/s^2], same shape.
+            rigid: rigid-body torque only, without rotor inertia and friction.
 
         Returns:
             tau: joint torques [N m] (forces [N] for prismatic joints), the shape of ``q``.
@@ -164,7 +168,9 @@ class Client:
             ChecksumMismatchError: the reply came from another table than the pinned one.
         """
         qa, qda, qdda, single = as_batch(q, qd, qdd, self.dof, self.joint_names)
-        body = self._get("torque", wire.encode_torque_request(qa, qda, qdda), _BINARY)
+        body = self._get(
+            "torque", wire.encode_torque_request(qa, qda, qdda), _BINARY, "rigid=true" if rigid else None
+        )
         checksum, (tau,) = wire.decode_reply("torque", body)
         self._check(checksum)
         self.checksum = checksum
@@ -178,13 +184,16 @@ class Client:
             q: joint positions [rad or m], shape ``(n,)`` or ``(B, n)``.
 
         Returns:
-            :class:`Terms` (G [N m], J and C [kg m^2]), with a leading batch axis when ``q`` is a batch.
+            :class:`Terms` (G [N m], J and C [kg m^2], drives), with a leading batch axis when ``q`` is
+            a batch.
         """
         qa, single = as_states("q", q, self.dof, self.joint_names)
         body = self._get("terms", wire.encode_terms_request(qa), _BINARY)
-        checksum, (g, j, c) = wire.decode_reply("terms", body)
+        checksum, (g, j, c, d) = wire.decode_reply("terms", body)
         self._check(checksum)
         self.checksum = checksum
         b, n = qa.shape
-        t = Terms(g.reshape(b, n), j.reshape(b, n, n), c.reshape(b, n, n, n))
-        return Terms(*(a[0] for a in t)) if single else t
+        drives = Drives(*d.reshape(4, n))
+        if single:
+            return Terms(g.reshape(n), j.reshape(n, n), c.reshape(n, n, n), drives)
+        return Terms(g.reshape(b, n), j.reshape(b, n, n), c.reshape(b, n, n, n), drives)

@@ -144,21 +144,21 @@ class Axis:
         return np.stack([i, j], axis=1), np.stack([1.0 - f, f], axis=1)
 
     def _harmonic(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        # Periodic Dirichlet kernel for odd N: sin(N u / 2) / (N sin(u / 2)), u = 2 pi (t - k) / N.
+        # Periodic Dirichlet kernel for odd N: sin(pi d) / (N sin(pi d / N)), d = t - k. For odd N it has
+        # period N in d, so d is first wrapped into [-N/2, N/2): near a node the ratio is then of two small,
+        # accurately computed numbers instead of two cancelling ones.
         n = self.points
         k = np.arange(n)
         d = t[:, None] - k[None, :]
-        u = d * (math.pi / n)
-        den = n * np.sin(u)
-        num = np.sin(n * u)
-        at_node = np.abs(den) < 1e-12
-        w = np.where(at_node, 1.0, num / np.where(at_node, 1.0, den))
+        d = np.mod(d + 0.5 * n, n) - 0.5 * n
+        at_node = np.abs(d) < 1e-12
+        safe = np.where(at_node, 1.0, d)
+        w = np.sin(math.pi * safe) / (n * np.sin((math.pi / n) * safe))
         # Snap exactly onto a node so that nodes are reproduced bit for bit.
         hit = at_node.any(axis=1)
         if hit.any():
             w[hit] = at_node[hit].astype(np.float64)
-        idx = np.broadcast_to(k, w.shape)
-        return idx, w
+        return np.broadcast_to(k, w.shape), w
 
     def _polynomial(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n = self.points

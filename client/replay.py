@@ -136,7 +136,7 @@ class ReplayReport:
 def _evaluate(evaluator, rec: dict) -> dict:
     req = rec["request"]
     if rec["kind"] == "torque":
-        return {"tau": evaluator.torque(req["q"], req["qd"], req["qdd"])}
+        return {"tau": evaluator.torque(req["q"], req["qd"], req["qdd"], rigid=bool(req.get("rigid", False)))}
     t = evaluator.terms(req["q"])
     return {"G": t.G, "J": t.J, "C": t.C}
 

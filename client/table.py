@@ -30,6 +30,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ._states import as_batch, as_states
+from .drives import Drives
 from .errors import TableChecksumError, TableFormatError, TableVersionError
 from .interpolation import Axis, evaluate_group
 
@@ -117,18 +118,20 @@ class TermGroup:
 
 
 class Terms(NamedTuple):
-    """The CSM coefficients at a batch of configurations.
+    """The CSM coefficients at one configuration or a batch (leading axis ``B``).
 
     Attributes:
-        G: gravity torque [N m], shape ``(B, n)``.
-        J: joint-space mass matrix [kg m^2], shape ``(B, n, n)``.
-        C: velocity-product matrices [kg m^2], shape ``(B, n, n, n)``; the velocity torque of joint ``i``
-            is ``qd @ C[b, i] @ qd``.
+        G: gravity torque [N m], shape ``([B,] n)``.
+        J: joint-space mass matrix, rotor inertia included [kg m^2], shape ``([B,] n, n)``.
+        C: velocity-product matrices [kg m^2], shape ``([B,] n, n, n)``; the velocity torque of joint
+            ``i`` is ``qd @ C[i] @ qd``.
+        drives: rotor inertia and friction parameters; friction adds ``drives.friction(qd)`` to tau.
     """
 
     G: np.ndarray
     J: np.ndarray
     C: np.ndarray
+    drives: Drives
 
 
 def _canonical(obj: Any) -> bytes:
@@ -246,6 +249,7 @@ class Table:
         self.checksum: str = meta["checksum"]
         self.groups = groups
         n = self.dof
+        self.drives = Drives.from_json(meta["drives"]) if meta.get("drives") else Drives.zeros(n)
         self._names = [j.name for j in self.joints]
         self._triu = np.triu_indices(n)
         self._tri = n * (n + 1) // 2
@@ -292,16 +296,22 @@ class Table:
         c = np.empty((b, n, n, n))
         c[:, :, self._triu[0], self._triu[1]] = cp
         c[:, :, self._triu[1], self._triu[0]] = cp
-        t = Terms(p["G"], self._unpack_j(p["J"]), c)
-        return Terms(*(a[0] for a in t)) if single else t
+        if single:
+            return Terms(p["G"][0], self._unpack_j(p["J"])[0], c[0], self.drives)
+        return Terms(p["G"], self._unpack_j(p["J"]), c, self.drives)
 
-    def torque(self, q: npt.ArrayLike, qd: npt.ArrayLike, qdd: npt.ArrayLike) -> np.ndarray:
-        """Inverse dynamics ``tau = G(q) + J(q) qdd + [qd^T C_i(q) qd]_i``.
+    def torque(
+        self, q: npt.ArrayLike, qd: npt.ArrayLike, qdd: npt.ArrayLike, *, rigid: bool = False
+    ) -> np.ndarray:
+        """Inverse dynamics ``tau = G(q) + J(q) qdd + [qd^T C_i(q) qd]_i + friction(qd)``.
+
+        J includes the rotor inertia (armature) of the drives.
 
         Args:
             q: joint positions [rad or m], shape ``(n,)`` or ``(B, n)``.
             qd: joint velocities [rad/s or m/s], same shape.
             qdd: joint accelerations [rad/s^2 or m/s^2], same shape.
+            rigid: rigid-body torque only, without rotor inertia and friction.
 
         Returns:
             tau: joint torques [N m] (forces [N] for prismatic joints), the shape of ``q``.
@@ -312,6 +322,10 @@ class Table:
         tau = p["G"] + np.einsum("bij,bj->bi", self._unpack_j(p["J"]), qdda)
         pairs = qda[:, self._triu[0]] * qda[:, self._triu[1]] * self._pair_weight
         tau += np.einsum("bip,bp->bi", p["C"].reshape(b, n, self._tri), pairs)
+        if rigid:
+            tau -= self.drives.armature * qdda
+        else:
+            tau += self.drives.friction(qda)
         return tau[0] if single else tau
 
     @classmethod

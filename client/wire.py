@@ -15,7 +15,11 @@ Queries (``n`` joints, ``B >= 1`` states):
 Replies:
 
 - torque: ``(checksum: str, tau: seq of n B)``.
-- terms: ``(checksum: str, G: seq of n B, J: seq of n^2 B, C: seq of n^3 B)``, row-major per state.
+- terms: ``(checksum: str, G: seq of n B, J: seq of n^2 B, C: seq of n^3 B, drives: seq of 4 n)``,
+  row-major per state; ``drives`` is armature, viscous, coulomb_pos, coulomb_neg, each for joints 1..n.
+
+A torque query with the selector parameter ``rigid=true`` (or a JSON field ``"rigid": true``) gets the
+rigid-body torque only: no rotor inertia, no friction.
 
 JSON queries (encoding ``application/json``, or a payload that starts with ``{``) are
 ``{"q": [...], "qd": [...], "qdd": [...]}`` with lists of lists for a batch; replies mirror the shape:
@@ -132,6 +136,7 @@ class Request(NamedTuple):
         qdd: joint accelerations [rad/s^2 or m/s^2], ``(B, n)``; ``None`` for terms queries.
         single: whether a JSON query gave one state rather than a batch (binary queries are batches).
         json: whether the query was JSON, so the reply must be JSON too.
+        rigid: rigid-body torque only (no rotor inertia, no friction).
     """
 
     q: np.ndarray
@@ -139,6 +144,7 @@ class Request(NamedTuple):
     qdd: np.ndarray | None
     single: bool
     json: bool
+    rigid: bool = False
 
 
 def is_json_encoding(encoding: str) -> bool:
@@ -184,8 +190,11 @@ def decode_request(
     n: int,
     max_batch: int = DEFAULT_MAX_BATCH,
     max_payload: int = DEFAULT_MAX_PAYLOAD,
+    rigid: bool = False,
 ) -> Request:
     """Decode and validate a ``torque`` or ``terms`` query for a robot with ``n`` joints.
+
+    ``rigid`` comes from the selector parameters; a JSON query may set it too.
 
     Raises:
         InputError: the payload is malformed, the wrong size, non-finite, or over a limit; the message
@@ -198,7 +207,8 @@ def decode_request(
         raise InputError(f"empty payload; expected a {kind} query (see the wire format)")
     looks_json = bytes(buf[:1]).lstrip()[:1] == b"{" or bytes(buf[:64]).lstrip()[:1] == b"{"
     if is_json_encoding(encoding) or (looks_json and not _plausible_binary(buf, kind, n)):
-        return _decode_json(kind, buf, n, max_batch)
+        req = _decode_json(kind, buf, n, max_batch)
+        return req._replace(rigid=req.rigid or rigid)
     per_state = 3 * n if kind == "torque" else n
     values, end = decode_floats(buf)
     if end != len(buf):
@@ -218,7 +228,7 @@ def decode_request(
     s = values.reshape(b, 3, n)
     for i, name in enumerate(("q", "qd", "qdd")):
         _check_values(name, s[:, i], n)
-    return Request(s[:, 0], s[:, 1], s[:, 2], False, False)
+    return Request(s[:, 0], s[:, 1], s[:, 2], False, False, rigid)
 
 
 def _plausible_binary(buf: memoryview, kind: str, n: int) -> bool:
@@ -238,6 +248,9 @@ def _decode_json(kind: str, buf: memoryview, n: int, max_batch: int) -> Request:
     if not isinstance(doc, dict):
         raise InputError(f'JSON query must be an object like {{"q": [...]}}, got {type(doc).__name__}')
     names = ("q", "qd", "qdd") if kind == "torque" else ("q",)
+    rigid = doc.pop("rigid", False) if kind == "torque" else False
+    if not isinstance(rigid, bool):
+        raise InputError(f"'rigid' is {rigid!r}, expected true or false")
     unknown = sorted(set(doc) - set(names))
     if unknown:
         raise InputError(f"JSON {kind} query has unknown fields {unknown}; expected {list(names)}")
@@ -250,7 +263,7 @@ def _decode_json(kind: str, buf: memoryview, n: int, max_batch: int) -> Request:
     single = arrays[0][1]
     if kind == "terms":
         return Request(q, None, None, single, True)
-    return Request(q, arrays[1][0], arrays[2][0], single, True)
+    return Request(q, arrays[1][0], arrays[2][0], single, True, rigid)
 
 
 def encode_torque_reply(checksum: str, tau: np.ndarray) -> bytes:
@@ -258,9 +271,11 @@ def encode_torque_reply(checksum: str, tau: np.ndarray) -> bytes:
     return encode_string(checksum) + encode_floats(tau)
 
 
-def encode_terms_reply(checksum: str, g: np.ndarray, j: np.ndarray, c: np.ndarray) -> bytes:
-    """Binary terms reply."""
-    return encode_string(checksum) + encode_floats(g) + encode_floats(j) + encode_floats(c)
+def encode_terms_reply(
+    checksum: str, g: np.ndarray, j: np.ndarray, c: np.ndarray, drives: np.ndarray
+) -> bytes:
+    """Binary terms reply; ``drives`` has shape ``(4, n)``."""
+    return b"".join([encode_string(checksum), *(encode_floats(a) for a in (g, j, c, drives))])
 
 
 def decode_reply(kind: str, payload: bytes | memoryview) -> tuple[str, list[np.ndarray]]:
@@ -272,7 +287,7 @@ def decode_reply(kind: str, payload: bytes | memoryview) -> tuple[str, list[np.n
     buf = memoryview(payload)
     checksum, pos = decode_string(buf)
     arrays = []
-    for _ in range(1 if kind == "torque" else 3):
+    for _ in range(1 if kind == "torque" else 4):
         a, pos = decode_floats(buf, pos)
         arrays.append(a)
     if pos != len(buf):
@@ -280,8 +295,11 @@ def decode_reply(kind: str, payload: bytes | memoryview) -> tuple[str, list[np.n
     return checksum, arrays
 
 
-def json_reply(kind: str, checksum: str, single: bool, **arrays: np.ndarray) -> bytes:
+def json_reply(
+    kind: str, checksum: str, single: bool, extra: dict | None = None, **arrays: np.ndarray
+) -> bytes:
     """JSON reply; arrays have a leading batch axis, dropped when the query was a single state."""
     doc = {k: (v[0] if single else v).tolist() for k, v in arrays.items()}
+    doc.update(extra or {})
     doc["checksum"] = checksum
     return json.dumps(doc).encode()

@@ -8,10 +8,11 @@ import logging
 import time
 from dataclasses import dataclass
 
+import numpy as np
 import zenoh
 
 from client import wire
-from client.errors import CsmError
+from client.errors import CsmError, InputError
 from client.table import Table
 
 from .recorder import Recorder
@@ -112,7 +113,13 @@ class RobotService:
                 record = {"request": None, "reply": None, "error": None, "encoding": "json"}
             else:
                 req = wire.decode_request(
-                    kind, raw, encoding, self.table.dof, self.limits.max_batch, self.limits.max_payload
+                    kind,
+                    raw,
+                    encoding,
+                    self.table.dof,
+                    self.limits.max_batch,
+                    self.limits.max_payload,
+                    rigid=_flag(query, "rigid"),
                 )
                 body, reply_doc = self._evaluate(kind, req)
                 query.reply(key, body, encoding=_JSON if req.json else _BINARY)
@@ -163,7 +170,7 @@ class RobotService:
     def _evaluate(self, kind: str, req: wire.Request) -> tuple[bytes, dict]:
         t = self.table
         if kind == "torque":
-            tau = t.torque(req.q, req.qd, req.qdd)
+            tau = t.torque(req.q, req.qd, req.qdd, rigid=req.rigid)
             body = (
                 wire.json_reply(kind, t.checksum, req.single, tau=tau)
                 if req.json
@@ -172,9 +179,12 @@ class RobotService:
             return body, {"tau": tau}
         terms = t.terms(req.q)
         if req.json:
-            body = wire.json_reply(kind, t.checksum, req.single, G=terms.G, J=terms.J, C=terms.C)
+            drives = {k: v.tolist() for k, v in terms.drives._asdict().items()}
+            body = wire.json_reply(
+                kind, t.checksum, req.single, {"drives": drives}, G=terms.G, J=terms.J, C=terms.C
+            )
         else:
-            body = wire.encode_terms_reply(t.checksum, terms.G, terms.J, terms.C)
+            body = wire.encode_terms_reply(t.checksum, terms.G, terms.J, terms.C, np.stack(terms.drives))
         return body, {"G": terms.G, "J": terms.J, "C": terms.C}
 
 
@@ -183,4 +193,16 @@ def _request_doc(req: wire.Request) -> dict:
     if req.qd is not None:
         doc["qd"] = req.qd
         doc["qdd"] = req.qdd
+        doc["rigid"] = req.rigid
     return doc
+
+
+def _flag(query: zenoh.Query, name: str) -> bool:
+    value = query.parameters.get(name) if query.parameters is not None else None
+    if value is None:
+        return False
+    if value.lower() in ("", "1", "true", "yes"):
+        return True
+    if value.lower() in ("0", "false", "no"):
+        return False
+    raise InputError(f"selector parameter {name}={value!r}, expected true or false")

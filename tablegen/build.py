@@ -150,9 +150,12 @@ def build_table(
             for p in plans
         ],
         "tolerance": {"relative": tol, "absolute": (tol * effort).tolist()},
+        "drives": robot.drives.to_json([j.name for j in robot.joints]),
+        "locked": robot.locked or {},
         "source": {
             "urdf": robot.source_name,
             "urdf_sha256": robot.source_sha256,
+            "drives": robot.drive_source,
             "pin_version": pin.__version__,
         },
         "build": {

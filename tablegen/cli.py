@@ -45,7 +45,7 @@ def cmd_build(args: argparse.Namespace) -> int:
     from .build import build_table
     from .model import load_urdf
 
-    robot = load_urdf(args.urdf, args.name)
+    robot = load_urdf(args.urdf, args.name, drives=_drives_arg(args), lock=_locks(args.lock))
     rep = build_table(
         robot,
         args.output,
@@ -61,6 +61,10 @@ def cmd_build(args: argparse.Namespace) -> int:
     t = open_table(rep.path)
     print(f"wrote {rep.path} for {robot.name!r} ({robot.dof} joints, {args.mode} mode)")
     print(f"  axes: {', '.join(rep.axes) or 'none'} ({rep.groups} term groups)")
+    if robot.drive_source:
+        print(f"  drives: {robot.drive_source['file']}")
+    if robot.locked:
+        print(f"  locked: {', '.join(f'{k}={v:g}' for k, v in robot.locked.items())}")
     print(f"  points sampled: {rep.points}")
     print(f"  size: {_fmt_bytes(rep.nbytes)} of data")
     print(f"  build time: {rep.seconds:.2f} s")
@@ -74,10 +78,12 @@ def cmd_verify(args: argparse.Namespace) -> int:
     from .verify import verify_table
 
     table = open_table(args.table)
-    robot = load_urdf(args.urdf, table.robot)
+    robot = load_urdf(args.urdf, table.robot, drives=_drives_arg(args), lock=table.meta.get("locked") or None)
     if robot.source_sha256 != table.meta["source"]["urdf_sha256"]:
         print(f"note: {args.urdf} is not the URDF the table was built from (sha256 differs)", file=sys.stderr)
-    res = verify_table(table, robot, samples=args.samples, seed=args.seed, qdd_max=args.qdd_max)
+    res = verify_table(
+        table, robot, samples=args.samples, seed=args.seed, qdd_max=args.qdd_max, rigid=args.rigid
+    )
     if args.json:
         print(json.dumps(res.to_json(), indent=2))
     else:
@@ -112,12 +118,47 @@ def cmd_info(args: argparse.Namespace) -> int:
             f"    {j['name']:<16} {j['type']:<10} [{j['lower']:+.4f}, {j['upper']:+.4f}]  "
             f"effort {j['effort']:g}  velocity {j['velocity']:g}"
         )
+    if m.get("locked"):
+        print(f"  locked: {', '.join(f'{k}={v:g}' for k, v in m['locked'].items())}")
+    if m.get("drives"):
+        src = (m["source"].get("drives") or {}).get("file", "URDF <dynamics>")
+        print(f"  drives ({src}):")
+        print(f"    {'joint':<16} {'armature':>10} {'viscous':>10} {'coulomb+':>10} {'coulomb-':>10}")
+        for d in m["drives"]:
+            print(
+                f"    {d['joint']:<16} {d['armature']:10.4g} {d['viscous']:10.4g} {d['coulomb_pos']:10.4g} "
+                f"{d['coulomb_neg']:10.4g}"
+            )
     print("  terms:")
     for g in m["terms"]:
         print(f"    {g['quantity']} {len(g['entries']):>3} entries  {_axes_text(g['axes'])}")
     if "verification" in m:
         _print_verification(m["verification"], m["joints"])
     return 0
+
+
+def _drives_arg(args: argparse.Namespace):
+    return None if args.no_drives else (args.drives or "auto")
+
+
+def _locks(values: list[str] | None) -> dict[str, float] | None:
+    out = {}
+    for v in values or []:
+        name, sep, value = v.partition("=")
+        try:
+            out[name] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not name:
+            raise argparse.ArgumentTypeError(f"--lock {v!r}: expected JOINT=VALUE, e.g. finger_1=0.02")
+    return out or None
+
+
+def _add_drive_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--drives", help="drive-parameter file (default: <urdf stem>.drives.json beside the URDF)")
+    p.add_argument(
+        "--no-drives", action="store_true", help="ignore any drive file; use the URDF <dynamics> only"
+    )
 
 
 def parser() -> argparse.ArgumentParser:
@@ -152,6 +193,13 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--verify-samples", type=int, default=1000, help="random states checked before writing")
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b.add_argument(
+        "--lock",
+        action="append",
+        metavar="JOINT=VALUE",
+        help="fix a joint at a position [rad or m] before building (repeatable)",
+    )
+    _add_drive_args(b)
     b.set_defaults(func=cmd_build)
     v = sub.add_parser("verify", help="compare a table with Pinocchio rnea at random states")
     v.add_argument("table")
@@ -164,7 +212,9 @@ def parser() -> argparse.ArgumentParser:
         default=DEFAULT_QDD_MAX,
         help=f"accelerations uniform in [-QDD_MAX, QDD_MAX] rad/s^2 ({DEFAULT_QDD_MAX:g})",
     )
+    v.add_argument("--rigid", action="store_true", help="compare rigid-body torque only (no drives)")
     v.add_argument("--json", action="store_true")
+    _add_drive_args(v)
     v.set_defaults(func=cmd_verify)
     i = sub.add_parser("info", help="print a table's metadata")
     i.add_argument("table")
@@ -176,9 +226,12 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status."""
-    args = parser().parse_args(argv)
+    p = parser()
+    args = p.parse_args(argv)
     try:
         return args.func(args)
+    except argparse.ArgumentTypeError as e:
+        p.error(str(e))
     except (TablegenError, CsmError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -11,8 +11,10 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
+from client.drives import Drives
 from client.table import Joint
 
+from .drives import JOINT_KEYS, drive_file_for, read_drive_file
 from .errors import ModelError
 
 __all__ = ["RobotModel", "load_urdf"]
@@ -45,6 +47,9 @@ class RobotModel:
         joints: joint descriptions in Pinocchio's order, which is the table's order.
         source_sha256: sha256 of the URDF text, or of a description of an in-memory model.
         source_name: file name of the URDF, or a label.
+        drives: rotor inertia and friction per joint; the armature is also set in ``model.armature``.
+        drive_source: where the drive values came from (``{"file", "sha256"}``), or ``None`` (URDF only).
+        locked: joints fixed at a position [rad or m] before building, by name.
     """
 
     name: str
@@ -52,10 +57,26 @@ class RobotModel:
     joints: tuple[Joint, ...]
     source_sha256: str
     source_name: str
+    drives: Drives
+    drive_source: dict | None = None
+    locked: dict | None = None
 
     @classmethod
-    def from_pinocchio(cls, model: pin.Model, name: str, source_name: str, source_sha256: str) -> RobotModel:
+    def from_pinocchio(
+        cls,
+        model: pin.Model,
+        name: str,
+        source_name: str,
+        source_sha256: str,
+        drive_values: dict[str, dict[str, float]] | None = None,
+        drive_source: dict | None = None,
+        locked: dict | None = None,
+    ) -> RobotModel:
         """Wrap a Pinocchio model after checking every joint is a supported 1-DOF joint.
+
+        Drives come from the model (``armature``, and URDF ``damping`` and ``friction`` as viscous and
+        symmetric Coulomb friction), with ``drive_values`` (joint-side, by joint name) replacing them
+        for the joints they list.
 
         Raises:
             ModelError: floating base, multi-DOF joint or no joints.
@@ -94,7 +115,23 @@ class RobotModel:
                     velocity=vel if math.isfinite(vel) and vel > 0 else DEFAULT_VELOCITY,
                 )
             )
-        return cls(name, model, tuple(joints), source_sha256, source_name)
+        n = len(joints)
+        iv = [model.joints[j].idx_v for j in range(1, model.njoints)]
+        d = {
+            "armature": np.array([model.armature[i] for i in iv], dtype=float),
+            "viscous": np.array([model.damping[i] for i in iv], dtype=float),
+            "coulomb_pos": np.array([model.friction[i] for i in iv], dtype=float),
+            "coulomb_neg": -np.array([model.friction[i] for i in iv], dtype=float),
+        }
+        for jname, values in (drive_values or {}).items():
+            k = [j.name for j in joints].index(jname)
+            for key in JOINT_KEYS:
+                d[key][k] = values[key]
+        model = model.copy()
+        for k in range(n):
+            model.armature[iv[k]] = d["armature"][k]
+        drives = Drives(**d)
+        return cls(name, model, tuple(joints), source_sha256, source_name, drives, drive_source, locked)
 
     @property
     def dof(self) -> int:
@@ -119,22 +156,38 @@ class RobotModel:
         return out
 
     def rnea(self, q: npt.ArrayLike, qd: npt.ArrayLike, qdd: npt.ArrayLike, data: pin.Data | None = None):
-        """Reference inverse dynamics from Pinocchio: joint torques [N m or N], shape ``(n,)``."""
+        """Pinocchio's RNEA, rotor inertia included, no friction: joint torques [N m or N], shape ``(n,)``."""
         data = data or self.model.createData()
         return np.array(
             pin.rnea(self.model, data, self.pin_q(q), np.asarray(qd, float), np.asarray(qdd, float))
         )
 
+    def reference_torque(self, q, qd, qdd, data: pin.Data | None = None, rigid: bool = False) -> np.ndarray:
+        """The torque a table must reproduce: RNEA plus friction, or rigid-body RNEA only [N m or N]."""
+        tau = self.rnea(q, qd, qdd, data)
+        if rigid:
+            return tau - self.drives.armature * np.asarray(qdd, float)
+        return tau + self.drives.friction(qd)
 
-def load_urdf(path: str | Path, name: str | None = None) -> RobotModel:
+
+def load_urdf(
+    path: str | Path,
+    name: str | None = None,
+    *,
+    drives: str | Path | None = "auto",
+    lock: dict[str, float] | None = None,
+) -> RobotModel:
     """Load a fixed-base URDF.
 
     Args:
         path: the URDF file.
         name: robot name to use instead of the URDF's.
+        drives: drive-parameter file; ``"auto"`` uses ``<stem>.drives.json`` beside the URDF if it exists,
+            ``None`` uses the URDF's ``<dynamics>`` only.
+        lock: joints to fix, name -> position [rad or m]; the table is built for the reduced model.
 
     Raises:
-        ModelError: unreadable or unsupported URDF.
+        ModelError: unreadable or unsupported URDF, bad drive file, or a bad lock.
     """
     path = Path(path)
     try:
@@ -148,4 +201,43 @@ def load_urdf(path: str | Path, name: str | None = None) -> RobotModel:
     robot = name or model.name
     if not robot:
         raise ModelError(f"URDF {str(path)!r} has no robot name; pass one with --name")
-    return RobotModel.from_pinocchio(model, robot, path.name, hashlib.sha256(text).hexdigest())
+    if lock:
+        model = _lock(model, lock)
+    names = [model.names[j] for j in range(1, model.njoints)]
+    drive_values, drive_source = None, None
+    drive_path = drive_file_for(path) if drives == "auto" else Path(drives) if drives else None
+    if drive_path is not None and (drives != "auto" or drive_path.exists()):
+        drive_values, sha = read_drive_file(drive_path, names)
+        drive_source = {"file": drive_path.name, "sha256": sha}
+    return RobotModel.from_pinocchio(
+        model,
+        robot,
+        path.name,
+        hashlib.sha256(text).hexdigest(),
+        drive_values,
+        drive_source,
+        dict(lock) if lock else None,
+    )
+
+
+def _lock(model: pin.Model, lock: dict[str, float]) -> pin.Model:
+    names = [model.names[j] for j in range(1, model.njoints)]
+    q = pin.neutral(model)
+    ids = []
+    for jname, value in lock.items():
+        if jname not in names:
+            raise ModelError(f"cannot lock joint {jname!r}: not one of {names}")
+        jid = model.getJointId(jname)
+        jm = model.joints[jid]
+        if jm.nq != 1:
+            raise ModelError(f"cannot lock joint {jname!r}: only 1-DOF joints can be locked")
+        lo, hi = model.lowerPositionLimit[jm.idx_q], model.upperPositionLimit[jm.idx_q]
+        if not lo <= value <= hi:
+            raise ModelError(
+                f"cannot lock joint {jname!r} at {value}: outside its limits [{lo:.6g}, {hi:.6g}]"
+            )
+        q[jm.idx_q] = value
+        ids.append(jid)
+    if len(ids) == len(names):
+        raise ModelError("cannot lock every joint: nothing would be left to tabulate")
+    return pin.buildReducedModel(model, ids, q)

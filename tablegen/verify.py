@@ -84,9 +84,17 @@ def declared_tolerance(table: Table) -> np.ndarray:
 
 
 def verify_table(
-    table: Table, robot: RobotModel, samples: int = 1000, seed: int = 0, qdd_max: float = DEFAULT_QDD_MAX
+    table: Table,
+    robot: RobotModel,
+    samples: int = 1000,
+    seed: int = 0,
+    qdd_max: float = DEFAULT_QDD_MAX,
+    rigid: bool = False,
 ) -> VerifyResult:
-    """Compare ``table.torque`` with ``pin.rnea`` at ``samples`` random states.
+    """Compare ``table.torque`` with Pinocchio at ``samples`` random states.
+
+    The reference is ``pin.rnea`` (with the model's rotor inertia) plus the drive friction, or, with
+    ``rigid``, the rigid-body RNEA alone.
 
     Raises:
         VerificationError: the model's joints are not the table's.
@@ -97,9 +105,9 @@ def verify_table(
             f"model joints {names} differ from table joints {[j.name for j in table.joints]}"
         )
     q, qd, qdd = random_states(table, samples, seed, qdd_max)
-    tau = table.torque(q, qd, qdd)
+    tau = table.torque(q, qd, qdd, rigid=rigid)
     data = robot.model.createData()
-    ref = np.stack([robot.rnea(q[i], qd[i], qdd[i], data) for i in range(samples)])
+    ref = np.stack([robot.reference_torque(q[i], qd[i], qdd[i], data, rigid) for i in range(samples)])
     err = np.abs(tau - ref)
     effort = np.array([max(1.0, j.effort) for j in table.joints])
     mx = err.max(axis=0)

@@ -32,7 +32,7 @@ def test_golden_recording_holds_the_expected_records():
 
 def test_golden_recording_replays_with_zero_deviation():
     report = replay([TEST_DATA / "small.mcap"], open_table(TEST_DATA / "tiny.csm"))
-    assert report.compared == 3 and report.max_deviation == 0.0
+    assert report.compared == 3 and report.max_deviation <= 1e-12  # round-off: kernels may change
     assert report.errors_reproduced == 1 and report.errors_differ == 0 and report.skipped == 2
     assert not report.truncated
 
@@ -49,6 +49,6 @@ def test_every_truncation_of_the_golden_recording_reads_a_complete_prefix(tmp_pa
         assert got == expected[: len(got)]
         report = replay([path], table)
         assert report.truncated and report.truncated[0].detail
-        assert report.max_deviation == 0.0 and report.errors_differ == 0
+        assert report.max_deviation <= 1e-12 and report.errors_differ == 0
         seen.append(len(got))
     assert seen == sorted(seen) and seen[0] == 0 and seen[-1] == len(expected)

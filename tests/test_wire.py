@@ -25,14 +25,10 @@ def test_replies_decode_with_zenoh():
     tau = np.array([1.5, -2.25, 3.0])
     body = wire.encode_torque_reply("sha256:ab", tau)
     assert z_deserialize(tuple[str, list[float]], ZBytes(body)) == ("sha256:ab", tau.tolist())
-    g, j, c = np.ones(2), np.arange(4.0), np.arange(8.0)
-    body = wire.encode_terms_reply("x", g, j, c)
-    assert z_deserialize(tuple[str, list[float], list[float], list[float]], ZBytes(body)) == (
-        "x",
-        g.tolist(),
-        j.tolist(),
-        c.tolist(),
-    )
+    g, j, c, d = np.ones(2), np.arange(4.0), np.arange(8.0), np.arange(8.0).reshape(4, 2)
+    body = wire.encode_terms_reply("x", g, j, c, d)
+    four = tuple[str, list[float], list[float], list[float], list[float]]
+    assert z_deserialize(four, ZBytes(body)) == ("x", g.tolist(), j.tolist(), c.tolist(), d.ravel().tolist())
     assert wire.decode_reply("terms", body)[0] == "x"
 
 
