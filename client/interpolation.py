@@ -192,16 +192,42 @@ def evaluate_group(axes: tuple[Axis, ...], values: np.ndarray, q: np.ndarray) ->
     if not axes:
         return np.broadcast_to(np.asarray(values, dtype=np.float64), (b, e)).copy()
     per_axis = [a.weights(q[:, a.joint]) for a in axes]
+    if all(a.rule != "linear" for a in axes):
+        return _contract(values, [w for _, w in per_axis])
+    return _gather(axes, values, per_axis)
+
+
+def _contract(values: np.ndarray, weights: list[np.ndarray]) -> np.ndarray:
+    # Every node carries weight: contract one axis at a time, first axis first, as matrix products.
+    b = weights[0].shape[0]
+    rest = values.size // values.shape[0]
+    step = max(1, _CHUNK_ELEMENTS // max(1, rest))
+    out = np.empty((b, values.shape[-1]), dtype=np.float64)
+    flat = values.reshape(values.shape[0], -1)
+    for s in range(0, b, step):
+        sl = slice(s, s + step)
+        acc = weights[0][sl] @ flat  # (b, rest)
+        for w in weights[1:]:
+            acc = np.einsum("bk,bkr->br", w[sl], acc.reshape(acc.shape[0], w.shape[1], -1))
+        out[sl] = acc
+    return out
+
+
+def _gather(axes: tuple[Axis, ...], values: np.ndarray, per_axis) -> np.ndarray:
+    # Few nodes carry weight (multilinear): gather the 2^d corner values of each state.
+    b = per_axis[0][0].shape[0]
+    e = values.shape[-1]
     flat_values = values.reshape(-1, e)
     corners = math.prod(w.shape[1] for _, w in per_axis)
     step = max(1, _CHUNK_ELEMENTS // max(1, corners * e))
     out = np.empty((b, e), dtype=np.float64)
     for s in range(0, b, step):
         sl = slice(s, s + step)
-        flat = np.zeros((min(step, b - s), 1), dtype=np.int64)
-        weight = np.ones((flat.shape[0], 1), dtype=np.float64)
+        m = min(step, b - s)
+        flat = np.zeros((m, 1), dtype=np.int64)
+        weight = np.ones((m, 1), dtype=np.float64)
         for axis, (idx, w) in zip(axes, per_axis, strict=True):
-            flat = (flat[:, :, None] * axis.points + idx[sl, None, :]).reshape(flat.shape[0], -1)
-            weight = (weight[:, :, None] * w[sl, None, :]).reshape(flat.shape[0], -1)
+            flat = (flat[:, :, None] * axis.points + idx[sl, None, :]).reshape(m, -1)
+            weight = (weight[:, :, None] * w[sl, None, :]).reshape(m, -1)
         out[sl] = np.einsum("bp,bpe->be", weight, flat_values[flat])
     return out

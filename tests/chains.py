@@ -42,7 +42,8 @@ def chain_urdf(seed: int, n: int, types: list[str], fixed_between: list[bool], n
         lines += [
             f'  <joint name="j{i}" type="{kind}"><parent link="{parent}"/><child link="l{i}"/>',
             f'    <origin xyz="{f(rng.uniform(-0.4, 0.4, 3))}" rpy="{f(rng.uniform(-3, 3, 3))}"/>',
-            f'    <axis xyz="{f(axis)}"/>{limit}</joint>',
+            f'    <axis xyz="{f(axis)}"/>{limit}',
+            f'    <dynamics damping="{rng.uniform(0, 2):.17g}" friction="{rng.uniform(0, 3):.17g}"/></joint>',
             f'  <link name="l{i}">{_inertial(rng, f)}</link>',
         ]
         parent = f"l{i}"
