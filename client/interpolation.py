@@ -20,9 +20,12 @@ import numpy as np
 
 from .errors import RangeError
 
-__all__ = ["RULES", "Axis", "evaluate_group"]
+__all__ = ["EXTRAPOLATION", "RULES", "Axis", "evaluate_group"]
 
 RULES = ("linear", "harmonic", "polynomial")
+# What an open axis does with a coordinate outside [lower, upper]: refuse it, hold the end value, or
+# continue the interpolant (a polynomial axis then stays exact for polynomials of its degree).
+EXTRAPOLATION = ("error", "clamp", "extend")
 TWO_PI = 2.0 * math.pi
 # Positions this close to a range end are clamped rather than refused: round-off, not a real excursion.
 _RANGE_SLACK = 1e-9
@@ -40,6 +43,7 @@ class Axis:
         upper: last node for open axes; ``lower + 2 pi`` (one period) for periodic ones [rad or m].
         periodic: whether the axis wraps around.
         name: joint name, for error messages.
+        extrapolate: policy of an open axis outside its range, one of :data:`EXTRAPOLATION`.
     """
 
     joint: int
@@ -49,6 +53,7 @@ class Axis:
     upper: float
     periodic: bool
     name: str = ""
+    extrapolate: str = "error"
 
     def __post_init__(self) -> None:
         if self.rule not in RULES:
@@ -62,6 +67,10 @@ class Axis:
         if self.rule == "harmonic" and (not self.periodic or self.points % 2 == 0):
             raise ValueError(
                 f"harmonic axis for joint {self.name!r} must be periodic with an odd point count"
+            )
+        if self.extrapolate not in EXTRAPOLATION:
+            raise ValueError(
+                f"axis for joint {self.name!r}: extrapolate {self.extrapolate!r} not one of {EXTRAPOLATION}"
             )
         if self.rule == "polynomial" and self.periodic:
             raise ValueError(f"polynomial axis for joint {self.name!r} cannot be periodic")
@@ -84,6 +93,7 @@ class Axis:
             "lower": self.lower,
             "upper": self.upper,
             "periodic": self.periodic,
+            "extrapolate": self.extrapolate,
         }
 
     @classmethod
@@ -97,6 +107,7 @@ class Axis:
             upper=float(d["upper"]),
             periodic=bool(d["periodic"]),
             name=str(d.get("name", "")),
+            extrapolate=str(d.get("extrapolate", "error")),
         )
 
     def weights(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -109,20 +120,21 @@ class Axis:
             ``(idx, w)``, both of shape ``(B, K)``: the value at ``x`` is ``sum_k w[:, k] * v[idx[:, k]]``.
 
         Raises:
-            RangeError: ``x`` lies outside an open axis.
+            RangeError: ``x`` lies outside an open axis whose policy is ``error``.
         """
         if self.periodic:
             t = np.mod(x - self.lower, TWO_PI) * (self.points / TWO_PI)
         else:
             span = self.upper - self.lower
-            slack = _RANGE_SLACK * max(1.0, span)
-            bad = (x < self.lower - slack) | (x > self.upper + slack)
-            if np.any(bad):
-                v = float(np.asarray(x)[bad][0])
-                raise RangeError(
-                    f"joint {self.name!r} q={v:.6g} outside table range [{self.lower:.6g}, {self.upper:.6g}]"
-                )
-            t = (np.clip(x, self.lower, self.upper) - self.lower) * ((self.points - 1) / span)
+            if self.extrapolate != "extend":
+                slack = _RANGE_SLACK * max(1.0, span)
+                bad = (x < self.lower - slack) | (x > self.upper + slack)
+                if self.extrapolate == "error" and np.any(bad):
+                    v = float(np.asarray(x)[bad][0])
+                    rng = f"[{self.lower:.6g}, {self.upper:.6g}]"
+                    raise RangeError(f"joint {self.name!r} q={v:.6g} outside table range {rng}")
+                x = np.clip(x, self.lower, self.upper)
+            t = (x - self.lower) * ((self.points - 1) / span)
         if self.rule == "linear":
             return self._linear(t)
         if self.rule == "harmonic":
@@ -138,8 +150,8 @@ class Axis:
             i %= n
             j = (i + 1) % n
         else:
-            i = np.minimum(i, n - 2)
-            f = t - i
+            i = np.clip(i, 0, n - 2)
+            f = t - i  # outside [0, 1] only when extending past the ends
             j = i + 1
         return np.stack([i, j], axis=1), np.stack([1.0 - f, f], axis=1)
 

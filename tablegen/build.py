@@ -69,6 +69,7 @@ def build_table(
     points: int = DEFAULT_POINTS,
     workers: int | None = None,
     tolerance: float | None = None,
+    extrapolate: str = "error",
     verify_samples: int = 1000,
     seed: int = 0,
     progress: bool = False,
@@ -85,6 +86,9 @@ def build_table(
         workers: sampling processes; ``None`` means every core.
         tolerance: declared tolerance as a fraction of ``max(1, effort limit)`` per joint; defaults to
             :data:`DEFAULT_TOLERANCE` for the mode.
+        extrapolate: what open (prismatic, or limited grid) axes do outside their range: ``error``
+            (refuse), ``clamp`` (hold the end value) or ``extend`` (continue the interpolant; exact for
+            exact-mode prismatic axes, whose coefficients are polynomials in the position).
         verify_samples: random states checked against Pinocchio before writing.
         seed: seed of the dependency probe and the verification states.
         progress: show a progress bar on stderr.
@@ -104,7 +108,7 @@ def build_table(
     t0 = time.perf_counter()
     sampler = Sampler(robot)
     deps = detect_dependencies(sampler, robot.joints, seed=seed)
-    plans = plan_groups(deps, robot.joints, mode, points)
+    plans = plan_groups(deps, robot.joints, mode, points, extrapolate)
     ref = np.array([min(max(0.0, j.lower), j.upper) for j in robot.joints])
 
     # One sampling pass per distinct set of axes: groups of G, J and C that share axes share samples.

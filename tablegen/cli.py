@@ -36,9 +36,12 @@ def _print_verification(v: dict, joints: list[dict]) -> None:
 def _axes_text(axes: list[dict]) -> str:
     if not axes:
         return "constant"
-    return ", ".join(
-        f"{a['name']}[{a['rule']} {a['points']}{' periodic' if a['periodic'] else ''}]" for a in axes
-    )
+
+    def one(a: dict) -> str:
+        kind = " periodic" if a["periodic"] else f", {a.get('extrapolate', 'error')} outside"
+        return f"{a['name']}[{a['rule']} {a['points']}{kind}]"
+
+    return ", ".join(one(a) for a in axes)
 
 
 def cmd_build(args: argparse.Namespace) -> int:
@@ -53,6 +56,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         points=args.points,
         workers=args.workers,
         tolerance=args.tolerance,
+        extrapolate=args.extrapolate,
         verify_samples=args.verify_samples,
         seed=args.seed,
         progress=not args.no_progress,
@@ -189,6 +193,12 @@ def parser() -> argparse.ArgumentParser:
         type=float,
         default=None,
         help="declared tolerance, fraction of max(1, effort limit) (exact 1e-9, grid 0.05)",
+    )
+    b.add_argument(
+        "--extrapolate",
+        choices=("error", "clamp", "extend"),
+        default="error",
+        help="outside a prismatic (or limited grid) axis: refuse (default), clamp, or extend",
     )
     b.add_argument("--verify-samples", type=int, default=1000, help="random states checked before writing")
     b.add_argument("--seed", type=int, default=0)

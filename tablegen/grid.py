@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from client.interpolation import Axis
+from client.interpolation import EXTRAPOLATION, Axis
 from client.table import QUANTITIES, Joint, packed_size
 
 from .errors import BuildError
@@ -73,12 +73,15 @@ def detect_dependencies(
     return diffs > rtol * scale[:, None]
 
 
-def axis_for(joint: Joint, index: int, quantity: str, mode: str, points: int) -> Axis:
+def axis_for(
+    joint: Joint, index: int, quantity: str, mode: str, points: int, extrapolate: str = "error"
+) -> Axis:
     """The grid axis of one joint for one quantity.
 
     Exact mode: a periodic harmonic axis for revolute and continuous joints, a polynomial axis over the
     joint range for prismatic ones. Grid mode: a multilinear axis of ``points`` nodes over the joint range,
-    periodic when the joint is continuous or its range spans a full turn.
+    periodic when the joint is continuous or its range spans a full turn. ``extrapolate`` is the policy of
+    open (non-periodic) axes outside their range.
     """
     revolute = joint.type in ("revolute", "continuous")
     full_turn = joint.type == "continuous" or (revolute and joint.upper - joint.lower >= 2 * math.pi - 1e-9)
@@ -101,16 +104,21 @@ def axis_for(joint: Joint, index: int, quantity: str, mode: str, points: int) ->
             joint.upper,
             False,
             joint.name,
+            extrapolate,
         )
     if mode == "grid":
         if full_turn:
             return Axis(index, "linear", points, joint.lower, joint.lower + 2 * math.pi, True, joint.name)
-        return Axis(index, "linear", points, joint.lower, joint.upper, False, joint.name)
+        return Axis(index, "linear", points, joint.lower, joint.upper, False, joint.name, extrapolate)
     raise BuildError(f"mode {mode!r} not one of {MODES}")
 
 
-def plan_groups(deps: np.ndarray, joints: tuple[Joint, ...], mode: str, points: int) -> list[GroupPlan]:
+def plan_groups(
+    deps: np.ndarray, joints: tuple[Joint, ...], mode: str, points: int, extrapolate: str = "error"
+) -> list[GroupPlan]:
     """Group the entries of each quantity by dependency set, and give each group its axes."""
+    if extrapolate not in EXTRAPOLATION:
+        raise BuildError(f"extrapolate {extrapolate!r} not one of {EXTRAPOLATION}")
     if mode == "grid" and points < 2:
         raise BuildError(f"--points {points} too few for grid mode; need at least 2")
     n = len(joints)
@@ -120,6 +128,6 @@ def plan_groups(deps: np.ndarray, joints: tuple[Joint, ...], mode: str, points: 
         for e in range(sl.stop - sl.start):
             by_set[tuple(int(j) for j in np.flatnonzero(deps[sl.start + e]))].append(e)
         for dep, entries in sorted(by_set.items(), key=lambda kv: (len(kv[0]), kv[0])):
-            axes = tuple(axis_for(joints[j], j, quantity, mode, points) for j in dep)
+            axes = tuple(axis_for(joints[j], j, quantity, mode, points, extrapolate) for j in dep)
             plans.append(GroupPlan(quantity, tuple(entries), axes))
     return plans

@@ -159,3 +159,27 @@ def test_locked_joints(tmp_path):
     assert v.returncode == 0, v.stdout + v.stderr
     r = run_cli("tablegen", "build", panda, "-o", tmp_path / "x.csm", "--lock", "oops")
     assert r.returncode == 2 and "expected JOINT=VALUE" in r.stderr
+
+
+def test_extrapolation_policies_of_prismatic_axes(tmp_path):
+    from client import RangeError
+
+    from .conftest import TEST_DATA
+
+    robot = load_urdf(TEST_DATA / "tiny.urdf")  # slide: prismatic on [-0.1, 0.3]
+    q, qd, qdd = np.array([0.4, 0.6]), np.array([0.3, -0.2]), np.array([1.0, 2.0])
+    tables = {}
+    for policy in ("error", "clamp", "extend"):
+        build_table(robot, tmp_path / f"{policy}.csm", workers=1, verify_samples=50, extrapolate=policy)
+        tables[policy] = open_table(tmp_path / f"{policy}.csm")
+    with pytest.raises(RangeError, match=r"joint 'slide' q=0\.6 outside table range \[-0\.1, 0\.3\]"):
+        tables["error"].torque(q, qd, qdd)
+    # extend stays exact beyond the range: the coefficients are polynomials in a prismatic position.
+    np.testing.assert_allclose(
+        tables["extend"].torque(q, qd, qdd), robot.reference_torque(q, qd, qdd), atol=1e-10
+    )
+    np.testing.assert_allclose(
+        tables["clamp"].torque(q, qd, qdd), tables["clamp"].torque([0.4, 0.3], qd, qdd)
+    )
+    r = run_cli("tablegen", "info", tmp_path / "extend.csm")
+    assert "slide[polynomial 3, extend outside]" in r.stdout

@@ -184,7 +184,7 @@ def test_continuous_joints_take_angles(tmp_path):
     assert [j.type for j in table.joints] == ["continuous", "revolute", "continuous"]
     q = np.array([7.0, 0.3, -9.0])  # beyond one turn: continuous joints wrap
     tau = table.torque(q, [0.1, 0.2, 0.3], [1, 2, 3])
-    np.testing.assert_allclose(tau, robot.rnea(q, [0.1, 0.2, 0.3], [1, 2, 3]), atol=1e-10)
+    np.testing.assert_allclose(tau, robot.reference_torque(q, [0.1, 0.2, 0.3], [1, 2, 3]), atol=1e-10)
 
 
 # -- command line ----------------------------------------------------------------------------------------
