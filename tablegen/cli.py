@@ -165,6 +165,17 @@ def _add_drive_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from .model import load_urdf
+    from .report import write_report
+
+    table = open_table(args.table)
+    robot = load_urdf(args.urdf, table.robot, drives=_drives_arg(args), lock=table.meta.get("locked") or None)
+    out = write_report(table, robot, args.output, samples=args.samples, seed=args.seed)
+    print(f"wrote {out}")
+    return 0
+
+
 def parser() -> argparse.ArgumentParser:
     """The argument parser."""
     from .build import DEFAULT_POINTS
@@ -226,6 +237,14 @@ def parser() -> argparse.ArgumentParser:
     v.add_argument("--json", action="store_true")
     _add_drive_args(v)
     v.set_defaults(func=cmd_verify)
+    r = sub.add_parser("report", help="plot the error per joint and the dependency map of the terms")
+    r.add_argument("table")
+    r.add_argument("--urdf", required=True)
+    r.add_argument("-o", "--output", required=True, help="image to write (.png, .pdf, .svg)")
+    r.add_argument("--samples", type=int, default=2000)
+    r.add_argument("--seed", type=int, default=1)
+    _add_drive_args(r)
+    r.set_defaults(func=cmd_report)
     i = sub.add_parser("info", help="print a table's metadata")
     i.add_argument("table")
     i.add_argument("--json", action="store_true")

@@ -11,7 +11,7 @@ from client.table import Table
 from .errors import VerificationError
 from .model import RobotModel
 
-__all__ = ["DEFAULT_QDD_MAX", "VerifyResult", "random_states", "verify_table"]
+__all__ = ["DEFAULT_QDD_MAX", "VerifyResult", "random_states", "torque_errors", "verify_table"]
 
 # Accelerations are drawn uniformly from [-DEFAULT_QDD_MAX, DEFAULT_QDD_MAX] [rad/s^2 or m/s^2].
 DEFAULT_QDD_MAX = 10.0
@@ -99,6 +99,27 @@ def verify_table(
     Raises:
         VerificationError: the model's joints are not the table's.
     """
+    err = torque_errors(table, robot, samples, seed, qdd_max, rigid)
+    effort = np.array([max(1.0, j.effort) for j in table.joints])
+    mx = err.max(axis=0)
+    return VerifyResult(
+        samples, seed, qdd_max, mx, np.median(err, axis=0), mx / effort, declared_tolerance(table)
+    )
+
+
+def torque_errors(
+    table: Table,
+    robot: RobotModel,
+    samples: int = 1000,
+    seed: int = 0,
+    qdd_max: float = DEFAULT_QDD_MAX,
+    rigid: bool = False,
+) -> np.ndarray:
+    """``|tau_table - tau_pinocchio|`` [N m or N] at seeded random states, shape ``(samples, n)``.
+
+    Raises:
+        VerificationError: the model's joints are not the table's.
+    """
     names = [j.name for j in robot.joints]
     if names != [j.name for j in table.joints]:
         raise VerificationError(
@@ -108,9 +129,4 @@ def verify_table(
     tau = table.torque(q, qd, qdd, rigid=rigid)
     data = robot.model.createData()
     ref = np.stack([robot.reference_torque(q[i], qd[i], qdd[i], data, rigid) for i in range(samples)])
-    err = np.abs(tau - ref)
-    effort = np.array([max(1.0, j.effort) for j in table.joints])
-    mx = err.max(axis=0)
-    return VerifyResult(
-        samples, seed, qdd_max, mx, np.median(err, axis=0), mx / effort, declared_tolerance(table)
-    )
+    return np.abs(tau - ref)

@@ -28,14 +28,14 @@ def connect(server, robot="puma560", **kw):
     return Client(robot, server.endpoint, multicast_scouting=False, timeout=10, **kw)
 
 
-def raw_get(server, key, payload, encoding=None):
+def raw_get(server, key, payload, encoding=None, parameters=None):
     """One query from a bare Zenoh session, as zenoh's z_get example sends it."""
     with zenoh.open(zenoh_peer_config(server.endpoint)) as s:
         deadline = time.monotonic() + 10
         with s.declare_querier(key, timeout=10) as querier:
             while not querier.matching_status.matching and time.monotonic() < deadline:
                 time.sleep(0.01)
-            for reply in querier.get(payload=payload, encoding=encoding):
+            for reply in querier.get(payload=payload, encoding=encoding, parameters=parameters):
                 if reply.ok is not None:
                     return True, reply.ok.payload.to_bytes(), str(reply.ok.encoding)
                 return False, reply.err.payload.to_bytes(), str(reply.err.encoding)
@@ -255,3 +255,29 @@ def test_recordings_rotate_by_size(server_factory, puma_table, tmp_path):
     assert len(files) >= 2
     report = replay([rec], open_table(puma_table))
     assert report.compared == 60 and not report.truncated
+
+
+def test_rigid_torque_and_drive_parameters_over_the_wire(server_factory, puma_table):
+    server = server_factory([puma_table])
+    table = open_table(puma_table)
+    q, qd, qdd = np.full(6, 0.3), np.full(6, -0.5), np.full(6, 1.0)
+    with connect(server) as c:
+        np.testing.assert_array_equal(c.torque(q, qd, qdd, rigid=True), table.torque(q, qd, qdd, rigid=True))
+        assert not np.allclose(c.torque(q, qd, qdd), c.torque(q, qd, qdd, rigid=True))
+        t = c.terms(q)
+        for a, b in zip(t.drives, table.drives, strict=True):
+            np.testing.assert_array_equal(a, b)
+        assert t.drives.armature[0] > 0.5
+    doc = {"q": q.tolist(), "qd": qd.tolist(), "qdd": qdd.tolist(), "rigid": True}
+    ok, body, _ = raw_get(server, "csm/puma560/torque", json.dumps(doc), "application/json")
+    assert ok and np.allclose(json.loads(body)["tau"], table.torque(q, qd, qdd, rigid=True), rtol=0, atol=0)
+    ok, body, _ = raw_get(server, "csm/puma560/terms", json.dumps({"q": q.tolist()}), "application/json")
+    assert ok and json.loads(body)["drives"]["coulomb_neg"] == table.drives.coulomb_neg.tolist()
+    ok, body, _ = raw_get(server, "csm/puma560/torque", wire_single(q, qd, qdd), parameters="rigid=maybe")
+    assert not ok and "selector parameter rigid='maybe'" in body.decode()
+
+
+def wire_single(q, qd, qdd):
+    from client import wire
+
+    return wire.encode_torque_request(q[None], qd[None], qdd[None])

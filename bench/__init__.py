@@ -1,0 +1,1 @@
+"""Benchmarks and reports that measure csm side by side with its baselines."""

@@ -1,0 +1,123 @@
+"""The PUMA 560 in the spirit of the seed review's Table 1: table size, build time, error and arithmetic.
+
+    python -m bench.table1 [--points 5 9 17] [--samples 10000] [--workers N] [--quick] [--json FILE]
+
+Prints a Markdown table. Errors are against Pinocchio's RNEA plus the drive friction, at seeded random
+states within the joint and velocity limits and |qdd| <= 10 rad/s^2. Operation counts are counted from
+the evaluation algorithm (see ``tablegen.cost``), for one state.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+from client import open_table
+from tablegen import build_table, load_urdf, verify_table
+from tablegen.cost import count_operations
+
+ROOT = Path(__file__).resolve().parents[1]
+SEED_ROWS = [
+    ("CSM, seed review (n = 6)", "468", "264"),
+    ("recursive Newton-Euler, seed review (n = 6)", "852", "738"),
+]
+
+
+def measure(robot, out: Path, samples: int, workers: int | None, **build) -> dict:
+    t0 = time.perf_counter()
+    rep = build_table(
+        robot,
+        out,
+        workers=workers,
+        verify_samples=200,
+        tolerance=1.0 if build.get("mode") == "grid" else None,
+        **build,
+    )
+    seconds = time.perf_counter() - t0
+    table = open_table(out)
+    res = verify_table(table, robot, samples=samples, seed=42)
+    err = res.max_abs.max()
+    ops = count_operations(table)
+    return {
+        "table": "exact"
+        if build.get("mode", "exact") == "exact"
+        else f"grid, {build['points']} points per axis",
+        "bytes": rep.nbytes,
+        "build_s": seconds,
+        "max_error": float(err),
+        "max_error_rel": float(res.relative.max()),
+        "median_error": float(res.median_abs.max()),
+        "mults": ops.multiplications,
+        "adds": ops.additions,
+        "sines": ops.sines,
+    }
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB"):
+        if n < 1000:
+            return f"{n:.3g} {unit}"
+        n /= 1000
+    return f"{n:.3g} TB"
+
+
+def markdown(rows: list[dict]) -> str:
+    head = [
+        "table",
+        "size",
+        "build time",
+        "worst error",
+        "worst / effort limit",
+        "median error (worst joint)",
+        "multiplications",
+        "additions",
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [
+            r["table"],
+            _size(r["bytes"]),
+            f"{r['build_s']:.2f} s",
+            f"{r['max_error']:.2g} N m",
+            f"{r['max_error_rel']:.2g}",
+            f"{r['median_error']:.2g} N m",
+            f"{r['mults']:,}",
+            f"{r['adds']:,}",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    for name, *_, m, a in SEED_ROWS:
+        lines.append(f"| {name} | | | | | | {m} | {a} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.table1", description=__doc__.splitlines()[0])
+    p.add_argument("--points", type=int, nargs="+", default=[5, 9, 17])
+    p.add_argument("--samples", type=int, default=10_000)
+    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--quick", action="store_true", help="small grids and few samples, to check it runs")
+    p.add_argument("--json", type=Path, help="also write the rows as JSON")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.points, args.samples = [3], 200
+    robot = load_urdf(ROOT / "data" / "puma560.urdf")
+    rows = []
+    with tempfile.TemporaryDirectory() as d:
+        rows.append(measure(robot, Path(d) / "exact.csm", args.samples, args.workers))
+        for pts in args.points:
+            rows.append(
+                measure(
+                    robot, Path(d) / f"grid{pts}.csm", args.samples, args.workers, mode="grid", points=pts
+                )
+            )
+    print(markdown(rows))
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
