@@ -188,13 +188,16 @@ class Axis:
 _CHUNK_ELEMENTS = 1 << 22
 
 
-def evaluate_group(axes: tuple[Axis, ...], values: np.ndarray, q: np.ndarray) -> np.ndarray:
+def evaluate_group(
+    axes: tuple[Axis, ...], values: np.ndarray, q: np.ndarray, cache: dict | None = None
+) -> np.ndarray:
     """Evaluate one sampled term group at a batch of configurations.
 
     Args:
         axes: the group's axes, in the order of ``values``' leading dimensions.
         values: samples, shape ``(*[a.points for a in axes], E)`` for ``E`` entries.
         q: joint positions, shape ``(B, n)`` [rad or m].
+        cache: axis -> weights at ``q``, shared by the groups of one evaluation (groups share axes).
 
     Returns:
         Interpolated entries, shape ``(B, E)``.
@@ -203,7 +206,13 @@ def evaluate_group(axes: tuple[Axis, ...], values: np.ndarray, q: np.ndarray) ->
     e = values.shape[-1]
     if not axes:
         return np.broadcast_to(np.asarray(values, dtype=np.float64), (b, e)).copy()
-    per_axis = [a.weights(q[:, a.joint]) for a in axes]
+    if cache is None:
+        cache = {}
+    per_axis = []
+    for a in axes:
+        if a not in cache:
+            cache[a] = a.weights(q[:, a.joint])
+        per_axis.append(cache[a])
     if all(a.rule != "linear" for a in axes):
         return _contract(values, [w for _, w in per_axis])
     return _gather(axes, values, per_axis)

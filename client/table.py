@@ -269,8 +269,9 @@ class Table:
     def _packed(self, q: np.ndarray) -> dict[str, np.ndarray]:
         n = self.dof
         out = {k: np.zeros((q.shape[0], packed_size(k, n))) for k in QUANTITIES}
+        cache: dict = {}
         for g in self.groups:
-            out[g.quantity][:, g.entries] = evaluate_group(g.axes, g.values, q)
+            out[g.quantity][:, g.entries] = evaluate_group(g.axes, g.values, q, cache)
         return out
 
     def _unpack_j(self, jp: np.ndarray) -> np.ndarray:
