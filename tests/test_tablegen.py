@@ -39,11 +39,11 @@ def test_exact_sample_manipulator_reproduces_rnea(sample_robot, tmp_path):
     build_table(sample_robot, tmp_path / "s.csm", workers=1, verify_samples=100)
     table = open_table(tmp_path / "s.csm")
     assert table.robot == "sample_manipulator"
-    res = verify_table(table, sample_robot, samples=2000, seed=5)
+    res = verify_table(table, sample_robot, samples=10_000, seed=5)
     assert np.all(res.max_abs <= exact_bound(table)), res.max_abs
 
 
-@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(urdf=chains())
 def test_exact_random_chains_reproduce_rnea(urdf, tmp_path_factory):
     d = tmp_path_factory.mktemp("chain")
@@ -51,7 +51,7 @@ def test_exact_random_chains_reproduce_rnea(urdf, tmp_path_factory):
     robot = load_urdf(d / "c.urdf")
     build_table(robot, d / "c.csm", workers=1, verify_samples=50)
     table = open_table(d / "c.csm")
-    res = verify_table(table, robot, samples=300, seed=2)
+    res = verify_table(table, robot, samples=10_000, seed=2)
     assert np.all(res.max_abs <= exact_bound(table)), (res.max_abs, urdf)
 
 
