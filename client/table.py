@@ -29,6 +29,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import numpy.typing as npt
 
+from . import _compiled
 from ._states import as_batch, as_states
 from .drives import Drives
 from .errors import TableChecksumError, TableFormatError, TableVersionError
@@ -240,7 +241,7 @@ class Table:
         groups: the sampled term groups.
     """
 
-    def __init__(self, path: Path, meta: dict, groups: tuple[TermGroup, ...]):
+    def __init__(self, path: Path, meta: dict, groups: tuple[TermGroup, ...], compiled: bool | None = None):
         self.path = path
         self.meta = meta
         self.robot: str = meta["robot"]
@@ -255,6 +256,16 @@ class Table:
         self._tri = n * (n + 1) // 2
         # Off-diagonal pairs appear twice in qd^T C_i qd.
         self._pair_weight = np.where(self._triu[0] == self._triu[1], 1.0, 2.0)
+        self._plan = None
+        if compiled is not False and _compiled.available():
+            self._plan = _compiled.Plan(self)
+        elif compiled:
+            raise RuntimeError("the compiled evaluator is not built (or CSM_KERNEL=numpy is set)")
+
+    @property
+    def evaluator(self) -> str:
+        """``compiled`` (the C kernel) or ``numpy`` (the reference implementation)."""
+        return "compiled" if self._plan is not None else "numpy"
 
     def __repr__(self) -> str:
         return (
@@ -268,6 +279,10 @@ class Table:
 
     def _packed(self, q: np.ndarray) -> dict[str, np.ndarray]:
         n = self.dof
+        if self._plan is not None:
+            flat = self._plan.packed(q)
+            tri = self._tri
+            return {"G": flat[:, :n], "J": flat[:, n : n + tri], "C": flat[:, n + tri :]}
         out = {k: np.zeros((q.shape[0], packed_size(k, n))) for k in QUANTITIES}
         cache: dict = {}
         for g in self.groups:
@@ -317,7 +332,26 @@ class Table:
         Returns:
             tau: joint torques [N m] (forces [N] for prismatic joints), the shape of ``q``.
         """
+        if self._plan is not None:
+            # Fast path: one conversion and one finiteness check for all three; anything unusual takes the
+            # validating path below, which names what is wrong.
+            try:
+                s = np.asarray((q, qd, qdd), dtype=np.float64)
+            except (ValueError, TypeError):
+                s = None
+            if (
+                s is not None
+                and s.ndim in (2, 3)
+                and s.shape[-1] == self.dof
+                and s.size
+                and np.isfinite(s).all()
+            ):
+                tau = self._plan.torque(s[0], s[1], s[2], rigid)
+                return tau
         qa, qda, qdda, single = as_batch(q, qd, qdd, self.dof, self._names)
+        if self._plan is not None:
+            tau = self._plan.torque(qa, qda, qdda, rigid)
+            return tau[0] if single else tau
         p = self._packed(qa)
         b, n = qa.shape
         tau = p["G"] + np.einsum("bij,bj->bi", self._unpack_j(p["J"]), qdda)
@@ -330,17 +364,19 @@ class Table:
         return tau[0] if single else tau
 
     @classmethod
-    def from_arrays(cls, meta: dict, tensors: dict[str, np.ndarray]) -> Table:
+    def from_arrays(cls, meta: dict, tensors: dict[str, np.ndarray], compiled: bool | None = None) -> Table:
         """An in-memory table, before it is written (used to verify a build)."""
         meta = {**meta, "checksum": meta.get("checksum", "sha256:unwritten")}
-        return cls(Path("<memory>"), meta, _groups(Path("<memory>"), meta, tensors))
+        return cls(Path("<memory>"), meta, _groups(Path("<memory>"), meta, tensors), compiled)
 
     def info(self) -> dict:
         """The metadata as a JSON-ready dict, with the data size."""
         return {**self.meta, "nbytes": self.nbytes}
 
 
-def open_table(path: str | os.PathLike, *, verify_checksum: bool = True) -> Table:
+def open_table(
+    path: str | os.PathLike, *, verify_checksum: bool = True, compiled: bool | None = None
+) -> Table:
     """Open a table file read-only, after checking it can be trusted.
 
     The header, sizes and offsets are always checked. With ``verify_checksum`` the checksum is recomputed
@@ -349,6 +385,7 @@ def open_table(path: str | os.PathLike, *, verify_checksum: bool = True) -> Tabl
     Args:
         path: the table file.
         verify_checksum: recompute and compare the checksum.
+        compiled: use the compiled evaluator (``None``: when it is built; ``False``: the numpy reference).
 
     Returns:
         The open :class:`Table`; its arrays are read-only memory maps.
@@ -394,7 +431,7 @@ def open_table(path: str | os.PathLike, *, verify_checksum: bool = True) -> Tabl
                 raise TableChecksumError(
                     f"{path}: checksum {got} does not match header {meta.get('checksum')}"
                 )
-        return Table(path, meta, _groups(path, meta, arrays))
+        return Table(path, meta, _groups(path, meta, arrays), compiled)
     except (KeyError, TypeError, ValueError) as e:
         raise TableFormatError(f"{path}: malformed csm header: {e!r}") from e
 

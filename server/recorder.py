@@ -34,7 +34,7 @@ class RecorderConfig:
 
     Attributes:
         directory: where files go, named ``csm_<UTC time>_<pid>_<n>.mcap``.
-        rotate_bytes: start a new file past this size [bytes].
+        rotate_bytes: start a new file once this much (uncompressed) has been recorded into it [bytes].
         rotate_seconds: start a new file after this long [s].
         flush_seconds: close the open chunk and hand it to the OS at least this often [s]; bounds what a
             crash of the server can lose.
@@ -128,6 +128,7 @@ class Recorder:
         self._writer.start(profile="", library="csm")
         self._schema = self._writer.register_schema(SCHEMA_NAME, SCHEMA_ENCODING, SCHEMA_BYTES)
         self._channels = {}
+        self._bytes = 0
         self._opened_at = time.monotonic()
         self.files.append(path)
         log.info("recording to %s", path)
@@ -160,8 +161,10 @@ class Recorder:
             sequence=self.recorded & 0xFFFFFFFF,
         )
         self.recorded += 1
+        # Uncompressed size: chunks sit in the writer until flushed, so the file's own size lags behind.
+        self._bytes += len(data) + 64
         if (
-            self._file.tell() >= self.config.rotate_bytes
+            self._bytes >= self.config.rotate_bytes
             or time.monotonic() - self._opened_at >= self.config.rotate_seconds
         ):
             self._finish()

@@ -1,0 +1,168 @@
+"""The compiled evaluator (``_kernel.c``) and its plan for one table.
+
+The numpy code in ``interpolation.py`` and ``table.py`` is the reference; this does the same arithmetic in
+one call per batch. It is used when the extension was built and ``CSM_KERNEL`` is not ``numpy``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+
+from .errors import RangeError
+
+try:  # built by pip install when a C compiler is present
+    from . import _kernel
+except ImportError:  # pragma: no cover - depends on the build
+    _kernel = None
+
+__all__ = ["Plan", "available"]
+
+_RULES = {"linear": 0, "harmonic": 1, "polynomial": 2}
+_EXTRAP = {"error": 0, "clamp": 1, "extend": 2}
+
+
+def available() -> bool:
+    """Whether the compiled evaluator is built and not disabled with ``CSM_KERNEL=numpy``."""
+    return _kernel is not None and os.environ.get("CSM_KERNEL", "").lower() != "numpy"
+
+
+def _addr(a: np.ndarray) -> int:
+    return a.__array_interface__["data"][0]
+
+
+# Coefficients this far below a group's largest are round-off of exact zeros, and are dropped.
+_ZERO = 1e-14
+
+
+def _basis_inverse(axis) -> np.ndarray:
+    """Maps an axis's samples to the coefficients of its basis (what the kernel's axis weights evaluate)."""
+    n = axis.points
+    if axis.rule == "harmonic":
+        x = axis.nodes
+        cols = [np.ones(n)]
+        for k in range(1, (n - 1) // 2 + 1):
+            cols += [np.cos(k * x), np.sin(k * x)]
+        return np.linalg.inv(np.array(cols).T)
+    t = np.arange(n, dtype=np.float64)  # polynomial: basis [1, t, t^2, ...] in node coordinates
+    return np.linalg.inv(np.vander(t, n, increasing=True))
+
+
+def _sparse_coefficients(axes, values: np.ndarray):
+    """A group's samples as sparse coefficient rows (CSR over the flattened basis products)."""
+    c = values
+    for i, a in enumerate(axes):
+        c = np.moveaxis(np.tensordot(_basis_inverse(a), c, axes=([1], [i])), 0, i)
+    flat = c.reshape(-1, values.shape[-1])
+    keep = np.abs(flat) > _ZERO * max(float(np.abs(flat).max(initial=0.0)), 1e-300)
+    rows = np.flatnonzero(keep.any(axis=1)).astype(np.int64)
+    rowptr = np.concatenate([[0], np.cumsum(keep[rows].sum(axis=1))]).astype(np.int64)
+    cols = np.concatenate([np.flatnonzero(keep[r]) for r in rows] or [np.zeros(0)]).astype(np.int64)
+    vals = np.ascontiguousarray(flat[keep[:, :] & np.isin(np.arange(len(flat)), rows)[:, None]])
+    return vals, rows, rowptr, cols
+
+
+class Plan:
+    """A table's groups and axes as flat arrays for the kernel. Keeps the arrays it points into alive."""
+
+    def __init__(self, table):
+        axes = []
+        for g in table.groups:
+            for a in g.axes:
+                if a not in axes:
+                    axes.append(a)
+        if len(axes) > 32 or any(a.points > 64 for a in axes):
+            raise ValueError("table too large for the compiled evaluator (32 axes of 64 points at most)")
+        self.axes = axes
+        self.axd = np.array([[a.lower, a.upper] for a in axes] or np.zeros((0, 2)), dtype=np.float64)
+        self.axi = np.array(
+            [[a.joint, _RULES[a.rule], a.points, int(a.periodic), _EXTRAP[a.extrapolate]] for a in axes]
+            or np.zeros((0, 5)),
+            dtype=np.int64,
+        )
+        n = table.dof
+        offsets = {"G": 0, "J": n, "C": n + n * (n + 1) // 2}
+        gi, gstart, gptr = [], [], []
+        self._keep = []
+        max_corners = 1
+        for g in table.groups:
+            rules = {a.rule for a in g.axes}
+            if "linear" in rules and len(rules) > 1:
+                raise ValueError("groups that mix multilinear and other axes are evaluated in numpy")
+            ids = [axes.index(a) for a in g.axes]
+            entries = np.ascontiguousarray(g.entries, dtype=np.int64)
+            if "linear" in rules:
+                values = np.ascontiguousarray(g.values, dtype=np.float64)
+                arrays = [values, entries]
+                nrows = 0
+            else:
+                vals, rows, rowptr, cols = _sparse_coefficients(
+                    g.axes, np.asarray(g.values, dtype=np.float64)
+                )
+                arrays = [vals, entries, rows, rowptr, cols]
+                nrows = len(rows)
+            self._keep.append(arrays)
+            gstart.append(len(gi))
+            gi += [offsets[g.quantity], len(g.entries), len(ids), *ids, nrows]
+            gptr.append([_addr(a) for a in arrays] + [0] * (5 - len(arrays)))
+            max_corners = max(max_corners, math.prod(2 if a.rule == "linear" else a.points for a in g.axes))
+        self.gi = np.array(gi or [0], dtype=np.int64)
+        self.gstart = np.array(gstart or [0], dtype=np.int64)
+        self.gptr = np.array(gptr or [[0] * 5], dtype=np.uint64)
+        self.drives = np.ascontiguousarray(np.stack(table.drives), dtype=np.float64)
+        self.n = n
+        self.width = n + n * (n + 1) // 2 * (n + 1)
+        self.nnz = sum(len(k[0]) for k in self._keep if len(k) == 5)  # stored coefficients
+        max_entries = max([len(g.entries) for g in table.groups] or [1])
+        self.header = np.array(
+            [
+                n,
+                len(axes),
+                _addr(self.axd),
+                _addr(self.axi),
+                len(table.groups),
+                _addr(self.gi),
+                _addr(self.gstart),
+                _addr(self.gptr),
+                0,
+                max_corners,
+                max_entries,
+                _addr(self.drives),
+            ],
+            dtype=np.int64,
+        )
+
+    def _raise(self, err, q: np.ndarray) -> None:
+        code, state, axis = err
+        if code == 1:
+            a = self.axes[axis]
+            v = float(np.atleast_2d(q)[state, a.joint])
+            raise RangeError(f"joint {a.name!r} q={v:.6g} outside table range [{a.lower:.6g}, {a.upper:.6g}]")
+        raise RuntimeError(f"compiled evaluator failed with code {code}")
+
+    def packed(self, q: np.ndarray) -> np.ndarray:
+        """Packed coefficients ``[G, triu(J), triu(C_i)...]`` at ``q`` ``(B, n)``, shape ``(B, width)``."""
+        q = np.ascontiguousarray(q, dtype=np.float64)
+        out = np.empty((q.shape[0], self.width))
+        err = _kernel.packed(self.header, q, out)
+        if err is not None:
+            self._raise(err, q)
+        return out
+
+    def torque(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, rigid: bool) -> np.ndarray:
+        """Joint torques for validated float64 states, shape ``(n,)`` or ``(B, n)``; tau has that shape."""
+        q = np.ascontiguousarray(q, dtype=np.float64)
+        tau = np.empty(q.shape)
+        err = _kernel.torque(
+            self.header,
+            q,
+            np.ascontiguousarray(qd, dtype=np.float64),
+            np.ascontiguousarray(qdd, dtype=np.float64),
+            tau,
+            rigid,
+        )
+        if err is not None:
+            self._raise(err, q)
+        return tau

@@ -1,0 +1,444 @@
+/* Compiled evaluation of csm tables: the same arithmetic as client/interpolation.py and client/table.py
+ * (which stay the reference), in one call per batch, with no Python per group.
+ *
+ * Every array is C-contiguous. Thread-safe: scratch memory is allocated per call, and the GIL is released
+ * while evaluating.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+#define RULE_LINEAR 0
+#define RULE_HARMONIC 1
+#define RULE_POLYNOMIAL 2
+#define EXTRAP_ERROR 0
+#define EXTRAP_CLAMP 1
+#define EXTRAP_EXTEND 2
+#define MAX_AXES 32
+#define MAX_POINTS 64
+
+static const double TWO_PI = 6.283185307179586476925286766559;
+static const double PI = 3.1415926535897932384626433832795;
+
+/* Axis description, one per distinct axis: doubles [lower, upper], ints [joint, rule, points, periodic,
+ * extrapolate]. Writes the axis's weights for one coordinate: for linear axes the two nodes around x and
+ * their weights, for harmonic and polynomial axes the basis values of the coefficient form (the plan stores
+ * those groups as coefficients). Returns 0, or 1 when x is outside an axis whose policy is "error". */
+static int axis_weights(const double *ad, const int64_t *ai, double x, int64_t *idx, double *w, int64_t *k) {
+    double lower = ad[0], upper = ad[1];
+    int64_t rule = ai[1], n = ai[2], periodic = ai[3], extrap = ai[4];
+    double t;
+    if (periodic) {
+        double u = fmod(x - lower, TWO_PI);
+        if (u < 0) u += TWO_PI;
+        t = u * ((double)n / TWO_PI);
+    } else {
+        double span = upper - lower;
+        if (extrap != EXTRAP_EXTEND) {
+            double slack = 1e-9 * (span > 1.0 ? span : 1.0);
+            if (x < lower - slack || x > upper + slack) {
+                if (extrap == EXTRAP_ERROR) return 1;
+            }
+            if (x < lower) x = lower;
+            if (x > upper) x = upper;
+        }
+        t = (x - lower) * ((double)(n - 1) / span);
+    }
+    if (rule == RULE_LINEAR) {
+        double fl = floor(t);
+        int64_t i = (int64_t)fl;
+        double f;
+        int64_t j;
+        if (periodic) {
+            f = t - fl;
+            i %= n;
+            if (i < 0) i += n;
+            j = (i + 1) % n;
+        } else {
+            if (i < 0) i = 0;
+            if (i > n - 2) i = n - 2;
+            f = t - (double)i;
+            j = i + 1;
+        }
+        idx[0] = i;
+        w[0] = 1.0 - f;
+        idx[1] = j;
+        w[1] = f;
+        *k = 2;
+        return 0;
+    }
+    if (rule == RULE_HARMONIC) {
+        /* trigonometric basis [1, cos x, sin x, cos 2x, sin 2x, ...] of the coefficient form */
+        double c1 = cos(x), s1 = sin(x), c = 1.0, sn = 0.0;
+        idx[0] = 0;
+        w[0] = 1.0;
+        for (int64_t m = 1; 2 * m - 1 < n; m++) {
+            double cm = c * c1 - sn * s1, sm = sn * c1 + c * s1;
+            c = cm;
+            sn = sm;
+            idx[2 * m - 1] = 2 * m - 1;
+            w[2 * m - 1] = c;
+            idx[2 * m] = 2 * m;
+            w[2 * m] = sn;
+        }
+        *k = n;
+        return 0;
+    }
+    /* polynomial basis [1, t, t^2, ...] in the node coordinate t */
+    double pw = 1.0;
+    for (int64_t m = 0; m < n; m++) {
+        idx[m] = m;
+        w[m] = pw;
+        pw *= t;
+    }
+    *k = n;
+    return 0;
+}
+
+#define BLOCK 8
+
+
+/* Scratch for one block of states. */
+typedef struct {
+    int64_t *idx;  /* corners: flat sample index, [block][max_corners] */
+    double *w;     /* corners: weight, [block][max_corners] */
+    double *sum;   /* [block][max_entries] */
+    int64_t *widx; /* axis weights: node index, [block][n_axes][maxp] */
+    double *ww;    /* axis weights: weight, [block][n_axes][maxp] */
+    int64_t *wk;   /* axis weights: count, [block][n_axes] */
+    int64_t maxp;  /* largest point count of any axis */
+    int64_t n_axes;
+} scratch_t;
+
+static void scratch_free(scratch_t *sc) {
+    if (!sc) return;
+    free(sc->idx);
+    free(sc->w);
+    free(sc->sum);
+    free(sc->widx);
+    free(sc->ww);
+    free(sc->wk);
+    free(sc);
+}
+
+static void corners(const int64_t *h, int64_t d, const int64_t *points, const int64_t *widx, const double *ww,
+                    const int64_t *wk, int64_t maxp, int64_t *cidx, double *cw, int64_t *count_out) {
+    int64_t count = 1;
+    cidx[0] = 0;
+    cw[0] = 1.0;
+    for (int64_t c = 0; c < d; c++) {
+        int64_t a = h[3 + c], k = wk[a], np = points[a];
+        const int64_t *ia = widx + a * maxp;
+        const double *wa = ww + a * maxp;
+        /* expand in place, last first, so that unread entries are never overwritten */
+        for (int64_t p = count - 1; p >= 0; p--) {
+            int64_t base = cidx[p] * np;
+            double wb = cw[p];
+            for (int64_t m = k - 1; m >= 0; m--) {
+                cidx[p * k + m] = base + ia[m];
+                cw[p * k + m] = wb * wa[m];
+            }
+        }
+        count *= k;
+    }
+    *count_out = count;
+}
+
+/* Packed coefficients of states q[0..m) (m <= BLOCK) into out[m][width].
+ * gi + gstart[g]: ints [offset, E, d, axis_0, ..., axis_{d-1}, nrows] of group g.
+ * groups + 5 g: pointers [values, entries, rows, rowptr, cols]. Multilinear groups (rows = 0) sum the sample
+ * values at their corners; the others are sparse coefficient rows (CSR), each read once per block. */
+static int eval_block(int64_t m, int64_t n, const double *q, int64_t n_axes, const double *axd, const int64_t *axi,
+                      int64_t n_groups, const int64_t *gi, const int64_t *gstart, const uint64_t *groups,
+                      const int64_t *points, int64_t max_corners,
+                      int64_t max_entries, double *out, int64_t width, scratch_t *sc, int64_t *bad_state,
+                      int64_t *bad_axis) {
+    int64_t maxp = sc->maxp, ws = n_axes * maxp;
+    for (int64_t s = 0; s < m; s++) {
+        memset(out + s * width, 0, sizeof(double) * (size_t)width);
+        for (int64_t a = 0; a < n_axes; a++) {
+            if (axis_weights(axd + 2 * a, axi + 5 * a, q[s * n + axi[a * 5]], sc->widx + s * ws + a * maxp,
+                             sc->ww + s * ws + a * maxp, sc->wk + s * n_axes + a)) {
+                *bad_state = s;
+                *bad_axis = a;
+                return 1;
+            }
+        }
+    }
+    for (int64_t g = 0; g < n_groups; g++) {
+        const int64_t *h = gi + gstart[g];
+        int64_t offset = h[0], e = h[1], d = h[2];
+        const uint64_t *gp = groups + 5 * g;
+        const double *v = (const double *)gp[0];
+        const int64_t *ent = (const int64_t *)gp[1];
+        const int64_t *rows = (const int64_t *)gp[2];
+        int64_t count = 1;
+        for (int64_t s = 0; s < m; s++)
+            corners(h, d, points, sc->widx + s * ws, sc->ww + s * ws, sc->wk + s * n_axes, maxp,
+                    sc->idx + s * max_corners, sc->w + s * max_corners, &count);
+        memset(sc->sum, 0, sizeof(double) * (size_t)(m * max_entries));
+        if (rows) {
+            /* coefficient form, sparse: row r holds the non-zero coefficients of basis product rows[r] */
+            const int64_t *rowptr = (const int64_t *)gp[3], *cols = (const int64_t *)gp[4];
+            int64_t nrows = h[3 + d];
+            for (int64_t r = 0; r < nrows; r++) {
+                int64_t p = rows[r];
+                for (int64_t s = 0; s < m; s++) {
+                    double bp = sc->w[s * max_corners + p];
+                    double *sum = sc->sum + s * max_entries;
+                    for (int64_t k = rowptr[r]; k < rowptr[r + 1]; k++) sum[cols[k]] += bp * v[k];
+                }
+            }
+        } else {
+            for (int64_t s = 0; s < m; s++) {
+                double *sum = sc->sum + s * max_entries;
+                for (int64_t p = 0; p < count; p++) {
+                    double wp = sc->w[s * max_corners + p];
+                    if (wp == 0.0) continue;
+                    const double *row = v + sc->idx[s * max_corners + p] * e;
+                    for (int64_t i = 0; i < e; i++) sum[i] += wp * row[i];
+                }
+            }
+        }
+        for (int64_t s = 0; s < m; s++)
+            for (int64_t i = 0; i < e; i++) out[s * width + offset + ent[i]] = sc->sum[s * max_entries + i];
+    }
+    return 0;
+}
+
+static scratch_t *scratch_new(int64_t block, int64_t n_axes, const int64_t *points, int64_t max_corners,
+                              int64_t max_entries) {
+    scratch_t *sc = (scratch_t *)calloc(1, sizeof(scratch_t));
+    if (!sc) return NULL;
+    int64_t maxp = 1;
+    for (int64_t a = 0; a < n_axes; a++)
+        if (points[a] > maxp) maxp = points[a];
+    sc->maxp = maxp;
+    sc->n_axes = n_axes;
+    size_t na = (size_t)(n_axes > 0 ? n_axes : 1);
+    sc->idx = (int64_t *)malloc(sizeof(int64_t) * (size_t)(block * max_corners));
+    sc->w = (double *)malloc(sizeof(double) * (size_t)(block * max_corners));
+    sc->sum = (double *)malloc(sizeof(double) * (size_t)(block * max_entries));
+    sc->widx = (int64_t *)malloc(sizeof(int64_t) * (size_t)block * na * (size_t)maxp);
+    sc->ww = (double *)malloc(sizeof(double) * (size_t)block * na * (size_t)maxp);
+    sc->wk = (int64_t *)malloc(sizeof(int64_t) * (size_t)block * na);
+    if (!sc->idx || !sc->w || !sc->sum || !sc->widx || !sc->ww || !sc->wk) {
+        scratch_free(sc);
+        return NULL;
+    }
+    return sc;
+}
+
+/* Packed coefficients [G, triu(J), triu(C_1..C_n)] of B states: out (B, width).
+ * Returns 0; 1 with *bad_state, *bad_axis set for a position outside an "error" axis; 2 when out of memory. */
+int csm_packed(int64_t b, int64_t n, const double *q, int64_t n_axes, const double *axd, const int64_t *axi,
+               int64_t n_groups, const int64_t *gi, const int64_t *gstart, const uint64_t *groups,
+               int64_t max_corners, int64_t max_entries, double *out,
+               int64_t width, int64_t *bad_state, int64_t *bad_axis) {
+    if (n_axes > MAX_AXES) return 3;
+    int64_t points[MAX_AXES];
+    for (int64_t a = 0; a < n_axes; a++) points[a] = axi[a * 5 + 2];
+    scratch_t *sc = scratch_new(b < BLOCK ? b : BLOCK, n_axes, points, max_corners, max_entries);
+    if (!sc) return 2;
+    int rc = 0;
+    for (int64_t s0 = 0; s0 < b && rc == 0; s0 += BLOCK) {
+        int64_t m = b - s0 < BLOCK ? b - s0 : BLOCK;
+        rc = eval_block(m, n, q + s0 * n, n_axes, axd, axi, n_groups, gi, gstart, groups, points, max_corners,
+                        max_entries, out + s0 * width, width, sc, bad_state, bad_axis);
+        if (rc == 1) *bad_state += s0;
+    }
+    scratch_free(sc);
+    return rc;
+}
+
+/* tau (B, n) = G + J qdd + [qd^T C_i qd]_i, then minus armature * qdd (rigid) or plus friction. */
+int csm_torque(int64_t b, int64_t n, const double *q, const double *qd, const double *qdd, int64_t n_axes,
+               const double *axd, const int64_t *axi, int64_t n_groups, const int64_t *gi, const int64_t *gstart,
+               const uint64_t *groups, int64_t max_corners, int64_t max_entries, const double *drives,
+               int64_t rigid, double *tau, int64_t *bad_state,
+               int64_t *bad_axis) {
+    if (n_axes > MAX_AXES) return 3;
+    int64_t tri = n * (n + 1) / 2, width = n + tri + n * tri;
+    int64_t points[MAX_AXES];
+    for (int64_t a = 0; a < n_axes; a++) points[a] = axi[a * 5 + 2];
+    scratch_t *sc = scratch_new(b < BLOCK ? b : BLOCK, n_axes, points, max_corners, max_entries);
+    double *pk = (double *)malloc(sizeof(double) * (size_t)((b < BLOCK ? b : BLOCK) * width));
+    double *pairs = (double *)malloc(sizeof(double) * (size_t)tri);
+    int rc = (sc && pk && pairs) ? 0 : 2;
+    const double *arm = drives, *visc = drives + n, *cpos = drives + 2 * n, *cneg = drives + 3 * n;
+    for (int64_t s0 = 0; s0 < b && rc == 0; s0 += BLOCK) {
+        int64_t m = b - s0 < BLOCK ? b - s0 : BLOCK;
+        rc = eval_block(m, n, q + s0 * n, n_axes, axd, axi, n_groups, gi, gstart, groups, points, max_corners,
+                        max_entries, pk, width, sc, bad_state, bad_axis);
+        if (rc) {
+            if (rc == 1) *bad_state += s0;
+            break;
+        }
+        for (int64_t r = 0; r < m; r++) {
+            int64_t s = s0 + r;
+            const double *qds = qd + s * n, *qdds = qdd + s * n, *pr = pk + r * width;
+            int64_t p = 0;
+            for (int64_t i = 0; i < n; i++)
+                for (int64_t j = i; j < n; j++, p++) pairs[p] = qds[i] * qds[j] * (i == j ? 1.0 : 2.0);
+            double *ts = tau + s * n;
+            for (int64_t i = 0; i < n; i++) ts[i] = pr[i];
+            p = 0;
+            const double *jp = pr + n;
+            for (int64_t i = 0; i < n; i++)
+                for (int64_t j = i; j < n; j++, p++) {
+                    ts[i] += jp[p] * qdds[j];
+                    if (j != i) ts[j] += jp[p] * qdds[i];
+                }
+            const double *cp = pr + n + tri;
+            for (int64_t i = 0; i < n; i++) {
+                double acc = 0.0;
+                const double *ci = cp + i * tri;
+                for (int64_t k = 0; k < tri; k++) acc += ci[k] * pairs[k];
+                ts[i] += acc;
+            }
+            for (int64_t i = 0; i < n; i++) {
+                if (rigid) {
+                    ts[i] -= arm[i] * qdds[i];
+                } else {
+                    double v = qds[i];
+                    ts[i] += visc[i] * v + (v > 0 ? cpos[i] : (v < 0 ? cneg[i] : 0.0));
+                }
+            }
+        }
+    }
+    scratch_free(sc);
+    free(pk);
+    free(pairs);
+    return rc;
+}
+
+/* ---- Python entry points ------------------------------------------------------------------------------
+ * plan: int64 buffer [n, n_axes, axd, axi, n_groups, gi, gstart, groups, 0, max_corners, max_entries,
+ * drives] (pointers as integers, into arrays the caller keeps alive). */
+
+static int get_f64(PyObject *o, Py_buffer *b, const char *name) {
+    if (PyObject_GetBuffer(o, b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return -1;
+    const char *f = b->format;
+    if (f && (f[0] == '<' || f[0] == '=' || f[0] == '@')) f++; /* little-endian or native: same on supported hosts */
+    if (b->itemsize != 8 || !f || strcmp(f, "d") != 0) {
+        PyBuffer_Release(b);
+        PyErr_Format(PyExc_TypeError, "%s must be a C-contiguous float64 buffer", name);
+        return -1;
+    }
+    return 0;
+}
+
+static PyObject *result(int rc, int64_t bad_state, int64_t bad_axis) {
+    if (rc == 0) Py_RETURN_NONE;
+    if (rc == 2) return PyErr_NoMemory();
+    return Py_BuildValue("(iLL)", rc, (long long)bad_state, (long long)bad_axis);
+}
+
+/* torque(plan, q, qd, qdd, tau, rigid) -> None, or (code, bad_state, bad_axis) */
+static PyObject *py_torque(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError, "torque(plan, q, qd, qdd, tau, rigid)");
+        return NULL;
+    }
+    Py_buffer pl, q, qd, qdd, tau;
+    if (PyObject_GetBuffer(args[0], &pl, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    if (pl.len < 12 * 8) {
+        PyBuffer_Release(&pl);
+        PyErr_SetString(PyExc_ValueError, "plan too short");
+        return NULL;
+    }
+    if (get_f64(args[1], &q, "q") < 0) goto fail0;
+    if (get_f64(args[2], &qd, "qd") < 0) goto fail1;
+    if (get_f64(args[3], &qdd, "qdd") < 0) goto fail2;
+    if (get_f64(args[4], &tau, "tau") < 0) goto fail3;
+    int rigid = PyObject_IsTrue(args[5]);
+    const int64_t *h = (const int64_t *)pl.buf;
+    int64_t n = h[0];
+    if (n <= 0 || q.len != qd.len || q.len != qdd.len || q.len != tau.len || (q.len / 8) % n) {
+        PyErr_SetString(PyExc_ValueError, "q, qd, qdd, tau must have the same size, a multiple of n");
+        goto fail4;
+    }
+    int64_t b = (int64_t)(q.len / 8) / n, bad_state = 0, bad_axis = 0;
+    int rc;
+    Py_BEGIN_ALLOW_THREADS
+    rc = csm_torque(b, n, q.buf, qd.buf, qdd.buf, h[1], (const double *)h[2], (const int64_t *)h[3], h[4],
+                    (const int64_t *)h[5], (const int64_t *)h[6], (const uint64_t *)h[7], h[9], h[10],
+                    (const double *)h[11], rigid, tau.buf, &bad_state, &bad_axis);
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&tau);
+    PyBuffer_Release(&qdd);
+    PyBuffer_Release(&qd);
+    PyBuffer_Release(&q);
+    PyBuffer_Release(&pl);
+    return result(rc, bad_state, bad_axis);
+fail4:
+    PyBuffer_Release(&tau);
+fail3:
+    PyBuffer_Release(&qdd);
+fail2:
+    PyBuffer_Release(&qd);
+fail1:
+    PyBuffer_Release(&q);
+fail0:
+    PyBuffer_Release(&pl);
+    return NULL;
+}
+
+/* packed(plan, q, out) -> None, or (code, bad_state, bad_axis) */
+static PyObject *py_packed(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "packed(plan, q, out)");
+        return NULL;
+    }
+    Py_buffer pl, q, out;
+    if (PyObject_GetBuffer(args[0], &pl, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    if (pl.len < 12 * 8) {
+        PyBuffer_Release(&pl);
+        PyErr_SetString(PyExc_ValueError, "plan too short");
+        return NULL;
+    }
+    if (get_f64(args[1], &q, "q") < 0) {
+        PyBuffer_Release(&pl);
+        return NULL;
+    }
+    if (get_f64(args[2], &out, "out") < 0) {
+        PyBuffer_Release(&q);
+        PyBuffer_Release(&pl);
+        return NULL;
+    }
+    const int64_t *h = (const int64_t *)pl.buf;
+    int64_t n = h[0], tri = n * (n + 1) / 2, width = n + tri + n * tri;
+    int64_t b = n > 0 ? (int64_t)(q.len / 8) / n : 0, bad_state = 0, bad_axis = 0;
+    int rc = 0;
+    if (n <= 0 || (q.len / 8) % n || out.len / 8 != b * width) {
+        PyErr_SetString(PyExc_ValueError, "q must be (B, n) and out (B, width)");
+        rc = -1;
+    } else {
+        Py_BEGIN_ALLOW_THREADS
+        rc = csm_packed(b, n, q.buf, h[1], (const double *)h[2], (const int64_t *)h[3], h[4],
+                        (const int64_t *)h[5], (const int64_t *)h[6], (const uint64_t *)h[7], h[9], h[10],
+                        out.buf, width, &bad_state, &bad_axis);
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&out);
+    PyBuffer_Release(&q);
+    PyBuffer_Release(&pl);
+    if (rc < 0) return NULL;
+    return result(rc, bad_state, bad_axis);
+}
+
+static PyMethodDef methods[] = {
+    {"torque", (PyCFunction)(void (*)(void))py_torque, METH_FASTCALL, "torque(plan, q, qd, qdd, tau, rigid)"},
+    {"packed", (PyCFunction)(void (*)(void))py_packed, METH_FASTCALL, "packed(plan, q, out)"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_kernel", "Compiled csm table evaluation.", -1,
+                                    methods, NULL, NULL, NULL, NULL};
+
+PyMODINIT_FUNC PyInit__kernel(void) { return PyModule_Create(&module); }

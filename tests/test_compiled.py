@@ -1,0 +1,103 @@
+"""The compiled evaluator agrees with the numpy reference, everywhere tables are used."""
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+
+from client import RangeError, open_table
+from client._compiled import available
+from tablegen import build_table, load_urdf
+
+from .chains import chains
+from .conftest import TEST_DATA
+
+pytestmark = pytest.mark.skipif(not available(), reason="the compiled evaluator is not built")
+
+
+def pair(path):
+    fast, ref = open_table(path), open_table(path, compiled=False)
+    assert fast.evaluator == "compiled" and ref.evaluator == "numpy"
+    return fast, ref
+
+
+def states(table, b, seed, margin=0.0):
+    rng = np.random.default_rng(seed)
+    lo = np.array([j.lower for j in table.joints]) - margin
+    hi = np.array([j.upper for j in table.joints]) + margin
+    return (
+        rng.uniform(lo, hi, (b, table.dof)),
+        rng.normal(size=(b, table.dof)),
+        rng.normal(size=(b, table.dof)),
+    )
+
+
+def assert_same(fast, ref, q, qd, qdd):
+    for rigid in (False, True):
+        np.testing.assert_allclose(
+            fast.torque(q, qd, qdd, rigid=rigid), ref.torque(q, qd, qdd, rigid=rigid), rtol=0, atol=1e-11
+        )
+    for a, b in zip(fast.terms(q)[:3], ref.terms(q)[:3], strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+
+
+def test_exact_puma(puma_table):
+    fast, ref = pair(puma_table)
+    q, qd, qdd = states(fast, 300, 0, margin=3.0)  # revolute axes are periodic: any angle
+    assert_same(fast, ref, q, qd, qdd)
+    assert_same(fast, ref, q[0], qd[0], qdd[0])
+    assert fast.torque(q[0], qd[0], qdd[0]).shape == (6,)
+
+
+def test_grid_table_including_its_nodes(puma_robot, tmp_path):
+    build_table(puma_robot, tmp_path / "g.csm", mode="grid", points=4, tolerance=1.0, workers=1)
+    fast, ref = pair(tmp_path / "g.csm")
+    q, qd, qdd = states(fast, 300, 1)
+    assert_same(fast, ref, q, qd, qdd)
+    nodes = np.array([[j.lower for j in fast.joints], [j.upper for j in fast.joints]])
+    assert_same(fast, ref, nodes, nodes, nodes)
+    with pytest.raises(RangeError, match=r"joint 'joint_2' q=-1\.5 outside table range"):
+        fast.torque([0, -1.5, 0, 0, 0, 0], np.zeros(6), np.zeros(6))
+
+
+@pytest.mark.parametrize("policy", ["error", "clamp", "extend"])
+def test_prismatic_policies(policy, tmp_path):
+    build_table(
+        load_urdf(TEST_DATA / "tiny.urdf"),
+        tmp_path / "t.csm",
+        workers=1,
+        verify_samples=20,
+        extrapolate=policy,
+    )
+    fast, ref = pair(tmp_path / "t.csm")
+    q, qd, qdd = states(fast, 200, 2)
+    assert_same(fast, ref, q, qd, qdd)
+    out = np.array([[0.2, 0.5], [0.1, -0.4]])
+    if policy == "error":
+        for t in (fast, ref):
+            with pytest.raises(RangeError, match=r"joint 'slide' q=0\.5 outside table range \[-0\.1, 0\.3\]"):
+                t.torque(out, out, out)
+    else:
+        assert_same(fast, ref, out, out, out)
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(urdf=chains(max_joints=6))
+def test_random_chains(urdf, tmp_path_factory):
+    d = tmp_path_factory.mktemp("chain")
+    (d / "c.urdf").write_text(urdf)
+    build_table(load_urdf(d / "c.urdf"), d / "c.csm", workers=1, verify_samples=20)
+    fast, ref = pair(d / "c.csm")
+    q, qd, qdd = states(fast, 50, 3)
+    assert_same(fast, ref, q, qd, qdd)
+
+
+def test_bad_states_take_the_validating_path(puma_table):
+    from client import InputError
+
+    fast = open_table(puma_table)
+    with pytest.raises(InputError, match=r"qd\[0, 2\] \(joint 'joint_3'\) is nan"):
+        fast.torque(np.zeros(6), [0, 0, np.nan, 0, 0, 0], np.zeros(6))
+    with pytest.raises(InputError, match="shapes differ"):
+        fast.torque(np.zeros((2, 6)), np.zeros((3, 6)), np.zeros((2, 6)))
+    with pytest.raises(InputError, match=r"expected \(6,\) or \(B, 6\) with B >= 1"):
+        fast.torque(np.zeros((0, 6)), np.zeros((0, 6)), np.zeros((0, 6)))
