@@ -166,3 +166,12 @@ class Plan:
         if err is not None:
             self._raise(err, q)
         return tau
+
+    def torque_rows(self, states: np.ndarray, rigid: bool) -> np.ndarray:
+        """Joint torques for validated float64 states of shape ``(B, 3, n)``, rows ``[q, qd, qdd]``."""
+        states = np.ascontiguousarray(states, dtype=np.float64)
+        tau = np.empty((states.shape[0], self.n))
+        err = _kernel.torque_rows(self.header, states, tau, rigid)
+        if err is not None:
+            self._raise(err, states[:, 0])
+        return tau

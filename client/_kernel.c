@@ -254,8 +254,11 @@ int csm_packed(int64_t b, int64_t n, const double *q, int64_t n_axes, const doub
     return rc;
 }
 
-/* tau (B, n) = G + J qdd + [qd^T C_i qd]_i, then minus armature * qdd (rigid) or plus friction. */
-int csm_torque(int64_t b, int64_t n, const double *q, const double *qd, const double *qdd, int64_t n_axes,
+/* tau (B, n) = G + J qdd + [qd^T C_i qd]_i, then minus armature * qdd (rigid) or plus friction.
+ * State s reads q + s * stride, qd + s * stride, qdd + s * stride: stride n for separate (B, n) arrays, 3 n for
+ * interleaved (B, 3, n) rows [q, qd, qdd] as they arrive on the wire. */
+int csm_torque(int64_t b, int64_t n, int64_t stride, const double *q, const double *qd, const double *qdd,
+               int64_t n_axes,
                const double *axd, const int64_t *axi, int64_t n_groups, const int64_t *gi, const int64_t *gstart,
                const uint64_t *groups, int64_t max_corners, int64_t max_entries, const double *drives,
                int64_t rigid, double *tau, int64_t *bad_state,
@@ -271,7 +274,17 @@ int csm_torque(int64_t b, int64_t n, const double *q, const double *qd, const do
     const double *arm = drives, *visc = drives + n, *cpos = drives + 2 * n, *cneg = drives + 3 * n;
     for (int64_t s0 = 0; s0 < b && rc == 0; s0 += BLOCK) {
         int64_t m = b - s0 < BLOCK ? b - s0 : BLOCK;
-        rc = eval_block(m, n, q + s0 * n, n_axes, axd, axi, n_groups, gi, gstart, groups, points, max_corners,
+        double qb[BLOCK * MAX_AXES];
+        const double *qblock = q + s0 * stride;
+        if (stride != n) { /* gather the block's positions into (m, n) */
+            if (n > MAX_AXES) {
+                rc = 3;
+                break;
+            }
+            for (int64_t r = 0; r < m; r++) memcpy(qb + r * n, q + (s0 + r) * stride, sizeof(double) * (size_t)n);
+            qblock = qb;
+        }
+        rc = eval_block(m, n, qblock, n_axes, axd, axi, n_groups, gi, gstart, groups, points, max_corners,
                         max_entries, pk, width, sc, bad_state, bad_axis);
         if (rc) {
             if (rc == 1) *bad_state += s0;
@@ -279,7 +292,7 @@ int csm_torque(int64_t b, int64_t n, const double *q, const double *qd, const do
         }
         for (int64_t r = 0; r < m; r++) {
             int64_t s = s0 + r;
-            const double *qds = qd + s * n, *qdds = qdd + s * n, *pr = pk + r * width;
+            const double *qds = qd + s * stride, *qdds = qdd + s * stride, *pr = pk + r * width;
             int64_t p = 0;
             for (int64_t i = 0; i < n; i++)
                 for (int64_t j = i; j < n; j++, p++) pairs[p] = qds[i] * qds[j] * (i == j ? 1.0 : 2.0);
@@ -365,7 +378,7 @@ static PyObject *py_torque(PyObject *self, PyObject *const *args, Py_ssize_t nar
     int64_t b = (int64_t)(q.len / 8) / n, bad_state = 0, bad_axis = 0;
     int rc;
     Py_BEGIN_ALLOW_THREADS
-    rc = csm_torque(b, n, q.buf, qd.buf, qdd.buf, h[1], (const double *)h[2], (const int64_t *)h[3], h[4],
+    rc = csm_torque(b, n, n, q.buf, qd.buf, qdd.buf, h[1], (const double *)h[2], (const int64_t *)h[3], h[4],
                     (const int64_t *)h[5], (const int64_t *)h[6], (const uint64_t *)h[7], h[9], h[10],
                     (const double *)h[11], rigid, tau.buf, &bad_state, &bad_axis);
     Py_END_ALLOW_THREADS
@@ -386,6 +399,52 @@ fail1:
 fail0:
     PyBuffer_Release(&pl);
     return NULL;
+}
+
+/* torque_rows(plan, states, tau, rigid) -> None, or (code, bad_state, bad_axis); states (B, 3, n) */
+static PyObject *py_torque_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "torque_rows(plan, states, tau, rigid)");
+        return NULL;
+    }
+    Py_buffer pl, st, tau;
+    if (PyObject_GetBuffer(args[0], &pl, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    if (pl.len < 12 * 8) {
+        PyBuffer_Release(&pl);
+        PyErr_SetString(PyExc_ValueError, "plan too short");
+        return NULL;
+    }
+    if (get_f64(args[1], &st, "states") < 0) {
+        PyBuffer_Release(&pl);
+        return NULL;
+    }
+    if (get_f64(args[2], &tau, "tau") < 0) {
+        PyBuffer_Release(&st);
+        PyBuffer_Release(&pl);
+        return NULL;
+    }
+    int rigid = PyObject_IsTrue(args[3]);
+    const int64_t *h = (const int64_t *)pl.buf;
+    int64_t n = h[0], bad_state = 0, bad_axis = 0;
+    int rc = -1;
+    if (n <= 0 || (st.len / 8) % (3 * n) || tau.len * 3 != st.len) {
+        PyErr_SetString(PyExc_ValueError, "states must be (B, 3, n) and tau (B, n)");
+    } else {
+        int64_t b = (int64_t)(st.len / 8) / (3 * n);
+        const double *base = (const double *)st.buf;
+        Py_BEGIN_ALLOW_THREADS
+        rc = csm_torque(b, n, 3 * n, base, base + n, base + 2 * n, h[1], (const double *)h[2],
+                        (const int64_t *)h[3], h[4], (const int64_t *)h[5], (const int64_t *)h[6],
+                        (const uint64_t *)h[7], h[9], h[10], (const double *)h[11], rigid, tau.buf, &bad_state,
+                        &bad_axis);
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&tau);
+    PyBuffer_Release(&st);
+    PyBuffer_Release(&pl);
+    if (rc < 0) return NULL;
+    return result(rc, bad_state, bad_axis);
 }
 
 /* packed(plan, q, out) -> None, or (code, bad_state, bad_axis) */
@@ -435,6 +494,8 @@ static PyObject *py_packed(PyObject *self, PyObject *const *args, Py_ssize_t nar
 static PyMethodDef methods[] = {
     {"torque", (PyCFunction)(void (*)(void))py_torque, METH_FASTCALL, "torque(plan, q, qd, qdd, tau, rigid)"},
     {"packed", (PyCFunction)(void (*)(void))py_packed, METH_FASTCALL, "packed(plan, q, out)"},
+    {"torque_rows", (PyCFunction)(void (*)(void))py_torque_rows, METH_FASTCALL,
+     "torque_rows(plan, states, tau, rigid)"},
     {NULL, NULL, 0, NULL},
 };
 

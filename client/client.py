@@ -92,6 +92,7 @@ class Client:
         self.joint_names = [j["name"] for j in self.meta["joints"]]
         self.checksum: str = self.meta["checksum"]
         self._check(self.checksum)
+        self._checksum_bytes = self.checksum.encode()
 
     def __enter__(self) -> Client:
         return self
@@ -167,15 +168,34 @@ class Client:
             QueryTimeoutError: no reply in time.
             ChecksumMismatchError: the reply came from another table than the pinned one.
         """
-        qa, qda, qdda, single = as_batch(q, qd, qdd, self.dof, self.joint_names)
-        body = self._get(
-            "torque", wire.encode_torque_request(qa, qda, qdda), _BINARY, "rigid=true" if rigid else None
-        )
+        try:  # fast path: one conversion and one check; anything unusual is named by as_batch
+            s = np.asarray((q, qd, qdd), dtype=np.float64)
+        except (ValueError, TypeError):
+            s = None
+        if s is not None and s.ndim in (2, 3) and s.shape[-1] == self.dof and s.size and np.isfinite(s).all():
+            single = s.ndim == 2
+            # On the wire each state is [q, qd, qdd]: (3, n) is that already; (3, B, n) becomes (B, 3, n).
+            payload = wire.encode_floats(s if single else s.transpose(1, 0, 2))
+        else:
+            qa, qda, qdda, single = as_batch(q, qd, qdd, self.dof, self.joint_names)
+            payload = wire.encode_torque_request(qa, qda, qdda)
+        body = self._get("torque", payload, _BINARY, "rigid=true" if rigid else None)
+        tau = self._torque_reply(body)
+        return tau if single else tau.reshape(-1, self.dof)
+
+    def _torque_reply(self, body: bytes) -> np.ndarray:
+        # The checksum rarely changes: compare its bytes before decoding anything.
+        size = body[0] if body else 0
+        if size < 0x80 and body[1 : 1 + size] == self._checksum_bytes and len(body) > 2 + size:
+            pos = 1 + size
+            count, pos = wire.read_length(body, pos)
+            if len(body) == pos + 8 * count:
+                return np.frombuffer(body, dtype="<f8", count=count, offset=pos).copy()
         checksum, (tau,) = wire.decode_reply("torque", body)
         self._check(checksum)
         self.checksum = checksum
-        tau = tau.reshape(qa.shape)
-        return tau[0] if single else tau
+        self._checksum_bytes = checksum.encode()
+        return tau.copy()
 
     def terms(self, q: npt.ArrayLike) -> Terms:
         """G, J and C from the server.

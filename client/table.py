@@ -363,6 +363,20 @@ class Table:
             tau += self.drives.friction(qda)
         return tau[0] if single else tau
 
+    def torque_rows(self, states: np.ndarray, *, rigid: bool = False) -> np.ndarray:
+        """Inverse dynamics of states laid out as on the wire.
+
+        Args:
+            states: validated (finite) float64 array, shape ``(B, 3, n)``, rows ``[q, qd, qdd]``.
+            rigid: rigid-body torque only, without rotor inertia and friction.
+
+        Returns:
+            tau: joint torques [N m or N], shape ``(B, n)``.
+        """
+        if self._plan is not None:
+            return self._plan.torque_rows(states, rigid)
+        return self.torque(states[:, 0], states[:, 1], states[:, 2], rigid=rigid)
+
     @classmethod
     def from_arrays(cls, meta: dict, tensors: dict[str, np.ndarray], compiled: bool | None = None) -> Table:
         """An in-memory table, before it is written (used to verify a build)."""

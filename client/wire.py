@@ -82,6 +82,11 @@ def _read_leb128(buf: memoryview, pos: int) -> tuple[int, int]:
             raise InputError("length prefix longer than 64 bits")
 
 
+def read_length(buf: bytes | memoryview, pos: int) -> tuple[int, int]:
+    """Read a LEB128 length at ``pos``; returns ``(length, next position)``."""
+    return _read_leb128(memoryview(buf), pos)
+
+
 def encode_floats(a: np.ndarray) -> bytes:
     """A float64 sequence in zenoh serialization."""
     a = np.ascontiguousarray(a, dtype=_F8).ravel()
@@ -137,6 +142,7 @@ class Request(NamedTuple):
         single: whether a JSON query gave one state rather than a batch (binary queries are batches).
         json: whether the query was JSON, so the reply must be JSON too.
         rigid: rigid-body torque only (no rotor inertia, no friction).
+        states: for binary torque queries, the states as they arrived, shape ``(B, 3, n)``.
     """
 
     q: np.ndarray
@@ -145,10 +151,13 @@ class Request(NamedTuple):
     single: bool
     json: bool
     rigid: bool = False
+    states: np.ndarray | None = None
 
 
 def is_json_encoding(encoding: str) -> bool:
     """Whether a zenoh encoding string names JSON."""
+    if not encoding or encoding.startswith("zenoh/"):
+        return False
     base = encoding.split(";", 1)[0].strip().lower()
     return base in ("application/json", "text/json", "text/json5")
 
@@ -200,16 +209,27 @@ def decode_request(
         InputError: the payload is malformed, the wrong size, non-finite, or over a limit; the message
             names what was wrong and what was expected.
     """
+    per_state = 3 * n if kind == "torque" else n
+    size = len(payload)
+    if 1 < size <= max_payload and payload[0] < 0x80 and not is_json_encoding(encoding):
+        # Fast path: a small binary query (one-byte count), finite, the right size.
+        count = payload[0]
+        if count and size == 1 + 8 * count and count % per_state == 0 and count // per_state <= max_batch:
+            values = np.frombuffer(payload, dtype=_F8, count=count, offset=1)
+            if np.isfinite(values).all():
+                if kind == "terms":
+                    return Request(values.reshape(-1, n), None, None, False, False)
+                st = values.reshape(-1, 3, n)
+                return Request(st[:, 0], st[:, 1], st[:, 2], False, False, rigid, st)
     buf = memoryview(payload)
     if len(buf) > max_payload:
         raise InputError(f"payload is {len(buf)} bytes, more than the limit of {max_payload}")
     if len(buf) == 0:
         raise InputError(f"empty payload; expected a {kind} query (see the wire format)")
-    looks_json = bytes(buf[:1]).lstrip()[:1] == b"{" or bytes(buf[:64]).lstrip()[:1] == b"{"
+    looks_json = bytes(buf[:64]).lstrip()[:1] == b"{"
     if is_json_encoding(encoding) or (looks_json and not _plausible_binary(buf, kind, n)):
         req = _decode_json(kind, buf, n, max_batch)
         return req._replace(rigid=req.rigid or rigid)
-    per_state = 3 * n if kind == "torque" else n
     values, end = decode_floats(buf)
     if end != len(buf):
         raise InputError(f"{len(buf) - end} bytes after the float64 sequence; expected nothing")
@@ -221,14 +241,17 @@ def decode_request(
     b = values.size // per_state
     if b > max_batch:
         raise InputError(f"{kind} query has {b} states, more than the limit of {max_batch}")
+    finite = bool(np.isfinite(values).all())  # one pass; the slow checks below only name the culprit
     if kind == "terms":
         q = values.reshape(b, n)
-        _check_values("q", q, n)
+        if not finite:
+            _check_values("q", q, n)
         return Request(q, None, None, False, False)
     s = values.reshape(b, 3, n)
-    for i, name in enumerate(("q", "qd", "qdd")):
-        _check_values(name, s[:, i], n)
-    return Request(s[:, 0], s[:, 1], s[:, 2], False, False, rigid)
+    if not finite:
+        for i, name in enumerate(("q", "qd", "qdd")):
+            _check_values(name, s[:, i], n)
+    return Request(s[:, 0], s[:, 1], s[:, 2], False, False, rigid, s)
 
 
 def _plausible_binary(buf: memoryview, kind: str, n: int) -> bool:
@@ -266,9 +289,10 @@ def _decode_json(kind: str, buf: memoryview, n: int, max_batch: int) -> Request:
     return Request(q, arrays[1][0], arrays[2][0], single, True, rigid)
 
 
-def encode_torque_reply(checksum: str, tau: np.ndarray) -> bytes:
-    """Binary torque reply."""
-    return encode_string(checksum) + encode_floats(tau)
+def encode_torque_reply(checksum: str | bytes, tau: np.ndarray) -> bytes:
+    """Binary torque reply; ``checksum`` may be given already encoded (see :func:`encode_string`)."""
+    head = checksum if isinstance(checksum, bytes) else encode_string(checksum)
+    return head + encode_floats(tau)
 
 
 def encode_terms_reply(

@@ -63,6 +63,7 @@ class RobotService:
         self.prefix = key_prefix(table.robot)
         self.served = 0
         self.failed = 0
+        self._checksum_wire = wire.encode_string(table.checksum)
         self._extra_info = extra_info
         self._queryables = [
             session.declare_queryable(f"{self.prefix}/{kind}", self._handler(kind), complete=True)
@@ -170,11 +171,14 @@ class RobotService:
     def _evaluate(self, kind: str, req: wire.Request) -> tuple[bytes, dict]:
         t = self.table
         if kind == "torque":
-            tau = t.torque(req.q, req.qd, req.qdd, rigid=req.rigid)
+            if req.states is not None:
+                tau = t.torque_rows(req.states, rigid=req.rigid)
+            else:
+                tau = t.torque(req.q, req.qd, req.qdd, rigid=req.rigid)
             body = (
                 wire.json_reply(kind, t.checksum, req.single, tau=tau)
                 if req.json
-                else wire.encode_torque_reply(t.checksum, tau)
+                else wire.encode_torque_reply(self._checksum_wire, tau)
             )
             return body, {"tau": tau}
         terms = t.terms(req.q)

@@ -1,0 +1,410 @@
+"""Side-by-side benchmark of the csm service and evaluator against their baselines, in one run.
+
+    python -m bench [--quick] [--json results.json] [--seconds S]
+
+Every figure is a ratio against a baseline measured in the same run on the same machine:
+
+1. round trip of a one-state torque query to the server (a separate process, loopback TCP) against a
+   bare Zenoh echo queryable with the same request and reply sizes (p50, p99);
+2. throughput of back-to-back one-state queries against the echo, and states per second in batches;
+3. in-process evaluation per state against Pinocchio's ``rnea`` from Python, one at a time and in batches
+   of 1000, for exact and grid tables (compiled evaluator, and the numpy reference);
+4. recording: round trip with recording on against off, and records lost at a fixed rate;
+5. table builds: time and peak memory, for the PUMA 560 and a 7-DOF arm;
+6. four concurrent clients: per-client p50 and p99.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+PUMA = ROOT / "data" / "puma560.urdf"
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Proc:
+    """A subprocess that prints a line starting with ``ready`` once it serves."""
+
+    def __init__(self, args: list[str]):
+        self.p = subprocess.Popen(
+            [sys.executable, "-m", *args],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+        )
+        for line in self.p.stdout:
+            if line.startswith("ready"):
+                break
+        else:
+            raise RuntimeError(f"{args[0]} did not start")
+
+    def stop(self) -> None:
+        self.p.send_signal(signal.SIGTERM)
+        try:
+            self.p.wait(20)
+        except subprocess.TimeoutExpired:
+            self.p.kill()
+            self.p.wait()
+        self.p.stdout.close()
+
+
+def _pct(lat: list[float]) -> dict:
+    a = np.array(lat) * 1e6
+    return {"p50_us": float(np.percentile(a, 50)), "p99_us": float(np.percentile(a, 99)), "n": len(a)}
+
+
+def _session(endpoint: str):
+    import zenoh
+
+    from client.config import zenoh_config
+
+    return zenoh.open(zenoh_config(mode="peer", connect=[endpoint], multicast_scouting=False))
+
+
+def _echo_latencies(endpoint: str, payload: bytes, count: int) -> list[float]:
+    import zenoh
+
+    with _session(endpoint) as s, s.declare_querier("bench/echo", timeout=5) as q:
+        while not q.matching_status.matching:
+            time.sleep(0.01)
+        out = []
+        for _ in range(count):
+            t0 = time.perf_counter()
+            for r in q.get(payload=payload, encoding=zenoh.Encoding.ZENOH_SERIALIZED):
+                r.ok.payload.to_bytes()
+                break
+            out.append(time.perf_counter() - t0)
+        return out
+
+
+def _rate(fn, count: int) -> float:
+    """Queries per second of back-to-back queries (the loop only, not the session set-up)."""
+    lat = fn(count)
+    return len(lat) / float(np.sum(lat))
+
+
+def _csm_latencies(endpoint: str, count: int, batch: int = 1, seed: int = 0) -> list[float]:
+    from client import Client
+
+    rng = np.random.default_rng(seed)
+    shape = (batch, 6) if batch > 1 else (6,)
+    q, qd, qdd = (rng.uniform(-1, 1, shape) for _ in range(3))
+    with Client("puma560", endpoint, multicast_scouting=False, timeout=5) as c:
+        out = []
+        for _ in range(count):
+            t0 = time.perf_counter()
+            c.torque(q, qd, qdd)
+            out.append(time.perf_counter() - t0)
+        return out
+
+
+def round_trip(table: Path, count: int, record_dir: Path | None = None) -> dict:
+    """Interleaved blocks of csm and echo queries, so that machine noise hits both alike."""
+    from client import wire
+
+    ep_s, ep_e = f"tcp/127.0.0.1:{_port()}", f"tcp/127.0.0.1:{_port()}"
+    extra = ["--record", str(record_dir)] if record_dir else []
+    server = Proc(
+        ["server", str(table), "--listen", ep_s, "--no-multicast-scouting", "--log-level", "WARNING", *extra]
+    )
+    z = np.zeros((1, 6))
+    request = wire.encode_torque_request(z, z, z)
+    reply_len = len(wire.encode_torque_reply("sha256:" + "0" * 64, np.zeros(6)))
+    echo = Proc(["bench.echo", "--listen", ep_e, "--reply-bytes", str(reply_len)])
+    try:
+        csm, bare = [], []
+        _csm_latencies(ep_s, 50), _echo_latencies(ep_e, request, 50)  # warm up
+        block = max(50, count // 10)
+        for i in range(0, count, block):
+            csm += _csm_latencies(ep_s, block, seed=i)
+            bare += _echo_latencies(ep_e, request, block)
+        result = {
+            "csm": _pct(csm),
+            "echo": _pct(bare),
+            "request_bytes": len(request),
+            "reply_bytes": reply_len,
+        }
+        result["p50_ratio"] = result["csm"]["p50_us"] / result["echo"]["p50_us"]
+        result["p99_ratio"] = result["csm"]["p99_us"] / result["echo"]["p99_us"]
+        csm_rate = _rate(lambda k: _csm_latencies(ep_s, k), count)
+        echo_rate = _rate(lambda k: _echo_latencies(ep_e, request, k), count)
+        result["throughput"] = {"csm_qps": csm_rate, "echo_qps": echo_rate, "ratio": csm_rate / echo_rate}
+        batches = {}
+        for b in (1, 10, 100, 1000):
+            lat = _csm_latencies(ep_s, max(20, count // (10 * b) + 20), batch=b)
+            batches[str(b)] = {"states_per_s": b / float(np.mean(lat)), "p50_us": _pct(lat)["p50_us"]}
+        result["batches"] = batches
+        result["concurrent"] = _concurrent(ep_s, 4, max(200, count // 2))
+        return result
+    finally:
+        server.stop()
+        echo.stop()
+
+
+def _concurrent(endpoint: str, clients: int, count: int) -> list[dict]:
+    results: list[dict] = [{} for _ in range(clients)]
+
+    def run(i: int) -> None:
+        results[i] = _pct(_csm_latencies(endpoint, count, seed=i))
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(clients)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return results
+
+
+def recording(table: Path, count: int, rate_hz: float, seconds: float) -> dict:
+    """Round trip with recording on and off (interleaved runs), then records lost at a fixed rate."""
+    from client import Client, replay
+    from client import open_table as ot
+
+    off_p50, on_p50 = [], []
+    with tempfile.TemporaryDirectory() as d:
+        for k in range(3):
+            off_p50.append(round_trip_only(table, count, None))
+            on_p50.append(round_trip_only(table, count, Path(d) / f"r{k}"))
+        rec = Path(d) / "paced"
+        ep = f"tcp/127.0.0.1:{_port()}"
+        server = Proc(
+            [
+                "server",
+                str(table),
+                "--listen",
+                ep,
+                "--no-multicast-scouting",
+                "--log-level",
+                "WARNING",
+                "--record",
+                str(rec),
+            ]
+        )
+        sent = 0
+        try:
+            with Client("puma560", ep, multicast_scouting=False, timeout=5) as c:
+                period = 1.0 / rate_hz
+                t_next = time.perf_counter()
+                t_end = t_next + seconds
+                while time.perf_counter() < t_end:
+                    c.torque(np.full(6, 1e-4 * sent), np.zeros(6), np.zeros(6))
+                    sent += 1
+                    t_next += period
+                    delay = t_next - time.perf_counter()
+                    if delay > 0:
+                        time.sleep(delay)
+        finally:
+            server.stop()
+        report = replay([rec], ot(table))
+        recorded = report.compared
+    off, on = float(np.median(off_p50)), float(np.median(on_p50))
+    return {
+        "p50_off_us": off,
+        "p50_on_us": on,
+        "overhead": on / off - 1.0,
+        "rate_hz": rate_hz,
+        "seconds": seconds,
+        "sent": sent,
+        "recorded": recorded,
+        "lost": sent - recorded,
+    }
+
+
+def round_trip_only(table: Path, count: int, record_dir: Path | None) -> float:
+    ep = f"tcp/127.0.0.1:{_port()}"
+    extra = ["--record", str(record_dir)] if record_dir else []
+    server = Proc(
+        ["server", str(table), "--listen", ep, "--no-multicast-scouting", "--log-level", "WARNING", *extra]
+    )
+    try:
+        _csm_latencies(ep, 50)
+        return _pct(_csm_latencies(ep, count))["p50_us"]
+    finally:
+        server.stop()
+
+
+def in_process(tables: dict[str, Path], reps: int) -> dict:
+    """Evaluation per state against pin.rnea, one state at a time and in batches of 1000."""
+    import pinocchio as pin
+
+    from client import open_table
+
+    model = pin.buildModelFromUrdf(str(PUMA))
+    data = model.createData()
+    rng = np.random.default_rng(0)
+    lo, hi = model.lowerPositionLimit, model.upperPositionLimit
+    q = rng.uniform(lo, hi, (1000, 6))  # within the joint limits, which grid tables cover
+    qd, qdd = (rng.uniform(-1, 1, (1000, 6)) for _ in range(2))
+
+    def rnea_one():
+        t0 = time.perf_counter()
+        for i in range(reps):
+            pin.rnea(model, data, q[i % 1000], qd[i % 1000], qdd[i % 1000])
+        return (time.perf_counter() - t0) / reps
+
+    def rnea_batch():
+        t0 = time.perf_counter()
+        for i in range(1000):
+            pin.rnea(model, data, q[i], qd[i], qdd[i])
+        return (time.perf_counter() - t0) / 1000
+
+    out = {}
+    for name, path in tables.items():
+        for evaluator, compiled in (("compiled", None), ("numpy", False)):
+            t = open_table(path, compiled=compiled)
+            if t.evaluator != evaluator:
+                continue
+            n_one = reps if evaluator == "compiled" else max(50, reps // 20)
+            base_one = rnea_one()
+            t0 = time.perf_counter()
+            for i in range(n_one):
+                t.torque(q[i % 1000], qd[i % 1000], qdd[i % 1000])
+            one = (time.perf_counter() - t0) / n_one
+            base_batch = rnea_batch()
+            t0 = time.perf_counter()
+            t.torque(q, qd, qdd)
+            batch = (time.perf_counter() - t0) / 1000
+            out[f"{name}/{evaluator}"] = {
+                "one_us": one * 1e6,
+                "rnea_one_us": base_one * 1e6,
+                "one_ratio": one / base_one,
+                "batch_us": batch * 1e6,
+                "rnea_batch_us": base_batch * 1e6,
+                "batch_ratio": batch / base_batch,
+            }
+    return out
+
+
+def builds(work: Path, seven_dof: Path | None) -> dict:
+    """Build time and peak memory, each in a fresh process."""
+    out = {}
+    cases = {"puma560 exact": [str(PUMA)]}
+    if seven_dof is not None:
+        cases["7-DOF exact"] = [str(seven_dof)]
+    for name, args in cases.items():
+        dst = work / (name.replace(" ", "_") + ".csm")
+        code = (
+            "import json, resource, sys, time\n"
+            "from tablegen import build_table, load_urdf\n"
+            "t0 = time.perf_counter()\n"
+            f"r = build_table(load_urdf({args[0]!r}), {str(dst)!r}, verify_samples=200)\n"
+            "s = time.perf_counter() - t0\n"
+            "print(json.dumps({'seconds': s, 'points': r.points, 'bytes': r.nbytes,"
+            " 'peak_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,"
+            " 'peak_children_rss_mb': resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}))\n"
+        )
+        r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+        row = json.loads(r.stdout.strip().splitlines()[-1])
+        row["us_per_point"] = row["seconds"] / row["points"] * 1e6
+        out[name] = row
+    return out
+
+
+def _seven_dof() -> Path | None:
+    try:
+        from importlib import metadata
+
+        dist = metadata.distribution("example-robot-data")
+        for f in dist.files:
+            if str(f).endswith("/xarm7.urdf"):
+                return Path(dist.locate_file(f))
+    except Exception:
+        return None
+    return None
+
+
+def report(res: dict) -> str:
+    rt = res["round_trip"]
+    lines = ["## csm benchmark", "", "| measure | csm | baseline | ratio |", "|---|---|---|---|"]
+    lines.append(
+        f"| round trip p50, one state | {rt['csm']['p50_us']:.0f} us | echo {rt['echo']['p50_us']:.0f} us | "
+        f"{rt['p50_ratio']:.2f} |"
+    )
+    lines.append(
+        f"| round trip p99, one state | {rt['csm']['p99_us']:.0f} us | echo {rt['echo']['p99_us']:.0f} us | "
+        f"{rt['p99_ratio']:.2f} |"
+    )
+    th = rt["throughput"]
+    lines.append(
+        f"| one-state queries per second | {th['csm_qps']:.0f} | echo {th['echo_qps']:.0f} | "
+        f"{th['ratio']:.2f} |"
+    )
+    for b, v in rt["batches"].items():
+        lines.append(f"| states per second, batches of {b} | {v['states_per_s']:.0f} | | |")
+    for name, v in res["in_process"].items():
+        lines.append(
+            f"| in-process {name}, one state | {v['one_us']:.1f} us | rnea {v['rnea_one_us']:.2f} us | "
+            f"{v['one_ratio']:.1f} |"
+        )
+        lines.append(
+            f"| in-process {name}, batch of 1000, per state | {v['batch_us']:.2f} us | "
+            f"rnea {v['rnea_batch_us']:.2f} us | {v['batch_ratio']:.2f} |"
+        )
+    rec = res["recording"]
+    lines.append(
+        f"| round trip p50, recording on | {rec['p50_on_us']:.0f} us | off {rec['p50_off_us']:.0f} us | "
+        f"{1 + rec['overhead']:.3f} |"
+    )
+    lines.append(
+        f"| records lost at {rec['rate_hz']:.0f} Hz for {rec['seconds']:.0f} s | {rec['lost']} of "
+        f"{rec['sent']} | | |"
+    )
+    for name, b in res["builds"].items():
+        lines.append(
+            f"| build {name} | {b['seconds']:.2f} s, {b['us_per_point']:.0f} us/point, "
+            f"peak {max(b['peak_rss_mb'], b['peak_children_rss_mb']):.0f} MB | | |"
+        )
+    for i, c in enumerate(rt["concurrent"]):
+        lines.append(
+            f"| 4 concurrent clients: client {i + 1} p50 / p99 | {c['p50_us']:.0f} / {c['p99_us']:.0f} us"
+            " | | |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench", description="csm side-by-side benchmark")
+    p.add_argument("--quick", action="store_true", help="a few hundred queries, to check that it runs")
+    p.add_argument("--count", type=int, default=5000, help="queries per round-trip measurement")
+    p.add_argument("--seconds", type=float, default=60.0, help="duration of the paced recording run")
+    p.add_argument("--rate", type=float, default=1000.0, help="rate of the paced recording run [Hz]")
+    p.add_argument("--json", type=Path, help="write the results as JSON")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.count, args.seconds = min(args.count, 300), min(args.seconds, 1.0)
+    from tablegen import build_table, load_urdf
+
+    res: dict = {"machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]}}
+    with tempfile.TemporaryDirectory() as d:
+        work = Path(d)
+        robot = load_urdf(PUMA)
+        exact, grid = work / "exact.csm", work / "grid.csm"
+        build_table(robot, exact, verify_samples=100)
+        build_table(robot, grid, mode="grid", verify_samples=100)
+        res["round_trip"] = round_trip(exact, args.count)
+        res["recording"] = recording(exact, max(200, args.count // 5), args.rate, args.seconds)
+        res["in_process"] = in_process({"exact": exact, "grid": grid}, 200 if args.quick else 20000)
+        res["builds"] = builds(work, None if args.quick else _seven_dof())
+    print(report(res))
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=2))
+    return 0
