@@ -42,6 +42,9 @@ class Client:
         multicast_scouting: enable or disable multicast discovery (``None``: Zenoh's default).
         timeout: per-query timeout, and how long to wait for a server at start [s].
         checksum: pin the table; a reply from any other table raises :class:`ChecksumMismatchError`.
+        retries: how many times a query that got no reply is sent again (queries are idempotent). Before
+            each retry the client waits, up to ``timeout``, for a server to be reachable again, so a
+            failover behind a router costs one timeout at most. Error replies are never retried.
         session: an open Zenoh session to use instead of opening one (it is not closed by :meth:`close`).
 
     Raises:
@@ -61,12 +64,17 @@ class Client:
         multicast_scouting: bool | None = None,
         timeout: float = 1.0,
         checksum: str | None = None,
+        retries: int = 0,
         session: zenoh.Session | None = None,
     ):
         if timeout <= 0:
             raise InputError(f"timeout {timeout} s must be positive")
         self.robot = robot
         self.timeout = float(timeout)
+        if retries < 0:
+            raise InputError(f"retries {retries} must be 0 or more")
+        self.retries = int(retries)
+        self.retried = 0
         self.pinned = checksum
         self._own_session = session is None
         if session is None:
@@ -131,17 +139,25 @@ class Client:
 
     def _get(self, kind: str, payload: bytes | None, encoding=None, parameters: str | None = None) -> bytes:
         t0 = time.monotonic()
-        try:
-            replies = self._queriers[kind].get(payload=payload, encoding=encoding, parameters=parameters)
-            for reply in replies:
-                if reply.ok is not None:
-                    return reply.ok.payload.to_bytes()
-                raise RemoteError(reply.err.payload.to_string())
-        except zenoh.ZError as e:
-            raise ServiceError(f"query csm/{self.robot}/{kind} failed: {e}") from e
+        querier = self._queriers[kind]
+        for attempt in range(self.retries + 1):
+            try:
+                for reply in querier.get(payload=payload, encoding=encoding, parameters=parameters):
+                    if reply.ok is not None:
+                        return reply.ok.payload.to_bytes()
+                    raise RemoteError(reply.err.payload.to_string())
+            except zenoh.ZError as e:
+                raise ServiceError(f"query csm/{self.robot}/{kind} failed: {e}") from e
+            if attempt < self.retries:
+                self.retried += 1
+                # No reply: the server went away, or its route is being replaced. Wait for a route.
+                deadline = time.monotonic() + self.timeout
+                while not querier.matching_status.matching and time.monotonic() < deadline:
+                    time.sleep(0.001)
         waited = time.monotonic() - t0
         raise QueryTimeoutError(
-            f"no reply from csm/{self.robot}/{kind} after {waited:.3f} s (timeout {self.timeout:g} s)"
+            f"no reply from csm/{self.robot}/{kind} after {waited:.3f} s "
+            f"({self.retries + 1} attempt(s), timeout {self.timeout:g} s each)"
         )
 
     def info(self) -> dict:

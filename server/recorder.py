@@ -20,7 +20,6 @@ from .errors import RecorderError
 __all__ = ["Recorder", "RecorderConfig"]
 
 log = logging.getLogger("csm.server.recorder")
-_STOP = object()
 
 
 def _plain(obj):
@@ -36,8 +35,8 @@ class RecorderConfig:
         directory: where files go, named ``csm_<UTC time>_<pid>_<n>.mcap``.
         rotate_bytes: start a new file once this much (uncompressed) has been recorded into it [bytes].
         rotate_seconds: start a new file after this long [s].
-        flush_seconds: close the open chunk and hand it to the OS at least this often [s]; bounds what a
-            crash of the server can lose.
+        flush_seconds: how often queued records are written, the open chunk closed and handed to the OS
+            [s]; bounds what a crash of the server can lose.
         queue_size: records waiting to be written; past that, records are dropped and counted.
         chunk_size: MCAP chunk size [bytes].
         compression: chunk compression, `zstd`, `lz4` or `none`.
@@ -79,6 +78,7 @@ class Recorder:
         self._schema = 0
         self._opened_at = 0.0
         self._seq = 0
+        self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="csm-recorder", daemon=True)
         self._thread.start()
 
@@ -110,9 +110,8 @@ class Recorder:
 
     def close(self, timeout: float = 10.0) -> None:
         """Write what is queued, finish the file (summary and footer) and stop the thread."""
-        if self._thread.is_alive():
-            self._queue.put(_STOP)
-            self._thread.join(timeout)
+        self._stop.set()
+        self._thread.join(timeout)
 
     # -- writer thread ---------------------------------------------------------------------------------
 
@@ -187,36 +186,27 @@ class Recorder:
                     pass
             self._writer = self._file = None
 
-    def _run(self) -> None:
-        last_flush = time.monotonic()
-        while True:
+    def _drain(self) -> None:
+        while self.error is None:
             try:
-                item = self._queue.get(timeout=self.config.flush_seconds)
+                item = self._queue.get_nowait()
             except queue.Empty:
-                item = None
-            if item is _STOP:
-                break
-            if self.error is None:
-                try:
-                    if item is not None:
-                        self._write(item)
-                    if time.monotonic() - last_flush >= self.config.flush_seconds:
-                        self._flush()
-                        last_flush = time.monotonic()
-                except Exception as e:
-                    self._fail(e)
-        if self.error is None:
-            try:
-                while True:
-                    item = self._queue.get_nowait()
-                    if item is not _STOP:
-                        self._write(item)
-            except queue.Empty:
-                pass
-            except Exception as e:
-                self._fail(e)
                 return
+            self._write(item)
+
+    def _run(self) -> None:
+        # Wake once per flush interval and write everything queued in one go: the query threads then
+        # meet this thread on the GIL twenty times a second, not once per query.
+        stopping = False
+        while not stopping:
+            stopping = self._stop.wait(self.config.flush_seconds)
+            if self.error is not None:
+                continue
             try:
-                self._finish()
+                self._drain()
+                if stopping:
+                    self._finish()
+                else:
+                    self._flush()
             except Exception as e:
                 self._fail(e)

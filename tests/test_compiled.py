@@ -101,3 +101,14 @@ def test_bad_states_take_the_validating_path(puma_table):
         fast.torque(np.zeros((2, 6)), np.zeros((3, 6)), np.zeros((2, 6)))
     with pytest.raises(InputError, match=r"expected \(6,\) or \(B, 6\) with B >= 1"):
         fast.torque(np.zeros((0, 6)), np.zeros((0, 6)), np.zeros((0, 6)))
+
+
+def test_wire_rows_match_separate_arrays(puma_table):
+    fast, ref = pair(puma_table)
+    q, qd, qdd = states(fast, 40, 6)
+    rows = np.stack([q, qd, qdd], axis=1)
+    for rigid in (False, True):
+        np.testing.assert_allclose(
+            fast.torque_rows(rows, rigid=rigid), ref.torque(q, qd, qdd, rigid=rigid), rtol=0, atol=1e-11
+        )
+        np.testing.assert_allclose(ref.torque_rows(rows, rigid=rigid), ref.torque(q, qd, qdd, rigid=rigid))

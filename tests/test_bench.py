@@ -1,0 +1,20 @@
+"""The benchmark runs end to end in its quick mode (figures are not checked: machines are noisy)."""
+
+import json
+
+from .conftest import run_cli
+
+
+def test_quick_benchmark_runs(tmp_path):
+    out = tmp_path / "bench.json"
+    r = run_cli("bench", "--quick", "--count", "100", "--json", out, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    res = json.loads(out.read_text())
+    rt = res["round_trip"]
+    assert rt["csm"]["n"] >= 100 and rt["echo"]["n"] >= 100 and rt["p50_ratio"] > 0
+    assert rt["request_bytes"] == 1 + 18 * 8
+    assert set(rt["batches"]) == {"1", "10", "100", "1000"}
+    assert len(rt["concurrent"]) == 4
+    assert res["recording"]["sent"] > 0 and res["recording"]["lost"] >= 0
+    assert "exact/compiled" in res["in_process"] or "exact/numpy" in res["in_process"]
+    assert "round trip p50, one state" in r.stdout
