@@ -35,6 +35,9 @@ def _add_session_args(p: argparse.ArgumentParser, robot_required: bool = True) -
     p.add_argument("--robot", required=robot_required, help="robot name, e.g. puma560")
     p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for a server and a reply (2)")
     p.add_argument("--checksum", help="pin the table checksum; replies from another table are errors")
+    p.add_argument(
+        "--retries", type=int, default=0, help="resend a query that got no reply this many times (0)"
+    )
 
 
 def _client(args: argparse.Namespace):
@@ -49,6 +52,7 @@ def _client(args: argparse.Namespace):
         multicast_scouting=False if args.no_multicast_scouting else None,
         timeout=args.timeout,
         checksum=args.checksum,
+        retries=args.retries,
     )
 
 
