@@ -37,7 +37,9 @@ def run_cli(module: str, *args: str, timeout: float = 120, **kw) -> subprocess.C
 class ServerProcess:
     """A `python -m server` subprocess on a loopback endpoint, with multicast scouting off."""
 
-    def __init__(self, tables, port: int | None = None, record: Path | None = None, extra=()):
+    def __init__(
+        self, tables, port: int | None = None, record: Path | None = None, extra=(), preexec_fn=None
+    ):
         self.port = port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         cmd = [
@@ -54,7 +56,9 @@ class ServerProcess:
         ]
         if record:
             cmd += ["--record", str(record)]
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.proc = subprocess.Popen(
+            cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=preexec_fn
+        )
         self.stdout: list[str] = []
         self.stderr: list[str] = []
         self._ready = threading.Event()
