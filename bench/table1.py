@@ -41,6 +41,7 @@ def measure(robot, out: Path, samples: int, workers: int | None, **build) -> dic
     res = verify_table(table, robot, samples=samples, seed=42)
     err = res.max_abs.max()
     ops = count_operations(table)
+    fast = count_operations(table, algorithm="compiled")
     return {
         "table": "exact"
         if build.get("mode", "exact") == "exact"
@@ -53,6 +54,9 @@ def measure(robot, out: Path, samples: int, workers: int | None, **build) -> dic
         "mults": ops.multiplications,
         "adds": ops.additions,
         "sines": ops.sines,
+        "compiled_mults": fast.multiplications,
+        "compiled_adds": fast.additions,
+        "compiled_sines": fast.sines,
     }
 
 
@@ -74,6 +78,8 @@ def markdown(rows: list[dict]) -> str:
         "median error (worst joint)",
         "multiplications",
         "additions",
+        "compiled: multiplications",
+        "compiled: additions",
     ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
@@ -86,10 +92,12 @@ def markdown(rows: list[dict]) -> str:
             f"{r['median_error']:.2g} N m",
             f"{r['mults']:,}",
             f"{r['adds']:,}",
+            f"{r['compiled_mults']:,}",
+            f"{r['compiled_adds']:,}",
         ]
         lines.append("| " + " | ".join(cells) + " |")
     for name, *_, m, a in SEED_ROWS:
-        lines.append(f"| {name} | | | | | | {m} | {a} |")
+        lines.append(f"| {name} | | | | | | {m} | {a} | | |")
     return "\n".join(lines)
 
 

@@ -15,12 +15,20 @@ Counted from the evaluation algorithm in ``client.interpolation`` and ``client.t
   additions).
 
 Sines are reported apart from multiplications and additions.
+
+The compiled evaluator (``algorithm="compiled"``) evaluates harmonic and polynomial groups from their
+sparse basis coefficients instead: per axis, the basis ``[1, cos q, sin q, cos 2q, sin 2q]`` (one sine and
+one cosine, counted as sines, then 4 multiplications and 2 additions per further harmonic) or
+``[1, t, t^2]`` (``N - 1`` multiplications); per group, the products of the axes' basis values (one
+multiplication each), then one multiply-add per stored non-zero coefficient.
 """
 
 from __future__ import annotations
 
 import math
 from typing import NamedTuple
+
+import numpy as np
 
 from client.table import Table
 
@@ -41,8 +49,18 @@ class OperationCount(NamedTuple):
     sines: int
 
 
-def count_operations(table: Table, include_assembly: bool = True) -> OperationCount:
-    """Count the arithmetic of one ``table.torque`` evaluation (see the module docstring)."""
+def count_operations(
+    table: Table, include_assembly: bool = True, algorithm: str = "reference"
+) -> OperationCount:
+    """Count the arithmetic of one ``table.torque`` evaluation (see the module docstring).
+
+    Args:
+        table: the table.
+        include_assembly: count the torque assembly too, not only the interpolation.
+        algorithm: ``reference`` (the numpy evaluator) or ``compiled`` (sparse coefficients).
+    """
+    if algorithm == "compiled":
+        return _count_compiled(table, include_assembly)
     mults = adds = sines = 0
     seen = set()
     for g in table.groups:
@@ -75,9 +93,45 @@ def count_operations(table: Table, include_assembly: bool = True) -> OperationCo
             k = 2**d
             mults += (d - 1) * k + k * e
             adds += (k - 1) * e
-    if include_assembly:
-        n = table.dof
-        tri = n * (n + 1) // 2
-        mults += n * n + tri + (tri - n) + n * tri + n
-        adds += n * n + n * tri + 2 * n
-    return OperationCount(mults, adds, sines)
+    m, a = _assembly(table) if include_assembly else (0, 0)
+    return OperationCount(mults + m, adds + a, sines)
+
+
+def _assembly(table: Table) -> tuple[int, int]:
+    n = table.dof
+    tri = n * (n + 1) // 2
+    return n * n + tri + (tri - n) + n * tri + n, n * n + n * tri + 2 * n
+
+
+def _count_compiled(table: Table, include_assembly: bool) -> OperationCount:
+    from client._compiled import _sparse_coefficients
+
+    mults = adds = sines = 0
+    seen = set()
+    for g in table.groups:
+        for a in g.axes:
+            key = (a.joint, a.rule, a.points, a.lower, a.upper)
+            if key in seen:
+                continue
+            seen.add(key)
+            if a.rule == "harmonic":
+                sines += 2
+                mults += 4 * ((a.points - 1) // 2 - 1)
+                adds += 2 * ((a.points - 1) // 2 - 1)
+            elif a.rule == "polynomial":
+                mults += a.points - 1
+            else:
+                mults += 2
+                adds += 3
+        if g.axes and g.axes[0].rule == "linear":
+            d, e = len(g.axes), len(g.entries)
+            k = 2**d
+            mults += (d - 1) * k + k * e
+            adds += (k - 1) * e
+            continue
+        vals = _sparse_coefficients(g.axes, np.asarray(g.values, dtype=np.float64))[0]
+        mults += math.prod(a.points for a in g.axes) if g.axes else 0
+        mults += len(vals)
+        adds += len(vals)
+    m, a = _assembly(table) if include_assembly else (0, 0)
+    return OperationCount(mults + m, adds + a, sines)
