@@ -42,3 +42,18 @@ def as_batch(q, qd, qdd, dof: int, joint_names=None) -> tuple[np.ndarray, np.nda
     if not (qa.shape == qda.shape == qdda.shape):
         raise InputError(f"q, qd, qdd shapes differ: {np.shape(q)}, {np.shape(qd)}, {np.shape(qdd)}")
     return qa, qda, qdda, single
+
+
+def stacked_states(q, qd, qdd, dof: int) -> np.ndarray | None:
+    """``(q, qd, qdd)`` as one float64 array, shape ``(3, dof)`` or ``(3, B, dof)``, if well formed.
+
+    One conversion and one finiteness check for the three: the fast path of torque queries. Returns
+    ``None`` for anything unusual, which :func:`as_batch` then names.
+    """
+    try:
+        s = np.asarray((q, qd, qdd), dtype=np.float64)
+    except (ValueError, TypeError):
+        return None
+    if s.ndim in (2, 3) and s.shape[-1] == dof and s.size and np.isfinite(s).all():
+        return s
+    return None

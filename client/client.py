@@ -11,7 +11,7 @@ import numpy.typing as npt
 import zenoh
 
 from . import wire
-from ._states import as_batch, as_states
+from ._states import as_batch, as_states, stacked_states
 from .config import zenoh_config
 from .drives import Drives
 from .errors import ChecksumMismatchError, InputError, QueryTimeoutError, RemoteError, ServiceError
@@ -184,11 +184,8 @@ class Client:
             QueryTimeoutError: no reply in time.
             ChecksumMismatchError: the reply came from another table than the pinned one.
         """
-        try:  # fast path: one conversion and one check; anything unusual is named by as_batch
-            s = np.asarray((q, qd, qdd), dtype=np.float64)
-        except (ValueError, TypeError):
-            s = None
-        if s is not None and s.ndim in (2, 3) and s.shape[-1] == self.dof and s.size and np.isfinite(s).all():
+        s = stacked_states(q, qd, qdd, self.dof)
+        if s is not None:
             single = s.ndim == 2
             # On the wire each state is [q, qd, qdd]: (3, n) is that already; (3, B, n) becomes (B, 3, n).
             payload = wire.encode_floats(s if single else s.transpose(1, 0, 2))

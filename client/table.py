@@ -30,7 +30,7 @@ import numpy as np
 import numpy.typing as npt
 
 from . import _compiled
-from ._states import as_batch, as_states
+from ._states import as_batch, as_states, stacked_states
 from .drives import Drives
 from .errors import TableChecksumError, TableFormatError, TableVersionError
 from .interpolation import Axis, evaluate_group
@@ -333,21 +333,9 @@ class Table:
             tau: joint torques [N m] (forces [N] for prismatic joints), the shape of ``q``.
         """
         if self._plan is not None:
-            # Fast path: one conversion and one finiteness check for all three; anything unusual takes the
-            # validating path below, which names what is wrong.
-            try:
-                s = np.asarray((q, qd, qdd), dtype=np.float64)
-            except (ValueError, TypeError):
-                s = None
-            if (
-                s is not None
-                and s.ndim in (2, 3)
-                and s.shape[-1] == self.dof
-                and s.size
-                and np.isfinite(s).all()
-            ):
-                tau = self._plan.torque(s[0], s[1], s[2], rigid)
-                return tau
+            s = stacked_states(q, qd, qdd, self.dof)
+            if s is not None:
+                return self._plan.torque(s[0], s[1], s[2], rigid)
         qa, qda, qdda, single = as_batch(q, qd, qdd, self.dof, self._names)
         if self._plan is not None:
             tau = self._plan.torque(qa, qda, qdda, rigid)
