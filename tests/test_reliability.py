@@ -19,7 +19,7 @@ import zenoh
 from client import Client, open_table, replay
 from client.replay import recording_files
 
-from .conftest import ROOT, ServerProcess, zenoh_peer_config
+from .conftest import ROOT, TEST_DATA, ServerProcess, zenoh_peer_config
 
 
 def malformed(rng: random.Random, n: int) -> tuple[bytes, str | None]:
@@ -67,7 +67,7 @@ def malformed(rng: random.Random, n: int) -> tuple[bytes, str | None]:
 
 
 def test_flood_of_malformed_queries(server_factory, puma_table):
-    server = server_factory([puma_table], extra=["--max-batch", "1000"])
+    server = server_factory([puma_table, TEST_DATA / "tiny.csm"], extra=["--max-batch", "1000"])
     proc = psutil.Process(server.proc.pid)
     rng = random.Random(7)
     table = open_table(puma_table)
@@ -89,6 +89,28 @@ def test_flood_of_malformed_queries(server_factory, puma_table):
             messages.add(text.split(":", 2)[1].split()[0])
             if i in (2_000, 9_999):
                 rss.append(proc.memory_info().rss)
+        # Out-of-range prismatic positions, binary and JSON, on the two-joint robot (slide in [-0.1, 0.3]).
+        with s.declare_querier("csm/tiny/torque", timeout=5) as tq:
+            while not tq.matching_status.matching:
+                time.sleep(0.01)
+            for i in range(200):
+                x = rng.choice([-1.0, -0.2, 0.31, 0.5, 1e6])
+                vals = [0.1, x, 0, 0, 0, 0]
+                payload = (
+                    json.dumps({"q": vals[:2], "qd": [0, 0], "qdd": [0, 0]}).encode()
+                    if i % 2
+                    else bytes([6]) + struct.pack("<6d", *vals)
+                )
+                (reply,) = list(tq.get(payload=payload))
+                assert reply.err is not None
+                assert (
+                    "joint 'slide' q=" in reply.err.payload.to_string()
+                    and "outside table range" in reply.err.payload.to_string()
+                )
+        for name in ("ur5", "nobody", "puma5600"):  # unknown robots
+            (reply,) = list(s.get(f"csm/{name}/torque", payload=b"\x00"))
+            assert reply.err is not None
+            assert f"robot '{name}' is not served here" in reply.err.payload.to_string()
         good = np.full(6, 0.25)
         body = next(
             iter(
