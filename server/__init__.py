@@ -2,7 +2,7 @@
 
 from .errors import ConfigError, RecorderError, ServerError
 from .recorder import Recorder, RecorderConfig
-from .service import Limits, RobotService, UnknownRobots, key_prefix
+from .service import Limits, RobotService, key_prefix
 
 __all__ = [
     "ConfigError",
@@ -12,6 +12,5 @@ __all__ = [
     "RecorderError",
     "RobotService",
     "ServerError",
-    "UnknownRobots",
     "key_prefix",
 ]

@@ -19,7 +19,7 @@ from client.table import open_table
 
 from .errors import ConfigError, ServerError
 from .recorder import Recorder, RecorderConfig
-from .service import Limits, RobotService, UnknownRobots
+from .service import Limits, RobotService
 
 __all__ = ["main", "serve"]
 
@@ -107,7 +107,6 @@ def serve(args: argparse.Namespace, stop: threading.Event) -> int:
                 )
             )
             log.info("serving %s (%s) on csm/%s/{torque,terms,info}", t.robot, t.checksum, t.robot)
-        services.append(UnknownRobots(session, names))
         print(
             f"ready: serving {', '.join(names)} on {', '.join(args.listen or ['default endpoints'])}",
             flush=True,

@@ -17,7 +17,7 @@ from client.table import Table
 
 from .recorder import Recorder
 
-__all__ = ["Limits", "RobotService", "UnknownRobots", "key_prefix"]
+__all__ = ["Limits", "RobotService", "key_prefix"]
 
 log = logging.getLogger("csm.server")
 _JSON = zenoh.Encoding.APPLICATION_JSON
@@ -210,38 +210,3 @@ def _flag(query: zenoh.Query, name: str) -> bool:
     if value.lower() in ("0", "false", "no"):
         return False
     raise InputError(f"selector parameter {name}={value!r}, expected true or false")
-
-
-class UnknownRobots:
-    """Answers queries for robots this server does not serve with an error that lists those it does.
-
-    Declared on ``csm/*/{torque,terms,info}`` as incomplete queryables: Zenoh sends a query to a complete
-    queryable (a server of that robot) when one is reachable, and only otherwise to these.
-    """
-
-    def __init__(self, session: zenoh.Session, robots: list[str]):
-        self.robots = sorted(robots)
-        self._queryables = [
-            session.declare_queryable(f"csm/*/{kind}", self._handle, complete=False)
-            for kind in ("torque", "terms", "info")
-        ]
-
-    def _handle(self, query: zenoh.Query) -> None:
-        with query:
-            parts = str(query.key_expr).split("/")
-            robot = parts[1] if len(parts) == 3 else str(query.key_expr)
-            if robot in self.robots:  # the robot's own queryable answers
-                return
-            query.reply_err(
-                f"csm: robot {robot!r} is not served here; this server serves {self.robots}".encode(),
-                encoding=_TEXT,
-            )
-
-    def close(self) -> None:
-        """Undeclare the queryables."""
-        for q in self._queryables:
-            try:
-                q.undeclare()
-            except zenoh.ZError:
-                pass
-        self._queryables = []

@@ -107,10 +107,8 @@ def test_flood_of_malformed_queries(server_factory, puma_table):
                     "joint 'slide' q=" in reply.err.payload.to_string()
                     and "outside table range" in reply.err.payload.to_string()
                 )
-        for name in ("ur5", "nobody", "puma5600"):  # unknown robots
-            (reply,) = list(s.get(f"csm/{name}/torque", payload=b"\x00"))
-            assert reply.err is not None
-            assert f"robot '{name}' is not served here" in reply.err.payload.to_string()
+        for name in ("ur5", "nobody", "puma5600"):  # unknown robots: no server answers, and none crashes
+            assert list(s.get(f"csm/{name}/torque", payload=b"\x00", timeout=0.2)) == []
         good = np.full(6, 0.25)
         body = next(
             iter(

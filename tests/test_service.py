@@ -13,6 +13,7 @@ from client import (
     ChecksumMismatchError,
     Client,
     InputError,
+    QueryTimeoutError,
     RemoteError,
     iter_records,
     open_table,
@@ -185,12 +186,8 @@ def test_cli_client_prints_torques(server_factory, puma_table):
 
 def test_unknown_robot_and_pinned_checksum(server_factory, puma_table):
     server = server_factory([puma_table])
-    with pytest.raises(
-        RemoteError, match=r"robot 'ur5' is not served here; this server serves \['puma560'\]"
-    ):
+    with pytest.raises(QueryTimeoutError, match="no csm server for robot 'ur5'"):
         Client("ur5", server.endpoint, multicast_scouting=False, timeout=0.5)
-    ok, body, _ = raw_get(server, "csm/ur5/torque", b"\x00")
-    assert not ok and "robot 'ur5' is not served here" in body.decode()
     with pytest.raises(ChecksumMismatchError, match="pinned sha256:0000"):
         connect(server, checksum="sha256:0000")
     with connect(server, checksum=open_table(puma_table).checksum) as c:
