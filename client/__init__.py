@@ -5,6 +5,7 @@ This package needs numpy, eclipse-zenoh and mcap; it never imports Pinocchio.
 
 from .client import Client
 from .config import zenoh_config
+from .drives import Drives
 from .errors import (
     ChecksumMismatchError,
     ConfigError,
@@ -33,6 +34,7 @@ __all__ = [
     "Client",
     "ConfigError",
     "CsmError",
+    "Drives",
     "InputError",
     "Joint",
     "QueryTimeoutError",

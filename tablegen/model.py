@@ -24,15 +24,13 @@ DEFAULT_VELOCITY = 1.0
 
 
 def _joint_type(shortname: str) -> str | None:
-    if "RevoluteUnbounded" in shortname or shortname.startswith("JointModelRUB"):
+    """``revolute``, ``continuous`` or ``prismatic`` for Pinocchio's 1-DOF joint models, else ``None``."""
+    name = shortname.removeprefix("JointModel")
+    if name.startswith(("RUB", "RevoluteUnbounded")):
         return "continuous"
-    if shortname.startswith(("JointModelRevolute", "JointModelR")) and not shortname.startswith(
-        "JointModelRevoluteUnbounded"
-    ):
+    if name.startswith(("RX", "RY", "RZ", "RevoluteUnaligned")):
         return "revolute"
-    if shortname.startswith(("JointModelPrismatic", "JointModelP")) and not shortname.startswith(
-        "JointModelPlanar"
-    ):
+    if name.startswith(("PX", "PY", "PZ", "PrismaticUnaligned")):
         return "prismatic"
     return None
 
