@@ -143,8 +143,9 @@ class Client:
         for attempt in range(self.retries + 1):
             try:
                 for reply in querier.get(payload=payload, encoding=encoding, parameters=parameters):
-                    if reply.ok is not None:
-                        return reply.ok.payload.to_bytes()
+                    ok = reply.ok
+                    if ok is not None:
+                        return ok.payload.to_bytes()
                     raise RemoteError(reply.err.payload.to_string())
             except zenoh.ZError as e:
                 raise ServiceError(f"query csm/{self.robot}/{kind} failed: {e}") from e

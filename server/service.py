@@ -64,6 +64,7 @@ class RobotService:
         self.served = 0
         self.failed = 0
         self._checksum_wire = wire.encode_string(table.checksum)
+        self._tau_prefix = wire.encode_floats(np.zeros(table.dof))[: -8 * table.dof]  # the count of n values
         self._extra_info = extra_info
         self._queryables = [
             session.declare_queryable(f"{self.prefix}/{kind}", self._handler(kind), complete=True)
@@ -100,7 +101,54 @@ class RobotService:
             with query:
                 self._answer(kind, key, query, received)
 
-        return handle
+        def handle_torque(query: zenoh.Query) -> None:
+            received = time.time_ns()
+            with query:
+                if not self._fast_torque(key, query, received):
+                    self._answer(kind, key, query, received)
+
+        return handle_torque if kind == "torque" else handle
+
+    def _fast_torque(self, key: str, query: zenoh.Query, received: int) -> bool:
+        """The common case, one binary state and no parameters, in as few Python steps as possible.
+
+        Each step costs several times its warm cost when a query wakes the interpreter, so this path skips
+        the general decoder. Anything else (and any error) returns False for :meth:`_answer` to handle.
+        """
+        n = self.table.dof
+        payload = query.payload
+        if payload is None or query.encoding != _BINARY or not query.parameters.is_empty():
+            return False
+        raw = payload.to_bytes()
+        if len(raw) != 1 + 24 * n or raw[0] != 3 * n:
+            return False
+        states = np.frombuffer(raw, dtype="<f8", count=3 * n, offset=1).reshape(1, 3, n)
+        if not np.isfinite(states).all():
+            return False
+        try:
+            tau = self.table.torque_rows(states)
+        except CsmError:
+            return False
+        query.reply(key, self._checksum_wire + self._tau_prefix + tau.tobytes(), encoding=_BINARY)
+        self.served += 1
+        if self.recorder is not None:
+            replied = time.time_ns()
+            self.recorder.submit(
+                {
+                    "request": {"q": states[:, 0], "qd": states[:, 1], "qdd": states[:, 2], "rigid": False},
+                    "reply": {"tau": tau},
+                    "error": None,
+                    "encoding": "binary",
+                    "robot": self.table.robot,
+                    "kind": "torque",
+                    "key": key,
+                    "checksum": self.table.checksum,
+                    "received_ns": received,
+                    "replied_ns": replied,
+                    "latency_us": (replied - received) / 1e3,
+                }
+            )
+        return True
 
     def _answer(self, kind: str, key: str, query: zenoh.Query, received: int) -> None:
         record = None
