@@ -100,7 +100,8 @@ class Client:
         self.joint_names = [j["name"] for j in self.meta["joints"]]
         self.checksum: str = self.meta["checksum"]
         self._check(self.checksum)
-        self._checksum_bytes = self.checksum.encode()
+        self._set_checksum(self.checksum)
+        self._one_state = wire.encode_floats(np.zeros(3 * self.dof))[: -24 * self.dof]  # the count, 3 n
 
     def __enter__(self) -> Client:
         return self
@@ -189,7 +190,7 @@ class Client:
         if s is not None:
             single = s.ndim == 2
             # On the wire each state is [q, qd, qdd]: (3, n) is that already; (3, B, n) becomes (B, 3, n).
-            payload = wire.encode_floats(s if single else s.transpose(1, 0, 2))
+            payload = self._one_state + s.tobytes() if single else wire.encode_floats(s.transpose(1, 0, 2))
         else:
             qa, qda, qdda, single = as_batch(q, qd, qdd, self.dof, self.joint_names)
             payload = wire.encode_torque_request(qa, qda, qdda)
@@ -199,6 +200,9 @@ class Client:
 
     def _torque_reply(self, body: bytes) -> np.ndarray:
         # The checksum rarely changes: compare its bytes before decoding anything.
+        head = self._reply_head
+        if len(body) == len(head) + 8 * self.dof and body.startswith(head):  # one state, the known table
+            return np.frombuffer(body, dtype="<f8", offset=len(head)).copy()
         size = body[0] if body else 0
         if size < 0x80 and body[1 : 1 + size] == self._checksum_bytes and len(body) > 2 + size:
             pos = 1 + size
@@ -207,9 +211,16 @@ class Client:
                 return np.frombuffer(body, dtype="<f8", count=count, offset=pos).copy()
         checksum, (tau,) = wire.decode_reply("torque", body)
         self._check(checksum)
+        self._set_checksum(checksum)
+        return tau.copy()
+
+    def _set_checksum(self, checksum: str) -> None:
         self.checksum = checksum
         self._checksum_bytes = checksum.encode()
-        return tau.copy()
+        # A one-state reply from this table starts with exactly these bytes.
+        self._reply_head = (
+            wire.encode_string(checksum) + wire.encode_floats(np.zeros(self.dof))[: -8 * self.dof]
+        )
 
     def terms(self, q: npt.ArrayLike) -> Terms:
         """G, J and C from the server.
@@ -225,7 +236,7 @@ class Client:
         body = self._get("terms", wire.encode_terms_request(qa), _BINARY)
         checksum, (g, j, c, d) = wire.decode_reply("terms", body)
         self._check(checksum)
-        self.checksum = checksum
+        self._set_checksum(checksum)
         b, n = qa.shape
         drives = Drives(*d.reshape(4, n))
         if single:
