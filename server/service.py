@@ -96,24 +96,34 @@ class RobotService:
     def _handler(self, kind: str):
         key = f"{self.prefix}/{kind}"
 
+        # Records are handed to the recorder after the query is finalized, so that its final message is
+        # not held back by the bookkeeping.
         def handle(query: zenoh.Query) -> None:
             received = time.time_ns()
             with query:
-                self._answer(kind, key, query, received)
+                record = self._answer(kind, key, query, received)
+            if record is not None:
+                self.recorder.submit(record)
 
         def handle_torque(query: zenoh.Query) -> None:
             received = time.time_ns()
             with query:
-                if not self._fast_torque(key, query, received):
-                    self._answer(kind, key, query, received)
+                record = self._fast_torque(key, query, received)
+                if record is False:
+                    record = self._answer(kind, key, query, received)
+            if isinstance(record, dict):
+                self.recorder.submit(record)
 
         return handle_torque if kind == "torque" else handle
 
-    def _fast_torque(self, key: str, query: zenoh.Query, received: int) -> bool:
+    def _fast_torque(self, key: str, query: zenoh.Query, received: int) -> dict | bool:
         """The common case, one binary state and no parameters, in as few Python steps as possible.
 
         Each step costs several times its warm cost when a query wakes the interpreter, so this path skips
         the general decoder. Anything else (and any error) returns False for :meth:`_answer` to handle.
+
+        Returns:
+            False when not handled; otherwise the record to submit, or True when not recording.
         """
         n = self.table.dof
         payload = query.payload
@@ -131,26 +141,25 @@ class RobotService:
             return False
         query.reply(key, self._checksum_wire + self._tau_prefix + tau.tobytes(), encoding=_BINARY)
         self.served += 1
-        if self.recorder is not None:
-            replied = time.time_ns()
-            self.recorder.submit(
-                {
-                    "request": {"q": states[:, 0], "qd": states[:, 1], "qdd": states[:, 2], "rigid": False},
-                    "reply": {"tau": tau},
-                    "error": None,
-                    "encoding": "binary",
-                    "robot": self.table.robot,
-                    "kind": "torque",
-                    "key": key,
-                    "checksum": self.table.checksum,
-                    "received_ns": received,
-                    "replied_ns": replied,
-                    "latency_us": (replied - received) / 1e3,
-                }
-            )
-        return True
+        if self.recorder is None:
+            return True
+        replied = time.time_ns()
+        return {
+            "request": {"q": states[:, 0], "qd": states[:, 1], "qdd": states[:, 2], "rigid": False},
+            "reply": {"tau": tau},
+            "error": None,
+            "encoding": "binary",
+            "robot": self.table.robot,
+            "kind": "torque",
+            "key": key,
+            "checksum": self.table.checksum,
+            "received_ns": received,
+            "replied_ns": replied,
+            "latency_us": (replied - received) / 1e3,
+        }
 
-    def _answer(self, kind: str, key: str, query: zenoh.Query, received: int) -> None:
+    def _answer(self, kind: str, key: str, query: zenoh.Query, received: int) -> dict | None:
+        """Answer any query; returns the record to submit, if recording."""
         record = None
         payload = query.payload
         raw = payload.to_bytes() if payload is not None else b""
@@ -198,7 +207,8 @@ class RobotService:
                 replied_ns=replied,
                 latency_us=(replied - received) / 1e3,
             )
-            self.recorder.submit(record)
+            return record
+        return None
 
     def _fail(self, query: zenoh.Query, kind: str, message: str) -> None:
         self.failed += 1
