@@ -7,11 +7,11 @@ from __future__ import annotations
 
 import argparse
 import signal
-import threading
 
 import zenoh
 
 from client.config import zenoh_config
+from server.cli import StopFlag
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -21,7 +21,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--reply-bytes", type=int, required=True)
     args = p.parse_args(argv)
     body = bytes(args.reply_bytes)
-    stop = threading.Event()
+    stop = StopFlag()  # not threading.Event: setting one from a signal handler can deadlock
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     conf = zenoh_config(listen=[args.listen], multicast_scouting=False)

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 import signal
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -58,7 +58,31 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def serve(args: argparse.Namespace, stop: threading.Event) -> int:
+class StopFlag:
+    """Set from a signal handler, polled by the main thread.
+
+    A signal handler must not take locks: ``threading.Event.set`` from a handler deadlocks when the signal
+    lands while the main thread holds the event's own lock inside ``wait``. A plain attribute does not.
+    """
+
+    def __init__(self) -> None:
+        self.set_ = False
+
+    def set(self) -> None:
+        """Ask the server to stop (safe in a signal handler)."""
+        self.set_ = True
+
+    def is_set(self) -> bool:
+        """Whether a stop was asked for."""
+        return self.set_
+
+    def wait(self, poll: float = 0.05) -> None:
+        """Return once :meth:`set` was called."""
+        while not self.set_:
+            time.sleep(poll)
+
+
+def serve(args: argparse.Namespace, stop: StopFlag) -> int:
     """Open tables, declare queryables, serve until ``stop`` is set, then shut down cleanly."""
     tables = []
     for path in args.tables:
@@ -127,8 +151,9 @@ def serve(args: argparse.Namespace, stop: threading.Event) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Run the server until SIGINT or SIGTERM; returns the exit status."""
     args = parser().parse_args(argv)
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # kill -USR1 <pid> dumps every thread's stack
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    stop = threading.Event()
+    stop = StopFlag()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:

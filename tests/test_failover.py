@@ -13,16 +13,17 @@ from client import Client, QueryTimeoutError, open_table
 from .conftest import ServerProcess, free_port
 
 ROUTER = """
-import json, signal, sys, threading, zenoh
+import json, signal, sys, time, zenoh
 conf = zenoh.Config()
 conf.insert_json5("mode", '"router"')
 conf.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
 conf.insert_json5("scouting/multicast/enabled", "false")
-stop = threading.Event()
-signal.signal(signal.SIGTERM, lambda *_: stop.set())
+stop = []  # a list, not threading.Event: the handler must take no lock
+signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
 with zenoh.open(conf):
     print("ready", flush=True)
-    stop.wait()
+    while not stop:
+        time.sleep(0.05)
 """
 
 
