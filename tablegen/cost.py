@@ -62,24 +62,19 @@ def count_operations(
     if algorithm == "compiled":
         return _count_compiled(table, include_assembly)
     mults = adds = sines = 0
-    seen = set()
+    for a in _distinct_axes(table):
+        if a.rule == "harmonic":
+            sines += 2 * a.points
+            mults += a.points
+            adds += 3 * a.points
+        elif a.rule == "polynomial":
+            mults += a.points * (a.points - 1)
+            adds += a.points * (a.points - 1)
+        else:
+            mults += 2
+            adds += 3
     for g in table.groups:
         e = len(g.entries)
-        for a in g.axes:
-            key = (a.joint, a.rule, a.points, a.lower, a.upper)
-            if key in seen:
-                continue
-            seen.add(key)
-            if a.rule == "harmonic":
-                sines += 2 * a.points
-                mults += a.points
-                adds += 3 * a.points
-            elif a.rule == "polynomial":
-                mults += a.points * (a.points - 1)
-                adds += a.points * (a.points - 1)
-            else:
-                mults += 2
-                adds += 3
         if not g.axes:
             continue
         if all(a.rule != "linear" for a in g.axes):
@@ -97,6 +92,16 @@ def count_operations(
     return OperationCount(mults + m, adds + a, sines)
 
 
+def _distinct_axes(table: Table):
+    # Weights are computed once per distinct axis and shared by the groups on it.
+    seen = set()
+    for g in table.groups:
+        for a in g.axes:
+            if a not in seen:
+                seen.add(a)
+                yield a
+
+
 def _assembly(table: Table) -> tuple[int, int]:
     n = table.dof
     tri = n * (n + 1) // 2
@@ -107,22 +112,17 @@ def _count_compiled(table: Table, include_assembly: bool) -> OperationCount:
     from client._compiled import _sparse_coefficients
 
     mults = adds = sines = 0
-    seen = set()
+    for a in _distinct_axes(table):
+        if a.rule == "harmonic":
+            sines += 2
+            mults += 4 * ((a.points - 1) // 2 - 1)
+            adds += 2 * ((a.points - 1) // 2 - 1)
+        elif a.rule == "polynomial":
+            mults += a.points - 1
+        else:
+            mults += 2
+            adds += 3
     for g in table.groups:
-        for a in g.axes:
-            key = (a.joint, a.rule, a.points, a.lower, a.upper)
-            if key in seen:
-                continue
-            seen.add(key)
-            if a.rule == "harmonic":
-                sines += 2
-                mults += 4 * ((a.points - 1) // 2 - 1)
-                adds += 2 * ((a.points - 1) // 2 - 1)
-            elif a.rule == "polynomial":
-                mults += a.points - 1
-            else:
-                mults += 2
-                adds += 3
         if g.axes and g.axes[0].rule == "linear":
             d, e = len(g.axes), len(g.entries)
             k = 2**d
