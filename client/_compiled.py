@@ -175,3 +175,10 @@ class Plan:
         if err is not None:
             self._raise(err, states[:, 0])
         return tau
+
+    def torque_wire(self, payload: bytes) -> bytes | None:
+        """Joint torques of a one-state binary torque query, from its payload, as ``n`` little-endian doubles.
+
+        Returns ``None`` for anything but a well-formed, finite, in-range one-state query.
+        """
+        return _kernel.torque_wire(self.header, payload)

@@ -447,6 +447,51 @@ static PyObject *py_torque_rows(PyObject *self, PyObject *const *args, Py_ssize_
     return result(rc, bad_state, bad_axis);
 }
 
+/* torque_wire(plan, payload) -> bytes or None.
+ * payload: a one-state binary torque query as it arrives (LEB128 count 3n, then 3n little-endian doubles).
+ * Returns tau as n little-endian doubles, or None when the payload is anything else, not finite, or out of a
+ * table range: the caller's general path then names the problem. */
+static PyObject *py_torque_wire(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "torque_wire(plan, payload)");
+        return NULL;
+    }
+    Py_buffer pl, raw;
+    if (PyObject_GetBuffer(args[0], &pl, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    if (PyObject_GetBuffer(args[1], &raw, PyBUF_C_CONTIGUOUS) < 0) {
+        PyBuffer_Release(&pl);
+        return NULL;
+    }
+    PyObject *res = NULL;
+    const int64_t *h = (const int64_t *)pl.buf;
+    int64_t n = pl.len >= 12 * 8 ? h[0] : 0;
+    const unsigned char *b = (const unsigned char *)raw.buf;
+    if (n <= 0 || n > MAX_AXES || 3 * n >= 0x80 || raw.len != 1 + 24 * n || b[0] != 3 * n) goto none;
+    double st[3 * MAX_AXES], tau[MAX_AXES];
+    memcpy(st, b + 1, sizeof(double) * (size_t)(3 * n)); /* the doubles are unaligned in the payload */
+    for (int64_t i = 0; i < 3 * n; i++)
+        if (!isfinite(st[i])) goto none;
+    int64_t bad_state = 0, bad_axis = 0;
+    int rc = csm_torque(1, n, 3 * n, st, st + n, st + 2 * n, h[1], (const double *)h[2], (const int64_t *)h[3],
+                        h[4], (const int64_t *)h[5], (const int64_t *)h[6], (const uint64_t *)h[7], h[9], h[10],
+                        (const double *)h[11], 0, tau, &bad_state, &bad_axis);
+    if (rc == 2) {
+        res = PyErr_NoMemory();
+        goto done;
+    }
+    if (rc) goto none;
+    res = PyBytes_FromStringAndSize((const char *)tau, (Py_ssize_t)(sizeof(double) * (size_t)n));
+    goto done;
+none:
+    Py_INCREF(Py_None);
+    res = Py_None;
+done:
+    PyBuffer_Release(&raw);
+    PyBuffer_Release(&pl);
+    return res;
+}
+
 /* packed(plan, q, out) -> None, or (code, bad_state, bad_axis) */
 static PyObject *py_packed(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
@@ -494,6 +539,7 @@ static PyObject *py_packed(PyObject *self, PyObject *const *args, Py_ssize_t nar
 static PyMethodDef methods[] = {
     {"torque", (PyCFunction)(void (*)(void))py_torque, METH_FASTCALL, "torque(plan, q, qd, qdd, tau, rigid)"},
     {"packed", (PyCFunction)(void (*)(void))py_packed, METH_FASTCALL, "packed(plan, q, out)"},
+    {"torque_wire", (PyCFunction)(void (*)(void))py_torque_wire, METH_FASTCALL, "torque_wire(plan, payload)"},
     {"torque_rows", (PyCFunction)(void (*)(void))py_torque_rows, METH_FASTCALL,
      "torque_rows(plan, states, tau, rigid)"},
     {NULL, NULL, 0, NULL},

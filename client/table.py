@@ -365,6 +365,19 @@ class Table:
             return self._plan.torque_rows(states, rigid)
         return self.torque(states[:, 0], states[:, 1], states[:, 2], rigid=rigid)
 
+    def torque_wire(self, payload: bytes) -> bytes | None:
+        """Joint torques of a one-state binary torque query, from its payload (compiled evaluator only).
+
+        Args:
+            payload: the query as it arrives: a LEB128 count ``3 n``, then ``q, qd, qdd`` as little-endian
+                float64.
+
+        Returns:
+            tau as ``n`` little-endian float64 [N m or N], or ``None`` for anything else (malformed, not
+            finite, outside the table's range, or no compiled evaluator): the general path then says why.
+        """
+        return self._plan.torque_wire(payload) if self._plan is not None else None
+
     @classmethod
     def from_arrays(cls, meta: dict, tensors: dict[str, np.ndarray], compiled: bool | None = None) -> Table:
         """An in-memory table, before it is written (used to verify a build)."""

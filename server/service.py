@@ -64,7 +64,9 @@ class RobotService:
         self.served = 0
         self.failed = 0
         self._checksum_wire = wire.encode_string(table.checksum)
-        self._tau_prefix = wire.encode_floats(np.zeros(table.dof))[: -8 * table.dof]  # the count of n values
+        # A one-state torque reply is these bytes, then tau.
+        self._reply_head = self._checksum_wire + wire.encode_floats(np.zeros(table.dof))[: -8 * table.dof]
+        self._wire = table.torque_wire if table.evaluator == "compiled" else None
         self._extra_info = extra_info
         self._queryables = [
             session.declare_queryable(f"{self.prefix}/{kind}", self._handler(kind), complete=True)
@@ -111,42 +113,47 @@ class RobotService:
                 record = self._fast_torque(key, query, received)
                 if record is False:
                     record = self._answer(kind, key, query, received)
+            if isinstance(record, tuple):
+                record = self._fast_record(key, *record)
             if isinstance(record, dict):
                 self.recorder.submit(record)
 
         return handle_torque if kind == "torque" else handle
 
-    def _fast_torque(self, key: str, query: zenoh.Query, received: int) -> dict | bool:
+    def _fast_torque(self, key: str, query: zenoh.Query, received: int) -> tuple | bool:
         """The common case, one binary state and no parameters, in as few Python steps as possible.
 
         Each step costs several times its warm cost when a query wakes the interpreter, so this path skips
         the general decoder. Anything else (and any error) returns False for :meth:`_answer` to handle.
 
         Returns:
-            False when not handled; otherwise the record to submit, or True when not recording.
+            False when not handled; True when answered and not recording; otherwise what the record is made
+            of, once the query is finalized.
         """
-        n = self.table.dof
         payload = query.payload
-        if payload is None or query.encoding != _BINARY or not query.parameters.is_empty():
+        if (
+            self._wire is None
+            or payload is None
+            or query.encoding != _BINARY
+            or not query.parameters.is_empty()
+        ):
             return False
         raw = payload.to_bytes()
-        if len(raw) != 1 + 24 * n or raw[0] != 3 * n:
+        tau = self._wire(raw)  # None unless one finite, in-range state
+        if tau is None:
             return False
-        states = np.frombuffer(raw, dtype="<f8", count=3 * n, offset=1).reshape(1, 3, n)
-        if not np.isfinite(states).all():
-            return False
-        try:
-            tau = self.table.torque_rows(states)
-        except CsmError:
-            return False
-        query.reply(key, self._checksum_wire + self._tau_prefix + tau.tobytes(), encoding=_BINARY)
+        query.reply(key, self._reply_head + tau, encoding=_BINARY)
         self.served += 1
         if self.recorder is None:
             return True
-        replied = time.time_ns()
+        return (raw, tau, received, time.time_ns())
+
+    def _fast_record(self, key: str, raw: bytes, tau: bytes, received: int, replied: int) -> dict:
+        n = self.table.dof
+        states = np.frombuffer(raw, dtype="<f8", count=3 * n, offset=1).reshape(1, 3, n)
         return {
             "request": {"q": states[:, 0], "qd": states[:, 1], "qdd": states[:, 2], "rigid": False},
-            "reply": {"tau": tau},
+            "reply": {"tau": np.frombuffer(tau, dtype="<f8").reshape(1, n)},
             "error": None,
             "encoding": "binary",
             "robot": self.table.robot,

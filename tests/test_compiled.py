@@ -112,3 +112,24 @@ def test_wire_rows_match_separate_arrays(puma_table):
             fast.torque_rows(rows, rigid=rigid), ref.torque(q, qd, qdd, rigid=rigid), rtol=0, atol=1e-11
         )
         np.testing.assert_allclose(ref.torque_rows(rows, rigid=rigid), ref.torque(q, qd, qdd, rigid=rigid))
+
+
+def test_torque_straight_from_the_wire(puma_table, tmp_path):
+    from client import wire
+
+    fast, ref = pair(puma_table)
+    q, qd, qdd = states(fast, 5, 7)
+    for i in range(5):
+        payload = wire.encode_torque_request(q[i : i + 1], qd[i : i + 1], qdd[i : i + 1])
+        tau = np.frombuffer(fast.torque_wire(payload), dtype="<f8")
+        np.testing.assert_allclose(tau, ref.torque(q[i], qd[i], qdd[i]), rtol=0, atol=1e-11)
+    good = wire.encode_torque_request(q[:1], qd[:1], qdd[:1])
+    nan = wire.encode_torque_request(np.full((1, 6), np.nan), qd[:1], qdd[:1])
+    two = wire.encode_torque_request(q[:2], qd[:2], qdd[:2])
+    for bad in (good[:-1], good + b"\0", nan, two, b"", b"\x12", bytes([17]) + good[1:]):
+        assert fast.torque_wire(bad) is None
+    assert ref.torque_wire(good) is None  # the numpy reference has no wire path
+    build_table(load_urdf(TEST_DATA / "tiny.urdf"), tmp_path / "t.csm", workers=1, verify_samples=20)
+    tiny = open_table(tmp_path / "t.csm")
+    out = wire.encode_torque_request(np.array([[0.1, 0.5]]), np.zeros((1, 2)), np.zeros((1, 2)))
+    assert tiny.torque_wire(out) is None  # slide 0.5 is outside [-0.1, 0.3]
