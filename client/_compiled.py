@@ -18,7 +18,7 @@ try:  # built by pip install when a C compiler is present
 except ImportError:  # pragma: no cover - depends on the build
     _kernel = None
 
-__all__ = ["Plan", "available"]
+__all__ = ["Plan", "available", "pack_state"]
 
 _RULES = {"linear": 0, "harmonic": 1, "polynomial": 2}
 _EXTRAP = {"error": 0, "clamp": 1, "extend": 2}
@@ -27,6 +27,11 @@ _EXTRAP = {"error": 0, "clamp": 1, "extend": 2}
 def available() -> bool:
     """Whether the compiled evaluator is built and not disabled with ``CSM_KERNEL=numpy``."""
     return _kernel is not None and os.environ.get("CSM_KERNEL", "").lower() != "numpy"
+
+
+def pack_state(n: int, q, qd, qdd) -> bytes | None:
+    """A one-state binary torque query when q, qd, qdd are finite float64 arrays of ``n``; else ``None``."""
+    return _kernel.pack_state(n, q, qd, qdd) if _kernel is not None else None
 
 
 def _addr(a: np.ndarray) -> int:

@@ -492,6 +492,41 @@ done:
     return res;
 }
 
+/* pack_state(n, q, qd, qdd) -> bytes or None: a one-state binary torque query (count 3n, then q, qd, qdd),
+ * when each argument is a one-dimensional contiguous float64 buffer of n finite values; None otherwise, for the caller's
+ * general path to convert or name the problem. */
+static PyObject *py_pack_state(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "pack_state(n, q, qd, qdd)");
+        return NULL;
+    }
+    long long n = PyLong_AsLongLong(args[0]);
+    if (n == -1 && PyErr_Occurred()) return NULL;
+    if (n <= 0 || 3 * n >= 0x80) Py_RETURN_NONE;
+    char out[1 + 24 * 42];
+    out[0] = (char)(3 * n);
+    for (int k = 0; k < 3; k++) {
+        if (!PyObject_CheckBuffer(args[1 + k])) Py_RETURN_NONE;
+        Py_buffer b;
+        if (PyObject_GetBuffer(args[1 + k], &b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
+            PyErr_Clear();
+            Py_RETURN_NONE;
+        }
+        const char *f = b.format;
+        if (f && (f[0] == '<' || f[0] == '=' || f[0] == '@')) f++;
+        int ok = b.itemsize == 8 && f && strcmp(f, "d") == 0 && b.len == 8 * n && b.ndim == 1;
+        if (ok) {
+            const double *v = (const double *)b.buf;
+            for (long long i = 0; i < n && ok; i++) ok = isfinite(v[i]);
+            if (ok) memcpy(out + 1 + 8 * n * k, b.buf, (size_t)(8 * n));
+        }
+        PyBuffer_Release(&b);
+        if (!ok) Py_RETURN_NONE;
+    }
+    return PyBytes_FromStringAndSize(out, (Py_ssize_t)(1 + 24 * n));
+}
+
 /* packed(plan, q, out) -> None, or (code, bad_state, bad_axis) */
 static PyObject *py_packed(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
@@ -540,6 +575,7 @@ static PyMethodDef methods[] = {
     {"torque", (PyCFunction)(void (*)(void))py_torque, METH_FASTCALL, "torque(plan, q, qd, qdd, tau, rigid)"},
     {"packed", (PyCFunction)(void (*)(void))py_packed, METH_FASTCALL, "packed(plan, q, out)"},
     {"torque_wire", (PyCFunction)(void (*)(void))py_torque_wire, METH_FASTCALL, "torque_wire(plan, payload)"},
+    {"pack_state", (PyCFunction)(void (*)(void))py_pack_state, METH_FASTCALL, "pack_state(n, q, qd, qdd)"},
     {"torque_rows", (PyCFunction)(void (*)(void))py_torque_rows, METH_FASTCALL,
      "torque_rows(plan, states, tau, rigid)"},
     {NULL, NULL, 0, NULL},

@@ -11,6 +11,7 @@ import numpy.typing as npt
 import zenoh
 
 from . import wire
+from ._compiled import pack_state
 from ._states import as_batch, as_states, stacked_states
 from .config import zenoh_config
 from .drives import Drives
@@ -186,6 +187,10 @@ class Client:
             QueryTimeoutError: no reply in time.
             ChecksumMismatchError: the reply came from another table than the pinned one.
         """
+        payload = pack_state(self.dof, q, qd, qdd)  # one finite float64 state, packed in C
+        if payload is not None:
+            body = self._get("torque", payload, _BINARY, "rigid=true" if rigid else None)
+            return self._torque_reply(body)
         s = stacked_states(q, qd, qdd, self.dof)
         if s is not None:
             single = s.ndim == 2

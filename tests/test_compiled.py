@@ -133,3 +133,13 @@ def test_torque_straight_from_the_wire(puma_table, tmp_path):
     tiny = open_table(tmp_path / "t.csm")
     out = wire.encode_torque_request(np.array([[0.1, 0.5]]), np.zeros((1, 2)), np.zeros((1, 2)))
     assert tiny.torque_wire(out) is None  # slide 0.5 is outside [-0.1, 0.3]
+
+
+def test_one_state_packing_matches_the_codec():
+    from client import wire
+    from client._compiled import pack_state
+
+    q, qd, qdd = np.arange(6.0), np.linspace(-1, 1, 6), np.full(6, 0.5)
+    assert pack_state(6, q, qd, qdd) == wire.encode_torque_request(q[None], qd[None], qdd[None])
+    for bad in ([0.0] * 6, q.astype(np.float32), q[::2], np.full(6, np.inf), q[None], np.zeros(5)):
+        assert pack_state(6, bad, qd, qdd) is None  # the client's general path handles these
