@@ -187,3 +187,8 @@ class Plan:
         Returns ``None`` for anything but a well-formed, finite, in-range one-state query.
         """
         return _kernel.torque_wire(self.header, payload)
+
+    def torque_one(self, q, qd, qdd, rigid: bool) -> np.ndarray | None:
+        """Joint torques of one state given as finite float64 vectors of ``n``; ``None`` for anything else."""
+        out = _kernel.torque_one(self.header, q, qd, qdd, rigid)
+        return None if out is None else np.frombuffer(out, dtype=np.float64)

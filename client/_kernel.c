@@ -527,6 +527,54 @@ static PyObject *py_pack_state(PyObject *self, PyObject *const *args, Py_ssize_t
     return PyBytes_FromStringAndSize(out, (Py_ssize_t)(1 + 24 * n));
 }
 
+/* Copy a one-dimensional contiguous float64 buffer of n finite values into dst; 0 when it is anything else. */
+static int take_state(PyObject *o, int64_t n, double *dst) {
+    if (!PyObject_CheckBuffer(o)) return 0;
+    Py_buffer b;
+    if (PyObject_GetBuffer(o, &b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
+        PyErr_Clear();
+        return 0;
+    }
+    const char *f = b.format;
+    if (f && (f[0] == '<' || f[0] == '=' || f[0] == '@')) f++;
+    int ok = b.itemsize == 8 && f && strcmp(f, "d") == 0 && b.len == 8 * n && b.ndim == 1;
+    if (ok) {
+        memcpy(dst, b.buf, (size_t)(8 * n));
+        for (int64_t i = 0; i < n && ok; i++) ok = isfinite(dst[i]);
+    }
+    PyBuffer_Release(&b);
+    return ok;
+}
+
+/* torque_one(plan, q, qd, qdd, rigid) -> bytearray of n doubles, or None when any argument is not a finite
+ * float64 vector of n, or a position is outside an "error" axis: the caller's general path names it. */
+static PyObject *py_torque_one(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "torque_one(plan, q, qd, qdd, rigid)");
+        return NULL;
+    }
+    Py_buffer pl;
+    if (PyObject_GetBuffer(args[0], &pl, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    const int64_t *h = (const int64_t *)pl.buf;
+    int64_t n = pl.len >= 12 * 8 ? h[0] : 0;
+    double st[3 * MAX_AXES], tau[MAX_AXES];
+    int ok = n > 0 && n <= MAX_AXES;
+    for (int k = 0; k < 3 && ok; k++) ok = take_state(args[1 + k], n, st + k * n);
+    int rigid = ok ? PyObject_IsTrue(args[4]) : 0;
+    int rc = 1;
+    if (ok) {
+        int64_t bad_state = 0, bad_axis = 0;
+        rc = csm_torque(1, n, n, st, st + n, st + 2 * n, h[1], (const double *)h[2], (const int64_t *)h[3], h[4],
+                        (const int64_t *)h[5], (const int64_t *)h[6], (const uint64_t *)h[7], h[9], h[10],
+                        (const double *)h[11], rigid, tau, &bad_state, &bad_axis);
+    }
+    PyBuffer_Release(&pl);
+    if (rc == 2) return PyErr_NoMemory();
+    if (rc) Py_RETURN_NONE;
+    return PyByteArray_FromStringAndSize((const char *)tau, (Py_ssize_t)(sizeof(double) * (size_t)n));
+}
+
 /* packed(plan, q, out) -> None, or (code, bad_state, bad_axis) */
 static PyObject *py_packed(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
@@ -576,6 +624,7 @@ static PyMethodDef methods[] = {
     {"packed", (PyCFunction)(void (*)(void))py_packed, METH_FASTCALL, "packed(plan, q, out)"},
     {"torque_wire", (PyCFunction)(void (*)(void))py_torque_wire, METH_FASTCALL, "torque_wire(plan, payload)"},
     {"pack_state", (PyCFunction)(void (*)(void))py_pack_state, METH_FASTCALL, "pack_state(n, q, qd, qdd)"},
+    {"torque_one", (PyCFunction)(void (*)(void))py_torque_one, METH_FASTCALL, "torque_one(plan, q, qd, qdd, rigid)"},
     {"torque_rows", (PyCFunction)(void (*)(void))py_torque_rows, METH_FASTCALL,
      "torque_rows(plan, states, tau, rigid)"},
     {NULL, NULL, 0, NULL},

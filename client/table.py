@@ -333,6 +333,9 @@ class Table:
             tau: joint torques [N m] (forces [N] for prismatic joints), the shape of ``q``.
         """
         if self._plan is not None:
+            tau = self._plan.torque_one(q, qd, qdd, rigid)  # one finite float64 state, all in C
+            if tau is not None:
+                return tau
             s = stacked_states(q, qd, qdd, self.dof)
             if s is not None:
                 return self._plan.torque(s[0], s[1], s[2], rigid)
