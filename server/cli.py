@@ -152,6 +152,8 @@ def main(argv: list[str] | None = None) -> int:
     """Run the server until SIGINT or SIGTERM; returns the exit status."""
     args = parser().parse_args(argv)
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # kill -USR1 <pid> dumps every thread's stack
+    # Query callbacks and the recorder share the GIL: hand it over within 1 ms, not the default 5 ms.
+    sys.setswitchinterval(0.001)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     stop = StopFlag()
     for sig in (signal.SIGINT, signal.SIGTERM):

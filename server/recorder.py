@@ -82,8 +82,13 @@ class Recorder:
         self._thread = threading.Thread(target=self._run, name="csm-recorder", daemon=True)
         self._thread.start()
 
-    def submit(self, record: dict) -> None:
-        """Queue one record; never blocks. Dropped (and counted) if the queue is full or recording failed."""
+    def submit(self, record) -> None:
+        """Queue one record; never blocks. Dropped (and counted) if the queue is full or recording failed.
+
+        Args:
+            record: the record as a dict, or ``(build, args)``: ``build(*args)`` makes the dict on the
+                recorder thread, so that the query thread does no more than queue a tuple.
+        """
         if self.error is not None:
             with self._lock:
                 self.dropped += 1
@@ -192,7 +197,7 @@ class Recorder:
                 item = self._queue.get_nowait()
             except queue.Empty:
                 return
-            self._write(item)
+            self._write(item if isinstance(item, dict) else item[0](*item[1]))
 
     def _run(self) -> None:
         # Wake once per flush interval and write everything queued in one go: the query threads then

@@ -113,9 +113,9 @@ class RobotService:
                 record = self._fast_torque(key, query, received)
                 if record is False:
                     record = self._answer(kind, key, query, received)
-            if isinstance(record, tuple):
-                record = self._fast_record(key, *record)
-            if isinstance(record, dict):
+            if isinstance(record, tuple):  # built on the recorder thread
+                self.recorder.submit((self._fast_record, (key, *record)))
+            elif isinstance(record, dict):
                 self.recorder.submit(record)
 
         return handle_torque if kind == "torque" else handle
