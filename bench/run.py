@@ -181,7 +181,7 @@ def recording(table: Path, count: int, rate_hz: float, seconds: float) -> dict:
 
     off_p50, on_p50 = [], []
     with tempfile.TemporaryDirectory() as d:
-        for k in range(3):
+        for k in range(5):  # alternate, so that drifts in the machine's speed hit both alike
             off_p50.append(round_trip_only(table, count, None))
             on_p50.append(round_trip_only(table, count, Path(d) / f"r{k}"))
         rec = Path(d) / "paced"
