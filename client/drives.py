@@ -58,8 +58,3 @@ class Drives(NamedTuple):
         qd = np.asarray(qd, dtype=np.float64)
         coulomb = np.where(qd > 0, self.coulomb_pos, np.where(qd < 0, self.coulomb_neg, 0.0))
         return self.viscous * qd + coulomb
-
-    @property
-    def any_friction(self) -> bool:
-        """Whether any friction coefficient is non-zero."""
-        return bool(np.any(self.viscous) or np.any(self.coulomb_pos) or np.any(self.coulomb_neg))
