@@ -66,7 +66,8 @@ class RobotService:
         self._checksum_wire = wire.encode_string(table.checksum)
         # A one-state torque reply is these bytes, then tau.
         self._reply_head = self._checksum_wire + wire.encode_floats(np.zeros(table.dof))[: -8 * table.dof]
-        self._wire = table.torque_wire if table.evaluator == "compiled" else None
+        one_state_fits = self.limits.max_payload >= 1 + 24 * table.dof and self.limits.max_batch >= 1
+        self._wire = table.torque_wire if table.evaluator == "compiled" and one_state_fits else None
         self._extra_info = extra_info
         self._queryables = [
             session.declare_queryable(f"{self.prefix}/{kind}", self._handler(kind), complete=True)
