@@ -281,3 +281,12 @@ def wire_single(q, qd, qdd):
     from client import wire
 
     return wire.encode_torque_request(q[None], qd[None], qdd[None])
+
+
+def test_payload_limit_applies_to_one_state_queries(server_factory, puma_table):
+    server = server_factory([puma_table], extra=["--max-payload", "100"])
+    with (
+        connect(server) as c,
+        pytest.raises(RemoteError, match="payload is 145 bytes, more than the limit of 100"),
+    ):
+        c.torque(np.zeros(6), np.zeros(6), np.zeros(6))
