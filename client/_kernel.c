@@ -18,10 +18,8 @@
 #define EXTRAP_CLAMP 1
 #define EXTRAP_EXTEND 2
 #define MAX_AXES 32
-#define MAX_POINTS 64
 
 static const double TWO_PI = 6.283185307179586476925286766559;
-static const double PI = 3.1415926535897932384626433832795;
 
 /* Axis description, one per distinct axis: doubles [lower, upper], ints [joint, rule, points, periodic,
  * extrapolate]. Writes the axis's weights for one coordinate: for linear axes the two nodes around x and
@@ -332,16 +330,56 @@ int csm_torque(int64_t b, int64_t n, int64_t stride, const double *q, const doub
  * plan: int64 buffer [n, n_axes, axd, axi, n_groups, gi, gstart, groups, 0, max_corners, max_entries,
  * drives] (pointers as integers, into arrays the caller keeps alive). */
 
+/* Whether a buffer holds float64: format "d", little-endian or native (the same on supported hosts). */
+static int is_f64(const Py_buffer *b) {
+    const char *f = b->format;
+    if (f && (f[0] == '<' || f[0] == '=' || f[0] == '@')) f++;
+    return b->itemsize == 8 && f && strcmp(f, "d") == 0;
+}
+
 static int get_f64(PyObject *o, Py_buffer *b, const char *name) {
     if (PyObject_GetBuffer(o, b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return -1;
-    const char *f = b->format;
-    if (f && (f[0] == '<' || f[0] == '=' || f[0] == '@')) f++; /* little-endian or native: same on supported hosts */
-    if (b->itemsize != 8 || !f || strcmp(f, "d") != 0) {
+    if (!is_f64(b)) {
         PyBuffer_Release(b);
         PyErr_Format(PyExc_TypeError, "%s must be a C-contiguous float64 buffer", name);
         return -1;
     }
     return 0;
+}
+
+/* The plan header, or NULL with an exception set. */
+static const int64_t *get_plan(PyObject *o, Py_buffer *pl) {
+    if (PyObject_GetBuffer(o, pl, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    if (pl->len < 12 * 8) {
+        PyBuffer_Release(pl);
+        PyErr_SetString(PyExc_ValueError, "plan too short");
+        return NULL;
+    }
+    return (const int64_t *)pl->buf;
+}
+
+static int plan_torque(const int64_t *h, int64_t b, int64_t stride, const double *q, const double *qd,
+                       const double *qdd, int rigid, double *tau, int64_t *bad_state, int64_t *bad_axis) {
+    return csm_torque(b, h[0], stride, q, qd, qdd, h[1], (const double *)h[2], (const int64_t *)h[3], h[4],
+                      (const int64_t *)h[5], (const int64_t *)h[6], (const uint64_t *)h[7], h[9], h[10],
+                      (const double *)h[11], rigid, tau, bad_state, bad_axis);
+}
+
+/* Copy a one-dimensional contiguous float64 buffer of n finite values into dst; 0 when it is anything else. */
+static int take_state(PyObject *o, int64_t n, double *dst) {
+    if (!PyObject_CheckBuffer(o)) return 0;
+    Py_buffer b;
+    if (PyObject_GetBuffer(o, &b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
+        PyErr_Clear();
+        return 0;
+    }
+    int ok = is_f64(&b) && b.len == 8 * n && b.ndim == 1;
+    if (ok) {
+        memcpy(dst, b.buf, (size_t)(8 * n));
+        for (int64_t i = 0; i < n && ok; i++) ok = isfinite(dst[i]);
+    }
+    PyBuffer_Release(&b);
+    return ok;
 }
 
 static PyObject *result(int rc, int64_t bad_state, int64_t bad_axis) {
@@ -358,18 +396,13 @@ static PyObject *py_torque(PyObject *self, PyObject *const *args, Py_ssize_t nar
         return NULL;
     }
     Py_buffer pl, q, qd, qdd, tau;
-    if (PyObject_GetBuffer(args[0], &pl, PyBUF_C_CONTIGUOUS) < 0) return NULL;
-    if (pl.len < 12 * 8) {
-        PyBuffer_Release(&pl);
-        PyErr_SetString(PyExc_ValueError, "plan too short");
-        return NULL;
-    }
+    const int64_t *h = get_plan(args[0], &pl);
+    if (!h) return NULL;
     if (get_f64(args[1], &q, "q") < 0) goto fail0;
     if (get_f64(args[2], &qd, "qd") < 0) goto fail1;
     if (get_f64(args[3], &qdd, "qdd") < 0) goto fail2;
     if (get_f64(args[4], &tau, "tau") < 0) goto fail3;
     int rigid = PyObject_IsTrue(args[5]);
-    const int64_t *h = (const int64_t *)pl.buf;
     int64_t n = h[0];
     if (n <= 0 || q.len != qd.len || q.len != qdd.len || q.len != tau.len || (q.len / 8) % n) {
         PyErr_SetString(PyExc_ValueError, "q, qd, qdd, tau must have the same size, a multiple of n");
@@ -378,9 +411,7 @@ static PyObject *py_torque(PyObject *self, PyObject *const *args, Py_ssize_t nar
     int64_t b = (int64_t)(q.len / 8) / n, bad_state = 0, bad_axis = 0;
     int rc;
     Py_BEGIN_ALLOW_THREADS
-    rc = csm_torque(b, n, n, q.buf, qd.buf, qdd.buf, h[1], (const double *)h[2], (const int64_t *)h[3], h[4],
-                    (const int64_t *)h[5], (const int64_t *)h[6], (const uint64_t *)h[7], h[9], h[10],
-                    (const double *)h[11], rigid, tau.buf, &bad_state, &bad_axis);
+    rc = plan_torque(h, b, n, q.buf, qd.buf, qdd.buf, rigid, tau.buf, &bad_state, &bad_axis);
     Py_END_ALLOW_THREADS
     PyBuffer_Release(&tau);
     PyBuffer_Release(&qdd);
@@ -409,12 +440,8 @@ static PyObject *py_torque_rows(PyObject *self, PyObject *const *args, Py_ssize_
         return NULL;
     }
     Py_buffer pl, st, tau;
-    if (PyObject_GetBuffer(args[0], &pl, PyBUF_C_CONTIGUOUS) < 0) return NULL;
-    if (pl.len < 12 * 8) {
-        PyBuffer_Release(&pl);
-        PyErr_SetString(PyExc_ValueError, "plan too short");
-        return NULL;
-    }
+    const int64_t *h = get_plan(args[0], &pl);
+    if (!h) return NULL;
     if (get_f64(args[1], &st, "states") < 0) {
         PyBuffer_Release(&pl);
         return NULL;
@@ -425,7 +452,6 @@ static PyObject *py_torque_rows(PyObject *self, PyObject *const *args, Py_ssize_
         return NULL;
     }
     int rigid = PyObject_IsTrue(args[3]);
-    const int64_t *h = (const int64_t *)pl.buf;
     int64_t n = h[0], bad_state = 0, bad_axis = 0;
     int rc = -1;
     if (n <= 0 || (st.len / 8) % (3 * n) || tau.len * 3 != st.len) {
@@ -434,10 +460,7 @@ static PyObject *py_torque_rows(PyObject *self, PyObject *const *args, Py_ssize_
         int64_t b = (int64_t)(st.len / 8) / (3 * n);
         const double *base = (const double *)st.buf;
         Py_BEGIN_ALLOW_THREADS
-        rc = csm_torque(b, n, 3 * n, base, base + n, base + 2 * n, h[1], (const double *)h[2],
-                        (const int64_t *)h[3], h[4], (const int64_t *)h[5], (const int64_t *)h[6],
-                        (const uint64_t *)h[7], h[9], h[10], (const double *)h[11], rigid, tau.buf, &bad_state,
-                        &bad_axis);
+        rc = plan_torque(h, b, 3 * n, base, base + n, base + 2 * n, rigid, tau.buf, &bad_state, &bad_axis);
         Py_END_ALLOW_THREADS
     }
     PyBuffer_Release(&tau);
@@ -458,14 +481,14 @@ static PyObject *py_torque_wire(PyObject *self, PyObject *const *args, Py_ssize_
         return NULL;
     }
     Py_buffer pl, raw;
-    if (PyObject_GetBuffer(args[0], &pl, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    const int64_t *h = get_plan(args[0], &pl);
+    if (!h) return NULL;
     if (PyObject_GetBuffer(args[1], &raw, PyBUF_C_CONTIGUOUS) < 0) {
         PyBuffer_Release(&pl);
         return NULL;
     }
     PyObject *res = NULL;
-    const int64_t *h = (const int64_t *)pl.buf;
-    int64_t n = pl.len >= 12 * 8 ? h[0] : 0;
+    int64_t n = h[0];
     const unsigned char *b = (const unsigned char *)raw.buf;
     if (n <= 0 || n > MAX_AXES || 3 * n >= 0x80 || raw.len != 1 + 24 * n || b[0] != 3 * n) goto none;
     double st[3 * MAX_AXES], tau[MAX_AXES];
@@ -473,9 +496,7 @@ static PyObject *py_torque_wire(PyObject *self, PyObject *const *args, Py_ssize_
     for (int64_t i = 0; i < 3 * n; i++)
         if (!isfinite(st[i])) goto none;
     int64_t bad_state = 0, bad_axis = 0;
-    int rc = csm_torque(1, n, 3 * n, st, st + n, st + 2 * n, h[1], (const double *)h[2], (const int64_t *)h[3],
-                        h[4], (const int64_t *)h[5], (const int64_t *)h[6], (const uint64_t *)h[7], h[9], h[10],
-                        (const double *)h[11], 0, tau, &bad_state, &bad_axis);
+    int rc = plan_torque(h, 1, 3 * n, st, st + n, st + 2 * n, 0, tau, &bad_state, &bad_axis);
     if (rc == 2) {
         res = PyErr_NoMemory();
         goto done;
@@ -493,8 +514,8 @@ done:
 }
 
 /* pack_state(n, q, qd, qdd) -> bytes or None: a one-state binary torque query (count 3n, then q, qd, qdd),
- * when each argument is a one-dimensional contiguous float64 buffer of n finite values; None otherwise, for the caller's
- * general path to convert or name the problem. */
+ * when each argument is a one-dimensional contiguous float64 buffer of n finite values; None otherwise, for
+ * the caller's general path to convert or name the problem. */
 static PyObject *py_pack_state(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
     if (nargs != 4) {
@@ -504,46 +525,13 @@ static PyObject *py_pack_state(PyObject *self, PyObject *const *args, Py_ssize_t
     long long n = PyLong_AsLongLong(args[0]);
     if (n == -1 && PyErr_Occurred()) return NULL;
     if (n <= 0 || 3 * n >= 0x80) Py_RETURN_NONE;
+    double st[3 * 42];
+    for (int k = 0; k < 3; k++)
+        if (!take_state(args[1 + k], n, st + k * n)) Py_RETURN_NONE;
     char out[1 + 24 * 42];
     out[0] = (char)(3 * n);
-    for (int k = 0; k < 3; k++) {
-        if (!PyObject_CheckBuffer(args[1 + k])) Py_RETURN_NONE;
-        Py_buffer b;
-        if (PyObject_GetBuffer(args[1 + k], &b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
-            PyErr_Clear();
-            Py_RETURN_NONE;
-        }
-        const char *f = b.format;
-        if (f && (f[0] == '<' || f[0] == '=' || f[0] == '@')) f++;
-        int ok = b.itemsize == 8 && f && strcmp(f, "d") == 0 && b.len == 8 * n && b.ndim == 1;
-        if (ok) {
-            const double *v = (const double *)b.buf;
-            for (long long i = 0; i < n && ok; i++) ok = isfinite(v[i]);
-            if (ok) memcpy(out + 1 + 8 * n * k, b.buf, (size_t)(8 * n));
-        }
-        PyBuffer_Release(&b);
-        if (!ok) Py_RETURN_NONE;
-    }
+    memcpy(out + 1, st, (size_t)(24 * n));
     return PyBytes_FromStringAndSize(out, (Py_ssize_t)(1 + 24 * n));
-}
-
-/* Copy a one-dimensional contiguous float64 buffer of n finite values into dst; 0 when it is anything else. */
-static int take_state(PyObject *o, int64_t n, double *dst) {
-    if (!PyObject_CheckBuffer(o)) return 0;
-    Py_buffer b;
-    if (PyObject_GetBuffer(o, &b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
-        PyErr_Clear();
-        return 0;
-    }
-    const char *f = b.format;
-    if (f && (f[0] == '<' || f[0] == '=' || f[0] == '@')) f++;
-    int ok = b.itemsize == 8 && f && strcmp(f, "d") == 0 && b.len == 8 * n && b.ndim == 1;
-    if (ok) {
-        memcpy(dst, b.buf, (size_t)(8 * n));
-        for (int64_t i = 0; i < n && ok; i++) ok = isfinite(dst[i]);
-    }
-    PyBuffer_Release(&b);
-    return ok;
 }
 
 /* torque_one(plan, q, qd, qdd, rigid) -> bytearray of n doubles, or None when any argument is not a finite
@@ -555,19 +543,16 @@ static PyObject *py_torque_one(PyObject *self, PyObject *const *args, Py_ssize_t
         return NULL;
     }
     Py_buffer pl;
-    if (PyObject_GetBuffer(args[0], &pl, PyBUF_C_CONTIGUOUS) < 0) return NULL;
-    const int64_t *h = (const int64_t *)pl.buf;
-    int64_t n = pl.len >= 12 * 8 ? h[0] : 0;
+    const int64_t *h = get_plan(args[0], &pl);
+    if (!h) return NULL;
+    int64_t n = h[0];
     double st[3 * MAX_AXES], tau[MAX_AXES];
     int ok = n > 0 && n <= MAX_AXES;
     for (int k = 0; k < 3 && ok; k++) ok = take_state(args[1 + k], n, st + k * n);
-    int rigid = ok ? PyObject_IsTrue(args[4]) : 0;
     int rc = 1;
     if (ok) {
         int64_t bad_state = 0, bad_axis = 0;
-        rc = csm_torque(1, n, n, st, st + n, st + 2 * n, h[1], (const double *)h[2], (const int64_t *)h[3], h[4],
-                        (const int64_t *)h[5], (const int64_t *)h[6], (const uint64_t *)h[7], h[9], h[10],
-                        (const double *)h[11], rigid, tau, &bad_state, &bad_axis);
+        rc = plan_torque(h, 1, n, st, st + n, st + 2 * n, PyObject_IsTrue(args[4]), tau, &bad_state, &bad_axis);
     }
     PyBuffer_Release(&pl);
     if (rc == 2) return PyErr_NoMemory();
@@ -583,12 +568,8 @@ static PyObject *py_packed(PyObject *self, PyObject *const *args, Py_ssize_t nar
         return NULL;
     }
     Py_buffer pl, q, out;
-    if (PyObject_GetBuffer(args[0], &pl, PyBUF_C_CONTIGUOUS) < 0) return NULL;
-    if (pl.len < 12 * 8) {
-        PyBuffer_Release(&pl);
-        PyErr_SetString(PyExc_ValueError, "plan too short");
-        return NULL;
-    }
+    const int64_t *h = get_plan(args[0], &pl);
+    if (!h) return NULL;
     if (get_f64(args[1], &q, "q") < 0) {
         PyBuffer_Release(&pl);
         return NULL;
@@ -598,7 +579,6 @@ static PyObject *py_packed(PyObject *self, PyObject *const *args, Py_ssize_t nar
         PyBuffer_Release(&pl);
         return NULL;
     }
-    const int64_t *h = (const int64_t *)pl.buf;
     int64_t n = h[0], tri = n * (n + 1) / 2, width = n + tri + n * tri;
     int64_t b = n > 0 ? (int64_t)(q.len / 8) / n : 0, bad_state = 0, bad_axis = 0;
     int rc = 0;
