@@ -143,10 +143,9 @@ class Axis:
 
     def _linear(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n = self.points
-        i = np.floor(t)
-        f = t - i
-        i = i.astype(np.int64)
+        i = np.floor(t).astype(np.int64)
         if self.periodic:
+            f = t - i
             i %= n
             j = (i + 1) % n
         else:

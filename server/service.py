@@ -152,19 +152,26 @@ class RobotService:
     def _fast_record(self, key: str, raw: bytes, tau: bytes, received: int, replied: int) -> dict:
         n = self.table.dof
         states = np.frombuffer(raw, dtype="<f8", count=3 * n, offset=1).reshape(1, 3, n)
-        return {
+        record = {
             "request": {"q": states[:, 0], "qd": states[:, 1], "qdd": states[:, 2], "rigid": False},
             "reply": {"tau": np.frombuffer(tau, dtype="<f8").reshape(1, n)},
             "error": None,
             "encoding": "binary",
-            "robot": self.table.robot,
-            "kind": "torque",
-            "key": key,
-            "checksum": self.table.checksum,
-            "received_ns": received,
-            "replied_ns": replied,
-            "latency_us": (replied - received) / 1e3,
         }
+        return self._stamp(record, "torque", key, received, replied)
+
+    def _stamp(self, record: dict, kind: str, key: str, received: int, replied: int) -> dict:
+        """Add what every record carries: robot, kind, key, table and times (ns since the Unix epoch)."""
+        record.update(
+            robot=self.table.robot,
+            kind=kind,
+            key=key,
+            checksum=self.table.checksum,
+            received_ns=received,
+            replied_ns=replied,
+            latency_us=(replied - received) / 1e3,
+        )
+        return record
 
     def _answer(self, kind: str, key: str, query: zenoh.Query, received: int) -> dict | None:
         """Answer any query; returns the record to submit, if recording."""
@@ -205,17 +212,7 @@ class RobotService:
             self._fail(query, kind, msg)
             record = self._error_record(req, raw, msg)
         if self.recorder is not None and record is not None:
-            replied = time.time_ns()
-            record.update(
-                robot=self.table.robot,
-                kind=kind,
-                key=key,
-                checksum=self.table.checksum,
-                received_ns=received,
-                replied_ns=replied,
-                latency_us=(replied - received) / 1e3,
-            )
-            return record
+            return self._stamp(record, kind, key, received, time.time_ns())
         return None
 
     def _fail(self, query: zenoh.Query, kind: str, message: str) -> None:
