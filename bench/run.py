@@ -67,6 +67,14 @@ class Proc:
         self.p.stdout.close()
 
 
+def _server(table: Path, record_dir: Path | None = None) -> tuple[Proc, str]:
+    """A csm server process on a free loopback port, and its endpoint."""
+    ep = f"tcp/127.0.0.1:{_port()}"
+    extra = ["--record", str(record_dir)] if record_dir else []
+    args = ["server", str(table), "--listen", ep, "--no-multicast-scouting", "--log-level", "WARNING", *extra]
+    return Proc(args), ep
+
+
 def _pct(lat: list[float]) -> dict:
     a = np.array(lat) * 1e6
     return {"p50_us": float(np.percentile(a, 50)), "p99_us": float(np.percentile(a, 99)), "n": len(a)}
@@ -121,11 +129,8 @@ def round_trip(table: Path, count: int, record_dir: Path | None = None) -> dict:
     """Interleaved blocks of csm and echo queries, so that machine noise hits both alike."""
     from client import wire
 
-    ep_s, ep_e = f"tcp/127.0.0.1:{_port()}", f"tcp/127.0.0.1:{_port()}"
-    extra = ["--record", str(record_dir)] if record_dir else []
-    server = Proc(
-        ["server", str(table), "--listen", ep_s, "--no-multicast-scouting", "--log-level", "WARNING", *extra]
-    )
+    ep_e = f"tcp/127.0.0.1:{_port()}"
+    server, ep_s = _server(table, record_dir)
     z = np.zeros((1, 6))
     request = wire.encode_torque_request(z, z, z)
     reply_len = len(wire.encode_torque_reply("sha256:" + "0" * 64, np.zeros(6)))
@@ -185,20 +190,7 @@ def recording(table: Path, count: int, rate_hz: float, seconds: float) -> dict:
             off_p50.append(round_trip_only(table, count, None))
             on_p50.append(round_trip_only(table, count, Path(d) / f"r{k}"))
         rec = Path(d) / "paced"
-        ep = f"tcp/127.0.0.1:{_port()}"
-        server = Proc(
-            [
-                "server",
-                str(table),
-                "--listen",
-                ep,
-                "--no-multicast-scouting",
-                "--log-level",
-                "WARNING",
-                "--record",
-                str(rec),
-            ]
-        )
+        server, ep = _server(table, rec)
         sent = 0
         try:
             with Client("puma560", ep, multicast_scouting=False, timeout=5) as c:
@@ -230,11 +222,7 @@ def recording(table: Path, count: int, rate_hz: float, seconds: float) -> dict:
 
 
 def round_trip_only(table: Path, count: int, record_dir: Path | None) -> float:
-    ep = f"tcp/127.0.0.1:{_port()}"
-    extra = ["--record", str(record_dir)] if record_dir else []
-    server = Proc(
-        ["server", str(table), "--listen", ep, "--no-multicast-scouting", "--log-level", "WARNING", *extra]
-    )
+    server, ep = _server(table, record_dir)
     try:
         _csm_latencies(ep, 50)
         return _pct(_csm_latencies(ep, count))["p50_us"]

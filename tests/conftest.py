@@ -23,6 +23,13 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def exact_bound(table):
+    """The exact-mode accuracy bound: 1e-9 x max(1, effort limit) per joint [N m or N]."""
+    import numpy as np
+
+    return 1e-9 * np.array([max(1.0, j.effort) for j in table.joints])
+
+
 def run_cli(module: str, *args: str, timeout: float = 120, **kw) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", module, *map(str, args)],

@@ -9,7 +9,7 @@ import pytest
 from client import open_table
 from tablegen import ModelError, build_table, load_urdf, verify_table
 
-from .conftest import PUMA_URDF, run_cli
+from .conftest import PUMA_URDF, exact_bound, run_cli
 
 
 def shipped_urdf(name: str) -> Path:
@@ -18,10 +18,6 @@ def shipped_urdf(name: str) -> Path:
         if str(f).endswith(f"/{name}"):
             return Path(dist.locate_file(f))
     raise LookupError(name)
-
-
-def exact_bound(table):
-    return 1e-9 * np.array([max(1.0, j.effort) for j in table.joints])
 
 
 LOCK_PANDA = {"panda_finger_joint1": 0.02, "panda_finger_joint2": 0.02}

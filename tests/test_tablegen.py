@@ -20,11 +20,7 @@ from tablegen import (
 )
 
 from .chains import chain_urdf, chains
-from .conftest import PUMA_URDF, run_cli
-
-
-def exact_bound(table):
-    return 1e-9 * np.array([max(1.0, j.effort) for j in table.joints])
+from .conftest import PUMA_URDF, exact_bound, run_cli
 
 
 def test_exact_puma_reproduces_rnea(puma_table, puma_robot):
