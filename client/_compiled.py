@@ -6,7 +6,6 @@ one call per batch. It is used when the extension was built and ``CSM_KERNEL`` i
 
 from __future__ import annotations
 
-import math
 import os
 
 import numpy as np
@@ -81,6 +80,7 @@ class Plan:
         if len(axes) > 32 or any(a.points > 64 for a in axes):
             raise ValueError("table too large for the compiled evaluator (32 axes of 64 points at most)")
         self.axes = axes
+        maxp = max([a.points for a in axes] or [1])  # as the kernel sizes its axis-weight scratch
         self.axd = np.array([[a.lower, a.upper] for a in axes] or np.zeros((0, 2)), dtype=np.float64)
         self.axi = np.array(
             [[a.joint, _RULES[a.rule], a.points, int(a.periodic), _EXTRAP[a.extrapolate]] for a in axes]
@@ -106,13 +106,20 @@ class Plan:
                 vals, rows, rowptr, cols = _sparse_coefficients(
                     g.axes, np.asarray(g.values, dtype=np.float64)
                 )
-                arrays = [vals, entries, rows, rowptr, cols]
+                # Each row's basis product as the flat indices of its factors in the kernel's axis-weight
+                # scratch (axis * maxp + basis index), so that only the products that are used get formed.
+                digits = np.unravel_index(rows, [a.points for a in g.axes]) if ids else ()
+                factors = np.zeros((len(rows), len(ids)), dtype=np.int64)
+                for c, (a, dg) in enumerate(zip(ids, digits, strict=True)):
+                    factors[:, c] = a * maxp + dg
+                arrays = [vals, entries, np.ascontiguousarray(factors, dtype=np.int64), rowptr, cols]
                 nrows = len(rows)
             self._keep.append(arrays)
             gstart.append(len(gi))
             gi += [offsets[g.quantity], len(g.entries), len(ids), *ids, nrows]
             gptr.append([_addr(a) for a in arrays] + [0] * (5 - len(arrays)))
-            max_corners = max(max_corners, math.prod(2 if a.rule == "linear" else a.points for a in g.axes))
+            if nrows == 0:  # corners are formed for multilinear groups only
+                max_corners = max(max_corners, 2 ** len(g.axes))
         self.gi = np.array(gi or [0], dtype=np.int64)
         self.gstart = np.array(gstart or [0], dtype=np.int64)
         self.gptr = np.array(gptr or [[0] * 5], dtype=np.uint64)

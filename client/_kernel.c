@@ -147,8 +147,9 @@ static void corners(const int64_t *h, int64_t d, const int64_t *points, const in
 
 /* Packed coefficients of states q[0..m) (m <= BLOCK) into out[m][width].
  * gi + gstart[g]: ints [offset, E, d, axis_0, ..., axis_{d-1}, nrows] of group g.
- * groups + 5 g: pointers [values, entries, rows, rowptr, cols]. Multilinear groups (rows = 0) sum the sample
- * values at their corners; the others are sparse coefficient rows (CSR), each read once per block. */
+ * groups + 5 g: pointers [values, entries, factors, rowptr, cols]. Multilinear groups (factors = 0) sum the
+ * sample values at their corners; the others are sparse coefficient rows (CSR), each read once per block, whose
+ * basis products are formed from the factors of that row alone. */
 static int eval_block(int64_t m, int64_t n, const double *q, int64_t n_axes, const double *axd, const int64_t *axi,
                       int64_t n_groups, const int64_t *gi, const int64_t *gstart, const uint64_t *groups,
                       const int64_t *points, int64_t max_corners,
@@ -172,25 +173,28 @@ static int eval_block(int64_t m, int64_t n, const double *q, int64_t n_axes, con
         const uint64_t *gp = groups + 5 * g;
         const double *v = (const double *)gp[0];
         const int64_t *ent = (const int64_t *)gp[1];
-        const int64_t *rows = (const int64_t *)gp[2];
-        int64_t count = 1;
-        for (int64_t s = 0; s < m; s++)
-            corners(h, d, points, sc->widx + s * ws, sc->ww + s * ws, sc->wk + s * n_axes, maxp,
-                    sc->idx + s * max_corners, sc->w + s * max_corners, &count);
+        const int64_t *factors = (const int64_t *)gp[2];
         memset(sc->sum, 0, sizeof(double) * (size_t)(m * max_entries));
-        if (rows) {
-            /* coefficient form, sparse: row r holds the non-zero coefficients of basis product rows[r] */
+        if (factors) {
+            /* coefficient form, sparse: row r holds the non-zero coefficients of one basis product, whose d
+             * factors are axis weights at the flat scratch indices factors[r * d ...] */
             const int64_t *rowptr = (const int64_t *)gp[3], *cols = (const int64_t *)gp[4];
             int64_t nrows = h[3 + d];
             for (int64_t r = 0; r < nrows; r++) {
-                int64_t p = rows[r];
+                const int64_t *f = factors + r * d;
                 for (int64_t s = 0; s < m; s++) {
-                    double bp = sc->w[s * max_corners + p];
+                    const double *wt = sc->ww + s * ws;
+                    double bp = 1.0;
+                    for (int64_t c = 0; c < d; c++) bp *= wt[f[c]];
                     double *sum = sc->sum + s * max_entries;
                     for (int64_t k = rowptr[r]; k < rowptr[r + 1]; k++) sum[cols[k]] += bp * v[k];
                 }
             }
         } else {
+            int64_t count = 1;
+            for (int64_t s = 0; s < m; s++)
+                corners(h, d, points, sc->widx + s * ws, sc->ww + s * ws, sc->wk + s * n_axes, maxp,
+                        sc->idx + s * max_corners, sc->w + s * max_corners, &count);
             for (int64_t s = 0; s < m; s++) {
                 double *sum = sc->sum + s * max_entries;
                 for (int64_t p = 0; p < count; p++) {
