@@ -6,6 +6,7 @@ one call per batch. It is used when the extension was built and ``CSM_KERNEL`` i
 
 from __future__ import annotations
 
+import functools
 import os
 
 import numpy as np
@@ -194,6 +195,10 @@ class Plan:
         Returns ``None`` for anything but a well-formed, finite, in-range one-state query.
         """
         return _kernel.torque_wire(self.header, payload)
+
+    def torque_wire_fn(self):
+        """:meth:`torque_wire` bound to this plan as a C-level partial (no Python frame per call)."""
+        return functools.partial(_kernel.torque_wire, self.header)
 
     def torque_one(self, q, qd, qdd, rigid: bool) -> np.ndarray | None:
         """Joint torques of one state given as finite float64 vectors of ``n``; ``None`` for anything else."""

@@ -381,6 +381,14 @@ class Table:
         """
         return self._plan.torque_wire(payload) if self._plan is not None else None
 
+    def wire_evaluator(self):
+        """:meth:`torque_wire` as one compiled call, with no Python frame in between.
+
+        Returns:
+            A callable from payload to tau bytes (or ``None``), or ``None`` without the compiled evaluator.
+        """
+        return self._plan.torque_wire_fn() if self._plan is not None else None
+
     @classmethod
     def from_arrays(cls, meta: dict, tensors: dict[str, np.ndarray], compiled: bool | None = None) -> Table:
         """An in-memory table, before it is written (used to verify a build)."""

@@ -67,7 +67,7 @@ class RobotService:
         # A one-state torque reply is these bytes, then tau.
         self._reply_head = self._checksum_wire + wire.encode_floats(np.zeros(table.dof))[: -8 * table.dof]
         one_state_fits = self.limits.max_payload >= 1 + 24 * table.dof and self.limits.max_batch >= 1
-        self._wire = table.torque_wire if table.evaluator == "compiled" and one_state_fits else None
+        self._wire = table.wire_evaluator() if one_state_fits else None
         self._extra_info = extra_info
         self._queryables = [
             session.declare_queryable(f"{self.prefix}/{kind}", self._handler(kind), complete=True)
@@ -97,7 +97,7 @@ class RobotService:
         return doc
 
     def _handler(self, kind: str):
-        key = f"{self.prefix}/{kind}"
+        key = zenoh.KeyExpr(f"{self.prefix}/{kind}")  # parsed once, not on every reply
 
         # Records are handed to the recorder after the query is finalized, so that its final message is
         # not held back by the bookkeeping.
@@ -108,48 +108,39 @@ class RobotService:
             if record is not None:
                 self.recorder.submit(record)
 
+        if kind != "torque" or self._wire is None:
+            return handle
+        evaluate, head, submit = self._wire, self._reply_head, self.recorder.submit if self.recorder else None
+        time_ns = time.time_ns
+
+        # The common case, one binary state and no parameters, in as few Python steps as possible: each step
+        # before the reply costs several times its warm cost when a query wakes the interpreter, and delays
+        # the reply further still. Anything else goes to the general path, which names any problem.
         def handle_torque(query: zenoh.Query) -> None:
-            received = time.time_ns()
+            received = time_ns()
             with query:
-                record = self._fast_torque(key, query, received)
-                if record is False:
+                payload = query.payload
+                tau = None
+                if payload is not None and query.encoding == _BINARY and query.parameters.is_empty():
+                    raw = payload.to_bytes()
+                    tau = evaluate(raw)  # None unless one finite, in-range state
+                if tau is None:
                     record = self._answer(kind, key, query, received)
-            if isinstance(record, tuple):  # built on the recorder thread
-                self.recorder.submit((self._fast_record, (key, *record)))
-            elif isinstance(record, dict):
+                else:
+                    query.reply(key, head + tau, encoding=_BINARY)
+                    self.served += 1
+                    record = None
+                    if submit is not None:
+                        replied = time_ns()
+            if tau is not None:
+                if submit is not None:  # the record is built on the recorder thread
+                    submit((self._fast_record, (key, raw, tau, received, replied)))
+            elif record is not None:
                 self.recorder.submit(record)
 
-        return handle_torque if kind == "torque" else handle
+        return handle_torque
 
-    def _fast_torque(self, key: str, query: zenoh.Query, received: int) -> tuple | bool:
-        """The common case, one binary state and no parameters, in as few Python steps as possible.
-
-        Each step costs several times its warm cost when a query wakes the interpreter, so this path skips
-        the general decoder. Anything else (and any error) returns False for :meth:`_answer` to handle.
-
-        Returns:
-            False when not handled; True when answered and not recording; otherwise what the record is made
-            of, once the query is finalized.
-        """
-        payload = query.payload
-        if (
-            self._wire is None
-            or payload is None
-            or query.encoding != _BINARY
-            or not query.parameters.is_empty()
-        ):
-            return False
-        raw = payload.to_bytes()
-        tau = self._wire(raw)  # None unless one finite, in-range state
-        if tau is None:
-            return False
-        query.reply(key, self._reply_head + tau, encoding=_BINARY)
-        self.served += 1
-        if self.recorder is None:
-            return True
-        return (raw, tau, received, time.time_ns())
-
-    def _fast_record(self, key: str, raw: bytes, tau: bytes, received: int, replied: int) -> dict:
+    def _fast_record(self, key, raw: bytes, tau: bytes, received: int, replied: int) -> dict:
         n = self.table.dof
         states = np.frombuffer(raw, dtype="<f8", count=3 * n, offset=1).reshape(1, 3, n)
         record = {
@@ -160,12 +151,12 @@ class RobotService:
         }
         return self._stamp(record, "torque", key, received, replied)
 
-    def _stamp(self, record: dict, kind: str, key: str, received: int, replied: int) -> dict:
+    def _stamp(self, record: dict, kind: str, key, received: int, replied: int) -> dict:
         """Add what every record carries: robot, kind, key, table and times (ns since the Unix epoch)."""
         record.update(
             robot=self.table.robot,
             kind=kind,
-            key=key,
+            key=str(key),
             checksum=self.table.checksum,
             received_ns=received,
             replied_ns=replied,
@@ -173,7 +164,7 @@ class RobotService:
         )
         return record
 
-    def _answer(self, kind: str, key: str, query: zenoh.Query, received: int) -> dict | None:
+    def _answer(self, kind: str, key, query: zenoh.Query, received: int) -> dict | None:
         """Answer any query; returns the record to submit, if recording."""
         record = None
         payload = query.payload
