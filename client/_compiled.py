@@ -18,7 +18,7 @@ try:  # built by pip install when a C compiler is present
 except ImportError:  # pragma: no cover - depends on the build
     _kernel = None
 
-__all__ = ["Plan", "available", "pack_state"]
+__all__ = ["Plan", "available", "pack_state", "reply_tau"]
 
 _RULES = {"linear": 0, "harmonic": 1, "polynomial": 2}
 _EXTRAP = {"error": 0, "clamp": 1, "extend": 2}
@@ -29,9 +29,17 @@ def available() -> bool:
     return _kernel is not None and os.environ.get("CSM_KERNEL", "").lower() != "numpy"
 
 
-def pack_state(n: int, q, qd, qdd) -> bytes | None:
-    """A one-state binary torque query when q, qd, qdd are finite float64 arrays of ``n``; else ``None``."""
-    return _kernel.pack_state(n, q, qd, qdd) if _kernel is not None else None
+def _none(*args) -> None:
+    return None
+
+
+# The C functions themselves, with no Python frame around them: a controller calls them once per query.
+# pack_state(n, q, qd, qdd): a one-state binary torque query (bytes) when q, qd, qdd are finite float64
+# vectors of n; else None.
+pack_state = _kernel.pack_state if _kernel is not None else _none
+# reply_tau(body, head, n): the n doubles of tau (a bytearray) when body is exactly head and then them;
+# else None.
+reply_tau = _kernel.reply_tau if _kernel is not None else _none
 
 
 def _addr(a: np.ndarray) -> int:

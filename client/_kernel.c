@@ -538,6 +538,24 @@ static PyObject *py_pack_state(PyObject *self, PyObject *const *args, Py_ssize_t
     return PyBytes_FromStringAndSize(out, (Py_ssize_t)(1 + 24 * n));
 }
 
+/* reply_tau(body, head, n) -> bytearray of n doubles, or None: the tau of a one-state torque reply, when body
+ * is bytes that are exactly head (the encoded checksum and count) followed by n doubles. */
+static PyObject *py_reply_tau(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "reply_tau(body, head, n)");
+        return NULL;
+    }
+    long long n = PyLong_AsLongLong(args[2]);
+    if (n == -1 && PyErr_Occurred()) return NULL;
+    if (!PyBytes_Check(args[0]) || !PyBytes_Check(args[1]) || n <= 0) Py_RETURN_NONE;
+    Py_ssize_t hl = PyBytes_GET_SIZE(args[1]);
+    const char *b = PyBytes_AS_STRING(args[0]);
+    if (PyBytes_GET_SIZE(args[0]) != hl + 8 * n || memcmp(b, PyBytes_AS_STRING(args[1]), (size_t)hl) != 0)
+        Py_RETURN_NONE;
+    return PyByteArray_FromStringAndSize(b + hl, (Py_ssize_t)(8 * n));
+}
+
 /* torque_one(plan, q, qd, qdd, rigid) -> bytearray of n doubles, or None when any argument is not a finite
  * float64 vector of n, or a position is outside an "error" axis: the caller's general path names it. */
 static PyObject *py_torque_one(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
@@ -608,6 +626,7 @@ static PyMethodDef methods[] = {
     {"packed", (PyCFunction)(void (*)(void))py_packed, METH_FASTCALL, "packed(plan, q, out)"},
     {"torque_wire", (PyCFunction)(void (*)(void))py_torque_wire, METH_FASTCALL, "torque_wire(plan, payload)"},
     {"pack_state", (PyCFunction)(void (*)(void))py_pack_state, METH_FASTCALL, "pack_state(n, q, qd, qdd)"},
+    {"reply_tau", (PyCFunction)(void (*)(void))py_reply_tau, METH_FASTCALL, "reply_tau(body, head, n)"},
     {"torque_one", (PyCFunction)(void (*)(void))py_torque_one, METH_FASTCALL, "torque_one(plan, q, qd, qdd, rigid)"},
     {"torque_rows", (PyCFunction)(void (*)(void))py_torque_rows, METH_FASTCALL,
      "torque_rows(plan, states, tau, rigid)"},

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from collections.abc import Sequence
@@ -11,7 +12,7 @@ import numpy.typing as npt
 import zenoh
 
 from . import wire
-from ._compiled import pack_state
+from ._compiled import pack_state, reply_tau
 from ._states import as_batch, as_states, stacked_states
 from .config import zenoh_config
 from .drives import Drives
@@ -21,6 +22,7 @@ from .table import Terms
 __all__ = ["Client"]
 
 _BINARY = zenoh.Encoding.ZENOH_SERIALIZED
+_F8_FROM = functools.partial(np.frombuffer, dtype=np.dtype("<f8"))  # a writable array over a bytearray
 
 
 def _as_list(v: str | Sequence[str] | None) -> list[str] | None:
@@ -92,6 +94,7 @@ class Client:
                 k: session.declare_querier(f"csm/{robot}/{k}", timeout=self.timeout)
                 for k in ("torque", "terms", "info")
             }
+            self._torque_querier = self._queriers["torque"]
             self._wait_for_server()
             self.meta = self.info()
         except BaseException:
@@ -139,10 +142,22 @@ class Client:
                 f"reply from table {checksum} but the client pinned {self.pinned} for robot {self.robot!r}"
             )
 
-    def _get(self, kind: str, payload: bytes | None, encoding=None, parameters: str | None = None) -> bytes:
-        t0 = time.monotonic()
+    def _get(
+        self,
+        kind: str,
+        payload: bytes | None,
+        encoding=None,
+        parameters: str | None = None,
+        *,
+        tried: int = 0,
+        t0: float | None = None,
+    ) -> bytes:
+        """The reply body of a query, after ``tried`` attempts already made since ``t0`` (monotonic [s])."""
+        t0 = time.monotonic() if t0 is None else t0
         querier = self._queriers[kind]
-        for attempt in range(self.retries + 1):
+        if 0 < tried <= self.retries:
+            self._await_route(querier)
+        for attempt in range(tried, self.retries + 1):
             try:
                 for reply in querier.get(payload=payload, encoding=encoding, parameters=parameters):
                     ok = reply.ok
@@ -152,16 +167,19 @@ class Client:
             except zenoh.ZError as e:
                 raise ServiceError(f"query csm/{self.robot}/{kind} failed: {e}") from e
             if attempt < self.retries:
-                self.retried += 1
-                # No reply: the server went away, or its route is being replaced. Wait for a route.
-                deadline = time.monotonic() + self.timeout
-                while not querier.matching_status.matching and time.monotonic() < deadline:
-                    time.sleep(0.001)
+                self._await_route(querier)
         waited = time.monotonic() - t0
         raise QueryTimeoutError(
             f"no reply from csm/{self.robot}/{kind} after {waited:.3f} s "
             f"({self.retries + 1} attempt(s), timeout {self.timeout:g} s each)"
         )
+
+    def _await_route(self, querier) -> None:
+        """Before a retry: the server went away, or its route is being replaced. Wait for a route."""
+        self.retried += 1
+        deadline = time.monotonic() + self.timeout
+        while not querier.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.001)
 
     def info(self) -> dict:
         """The server's metadata for this robot: table header, checksum, server and recorder health."""
@@ -189,8 +207,22 @@ class Client:
         """
         payload = pack_state(self.dof, q, qd, qdd)  # one finite float64 state, packed in C
         if payload is not None:
-            body = self._get("torque", payload, _BINARY, "rigid=true" if rigid else None)
-            return self._torque_reply(body)
+            if rigid:
+                return self._torque_reply(self._get("torque", payload, _BINARY, "rigid=true"))
+            # The control-loop case, in as few Python steps as possible: one query, and the reply's tau
+            # taken in C when it comes from the known table. Anything else goes the general way.
+            t0 = time.monotonic()
+            try:
+                for reply in self._torque_querier.get(payload=payload, encoding=_BINARY):
+                    ok = reply.ok
+                    if ok is None:
+                        raise RemoteError(reply.err.payload.to_string())
+                    body = ok.payload.to_bytes()
+                    tau = reply_tau(body, self._reply_head, self.dof)
+                    return _F8_FROM(tau) if tau is not None else self._torque_reply(body)
+            except zenoh.ZError as e:
+                raise ServiceError(f"query csm/{self.robot}/torque failed: {e}") from e
+            return self._torque_reply(self._get("torque", payload, _BINARY, tried=1, t0=t0))
         s = stacked_states(q, qd, qdd, self.dof)
         if s is not None:
             single = s.ndim == 2
