@@ -202,11 +202,14 @@ class Plan:
 
         Returns ``None`` for anything but a well-formed, finite, in-range one-state query.
         """
-        return _kernel.torque_wire(self.header, payload)
+        return _kernel.torque_wire(self.header, b"", payload)
 
-    def torque_wire_fn(self):
-        """:meth:`torque_wire` bound to this plan as a C-level partial (no Python frame per call)."""
-        return functools.partial(_kernel.torque_wire, self.header)
+    def torque_wire_fn(self, head: bytes = b""):
+        """:meth:`torque_wire` bound to this plan as a C-level partial (no Python frame per call).
+
+        The callable returns ``head`` and then tau, or ``None``.
+        """
+        return functools.partial(_kernel.torque_wire, self.header, bytes(head))
 
     def torque_one(self, q, qd, qdd, rigid: bool) -> np.ndarray | None:
         """Joint torques of one state given as finite float64 vectors of ``n``; ``None`` for anything else."""

@@ -474,20 +474,20 @@ static PyObject *py_torque_rows(PyObject *self, PyObject *const *args, Py_ssize_
     return result(rc, bad_state, bad_axis);
 }
 
-/* torque_wire(plan, payload) -> bytes or None.
+/* torque_wire(plan, head, payload) -> bytes or None.
  * payload: a one-state binary torque query as it arrives (LEB128 count 3n, then 3n little-endian doubles).
- * Returns tau as n little-endian doubles, or None when the payload is anything else, not finite, or out of a
- * table range: the caller's general path then names the problem. */
+ * Returns head (bytes) followed by tau as n little-endian doubles, or None when the payload is anything else,
+ * not finite, or out of a table range: the caller's general path then names the problem. */
 static PyObject *py_torque_wire(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
-    if (nargs != 2) {
-        PyErr_SetString(PyExc_TypeError, "torque_wire(plan, payload)");
+    if (nargs != 3 || !PyBytes_Check(args[1])) {
+        PyErr_SetString(PyExc_TypeError, "torque_wire(plan, head: bytes, payload)");
         return NULL;
     }
     Py_buffer pl, raw;
     const int64_t *h = get_plan(args[0], &pl);
     if (!h) return NULL;
-    if (PyObject_GetBuffer(args[1], &raw, PyBUF_C_CONTIGUOUS) < 0) {
+    if (PyObject_GetBuffer(args[2], &raw, PyBUF_C_CONTIGUOUS) < 0) {
         PyBuffer_Release(&pl);
         return NULL;
     }
@@ -506,7 +506,12 @@ static PyObject *py_torque_wire(PyObject *self, PyObject *const *args, Py_ssize_
         goto done;
     }
     if (rc) goto none;
-    res = PyBytes_FromStringAndSize((const char *)tau, (Py_ssize_t)(sizeof(double) * (size_t)n));
+    Py_ssize_t hl = PyBytes_GET_SIZE(args[1]), tl = (Py_ssize_t)(sizeof(double) * (size_t)n);
+    res = PyBytes_FromStringAndSize(NULL, hl + tl);
+    if (res) {
+        memcpy(PyBytes_AS_STRING(res), PyBytes_AS_STRING(args[1]), (size_t)hl);
+        memcpy(PyBytes_AS_STRING(res) + hl, tau, (size_t)tl);
+    }
     goto done;
 none:
     Py_INCREF(Py_None);
@@ -624,7 +629,7 @@ static PyObject *py_packed(PyObject *self, PyObject *const *args, Py_ssize_t nar
 static PyMethodDef methods[] = {
     {"torque", (PyCFunction)(void (*)(void))py_torque, METH_FASTCALL, "torque(plan, q, qd, qdd, tau, rigid)"},
     {"packed", (PyCFunction)(void (*)(void))py_packed, METH_FASTCALL, "packed(plan, q, out)"},
-    {"torque_wire", (PyCFunction)(void (*)(void))py_torque_wire, METH_FASTCALL, "torque_wire(plan, payload)"},
+    {"torque_wire", (PyCFunction)(void (*)(void))py_torque_wire, METH_FASTCALL, "torque_wire(plan, head, payload)"},
     {"pack_state", (PyCFunction)(void (*)(void))py_pack_state, METH_FASTCALL, "pack_state(n, q, qd, qdd)"},
     {"reply_tau", (PyCFunction)(void (*)(void))py_reply_tau, METH_FASTCALL, "reply_tau(body, head, n)"},
     {"torque_one", (PyCFunction)(void (*)(void))py_torque_one, METH_FASTCALL, "torque_one(plan, q, qd, qdd, rigid)"},

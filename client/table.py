@@ -381,13 +381,17 @@ class Table:
         """
         return self._plan.torque_wire(payload) if self._plan is not None else None
 
-    def wire_evaluator(self):
+    def wire_evaluator(self, head: bytes = b""):
         """:meth:`torque_wire` as one compiled call, with no Python frame in between.
 
+        Args:
+            head: bytes the result starts with, before tau (a reply's encoded checksum and count).
+
         Returns:
-            A callable from payload to tau bytes (or ``None``), or ``None`` without the compiled evaluator.
+            A callable from payload to ``head`` plus tau bytes (or ``None``, as :meth:`torque_wire`), or
+            ``None`` without the compiled evaluator.
         """
-        return self._plan.torque_wire_fn() if self._plan is not None else None
+        return self._plan.torque_wire_fn(head) if self._plan is not None else None
 
     @classmethod
     def from_arrays(cls, meta: dict, tensors: dict[str, np.ndarray], compiled: bool | None = None) -> Table:

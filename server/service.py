@@ -67,7 +67,7 @@ class RobotService:
         # A one-state torque reply is these bytes, then tau.
         self._reply_head = self._checksum_wire + wire.encode_floats(np.zeros(table.dof))[: -8 * table.dof]
         one_state_fits = self.limits.max_payload >= 1 + 24 * table.dof and self.limits.max_batch >= 1
-        self._wire = table.wire_evaluator() if one_state_fits else None
+        self._wire = table.wire_evaluator(self._reply_head) if one_state_fits else None
         self._extra_info = extra_info
         self._queryables = [
             session.declare_queryable(f"{self.prefix}/{kind}", self._handler(kind), complete=True)
@@ -110,7 +110,7 @@ class RobotService:
 
         if kind != "torque" or self._wire is None:
             return handle
-        evaluate, head, submit = self._wire, self._reply_head, self.recorder.submit if self.recorder else None
+        reply_for, submit = self._wire, self.recorder.submit if self.recorder else None
         time_ns = time.time_ns
 
         # The common case, one binary state and no parameters, in as few Python steps as possible: each step
@@ -120,28 +120,29 @@ class RobotService:
             received = time_ns()
             with query:
                 payload = query.payload
-                tau = None
+                body = None
                 if payload is not None and query.encoding == _BINARY and query.parameters.is_empty():
                     raw = payload.to_bytes()
-                    tau = evaluate(raw)  # None unless one finite, in-range state
-                if tau is None:
+                    body = reply_for(raw)  # None unless one finite, in-range state
+                if body is None:
                     record = self._answer(kind, key, query, received)
                 else:
-                    query.reply(key, head + tau, encoding=_BINARY)
+                    query.reply(key, body, encoding=_BINARY)
                     self.served += 1
                     record = None
                     if submit is not None:
                         replied = time_ns()
-            if tau is not None:
+            if body is not None:
                 if submit is not None:  # the record is built on the recorder thread
-                    submit((self._fast_record, (key, raw, tau, received, replied)))
+                    submit((self._fast_record, (key, raw, body, received, replied)))
             elif record is not None:
                 self.recorder.submit(record)
 
         return handle_torque
 
-    def _fast_record(self, key, raw: bytes, tau: bytes, received: int, replied: int) -> dict:
+    def _fast_record(self, key, raw: bytes, body: bytes, received: int, replied: int) -> dict:
         n = self.table.dof
+        tau = body[len(self._reply_head) :]
         states = np.frombuffer(raw, dtype="<f8", count=3 * n, offset=1).reshape(1, 3, n)
         record = {
             "request": {"q": states[:, 0], "qd": states[:, 1], "qdd": states[:, 2], "rigid": False},

@@ -129,10 +129,25 @@ def test_torque_straight_from_the_wire(puma_table, tmp_path):
     for bad in (good[:-1], good + b"\0", nan, two, b"", b"\x12", bytes([17]) + good[1:]):
         assert fast.torque_wire(bad) is None
     assert ref.torque_wire(good) is None  # the numpy reference has no wire path
+    assert ref.wire_evaluator() is None
+    reply_for = fast.wire_evaluator(b"head")
+    assert reply_for(good) == b"head" + fast.torque_wire(good)
+    assert reply_for(nan) is None
     build_table(load_urdf(TEST_DATA / "tiny.urdf"), tmp_path / "t.csm", workers=1, verify_samples=20)
     tiny = open_table(tmp_path / "t.csm")
     out = wire.encode_torque_request(np.array([[0.1, 0.5]]), np.zeros((1, 2)), np.zeros((1, 2)))
     assert tiny.torque_wire(out) is None  # slide 0.5 is outside [-0.1, 0.3]
+
+
+def test_one_state_reply_unpacking():
+    from client._compiled import reply_tau
+
+    head, tau = b"\x07sha256:\x06", np.arange(6.0)
+    got = reply_tau(head + tau.tobytes(), head, 6)
+    assert isinstance(got, bytearray) and np.array_equal(np.frombuffer(got), tau)
+    body = head + tau.tobytes()
+    for bad in (body[:-1], body + b"\0", b"\x08" + body[1:], bytearray(body)):
+        assert reply_tau(bad, head, 6) is None
 
 
 def test_one_state_packing_matches_the_codec():
