@@ -67,10 +67,16 @@ class Proc:
         self.p.stdout.close()
 
 
+# Set by main: "compact" runs every process (this one, the servers, the echo) on Zenoh's compact runtime,
+# "zenoh" runs them all on Zenoh's default threads. Both sides of every ratio always run the same one.
+ZENOH_RUNTIME = "compact"
+
+
 def _server(table: Path, record_dir: Path | None = None) -> tuple[Proc, str]:
     """A csm server process on a free loopback port, and its endpoint."""
     ep = f"tcp/127.0.0.1:{_port()}"
     extra = ["--record", str(record_dir)] if record_dir else []
+    extra += ["--zenoh-runtime", ZENOH_RUNTIME]
     args = ["server", str(table), "--listen", ep, "--no-multicast-scouting", "--log-level", "WARNING", *extra]
     return Proc(args), ep
 
@@ -322,7 +328,14 @@ def _seven_dof() -> Path | None:
 
 def report(res: dict) -> str:
     rt = res["round_trip"]
-    lines = ["## csm benchmark", "", "| measure | csm | baseline | ratio |", "|---|---|---|---|"]
+    lines = [
+        "## csm benchmark",
+        "",
+        f"Zenoh runtime of every process: {res.get('zenoh_runtime', 'unknown')}",
+        "",
+        "| measure | csm | baseline | ratio |",
+        "|---|---|---|---|",
+    ]
     lines.append(
         f"| round trip p50, one state | {rt['csm']['p50_us']:.0f} us | echo {rt['echo']['p50_us']:.0f} us | "
         f"{rt['p50_ratio']:.2f} |"
@@ -376,12 +389,30 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=60.0, help="duration of the paced recording run")
     p.add_argument("--rate", type=float, default=1000.0, help="rate of the paced recording run [Hz]")
     p.add_argument("--json", type=Path, help="write the results as JSON")
+    p.add_argument(
+        "--zenoh-runtime",
+        choices=("compact", "zenoh"),
+        default="compact",
+        help="Zenoh threads of every process in the run: one worker (compact, as the server runs by "
+        "default) or Zenoh's default",
+    )
     args = p.parse_args(argv)
+    global ZENOH_RUNTIME
+    ZENOH_RUNTIME = args.zenoh_runtime
+    if args.zenoh_runtime == "compact":
+        from client import use_compact_runtime
+
+        use_compact_runtime()  # this process and, inherited, the echo
+    elif os.environ.get("ZENOH_RUNTIME"):
+        p.error("--zenoh-runtime zenoh needs ZENOH_RUNTIME unset")
     if args.quick:
         args.count, args.seconds = min(args.count, 300), min(args.seconds, 1.0)
     from tablegen import build_table, load_urdf
 
-    res: dict = {"machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]}}
+    res: dict = {
+        "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]},
+        "zenoh_runtime": os.environ.get("ZENOH_RUNTIME", "zenoh's default"),
+    }
     with tempfile.TemporaryDirectory() as d:
         work = Path(d)
         robot = load_urdf(PUMA)

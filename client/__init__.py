@@ -4,7 +4,7 @@ This package needs numpy, eclipse-zenoh and mcap; it never imports Pinocchio.
 """
 
 from .client import Client
-from .config import zenoh_config
+from .config import COMPACT_RUNTIME, use_compact_runtime, zenoh_config
 from .drives import Drives
 from .errors import (
     ChecksumMismatchError,
@@ -26,6 +26,7 @@ from .replay import RecordingFile, ReplayReport, iter_records, replay
 from .table import FORMAT, FORMAT_VERSION, Joint, Table, TermGroup, Terms, open_table, write_table
 
 __all__ = [
+    "COMPACT_RUNTIME",
     "FORMAT",
     "FORMAT_VERSION",
     "RULES",
@@ -54,6 +55,7 @@ __all__ = [
     "iter_records",
     "open_table",
     "replay",
+    "use_compact_runtime",
     "write_table",
     "zenoh_config",
 ]

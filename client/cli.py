@@ -43,7 +43,9 @@ def _add_session_args(p: argparse.ArgumentParser, robot_required: bool = True) -
 
 def _client(args: argparse.Namespace):
     from .client import Client
+    from .config import use_compact_runtime
 
+    use_compact_runtime()
     return Client(
         args.robot,
         args.connect,

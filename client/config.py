@@ -3,12 +3,34 @@
 from __future__ import annotations
 
 import json
+import os
 
 import zenoh
 
 from .errors import ConfigError
 
-__all__ = ["zenoh_config"]
+__all__ = ["COMPACT_RUNTIME", "use_compact_runtime", "zenoh_config"]
+
+#: Zenoh's runtimes (acceptor, receive, transmit, network, application) on one worker thread, in the RON
+#: syntax of the ``ZENOH_RUNTIME`` environment variable. A one-state query then costs no thread hand-off
+#: inside Zenoh on either side; see the README's Performance section for what it changes.
+COMPACT_RUNTIME = (
+    "(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), rx: (handover: app), "
+    "net: (handover: app))"
+)
+
+
+def use_compact_runtime() -> bool:
+    """Run this process's Zenoh on one worker thread (:data:`COMPACT_RUNTIME`), unless already configured.
+
+    Zenoh reads ``ZENOH_RUNTIME`` when the process opens its first session, so call this before that. An
+    existing ``ZENOH_RUNTIME`` is left as it is.
+
+    Returns:
+        Whether the compact runtime is what this process's ``ZENOH_RUNTIME`` now says.
+    """
+    os.environ.setdefault("ZENOH_RUNTIME", COMPACT_RUNTIME)
+    return os.environ["ZENOH_RUNTIME"] == COMPACT_RUNTIME
 
 
 def zenoh_config(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import faulthandler
 import logging
+import os
 import signal
 import sys
 import time
@@ -12,7 +13,7 @@ from pathlib import Path
 
 import zenoh
 
-from client.config import zenoh_config
+from client.config import use_compact_runtime, zenoh_config
 from client.errors import ConfigError as ClientConfigError
 from client.errors import TableError
 from client.table import open_table
@@ -53,6 +54,13 @@ def parser() -> argparse.ArgumentParser:
         type=int,
         default=Limits.max_payload,
         help=f"query payload bytes ({Limits.max_payload})",
+    )
+    p.add_argument(
+        "--zenoh-runtime",
+        choices=("compact", "zenoh"),
+        default="compact",
+        help="Zenoh's threads: compact, one worker (default), or zenoh's own default; an environment "
+        "variable ZENOH_RUNTIME takes precedence",
     )
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return p
@@ -114,6 +122,9 @@ def serve(args: argparse.Namespace, stop: StopFlag) -> int:
                 flush_seconds=args.flush_ms / 1e3,
             )
         )
+    if args.zenoh_runtime == "compact":
+        use_compact_runtime()  # before the first session: Zenoh reads it then
+    log.debug("Zenoh runtime: %s", os.environ.get("ZENOH_RUNTIME", "zenoh's default"))
     started = time.time()
     try:
         session = zenoh.open(conf)

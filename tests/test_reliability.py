@@ -234,7 +234,8 @@ def test_every_way_of_stopping_ends_the_process(puma_table, tmp_path):
 LOAD_CLIENT = """
 import json, sys, time
 import numpy as np
-from client import Client
+from client import Client, use_compact_runtime
+use_compact_runtime()  # as the README advises for controllers
 endpoint, seconds = sys.argv[1], float(sys.argv[2])
 lat, errors = [], 0
 with Client("puma560", endpoint, multicast_scouting=False, timeout=1.0) as c:
@@ -272,9 +273,10 @@ def test_eight_clients_at_1khz(server_factory, puma_table):
     errors = sum(r["errors"] for r in results)
     p50 = np.median([r["p50"] for r in results]) * 1e6
     p99 = max(r["p99"] for r in results) * 1e6
+    slowest = min(r["n"] for r in results) / seconds
     print(
         f"load: 8 clients x {seconds:g} s: {sum(r['n'] for r in results)} queries, {errors} errors, "
-        f"p50 {p50:.0f} us, worst client p99 {p99:.0f} us"
+        f"p50 {p50:.0f} us, worst client p99 {p99:.0f} us, slowest client {slowest:.0f} Hz"
     )
     assert errors == 0
     assert all(r["n"] > 0.5 * 1000 * seconds for r in results)

@@ -1,8 +1,10 @@
 """Server and client as real processes on loopback Zenoh, with recording and replay."""
 
 import json
+import os
 import signal
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -290,3 +292,40 @@ def test_payload_limit_applies_to_one_state_queries(server_factory, puma_table):
         pytest.raises(RemoteError, match="payload is 145 bytes, more than the limit of 100"),
     ):
         c.torque(np.zeros(6), np.zeros(6), np.zeros(6))
+
+
+def _thread_names(pid: int) -> list[str]:
+    tasks = Path(f"/proc/{pid}/task")
+    return sorted((t / "comm").read_text().strip() for t in tasks.iterdir())
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs /proc")
+@pytest.mark.parametrize(
+    ("runtime", "compact"),
+    [([], True), (["--zenoh-runtime", "compact"], True), (["--zenoh-runtime", "zenoh"], False)],
+)
+def test_server_runs_zenoh_on_one_worker_unless_asked(
+    server_factory, puma_table, monkeypatch, runtime, compact
+):
+    monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
+    server = server_factory([puma_table], extra=runtime)
+    with connect(server) as c:
+        tau = c.torque(np.zeros(6), np.zeros(6), np.zeros(6))
+    np.testing.assert_allclose(tau, open_table(puma_table).torque(np.zeros(6), np.zeros(6), np.zeros(6)))
+    pools = ("app", "acc", "rx", "tx", "net")
+    zenoh_threads = [n for n in _thread_names(server.proc.pid) if n.split("-")[0] in pools]
+    if compact:  # every runtime hands over to "app" (whose blocking pool may add threads of that name)
+        assert zenoh_threads and all(n.startswith("app-") for n in zenoh_threads), zenoh_threads
+    else:
+        assert {"rx-0", "tx-0"} <= set(zenoh_threads)
+
+
+def test_an_explicit_zenoh_runtime_wins(monkeypatch):
+    from client import COMPACT_RUNTIME, use_compact_runtime
+
+    monkeypatch.setenv("ZENOH_RUNTIME", "(app: (worker_threads: 2))")
+    assert use_compact_runtime() is False
+    assert os.environ["ZENOH_RUNTIME"] == "(app: (worker_threads: 2))"
+    monkeypatch.delenv("ZENOH_RUNTIME")
+    assert use_compact_runtime() is True
+    assert os.environ["ZENOH_RUNTIME"] == COMPACT_RUNTIME
