@@ -94,76 +94,101 @@ def _session(endpoint: str):
     return zenoh.open(zenoh_config(mode="peer", connect=[endpoint], multicast_scouting=False))
 
 
-def _echo_latencies(endpoint: str, payload: bytes, count: int) -> list[float]:
-    import zenoh
-
-    with _session(endpoint) as s, s.declare_querier("bench/echo", timeout=5) as q:
-        while not q.matching_status.matching:
-            time.sleep(0.01)
-        out = []
-        for _ in range(count):
-            t0 = time.perf_counter()
-            for r in q.get(payload=payload, encoding=zenoh.Encoding.ZENOH_SERIALIZED):
-                r.ok.payload.to_bytes()
-                break
-            out.append(time.perf_counter() - t0)
-        return out
-
-
-def _rate(fn, count: int) -> float:
-    """Queries per second of back-to-back queries (the loop only, not the session set-up)."""
-    lat = fn(count)
-    return len(lat) / float(np.sum(lat))
-
-
-def _csm_latencies(endpoint: str, count: int, batch: int = 1, seed: int = 0) -> list[float]:
+def _client(endpoint: str):
     from client import Client
 
+    return Client("puma560", endpoint, multicast_scouting=False, timeout=5)
+
+
+def _echo_queries(querier, payload: bytes, count: int) -> list[float]:
+    """Latencies [s] of ``count`` back-to-back echo queries."""
+    import zenoh
+
+    out = []
+    for _ in range(count):
+        t0 = time.perf_counter()
+        for r in querier.get(payload=payload, encoding=zenoh.Encoding.ZENOH_SERIALIZED):
+            r.ok.payload.to_bytes()
+            break
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def _csm_queries(client, count: int, batch: int = 1, seed: int = 0) -> list[float]:
+    """Latencies [s] of ``count`` back-to-back torque queries of ``batch`` states (1: a vector)."""
     rng = np.random.default_rng(seed)
     shape = (batch, 6) if batch > 1 else (6,)
     q, qd, qdd = (rng.uniform(-1, 1, shape) for _ in range(3))
-    with Client("puma560", endpoint, multicast_scouting=False, timeout=5) as c:
-        out = []
-        for _ in range(count):
+    out = []
+    for _ in range(count):
+        t0 = time.perf_counter()
+        client.torque(q, qd, qdd)
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def _interleaved(sides: dict, count: int, blocks: int = 20) -> tuple[dict, dict]:
+    """Run each side's queries in alternating blocks on open sessions, so that drifts in the machine's
+    speed hit every side alike.
+
+    Args:
+        sides: name -> ``fn(k, seed)`` that runs ``k`` back-to-back queries and returns their latencies.
+
+    Returns:
+        Latencies [s] per side, and back-to-back queries per second per side (wall time of the blocks).
+    """
+    for fn in sides.values():
+        fn(50, 0)  # warm up
+    lat: dict = {k: [] for k in sides}
+    wall = dict.fromkeys(sides, 0.0)
+    block = max(20, count // blocks)
+    for i in range(0, count, block):
+        for name, fn in sides.items():
             t0 = time.perf_counter()
-            c.torque(q, qd, qdd)
-            out.append(time.perf_counter() - t0)
-        return out
+            lat[name] += fn(block, i)
+            wall[name] += time.perf_counter() - t0
+    return lat, {k: len(lat[k]) / wall[k] for k in sides}
 
 
-def round_trip(table: Path, count: int, record_dir: Path | None = None) -> dict:
-    """Interleaved blocks of csm and echo queries, so that machine noise hits both alike."""
+def round_trip(table: Path, count: int) -> dict:
+    """One-state round trips and throughput against the echo, batches, and four concurrent clients."""
     from client import wire
 
     ep_e = f"tcp/127.0.0.1:{_port()}"
-    server, ep_s = _server(table, record_dir)
+    server, ep_s = _server(table)
     z = np.zeros((1, 6))
     request = wire.encode_torque_request(z, z, z)
     reply_len = len(wire.encode_torque_reply("sha256:" + "0" * 64, np.zeros(6)))
     echo = Proc(["bench.echo", "--listen", ep_e, "--reply-bytes", str(reply_len)])
     try:
-        csm, bare = [], []
-        _csm_latencies(ep_s, 50), _echo_latencies(ep_e, request, 50)  # warm up
-        block = max(50, count // 10)
-        for i in range(0, count, block):
-            csm += _csm_latencies(ep_s, block, seed=i)
-            bare += _echo_latencies(ep_e, request, block)
-        result = {
-            "csm": _pct(csm),
-            "echo": _pct(bare),
-            "request_bytes": len(request),
-            "reply_bytes": reply_len,
-        }
-        result["p50_ratio"] = result["csm"]["p50_us"] / result["echo"]["p50_us"]
-        result["p99_ratio"] = result["csm"]["p99_us"] / result["echo"]["p99_us"]
-        csm_rate = _rate(lambda k: _csm_latencies(ep_s, k), count)
-        echo_rate = _rate(lambda k: _echo_latencies(ep_e, request, k), count)
-        result["throughput"] = {"csm_qps": csm_rate, "echo_qps": echo_rate, "ratio": csm_rate / echo_rate}
-        batches = {}
-        for b in (1, 10, 100, 1000):
-            lat = _csm_latencies(ep_s, max(20, count // (10 * b) + 20), batch=b)
-            batches[str(b)] = {"states_per_s": b / float(np.mean(lat)), "p50_us": _pct(lat)["p50_us"]}
-        result["batches"] = batches
+        with _client(ep_s) as c, _session(ep_e) as s, s.declare_querier("bench/echo", timeout=5) as eq:
+            while not eq.matching_status.matching:
+                time.sleep(0.01)
+            lat, rate = _interleaved(
+                {
+                    "csm": lambda k, seed: _csm_queries(c, k, seed=seed),
+                    "echo": lambda k, seed: _echo_queries(eq, request, k),
+                },
+                count,
+            )
+            result = {
+                "csm": _pct(lat["csm"]),
+                "echo": _pct(lat["echo"]),
+                "request_bytes": len(request),
+                "reply_bytes": reply_len,
+            }
+            result["p50_ratio"] = result["csm"]["p50_us"] / result["echo"]["p50_us"]
+            result["p99_ratio"] = result["csm"]["p99_us"] / result["echo"]["p99_us"]
+            result["throughput"] = {
+                "csm_qps": rate["csm"],
+                "echo_qps": rate["echo"],
+                "ratio": rate["csm"] / rate["echo"],
+            }
+            batches = {}
+            for b in (1, 10, 100, 1000):
+                bl = _csm_queries(c, max(20, count // (10 * b) + 20), batch=b)
+                batches[str(b)] = {"states_per_s": b / float(np.mean(bl)), "p50_us": _pct(bl)["p50_us"]}
+            result["batches"] = batches
         result["concurrent"] = _concurrent(ep_s, 4, max(200, count // 2))
         return result
     finally:
@@ -175,7 +200,8 @@ def _concurrent(endpoint: str, clients: int, count: int) -> list[dict]:
     results: list[dict] = [{} for _ in range(clients)]
 
     def run(i: int) -> None:
-        results[i] = _pct(_csm_latencies(endpoint, count, seed=i))
+        with _client(endpoint) as c:
+            results[i] = _pct(_csm_queries(c, count, seed=i))
 
     threads = [threading.Thread(target=run, args=(i,)) for i in range(clients)]
     for t in threads:
@@ -186,20 +212,30 @@ def _concurrent(endpoint: str, clients: int, count: int) -> list[dict]:
 
 
 def recording(table: Path, count: int, rate_hz: float, seconds: float) -> dict:
-    """Round trip with recording on and off (interleaved runs), then records lost at a fixed rate."""
-    from client import Client, replay
+    """Round trip with recording on and off (two servers, interleaved), then records lost at a fixed rate."""
     from client import open_table as ot
+    from client import replay
 
-    off_p50, on_p50 = [], []
     with tempfile.TemporaryDirectory() as d:
-        for k in range(5):  # alternate, so that drifts in the machine's speed hit both alike
-            off_p50.append(round_trip_only(table, count, None))
-            on_p50.append(round_trip_only(table, count, Path(d) / f"r{k}"))
+        off, ep_off = _server(table)
+        on, ep_on = _server(table, Path(d) / "on")
+        try:
+            with _client(ep_off) as c_off, _client(ep_on) as c_on:
+                lat, _ = _interleaved(
+                    {
+                        "off": lambda k, seed: _csm_queries(c_off, k, seed=seed),
+                        "on": lambda k, seed: _csm_queries(c_on, k, seed=seed),
+                    },
+                    count,
+                )
+        finally:
+            off.stop()
+            on.stop()
         rec = Path(d) / "paced"
         server, ep = _server(table, rec)
         sent = 0
         try:
-            with Client("puma560", ep, multicast_scouting=False, timeout=5) as c:
+            with _client(ep) as c:
                 period = 1.0 / rate_hz
                 t_next = time.perf_counter()
                 t_end = t_next + seconds
@@ -214,26 +250,17 @@ def recording(table: Path, count: int, rate_hz: float, seconds: float) -> dict:
             server.stop()
         report = replay([rec], ot(table))
         recorded = report.compared
-    off, on = float(np.median(off_p50)), float(np.median(on_p50))
+    p_off, p_on = _pct(lat["off"])["p50_us"], _pct(lat["on"])["p50_us"]
     return {
-        "p50_off_us": off,
-        "p50_on_us": on,
-        "overhead": on / off - 1.0,
+        "p50_off_us": p_off,
+        "p50_on_us": p_on,
+        "overhead": p_on / p_off - 1.0,
         "rate_hz": rate_hz,
         "seconds": seconds,
         "sent": sent,
         "recorded": recorded,
         "lost": sent - recorded,
     }
-
-
-def round_trip_only(table: Path, count: int, record_dir: Path | None) -> float:
-    server, ep = _server(table, record_dir)
-    try:
-        _csm_latencies(ep, 50)
-        return _pct(_csm_latencies(ep, count))["p50_us"]
-    finally:
-        server.stop()
 
 
 def in_process(tables: dict[str, Path], reps: int) -> dict:
@@ -420,7 +447,7 @@ def main(argv: list[str] | None = None) -> int:
         build_table(robot, exact, verify_samples=100)
         build_table(robot, grid, mode="grid", verify_samples=100)
         res["round_trip"] = round_trip(exact, args.count)
-        res["recording"] = recording(exact, max(200, args.count // 5), args.rate, args.seconds)
+        res["recording"] = recording(exact, args.count, args.rate, args.seconds)
         res["in_process"] = in_process({"exact": exact, "grid": grid}, 200 if args.quick else 20000)
         res["builds"] = builds(work, None if args.quick else _seven_dof())
     print(report(res))
