@@ -108,7 +108,8 @@ class Plan:
             ids = [axes.index(a) for a in g.axes]
             entries = np.ascontiguousarray(g.entries, dtype=np.int64)
             if "linear" in rules:
-                values = np.ascontiguousarray(g.values, dtype=np.float64)
+                single = g.values.dtype == np.float32  # read as stored: half the memory per lookup
+                values = np.ascontiguousarray(g.values, dtype=np.float32 if single else np.float64)
                 arrays = [values, entries]
                 nrows = 0
             else:
@@ -122,16 +123,16 @@ class Plan:
                 for c, (a, dg) in enumerate(zip(ids, digits, strict=True)):
                     factors[:, c] = a * maxp + dg
                 arrays = [vals, entries, np.ascontiguousarray(factors, dtype=np.int64), rowptr, cols]
-                nrows = len(rows)
+                nrows, single = len(rows), False
             self._keep.append(arrays)
             gstart.append(len(gi))
             gi += [offsets[g.quantity], len(g.entries), len(ids), *ids, nrows]
-            gptr.append([_addr(a) for a in arrays] + [0] * (5 - len(arrays)))
+            gptr.append([_addr(a) for a in arrays] + [0] * (5 - len(arrays)) + [int(single)])
             if nrows == 0:  # corners are formed for multilinear groups only
                 max_corners = max(max_corners, 2 ** len(g.axes))
         self.gi = np.array(gi or [0], dtype=np.int64)
         self.gstart = np.array(gstart or [0], dtype=np.int64)
-        self.gptr = np.array(gptr or [[0] * 5], dtype=np.uint64)
+        self.gptr = np.array(gptr or [[0] * 6], dtype=np.uint64)
         self.drives = np.ascontiguousarray(np.stack(table.drives), dtype=np.float64)
         self.n = n
         self.width = n + n * (n + 1) // 2 * (n + 1)

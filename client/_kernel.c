@@ -97,6 +97,7 @@ static int axis_weights(const double *ad, const int64_t *ai, double x, int64_t *
 }
 
 #define BLOCK 8
+#define CHUNK 8
 
 
 /* Scratch for one block of states. */
@@ -121,6 +122,39 @@ static void scratch_free(scratch_t *sc) {
     free(sc->wk);
     free(sc);
 }
+
+/* sum[i] = sum over the corners p of cw[p] * v[ci[p] * e + i], for i < e: entries in chunks held in registers
+ * across all corners, rather than a read-modify-write of the sums for every corner. */
+#if defined(__GNUC__) && defined(__x86_64__) && defined(__linux__) && defined(__has_attribute)
+#if __has_attribute(target_clones)
+/* one build for any x86-64, with a version for AVX2 and FMA picked at load time where the CPU has them */
+#define WIDE __attribute__((target_clones("arch=haswell", "default")))
+#endif
+#endif
+#ifndef WIDE
+#define WIDE
+#endif
+
+#define CORNER_SUMS(NAME, T)                                                                                  \
+    WIDE static void NAME(const T *v, int64_t e, const int64_t *ci, const double *cw, int64_t count, double *sum) { \
+        int64_t i = 0;                                                                                        \
+        for (; i + CHUNK <= e; i += CHUNK) {                                                                  \
+            double acc[CHUNK] = {0.0};                                                                        \
+            for (int64_t p = 0; p < count; p++) {                                                             \
+                const T *row = v + ci[p] * e + i;                                                             \
+                double wp = cw[p];                                                                            \
+                for (int k = 0; k < CHUNK; k++) acc[k] += wp * (double)row[k];                                \
+            }                                                                                                 \
+            for (int k = 0; k < CHUNK; k++) sum[i + k] = acc[k];                                              \
+        }                                                                                                     \
+        for (; i < e; i++) {                                                                                  \
+            double acc = 0.0;                                                                                 \
+            for (int64_t p = 0; p < count; p++) acc += cw[p] * (double)v[ci[p] * e + i];                     \
+            sum[i] = acc;                                                                                     \
+        }                                                                                                     \
+    }
+CORNER_SUMS(corner_sums_f64, double)
+CORNER_SUMS(corner_sums_f32, float)
 
 static void corners(const int64_t *h, int64_t d, const int64_t *points, const int64_t *widx, const double *ww,
                     const int64_t *wk, int64_t maxp, int64_t *cidx, double *cw, int64_t *count_out) {
@@ -147,7 +181,9 @@ static void corners(const int64_t *h, int64_t d, const int64_t *points, const in
 
 /* Packed coefficients of states q[0..m) (m <= BLOCK) into out[m][width].
  * gi + gstart[g]: ints [offset, E, d, axis_0, ..., axis_{d-1}, nrows] of group g.
- * groups + 5 g: pointers [values, entries, factors, rowptr, cols]. Multilinear groups (factors = 0) sum the
+ * groups + 6 g: [values, entries, factors, rowptr, cols, single]: pointers, then 1 when a multilinear group's
+ * values are float32 (stored so, to halve the memory a lookup reads) and 0 for float64. Multilinear groups
+ * (factors = 0) sum the
  * sample values at their corners; the others are sparse coefficient rows (CSR), each read once per block, whose
  * basis products are formed from the factors of that row alone. */
 static int eval_block(int64_t m, int64_t n, const double *q, int64_t n_axes, const double *axd, const int64_t *axi,
@@ -170,7 +206,7 @@ static int eval_block(int64_t m, int64_t n, const double *q, int64_t n_axes, con
     for (int64_t g = 0; g < n_groups; g++) {
         const int64_t *h = gi + gstart[g];
         int64_t offset = h[0], e = h[1], d = h[2];
-        const uint64_t *gp = groups + 5 * g;
+        const uint64_t *gp = groups + 6 * g;
         const double *v = (const double *)gp[0];
         const int64_t *ent = (const int64_t *)gp[1];
         const int64_t *factors = (const int64_t *)gp[2];
@@ -197,12 +233,12 @@ static int eval_block(int64_t m, int64_t n, const double *q, int64_t n_axes, con
                         sc->idx + s * max_corners, sc->w + s * max_corners, &count);
             for (int64_t s = 0; s < m; s++) {
                 double *sum = sc->sum + s * max_entries;
-                for (int64_t p = 0; p < count; p++) {
-                    double wp = sc->w[s * max_corners + p];
-                    if (wp == 0.0) continue;
-                    const double *row = v + sc->idx[s * max_corners + p] * e;
-                    for (int64_t i = 0; i < e; i++) sum[i] += wp * row[i];
-                }
+                const int64_t *ci = sc->idx + s * max_corners;
+                const double *cw = sc->w + s * max_corners;
+                if (gp[5])
+                    corner_sums_f32((const float *)gp[0], e, ci, cw, count, sum);
+                else
+                    corner_sums_f64(v, e, ci, cw, count, sum);
             }
         }
         for (int64_t s = 0; s < m; s++)

@@ -1,6 +1,6 @@
 """Offline table builder: samples G, J and C_i of a URDF with Pinocchio into one csm table file."""
 
-from .build import DEFAULT_POINTS, DEFAULT_TOLERANCE, BuildReport, build_table
+from .build import DEFAULT_POINTS, DEFAULT_TOLERANCE, DTYPES, BuildReport, build_table
 from .errors import BuildError, ModelError, TablegenError, VerificationError
 from .grid import MODES, detect_dependencies, plan_groups
 from .model import RobotModel, load_urdf
@@ -11,6 +11,7 @@ __all__ = [
     "DEFAULT_POINTS",
     "DEFAULT_QDD_MAX",
     "DEFAULT_TOLERANCE",
+    "DTYPES",
     "MODES",
     "BuildError",
     "BuildReport",

@@ -21,11 +21,13 @@ from .model import RobotModel
 from .sampler import Sampler, sample_points
 from .verify import VerifyResult, verify_table
 
-__all__ = ["DEFAULT_POINTS", "DEFAULT_TOLERANCE", "BuildReport", "build_table"]
+__all__ = ["DEFAULT_POINTS", "DEFAULT_TOLERANCE", "DTYPES", "BuildReport", "build_table"]
 
 DEFAULT_POINTS = 17
 # Declared tolerance, as a fraction of max(1, effort limit) per joint.
 DEFAULT_TOLERANCE = {"exact": 1e-9, "grid": 0.05}
+#: Sample storage types; float32 is for grid tables only.
+DTYPES = ("float64", "float32")
 
 
 class BuildReport(NamedTuple):
@@ -70,6 +72,7 @@ def build_table(
     workers: int | None = None,
     tolerance: float | None = None,
     extrapolate: str = "error",
+    dtype: str = "float64",
     verify_samples: int = 1000,
     seed: int = 0,
     progress: bool = False,
@@ -89,6 +92,9 @@ def build_table(
         extrapolate: what open (prismatic, or limited grid) axes do outside their range: ``error``
             (refuse), ``clamp`` (hold the end value) or ``extend`` (continue the interpolant; exact for
             exact-mode prismatic axes, whose coefficients are polynomials in the position).
+        dtype: storage of the samples, ``float64`` or (grid mode only) ``float32``, which halves the file and
+            the memory a lookup reads, and adds a rounding error of about 6e-8 of each entry's magnitude to an
+            interpolation error that is far larger. Exact tables are float64: that is what keeps them exact.
         verify_samples: random states checked against Pinocchio before writing.
         seed: seed of the dependency probe and the verification states.
         progress: show a progress bar on stderr.
@@ -100,6 +106,12 @@ def build_table(
     """
     if mode not in MODES:
         raise BuildError(f"mode {mode!r} not one of {MODES}")
+    if dtype not in DTYPES:
+        raise BuildError(f"dtype {dtype!r} not one of {DTYPES}")
+    if dtype == "float32" and mode != "grid":
+        raise BuildError(
+            f"dtype float32 is for grid tables; {mode} tables are float64, which keeps them exact"
+        )
     if verify_samples < 1:
         raise BuildError(f"verify_samples {verify_samples} must be at least 1")
     tol = DEFAULT_TOLERANCE[mode] if tolerance is None else float(tolerance)
@@ -129,7 +141,9 @@ def build_table(
             shape = tuple(a.points for a in axes)
             for p in group_plans:
                 cols = offsets["GJC".index(p.quantity)] + np.asarray(p.entries)
-                tensors[p.tensor] = np.ascontiguousarray(samples[:, cols].reshape(*shape, len(p.entries)))
+                tensors[p.tensor] = np.ascontiguousarray(
+                    samples[:, cols].reshape(*shape, len(p.entries)), dtype=dtype
+                )
     finally:
         if bar:
             bar.close()
@@ -142,7 +156,7 @@ def build_table(
         "dof": robot.dof,
         "joints": [dataclasses.asdict(j) for j in robot.joints],
         "gravity": [float(g) for g in robot.model.gravity.linear],
-        "dtype": "float64",
+        "dtype": dtype,
         "mode": mode,
         "terms": [
             {

@@ -58,6 +58,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         workers=args.workers,
         tolerance=args.tolerance,
         extrapolate=args.extrapolate,
+        dtype=args.dtype,
         verify_samples=args.verify_samples,
         seed=args.seed,
         progress=not args.no_progress,
@@ -211,6 +212,12 @@ def parser() -> argparse.ArgumentParser:
         choices=("error", "clamp", "extend"),
         default="error",
         help="outside a prismatic (or limited grid) axis: refuse (default), clamp, or extend",
+    )
+    b.add_argument(
+        "--dtype",
+        choices=("float64", "float32"),
+        default="float64",
+        help="sample storage; float32 halves a grid table and the memory a lookup reads (grid mode only)",
     )
     b.add_argument("--verify-samples", type=int, default=1000, help="random states checked before writing")
     b.add_argument("--seed", type=int, default=0)

@@ -59,6 +59,32 @@ def test_grid_table_including_its_nodes(puma_robot, tmp_path):
         fast.torque([0, -1.5, 0, 0, 0, 0], np.zeros(6), np.zeros(6))
 
 
+def test_float32_grid_table(puma_robot, tmp_path):
+    wide = build_table(puma_robot, tmp_path / "g64.csm", mode="grid", points=4, tolerance=1.0, workers=1)
+    narrow = build_table(
+        puma_robot, tmp_path / "g32.csm", mode="grid", points=4, tolerance=1.0, workers=1, dtype="float32"
+    )
+    assert narrow.nbytes * 2 == wide.nbytes
+    fast, ref = pair(tmp_path / "g32.csm")
+    assert fast.meta["dtype"] == "float32"
+    assert {g.values.dtype for g in fast.groups if g.axes} == {np.dtype("float32")}
+    q, qd, qdd = states(fast, 300, 1)
+    assert_same(fast, ref, q, qd, qdd)  # the kernel reads float32 as the reference does
+    full = open_table(tmp_path / "g64.csm")
+    tau64, tau32 = full.torque(q, qd, qdd), fast.torque(q, qd, qdd)
+    assert np.abs(tau32 - tau64).max() <= 1e-6 * max(1.0, np.abs(tau64).max())  # float32 rounding only
+    assert np.abs(narrow.verification.max_abs - wide.verification.max_abs).max() < 1e-4
+
+
+def test_float32_is_for_grid_tables_only(puma_robot, tmp_path):
+    from tablegen import BuildError
+
+    with pytest.raises(BuildError, match="float32 is for grid tables; exact tables are float64"):
+        build_table(puma_robot, tmp_path / "x.csm", workers=1, dtype="float32")
+    with pytest.raises(BuildError, match=r"dtype 'float16' not one of \('float64', 'float32'\)"):
+        build_table(puma_robot, tmp_path / "x.csm", mode="grid", workers=1, dtype="float16")
+
+
 @pytest.mark.parametrize("policy", ["error", "clamp", "extend"])
 def test_prismatic_policies(policy, tmp_path):
     build_table(
