@@ -276,16 +276,21 @@ def in_process(tables: dict[str, Path], reps: int) -> dict:
     q = rng.uniform(lo, hi, (1000, 6))  # within the joint limits, which grid tables cover
     qd, qdd = (rng.uniform(-1, 1, (1000, 6)) for _ in range(2))
 
-    def rnea_one():
+    def one_at_a_time(fn, count: int) -> float:
         t0 = time.perf_counter()
-        for i in range(reps):
-            pin.rnea(model, data, q[i % 1000], qd[i % 1000], qdd[i % 1000])
-        return (time.perf_counter() - t0) / reps
+        for i in range(count):
+            fn(q[i % 1000], qd[i % 1000], qdd[i % 1000])
+        return (time.perf_counter() - t0) / count
 
-    def rnea_batch():
+    def rnea(a, b, c):
+        return pin.rnea(model, data, a, b, c)
+
+    def rnea_batch() -> float:
+        return one_at_a_time(rnea, 1000)
+
+    def batch_of(t) -> float:
         t0 = time.perf_counter()
-        for i in range(1000):
-            pin.rnea(model, data, q[i], qd[i], qdd[i])
+        t.torque(q, qd, qdd)
         return (time.perf_counter() - t0) / 1000
 
     out = {}
@@ -295,16 +300,13 @@ def in_process(tables: dict[str, Path], reps: int) -> dict:
             if t.evaluator != evaluator:
                 continue
             n_one = reps if evaluator == "compiled" else max(50, reps // 20)
-            base_one = rnea_one()
-            t0 = time.perf_counter()
-            for i in range(n_one):
-                t.torque(q[i % 1000], qd[i % 1000], qdd[i % 1000])
-            one = (time.perf_counter() - t0) / n_one
-            base_batch = rnea_batch()
-            t0 = time.perf_counter()
-            t.torque(q, qd, qdd)
-            batch = (time.perf_counter() - t0) / 1000
+            base_one = one_at_a_time(rnea, reps)
+            one = one_at_a_time(t.torque, n_one)
+            # Batches alternate with rnea's, and the medians are compared, so that drifts hit both alike.
+            pairs = [(rnea_batch(), batch_of(t)) for _ in range(15 if evaluator == "compiled" else 3)]
+            base_batch, batch = (float(np.median(x)) for x in zip(*pairs, strict=True))
             out[f"{name}/{evaluator}"] = {
+                "max_error_Nm": float(max(t.meta["verification"]["max_abs"])),
                 "one_us": one * 1e6,
                 "rnea_one_us": base_one * 1e6,
                 "one_ratio": one / base_one,
@@ -380,8 +382,8 @@ def report(res: dict) -> str:
         lines.append(f"| states per second, batches of {b} | {v['states_per_s']:.0f} | | |")
     for name, v in res["in_process"].items():
         lines.append(
-            f"| in-process {name}, one state | {v['one_us']:.1f} us | rnea {v['rnea_one_us']:.2f} us | "
-            f"{v['one_ratio']:.1f} |"
+            f"| in-process {name}, one state (max error {v['max_error_Nm']:.2g} N m) | "
+            f"{v['one_us']:.1f} us | rnea {v['rnea_one_us']:.2f} us | {v['one_ratio']:.1f} |"
         )
         lines.append(
             f"| in-process {name}, batch of 1000, per state | {v['batch_us']:.2f} us | "
@@ -443,12 +445,15 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as d:
         work = Path(d)
         robot = load_urdf(PUMA)
-        exact, grid = work / "exact.csm", work / "grid.csm"
+        exact, grid, grid32 = work / "exact.csm", work / "grid.csm", work / "grid32.csm"
         build_table(robot, exact, verify_samples=100)
         build_table(robot, grid, mode="grid", verify_samples=100)
+        build_table(robot, grid32, mode="grid", dtype="float32", verify_samples=100)
         res["round_trip"] = round_trip(exact, args.count)
         res["recording"] = recording(exact, args.count, args.rate, args.seconds)
-        res["in_process"] = in_process({"exact": exact, "grid": grid}, 200 if args.quick else 20000)
+        res["in_process"] = in_process(
+            {"exact": exact, "grid": grid, "grid float32": grid32}, 200 if args.quick else 20000
+        )
         res["builds"] = builds(work, None if args.quick else _seven_dof())
     print(report(res))
     if args.json:
