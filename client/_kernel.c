@@ -220,8 +220,8 @@ static int eval_block(int64_t m, int64_t n, const double *q, int64_t n_axes, con
                 const int64_t *f = factors + r * d;
                 for (int64_t s = 0; s < m; s++) {
                     const double *wt = sc->ww + s * ws;
-                    double bp = 1.0;
-                    for (int64_t c = 0; c < d; c++) bp *= wt[f[c]];
+                    double bp = d ? wt[f[0]] : 1.0;
+                    for (int64_t c = 1; c < d; c++) bp *= wt[f[c]];
                     double *sum = sc->sum + s * max_entries;
                     for (int64_t k = rowptr[r]; k < rowptr[r + 1]; k++) sum[cols[k]] += bp * v[k];
                 }

@@ -129,8 +129,8 @@ def _count_compiled(table: Table, include_assembly: bool) -> OperationCount:
             mults += (d - 1) * k + k * e
             adds += (k - 1) * e
             continue
-        vals = _sparse_coefficients(g.axes, np.asarray(g.values, dtype=np.float64))[0]
-        mults += math.prod(a.points for a in g.axes) if g.axes else 0
+        vals, rows, _, _ = _sparse_coefficients(g.axes, np.asarray(g.values, dtype=np.float64))
+        mults += len(rows) * max(0, len(g.axes) - 1)  # the basis products that have coefficients
         mults += len(vals)
         adds += len(vals)
     m, a = _assembly(table) if include_assembly else (0, 0)
