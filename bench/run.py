@@ -161,19 +161,29 @@ def round_trip(table: Path, count: int) -> dict:
     reply_len = len(wire.encode_torque_reply("sha256:" + "0" * 64, np.zeros(6)))
     echo = Proc(["bench.echo", "--listen", ep_e, "--reply-bytes", str(reply_len)])
     try:
-        with _client(ep_s) as c, _session(ep_e) as s, s.declare_querier("bench/echo", timeout=5) as eq:
+        with (
+            _client(ep_s) as c,
+            _session(ep_e) as s,
+            s.declare_querier("bench/echo", timeout=5) as eq,
+            c.session.declare_querier("csm/puma560/torque", timeout=5) as bare,
+        ):
             while not eq.matching_status.matching:
                 time.sleep(0.01)
+            rng = np.random.default_rng(0)
+            state = wire.encode_torque_request(*(rng.uniform(-1, 1, (1, 6)) for _ in range(3)))
             lat, rate = _interleaved(
                 {
                     "csm": lambda k, seed: _csm_queries(c, k, seed=seed),
                     "echo": lambda k, seed: _echo_queries(eq, request, k),
+                    # the echo's client loop against the csm server: what the server adds, without the client
+                    "server": lambda k, seed: _echo_queries(bare, state, k),
                 },
                 count,
             )
             result = {
                 "csm": _pct(lat["csm"]),
                 "echo": _pct(lat["echo"]),
+                "server_only": _pct(lat["server"]),
                 "request_bytes": len(request),
                 "reply_bytes": reply_len,
             }
@@ -373,6 +383,12 @@ def report(res: dict) -> str:
         f"| round trip p99, one state | {rt['csm']['p99_us']:.0f} us | echo {rt['echo']['p99_us']:.0f} us | "
         f"{rt['p99_ratio']:.2f} |"
     )
+    if "server_only" in rt:
+        so, echo = rt["server_only"]["p50_us"], rt["echo"]["p50_us"]
+        lines.append(
+            f"| round trip p50, the echo client loop to the csm server | {so:.0f} us | echo {echo:.0f} us | "
+            f"{so / echo:.2f} |"
+        )
     th = rt["throughput"]
     lines.append(
         f"| one-state queries per second | {th['csm_qps']:.0f} | echo {th['echo_qps']:.0f} | "

@@ -232,10 +232,11 @@ def test_every_way_of_stopping_ends_the_process(puma_table, tmp_path):
 
 
 LOAD_CLIENT = """
-import json, sys, time
+import json, os, sys, time
 import numpy as np
 from client import Client, use_compact_runtime
-use_compact_runtime()  # as the README advises for controllers
+if os.environ.get("CSM_LOAD_CLIENT_RUNTIME", "compact") == "compact":
+    use_compact_runtime()  # as the README advises for controllers
 endpoint, seconds = sys.argv[1], float(sys.argv[2])
 lat, errors = [], 0
 with Client("puma560", endpoint, multicast_scouting=False, timeout=1.0) as c:
