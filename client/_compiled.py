@@ -101,7 +101,10 @@ class Plan:
         gi, gstart, gptr = [], [], []
         self._keep = []
         max_corners = 1
-        for g in table.groups:
+        # Multilinear groups on the same axes (G, J and C often are) go one after another and share corners.
+        order = sorted(range(len(table.groups)), key=lambda i: [axes.index(a) for a in table.groups[i].axes])
+        previous = None
+        for g in (table.groups[i] for i in order):
             rules = {a.rule for a in g.axes}
             if "linear" in rules and len(rules) > 1:
                 raise ValueError("groups that mix multilinear and other axes are evaluated in numpy")
@@ -127,12 +130,14 @@ class Plan:
             self._keep.append(arrays)
             gstart.append(len(gi))
             gi += [offsets[g.quantity], len(g.entries), len(ids), *ids, nrows]
-            gptr.append([_addr(a) for a in arrays] + [0] * (5 - len(arrays)) + [int(single)])
+            same = nrows == 0 and previous is not None and previous == g.axes
+            gptr.append([_addr(a) for a in arrays] + [0] * (5 - len(arrays)) + [int(single), int(same)])
+            previous = g.axes if nrows == 0 else None
             if nrows == 0:  # corners are formed for multilinear groups only
                 max_corners = max(max_corners, 2 ** len(g.axes))
         self.gi = np.array(gi or [0], dtype=np.int64)
         self.gstart = np.array(gstart or [0], dtype=np.int64)
-        self.gptr = np.array(gptr or [[0] * 6], dtype=np.uint64)
+        self.gptr = np.array(gptr or [[0] * 7], dtype=np.uint64)
         self.drives = np.ascontiguousarray(np.stack(table.drives), dtype=np.float64)
         self.n = n
         self.width = n + n * (n + 1) // 2 * (n + 1)

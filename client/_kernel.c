@@ -181,8 +181,9 @@ static void corners(const int64_t *h, int64_t d, const int64_t *points, const in
 
 /* Packed coefficients of states q[0..m) (m <= BLOCK) into out[m][width].
  * gi + gstart[g]: ints [offset, E, d, axis_0, ..., axis_{d-1}, nrows] of group g.
- * groups + 6 g: [values, entries, factors, rowptr, cols, single]: pointers, then 1 when a multilinear group's
- * values are float32 (stored so, to halve the memory a lookup reads) and 0 for float64. Multilinear groups
+ * groups + 7 g: [values, entries, factors, rowptr, cols, single, same]: pointers; then 1 when a multilinear
+ * group's values are float32 (stored so, to halve the memory a lookup reads), 0 for float64; then 1 when the
+ * group before it is multilinear on the same axes, whose corners it reuses. Multilinear groups
  * (factors = 0) sum the
  * sample values at their corners; the others are sparse coefficient rows (CSR), each read once per block, whose
  * basis products are formed from the factors of that row alone. */
@@ -203,15 +204,16 @@ static int eval_block(int64_t m, int64_t n, const double *q, int64_t n_axes, con
             }
         }
     }
+    int64_t count = 1;
     for (int64_t g = 0; g < n_groups; g++) {
         const int64_t *h = gi + gstart[g];
         int64_t offset = h[0], e = h[1], d = h[2];
-        const uint64_t *gp = groups + 6 * g;
+        const uint64_t *gp = groups + 7 * g;
         const double *v = (const double *)gp[0];
         const int64_t *ent = (const int64_t *)gp[1];
         const int64_t *factors = (const int64_t *)gp[2];
-        memset(sc->sum, 0, sizeof(double) * (size_t)(m * max_entries));
         if (factors) {
+            memset(sc->sum, 0, sizeof(double) * (size_t)(m * max_entries));
             /* coefficient form, sparse: row r holds the non-zero coefficients of one basis product, whose d
              * factors are axis weights at the flat scratch indices factors[r * d ...] */
             const int64_t *rowptr = (const int64_t *)gp[3], *cols = (const int64_t *)gp[4];
@@ -227,10 +229,10 @@ static int eval_block(int64_t m, int64_t n, const double *q, int64_t n_axes, con
                 }
             }
         } else {
-            int64_t count = 1;
-            for (int64_t s = 0; s < m; s++)
-                corners(h, d, points, sc->widx + s * ws, sc->ww + s * ws, sc->wk + s * n_axes, maxp,
-                        sc->idx + s * max_corners, sc->w + s * max_corners, &count);
+            if (!gp[6]) /* else the previous group had these axes: its corners are still in the scratch */
+                for (int64_t s = 0; s < m; s++)
+                    corners(h, d, points, sc->widx + s * ws, sc->ww + s * ws, sc->wk + s * n_axes, maxp,
+                            sc->idx + s * max_corners, sc->w + s * max_corners, &count);
             for (int64_t s = 0; s < m; s++) {
                 double *sum = sc->sum + s * max_entries;
                 const int64_t *ci = sc->idx + s * max_corners;
