@@ -122,11 +122,15 @@ def _count_compiled(table: Table, include_assembly: bool) -> OperationCount:
         else:
             mults += 2
             adds += 3
+    corners_formed = set()  # multilinear groups on the same axes share their corner weights
     for g in table.groups:
         if g.axes and g.axes[0].rule == "linear":
             d, e = len(g.axes), len(g.entries)
             k = 2**d
-            mults += (d - 1) * k + k * e
+            if g.axes not in corners_formed:
+                corners_formed.add(g.axes)
+                mults += (d - 1) * k
+            mults += k * e
             adds += (k - 1) * e
             continue
         vals, rows, _, _ = _sparse_coefficients(g.axes, np.asarray(g.values, dtype=np.float64))
