@@ -110,7 +110,8 @@ class Plan:
                 raise ValueError("groups that mix multilinear and other axes are evaluated in numpy")
             ids = [axes.index(a) for a in g.axes]
             entries = np.ascontiguousarray(g.entries, dtype=np.int64)
-            if "linear" in rules:
+            linear = "linear" in rules
+            if linear:
                 single = g.values.dtype == np.float32  # read as stored: half the memory per lookup
                 values = np.ascontiguousarray(g.values, dtype=np.float32 if single else np.float64)
                 arrays = [values, entries]
@@ -122,19 +123,35 @@ class Plan:
                 # Each row's basis product as the flat indices of its factors in the kernel's axis-weight
                 # scratch (axis * maxp + basis index), so that only the products that are used get formed.
                 digits = np.unravel_index(rows, [a.points for a in g.axes]) if ids else ()
-                factors = np.zeros((len(rows), len(ids)), dtype=np.int64)
+                factors = np.zeros((len(rows), len(ids)), dtype=np.int32)
                 for c, (a, dg) in enumerate(zip(ids, digits, strict=True)):
                     factors[:, c] = a * maxp + dg
-                arrays = [vals, entries, np.ascontiguousarray(factors, dtype=np.int64), rowptr, cols]
+                if len(vals) >= 2**31:
+                    raise ValueError(
+                        "table too large for the compiled evaluator (2^31 coefficients per group)"
+                    )
+                # By entry (CSC), for the kernel's per-entry dot products.
+                row_of = np.repeat(np.arange(len(rows)), np.diff(rowptr))
+                by_entry = np.argsort(cols, kind="stable")
+                colptr = np.zeros(len(g.entries) + 1, dtype=np.int32)
+                colptr[1:] = np.cumsum(np.bincount(cols, minlength=len(g.entries)))
+                arrays = [
+                    np.ascontiguousarray(vals[by_entry]),
+                    entries,
+                    # never empty: a null pointer is what marks a multilinear group to the kernel
+                    np.concatenate([factors.ravel(), np.zeros(1, dtype=np.int32)]),
+                    colptr,
+                    np.ascontiguousarray(row_of[by_entry], dtype=np.int32),
+                ]
                 nrows, single = len(rows), False
             self._keep.append(arrays)
             gstart.append(len(gi))
             gi += [offsets[g.quantity], len(g.entries), len(ids), *ids, nrows]
-            same = nrows == 0 and previous is not None and previous == g.axes
+            same = linear and previous == g.axes
             gptr.append([_addr(a) for a in arrays] + [0] * (5 - len(arrays)) + [int(single), int(same)])
-            previous = g.axes if nrows == 0 else None
-            if nrows == 0:  # corners are formed for multilinear groups only
-                max_corners = max(max_corners, 2 ** len(g.axes))
+            previous = g.axes if linear else None
+            # The same scratch holds a multilinear group's corners or a coefficient group's basis products.
+            max_corners = max(max_corners, 2 ** len(g.axes) if linear else nrows)
         self.gi = np.array(gi or [0], dtype=np.int64)
         self.gstart = np.array(gstart or [0], dtype=np.int64)
         self.gptr = np.array(gptr or [[0] * 7], dtype=np.uint64)

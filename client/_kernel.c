@@ -103,13 +103,14 @@ static int axis_weights(const double *ad, const int64_t *ai, double x, int64_t *
 /* Scratch for one block of states. */
 typedef struct {
     int64_t *idx;  /* corners: flat sample index, [block][max_corners] */
-    double *w;     /* corners: weight, [block][max_corners] */
+    double *w;     /* corners: weight, [block][max_corners]; or basis products, [rows][block] */
     double *sum;   /* [block][max_entries] */
     int64_t *widx; /* axis weights: node index, [block][n_axes][maxp] */
     double *ww;    /* axis weights: weight, [block][n_axes][maxp] */
     int64_t *wk;   /* axis weights: count, [block][n_axes] */
     int64_t maxp;  /* largest point count of any axis */
     int64_t n_axes;
+    int64_t block; /* states per block: 1, or BLOCK */
 } scratch_t;
 
 static void scratch_free(scratch_t *sc) {
@@ -181,13 +182,13 @@ static void corners(const int64_t *h, int64_t d, const int64_t *points, const in
 
 /* Packed coefficients of states q[0..m) (m <= BLOCK) into out[m][width].
  * gi + gstart[g]: ints [offset, E, d, axis_0, ..., axis_{d-1}, nrows] of group g.
- * groups + 7 g: [values, entries, factors, rowptr, cols, single, same]: pointers; then 1 when a multilinear
- * group's values are float32 (stored so, to halve the memory a lookup reads), 0 for float64; then 1 when the
- * group before it is multilinear on the same axes, whose corners it reuses. Multilinear groups
- * (factors = 0) sum the
- * sample values at their corners; the others are sparse coefficient rows (CSR), each read once per block, whose
- * basis products are formed from the factors of that row alone. */
-static int eval_block(int64_t m, int64_t n, const double *q, int64_t n_axes, const double *axd, const int64_t *axi,
+ * groups + 7 g: [values, entries, factors, colptr, rowidx, single, same]: pointers (factors, colptr and rowidx
+ * int32, entries int64), then two flags. Multilinear groups (factors = 0) sum the sample values at their
+ * corners; single is 1 when those values are float32 (stored so, to halve the memory a lookup reads), and same
+ * is 1 when the group before is multilinear on the same axes, whose corners it reuses. The others hold sparse
+ * coefficients by entry (CSC): entry i has coefficients values[colptr[i] .. colptr[i + 1]) of the basis
+ * products rowidx[...], and basis product r is the product of the axis weights at factors[r * d ...]. */
+WIDE static int eval_block(int64_t m, int64_t n, const double *q, int64_t n_axes, const double *axd, const int64_t *axi,
                       int64_t n_groups, const int64_t *gi, const int64_t *gstart, const uint64_t *groups,
                       const int64_t *points, int64_t max_corners,
                       int64_t max_entries, double *out, int64_t width, scratch_t *sc, int64_t *bad_state,
@@ -211,21 +212,47 @@ static int eval_block(int64_t m, int64_t n, const double *q, int64_t n_axes, con
         const uint64_t *gp = groups + 7 * g;
         const double *v = (const double *)gp[0];
         const int64_t *ent = (const int64_t *)gp[1];
-        const int64_t *factors = (const int64_t *)gp[2];
+        const int32_t *factors = (const int32_t *)gp[2];
         if (factors) {
-            memset(sc->sum, 0, sizeof(double) * (size_t)(m * max_entries));
-            /* coefficient form, sparse: row r holds the non-zero coefficients of one basis product, whose d
-             * factors are axis weights at the flat scratch indices factors[r * d ...] */
-            const int64_t *rowptr = (const int64_t *)gp[3], *cols = (const int64_t *)gp[4];
+            /* coefficient form, sparse: first each row's basis product (the product of its d axis weights, at
+             * the flat scratch indices factors[r * d ...]) for every state of the block, bp[r * BLOCK + s];
+             * then each entry, a dot product of its coefficients with the basis products of their rows
+             * (column-major, so that the sums stay in registers) */
+            const int32_t *colptr = (const int32_t *)gp[3], *rowidx = (const int32_t *)gp[4];
             int64_t nrows = h[3 + d];
+            double *bp = sc->w;
             for (int64_t r = 0; r < nrows; r++) {
-                const int64_t *f = factors + r * d;
+                const int32_t *f = factors + r * d;
                 for (int64_t s = 0; s < m; s++) {
                     const double *wt = sc->ww + s * ws;
-                    double bp = d ? wt[f[0]] : 1.0;
-                    for (int64_t c = 1; c < d; c++) bp *= wt[f[c]];
-                    double *sum = sc->sum + s * max_entries;
-                    for (int64_t k = rowptr[r]; k < rowptr[r + 1]; k++) sum[cols[k]] += bp * v[k];
+                    double p = d ? wt[f[0]] : 1.0;
+                    for (int64_t c = 1; c < d; c++) p *= wt[f[c]];
+                    bp[r * sc->block + s] = p;
+                }
+                for (int64_t s = m; s < sc->block; s++) bp[r * sc->block + s] = 0.0;
+            }
+            if (sc->block == 1) {
+                for (int64_t i = 0; i < e; i++) {
+                    double a0 = 0.0, a1 = 0.0, a2 = 0.0, a3 = 0.0;
+                    int32_t k = colptr[i], k1 = colptr[i + 1];
+                    for (; k + 4 <= k1; k += 4) {
+                        a0 += v[k] * bp[rowidx[k]];
+                        a1 += v[k + 1] * bp[rowidx[k + 1]];
+                        a2 += v[k + 2] * bp[rowidx[k + 2]];
+                        a3 += v[k + 3] * bp[rowidx[k + 3]];
+                    }
+                    for (; k < k1; k++) a0 += v[k] * bp[rowidx[k]];
+                    sc->sum[i] = (a0 + a1) + (a2 + a3);
+                }
+            } else {
+                for (int64_t i = 0; i < e; i++) {
+                    double acc[BLOCK] = {0.0};
+                    for (int32_t k = colptr[i]; k < colptr[i + 1]; k++) {
+                        const double *row = bp + (int64_t)rowidx[k] * BLOCK;
+                        double c = v[k];
+                        for (int s = 0; s < BLOCK; s++) acc[s] += c * row[s];
+                    }
+                    for (int64_t s = 0; s < m; s++) sc->sum[s * max_entries + i] = acc[s];
                 }
             }
         } else {
@@ -258,6 +285,8 @@ static scratch_t *scratch_new(int64_t block, int64_t n_axes, const int64_t *poin
         if (points[a] > maxp) maxp = points[a];
     sc->maxp = maxp;
     sc->n_axes = n_axes;
+    block = block > 1 ? BLOCK : 1; /* a batch's last block may hold fewer states, in scratch of full width */
+    sc->block = block;
     size_t na = (size_t)(n_axes > 0 ? n_axes : 1);
     sc->idx = (int64_t *)malloc(sizeof(int64_t) * (size_t)(block * max_corners));
     sc->w = (double *)malloc(sizeof(double) * (size_t)(block * max_corners));
