@@ -273,18 +273,29 @@ def recording(table: Path, count: int, rate_hz: float, seconds: float) -> dict:
     }
 
 
-def in_process(tables: dict[str, Path], reps: int) -> dict:
-    """Evaluation per state against pin.rnea, one state at a time and in batches of 1000."""
+def in_process(tables: dict[str, tuple[Path, Path, bool]], reps: int) -> dict:
+    """Evaluation per state against pin.rnea, one state at a time and in batches of 1000.
+
+    Args:
+        tables: name -> (table, its URDF, whether to time the numpy reference too).
+    """
+    out = {}
+    for name, (path, urdf, reference) in tables.items():
+        out.update(_in_process_one(name, path, urdf, reference, reps))
+    return out
+
+
+def _in_process_one(name: str, path: Path, urdf: Path, reference: bool, reps: int) -> dict:
     import pinocchio as pin
 
     from client import open_table
 
-    model = pin.buildModelFromUrdf(str(PUMA))
+    model = pin.buildModelFromUrdf(str(urdf))
     data = model.createData()
     rng = np.random.default_rng(0)
     lo, hi = model.lowerPositionLimit, model.upperPositionLimit
-    q = rng.uniform(lo, hi, (1000, 6))  # within the joint limits, which grid tables cover
-    qd, qdd = (rng.uniform(-1, 1, (1000, 6)) for _ in range(2))
+    q = rng.uniform(lo, hi, (1000, model.nv))  # within the joint limits, which grid tables cover
+    qd, qdd = (rng.uniform(-1, 1, (1000, model.nv)) for _ in range(2))
 
     def one_at_a_time(fn, count: int) -> float:
         t0 = time.perf_counter()
@@ -304,11 +315,9 @@ def in_process(tables: dict[str, Path], reps: int) -> dict:
         return (time.perf_counter() - t0) / 1000
 
     out = {}
-    for name, path in tables.items():
-        for evaluator, compiled in (("compiled", None), ("numpy", False)):
-            t = open_table(path, compiled=compiled)
-            if t.evaluator != evaluator:
-                continue
+    for evaluator, compiled in (("compiled", None), ("numpy", False))[: 2 if reference else 1]:
+        t = open_table(path, compiled=compiled)
+        if t.evaluator == evaluator:
             n_one = reps if evaluator == "compiled" else max(50, reps // 20)
             base_one = one_at_a_time(rnea, reps)
             one = one_at_a_time(t.torque, n_one)
@@ -467,10 +476,16 @@ def main(argv: list[str] | None = None) -> int:
         build_table(robot, grid32, mode="grid", dtype="float32", verify_samples=100)
         res["round_trip"] = round_trip(exact, args.count)
         res["recording"] = recording(exact, args.count, args.rate, args.seconds)
-        res["in_process"] = in_process(
-            {"exact": exact, "grid": grid, "grid float32": grid32}, 200 if args.quick else 20000
-        )
-        res["builds"] = builds(work, None if args.quick else _seven_dof())
+        seven = None if args.quick else _seven_dof()
+        res["builds"] = builds(work, seven)
+        tables = {
+            "exact": (exact, PUMA, True),
+            "grid": (grid, PUMA, True),
+            "grid float32": (grid32, PUMA, True),
+        }
+        if seven is not None:
+            tables["7-DOF exact"] = (work / "7-DOF_exact.csm", seven, False)
+        res["in_process"] = in_process(tables, 200 if args.quick else 20000)
     print(report(res))
     if args.json:
         args.json.write_text(json.dumps(res, indent=2))
