@@ -18,7 +18,7 @@ try:  # built by pip install when a C compiler is present
 except ImportError:  # pragma: no cover - depends on the build
     _kernel = None
 
-__all__ = ["Plan", "available", "pack_state", "reply_tau"]
+__all__ = ["Plan", "available", "pack_state", "reply_tau", "torque_record"]
 
 _RULES = {"linear": 0, "harmonic": 1, "polynomial": 2}
 _EXTRAP = {"error": 0, "clamp": 1, "extend": 2}
@@ -40,6 +40,9 @@ pack_state = _kernel.pack_state if _kernel is not None else _none
 # reply_tau(body, head, n): the n doubles of tau (a bytearray) when body is exactly head and then them;
 # else None.
 reply_tau = _kernel.reply_tau if _kernel is not None else _none
+# torque_record(prefix, payload, reply, head, n, received_ns, replied_ns): a one-state torque record as JSON
+# bytes (None without the extension).
+torque_record = _kernel.torque_record if _kernel is not None else None
 
 
 def _addr(a: np.ndarray) -> int:

@@ -8,6 +8,7 @@
 #include <Python.h>
 #include <math.h>
 #include <stdint.h>
+#include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -628,6 +629,72 @@ static PyObject *py_reply_tau(PyObject *self, PyObject *const *args, Py_ssize_t 
     return PyByteArray_FromStringAndSize(b + hl, (Py_ssize_t)(8 * n));
 }
 
+/* A finite double as JSON, exactly: 16 significant digits when they read back as x (so 0.1 stays 0.1), else
+ * 17, which always do; ".0" is added to whole numbers so that they read back as floats. Returns the length
+ * written (at most 26). */
+static int json_double(char *out, double x) {
+    int len = snprintf(out, 32, "%.16g", x);
+    if (strtod(out, NULL) != x) len = snprintf(out, 32, "%.17g", x);
+    if (!strpbrk(out, ".e")) {
+        memcpy(out + len, ".0", 3);
+        len += 2;
+    }
+    return len;
+}
+
+static char *json_row(char *o, const char *open, const unsigned char *src, int64_t n, const char *close) {
+    o += sprintf(o, "%s", open);
+    for (int64_t i = 0; i < n; i++) {
+        double x;
+        memcpy(&x, src + 8 * i, 8);
+        if (i) *o++ = ',';
+        o += json_double(o, x);
+    }
+    return o + sprintf(o, "%s", close);
+}
+
+/* torque_record(prefix, payload, reply, head, n, received_ns, replied_ns) -> bytes: the JSON record of a
+ * one-state binary torque query (payload: count, q, qd, qdd) and its reply (head bytes, then tau), as the
+ * recorder writes it. prefix is everything before the value of "request". The numbers are formatted with the
+ * GIL released, so that the query threads are not held up by the recorder. */
+static PyObject *py_torque_record(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 7 || !PyBytes_Check(args[0]) || !PyBytes_Check(args[1]) || !PyBytes_Check(args[2])) {
+        PyErr_SetString(PyExc_TypeError, "torque_record(prefix: bytes, payload: bytes, reply: bytes, head, n, "
+                                         "received_ns, replied_ns)");
+        return NULL;
+    }
+    long long head = PyLong_AsLongLong(args[3]), n = PyLong_AsLongLong(args[4]);
+    long long received = PyLong_AsLongLong(args[5]), replied = PyLong_AsLongLong(args[6]);
+    if (PyErr_Occurred()) return NULL;
+    const unsigned char *pay = (const unsigned char *)PyBytes_AS_STRING(args[1]);
+    const unsigned char *rep = (const unsigned char *)PyBytes_AS_STRING(args[2]);
+    if (n <= 0 || n > MAX_AXES || head < 0 || PyBytes_GET_SIZE(args[1]) != 1 + 24 * n ||
+        PyBytes_GET_SIZE(args[2]) != head + 8 * n) {
+        PyErr_SetString(PyExc_ValueError, "payload or reply is not one state of n joints");
+        return NULL;
+    }
+    Py_ssize_t plen = PyBytes_GET_SIZE(args[0]);
+    size_t cap = (size_t)plen + (size_t)n * 4 * 34 + 256;
+    char *buf = (char *)malloc(cap);
+    if (!buf) return PyErr_NoMemory();
+    char *o = buf;
+    memcpy(o, PyBytes_AS_STRING(args[0]), (size_t)plen);
+    o += plen;
+    Py_BEGIN_ALLOW_THREADS
+    o = json_row(o, "{\"q\":[[", pay + 1, n, "]],");
+    o = json_row(o, "\"qd\":[[", pay + 1 + 8 * n, n, "]],");
+    o = json_row(o, "\"qdd\":[[", pay + 1 + 16 * n, n, "]],\"rigid\":false},");
+    o = json_row(o, "\"reply\":{\"tau\":[[", rep + head, n, "]]},");
+    o += sprintf(o, "\"received_ns\":%lld,\"replied_ns\":%lld,\"latency_us\":", received, replied);
+    o += json_double(o, (double)(replied - received) / 1e3);
+    *o++ = '}';
+    Py_END_ALLOW_THREADS
+    PyObject *res = PyBytes_FromStringAndSize(buf, (Py_ssize_t)(o - buf));
+    free(buf);
+    return res;
+}
+
 /* torque_one(plan, q, qd, qdd, rigid) -> bytearray of n doubles, or None when any argument is not a finite
  * float64 vector of n, or a position is outside an "error" axis: the caller's general path names it. */
 static PyObject *py_torque_one(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
@@ -698,6 +765,8 @@ static PyMethodDef methods[] = {
     {"packed", (PyCFunction)(void (*)(void))py_packed, METH_FASTCALL, "packed(plan, q, out)"},
     {"torque_wire", (PyCFunction)(void (*)(void))py_torque_wire, METH_FASTCALL, "torque_wire(plan, head, payload)"},
     {"pack_state", (PyCFunction)(void (*)(void))py_pack_state, METH_FASTCALL, "pack_state(n, q, qd, qdd)"},
+    {"torque_record", (PyCFunction)(void (*)(void))py_torque_record, METH_FASTCALL,
+     "torque_record(prefix, payload, reply, head, n, received_ns, replied_ns)"},
     {"reply_tau", (PyCFunction)(void (*)(void))py_reply_tau, METH_FASTCALL, "reply_tau(body, head, n)"},
     {"torque_one", (PyCFunction)(void (*)(void))py_torque_one, METH_FASTCALL, "torque_one(plan, q, qd, qdd, rigid)"},
     {"torque_rows", (PyCFunction)(void (*)(void))py_torque_rows, METH_FASTCALL,

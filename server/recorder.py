@@ -10,6 +10,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 from mcap.writer import CompressionType, Writer
 
@@ -17,9 +18,27 @@ from client._recording import MESSAGE_ENCODING, SCHEMA_BYTES, SCHEMA_ENCODING, S
 
 from .errors import RecorderError
 
-__all__ = ["Recorder", "RecorderConfig"]
+__all__ = ["EncodedRecord", "Recorder", "RecorderConfig"]
 
 log = logging.getLogger("csm.server.recorder")
+
+
+class EncodedRecord(NamedTuple):
+    """A record already encoded as its JSON message.
+
+    Attributes:
+        robot: robot name.
+        kind: ``torque``, ``terms`` or ``info``.
+        received_ns: receipt of the query, ns since the Unix epoch (the message's log time).
+        replied_ns: its reply, ns since the Unix epoch (the publish time).
+        data: the JSON message.
+    """
+
+    robot: str
+    kind: str
+    received_ns: int
+    replied_ns: int
+    data: bytes
 
 
 def _plain(obj):
@@ -86,8 +105,9 @@ class Recorder:
         """Queue one record; never blocks. Dropped (and counted) if the queue is full or recording failed.
 
         Args:
-            record: the record as a dict, or ``(build, args)``: ``build(*args)`` makes the dict on the
-                recorder thread, so that the query thread does no more than queue a tuple.
+            record: the record as a dict or an :class:`EncodedRecord`, or ``(build, args)``: ``build(*args)``
+                makes one of those on the recorder thread, so that the query thread does no more than queue a
+                tuple.
         """
         if self.error is not None:
             with self._lock:
@@ -153,15 +173,20 @@ class Recorder:
             )
         return self._channels[key]
 
-    def _write(self, record: dict) -> None:
+    def _write(self, record: dict | EncodedRecord) -> None:
         if self._writer is None:
             self._open()
-        data = json.dumps(record, separators=(",", ":"), default=_plain).encode()
+        if isinstance(record, EncodedRecord):
+            robot, kind, log_time, publish_time, data = record
+        else:
+            data = json.dumps(record, separators=(",", ":"), default=_plain).encode()
+            robot, kind, log_time = record["robot"], record["kind"], record["received_ns"]
+            publish_time = record.get("replied_ns", log_time)
         self._writer.add_message(
-            self._channel(record["robot"], record["kind"]),
-            log_time=record["received_ns"],
+            self._channel(robot, kind),
+            log_time=log_time,
             data=data,
-            publish_time=record.get("replied_ns", record["received_ns"]),
+            publish_time=publish_time,
             sequence=self.recorded & 0xFFFFFFFF,
         )
         self.recorded += 1
@@ -197,7 +222,7 @@ class Recorder:
                 item = self._queue.get_nowait()
             except queue.Empty:
                 return
-            self._write(item if isinstance(item, dict) else item[0](*item[1]))
+            self._write(item if isinstance(item, (dict, EncodedRecord)) else item[0](*item[1]))
 
     def _run(self) -> None:
         # Wake once per flush interval and write everything queued in one go: the query threads then

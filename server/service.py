@@ -12,10 +12,11 @@ import numpy as np
 import zenoh
 
 from client import wire
+from client._compiled import torque_record
 from client.errors import CsmError, InputError
 from client.table import Table
 
-from .recorder import Recorder
+from .recorder import EncodedRecord, Recorder
 
 __all__ = ["Limits", "RobotService", "key_prefix"]
 
@@ -69,6 +70,16 @@ class RobotService:
         one_state_fits = self.limits.max_payload >= 1 + 24 * table.dof and self.limits.max_batch >= 1
         self._wire = table.wire_evaluator(self._reply_head) if one_state_fits else None
         self._extra_info = extra_info
+        # A one-state torque record is these bytes, then the value of "request" and the rest.
+        constant = {
+            "robot": table.robot,
+            "kind": "torque",
+            "key": f"{self.prefix}/torque",
+            "checksum": table.checksum,
+            "encoding": "binary",
+            "error": None,
+        }
+        self._record_prefix = (json.dumps(constant, separators=(",", ":"))[:-1] + ',"request":').encode()
         self._queryables = [
             session.declare_queryable(f"{self.prefix}/{kind}", self._handler(kind), complete=True)
             for kind in ("torque", "terms", "info")
@@ -140,7 +151,12 @@ class RobotService:
 
         return handle_torque
 
-    def _fast_record(self, key, raw: bytes, body: bytes, received: int, replied: int) -> dict:
+    def _fast_record(self, key, raw: bytes, body: bytes, received: int, replied: int):
+        if torque_record is not None:  # the same JSON as below, its numbers formatted without the GIL
+            data = torque_record(
+                self._record_prefix, raw, body, len(self._reply_head), self.table.dof, received, replied
+            )
+            return EncodedRecord(self.table.robot, "torque", received, replied, data)
         n = self.table.dof
         tau = body[len(self._reply_head) :]
         states = np.frombuffer(raw, dtype="<f8", count=3 * n, offset=1).reshape(1, 3, n)

@@ -5,9 +5,14 @@ import subprocess
 import sys
 import textwrap
 
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from mcap.reader import make_reader
 
 from client import iter_records
+from client._compiled import torque_record
 from client._recording import SCHEMA
 from server import Recorder, RecorderConfig
 
@@ -84,3 +89,45 @@ def test_full_disk_stops_recording_but_keeps_what_was_written(tmp_path):
     got = list(iter_records(path))
     assert 0 < len(got) <= status["recorded"]
     assert got == [record(i) for i in range(len(got))]
+
+
+@pytest.mark.skipif(torque_record is None, reason="needs the compiled extension")
+@given(
+    st.lists(st.floats(allow_nan=False, allow_infinity=False, width=64), min_size=24, max_size=24),
+    st.integers(0, 2**62),
+    st.integers(0, 10**9),
+)
+@settings(max_examples=200, deadline=None)
+def test_one_state_records_are_formatted_exactly(values, received, latency_ns):
+    n = 6
+    states = np.array(values[:18]).reshape(3, n)
+    tau = np.array(values[18:])
+    head = b"\x07checksum\x06"
+    payload = bytes([3 * n]) + states.tobytes()
+    data = torque_record(
+        b'{"robot":"r","request":',
+        payload,
+        head + tau.tobytes(),
+        len(head),
+        n,
+        received,
+        received + latency_ns,
+    )
+    doc = json.loads(data)
+    assert doc["robot"] == "r"
+    assert doc["request"] == {
+        "q": [states[0].tolist()],
+        "qd": [states[1].tolist()],
+        "qdd": [states[2].tolist()],
+        "rigid": False,
+    }
+    assert doc["reply"] == {"tau": [tau.tolist()]}
+    assert (doc["received_ns"], doc["replied_ns"]) == (received, received + latency_ns)
+    assert doc["latency_us"] == latency_ns / 1e3
+    assert all(type(v) is float for row in doc["request"].values() if isinstance(row, list) for v in row[0])
+    assert all(np.signbit(a) == np.signbit(b) for a, b in zip(doc["request"]["q"][0], states[0], strict=True))
+
+
+def test_one_state_record_formatter_refuses_a_wrong_size():
+    with pytest.raises(ValueError, match="not one state of n joints"):
+        torque_record(b"{", b"\x12" + bytes(8 * 17), b"h" + bytes(48), 1, 6, 0, 0)
