@@ -125,10 +125,14 @@ class Plan:
                 )
                 # Each row's basis product as the flat indices of its factors in the kernel's axis-weight
                 # scratch (axis * maxp + basis index), so that only the products that are used get formed.
+                # Rows are in lexicographic order; each also says how many leading factors it shares with the
+                # row before, whose partial products the kernel reuses.
                 digits = np.unravel_index(rows, [a.points for a in g.axes]) if ids else ()
-                factors = np.zeros((len(rows), len(ids)), dtype=np.int32)
+                factors = np.zeros((len(rows), len(ids) + 1), dtype=np.int32)
                 for c, (a, dg) in enumerate(zip(ids, digits, strict=True)):
-                    factors[:, c] = a * maxp + dg
+                    factors[:, 1 + c] = a * maxp + dg
+                equal = factors[1:, 1:] == factors[:-1, 1:]
+                factors[1:, 0] = np.cumprod(equal, axis=1).sum(axis=1)
                 if len(vals) >= 2**31:
                     raise ValueError(
                         "table too large for the compiled evaluator (2^31 coefficients per group)"

@@ -130,7 +130,7 @@ static void scratch_free(scratch_t *sc) {
 #if defined(__GNUC__) && defined(__x86_64__) && defined(__linux__) && defined(__has_attribute)
 #if __has_attribute(target_clones)
 /* one build for any x86-64, with a version for AVX2 and FMA picked at load time where the CPU has them */
-#define WIDE __attribute__((target_clones("arch=haswell", "default")))
+#define WIDE __attribute__((target_clones("arch=x86-64-v3", "default")))
 #endif
 #endif
 #ifndef WIDE
@@ -188,7 +188,8 @@ static void corners(const int64_t *h, int64_t d, const int64_t *points, const in
  * corners; single is 1 when those values are float32 (stored so, to halve the memory a lookup reads), and same
  * is 1 when the group before is multilinear on the same axes, whose corners it reuses. The others hold sparse
  * coefficients by entry (CSC): entry i has coefficients values[colptr[i] .. colptr[i + 1]) of the basis
- * products rowidx[...], and basis product r is the product of the axis weights at factors[r * d ...]. */
+ * products rowidx[...]; basis product r is the product of the axis weights at factors[r * (d + 1) + 1 ...],
+ * and factors[r * (d + 1)] counts the leading factors it shares with row r - 1. */
 WIDE static int eval_block(int64_t m, int64_t n, const double *q, int64_t n_axes, const double *axd, const int64_t *axi,
                       int64_t n_groups, const int64_t *gi, const int64_t *gstart, const uint64_t *groups,
                       const int64_t *points, int64_t max_corners,
@@ -222,15 +223,29 @@ WIDE static int eval_block(int64_t m, int64_t n, const double *q, int64_t n_axes
             const int32_t *colptr = (const int32_t *)gp[3], *rowidx = (const int32_t *)gp[4];
             int64_t nrows = h[3 + d];
             double *bp = sc->w;
-            for (int64_t r = 0; r < nrows; r++) {
-                const int32_t *f = factors + r * d;
-                for (int64_t s = 0; s < m; s++) {
-                    const double *wt = sc->ww + s * ws;
+            /* rows come in lexicographic order of their factors, each row [shared, f_0 .. f_{d-1}]. One state:
+             * rows are formed independently, which keeps them in flight together. A block: a row reuses the
+             * partial products of the `shared` leading factors it has in common with the row before, which the
+             * block's states keep in flight instead. */
+            if (sc->block == 1) {
+                const double *wt = sc->ww;
+                for (int64_t r = 0; r < nrows; r++) {
+                    const int32_t *f = factors + r * (d + 1) + 1;
                     double p = d ? wt[f[0]] : 1.0;
                     for (int64_t c = 1; c < d; c++) p *= wt[f[c]];
-                    bp[r * sc->block + s] = p;
+                    bp[r] = p;
                 }
-                for (int64_t s = m; s < sc->block; s++) bp[r * sc->block + s] = 0.0;
+            } else {
+                double prefix[(MAX_AXES + 1) * BLOCK];
+                for (int s = 0; s < BLOCK; s++) prefix[s] = 1.0;
+                for (int64_t r = 0; r < nrows; r++) {
+                    const int32_t *f = factors + r * (d + 1);
+                    for (int64_t c = f[0]; c < d; c++)
+                        for (int64_t s = 0; s < m; s++)
+                            prefix[(c + 1) * BLOCK + s] = prefix[c * BLOCK + s] * sc->ww[s * ws + f[1 + c]];
+                    for (int64_t s = 0; s < m; s++) bp[r * BLOCK + s] = prefix[d * BLOCK + s];
+                    for (int64_t s = m; s < BLOCK; s++) bp[r * BLOCK + s] = 0.0;
+                }
             }
             if (sc->block == 1) {
                 for (int64_t i = 0; i < e; i++) {
