@@ -125,10 +125,8 @@ static void scratch_free(scratch_t *sc) {
     free(sc);
 }
 
-/* sum[i] = sum over the corners p of cw[p] * v[ci[p] * e + i], for i < e: entries in chunks held in registers
- * across all corners, rather than a read-modify-write of the sums for every corner. */
-#if defined(__GNUC__) && defined(__x86_64__) && defined(__linux__) && defined(__has_attribute)
-#if __has_attribute(target_clones)
+#if defined(__GNUC__) && !defined(__clang__) && __GNUC__ >= 12 && defined(__x86_64__) && defined(__linux__)
+#if defined(__has_attribute) && __has_attribute(target_clones)
 /* one build for any x86-64, with a version for AVX2 and FMA picked at load time where the CPU has them */
 #define WIDE __attribute__((target_clones("arch=x86-64-v3", "default")))
 #endif
@@ -137,6 +135,8 @@ static void scratch_free(scratch_t *sc) {
 #define WIDE
 #endif
 
+/* sum[i] = sum over the corners p of cw[p] * v[ci[p] * e + i], for i < e: entries in chunks held in registers
+ * across all corners, rather than a read-modify-write of the sums for every corner. */
 #define CORNER_SUMS(NAME, T)                                                                                  \
     WIDE static void NAME(const T *v, int64_t e, const int64_t *ci, const double *cw, int64_t count, double *sum) { \
         int64_t i = 0;                                                                                        \
