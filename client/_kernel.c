@@ -137,8 +137,8 @@ static void scratch_free(scratch_t *sc) {
 
 /* sum[i] = sum over the corners p of cw[p] * v[ci[p] * e + i], for i < e: entries in chunks held in registers
  * across all corners, rather than a read-modify-write of the sums for every corner. */
-#define CORNER_SUMS(NAME, T)                                                                                  \
-    WIDE static void NAME(const T *v, int64_t e, const int64_t *ci, const double *cw, int64_t count, double *sum) { \
+#define CORNER_SUMS(NAME, T, ATTR)                                                                            \
+    ATTR static void NAME(const T *v, int64_t e, const int64_t *ci, const double *cw, int64_t count, double *sum) { \
         int64_t i = 0;                                                                                        \
         for (; i + CHUNK <= e; i += CHUNK) {                                                                  \
             double acc[CHUNK] = {0.0};                                                                        \
@@ -155,8 +155,10 @@ static void scratch_free(scratch_t *sc) {
             sum[i] = acc;                                                                                     \
         }                                                                                                     \
     }
-CORNER_SUMS(corner_sums_f64, double)
-CORNER_SUMS(corner_sums_f32, float)
+/* AVX2 only for float32 rows: with float64 rows it measured slower here (1.29-1.37 times rnea in batches,
+ * against 1.00-1.14 without), and faster with float32 (0.83-0.88, against 1.02-1.12) */
+CORNER_SUMS(corner_sums_f64, double, )
+CORNER_SUMS(corner_sums_f32, float, WIDE)
 
 static void corners(const int64_t *h, int64_t d, const int64_t *points, const int64_t *widx, const double *ww,
                     const int64_t *wk, int64_t maxp, int64_t *cidx, double *cw, int64_t *count_out) {
