@@ -212,6 +212,17 @@ def test_cli_build_info_verify(tmp_path):
     assert res["ok"] and res["samples"] == 500 and max(res["max_abs"]) < 1e-9
 
 
+def test_cli_builds_a_float32_grid_table(tmp_path):
+    out = tmp_path / "g.csm"
+    args = ("--mode", "grid", "--points", "4", "--tolerance", "1", "--workers", "1", "--verify-samples", "50")
+    r = run_cli("tablegen", "build", PUMA_URDF, "-o", out, *args, "--dtype", "float32", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    meta = json.loads(run_cli("tablegen", "info", out, "--json").stdout)
+    assert meta["dtype"] == "float32" and meta["mode"] == "grid"
+    r = run_cli("tablegen", "build", PUMA_URDF, "-o", tmp_path / "e.csm", "--dtype", "float32")
+    assert r.returncode == 2 and "float32 is for grid tables" in r.stderr
+
+
 def test_cli_verify_fails_against_another_model(tmp_path, puma_table):
     heavier = PUMA_URDF.read_text().replace('<mass value="4.8"/>', '<mass value="4.9"/>')
     (tmp_path / "heavy.urdf").write_text(heavier)
