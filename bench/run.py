@@ -221,26 +221,35 @@ def _concurrent(endpoint: str, clients: int, count: int) -> list[dict]:
     return results
 
 
-def recording(table: Path, count: int, rate_hz: float, seconds: float) -> dict:
-    """Round trip with recording on and off (two servers, interleaved), then records lost at a fixed rate."""
+def recording(table: Path, count: int, rate_hz: float, seconds: float, pairs: int = 3) -> dict:
+    """Round trip with recording on and off, then records lost at a fixed rate.
+
+    Each of ``pairs`` pairs of fresh servers, one recording and one not, takes alternating blocks of queries;
+    two server processes differ by a few percent on their own, so the overhead is the median over pairs.
+    """
     from client import open_table as ot
     from client import replay
 
+    ratios, lat = [], {"off": [], "on": []}
     with tempfile.TemporaryDirectory() as d:
-        off, ep_off = _server(table)
-        on, ep_on = _server(table, Path(d) / "on")
-        try:
-            with _client(ep_off) as c_off, _client(ep_on) as c_on:
-                lat, _ = _interleaved(
-                    {
-                        "off": lambda k, seed: _csm_queries(c_off, k, seed=seed),
-                        "on": lambda k, seed: _csm_queries(c_on, k, seed=seed),
-                    },
-                    count,
-                )
-        finally:
-            off.stop()
-            on.stop()
+        for k in range(pairs):
+            off, ep_off = _server(table)
+            on, ep_on = _server(table, Path(d) / f"on{k}")
+            try:
+                with _client(ep_off) as c_off, _client(ep_on) as c_on:
+                    pair, _ = _interleaved(
+                        {
+                            "off": lambda n, seed, c=c_off: _csm_queries(c, n, seed=seed),
+                            "on": lambda n, seed, c=c_on: _csm_queries(c, n, seed=seed),
+                        },
+                        max(100, count // pairs),
+                    )
+            finally:
+                off.stop()
+                on.stop()
+            ratios.append(_pct(pair["on"])["p50_us"] / _pct(pair["off"])["p50_us"])
+            lat["off"] += pair["off"]
+            lat["on"] += pair["on"]
         rec = Path(d) / "paced"
         server, ep = _server(table, rec)
         sent = 0
@@ -264,7 +273,8 @@ def recording(table: Path, count: int, rate_hz: float, seconds: float) -> dict:
     return {
         "p50_off_us": p_off,
         "p50_on_us": p_on,
-        "overhead": p_on / p_off - 1.0,
+        "pair_ratios": ratios,
+        "overhead": float(np.median(ratios)) - 1.0,
         "rate_hz": rate_hz,
         "seconds": seconds,
         "sent": sent,
@@ -416,8 +426,8 @@ def report(res: dict) -> str:
         )
     rec = res["recording"]
     lines.append(
-        f"| round trip p50, recording on | {rec['p50_on_us']:.0f} us | off {rec['p50_off_us']:.0f} us | "
-        f"{1 + rec['overhead']:.3f} |"
+        f"| round trip p50, recording on (median of {len(rec.get('pair_ratios', [0]))} server pairs) | "
+        f"{rec['p50_on_us']:.0f} us | off {rec['p50_off_us']:.0f} us | {1 + rec['overhead']:.3f} |"
     )
     lines.append(
         f"| records lost at {rec['rate_hz']:.0f} Hz for {rec['seconds']:.0f} s | {rec['lost']} of "
