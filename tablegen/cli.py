@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shlex
 import sys
 
+from client._cli import run
 from client.errors import CsmError
 from client.table import open_table
 
@@ -263,17 +263,4 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status."""
-    p = parser()
-    args = p.parse_args(argv)
-    try:
-        return args.func(args)
-    except argparse.ArgumentTypeError as e:
-        p.error(str(e))
-    except (TablegenError, CsmError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        return 130
-    except BrokenPipeError:  # output piped into head and the like
-        sys.stdout = open(os.devnull, "w")  # keeps the interpreter from failing at exit
-        return 141
+    return run(parser(), argv, (TablegenError, CsmError))
