@@ -145,28 +145,18 @@ class RobotService:
                         replied = time_ns()
             if body is not None:
                 if submit is not None:  # the record is built on the recorder thread
-                    submit((self._fast_record, (key, raw, body, received, replied)))
+                    submit((self._fast_record, (raw, body, received, replied)))
             elif record is not None:
                 self.recorder.submit(record)
 
         return handle_torque
 
-    def _fast_record(self, key, raw: bytes, body: bytes, received: int, replied: int):
-        if torque_record is not None:  # the same JSON as below, its numbers formatted without the GIL
-            data = torque_record(
-                self._record_prefix, raw, body, len(self._reply_head), self.table.dof, received, replied
-            )
-            return EncodedRecord(self.table.robot, "torque", received, replied, data)
-        n = self.table.dof
-        tau = body[len(self._reply_head) :]
-        states = np.frombuffer(raw, dtype="<f8", count=3 * n, offset=1).reshape(1, 3, n)
-        record = {
-            "request": {"q": states[:, 0], "qd": states[:, 1], "qdd": states[:, 2], "rigid": False},
-            "reply": {"tau": np.frombuffer(tau, dtype="<f8").reshape(1, n)},
-            "error": None,
-            "encoding": "binary",
-        }
-        return self._stamp(record, "torque", key, received, replied)
+    def _fast_record(self, raw: bytes, body: bytes, received: int, replied: int) -> EncodedRecord:
+        # The fast path exists only with the compiled extension, which formats the record's JSON (the same
+        # document _stamp and the recorder make of a dict) with the GIL released.
+        head, n = len(self._reply_head), self.table.dof
+        data = torque_record(self._record_prefix, raw, body, head, n, received, replied)
+        return EncodedRecord(self.table.robot, "torque", received, replied, data)
 
     def _stamp(self, record: dict, kind: str, key, received: int, replied: int) -> dict:
         """Add what every record carries: robot, kind, key, table and times (ns since the Unix epoch)."""
