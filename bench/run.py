@@ -358,7 +358,8 @@ def builds(work: Path, seven_dof: Path | None) -> dict:
             "import json, resource, sys, time\n"
             "from tablegen import build_table, load_urdf\n"
             "t0 = time.perf_counter()\n"
-            f"r = build_table(load_urdf({args[0]!r}), {str(dst)!r}, verify_samples=200)\n"
+            f"robot = load_urdf({args[0]!r}, allow_nonphysical=True)\n"
+            f"r = build_table(robot, {str(dst)!r}, verify_samples=200)\n"
             "s = time.perf_counter() - t0\n"
             "print(json.dumps({'seconds': s, 'points': r.points, 'bytes': r.nbytes,"
             " 'peak_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,"
@@ -479,7 +480,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     with tempfile.TemporaryDirectory() as d:
         work = Path(d)
-        robot = load_urdf(PUMA)
+        robot = load_urdf(PUMA, allow_nonphysical=True)
         exact, grid, grid32 = work / "exact.csm", work / "grid.csm", work / "grid32.csm"
         build_table(robot, exact, verify_samples=100)
         build_table(robot, grid, mode="grid", verify_samples=100)

@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.quick:
         args.points, args.samples = [3], 200
-    robot = load_urdf(ROOT / "data" / "puma560.urdf")
+    robot = load_urdf(ROOT / "data" / "puma560.urdf", allow_nonphysical=True)
     rows = []
     with tempfile.TemporaryDirectory() as d:
         rows.append(measure(robot, Path(d) / "exact.csm", args.samples, args.workers))

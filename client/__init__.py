@@ -3,6 +3,7 @@
 This package needs numpy, eclipse-zenoh and mcap; it never imports Pinocchio.
 """
 
+from ._validate import ROBOT_NAME
 from .client import Client
 from .config import COMPACT_RUNTIME, use_compact_runtime, zenoh_config
 from .drives import Drives
@@ -15,6 +16,7 @@ from .errors import (
     RangeError,
     RecordingError,
     RemoteError,
+    ResultError,
     ServiceError,
     TableChecksumError,
     TableError,
@@ -29,6 +31,7 @@ __all__ = [
     "COMPACT_RUNTIME",
     "FORMAT",
     "FORMAT_VERSION",
+    "ROBOT_NAME",
     "RULES",
     "Axis",
     "ChecksumMismatchError",
@@ -44,6 +47,7 @@ __all__ = [
     "RecordingFile",
     "RemoteError",
     "ReplayReport",
+    "ResultError",
     "ServiceError",
     "Table",
     "TableChecksumError",

@@ -11,14 +11,14 @@ import os
 
 import numpy as np
 
-from .errors import RangeError
+from .errors import RangeError, ResultError
 
 try:  # built by pip install when a C compiler is present
     from . import _kernel
 except ImportError:  # pragma: no cover - depends on the build
     _kernel = None
 
-__all__ = ["Plan", "available", "pack_state", "reply_tau", "torque_record"]
+__all__ = ["Plan", "Unsupported", "available", "pack_state", "reply_tau", "torque_record"]
 
 _RULES = {"linear": 0, "harmonic": 1, "polynomial": 2}
 _EXTRAP = {"error": 0, "clamp": 1, "extend": 2}
@@ -45,10 +45,27 @@ reply_tau = _kernel.reply_tau if _kernel is not None else _none
 torque_record = _kernel.torque_record if _kernel is not None else None
 
 
+class Unsupported(ValueError):
+    """A table the compiled evaluator does not handle; the numpy reference evaluates it instead."""
+
+
+class _Header(np.ndarray):
+    """The plan header the kernel reads.
+
+    It holds the plan, so the arrays its pointers point into live as long as anything that holds the header
+    (a bound evaluator, say) does.
+    """
+
+    plan: Plan
+
+
 def _addr(a: np.ndarray) -> int:
     return a.__array_interface__["data"][0]
 
 
+# What the kernel's fixed-size buffers hold.
+_MAX_AXES = 32
+_MAX_POINTS = 64
 # Coefficients this far below a group's largest are round-off of exact zeros, and are dropped.
 _ZERO = 1e-14
 
@@ -89,8 +106,11 @@ class Plan:
             for a in g.axes:
                 if a not in axes:
                     axes.append(a)
-        if len(axes) > 32 or any(a.points > 64 for a in axes):
-            raise ValueError("table too large for the compiled evaluator (32 axes of 64 points at most)")
+        if len(axes) > _MAX_AXES or any(a.points > _MAX_POINTS for a in axes):
+            raise Unsupported(
+                f"{len(axes)} axes of up to {max(a.points for a in axes)} points; the compiled evaluator "
+                f"takes {_MAX_AXES} axes of {_MAX_POINTS} points at most"
+            )
         self.axes = axes
         maxp = max([a.points for a in axes] or [1])  # as the kernel sizes its axis-weight scratch
         self.axd = np.array([[a.lower, a.upper] for a in axes] or np.zeros((0, 2)), dtype=np.float64)
@@ -110,7 +130,7 @@ class Plan:
         for g in (table.groups[i] for i in order):
             rules = {a.rule for a in g.axes}
             if "linear" in rules and len(rules) > 1:
-                raise ValueError("groups that mix multilinear and other axes are evaluated in numpy")
+                raise Unsupported("a group mixes multilinear and other axes")
             ids = [axes.index(a) for a in g.axes]
             entries = np.ascontiguousarray(g.entries, dtype=np.int64)
             linear = "linear" in rules
@@ -134,9 +154,7 @@ class Plan:
                 equal = factors[1:, 1:] == factors[:-1, 1:]
                 factors[1:, 0] = np.cumprod(equal, axis=1).sum(axis=1)
                 if len(vals) >= 2**31:
-                    raise ValueError(
-                        "table too large for the compiled evaluator (2^31 coefficients per group)"
-                    )
+                    raise Unsupported("more than 2^31 coefficients in one group")
                 # By entry (CSC), for the kernel's per-entry dot products.
                 row_of = np.repeat(np.arange(len(rows)), np.diff(rowptr))
                 by_entry = np.argsort(cols, kind="stable")
@@ -167,7 +185,8 @@ class Plan:
         self.width = n + n * (n + 1) // 2 * (n + 1)
         self.nnz = sum(len(k[0]) for k in self._keep if len(k) == 5)  # stored coefficients
         max_entries = max([len(g.entries) for g in table.groups] or [1])
-        self.header = np.array(
+        self.domain = np.ascontiguousarray(table._domain_bounds, dtype=np.float64)  # (n, 2), slack included
+        header = np.array(
             [
                 n,
                 len(axes),
@@ -177,20 +196,40 @@ class Plan:
                 _addr(self.gi),
                 _addr(self.gstart),
                 _addr(self.gptr),
-                0,
+                _addr(self.domain),
                 max_corners,
                 max_entries,
                 _addr(self.drives),
             ],
             dtype=np.int64,
-        )
+        ).view(_Header)
+        header.plan = self
+        header.flags.writeable = False
+        self.header = header
+        self.names = [j.name for j in table.joints]
+        self.bounds = table.domain
 
-    def _raise(self, err, q: np.ndarray) -> None:
+    def _raise(self, err, q: np.ndarray, what: str = "tau") -> None:
         code, state, axis = err
+        q = np.atleast_2d(q)
+        where = f" (state {state})" if q.shape[0] > 1 else ""
         if code == 1:
             a = self.axes[axis]
-            v = float(np.atleast_2d(q)[state, a.joint])
-            raise RangeError(f"joint {a.name!r} q={v:.6g} outside table range [{a.lower:.6g}, {a.upper:.6g}]")
+            v = float(q[state, a.joint])
+            raise RangeError(
+                f"joint {a.name!r} q={v:.6g} outside table range [{a.lower:.6g}, {a.upper:.6g}]{where}"
+            )
+        if code == 4:
+            lo, hi = self.bounds[axis]
+            v = float(q[state, axis])
+            raise RangeError(
+                f"joint {self.names[axis]!r} q={v:.6g} outside table range [{lo:.6g}, {hi:.6g}]{where}"
+            )
+        if code == 5:
+            raise ResultError(
+                f"state {state}: {what} is not finite (float64 overflow); its velocities or accelerations "
+                "are too large for this robot"
+            )
         raise RuntimeError(f"compiled evaluator failed with code {code}")
 
     def packed(self, q: np.ndarray) -> np.ndarray:
@@ -199,7 +238,7 @@ class Plan:
         out = np.empty((q.shape[0], self.width))
         err = _kernel.packed(self.header, q, out)
         if err is not None:
-            self._raise(err, q)
+            self._raise(err, q, "a model term")
         return out
 
     def torque(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, rigid: bool) -> np.ndarray:

@@ -34,6 +34,8 @@ static int axis_weights(const double *ad, const int64_t *ai, double x, int64_t *
         double u = fmod(x - lower, TWO_PI);
         if (u < 0) u += TWO_PI;
         t = u * ((double)n / TWO_PI);
+        /* the reduced angle, as the numpy reference sees it: results do not drift with |x| */
+        x = lower + u;
     } else {
         double span = upper - lower;
         if (extrap != EXTRAP_EXTEND) {
@@ -192,13 +194,23 @@ static void corners(const int64_t *h, int64_t d, const int64_t *points, const in
  * coefficients by entry (CSC): entry i has coefficients values[colptr[i] .. colptr[i + 1]) of the basis
  * products rowidx[...]; basis product r is the product of the axis weights at factors[r * (d + 1) + 1 ...],
  * and factors[r * (d + 1)] counts the leading factors it shares with row r - 1. */
-WIDE static int eval_block(int64_t m, int64_t n, const double *q, int64_t n_axes, const double *axd, const int64_t *axi,
+WIDE static int eval_block(int64_t m, int64_t n, const double *q, const double *domain, int64_t n_axes,
+                      const double *axd, const int64_t *axi,
                       int64_t n_groups, const int64_t *gi, const int64_t *gstart, const uint64_t *groups,
                       const int64_t *points, int64_t max_corners,
                       int64_t max_entries, double *out, int64_t width, scratch_t *sc, int64_t *bad_state,
                       int64_t *bad_axis) {
     int64_t maxp = sc->maxp, ws = n_axes * maxp;
     for (int64_t s = 0; s < m; s++) {
+        /* every joint within its validity domain (bounds with slack; +-inf where unbounded) */
+        for (int64_t j = 0; j < n; j++) {
+            double x = q[s * n + j];
+            if (!(x >= domain[2 * j] && x <= domain[2 * j + 1])) {
+                *bad_state = s;
+                *bad_axis = j;
+                return 4;
+            }
+        }
         memset(out + s * width, 0, sizeof(double) * (size_t)width);
         for (int64_t a = 0; a < n_axes; a++) {
             if (axis_weights(axd + 2 * a, axi + 5 * a, q[s * n + axi[a * 5]], sc->widx + s * ws + a * maxp,
@@ -263,14 +275,28 @@ WIDE static int eval_block(int64_t m, int64_t n, const double *q, int64_t n_axes
                     sc->sum[i] = (a0 + a1) + (a2 + a3);
                 }
             } else {
+                /* the same four interleaved sums as one state, in the same order, so that a state gives the
+                 * same bits alone and in a batch */
                 for (int64_t i = 0; i < e; i++) {
-                    double acc[BLOCK] = {0.0};
-                    for (int32_t k = colptr[i]; k < colptr[i + 1]; k++) {
+                    double a0[BLOCK] = {0.0}, a1[BLOCK] = {0.0}, a2[BLOCK] = {0.0}, a3[BLOCK] = {0.0};
+                    int32_t k = colptr[i], k1 = colptr[i + 1];
+                    for (; k + 4 <= k1; k += 4) {
+                        const double *r0 = bp + (int64_t)rowidx[k] * BLOCK, *r1 = bp + (int64_t)rowidx[k + 1] * BLOCK;
+                        const double *r2 = bp + (int64_t)rowidx[k + 2] * BLOCK, *r3 = bp + (int64_t)rowidx[k + 3] * BLOCK;
+                        double c0 = v[k], c1 = v[k + 1], c2 = v[k + 2], c3 = v[k + 3];
+                        for (int s = 0; s < BLOCK; s++) {
+                            a0[s] += c0 * r0[s];
+                            a1[s] += c1 * r1[s];
+                            a2[s] += c2 * r2[s];
+                            a3[s] += c3 * r3[s];
+                        }
+                    }
+                    for (; k < k1; k++) {
                         const double *row = bp + (int64_t)rowidx[k] * BLOCK;
                         double c = v[k];
-                        for (int s = 0; s < BLOCK; s++) acc[s] += c * row[s];
+                        for (int s = 0; s < BLOCK; s++) a0[s] += c * row[s];
                     }
-                    for (int64_t s = 0; s < m; s++) sc->sum[s * max_entries + i] = acc[s];
+                    for (int64_t s = 0; s < m; s++) sc->sum[s * max_entries + i] = (a0[s] + a1[s]) + (a2[s] + a3[s]);
                 }
             }
         } else {
@@ -321,9 +347,9 @@ static scratch_t *scratch_new(int64_t block, int64_t n_axes, const int64_t *poin
 
 /* Packed coefficients [G, triu(J), triu(C_1..C_n)] of B states: out (B, width).
  * Returns 0; 1 with *bad_state, *bad_axis set for a position outside an "error" axis; 2 when out of memory. */
-int csm_packed(int64_t b, int64_t n, const double *q, int64_t n_axes, const double *axd, const int64_t *axi,
-               int64_t n_groups, const int64_t *gi, const int64_t *gstart, const uint64_t *groups,
-               int64_t max_corners, int64_t max_entries, double *out,
+int csm_packed(int64_t b, int64_t n, const double *q, const double *domain, int64_t n_axes, const double *axd,
+               const int64_t *axi, int64_t n_groups, const int64_t *gi, const int64_t *gstart,
+               const uint64_t *groups, int64_t max_corners, int64_t max_entries, double *out,
                int64_t width, int64_t *bad_state, int64_t *bad_axis) {
     if (n_axes > MAX_AXES) return 3;
     int64_t points[MAX_AXES];
@@ -333,9 +359,19 @@ int csm_packed(int64_t b, int64_t n, const double *q, int64_t n_axes, const doub
     int rc = 0;
     for (int64_t s0 = 0; s0 < b && rc == 0; s0 += BLOCK) {
         int64_t m = b - s0 < BLOCK ? b - s0 : BLOCK;
-        rc = eval_block(m, n, q + s0 * n, n_axes, axd, axi, n_groups, gi, gstart, groups, points, max_corners,
-                        max_entries, out + s0 * width, width, sc, bad_state, bad_axis);
-        if (rc == 1) *bad_state += s0;
+        rc = eval_block(m, n, q + s0 * n, domain, n_axes, axd, axi, n_groups, gi, gstart, groups, points,
+                        max_corners, max_entries, out + s0 * width, width, sc, bad_state, bad_axis);
+        if (rc) {
+            *bad_state += s0;
+            break;
+        }
+        for (int64_t r = 0; r < m && rc == 0; r++)
+            for (int64_t i = 0; i < width; i++)
+                if (!isfinite(out[(s0 + r) * width + i])) {
+                    *bad_state = s0 + r;
+                    rc = 5;
+                    break;
+                }
     }
     scratch_free(sc);
     return rc;
@@ -345,7 +381,7 @@ int csm_packed(int64_t b, int64_t n, const double *q, int64_t n_axes, const doub
  * State s reads q + s * stride, qd + s * stride, qdd + s * stride: stride n for separate (B, n) arrays, 3 n for
  * interleaved (B, 3, n) rows [q, qd, qdd] as they arrive on the wire. */
 int csm_torque(int64_t b, int64_t n, int64_t stride, const double *q, const double *qd, const double *qdd,
-               int64_t n_axes,
+               const double *domain, int64_t n_axes,
                const double *axd, const int64_t *axi, int64_t n_groups, const int64_t *gi, const int64_t *gstart,
                const uint64_t *groups, int64_t max_corners, int64_t max_entries, const double *drives,
                int64_t rigid, double *tau, int64_t *bad_state,
@@ -357,24 +393,21 @@ int csm_torque(int64_t b, int64_t n, int64_t stride, const double *q, const doub
     scratch_t *sc = scratch_new(b < BLOCK ? b : BLOCK, n_axes, points, max_corners, max_entries);
     double *pk = (double *)malloc(sizeof(double) * (size_t)((b < BLOCK ? b : BLOCK) * width));
     double *pairs = (double *)malloc(sizeof(double) * (size_t)tri);
-    int rc = (sc && pk && pairs) ? 0 : 2;
+    /* positions of interleaved rows, gathered block by block */
+    double *qb = stride != n ? (double *)malloc(sizeof(double) * (size_t)(BLOCK * n)) : NULL;
+    int rc = (sc && pk && pairs && (qb || stride == n)) ? 0 : 2;
     const double *arm = drives, *visc = drives + n, *cpos = drives + 2 * n, *cneg = drives + 3 * n;
     for (int64_t s0 = 0; s0 < b && rc == 0; s0 += BLOCK) {
         int64_t m = b - s0 < BLOCK ? b - s0 : BLOCK;
-        double qb[BLOCK * MAX_AXES];
         const double *qblock = q + s0 * stride;
         if (stride != n) { /* gather the block's positions into (m, n) */
-            if (n > MAX_AXES) {
-                rc = 3;
-                break;
-            }
             for (int64_t r = 0; r < m; r++) memcpy(qb + r * n, q + (s0 + r) * stride, sizeof(double) * (size_t)n);
             qblock = qb;
         }
-        rc = eval_block(m, n, qblock, n_axes, axd, axi, n_groups, gi, gstart, groups, points, max_corners,
-                        max_entries, pk, width, sc, bad_state, bad_axis);
+        rc = eval_block(m, n, qblock, domain, n_axes, axd, axi, n_groups, gi, gstart, groups, points,
+                        max_corners, max_entries, pk, width, sc, bad_state, bad_axis);
         if (rc) {
-            if (rc == 1) *bad_state += s0;
+            *bad_state += s0;
             break;
         }
         for (int64_t r = 0; r < m; r++) {
@@ -406,12 +439,18 @@ int csm_torque(int64_t b, int64_t n, int64_t stride, const double *q, const doub
                     double v = qds[i];
                     ts[i] += visc[i] * v + (v > 0 ? cpos[i] : (v < 0 ? cneg[i] : 0.0));
                 }
+                if (!isfinite(ts[i]) && rc == 0) { /* overflow: an error that names the state, never a NaN */
+                    *bad_state = s;
+                    rc = 5;
+                }
             }
+            if (rc) break;
         }
     }
     scratch_free(sc);
     free(pk);
     free(pairs);
+    free(qb);
     return rc;
 }
 
@@ -449,7 +488,8 @@ static const int64_t *get_plan(PyObject *o, Py_buffer *pl) {
 
 static int plan_torque(const int64_t *h, int64_t b, int64_t stride, const double *q, const double *qd,
                        const double *qdd, int rigid, double *tau, int64_t *bad_state, int64_t *bad_axis) {
-    return csm_torque(b, h[0], stride, q, qd, qdd, h[1], (const double *)h[2], (const int64_t *)h[3], h[4],
+    return csm_torque(b, h[0], stride, q, qd, qdd, (const double *)h[8], h[1], (const double *)h[2],
+                      (const int64_t *)h[3], h[4],
                       (const int64_t *)h[5], (const int64_t *)h[6], (const uint64_t *)h[7], h[9], h[10],
                       (const double *)h[11], rigid, tau, bad_state, bad_axis);
 }
@@ -691,6 +731,14 @@ static PyObject *py_torque_record(PyObject *self, PyObject *const *args, Py_ssiz
         PyErr_SetString(PyExc_ValueError, "payload or reply is not one state of n joints");
         return NULL;
     }
+    for (long long i = 0; i < 4 * n; i++) { /* JSON has no NaN or infinity: refuse rather than write one */
+        double x;
+        memcpy(&x, i < 3 * n ? pay + 1 + 8 * i : rep + head + 8 * (i - 3 * n), 8);
+        if (!isfinite(x)) {
+            PyErr_SetString(PyExc_ValueError, "a value of the record is not finite");
+            return NULL;
+        }
+    }
     Py_ssize_t plen = PyBytes_GET_SIZE(args[0]);
     size_t cap = (size_t)plen + (size_t)n * 4 * 34 + 256;
     char *buf = (char *)malloc(cap);
@@ -765,7 +813,7 @@ static PyObject *py_packed(PyObject *self, PyObject *const *args, Py_ssize_t nar
         rc = -1;
     } else {
         Py_BEGIN_ALLOW_THREADS
-        rc = csm_packed(b, n, q.buf, h[1], (const double *)h[2], (const int64_t *)h[3], h[4],
+        rc = csm_packed(b, n, q.buf, (const double *)h[8], h[1], (const double *)h[2], (const int64_t *)h[3], h[4],
                         (const int64_t *)h[5], (const int64_t *)h[6], (const uint64_t *)h[7], h[9], h[10],
                         out.buf, width, &bad_state, &bad_axis);
         Py_END_ALLOW_THREADS

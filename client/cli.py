@@ -130,6 +130,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     for f in report.files:
         state = f"TRUNCATED ({f.detail}); read what was complete" if f.truncated else "complete"
         print(f"{f.path}: {f.records} records, {state}")
+        for d in (*f.damaged, *f.bad_records):
+            print(f"  DAMAGED: {d}; read on past it")
     print(f"compared {report.compared} queries against {evaluator.checksum}")
     print(f"  max deviation {report.max_deviation:.3e}" + (f" at {report.worst}" if report.worst else ""))
     print(
@@ -138,7 +140,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
     )
     if report.truncated:
         print(f"  {len(report.truncated)} truncated file(s)")
-    print("OK" if ok else f"FAIL: deviation over {args.tolerance:g} or errors differ")
+    if report.nonfinite:
+        print(f"  {report.nonfinite} comparison(s) with NaN or infinite values")
+    if ok:
+        print("OK")
+    elif report.compared + report.errors_reproduced == 0:
+        print("FAIL: no recorded query was compared")
+    else:
+        print(f"FAIL: deviation over {args.tolerance:g}, non-finite values, damaged records or errors differ")
     return 0 if ok else 1
 
 

@@ -15,6 +15,7 @@ __all__ = [
     "RangeError",
     "RecordingError",
     "RemoteError",
+    "ResultError",
     "ServiceError",
     "TableChecksumError",
     "TableError",
@@ -49,6 +50,10 @@ class InputError(CsmError, ValueError):
 
 class RangeError(InputError):
     """A joint position lies outside the range a table covers."""
+
+
+class ResultError(InputError):
+    """A state's result is not finite: its velocities or accelerations are too large for float64."""
 
 
 class ConfigError(CsmError, ValueError):

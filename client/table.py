@@ -31,9 +31,10 @@ import numpy.typing as npt
 
 from . import _compiled
 from ._states import as_batch, as_states, stacked_states
+from ._validate import check_robot_name, loads_strict, validate_header
 from .drives import Drives
-from .errors import TableChecksumError, TableFormatError, TableVersionError
-from .interpolation import Axis, evaluate_group
+from .errors import RangeError, ResultError, TableChecksumError, TableFormatError, TableVersionError
+from .interpolation import _RANGE_SLACK, Axis, evaluate_group
 
 __all__ = [
     "FORMAT",
@@ -42,6 +43,7 @@ __all__ = [
     "Table",
     "TermGroup",
     "Terms",
+    "check_robot_name",
     "open_table",
     "packed_size",
     "write_table",
@@ -198,33 +200,45 @@ def write_table(path: str | os.PathLike, meta: dict, tensors: dict[str, np.ndarr
     return meta["checksum"]
 
 
-def _read_header(path: Path) -> tuple[int, dict]:
+def _read_header(path: Path, raw: bytes | None = None) -> tuple[int, dict]:
     try:
-        size = path.stat().st_size
-        with path.open("rb") as f:
-            head = f.read(8)
-            if len(head) < 8:
+        if raw is None:
+            size = path.stat().st_size
+            with path.open("rb") as f:
+                head = f.read(8)
+                if len(head) < 8:
+                    raise TableFormatError(f"{path}: {size} bytes, too short for a table header")
+                (n,) = struct.unpack("<Q", head)
+                if n > min(size - 8, _MAX_HEADER):
+                    raise TableFormatError(f"{path}: header length {n} exceeds the file ({size} bytes)")
+                text = f.read(n)
+        else:
+            size = len(raw)
+            if size < 8:
                 raise TableFormatError(f"{path}: {size} bytes, too short for a table header")
-            (n,) = struct.unpack("<Q", head)
+            (n,) = struct.unpack("<Q", raw[:8])
             if n > min(size - 8, _MAX_HEADER):
                 raise TableFormatError(f"{path}: header length {n} exceeds the file ({size} bytes)")
-            raw = f.read(n)
+            text = raw[8 : 8 + n]
     except OSError as e:
         raise TableFormatError(f"{path}: cannot read table: {e.strerror or e}") from e
     try:
-        header = json.loads(raw)
-        meta = json.loads(header.pop("__metadata__")["csm"])
+        header = loads_strict(text)
+        if not isinstance(header, dict) or not isinstance(header.get("__metadata__"), dict):
+            raise ValueError("no __metadata__ object")
+        meta = loads_strict(header.pop("__metadata__")["csm"])
     except (ValueError, KeyError, TypeError, UnicodeDecodeError) as e:
         raise TableFormatError(f"{path}: not a csm table (no valid csm header: {e})") from e
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise TableFormatError(
-            f"{path}: not a csm table (format {meta.get('format')!r}, expected {FORMAT!r})"
-        )
+        fmt = meta.get("format") if isinstance(meta, dict) else meta
+        raise TableFormatError(f"{path}: not a csm table (format {fmt!r}, expected {FORMAT!r})")
     if meta.get("version") != FORMAT_VERSION:
         raise TableVersionError(
             f"{path}: table format version {meta.get('version')!r} unsupported; this reader reads "
             f"version {FORMAT_VERSION}"
         )
+    if not isinstance(meta.get("checksum"), str):
+        raise TableFormatError(f"{path}: checksum = {meta.get('checksum')!r}, expected 'sha256:<hex>'")
     return 8 + n, {"index": header, "meta": meta, "size": size}
 
 
@@ -256,11 +270,27 @@ class Table:
         self._tri = n * (n + 1) // 2
         # Off-diagonal pairs appear twice in qd^T C_i qd.
         self._pair_weight = np.where(self._triu[0] == self._triu[1], 1.0, 2.0)
+        self.domain = _domains(meta, self.joints, groups)
+        lo = np.array([d[0] if d else -np.inf for d in self.domain])
+        hi = np.array([d[1] if d else np.inf for d in self.domain])
+        slack = _RANGE_SLACK * np.maximum(1.0, np.where(np.isfinite(hi - lo), hi - lo, 1.0))
+        self._domain_bounds = np.ascontiguousarray(np.stack([lo - slack, hi + slack], axis=1))
         self._plan = None
-        if compiled is not False and _compiled.available():
-            self._plan = _compiled.Plan(self)
-        elif compiled:
-            raise RuntimeError("the compiled evaluator is not built (or CSM_KERNEL=numpy is set)")
+        #: Why the numpy reference evaluates this table, when it does.
+        self.evaluator_reason = ""
+        if compiled is False:
+            self.evaluator_reason = "numpy requested"
+        elif not _compiled.available():
+            if compiled:
+                raise RuntimeError("the compiled evaluator is not built (or CSM_KERNEL=numpy is set)")
+            self.evaluator_reason = "compiled evaluator not built, or CSM_KERNEL=numpy"
+        else:
+            try:
+                self._plan = _compiled.Plan(self)
+            except _compiled.Unsupported as e:
+                if compiled:
+                    raise RuntimeError(f"the compiled evaluator cannot evaluate this table: {e}") from e
+                self.evaluator_reason = str(e)
 
     @property
     def evaluator(self) -> str:
@@ -283,11 +313,25 @@ class Table:
             flat = self._plan.packed(q)
             tri = self._tri
             return {"G": flat[:, :n], "J": flat[:, n : n + tri], "C": flat[:, n + tri :]}
+        self._check_domain(q)
         out = {k: np.zeros((q.shape[0], packed_size(k, n))) for k in QUANTITIES}
         cache: dict = {}
-        for g in self.groups:
-            out[g.quantity][:, g.entries] = evaluate_group(g.axes, g.values, q, cache)
+        with np.errstate(over="ignore", invalid="ignore"):
+            for g in self.groups:
+                out[g.quantity][:, g.entries] = evaluate_group(g.axes, g.values, q, cache)
+        for k in QUANTITIES:
+            _check_finite(k, out[k])
         return out
+
+    def _check_domain(self, q: np.ndarray) -> None:
+        bad = (q < self._domain_bounds[:, 0]) | (q > self._domain_bounds[:, 1])
+        if bad.any():
+            s, j = map(int, np.argwhere(bad)[0])
+            lo, hi = self.domain[j]
+            raise RangeError(
+                f"joint {self._names[j]!r} q={q[s, j]:.6g} outside table range [{lo:.6g}, {hi:.6g}]"
+                + (f" (state {s})" if q.shape[0] > 1 else "")
+            )
 
     def _unpack_j(self, jp: np.ndarray) -> np.ndarray:
         n = self.dof
@@ -345,13 +389,15 @@ class Table:
             return tau[0] if single else tau
         p = self._packed(qa)
         b, n = qa.shape
-        tau = p["G"] + np.einsum("bij,bj->bi", self._unpack_j(p["J"]), qdda)
-        pairs = qda[:, self._triu[0]] * qda[:, self._triu[1]] * self._pair_weight
-        tau += np.einsum("bip,bp->bi", p["C"].reshape(b, n, self._tri), pairs)
-        if rigid:
-            tau -= self.drives.armature * qdda
-        else:
-            tau += self.drives.friction(qda)
+        with np.errstate(over="ignore", invalid="ignore"):
+            tau = p["G"] + np.einsum("bij,bj->bi", self._unpack_j(p["J"]), qdda)
+            pairs = qda[:, self._triu[0]] * qda[:, self._triu[1]] * self._pair_weight
+            tau += np.einsum("bip,bp->bi", p["C"].reshape(b, n, self._tri), pairs)
+            if rigid:
+                tau -= self.drives.armature * qdda
+            else:
+                tau += self.drives.friction(qda)
+        _check_finite("tau", tau)
         return tau[0] if single else tau
 
     def torque_rows(self, states: np.ndarray, *, rigid: bool = False) -> np.ndarray:
@@ -400,70 +446,104 @@ class Table:
         return cls(Path("<memory>"), meta, _groups(Path("<memory>"), meta, tensors), compiled)
 
     def info(self) -> dict:
-        """The metadata as a JSON-ready dict, with the data size."""
-        return {**self.meta, "nbytes": self.nbytes}
+        """The metadata as a JSON-ready dict, with the data size, each joint's domain and the evaluator."""
+        return {
+            **self.meta,
+            "nbytes": self.nbytes,
+            "domain": [list(d) if d else None for d in self.domain],
+            "evaluator": {"kind": self.evaluator, "reason": self.evaluator_reason},
+        }
 
 
 def open_table(
-    path: str | os.PathLike, *, verify_checksum: bool = True, compiled: bool | None = None
+    path: str | os.PathLike,
+    *,
+    verify_checksum: bool = True,
+    compiled: bool | None = None,
+    mmap: bool = False,
 ) -> Table:
     """Open a table file read-only, after checking it can be trusted.
 
-    The header, sizes and offsets are always checked. With ``verify_checksum`` the checksum is recomputed
-    over the whole file (streamed through the page cache; nothing is copied into the process).
+    The header is checked field by field against everything the evaluators rely on (types, ranges,
+    entries, axes, shapes, offsets, drives, joints, the robot name), and every sample must be finite. With
+    ``verify_checksum`` the checksum is recomputed over the whole file.
+
+    By default the file is read once into private memory, so that the table served is exactly the one
+    checked here: a file truncated or rewritten in place afterwards cannot change or crash it. With
+    ``mmap`` the samples stay memory-mapped instead (shared between processes, read lazily); the file must
+    then not be modified while it is open.
 
     Args:
         path: the table file.
         verify_checksum: recompute and compare the checksum.
-        compiled: use the compiled evaluator (``None``: when it is built; ``False``: the numpy reference).
+        compiled: use the compiled evaluator (``None``: when it is built and the table fits it; ``False``:
+            the numpy reference).
+        mmap: memory-map the samples rather than reading them into private memory.
 
     Returns:
-        The open :class:`Table`; its arrays are read-only memory maps.
+        The open :class:`Table`; its arrays are read-only.
 
     Raises:
-        TableFormatError: not a csm table, or header, sizes and offsets disagree with the file.
+        TableFormatError: not a csm table, or a header field is invalid or disagrees with the file; the
+            message names the field.
         TableVersionError: unsupported format version.
         TableChecksumError: contents do not match the checksum.
     """
     path = Path(path)
-    start, h = _read_header(path)
+    raw = None
+    if not mmap:
+        try:
+            raw = path.read_bytes()
+        except OSError as e:
+            raise TableFormatError(f"{path}: cannot read table: {e.strerror or e}") from e
+    start, h = _read_header(path, raw)
     index, meta, size = h["index"], h["meta"], h["size"]
-    try:
-        spans = sorted((tuple(v["data_offsets"]), k) for k, v in index.items())
-        end = 0
-        for (b, e), name in spans:
-            if b != end or e < b:
-                raise TableFormatError(
-                    f"{path}: tensor {name!r} offsets [{b}, {e}] leave a gap or overlap at {end}"
-                )
-            end = e
-        if start + end != size:
+    validate_header(str(path), meta, index, size - start)
+    spans = sorted((tuple(v["data_offsets"]), k) for k, v in index.items())
+    end = 0
+    for (b, e), name in spans:
+        if b != end or e < b:
             raise TableFormatError(
-                f"{path}: file is {size} bytes but the header describes {start + end} (truncated or padded)"
+                f"{path}: tensor {name!r} offsets [{b}, {e}] leave a gap or overlap at {end}"
             )
-        mm = np.memmap(path, dtype=np.uint8, mode="r") if size > start else np.zeros(0, np.uint8)
-        arrays = {}
-        for name, v in index.items():
-            dt = _DTYPES.get(v["dtype"])
-            if dt is None:
-                raise TableFormatError(
-                    f"{path}: tensor {name!r} dtype {v['dtype']!r} not one of {list(_DTYPES)}"
-                )
-            b, e = v["data_offsets"]
-            shape = tuple(int(s) for s in v["shape"])
-            if math.prod(shape) * dt.itemsize != e - b:
-                raise TableFormatError(f"{path}: tensor {name!r} shape {shape} does not fill [{b}, {e}]")
-            arrays[name] = mm[start + b : start + e].view(dt).reshape(shape)
-        if verify_checksum:
-            step = 1 << 24
-            got = _digest(meta, index, (mm[i : i + step] for i in range(start, size, step)))
-            if got != meta.get("checksum"):
-                raise TableChecksumError(
-                    f"{path}: checksum {got} does not match header {meta.get('checksum')}"
-                )
-        return Table(path, meta, _groups(path, meta, arrays), compiled)
-    except (KeyError, TypeError, ValueError) as e:
-        raise TableFormatError(f"{path}: malformed csm header: {e!r}") from e
+        end = e
+    if start + end != size:
+        raise TableFormatError(
+            f"{path}: file is {size} bytes but the header describes {start + end} (truncated or padded)"
+        )
+    if raw is not None:
+        buf = np.frombuffer(raw, dtype=np.uint8)
+    else:
+        try:
+            buf = np.memmap(path, dtype=np.uint8, mode="r") if size > start else np.zeros(0, np.uint8)
+        except OSError as e:
+            raise TableFormatError(f"{path}: cannot map table: {e.strerror or e}") from e
+        if len(buf) != size:
+            raise TableFormatError(f"{path}: file changed size while opening ({size} -> {len(buf)} bytes)")
+    arrays = {}
+    for name, v in index.items():
+        dt = _DTYPES[v["dtype"]]
+        b, e = v["data_offsets"]
+        shape = tuple(v["shape"])
+        if math.prod(shape) * dt.itemsize != e - b:
+            raise TableFormatError(f"{path}: tensor {name!r} shape {list(shape)} does not fill [{b}, {e}]")
+        a = buf[start + b : start + e].view(dt).reshape(shape)
+        if (start + b) % dt.itemsize:
+            a = a.copy()  # never read a float misaligned
+            a.flags.writeable = False
+        arrays[name] = a
+    if verify_checksum:
+        step = 1 << 24
+        got = _digest(meta, index, (buf[i : i + step] for i in range(start, size, step)))
+        if got != meta.get("checksum"):
+            raise TableChecksumError(f"{path}: checksum {got} does not match header {meta.get('checksum')}")
+    for name, a in arrays.items():
+        if not np.isfinite(a).all():
+            at = np.unravel_index(int(np.flatnonzero(~np.isfinite(a))[0]), a.shape)
+            raise TableFormatError(
+                f"{path}: tensor {name!r} sample {list(map(int, at))} is {a[at]}, expected a finite number"
+            )
+    return Table(path, meta, _groups(path, meta, arrays), compiled)
 
 
 def _groups(path: Path, meta: dict, arrays: dict[str, np.ndarray]) -> tuple[TermGroup, ...]:
@@ -484,3 +564,38 @@ def _groups(path: Path, meta: dict, arrays: dict[str, np.ndarray]) -> tuple[Term
             )
         groups.append(TermGroup(g["quantity"], entries, axes, g["tensor"], values))
     return tuple(groups)
+
+
+def _domains(meta: dict, joints: tuple[Joint, ...], groups) -> tuple[tuple[float, float] | None, ...]:
+    """Each joint's validity domain ``(lower, upper)`` [rad or m], or ``None`` where every position is valid.
+
+    A joint on an open axis whose policy is ``error`` is valid over that axis's range. A joint that no
+    term depends on, or that is on periodic axes only, is valid everywhere if it is revolute in an exact
+    table (the table is periodic in it), else over its limits, the range the table was built and verified
+    on, unless the table's open axes extend or clamp.
+    """
+    policies = {a.extrapolate for g in groups for a in g.axes if not a.periodic}
+    loose = bool(policies) and "error" not in policies
+    out = []
+    for i, j in enumerate(joints):
+        axes = [a for g in groups for a in g.axes if a.joint == i]
+        strict = [a for a in axes if not a.periodic and a.extrapolate == "error"]
+        if strict:
+            out.append((max(a.lower for a in strict), min(a.upper for a in strict)))
+        elif any(not a.periodic for a in axes) or loose or j.type == "continuous":
+            out.append(None)  # extended or clamped
+        elif j.type == "revolute" and (axes or meta.get("mode", "exact") == "exact"):
+            out.append(None)
+        else:
+            out.append((j.lower, j.upper))
+    return tuple(out)
+
+
+def _check_finite(name: str, a: np.ndarray) -> None:
+    """Raise :class:`ResultError` naming the first state whose result overflowed."""
+    if not np.isfinite(a).all():
+        s = int(np.argwhere(~np.isfinite(a.reshape(a.shape[0], -1)))[0][0])
+        raise ResultError(
+            f"state {s}: {name} is not finite (float64 overflow); its velocities or accelerations are "
+            "too large for this robot"
+        )

@@ -21,7 +21,8 @@ Replies:
 A torque query with the selector parameter ``rigid=true`` (or a JSON field ``"rigid": true``) gets the
 rigid-body torque only: no rotor inertia, no friction.
 
-JSON queries (encoding ``application/json``, or a payload that starts with ``{``) are
+Binary queries carry the encoding ``zenoh/serialized``. JSON queries (encoding ``application/json``, or
+any payload that starts with ``{`` and is not marked ``zenoh/serialized``) are
 ``{"q": [...], "qd": [...], "qdd": [...]}`` with lists of lists for a batch; replies mirror the shape:
 ``{"tau": ..., "checksum": ...}`` and ``{"G": ..., "J": ..., "C": ..., "checksum": ...}``.
 Errors are ``reply_err`` with a UTF-8 message.
@@ -34,11 +35,14 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ._validate import loads_strict
 from .errors import InputError
 
 __all__ = [
     "DEFAULT_MAX_BATCH",
     "DEFAULT_MAX_PAYLOAD",
+    "DEFAULT_MAX_REPLY",
+    "PARAMETERS",
     "Request",
     "decode_floats",
     "decode_request",
@@ -48,10 +52,16 @@ __all__ = [
     "encode_terms_request",
     "encode_torque_request",
     "is_json_encoding",
+    "reply_values",
 ]
 
 DEFAULT_MAX_BATCH = 100_000
 DEFAULT_MAX_PAYLOAD = 64 * 1024 * 1024
+DEFAULT_MAX_REPLY = 16 * 1024 * 1024
+# Bytes a JSON reply takes per value, at most: a 17-digit float with sign, exponent and separator.
+JSON_BYTES_PER_VALUE = 26
+#: Selector parameters each query kind accepts.
+PARAMETERS = {"torque": ("rigid",), "terms": (), "info": ()}
 _F8 = np.dtype("<f8")
 
 
@@ -154,6 +164,10 @@ class Request(NamedTuple):
     states: np.ndarray | None = None
 
 
+#: The encoding of binary (zenoh-serialized) queries and replies.
+SERIALIZED = "zenoh/serialized"
+
+
 def is_json_encoding(encoding: str) -> bool:
     """Whether a zenoh encoding string names JSON."""
     if not encoding or encoding.startswith("zenoh/"):
@@ -170,25 +184,52 @@ def _check_values(name: str, a: np.ndarray, n: int) -> None:
         raise InputError(f"{name} has {a.shape[1]} values per state, expected {n}")
 
 
+def _numbers(name: str, value, n: int) -> tuple[list, bool]:
+    """``value`` as rows of numbers (not strings or booleans), and whether it was a single state."""
+    expected = f"a list of {n} numbers or a list of such lists"
+    if not isinstance(value, list):
+        raise InputError(f"{name!r} is {type(value).__name__} {_short(value)}, expected {expected}")
+    single = not value or not isinstance(value[0], list)
+    rows = [value] if single else value
+    for b, row in enumerate(rows):
+        if not isinstance(row, list):
+            raise InputError(
+                f"{name!r}[{b}] is {type(row).__name__} {_short(row)}, expected a list of {n} numbers"
+            )
+        for j, x in enumerate(row):
+            if isinstance(x, bool) or not isinstance(x, (int, float)):
+                at = f"{name!r}[{j}]" if single else f"{name!r}[{b}][{j}]"
+                raise InputError(f"{at} is {type(x).__name__} {_short(x)}, expected a number")
+            if isinstance(x, int) and not -(2**53) <= x <= 2**53:
+                at = f"{name!r}[{j}]" if single else f"{name!r}[{b}][{j}]"
+                raise InputError(
+                    f"{at} is an integer of {len(str(abs(x)))} digits, expected a number in float64 range"
+                )
+    return rows, single
+
+
+def _short(x) -> str:
+    s = json.dumps(x) if not isinstance(x, (bytes, memoryview)) else repr(x)
+    return s if len(s) <= 40 else s[:37] + "..."
+
+
 def _json_states(name: str, value, n: int, max_batch: int) -> tuple[np.ndarray, bool]:
     if value is None:
         raise InputError(
             f"JSON query has no {name!r}; expected a list of {n} numbers or a list of such lists"
         )
-    try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as e:
-        raise InputError(f"{name!r} is not a list of numbers or a list of such lists: {e}") from e
-    single = a.ndim == 1
-    if single:
-        a = a[None, :]
-    if a.ndim != 2:
-        raise InputError(f"{name!r} has shape {a.shape}, expected ({n},) or (B, {n})")
-    if a.shape[0] == 0:
+    rows, single = _numbers(name, value, n)
+    if not rows:
         raise InputError(f"{name!r} is an empty batch; expected 1 to {max_batch} states")
-    if a.shape[0] > max_batch:
-        raise InputError(f"{name!r} has {a.shape[0]} states, more than the limit of {max_batch}")
-    _check_values(name, a, n)
+    if len(rows) > max_batch:
+        raise InputError(f"{name!r} has {len(rows)} states, more than the limit of {max_batch}")
+    bad = [len(r) for r in rows if len(r) != n]
+    if bad:
+        b = [len(r) for r in rows].index(bad[0])
+        at = f"{name!r}" if single else f"{name!r}[{b}]"
+        raise InputError(f"{at} has {bad[0]} values, expected {n} (one per joint)")
+    a = np.array(rows, dtype=np.float64)
+    _check_values(name, a, n)  # a literal like 1e400 reads as infinity
     return a, single
 
 
@@ -200,18 +241,38 @@ def decode_request(
     max_batch: int = DEFAULT_MAX_BATCH,
     max_payload: int = DEFAULT_MAX_PAYLOAD,
     rigid: bool = False,
+    max_reply: int | None = None,
 ) -> Request:
     """Decode and validate a ``torque`` or ``terms`` query for a robot with ``n`` joints.
 
-    ``rigid`` comes from the selector parameters; a JSON query may set it too.
+    ``rigid`` comes from the selector parameters; a JSON query may set it too. With ``max_reply`` [bytes],
+    a query whose reply would be larger is refused before it is evaluated.
 
     Raises:
         InputError: the payload is malformed, the wrong size, non-finite, or over a limit; the message
             names what was wrong and what was expected.
     """
+    req = _decode(kind, payload, encoding, n, max_batch, max_payload, rigid)
+    if max_reply is not None:
+        per_value = JSON_BYTES_PER_VALUE if req.json else 8
+        b = req.q.shape[0]
+        size = b * reply_values(kind, n) * per_value
+        if size > max_reply:
+            fit = max(1, max_reply // (reply_values(kind, n) * per_value))
+            raise InputError(
+                f"{kind} reply for {b} states would be {size / 1e6:.3g} MB, more than the limit of "
+                f"{max_reply / 1e6:.3g} MB; send at most {fit} states per {'JSON ' if req.json else ''}query"
+            )
+    return req
+
+
+def _decode(kind, payload, encoding, n, max_batch, max_payload, rigid) -> Request:
     per_state = 3 * n if kind == "torque" else n
     size = len(payload)
-    if 1 < size <= max_payload and payload[0] < 0x80 and not is_json_encoding(encoding):
+    as_json = is_json_encoding(encoding) or (
+        not encoding.startswith(SERIALIZED) and bytes(payload[:64]).lstrip()[:1] == b"{"
+    )
+    if 1 < size <= max_payload and payload[0] < 0x80 and not as_json:
         # Fast path: a small binary query (one-byte count), finite, the right size.
         count = payload[0]
         if count and size == 1 + 8 * count and count % per_state == 0 and count // per_state <= max_batch:
@@ -226,8 +287,7 @@ def decode_request(
         raise InputError(f"payload is {len(buf)} bytes, more than the limit of {max_payload}")
     if len(buf) == 0:
         raise InputError(f"empty payload; expected a {kind} query (see the wire format)")
-    looks_json = bytes(buf[:64]).lstrip()[:1] == b"{"
-    if is_json_encoding(encoding) or (looks_json and not _plausible_binary(buf, kind, n)):
+    if as_json:
         req = _decode_json(kind, buf, n, max_batch)
         return req._replace(rigid=req.rigid or rigid)
     values, end = decode_floats(buf)
@@ -254,20 +314,18 @@ def decode_request(
     return Request(s[:, 0], s[:, 1], s[:, 2], False, False, rigid, s)
 
 
-def _plausible_binary(buf: memoryview, kind: str, n: int) -> bool:
-    try:
-        values, end = decode_floats(buf)
-    except InputError:
-        return False
-    per_state = 3 * n if kind == "torque" else n
-    return end == len(buf) and values.size > 0 and values.size % per_state == 0
-
-
 def _decode_json(kind: str, buf: memoryview, n: int, max_batch: int) -> Request:
     try:
-        doc = json.loads(bytes(buf))
-    except (ValueError, UnicodeDecodeError) as e:
-        raise InputError(f"invalid JSON query: {e}") from e
+        text = bytes(buf).decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise InputError(
+            f"JSON query is not UTF-8 text (byte {e.start} is 0x{bytes(buf)[e.start]:02x}); a binary query "
+            f"needs encoding {SERIALIZED}"
+        ) from None
+    try:
+        doc = loads_strict(text)
+    except ValueError as e:
+        raise InputError(f"invalid JSON query: {e}") from None
     if not isinstance(doc, dict):
         raise InputError(f'JSON query must be an object like {{"q": [...]}}, got {type(doc).__name__}')
     names = ("q", "qd", "qdd") if kind == "torque" else ("q",)
@@ -281,12 +339,22 @@ def _decode_json(kind: str, buf: memoryview, n: int, max_batch: int) -> Request:
     shapes = {a.shape for a, _ in arrays}
     singles = {s for _, s in arrays}
     if len(shapes) > 1 or len(singles) > 1:
-        raise InputError(f"{', '.join(names)} must have the same shape, got {[a.shape for a, _ in arrays]}")
+        got = ", ".join(f"{name} {_shape_text(a, s)}" for name, (a, s) in zip(names, arrays, strict=True))
+        raise InputError(f"{', '.join(names)} must have the same shape, got {got}")
     q = arrays[0][0]
     single = arrays[0][1]
     if kind == "terms":
         return Request(q, None, None, single, True)
     return Request(q, arrays[1][0], arrays[2][0], single, True, rigid)
+
+
+def _shape_text(a: np.ndarray, single: bool) -> str:
+    return f"a state of {a.shape[1]}" if single else f"a batch of {a.shape[0]} states of {a.shape[1]}"
+
+
+def reply_values(kind: str, n: int) -> int:
+    """Float values a reply carries per state: ``n`` for torque, ``n + n^2 + n^3`` for terms."""
+    return n if kind == "torque" else n + n * n + n**3
 
 
 def encode_torque_reply(checksum: str | bytes, tau: np.ndarray) -> bytes:

@@ -56,6 +56,23 @@ def parser() -> argparse.ArgumentParser:
         help=f"query payload bytes ({Limits.max_payload})",
     )
     p.add_argument(
+        "--max-reply",
+        type=int,
+        default=Limits.max_reply,
+        help=f"reply bytes; larger queries are refused before evaluation ({Limits.max_reply})",
+    )
+    p.add_argument(
+        "--record-queue-mb",
+        type=float,
+        default=256.0,
+        help="recorder queue bound; past it records are dropped and counted (256)",
+    )
+    p.add_argument(
+        "--info-provenance",
+        action="store_true",
+        help="serve the build command line and recording paths on info (withheld by default)",
+    )
+    p.add_argument(
         "--zenoh-runtime",
         choices=("compact", "zenoh"),
         default="compact",
@@ -75,19 +92,59 @@ class StopFlag:
 
     def __init__(self) -> None:
         self.set_ = False
+        self.reload = False
 
     def set(self) -> None:
         """Ask the server to stop (safe in a signal handler)."""
         self.set_ = True
 
+    def ask_reload(self) -> None:
+        """Ask the server to reload its tables (safe in a signal handler)."""
+        self.reload = True
+
     def is_set(self) -> bool:
         """Whether a stop was asked for."""
         return self.set_
 
-    def wait(self, poll: float = 0.05) -> None:
-        """Return once :meth:`set` was called."""
+    def wait(self, poll: float = 0.05, on_reload=None) -> None:
+        """Return once :meth:`set` was called; call ``on_reload`` whenever a reload was asked for."""
         while not self.set_:
             time.sleep(poll)
+            if self.reload:
+                self.reload = False
+                if on_reload is not None:
+                    on_reload()
+
+
+def reload_tables(paths: list[str], services: list[RobotService]) -> bool:
+    """Validate every table file again and switch each service to its new table, or to none at all.
+
+    Returns:
+        Whether the switch happened; if any file fails, every service keeps its table and the log says why.
+    """
+    fresh = []
+    for path, service in zip(paths, services, strict=True):
+        try:
+            t = open_table(path)
+        except TableError as e:
+            log.error("reload failed, still serving %s: %s", ", ".join(s.table.checksum for s in services), e)
+            return False
+        if t.robot != service.table.robot:
+            log.error(
+                "reload failed: %s is now a table for %r, not %r; restart the server to serve another robot",
+                path,
+                t.robot,
+                service.table.robot,
+            )
+            return False
+        fresh.append(t)
+    for service, t in zip(services, fresh, strict=True):
+        old = service.swap(t)
+        if old.checksum == t.checksum:
+            log.info("reloaded %s: unchanged (%s)", t.robot, t.checksum)
+        else:
+            log.info("reloaded %s: %s -> %s", t.robot, old.checksum, t.checksum)
+    return True
 
 
 def serve(args: argparse.Namespace, stop: StopFlag) -> int:
@@ -120,6 +177,7 @@ def serve(args: argparse.Namespace, stop: StopFlag) -> int:
                 rotate_bytes=int(args.rotate_mb * 1e6),
                 rotate_seconds=args.rotate_s,
                 flush_seconds=args.flush_ms / 1e3,
+                queue_bytes=int(args.record_queue_mb * 1e6),
             )
         )
     if args.zenoh_runtime == "compact":
@@ -134,11 +192,16 @@ def serve(args: argparse.Namespace, stop: StopFlag) -> int:
         raise ConfigError(f"cannot open Zenoh session: {e}") from e
     services = []
     try:
-        limits = Limits(args.max_batch, args.max_payload)
+        limits = Limits(args.max_batch, args.max_payload, args.max_reply)
         for t in tables:
             services.append(
                 RobotService(
-                    session, t, recorder, limits, lambda: {"uptime_s": round(time.time() - started, 3)}
+                    session,
+                    t,
+                    recorder,
+                    limits,
+                    lambda: {"uptime_s": round(time.time() - started, 3)},
+                    provenance=args.info_provenance,
                 )
             )
             log.info("serving %s (%s) on csm/%s/{torque,terms,info}", t.robot, t.checksum, t.robot)
@@ -146,16 +209,20 @@ def serve(args: argparse.Namespace, stop: StopFlag) -> int:
             f"ready: serving {', '.join(names)} on {', '.join(args.listen or ['default endpoints'])}",
             flush=True,
         )
-        stop.wait()
+        stop.wait(on_reload=lambda: reload_tables(args.tables, services))
         log.info("stopping")
     finally:
         for s in services:
             s.close()
         session.close()
+        lost = 0
         if recorder:
-            recorder.close()
+            lost = recorder.close()
             for f in recorder.files:
                 log.info("recorded %s", f)
+    if lost:
+        print(f"error: {lost} records were not recorded (see the log)", file=sys.stderr)
+        return 3
     return 0
 
 
@@ -169,6 +236,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = StopFlag()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    signal.signal(signal.SIGHUP, lambda *_: stop.ask_reload())
     try:
         return serve(args, stop)
     except ServerError as e:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
 
+import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from client._recording import MESSAGE_ENCODING, SCHEMA_BYTES, SCHEMA_ENCODING, SCHEMA_NAME, topic
@@ -41,9 +42,42 @@ class EncodedRecord(NamedTuple):
     data: bytes
 
 
-def _plain(obj):
-    # numpy arrays in records become lists here, on the recorder thread, not on the query path.
-    return obj.tolist()
+# Arrays are formatted this many values per call, so that no single call holds the GIL for long: the query
+# threads get it back between calls (the server's switch interval is 1 ms).
+_PIECE = 2048
+# JSON bytes per float64 of a record, at most, for the queue's byte bound.
+_JSON_PER_BYTE = 26 / 8
+
+
+def _dumps(obj) -> str:
+    """Compact JSON of a record, as ``json.dumps(separators=(",", ":"))`` gives, refusing NaN and infinity.
+
+    Arrays (numpy, from the query path) are formatted piece by piece.
+    """
+    if isinstance(obj, dict):
+        return "{" + ",".join(f"{json.dumps(str(k))}:{_dumps(v)}" for k, v in obj.items()) + "}"
+    if isinstance(obj, np.ndarray):
+        if obj.size <= _PIECE or (obj.ndim == 1 and obj.size <= 4 * _PIECE):
+            return json.dumps(obj.tolist(), allow_nan=False, separators=(",", ":"))
+        if obj.ndim == 1:
+            return "[" + ",".join(_dumps(obj[i : i + _PIECE])[1:-1] for i in range(0, obj.size, _PIECE)) + "]"
+        return "[" + ",".join(_dumps(row) for row in obj) + "]"
+    return json.dumps(obj, allow_nan=False, separators=(",", ":"))
+
+
+def _weight(record) -> int:
+    """Bytes a queued record will take as JSON, about [bytes]."""
+    if isinstance(record, EncodedRecord):
+        return len(record.data) + 64
+    if isinstance(record, dict):
+        total = 512
+        for part in (record.get("request"), record.get("reply")):
+            if isinstance(part, dict):
+                total += sum(
+                    int(v.nbytes * _JSON_PER_BYTE) for v in part.values() if isinstance(v, np.ndarray)
+                )
+        return total
+    return 1024  # a one-state record built on the recorder thread
 
 
 @dataclass(frozen=True)
@@ -57,6 +91,8 @@ class RecorderConfig:
         flush_seconds: how often queued records are written, the open chunk closed and handed to the OS
             [s]; bounds what a crash of the server can lose.
         queue_size: records waiting to be written; past that, records are dropped and counted.
+        queue_bytes: JSON bytes waiting to be written, about; past that, records are dropped and counted
+            [bytes]. Bounds the recorder's memory under large batches.
         chunk_size: MCAP chunk size [bytes].
         compression: chunk compression, `zstd`, `lz4` or `none`.
     """
@@ -66,6 +102,7 @@ class RecorderConfig:
     rotate_seconds: float = 3600.0
     flush_seconds: float = 0.05
     queue_size: int = 100_000
+    queue_bytes: int = 256 * 1024 * 1024
     chunk_size: int = 1024 * 1024
     compression: str = "zstd"
 
@@ -74,7 +111,9 @@ class Recorder:
     """Writes query records to rotating MCAP files from a background thread.
 
     :meth:`submit` never blocks: the query path hands over a dict and returns. If the disk fills or a
-    write fails, recording stops with a logged error, :attr:`status` says so, and serving goes on.
+    write fails, recording stops with a logged error, :attr:`status` says so, and serving goes on. Every
+    record that is not written (queue full, recording failed, or submitted after :meth:`close`) is counted
+    in :attr:`dropped`.
     """
 
     def __init__(self, config: RecorderConfig):
@@ -89,6 +128,10 @@ class Recorder:
         self._lock = threading.Lock()
         self.recorded = 0
         self.dropped = 0
+        #: Records submitted after :meth:`close` began (counted in :attr:`dropped` too).
+        self.dropped_after_close = 0
+        self._queued_bytes = 0
+        self._closed = False
         self.error: str | None = None
         self.files: list[Path] = []
         self._file = None
@@ -109,15 +152,23 @@ class Recorder:
                 makes one of those on the recorder thread, so that the query thread does no more than queue a
                 tuple.
         """
-        if self.error is not None:
-            with self._lock:
+        weight = _weight(record)
+        with self._lock:  # one lock with close(): nothing is queued after the final drain
+            if self.error is not None or self._closed:
                 self.dropped += 1
-            return
-        try:
-            self._queue.put_nowait(record)
-        except queue.Full:
-            with self._lock:
+                if self._closed and self.dropped_after_close == 0:
+                    log.error("a record arrived after the recorder closed; it is counted as dropped")
+                self.dropped_after_close += self._closed
+                return
+            if self._queued_bytes + weight > self.config.queue_bytes and self._queued_bytes:
                 self.dropped += 1
+                return
+            try:
+                self._queue.put_nowait((record, weight))
+            except queue.Full:
+                self.dropped += 1
+                return
+            self._queued_bytes += weight
 
     @property
     def status(self) -> dict:
@@ -130,13 +181,35 @@ class Recorder:
             "recorded": self.recorded,
             "dropped": self.dropped,
             "queued": self._queue.qsize(),
+            "queued_bytes": self._queued_bytes,
             "error": self.error,
         }
 
-    def close(self, timeout: float = 10.0) -> None:
-        """Write what is queued, finish the file (summary and footer) and stop the thread."""
+    def close(self, progress_seconds: float = 5.0) -> int:
+        """Write everything queued, finish the file (summary and footer) and stop the thread.
+
+        Waits for as long as writing takes, logging progress every ``progress_seconds`` [s]: every record
+        accepted before this call is written, unless writing fails.
+
+        Returns:
+            Records lost over the recorder's life (:attr:`dropped`): queue overflow, a failed write, or
+            records still queued when writing failed. Each loss is logged.
+        """
+        with self._lock:
+            self._closed = True
         self._stop.set()
-        self._thread.join(timeout)
+        while self._thread.is_alive():
+            self._thread.join(progress_seconds)
+            if self._thread.is_alive():
+                log.info("recorder: writing %d queued records before exit", self._queue.qsize())
+        left = self._queue.qsize()  # only when writing failed
+        if left:
+            with self._lock:
+                self.dropped += left
+            log.error("recorder: %d queued records were not written: %s", left, self.error)
+        if self.dropped:
+            log.error("recorder: %d records were lost (%d written)", self.dropped, self.recorded)
+        return self.dropped
 
     # -- writer thread ---------------------------------------------------------------------------------
 
@@ -179,9 +252,16 @@ class Recorder:
         if isinstance(record, EncodedRecord):
             robot, kind, log_time, publish_time, data = record
         else:
-            data = json.dumps(record, separators=(",", ":"), default=_plain).encode()
             robot, kind, log_time = record["robot"], record["kind"], record["received_ns"]
             publish_time = record.get("replied_ns", log_time)
+            try:
+                data = _dumps(record).encode()
+            except ValueError as e:  # NaN or infinity: a record is always valid JSON
+                keep = {k: v for k, v in record.items() if k not in ("request", "reply")}
+                keep["request"] = keep["reply"] = None
+                was = f"; the query's error: {record['error']}" if record.get("error") else ""
+                keep["error"] = f"record not representable as JSON: {e}{was}"
+                data = _dumps(keep).encode()
         self._writer.add_message(
             self._channel(robot, kind),
             log_time=log_time,
@@ -216,27 +296,42 @@ class Recorder:
                     pass
             self._writer = self._file = None
 
-    def _drain(self) -> None:
-        while self.error is None:
+    def _drain(self, seconds: float | None = None) -> None:
+        # Bounded in time while serving, so that a flush follows at least every flush interval even under
+        # overload (what kill -9 can lose); unbounded at the end, which must write everything.
+        deadline = None if seconds is None else time.monotonic() + seconds
+        while self.error is None and (deadline is None or time.monotonic() < deadline):
             try:
-                item = self._queue.get_nowait()
+                item, weight = self._queue.get_nowait()
             except queue.Empty:
                 return
-            self._write(item if isinstance(item, (dict, EncodedRecord)) else item[0](*item[1]))
+            with self._lock:
+                self._queued_bytes -= weight
+            if not isinstance(item, (dict, EncodedRecord)):
+                try:
+                    item = item[0](*item[1])
+                except ValueError as e:  # one bad record is reported in its place, never stops recording
+                    log.error("record not representable: %s", e)
+                    with self._lock:
+                        self.dropped += 1
+                    continue
+            self._write(item)
 
     def _run(self) -> None:
         # Wake once per flush interval and write everything queued in one go: the query threads then
         # meet this thread on the GIL twenty times a second, not once per query.
         stopping = False
         while not stopping:
-            stopping = self._stop.wait(self.config.flush_seconds)
+            stopping = self._stop.wait(self.config.flush_seconds if self._queue.empty() else 0.0)
             if self.error is not None:
                 continue
             try:
-                self._drain()
+                self._drain(None if stopping else self.config.flush_seconds)
                 if stopping:
                     self._finish()
                 else:
                     self._flush()
             except Exception as e:
+                with self._lock:
+                    self.dropped += 1  # the record being written
                 self._fail(e)

@@ -6,7 +6,9 @@ import base64
 import json
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import zenoh
@@ -38,10 +40,25 @@ class Limits:
     Attributes:
         max_batch: states per query.
         max_payload: query payload size [bytes].
+        max_reply: reply size [bytes]; a terms reply takes ``n + n^2 + n^3`` values per state.
     """
 
     max_batch: int = wire.DEFAULT_MAX_BATCH
     max_payload: int = wire.DEFAULT_MAX_PAYLOAD
+    max_reply: int = wire.DEFAULT_MAX_REPLY
+
+
+class _Served(NamedTuple):
+    """What the queryables answer from: one validated table and what is precomputed for it.
+
+    Replaced as a whole on reload, so a query that started on one table finishes on it.
+    """
+
+    table: Table
+    checksum_wire: bytes
+    reply_head: bytes  # a one-state torque reply is these bytes, then tau
+    wire: Callable[[bytes], bytes | None] | None  # one-state binary torque, all in C
+    record_prefix: bytes  # a one-state torque record is these bytes, then the value of "request" and the rest
 
 
 class RobotService:
@@ -57,20 +74,30 @@ class RobotService:
         recorder: Recorder | None = None,
         limits: Limits | None = None,
         extra_info=None,
+        provenance: bool = False,
     ):
-        self.table = table
         self.recorder = recorder
         self.limits = limits or Limits()
         self.prefix = key_prefix(table.robot)
         self.served = 0
         self.failed = 0
-        self._checksum_wire = wire.encode_string(table.checksum)
-        # A one-state torque reply is these bytes, then tau.
-        self._reply_head = self._checksum_wire + wire.encode_floats(np.zeros(table.dof))[: -8 * table.dof]
-        one_state_fits = self.limits.max_payload >= 1 + 24 * table.dof and self.limits.max_batch >= 1
-        self._wire = table.wire_evaluator(self._reply_head) if one_state_fits else None
         self._extra_info = extra_info
-        # A one-state torque record is these bytes, then the value of "request" and the rest.
+        self._provenance = provenance
+        self._state = self._prepare(table)
+        self._queryables = [
+            session.declare_queryable(f"{self.prefix}/{kind}", self._handler(kind), complete=True)
+            for kind in ("torque", "terms", "info")
+        ]
+
+    @property
+    def table(self) -> Table:
+        """The table being served."""
+        return self._state.table
+
+    def _prepare(self, table: Table) -> _Served:
+        checksum_wire = wire.encode_string(table.checksum)
+        head = checksum_wire + wire.encode_floats(np.zeros(table.dof))[: -8 * table.dof]
+        one_state_fits = self.limits.max_payload >= 1 + 24 * table.dof and self.limits.max_batch >= 1
         constant = {
             "robot": table.robot,
             "kind": "torque",
@@ -79,11 +106,28 @@ class RobotService:
             "encoding": "binary",
             "error": None,
         }
-        self._record_prefix = (json.dumps(constant, separators=(",", ":"))[:-1] + ',"request":').encode()
-        self._queryables = [
-            session.declare_queryable(f"{self.prefix}/{kind}", self._handler(kind), complete=True)
-            for kind in ("torque", "terms", "info")
-        ]
+        return _Served(
+            table,
+            checksum_wire,
+            head,
+            table.wire_evaluator(head) if one_state_fits else None,
+            (json.dumps(constant, separators=(",", ":"))[:-1] + ',"request":').encode(),
+        )
+
+    def swap(self, table: Table) -> Table:
+        """Serve ``table`` from now on, atomically; queries in flight finish on the old one.
+
+        Args:
+            table: a validated table of the same robot.
+
+        Returns:
+            The table served before.
+        """
+        if table.robot != self.table.robot:
+            raise ValueError(f"table is for robot {table.robot!r}, this service serves {self.table.robot!r}")
+        old = self._state.table
+        self._state = self._prepare(table)
+        return old
 
     def close(self) -> None:
         """Undeclare the queryables."""
@@ -100,9 +144,20 @@ class RobotService:
         doc["server"] = {
             "served": self.served,
             "failed": self.failed,
-            "limits": {"max_batch": self.limits.max_batch, "max_payload": self.limits.max_payload},
+            "limits": {
+                "max_batch": self.limits.max_batch,
+                "max_payload": self.limits.max_payload,
+                "max_reply": self.limits.max_reply,
+            },
+            "evaluator": self.table.evaluator,
         }
         doc["recorder"] = self.recorder.status if self.recorder else None
+        if not self._provenance:  # the operator's command line and paths stay on the server
+            doc["build"] = {k: v for k, v in doc.get("build", {}).items() if k != "command"}
+            if doc["recorder"]:
+                rec = doc["recorder"] = dict(doc["recorder"])
+                rec["directory"] = None
+                rec["file"] = rec["file"] and rec["file"].rsplit("/", 1)[-1]
         if self._extra_info:
             doc["server"].update(self._extra_info())
         return doc
@@ -114,14 +169,15 @@ class RobotService:
         # not held back by the bookkeeping.
         def handle(query: zenoh.Query) -> None:
             received = time.time_ns()
+            st = self._state
             with query:
-                record = self._answer(kind, key, query, received)
+                record = self._answer(st, kind, key, query, received)
             if record is not None:
                 self.recorder.submit(record)
 
-        if kind != "torque" or self._wire is None:
+        if kind != "torque":
             return handle
-        reply_for, submit = self._wire, self.recorder.submit if self.recorder else None
+        submit = self.recorder.submit if self.recorder else None
         time_ns = time.time_ns
 
         # The common case, one binary state and no parameters, in as few Python steps as possible: each step
@@ -129,14 +185,20 @@ class RobotService:
         # the reply further still. Anything else goes to the general path, which names any problem.
         def handle_torque(query: zenoh.Query) -> None:
             received = time_ns()
+            st = self._state
             with query:
                 payload = query.payload
                 body = None
-                if payload is not None and query.encoding == _BINARY and query.parameters.is_empty():
+                if (
+                    st.wire is not None
+                    and payload is not None
+                    and query.encoding == _BINARY
+                    and query.parameters.is_empty()
+                ):
                     raw = payload.to_bytes()
-                    body = reply_for(raw)  # None unless one finite, in-range state
+                    body = st.wire(raw)  # None unless one finite, in-range state with a finite result
                 if body is None:
-                    record = self._answer(kind, key, query, received)
+                    record = self._answer(st, kind, key, query, received)
                 else:
                     query.reply(key, body, encoding=_BINARY)
                     self.served += 1
@@ -145,33 +207,36 @@ class RobotService:
                         replied = time_ns()
             if body is not None:
                 if submit is not None:  # the record is built on the recorder thread
-                    submit((self._fast_record, (raw, body, received, replied)))
+                    submit((self._fast_record, (st, raw, body, received, replied)))
             elif record is not None:
                 self.recorder.submit(record)
 
         return handle_torque
 
-    def _fast_record(self, raw: bytes, body: bytes, received: int, replied: int) -> EncodedRecord:
+    def _fast_record(
+        self, st: _Served, raw: bytes, body: bytes, received: int, replied: int
+    ) -> EncodedRecord:
         # The fast path exists only with the compiled extension, which formats the record's JSON (the same
         # document _stamp and the recorder make of a dict) with the GIL released.
-        head, n = len(self._reply_head), self.table.dof
-        data = torque_record(self._record_prefix, raw, body, head, n, received, replied)
-        return EncodedRecord(self.table.robot, "torque", received, replied, data)
+        head, n = len(st.reply_head), st.table.dof
+        data = torque_record(st.record_prefix, raw, body, head, n, received, replied)
+        return EncodedRecord(st.table.robot, "torque", received, replied, data)
 
-    def _stamp(self, record: dict, kind: str, key, received: int, replied: int) -> dict:
+    @staticmethod
+    def _stamp(st: _Served, record: dict, kind: str, key, received: int, replied: int) -> dict:
         """Add what every record carries: robot, kind, key, table and times (ns since the Unix epoch)."""
         record.update(
-            robot=self.table.robot,
+            robot=st.table.robot,
             kind=kind,
             key=str(key),
-            checksum=self.table.checksum,
+            checksum=st.table.checksum,
             received_ns=received,
             replied_ns=replied,
             latency_us=(replied - received) / 1e3,
         )
         return record
 
-    def _answer(self, kind: str, key, query: zenoh.Query, received: int) -> dict | None:
+    def _answer(self, st: _Served, kind: str, key, query: zenoh.Query, received: int) -> dict | None:
         """Answer any query; returns the record to submit, if recording."""
         record = None
         payload = query.payload
@@ -180,19 +245,22 @@ class RobotService:
         req = None
         try:
             if kind == "info":
+                _parameters(query, kind)
                 query.reply(key, json.dumps(self.info()).encode(), encoding=_JSON)
                 record = {"request": None, "reply": None, "error": None, "encoding": "json"}
             else:
+                params = _parameters(query, kind)
                 req = wire.decode_request(
                     kind,
                     raw,
                     encoding,
-                    self.table.dof,
+                    st.table.dof,
                     self.limits.max_batch,
                     self.limits.max_payload,
-                    rigid=_flag(query, "rigid"),
+                    rigid=_flag(params, "rigid"),
+                    max_reply=self.limits.max_reply,
                 )
-                body, reply_doc = self._evaluate(kind, req)
+                body, reply_doc = self._evaluate(st, kind, req)
                 query.reply(key, body, encoding=_JSON if req.json else _BINARY)
                 record = {
                     "request": _request_doc(req),
@@ -210,7 +278,7 @@ class RobotService:
             self._fail(query, kind, msg)
             record = self._error_record(req, raw, msg)
         if self.recorder is not None and record is not None:
-            return self._stamp(record, kind, key, received, time.time_ns())
+            return self._stamp(st, record, kind, key, received, time.time_ns())
         return None
 
     def _fail(self, query: zenoh.Query, kind: str, message: str) -> None:
@@ -229,8 +297,9 @@ class RobotService:
             rec["request_raw"] = base64.b64encode(raw[:4096]).decode()
         return rec
 
-    def _evaluate(self, kind: str, req: wire.Request) -> tuple[bytes, dict]:
-        t = self.table
+    @staticmethod
+    def _evaluate(st: _Served, kind: str, req: wire.Request) -> tuple[bytes, dict]:
+        t = st.table
         if kind == "torque":
             if req.states is not None:
                 tau = t.torque_rows(req.states, rigid=req.rigid)
@@ -239,7 +308,7 @@ class RobotService:
             body = (
                 wire.json_reply(kind, t.checksum, req.single, tau=tau)
                 if req.json
-                else wire.encode_torque_reply(self._checksum_wire, tau)
+                else wire.encode_torque_reply(st.checksum_wire, tau)
             )
             return body, {"tau": tau}
         terms = t.terms(req.q)
@@ -262,8 +331,21 @@ def _request_doc(req: wire.Request) -> dict:
     return doc
 
 
-def _flag(query: zenoh.Query, name: str) -> bool:
-    value = query.parameters.get(name) if query.parameters is not None else None
+def _parameters(query: zenoh.Query, kind: str) -> dict[str, str]:
+    """The query's selector parameters, refusing any that ``kind`` does not take."""
+    params = dict(query.parameters) if query.parameters is not None else {}
+    allowed = wire.PARAMETERS[kind]
+    unknown = sorted(set(params) - set(allowed))
+    if unknown:
+        raise InputError(
+            f"unknown selector parameter {unknown[0]!r} for {kind}; expected "
+            + (f"one of {list(allowed)}" if allowed else "none")
+        )
+    return params
+
+
+def _flag(params: dict[str, str], name: str) -> bool:
+    value = params.get(name)
     if value is None:
         return False
     if value.lower() in ("", "1", "true", "yes"):

@@ -175,6 +175,7 @@ def build_table(
             "urdf_sha256": robot.source_sha256,
             "drives": robot.drive_source,
             "pin_version": pin.__version__,
+            "nonphysical": list(robot.nonphysical),
         },
         "build": {
             "time": datetime.now(timezone.utc).isoformat(timespec="seconds"),

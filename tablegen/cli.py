@@ -6,6 +6,7 @@ import argparse
 import json
 import shlex
 import sys
+from pathlib import Path
 
 from client._cli import run
 from client.errors import CsmError
@@ -49,7 +50,13 @@ def cmd_build(args: argparse.Namespace) -> int:
     from .build import build_table
     from .model import load_urdf
 
-    robot = load_urdf(args.urdf, args.name, drives=_drives_arg(args), lock=_locks(args.lock))
+    robot = load_urdf(
+        args.urdf,
+        args.name,
+        drives=_drives_arg(args),
+        lock=_locks(args.lock),
+        allow_nonphysical=args.allow_nonphysical,
+    )
     rep = build_table(
         robot,
         args.output,
@@ -80,11 +87,10 @@ def cmd_build(args: argparse.Namespace) -> int:
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
-    from .model import load_urdf
     from .verify import verify_table
 
     table = open_table(args.table)
-    robot = load_urdf(args.urdf, table.robot, drives=_drives_arg(args), lock=table.meta.get("locked") or None)
+    robot = _robot_of(table, args)
     if robot.source_sha256 != table.meta["source"]["urdf_sha256"]:
         print(f"note: {args.urdf} is not the URDF the table was built from (sha256 differs)", file=sys.stderr)
     res = verify_table(
@@ -118,12 +124,17 @@ def cmd_info(args: argparse.Namespace) -> int:
     print(f"  command: {b['command']}")
     tol = m["tolerance"]
     print(f"  tolerance: {tol['relative']:g} x max(1, effort limit)")
-    print("  joints:")
-    for j in m["joints"]:
+    print("  joints (limits; domain: the positions the table answers for):")
+    for j, d in zip(m["joints"], table.domain, strict=True):
+        domain = "any position" if d is None else f"[{d[0]:+.4f}, {d[1]:+.4f}]"
         print(
             f"    {j['name']:<16} {j['type']:<10} [{j['lower']:+.4f}, {j['upper']:+.4f}]  "
-            f"effort {j['effort']:g}  velocity {j['velocity']:g}"
+            f"effort {j['effort']:g}  velocity {j['velocity']:g}  domain {domain}"
         )
+    if src.get("nonphysical"):
+        print("  non-physical links, built with --allow-nonphysical:")
+        for text in src["nonphysical"]:
+            print(f"    {text}")
     if m.get("locked"):
         print(f"  locked: {', '.join(f'{k}={v:g}' for k, v in m['locked'].items())}")
     if m.get("drives"):
@@ -147,6 +158,29 @@ def _drives_arg(args: argparse.Namespace):
     return None if args.no_drives else (args.drives or "auto")
 
 
+def _robot_of(table, args: argparse.Namespace):
+    """The model a table was built from: its URDF, with the drives, locks and allowances it records."""
+    from .model import load_urdf
+
+    source = table.meta.get("source", {})
+    drives = _drives_arg(args)
+    if not args.no_drives and not args.drives:  # no choice made: the table's own drive source
+        recorded = source.get("drives")
+        drives = Path(args.urdf).parent / recorded["file"] if recorded else None
+        if drives is not None and not drives.exists():
+            raise TablegenError(
+                f"{table.path} was built with the drive file {recorded['file']!r}, which is not beside "
+                f"{args.urdf}; pass --drives FILE, or --no-drives to compare without drives"
+            )
+    return load_urdf(
+        args.urdf,
+        table.robot,
+        drives=drives,
+        lock=table.meta.get("locked") or None,
+        allow_nonphysical=bool(source.get("nonphysical")),
+    )
+
+
 def _locks(values: list[str] | None) -> dict[str, float] | None:
     out = {}
     for v in values or []:
@@ -168,11 +202,10 @@ def _add_drive_args(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from .model import load_urdf
     from .report import write_report
 
     table = open_table(args.table)
-    robot = load_urdf(args.urdf, table.robot, drives=_drives_arg(args), lock=table.meta.get("locked") or None)
+    robot = _robot_of(table, args)
     out = write_report(table, robot, args.output, samples=args.samples, seed=args.seed)
     print(f"wrote {out}")
     return 0
@@ -222,6 +255,11 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--verify-samples", type=int, default=1000, help="random states checked before writing")
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b.add_argument(
+        "--allow-nonphysical",
+        action="store_true",
+        help="build links whose inertia breaks positive definiteness or the triangle inequality (recorded)",
+    )
     b.add_argument(
         "--lock",
         action="append",

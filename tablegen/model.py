@@ -6,13 +6,14 @@ import hashlib
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from xml.etree import ElementTree
 
 import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
 from client.drives import Drives
-from client.table import Joint
+from client.table import Joint, check_robot_name
 
 from .drives import JOINT_KEYS, drive_file_for, read_drive_file
 from .errors import ModelError
@@ -58,6 +59,7 @@ class RobotModel:
     drives: Drives
     drive_source: dict | None = None
     locked: dict | None = None
+    nonphysical: tuple[str, ...] = ()
 
     @classmethod
     def from_pinocchio(
@@ -69,18 +71,38 @@ class RobotModel:
         drive_values: dict[str, dict[str, float]] | None = None,
         drive_source: dict | None = None,
         locked: dict | None = None,
+        allow_nonphysical: bool = False,
+        nonphysical: tuple[str, ...] = (),
     ) -> RobotModel:
-        """Wrap a Pinocchio model after checking every joint is a supported 1-DOF joint.
+        """Wrap a Pinocchio model after checking its joints are supported 1-DOF joints, its bodies physical.
 
         Drives come from the model (``armature``, and URDF ``damping`` and ``friction`` as viscous and
         symmetric Coulomb friction), with ``drive_values`` (joint-side, by joint name) replacing them
         for the joints they list.
 
+        A body whose inertia is not positive semi-definite or breaks the triangle inequality is refused,
+        unless ``allow_nonphysical``: it is then listed in ``nonphysical`` (and in the table built from it).
+
         Raises:
-            ModelError: floating base, multi-DOF joint or no joints.
+            ModelError: floating base, multi-DOF joint, no joints, an invalid name or a non-physical body.
         """
+        try:
+            check_robot_name(name)
+        except ValueError as e:
+            raise ModelError(f"{e}; pass a valid one with --name") from None
         if model.njoints < 2:
             raise ModelError(f"model {name!r} has no movable joints")
+        # Bodies are the URDF's links summed, and a sum of physical inertias is physical: their own check
+        # finds something new only where the links were not checked (a model built in code).
+        found = list(nonphysical)
+        for jid in range(1, model.njoints):
+            problem = _check_inertia(f"body of joint {model.names[jid]!r}", model.inertias[jid])
+            if problem and not nonphysical:
+                found.append(problem)
+        if found and not allow_nonphysical:
+            raise ModelError(
+                f"{found[0]}; pass --allow-nonphysical to build it anyway (the table records it)"
+            )
         joints = []
         for jid in range(1, model.njoints):
             jm = model.joints[jid]
@@ -129,7 +151,9 @@ class RobotModel:
         for k in range(n):
             model.armature[iv[k]] = d["armature"][k]
         drives = Drives(**d)
-        return cls(name, model, tuple(joints), source_sha256, source_name, drives, drive_source, locked)
+        return cls(
+            name, model, tuple(joints), source_sha256, source_name, drives, drive_source, locked, tuple(found)
+        )
 
     @property
     def dof(self) -> int:
@@ -174,6 +198,7 @@ def load_urdf(
     *,
     drives: str | Path | None = "auto",
     lock: dict[str, float] | None = None,
+    allow_nonphysical: bool = False,
 ) -> RobotModel:
     """Load a fixed-base URDF.
 
@@ -183,9 +208,12 @@ def load_urdf(
         drives: drive-parameter file; ``"auto"`` uses ``<stem>.drives.json`` beside the URDF if it exists,
             ``None`` uses the URDF's ``<dynamics>`` only.
         lock: joints to fix, name -> position [rad or m]; the table is built for the reduced model.
+        allow_nonphysical: build links whose inertia is not positive semi-definite or breaks the triangle
+            inequality (published models sometimes have them), listing them in ``nonphysical``.
 
     Raises:
-        ModelError: unreadable or unsupported URDF, bad drive file, or a bad lock.
+        ModelError: unreadable or unsupported URDF, an unreadable or non-physical inertial, a mimic joint,
+            a bad drive file, or a bad lock.
     """
     path = Path(path)
     try:
@@ -193,14 +221,22 @@ def load_urdf(
     except OSError as e:
         raise ModelError(f"cannot read URDF {str(path)!r}: {e.strerror or e}") from e
     try:
-        model = pin.buildModelFromXML(text.decode())
+        xml = text.decode()
+        nonphysical, mimics = _check_urdf(path, xml)
+        model = pin.buildModelFromXML(xml)
     except (RuntimeError, ValueError, UnicodeDecodeError) as e:
         raise ModelError(f"Pinocchio cannot parse URDF {str(path)!r}: {e}") from e
-    robot = name or model.name
-    if not robot:
+    robot = model.name if name is None else name
+    if not robot and name is None:
         raise ModelError(f"URDF {str(path)!r} has no robot name; pass one with --name")
     if lock:
         model = _lock(model, lock)
+    for jname, master in mimics.items():
+        if jname in model.names:
+            raise ModelError(
+                f"joint {jname!r} mimics {master!r}; mimic joints are not supported (a table would treat "
+                "them as independent): lock it with --lock, or remove the <mimic>"
+            )
     names = [model.names[j] for j in range(1, model.njoints)]
     drive_values, drive_source = None, None
     drive_path = drive_file_for(path) if drives == "auto" else Path(drives) if drives else None
@@ -215,6 +251,8 @@ def load_urdf(
         drive_values,
         drive_source,
         dict(lock) if lock else None,
+        allow_nonphysical,
+        tuple(nonphysical),
     )
 
 
@@ -239,3 +277,86 @@ def _lock(model: pin.Model, lock: dict[str, float]) -> pin.Model:
     if len(ids) == len(names):
         raise ModelError("cannot lock every joint: nothing would be left to tabulate")
     return pin.buildReducedModel(model, ids, q)
+
+
+def _check_inertia(what: str, inertia: pin.Inertia) -> str | None:
+    """Refuse a non-physical rigid body.
+
+    That is a negative or non-finite mass, or a rotational inertia about the centre of mass that is not
+    positive semi-definite or breaks the triangle inequality. A non-finite or negative mass is an error; a
+    non-physical rotational inertia is returned as a message, for the caller to refuse or record.
+    """
+    m = float(inertia.mass)
+    i = np.asarray(inertia.inertia, dtype=float)
+    if not (math.isfinite(m) and m >= 0 and np.isfinite(i).all() and np.isfinite(inertia.lever).all()):
+        raise ModelError(
+            f"{what} has mass {m} and inertia {i.tolist()}; expected finite values and mass >= 0"
+        )
+    return _rotational_problem(what, i)
+
+
+def _rotational_problem(what: str, i: np.ndarray) -> str | None:
+    scale = max(1.0, float(np.abs(i).max()))
+    tol = 1e-12 * scale
+    ev = np.linalg.eigvalsh((i + i.T) / 2)
+    if ev[0] < -tol:
+        return (
+            f"{what} has an inertia about its centre of mass with eigenvalue {ev[0]:.6g} < 0, "
+            "expected positive semi-definite"
+        )
+    a, b, c = ev
+    if a + b < c - tol:
+        return (
+            f"{what} has principal moments {a:.6g}, {b:.6g}, {c:.6g} that break the triangle inequality "
+            f"({a:.6g} + {b:.6g} < {c:.6g}); no rigid body has them"
+        )
+    return None
+
+
+def _check_urdf(path: Path, xml: str) -> tuple[list[str], dict[str, str]]:
+    """Refuse what the URDF parser passes silently.
+
+    That is inertial values it cannot read (the link would become massless), non-physical inertias, and
+    mimic joints (which a table would treat as independent). Returns the non-physical links found, and
+    the mimic joints with their masters.
+    """
+    try:
+        root = ElementTree.fromstring(xml)
+    except ElementTree.ParseError as e:
+        raise ModelError(f"cannot parse URDF {str(path)!r}: not XML: {e}") from e
+    found = []
+    for link in root.iter("link"):
+        inertial = link.find("inertial")
+        if inertial is None:
+            continue
+        what = f"link {link.get('name')!r}"
+        mass = inertial.find("mass")
+        values = {}
+        for tag, keys in (("mass", ("value",)), ("inertia", ("ixx", "ixy", "ixz", "iyy", "iyz", "izz"))):
+            el = inertial.find(tag)
+            for k in keys:
+                raw = el.get(k) if el is not None else None
+                try:
+                    values[k] = float(raw)
+                except (TypeError, ValueError):
+                    raise ModelError(f"{what}: <inertial><{tag} {k}={raw!r}> is not a number") from None
+                if not math.isfinite(values[k]):
+                    raise ModelError(f"{what}: <inertial><{tag} {k}={raw!r}> is not a finite number")
+        if mass is not None and values["value"] < 0:
+            raise ModelError(f"{what}: mass {values['value']} < 0")
+        i = np.array(
+            [
+                [values["ixx"], values["ixy"], values["ixz"]],
+                [values["ixy"], values["iyy"], values["iyz"]],
+                [values["ixz"], values["iyz"], values["izz"]],
+            ]
+        )
+        problem = _rotational_problem(what, i)
+        if problem:
+            found.append(problem)
+    mimics = {}
+    for joint in root.iter("joint"):
+        mimic = joint.find("mimic")
+        if mimic is not None:
+            mimics[str(joint.get("name"))] = str(mimic.get("joint"))
+    return found, mimics

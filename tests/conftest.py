@@ -41,6 +41,18 @@ def run_cli(module: str, *args: str, timeout: float = 120, **kw) -> subprocess.C
     )
 
 
+def default_signals(then=None) -> None:
+    """In a child before exec: SIGINT and SIGTERM as a terminal gives them.
+
+    A runner started in the background (nohup, a CI agent) passes SIGINT on ignored, and the child would
+    then never see the SIGINT a test sends it.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if then is not None:
+        then()
+
+
 class ServerProcess:
     """A `python -m server` subprocess on a loopback endpoint, with multicast scouting off."""
 
@@ -64,7 +76,12 @@ class ServerProcess:
         if record:
             cmd += ["--record", str(record)]
         self.proc = subprocess.Popen(
-            cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=preexec_fn
+            cmd,
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            preexec_fn=lambda: default_signals(preexec_fn),
         )
         self.stdout: list[str] = []
         self.stderr: list[str] = []
@@ -133,7 +150,7 @@ def puma_table(tmp_path_factory) -> Path:
     from tablegen import build_table, load_urdf
 
     out = tmp_path_factory.mktemp("tables") / "puma560.csm"
-    build_table(load_urdf(PUMA_URDF), out, workers=1)
+    build_table(load_urdf(PUMA_URDF, allow_nonphysical=True), out, workers=1)
     return out
 
 
@@ -141,7 +158,7 @@ def puma_table(tmp_path_factory) -> Path:
 def puma_robot():
     from tablegen import load_urdf
 
-    return load_urdf(PUMA_URDF)
+    return load_urdf(PUMA_URDF, allow_nonphysical=True)
 
 
 @pytest.fixture(scope="session")

@@ -32,12 +32,16 @@ LOCK_PANDA = {"panda_finger_joint1": 0.02, "panda_finger_joint2": 0.02}
         ("kinova.urdf", None),  # continuous joints
         ("z1.urdf", None),
         ("so101.urdf", None),
-        ("allegro_right_hand.urdf", None),  # a tree of four fingers, not a chain
+        ("allegro_right_hand.urdf", None),  # a tree of four fingers, not a chain; non-physical links
         ("double_pendulum_continuous.urdf", None),
     ],
 )
 def test_exact_tables_for_published_robots(urdf, lock, tmp_path):
-    robot = load_urdf(shipped_urdf(urdf), lock=lock)
+    if urdf.startswith("allegro"):
+        with pytest.raises(ModelError, match=r"link '[\w.]+' has principal moments .* triangle inequality"):
+            load_urdf(shipped_urdf(urdf), lock=lock)
+    robot = load_urdf(shipped_urdf(urdf), lock=lock, allow_nonphysical=True)
+    assert bool(robot.nonphysical) == urdf.startswith("allegro")
     rep = build_table(robot, tmp_path / "t.csm", workers=1, verify_samples=100)
     table = open_table(tmp_path / "t.csm")
     res = verify_table(table, robot, samples=10_000, seed=3)
@@ -99,13 +103,13 @@ def test_urdf_dynamics_become_friction(tmp_path):
 def test_drive_file_beside_the_urdf_and_its_errors(tmp_path):
     urdf = tmp_path / "arm.urdf"
     urdf.write_text(PUMA_URDF.read_text())
-    assert load_urdf(urdf).drive_source is None
+    assert load_urdf(urdf, allow_nonphysical=True).drive_source is None
     (tmp_path / "arm.drives.json").write_text('{"joints": {"joint_2": {"armature": 1.5, "coulomb_pos": 2}}}')
-    robot = load_urdf(urdf)
+    robot = load_urdf(urdf, allow_nonphysical=True)
     assert (
         robot.drives.armature[1] == 1.5 and robot.drives.coulomb_pos[1] == 2 and robot.drives.viscous[1] == 0
     )
-    assert load_urdf(urdf, drives=None).drives.armature[1] == 0
+    assert load_urdf(urdf, drives=None, allow_nonphysical=True).drives.armature[1] == 0
     bad = {
         '{"joints": {"elbow": {"Jm": 1, "G": 2}}}': "names joint 'elbow', not one of",
         '{"joints": {"joint_1": {"Jm": 1}}}': "without 'G'",
@@ -117,7 +121,7 @@ def test_drive_file_beside_the_urdf_and_its_errors(tmp_path):
     for text, match in bad.items():
         (tmp_path / "arm.drives.json").write_text(text)
         with pytest.raises(ModelError, match=match):
-            load_urdf(urdf)
+            load_urdf(urdf, allow_nonphysical=True)
 
 
 def test_locked_joints(tmp_path):

@@ -91,9 +91,8 @@ def test_full_disk_stops_recording_but_keeps_what_was_written(tmp_path):
     assert got == [record(i) for i in range(len(got))]
 
 
-@pytest.mark.skipif(torque_record is None, reason="needs the compiled extension")
 @given(
-    st.lists(st.floats(allow_nan=False, allow_infinity=False, width=64), min_size=24, max_size=24),
+    st.lists(st.floats(width=64), min_size=24, max_size=24),
     st.integers(0, 2**62),
     st.integers(0, 10**9),
 )
@@ -104,16 +103,13 @@ def test_one_state_records_are_formatted_exactly(values, received, latency_ns):
     tau = np.array(values[18:])
     head = b"\x07checksum\x06"
     payload = bytes([3 * n]) + states.tobytes()
-    data = torque_record(
-        b'{"robot":"r","request":',
-        payload,
-        head + tau.tobytes(),
-        len(head),
-        n,
-        received,
-        received + latency_ns,
-    )
-    doc = json.loads(data)
+    args = (b'{"robot":"r","request":', payload, head + tau.tobytes(), len(head), n, received)
+    if not np.isfinite(values).all():  # JSON has no NaN: refused, never written
+        with pytest.raises(ValueError, match="not finite"):
+            torque_record(*args, received + latency_ns)
+        return
+    data = torque_record(*args, received + latency_ns)
+    doc = json.loads(data, parse_constant=pytest.fail)
     assert doc["robot"] == "r"
     assert doc["request"] == {
         "q": [states[0].tolist()],
@@ -131,3 +127,32 @@ def test_one_state_records_are_formatted_exactly(values, received, latency_ns):
 def test_one_state_record_formatter_refuses_a_wrong_size():
     with pytest.raises(ValueError, match="not one state of n joints"):
         torque_record(b"{", b"\x12" + bytes(8 * 17), b"h" + bytes(48), 1, 6, 0, 0)
+
+
+@given(st.lists(st.floats(width=64), min_size=1, max_size=8))
+@settings(max_examples=100, deadline=None)
+def test_every_record_is_valid_json_whatever_its_values(tmp_path_factory, values):
+    d = tmp_path_factory.mktemp("rec")
+    rec = Recorder(RecorderConfig(d))
+    a = np.array(values)
+    r = record(0)
+    r["request"] = {"q": a[None, :]}
+    r["reply"] = {"tau": a[None, :] * 2}
+    rec.submit(r)
+    rec.submit(record(1))  # the record after a bad one is kept
+    assert rec.close() == 0
+    got = list(iter_records(rec.files[0]))  # strict: the reader refuses NaN and Infinity
+    assert len(got) == 2 and got[1] == record(1)
+    if np.isfinite(values).all():
+        assert got[0]["request"]["q"] == [values] and got[0]["error"] is None
+    else:
+        assert got[0]["request"] is None and "not representable as JSON" in got[0]["error"]
+
+
+def test_large_records_are_formatted_exactly_in_pieces():
+    from server.recorder import _dumps
+
+    rng = np.random.default_rng(0)
+    for shape in [(3,), (5000,), (20000,), (3, 6, 6, 6), (900, 6, 6, 6)]:
+        doc = {"request": {"q": rng.normal(size=shape)}, "n": 1, "s": "x", "e": None}
+        assert _dumps(doc) == json.dumps(doc, separators=(",", ":"), default=lambda a: a.tolist())

@@ -19,7 +19,7 @@ import zenoh
 from client import Client, open_table, replay
 from client.replay import recording_files
 
-from .conftest import ROOT, TEST_DATA, ServerProcess, zenoh_peer_config
+from .conftest import ROOT, TEST_DATA, ServerProcess, default_signals, zenoh_peer_config
 
 
 def malformed(rng: random.Random, n: int) -> tuple[bytes, str | None]:
@@ -147,8 +147,9 @@ def test_full_disk_stops_recording_and_serving_goes_on(tmp_path, puma_table):
             q = np.zeros(6)
             np.testing.assert_array_equal(c.torque(q, q, q), table.torque(q, q, q))  # still serving
     finally:
-        assert server.stop() == 0
+        assert server.stop() == 3  # records were lost, and the exit status says so
     assert "recording stopped" in "".join(server.stderr)
+    assert "records were not recorded" in "".join(server.stderr)
     report = replay([rec], open_table(puma_table))
     assert report.compared > 50 and report.max_deviation == 0.0
 
@@ -224,6 +225,7 @@ def test_every_way_of_stopping_ends_the_process(puma_table, tmp_path):
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
+        preexec_fn=default_signals,
     )
     time.sleep(1.0)
     client.send_signal(signal.SIGINT)

@@ -3,8 +3,6 @@
 import json
 import struct
 
-import numpy as np
-
 from client import open_table
 from tablegen.cost import count_operations
 from tablegen.report import dependency_map
@@ -30,25 +28,21 @@ def test_dependency_map_of_the_puma(puma_table):
 
 
 def test_operation_count_of_a_tiny_table_by_hand():
+    """Counted on paper from the tiny table's groups, not from cost.py's formulas.
+
+    Groups (quantity, axes, entries): G [harmonic 3] 1; G [harmonic 3, polynomial 2] 1; J [] 2;
+    J [polynomial 3] 1; C [] 4; C [polynomial 3] 2.
+    Contractions, N R multiplications and (N - 1) R additions per axis of N points over R values left:
+      G.0: 3x1 = 3 / 2; G.0-1: 3x2 = 6 / 4, then 2x1 = 2 / 1; J.1: 3 / 2; C.1: 3x2 = 6 / 4.
+      Sum 20 multiplications, 13 additions.
+    Axis weights, once per distinct axis: harmonic 3: 3 divisions, 9 additions, 6 sines; polynomial 2:
+      2x1 = 2 / 2; polynomial 3: 3x2 = 6 / 6. Sum 11 multiplications, 17 additions.
+    Assembly for n = 2 (3 upper-triangle pairs): J qdd 4 / 4; pair products 3, one doubled: 4; C_i times
+      the pairs 2x3 = 6 / 6; friction 2 / 4. Sum 16 multiplications, 14 additions.
+    """
     table = open_table(TEST_DATA / "tiny.csm")
-    n, tri = 2, 3
-    mults = adds = 0
-    ops = count_operations(table, include_assembly=False)
-    # Each group contracts its axes in turn: N * R multiplications for R values left.
-    for g in table.groups:
-        shape = [a.points for a in g.axes] + [len(g.entries)]
-        for i in range(len(g.axes)):
-            rest = int(np.prod(shape[i + 1 :]))
-            mults += shape[i] * rest
-            adds += (shape[i] - 1) * rest
-    weights_m = sum(
-        a.points if a.rule == "harmonic" else a.points * (a.points - 1)
-        for a in {(a.joint, a.rule, a.points): a for g in table.groups for a in g.axes}.values()
-    )
-    assert ops.multiplications == mults + weights_m
-    full = count_operations(table)
-    assert full.multiplications - ops.multiplications == n * n + tri + (tri - n) + n * tri + n
-    assert full.additions - ops.additions == n * n + n * tri + 2 * n
+    assert count_operations(table, include_assembly=False) == (31, 30, 6)
+    assert count_operations(table) == (31 + 16, 30 + 14, 6)
 
 
 def test_table1_benchmark_runs(tmp_path):

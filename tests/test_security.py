@@ -11,7 +11,7 @@ import pytest
 from client import Client, QueryTimeoutError, open_table
 
 from .certs import Authority
-from .conftest import ROOT, free_port
+from .conftest import ROOT, default_signals, free_port
 
 
 def server_config(tmp_path, ca, key, cert, endpoint) -> str:
@@ -90,6 +90,7 @@ def secure_server(tmp_path, puma_table):
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=default_signals,
     )
     line = proc.stdout.readline()
     assert line.startswith("ready"), proc.stderr.read() if proc.poll() is not None else line
@@ -127,6 +128,11 @@ def test_an_auditor_may_read_terms(secure_server, tmp_path):
 
 def test_clients_without_a_valid_certificate_cannot_query(secure_server, tmp_path):
     ca, endpoint = secure_server
+    key, cert = ca.issue("controller-1")  # positive control: the server is up and a valid client gets in
+    with Client(
+        "puma560", endpoint, config=client_config(tmp_path, "ok", ca.path, key, cert), timeout=5
+    ) as c:
+        assert c.torque(np.zeros(6), np.zeros(6), np.zeros(6)).shape == (6,)
     with pytest.raises(QueryTimeoutError):  # no client certificate: the TLS handshake is refused
         Client("puma560", endpoint, config=client_config(tmp_path, "anonymous", ca.path), timeout=1.5)
     rogue = Authority(tmp_path, "rogue-ca")

@@ -83,8 +83,11 @@ def test_end_to_end_query_record_stop_replay(server_factory, puma_table, tmp_pat
     # Bad queries get specific errors, and the server keeps serving.
     bad = [
         (b"\x01\x02", "payload ends|but only"),
-        (b'{"q": [1, 2, 3]}', "has 3 values per state, expected 6"),
-        (b'{"q": [0,0,0,0,0,0], "qd": [0,0,0,0,0,0], "qdd": [0,0,0,0,0,"x"]}', "not a list of numbers"),
+        (b'{"q": [1, 2, 3]}', "has 3 values, expected 6"),
+        (
+            b'{"q": [0,0,0,0,0,0], "qd": [0,0,0,0,0,0], "qdd": [0,0,0,0,0,"x"]}',
+            "'qdd'[5] is str \"x\", expected a number",
+        ),
         (b"{bad json", "invalid JSON query"),
     ]
     for payload, match in bad:
@@ -152,7 +155,14 @@ def test_replay_fails_past_its_tolerance(server_factory, puma_table, tmp_path):
     with connect(server) as c:
         c.torque(np.full(6, 0.4), np.ones(6), np.ones(6))
     server.stop()
-    build_table(load_urdf(PUMA_URDF), tmp_path / "grid.csm", mode="grid", points=5, tolerance=1.0, workers=1)
+    build_table(
+        load_urdf(PUMA_URDF, allow_nonphysical=True),
+        tmp_path / "grid.csm",
+        mode="grid",
+        points=5,
+        tolerance=1.0,
+        workers=1,
+    )
     r = run_cli("client", "replay", rec, "--table", tmp_path / "grid.csm")
     assert r.returncode == 1
     assert "FAIL" in r.stdout and "compared 1 queries" in r.stdout

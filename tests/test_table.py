@@ -47,8 +47,22 @@ def test_header_is_self_describing(puma_table):
     assert len(raw) == 8 + n + end
 
 
-def test_arrays_are_read_only_memory_maps(puma_table):
-    table = open_table(puma_table)
+def test_tables_are_private_read_only_copies_by_default(tmp_path, puma_table):
+    copy = tmp_path / "p.csm"
+    copy.write_bytes(puma_table.read_bytes())
+    table = open_table(copy)
+    q = np.full(6, 0.3)
+    before = table.torque(q, q, q)
+    for g in table.groups:
+        assert not g.values.flags.writeable
+        with pytest.raises(ValueError):
+            g.values[...] = 0
+    copy.write_bytes(b"\0" * 100)  # truncated and rewritten in place: the open table is unaffected
+    np.testing.assert_array_equal(table.torque(q, q, q), before)
+
+
+def test_arrays_are_read_only_memory_maps_on_request(puma_table):
+    table = open_table(puma_table, mmap=True)
     for g in table.groups:
         base = g.values
         while base is not None and not isinstance(base, np.memmap):
@@ -91,13 +105,16 @@ def test_edited_header_is_refused(tmp_path, puma_table):
     new += b" " * (-(len(new) + 8) % 8)
     bad = tmp_path / "edit.csm"
     bad.write_bytes(struct.pack("<Q", len(new)) + new + raw[8 + n :])
-    with pytest.raises(TableChecksumError):
+    with pytest.raises(TableChecksumError, match="does not match header"):
         open_table(bad)
 
 
 def test_truncated_file_is_refused(tmp_path, puma_table):
     bad = tmp_path / "short.csm"
     bad.write_bytes(puma_table.read_bytes()[:-8])
+    with pytest.raises(TableFormatError, match=r"data_offsets\[1\] = \d+, expected an integer in \[0, \d+\]"):
+        open_table(bad)
+    bad.write_bytes(puma_table.read_bytes() + b"\0" * 8)
     with pytest.raises(TableFormatError, match=r"header describes \d+ \(truncated or padded\)"):
         open_table(bad)
     bad.write_bytes(puma_table.read_bytes()[:5])
@@ -106,18 +123,24 @@ def test_truncated_file_is_refused(tmp_path, puma_table):
 
 
 @pytest.mark.parametrize(
-    "payload",
+    ("payload", "message"),
     [
-        b"\xff" * 8 + b"{}",
-        struct.pack("<Q", 2) + b"{}",
-        struct.pack("<Q", 4) + b"nope" + b"\0" * 8,
-        struct.pack("<Q", 40) + json.dumps({"__metadata__": {"csm": '{"format":"x"}'}}).encode()[:40],
+        (b"\xff" * 8 + b"{}", r"header length 18446744073709551615 exceeds the file \(10 bytes\)"),
+        (struct.pack("<Q", 2) + b"{}", r"not a csm table \(no valid csm header: no __metadata__ object\)"),
+        (
+            struct.pack("<Q", 4) + b"nope" + b"\0" * 8,
+            r"not a csm table \(no valid csm header: Expecting value",
+        ),
+        (
+            struct.pack("<Q", 40) + json.dumps({"__metadata__": {"csm": '{"format":"x"}'}}).encode()[:40],
+            "not a csm table .*Unterminated string",
+        ),
     ],
 )
-def test_wrong_magic_is_refused(tmp_path, payload):
+def test_wrong_magic_is_refused(tmp_path, payload, message):
     bad = tmp_path / "bad.csm"
     bad.write_bytes(payload)
-    with pytest.raises(TableFormatError):
+    with pytest.raises(TableFormatError, match=message):
         open_table(bad)
 
 
@@ -140,7 +163,7 @@ def test_offsets_that_do_not_match_the_file_are_refused(tmp_path, puma_table):
     new = json.dumps(header).encode()
     bad = tmp_path / "o.csm"
     bad.write_bytes(struct.pack("<Q", len(new)) + new + raw[8 + n :])
-    with pytest.raises(TableFormatError):
+    with pytest.raises(TableFormatError, match=rf"tensor '{name}'.data_offsets|leave a gap or overlap"):
         open_table(bad)
 
 
@@ -155,8 +178,9 @@ def test_single_and_batch_evaluation_agree(puma_table):
     q, qd, qdd = (rng.uniform(-2, 2, (7, 6)) for _ in range(3))
     batch = table.torque(q, qd, qdd)
     assert batch.shape == (7, 6)
-    for i in range(7):
-        np.testing.assert_allclose(table.torque(q[i], qd[i], qdd[i]), batch[i], rtol=1e-14, atol=1e-14)
+    for i in range(7):  # bit for bit: replay compares what one query got with what a batch gets
+        np.testing.assert_array_equal(table.torque(q[i], qd[i], qdd[i]), batch[i])
+        np.testing.assert_array_equal(table.terms(q[i]).C, table.terms(q).C[i])
     t = table.terms(q[0])
     assert t.G.shape == (6,) and t.J.shape == (6, 6) and t.C.shape == (6, 6, 6)
 

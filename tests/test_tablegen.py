@@ -188,7 +188,18 @@ def test_continuous_joints_take_angles(tmp_path):
 
 def test_cli_build_info_verify(tmp_path):
     out = tmp_path / "p.csm"
-    r = run_cli("tablegen", "build", PUMA_URDF, "-o", out, "--workers", "2", "--verify-samples", "200")
+    r = run_cli(
+        "tablegen",
+        "build",
+        PUMA_URDF,
+        "--allow-nonphysical",
+        "-o",
+        out,
+        "--workers",
+        "2",
+        "--verify-samples",
+        "200",
+    )
     assert r.returncode == 0, r.stderr
     for text in (
         "axes: joint_2, joint_3, joint_4, joint_5",
@@ -215,17 +226,34 @@ def test_cli_build_info_verify(tmp_path):
 def test_cli_builds_a_float32_grid_table(tmp_path):
     out = tmp_path / "g.csm"
     args = ("--mode", "grid", "--points", "4", "--tolerance", "1", "--workers", "1", "--verify-samples", "50")
-    r = run_cli("tablegen", "build", PUMA_URDF, "-o", out, *args, "--dtype", "float32", "--no-progress")
+    r = run_cli(
+        "tablegen",
+        "build",
+        PUMA_URDF,
+        "--allow-nonphysical",
+        "-o",
+        out,
+        *args,
+        "--dtype",
+        "float32",
+        "--no-progress",
+    )
     assert r.returncode == 0, r.stderr
     meta = json.loads(run_cli("tablegen", "info", out, "--json").stdout)
     assert meta["dtype"] == "float32" and meta["mode"] == "grid"
-    r = run_cli("tablegen", "build", PUMA_URDF, "-o", tmp_path / "e.csm", "--dtype", "float32")
+    r = run_cli(
+        "tablegen", "build", PUMA_URDF, "--allow-nonphysical", "-o", tmp_path / "e.csm", "--dtype", "float32"
+    )
     assert r.returncode == 2 and "float32 is for grid tables" in r.stderr
 
 
 def test_cli_verify_fails_against_another_model(tmp_path, puma_table):
     heavier = PUMA_URDF.read_text().replace('<mass value="4.8"/>', '<mass value="4.9"/>')
     (tmp_path / "heavy.urdf").write_text(heavier)
+    v = run_cli("tablegen", "verify", puma_table, "--urdf", tmp_path / "heavy.urdf", "--samples", "100")
+    assert v.returncode == 2 and "built with the drive file 'puma560.drives.json'" in v.stderr
+    drives = PUMA_URDF.with_name("puma560.drives.json")
+    (tmp_path / drives.name).write_text(drives.read_text())
     v = run_cli("tablegen", "verify", puma_table, "--urdf", tmp_path / "heavy.urdf", "--samples", "100")
     assert v.returncode == 1
     assert "OVER tolerance" in v.stdout
@@ -242,6 +270,7 @@ def test_cli_errors_are_clear(tmp_path):
         "tablegen",
         "build",
         PUMA_URDF,
+        "--allow-nonphysical",
         "-o",
         tmp_path / "g.csm",
         "--mode",
@@ -253,3 +282,20 @@ def test_cli_errors_are_clear(tmp_path):
     )
     assert r.returncode == 2 and "misses its tolerance" in r.stderr
     assert not (tmp_path / "g.csm").exists()
+
+
+def test_verify_uses_the_drive_source_the_table_records(tmp_path):
+    out = tmp_path / "bare.csm"
+    args = ("--allow-nonphysical", "--no-drives", "--workers", "1", "--verify-samples", "50", "--no-progress")
+    assert run_cli("tablegen", "build", PUMA_URDF, "-o", out, *args).returncode == 0
+    v = run_cli("tablegen", "verify", out, "--urdf", PUMA_URDF, "--samples", "200")
+    assert v.returncode == 0, v.stdout + v.stderr
+    # positive control: forcing the drive file beside the URDF makes the same table fail
+    v = run_cli(
+        "tablegen", "verify", out, "--urdf", PUMA_URDF, "--drives", drives_of(PUMA_URDF), "--samples", "200"
+    )
+    assert v.returncode == 1 and "OVER tolerance" in v.stdout
+
+
+def drives_of(urdf):
+    return urdf.with_name(urdf.stem + ".drives.json")

@@ -1,0 +1,278 @@
+"""Structure-aware fuzzing of table files: mutants of valid tables, with the checksum recomputed.
+
+An attacker can recompute the checksum (its algorithm is documented), so every mutant here carries a valid
+one. Each mutant must either be refused at open with a table error, or evaluate, in the compiled evaluator
+and in the numpy reference alike, to the same finite values, or to the same error.
+
+``CSM_FUZZ_MUTANTS`` sets the number of mutants per source table (default 3400, three sources: over 10,000).
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import os
+import random
+import struct
+
+import numpy as np
+import pytest
+
+from client import CsmError, InputError, TableError, open_table
+from tablegen import build_table, load_urdf
+
+from .conftest import TEST_DATA
+
+MUTANTS = int(os.environ.get("CSM_FUZZ_MUTANTS", "3400"))
+INTERESTING = [
+    -(2**63), -(2**31), -1, 0, 1, 2, 3, 7, 31, 32, 33, 40, 61, 64, 65, 2**31, 2**63, 10**400,
+    -1.0, -0.0, 0.5, 1e-300, 1e300, -1e300, 1e308, True, False, None, "", "*", "a/b", "$*", "x#y",
+    "F32", "F64", "I64", "linear", "harmonic", "polynomial", "G", "J", "C", [], {}, [0], [[0]],
+]  # fmt: skip
+
+
+def _canonical(obj) -> bytes:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
+
+
+def split(raw: bytes):
+    (n,) = struct.unpack("<Q", raw[:8])
+    header = json.loads(raw[8 : 8 + n])
+    meta = json.loads(header.pop("__metadata__")["csm"])
+    return header, meta, bytearray(raw[8 + n :])
+
+
+def assemble(index: dict, meta: dict, data: bytes, pad: int = 0) -> bytes:
+    """A table file as the README documents it, with a freshly computed checksum."""
+    meta = {k: v for k, v in meta.items() if k != "checksum"}
+    h = hashlib.sha256(_canonical(meta) + _canonical(index) + bytes(data))
+    meta["checksum"] = "sha256:" + h.hexdigest()
+    header = dict(index)
+    header["__metadata__"] = {"csm": json.dumps(meta, sort_keys=True)}
+    text = json.dumps(header, sort_keys=True).encode()
+    text += b" " * ((-(len(text) + 8) % 8) + pad)
+    return struct.pack("<Q", len(text)) + text + bytes(data)
+
+
+def _paths(doc, prefix=()):
+    yield prefix
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            yield from _paths(v, (*prefix, k))
+    elif isinstance(doc, list):
+        for i, v in enumerate(doc):
+            yield from _paths(v, (*prefix, i))
+
+
+def _get(doc, path):
+    for p in path:
+        doc = doc[p]
+    return doc
+
+
+def _set(doc, path, value):
+    _get(doc, path[:-1])[path[-1]] = value
+
+
+def mutate_json(rng: random.Random, doc) -> None:
+    path = rng.choice([p for p in _paths(doc) if p])
+    parent, key = _get(doc, path[:-1]), path[-1]
+    value = parent[key]
+    op = rng.randrange(8)
+    if op == 0 and isinstance(value, (int, float)) and not isinstance(value, bool):
+        _set(doc, path, rng.choice([value + 1, value - 1, -value, value * 2, value + 0.5, 2 * value + 1]))
+    elif op == 1 and isinstance(value, list) and value:
+        i = rng.randrange(len(value))
+        rng.choice(
+            [
+                lambda: value.insert(i, copy.deepcopy(value[i])),  # duplicate
+                lambda: value.pop(i),
+                lambda: value.reverse(),
+                lambda: value.extend(copy.deepcopy(value) * rng.choice([1, 40, 61])),
+                lambda: value.__delitem__(slice(i, None)),
+            ]
+        )()
+    elif op == 2 and isinstance(parent, dict):
+        del parent[key]
+    elif op == 3 and isinstance(parent, dict):
+        parent[rng.choice(["extra", "dof", "drives", "mode", "name"])] = rng.choice(INTERESTING)
+    elif op == 4 and isinstance(parent, list) and len(parent) > 1:
+        parent[key] = copy.deepcopy(rng.choice(parent))
+    else:
+        _set(doc, path, copy.deepcopy(rng.choice(INTERESTING)))
+
+
+def mutate(rng: random.Random, index: dict, meta: dict, data: bytearray) -> tuple[dict, dict, bytearray, int]:
+    index, meta, data = copy.deepcopy(index), copy.deepcopy(meta), bytearray(data)
+    pad = 0
+    for _ in range(rng.choice([1, 1, 1, 2, 3])):
+        target = rng.randrange(10)
+        if target < 5:
+            mutate_json(rng, {"m": meta})
+        elif target < 7:
+            mutate_json(rng, {"i": index})
+        elif target < 9 and len(data) >= 8:
+            at = rng.randrange(len(data) // 8) * 8
+            value = rng.choice([np.nan, np.inf, -np.inf, 1e300, -1e300, 1e-310, -0.0, 1e20, 7.0])
+            if rng.random() < 0.5:
+                data[at : at + 8] = struct.pack("<d", value)
+            else:
+                data[rng.randrange(len(data))] ^= 1 << rng.randrange(8)
+        else:
+            pad = rng.randrange(1, 8)  # moves every tensor off 8-byte alignment
+    return index, meta, data, pad
+
+
+def states(table, rng: np.random.Generator, b: int):
+    q = np.empty((b, table.dof))
+    for j, d in enumerate(table.domain):
+        lo, hi = d if d is not None else (-4.0, 4.0)
+        q[:, j] = rng.uniform(lo, hi, b)
+    return q, rng.uniform(-1, 1, (b, table.dof)), rng.uniform(-1, 1, (b, table.dof))
+
+
+def outcome(fn):
+    try:
+        return fn()
+    except InputError as e:  # a range or overflow error: a clear refusal, the same in both evaluators
+        return type(e)
+
+
+def evaluations(t, q, qd, qdd) -> list:
+    return [
+        outcome(lambda: t.torque(q, qd, qdd)),
+        outcome(lambda: t.torque(q[0], qd[0], qdd[0])),
+        outcome(lambda: t.torque(q, qd, qdd, rigid=True)),
+        outcome(lambda: t.terms(q).J),
+        outcome(lambda: t.terms(q[:3]).C),
+    ]
+
+
+def agree(a, b, scale: float) -> bool:
+    if isinstance(a, type) or isinstance(b, type):
+        return a is b
+    a, b = np.asarray(a), np.asarray(b)
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+        return False
+    return bool(np.all(np.abs(a - b) <= 1e-8 * (1.0 + np.abs(b).max() + scale)))
+
+
+@pytest.fixture(scope="module")
+def sources(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fuzz")
+    robot = load_urdf(TEST_DATA / "tiny.urdf")
+    out = [(TEST_DATA / "tiny.csm").read_bytes()]
+    for dtype in ("float64", "float32"):
+        p = d / f"grid-{dtype}.csm"
+        build_table(robot, p, mode="grid", points=4, dtype=dtype, workers=1, verify_samples=10, tolerance=1e3)
+        out.append(p.read_bytes())
+    return out
+
+
+@pytest.mark.parametrize("source", [0, 1, 2], ids=["exact", "grid-f64", "grid-f32"])
+def test_mutants_are_refused_or_evaluate_like_the_reference(sources, source, tmp_path):
+    index, meta, data = split(sources[source])
+    rng = random.Random(1000 + source)
+    nrng = np.random.default_rng(source)
+    path = tmp_path / "mutant.csm"
+    refused = opened = 0
+    reasons: dict[str, int] = {}
+    for i in range(MUTANTS):
+        mi, mm, md, pad = mutate(rng, index, meta, data)
+        try:
+            raw = assemble(mi, mm, md, pad)
+        except (TypeError, ValueError):  # the mutant cannot be written as JSON at all
+            continue
+        path.write_bytes(raw)
+        try:
+            table = open_table(path)
+        except TableError as e:
+            refused += 1
+            field = str(e).split(": ", 1)[1].split(" ")[0].split("[")[0]
+            reasons[field] = reasons.get(field, 0) + 1
+            continue
+        except Exception as e:  # anything else is a bug: an untyped error, or worse
+            import traceback
+
+            pytest.fail(f"mutant {i} raised {type(e).__name__}: {e}\n{traceback.format_exc()}")
+        opened += 1
+        ref = open_table(path, compiled=False)
+        scale = max([float(np.abs(g.values).max(initial=0.0)) for g in ref.groups] or [0.0])
+        s = states(ref, nrng, 9)
+        for got, want in zip(evaluations(table, *s), evaluations(ref, *s), strict=True):
+            assert agree(got, want, scale), f"mutant {i}: compiled {got} vs numpy {want}"
+    top = sorted(reasons.items(), key=lambda kv: -kv[1])[:8]
+    print(f"\nsource {source}: {MUTANTS} mutants, {refused} refused, {opened} opened; refused by {top}")
+    assert refused > MUTANTS // 4 and opened > MUTANTS // 20  # the mutator reaches both outcomes
+
+
+def test_refusals_name_the_field(tmp_path):
+    index, meta, data = split((TEST_DATA / "tiny.csm").read_bytes())
+
+    def axis_joint_0(m, i):
+        m["terms"][1]["axes"][1].update(
+            joint=0, name="shoulder", rule="harmonic", periodic=True, points=3, upper=4.283185307179586
+        )
+
+    cases = {
+        r"terms\[0\]\.entries\[0\] = -1, expected 0 <= entry < 2": lambda m, i: m["terms"][0].update(
+            entries=[-1]
+        ),
+        r"terms\[5\]\.entries\[1\] = 1, expected an entry of C that no other group has": lambda m, i: m[
+            "terms"
+        ][5].update(entries=[1, 1]),
+        r"terms\[1\]\.axes\[1\]\.joint = 0, expected each joint at most once": axis_joint_0,
+        r"drives = .*, expected a list of 2": lambda m, i: m.update(drives=m["drives"][:1]),
+        r"dof = 3, expected an integer in \[2, 2\]": lambda m, i: m.update(dof=3),
+        r"robot name '\*' is not one key-expression chunk": lambda m, i: m.update(robot="*"),
+        r"robot name 'a/b'": lambda m, i: m.update(robot="a/b"),
+        r"robot name ''": lambda m, i: m.update(robot=""),
+        r"tensor 'C.1'.dtype = 'I64', expected one of": lambda m, i: i["C.1"].update(dtype="I64"),
+        r"joints\[1\]\.type = 'ball', expected one of": lambda m, i: m["joints"][1].update(type="ball"),
+    }
+    for pattern, change in cases.items():
+        mi, mm = copy.deepcopy(index), copy.deepcopy(meta)
+        change(mm, mi)
+        path = tmp_path / "bad.csm"
+        path.write_bytes(assemble(mi, mm, data))
+        with pytest.raises(TableError, match=pattern):
+            open_table(path)
+    # positive control: the same assembly of the untouched header opens
+    path.write_bytes(assemble(index, meta, data))
+    assert open_table(path).robot == "tiny"
+
+
+def test_misaligned_tensors_are_copied_never_read_misaligned(tmp_path):
+    index, meta, data = split((TEST_DATA / "tiny.csm").read_bytes())
+    good = open_table(TEST_DATA / "tiny.csm")
+    for pad in range(1, 8):
+        path = tmp_path / f"pad{pad}.csm"
+        path.write_bytes(assemble(index, meta, data, pad))
+        for mmap in (False, True):
+            t = open_table(path, mmap=mmap)
+            assert all(g.values.flags.aligned for g in t.groups)
+            q = np.array([[0.3, 0.1], [-1.0, 0.2]])
+            np.testing.assert_array_equal(t.torque(q, q, q), good.torque(q, q, q))
+
+
+def test_non_finite_samples_are_refused(tmp_path):
+    index, meta, data = split((TEST_DATA / "tiny.csm").read_bytes())
+    data[0:8] = struct.pack("<d", np.nan)
+    path = tmp_path / "nan.csm"
+    path.write_bytes(assemble(index, meta, data))
+    with pytest.raises(TableError, match=r"tensor 'C.1' sample \[0, 0\] is nan, expected a finite number"):
+        open_table(path)
+
+
+def test_a_table_the_kernel_cannot_take_falls_back_to_numpy(tmp_path):
+    robot = load_urdf(TEST_DATA / "tiny.urdf")
+    out = tmp_path / "p65.csm"
+    build_table(robot, out, mode="grid", points=65, workers=1, verify_samples=20)
+    t = open_table(out)
+    assert t.evaluator == "numpy" and "64 points" in t.evaluator_reason
+    ref = open_table(out, compiled=False)
+    q = np.array([0.3, 0.1])
+    np.testing.assert_array_equal(t.torque(q, q, q), ref.torque(q, q, q))
+    with pytest.raises(CsmError):
+        t.torque([0.3, 5.0], q, q)
