@@ -11,7 +11,10 @@ from tablegen import build_table, load_urdf
 from .chains import chains
 from .conftest import TEST_DATA
 
-pytestmark = pytest.mark.skipif(not available(), reason="the compiled evaluator is not built")
+
+def test_the_compiled_kernel_is_built():
+    # Not a skip: a kernel that no longer compiles must fail the suite, not silently leave numpy to it.
+    assert available(), "client._kernel did not build (pip install compiles it; CSM_KERNEL=numpy disables it)"
 
 
 def pair(path):

@@ -4,7 +4,8 @@ An attacker can recompute the checksum (its algorithm is documented), so every m
 one. Each mutant must either be refused at open with a table error, or evaluate, in the compiled evaluator
 and in the numpy reference alike, to the same finite values, or to the same error.
 
-``CSM_FUZZ_MUTANTS`` sets the number of mutants per source table (default 3400, three sources: over 10,000).
+``CSM_FUZZ_MUTANTS`` sets the number of mutants per source table (default 3400, three sources: over 10,000),
+``CSM_FUZZ_SEED`` the seed (default 1000), to explore further.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from tablegen import build_table, load_urdf
 from .conftest import TEST_DATA
 
 MUTANTS = int(os.environ.get("CSM_FUZZ_MUTANTS", "3400"))
+SEED = int(os.environ.get("CSM_FUZZ_SEED", "1000"))
 INTERESTING = [
     -(2**63), -(2**31), -1, 0, 1, 2, 3, 7, 31, 32, 33, 40, 61, 64, 65, 2**31, 2**63, 10**400,
     -1.0, -0.0, 0.5, 1e-300, 1e300, -1e300, 1e308, True, False, None, "", "*", "a/b", "$*", "x#y",
@@ -155,7 +157,8 @@ def agree(a, b, scale: float) -> bool:
     a, b = np.asarray(a), np.asarray(b)
     if not (np.isfinite(a).all() and np.isfinite(b).all()):
         return False
-    return bool(np.all(np.abs(a - b) <= 1e-8 * (1.0 + np.abs(b).max() + scale)))
+    with np.errstate(over="ignore"):  # samples near float64's limit: the bound itself may overflow
+        return bool(np.all(np.abs(a - b) <= 1e-8 * (1.0 + np.abs(b).max() + scale)))
 
 
 @pytest.fixture(scope="module")
@@ -173,7 +176,7 @@ def sources(tmp_path_factory):
 @pytest.mark.parametrize("source", [0, 1, 2], ids=["exact", "grid-f64", "grid-f32"])
 def test_mutants_are_refused_or_evaluate_like_the_reference(sources, source, tmp_path):
     index, meta, data = split(sources[source])
-    rng = random.Random(1000 + source)
+    rng = random.Random(SEED + source)
     nrng = np.random.default_rng(source)
     path = tmp_path / "mutant.csm"
     refused = opened = 0

@@ -137,7 +137,7 @@ def test_every_record_is_valid_json_whatever_its_values(tmp_path_factory, values
     a = np.array(values)
     r = record(0)
     r["request"] = {"q": a[None, :]}
-    r["reply"] = {"tau": a[None, :] * 2}
+    r["reply"] = {"tau": -a[None, :]}
     rec.submit(r)
     rec.submit(record(1))  # the record after a bad one is kept
     assert rec.close() == 0
