@@ -1,7 +1,7 @@
 """One large query must not stall the others, or the memory: `python -m bench.load`.
 
-A recording server; a bulk client sends, back to back, the largest `terms` batches the reply limit allows
-(binary and JSON in turn); meanwhile a controller sends one-state torque queries. The controller's latency
+A recording server; a bulk client sends, back to back, the largest binary `terms` batches the reply limit
+allows; meanwhile a controller sends one-state torque queries. The controller's latency
 is measured with the bulk client running and, side by side in the same run, without it; the server's peak
 resident memory is sampled throughout.
 """
@@ -25,16 +25,16 @@ from .run import PUMA, ROOT, Proc, _client, _port
 BULK = """
 import sys, time
 import numpy as np
-from client import Client, RemoteError
-endpoint, seconds, states_binary, states_json = sys.argv[1], float(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
-sent = refused = 0
+from client import Client
+endpoint, seconds, states = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
+sent = 0
 with Client("puma560", endpoint, multicast_scouting=False, timeout=60) as c:
-    q = np.random.default_rng(0).uniform(-2, 2, (states_binary, 6))
+    q = np.random.default_rng(0).uniform(-2, 2, (states, 6))
     t_end = time.monotonic() + seconds
     while time.monotonic() < t_end:
         c.terms(q)
         sent += 1
-print(sent, refused, flush=True)
+print(sent, flush=True)
 """
 
 
@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
             quiet = _controller(ep, args.seconds, args.rate)
             rss_quiet = max(peak)
             bulk = subprocess.Popen(
-                [sys.executable, "-c", BULK, ep, str(args.seconds + 2), str(states), "0"],
+                [sys.executable, "-c", BULK, ep, str(args.seconds + 2), str(states)],
                 cwd=ROOT,
                 stdout=subprocess.PIPE,
                 text=True,
