@@ -143,6 +143,8 @@ class Plan:
                 vals, rows, rowptr, cols = _sparse_coefficients(
                     g.axes, np.asarray(g.values, dtype=np.float64)
                 )
+                if not np.isfinite(vals).all():
+                    raise Unsupported("a group's coefficients overflow float64")
                 # Each row's basis product as the flat indices of its factors in the kernel's axis-weight
                 # scratch (axis * maxp + basis index), so that only the products that are used get formed.
                 # Rows are in lexicographic order; each also says how many leading factors it shares with the

@@ -29,6 +29,9 @@ _DRIVE_FIELDS = ("armature", "viscous", "coulomb_pos", "coulomb_neg")
 # Larger grids than these are not built by tablegen, and would not fit the memory a table may take.
 MAX_POINTS = 1 << 16
 MAX_JOINTS = 1024
+# Axis ranges [rad or m]: no joint moves further, and none has a range narrower.
+MAX_COORDINATE = 1e6
+MIN_SPAN = 1e-6
 
 
 def check_robot_name(name: object, what: str = "robot name") -> str:
@@ -228,8 +231,12 @@ def validate_header(where: str, meta: Any, index: Any, data_size: int) -> None:
             points = f.int_(f.get(a, "points", pa), f"{pa}.points", 1 if periodic else 2, MAX_POINTS)
             lo = f.real(f.get(a, "lower", pa), f"{pa}.lower")
             hi = f.real(f.get(a, "upper", pa), f"{pa}.upper")
-            if not hi > lo:
-                f.fail(f"{pa}.upper", hi, f"more than lower ({lo})")
+            if not -MAX_COORDINATE <= lo < hi <= MAX_COORDINATE:
+                f.fail(f"{pa}.upper", hi, f"more than lower ({lo}), both within +-{MAX_COORDINATE:g}")
+            if periodic and abs(hi - lo - 2 * math.pi) > 1e-9:
+                f.fail(f"{pa}.upper", hi, f"lower + 2 pi ({lo + 2 * math.pi!r}) on a periodic axis")
+            if not periodic and hi - lo < MIN_SPAN:
+                f.fail(f"{pa}.upper", hi, f"at least lower + {MIN_SPAN:g} on an open axis")
             f.str_(f.get(a, "extrapolate", pa, "error"), f"{pa}.extrapolate", _EXTRAPOLATION)
             name = f.get(a, "name", pa, names[joint])
             if name != names[joint]:

@@ -55,6 +55,9 @@ QUANTITIES = ("G", "J", "C")
 JOINT_TYPES = ("revolute", "continuous", "prismatic")
 _DTYPES = {"F64": np.dtype("<f8"), "F32": np.dtype("<f4")}
 _MAX_HEADER = 100 * 1024 * 1024
+#: Largest sample magnitude a table may hold: far above any torque [N m] or inertia [kg m^2] of a robot, and
+#: far enough below float64's limit that evaluating the table never overflows.
+MAX_SAMPLE = 1e100
 
 
 def packed_size(quantity: str, n: int) -> int:
@@ -287,7 +290,7 @@ class Table:
         else:
             try:
                 self._plan = _compiled.Plan(self)
-            except _compiled.Unsupported as e:
+            except (_compiled.Unsupported, np.linalg.LinAlgError) as e:
                 if compiled:
                     raise RuntimeError(f"the compiled evaluator cannot evaluate this table: {e}") from e
                 self.evaluator_reason = str(e)
@@ -538,10 +541,12 @@ def open_table(
         if got != meta.get("checksum"):
             raise TableChecksumError(f"{path}: checksum {got} does not match header {meta.get('checksum')}")
     for name, a in arrays.items():
-        if not np.isfinite(a).all():
-            at = np.unravel_index(int(np.flatnonzero(~np.isfinite(a))[0]), a.shape)
+        bad = ~(np.abs(a) <= np.float64(MAX_SAMPLE))  # NaN too; float64, so that float32 tables compare
+        if bad.any():
+            at = np.unravel_index(int(np.flatnonzero(bad)[0]), a.shape)
             raise TableFormatError(
-                f"{path}: tensor {name!r} sample {list(map(int, at))} is {a[at]}, expected a finite number"
+                f"{path}: tensor {name!r} sample {list(map(int, at))} is {a[at]}, expected a finite number "
+                f"of magnitude at most {MAX_SAMPLE:g}"
             )
     return Table(path, meta, _groups(path, meta, arrays), compiled)
 

@@ -116,7 +116,7 @@ def mutate(rng: random.Random, index: dict, meta: dict, data: bytearray) -> tupl
             mutate_json(rng, {"i": index})
         elif target < 9 and len(data) >= 8:
             at = rng.randrange(len(data) // 8) * 8
-            value = rng.choice([np.nan, np.inf, -np.inf, 1e300, -1e300, 1e-310, -0.0, 1e20, 7.0])
+            value = rng.choice([np.nan, np.inf, -np.inf, 1e300, -1e300, 1e99, -1e99, 1e-310, -0.0, 1e20, 7.0])
             if rng.random() < 0.5:
                 data[at : at + 8] = struct.pack("<d", value)
             else:
@@ -265,6 +265,12 @@ def test_non_finite_samples_are_refused(tmp_path):
     path = tmp_path / "nan.csm"
     path.write_bytes(assemble(index, meta, data))
     with pytest.raises(TableError, match=r"tensor 'C.1' sample \[0, 0\] is nan, expected a finite number"):
+        open_table(path)
+    data[0:8] = struct.pack("<d", 7e307)
+    path.write_bytes(assemble(index, meta, data))
+    with pytest.raises(
+        TableError, match=r"sample \[0, 0\] is 7e\+307, expected .* magnitude at most 1e\+100"
+    ):
         open_table(path)
 
 
