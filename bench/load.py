@@ -68,7 +68,10 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.load", description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=20.0, help="each phase's duration [s]")
     p.add_argument("--rate", type=float, default=500.0, help="the controller's query rate [Hz]")
-    p.add_argument("--max-reply-mb", type=float, default=16.0, help="the server's reply limit [MB]")
+    p.add_argument(
+        "--max-reply-mb", type=float, default=4.0, help="the server's reply limit [MiB] (its default)"
+    )
+    p.add_argument("--no-record", action="store_true", help="serve without recording, for comparison")
     p.add_argument("--json", type=Path, help="write the results as JSON")
     args = p.parse_args(argv)
     from tablegen import build_table, load_urdf
@@ -89,10 +92,9 @@ def main(argv: list[str] | None = None) -> int:
                 "--no-multicast-scouting",
                 "--log-level",
                 "WARNING",
-                "--record",
-                str(Path(d) / "rec"),
                 "--max-reply",
                 str(max_reply),
+                *([] if args.no_record else ["--record", str(Path(d) / "rec")]),
             ]
         )
         proc = psutil.Process(server.p.pid)
@@ -124,6 +126,17 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             done.set()
             server.stop()
+        inside, recorded_terms = [], 0
+        if not args.no_record:
+            from client import iter_records
+            from client.replay import recording_files
+
+            for f in recording_files([Path(d) / "rec"]):
+                for r in iter_records(f):
+                    if r["kind"] == "torque":
+                        inside.append(r["latency_us"] / 1e6)
+                    elif r["kind"] == "terms":
+                        recorded_terms += 1
     res = {
         "states_per_bulk_query": states,
         "bulk_reply_mb": states * values * 8 / 1e6,
@@ -131,6 +144,8 @@ def main(argv: list[str] | None = None) -> int:
         "quiet": _stats(quiet),
         "loaded": _stats(loaded),
         "server_peak_rss_mb": max(peak) / 1e6,
+        "server_side": _stats(inside) if inside else None,
+        "recorded_terms": recorded_terms,
         "server_quiet_rss_mb": rss_quiet / 1e6,
     }
     q, lo = res["quiet"], res["loaded"]
@@ -142,6 +157,13 @@ def main(argv: list[str] | None = None) -> int:
         f"{lo['p50_ms']:.2f} ms | {lo['p99_ms']:.2f} ms | {lo['max_ms']:.1f} ms |"
     )
     print(f"| ratio loaded / alone | {lo['p50_ms'] / q['p50_ms']:.2f} | {lo['p99_ms'] / q['p99_ms']:.2f} | |")
+    if inside:
+        s = res["server_side"]
+        print(
+            f"| inside the server (receipt to reply, both phases, from the records) | {s['p50_ms']:.2f} ms | "
+            f"{s['p99_ms']:.2f} ms | {s['max_ms']:.1f} ms |"
+        )
+        print(f"terms queries recorded {recorded_terms} of {bulk_sent} (the rest dropped and counted)")
     print(f"server peak RSS {res['server_peak_rss_mb']:.0f} MB (alone {res['server_quiet_rss_mb']:.0f} MB)")
     if args.json:
         args.json.write_text(json.dumps(res, indent=2))

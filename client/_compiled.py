@@ -18,7 +18,7 @@ try:  # built by pip install when a C compiler is present
 except ImportError:  # pragma: no cover - depends on the build
     _kernel = None
 
-__all__ = ["Plan", "Unsupported", "available", "pack_state", "reply_tau", "torque_record"]
+__all__ = ["Plan", "Unsupported", "available", "json_array", "pack_state", "reply_tau", "torque_record"]
 
 _RULES = {"linear": 0, "harmonic": 1, "polynomial": 2}
 _EXTRAP = {"error": 0, "clamp": 1, "extend": 2}
@@ -43,6 +43,9 @@ reply_tau = _kernel.reply_tau if _kernel is not None else _none
 # torque_record(prefix, payload, reply, head, n, received_ns, replied_ns): a one-state torque record as JSON
 # bytes (None without the extension).
 torque_record = _kernel.torque_record if _kernel is not None else None
+# json_array(buffer): a float64 buffer of any shape as nested JSON lists (bytes), formatted with the GIL
+# released; ValueError for NaN or infinity (None without the extension).
+json_array = _kernel.json_array if _kernel is not None else None
 
 
 class Unsupported(ValueError):
@@ -241,6 +244,22 @@ class Plan:
         err = _kernel.packed(self.header, q, out)
         if err is not None:
             self._raise(err, q, "a model term")
+        return out
+
+    def terms(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """G ``(B, n)``, J ``(B, n, n)`` and C ``(B, n, n, n)`` at validated positions ``(B, n)``."""
+        packed = self.packed(q)
+        b, n = packed.shape[0], self.n
+        g, j, c = np.empty((b, n)), np.empty((b, n, n)), np.empty((b, n, n, n))
+        _kernel.expand(packed, g, j, c)
+        return g, j, c
+
+    def terms_reply(self, head: bytes, q: np.ndarray) -> bytes:
+        """The binary terms reply at validated positions ``(B, n)``: ``head``, then G, J, C and drives."""
+        q = np.ascontiguousarray(q, dtype=np.float64)
+        out = _kernel.terms_reply(self.header, bytes(head), q)
+        if isinstance(out, tuple):
+            self._raise(out, q, "a model term")
         return out
 
     def torque(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, rigid: bool) -> np.ndarray:

@@ -825,7 +825,225 @@ static PyObject *py_packed(PyObject *self, PyObject *const *args, Py_ssize_t nar
     return result(rc, bad_state, bad_axis);
 }
 
+/* One state's packed coefficients [G, triu(J), triu(C_1..C_n)] as full G (n), J (n x n) and C (n x n x n),
+ * written with memcpy so that the destinations may be unaligned (a reply's bytes). */
+static void expand_row(const double *pr, int64_t n, char *g, char *j, char *c) {
+    int64_t tri = n * (n + 1) / 2;
+    memcpy(g, pr, sizeof(double) * (size_t)n);
+    const double *jp = pr + n, *cp = pr + n + tri;
+    int64_t p = 0;
+    for (int64_t a = 0; a < n; a++)
+        for (int64_t b = a; b < n; b++, p++) {
+            memcpy(j + 8 * (a * n + b), jp + p, 8);
+            memcpy(j + 8 * (b * n + a), jp + p, 8);
+        }
+    for (int64_t i = 0; i < n; i++) {
+        const double *ci = cp + i * tri;
+        char *co = c + 8 * i * n * n;
+        p = 0;
+        for (int64_t a = 0; a < n; a++)
+            for (int64_t b = a; b < n; b++, p++) {
+                memcpy(co + 8 * (a * n + b), ci + p, 8);
+                memcpy(co + 8 * (b * n + a), ci + p, 8);
+            }
+    }
+}
+
+static char *put_leb128(char *o, uint64_t v) {
+    do {
+        unsigned char byte = v & 0x7F;
+        v >>= 7;
+        *o++ = (char)(v ? byte | 0x80 : byte);
+    } while (v);
+    return o;
+}
+
+static size_t leb128_size(uint64_t v) {
+    size_t k = 1;
+    while (v >>= 7) k++;
+    return k;
+}
+
+/* expand(packed, G, J, C) -> None: packed (B, width) into G (B, n), J (B, n, n), C (B, n, n, n). */
+static PyObject *py_expand(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "expand(packed, G, J, C)");
+        return NULL;
+    }
+    Py_buffer b[4];
+    int got = 0;
+    for (; got < 4; got++) {
+        int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (got ? PyBUF_WRITABLE : 0);
+        if (PyObject_GetBuffer(args[got], &b[got], flags) < 0) break;
+        if (!is_f64(&b[got])) {
+            PyBuffer_Release(&b[got]);
+            PyErr_SetString(PyExc_TypeError, "expand takes C-contiguous float64 buffers");
+            break;
+        }
+    }
+    PyObject *res = NULL;
+    if (got == 4) {
+        int64_t gl = b[1].len / 8;
+        /* n from the sizes: G has B n values, the packed rows B (n + n(n+1)/2 (n+1)) */
+        int64_t n = 0, rows = 0;
+        for (int64_t m = 1; m <= 4096 && !n; m++) {
+            int64_t w = m + m * (m + 1) / 2 * (m + 1);
+            if (gl % m == 0 && b[0].len / 8 == gl / m * w && b[2].len / 8 == gl * m && b[3].len / 8 == gl * m * m) {
+                n = m;
+                rows = gl / m;
+            }
+        }
+        if (!n) {
+            PyErr_SetString(PyExc_ValueError, "expand: sizes are not (B, width), (B, n), (B, n, n), (B, n, n, n)");
+        } else {
+            int64_t width = n + n * (n + 1) / 2 * (n + 1);
+            Py_BEGIN_ALLOW_THREADS
+            for (int64_t r = 0; r < rows; r++)
+                expand_row((const double *)b[0].buf + r * width, n, (char *)b[1].buf + 8 * r * n,
+                           (char *)b[2].buf + 8 * r * n * n, (char *)b[3].buf + 8 * r * n * n * n);
+            Py_END_ALLOW_THREADS
+            Py_INCREF(Py_None);
+            res = Py_None;
+        }
+    }
+    for (int k = 0; k < got; k++) PyBuffer_Release(&b[k]);
+    return res;
+}
+
+/* terms_reply(plan, head, q) -> bytes, or (code, bad_state, bad_axis): the binary terms reply of states q
+ * (B, n): head (the encoded checksum), then G, J, C and drives as float64 sequences, evaluated and written
+ * with the GIL released. */
+static PyObject *py_terms_reply(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 3 || !PyBytes_Check(args[1])) {
+        PyErr_SetString(PyExc_TypeError, "terms_reply(plan, head: bytes, q)");
+        return NULL;
+    }
+    Py_buffer pl, q;
+    const int64_t *h = get_plan(args[0], &pl);
+    if (!h) return NULL;
+    if (get_f64(args[2], &q, "q") < 0) {
+        PyBuffer_Release(&pl);
+        return NULL;
+    }
+    int64_t n = h[0], tri = n * (n + 1) / 2, width = n + tri + n * tri;
+    PyObject *res = NULL;
+    if (n <= 0 || q.len == 0 || (q.len / 8) % n) {
+        PyErr_SetString(PyExc_ValueError, "q must be (B, n)");
+        goto done;
+    }
+    int64_t b = (int64_t)(q.len / 8) / n, bad_state = 0, bad_axis = 0;
+    uint64_t counts[4] = {(uint64_t)(n * b), (uint64_t)(n * n * b), (uint64_t)(n * n * n * b), (uint64_t)(4 * n)};
+    Py_ssize_t hl = PyBytes_GET_SIZE(args[1]);
+    size_t size = (size_t)hl;
+    for (int k = 0; k < 4; k++) size += leb128_size(counts[k]) + 8 * counts[k];
+    res = PyBytes_FromStringAndSize(NULL, (Py_ssize_t)size);
+    double *pk = (double *)malloc(sizeof(double) * (size_t)(BLOCK * width));
+    if (!res || !pk) {
+        Py_XDECREF(res);
+        free(pk);
+        res = PyErr_NoMemory();
+        goto done;
+    }
+    char *o = PyBytes_AS_STRING(res);
+    memcpy(o, PyBytes_AS_STRING(args[1]), (size_t)hl);
+    int rc = 0;
+    Py_BEGIN_ALLOW_THREADS
+    char *g = o + hl, *j, *c;
+    g = put_leb128(g, counts[0]);
+    j = put_leb128(g + 8 * counts[0], counts[1]);
+    c = put_leb128(j + 8 * counts[1], counts[2]);
+    char *d = put_leb128(c + 8 * counts[2], counts[3]);
+    memcpy(d, (const double *)h[11], sizeof(double) * (size_t)(4 * n));
+    for (int64_t s0 = 0; s0 < b && rc == 0; s0 += BLOCK) {
+        int64_t m = b - s0 < BLOCK ? b - s0 : BLOCK;
+        rc = csm_packed(m, n, (const double *)q.buf + s0 * n, (const double *)h[8], h[1], (const double *)h[2],
+                        (const int64_t *)h[3], h[4], (const int64_t *)h[5], (const int64_t *)h[6],
+                        (const uint64_t *)h[7], h[9], h[10], pk, width, &bad_state, &bad_axis);
+        if (rc) {
+            bad_state += s0;
+            break;
+        }
+        for (int64_t r = 0; r < m; r++) {
+            int64_t s = s0 + r;
+            expand_row(pk + r * width, n, g + 8 * s * n, j + 8 * s * n * n, c + 8 * s * n * n * n);
+        }
+    }
+    Py_END_ALLOW_THREADS
+    free(pk);
+    if (rc) {
+        Py_DECREF(res);
+        res = rc == 2 ? PyErr_NoMemory() : Py_BuildValue("(iLL)", rc, (long long)bad_state, (long long)bad_axis);
+    }
+done:
+    PyBuffer_Release(&q);
+    PyBuffer_Release(&pl);
+    return res;
+}
+
+/* json_array(buffer) -> bytes: a float64 buffer (C-contiguous, any shape, possibly unaligned) as nested JSON
+ * lists, each number exact (see json_double), formatted with the GIL released; ValueError for NaN or
+ * infinity, which JSON does not have. */
+static PyObject *py_json_array(PyObject *self, PyObject *arg) {
+    (void)self;
+    Py_buffer b;
+    if (PyObject_GetBuffer(arg, &b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_ND) < 0) return NULL;
+    if (!is_f64(&b) || b.ndim > 32) {
+        PyBuffer_Release(&b);
+        PyErr_SetString(PyExc_TypeError, "json_array takes a C-contiguous float64 buffer of at most 32 dimensions");
+        return NULL;
+    }
+    int nd = b.ndim;
+    int64_t total = (int64_t)(b.len / 8), block[33];
+    block[nd] = 1;
+    for (int k = nd - 1; k >= 0; k--) block[k] = block[k + 1] * (int64_t)b.shape[k];
+    if (total == 0) {
+        PyBuffer_Release(&b);
+        PyErr_SetString(PyExc_ValueError, "json_array takes a non-empty buffer");
+        return NULL;
+    }
+    size_t cap = (size_t)total * 28 + 4 * (size_t)nd + 64;
+    for (int k = 0; k < nd; k++) cap += 2 * (size_t)(total / block[k + 1]);
+    /* formatted straight into the result, whose pages are first touched with the GIL released, then shrunk */
+    PyObject *res = PyBytes_FromStringAndSize(NULL, (Py_ssize_t)cap);
+    if (!res) {
+        PyBuffer_Release(&b);
+        return NULL;
+    }
+    char *out = PyBytes_AS_STRING(res), *o = out;
+    int finite = 1;
+    const unsigned char *src = (const unsigned char *)b.buf;
+    Py_BEGIN_ALLOW_THREADS
+    for (int64_t i = 0; i < total && finite; i++) {
+        for (int k = 0; k < nd; k++)
+            if (i % block[k] == 0) *o++ = '[';
+        double x;
+        memcpy(&x, src + 8 * i, 8);
+        if (!isfinite(x)) {
+            finite = 0;
+            break;
+        }
+        o += json_double(o, x);
+        for (int k = nd - 1; k >= 0; k--)
+            if ((i + 1) % block[k] == 0) *o++ = ']';
+        if (i + 1 < total) *o++ = ',';
+    }
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&b);
+    if (!finite) {
+        Py_DECREF(res);
+        PyErr_SetString(PyExc_ValueError, "Out of range float values are not JSON compliant");
+        return NULL;
+    }
+    if (_PyBytes_Resize(&res, (Py_ssize_t)(o - out)) < 0) return NULL;
+    return res;
+}
+
 static PyMethodDef methods[] = {
+    {"expand", (PyCFunction)(void (*)(void))py_expand, METH_FASTCALL, "expand(packed, G, J, C)"},
+    {"terms_reply", (PyCFunction)(void (*)(void))py_terms_reply, METH_FASTCALL, "terms_reply(plan, head, q)"},
+    {"json_array", (PyCFunction)py_json_array, METH_O, "json_array(buffer)"},
     {"torque", (PyCFunction)(void (*)(void))py_torque, METH_FASTCALL, "torque(plan, q, qd, qdd, tau, rigid)"},
     {"packed", (PyCFunction)(void (*)(void))py_packed, METH_FASTCALL, "packed(plan, q, out)"},
     {"torque_wire", (PyCFunction)(void (*)(void))py_torque_wire, METH_FASTCALL, "torque_wire(plan, head, payload)"},

@@ -353,8 +353,11 @@ class Table:
             :class:`Terms`, with a leading batch axis when ``q`` is a batch.
         """
         qa, single = as_states("q", q, self.dof, self._names)
-        p = self._packed(qa)
         n, b = self.dof, qa.shape[0]
+        if self._plan is not None:
+            g, j, c = self._plan.terms(qa)
+            return Terms(g[0], j[0], c[0], self.drives) if single else Terms(g, j, c, self.drives)
+        p = self._packed(qa)
         cp = p["C"].reshape(b, n, self._tri)
         c = np.empty((b, n, n, n))
         c[:, :, self._triu[0], self._triu[1]] = cp
@@ -429,6 +432,22 @@ class Table:
             finite, outside the table's range, or no compiled evaluator): the general path then says why.
         """
         return self._plan.torque_wire(payload) if self._plan is not None else None
+
+    def terms_wire(self, q: np.ndarray, head: bytes) -> bytes | None:
+        """A binary terms reply for validated float64 positions ``(B, n)``, written in one compiled call.
+
+        Args:
+            q: joint positions [rad or m], finite, shape ``(B, n)``.
+            head: the reply's first bytes (the encoded checksum).
+
+        Returns:
+            The reply (see the wire format), or ``None`` without the compiled evaluator.
+
+        Raises:
+            RangeError: a position outside the table's domain.
+            ResultError: a model term is not finite.
+        """
+        return self._plan.terms_reply(head, q) if self._plan is not None else None
 
     def wire_evaluator(self, head: bytes = b""):
         """:meth:`torque_wire` as one compiled call, with no Python frame in between.

@@ -35,6 +35,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ._compiled import json_array
 from ._validate import loads_strict
 from .errors import InputError
 
@@ -57,7 +58,7 @@ __all__ = [
 
 DEFAULT_MAX_BATCH = 100_000
 DEFAULT_MAX_PAYLOAD = 64 * 1024 * 1024
-DEFAULT_MAX_REPLY = 16 * 1024 * 1024
+DEFAULT_MAX_REPLY = 4 * 1024 * 1024
 # Bytes a JSON reply takes per value, at most: a 17-digit float with sign, exponent and separator.
 JSON_BYTES_PER_VALUE = 26
 #: Selector parameters each query kind accepts.
@@ -391,7 +392,12 @@ def json_reply(
     kind: str, checksum: str, single: bool, extra: dict | None = None, **arrays: np.ndarray
 ) -> bytes:
     """JSON reply; arrays have a leading batch axis, dropped when the query was a single state."""
-    doc = {k: (v[0] if single else v).tolist() for k, v in arrays.items()}
-    doc.update(extra or {})
-    doc["checksum"] = checksum
-    return json.dumps(doc).encode()
+    parts = []
+    for k, v in arrays.items():
+        a = np.ascontiguousarray(v[0] if single else v, dtype=np.float64)
+        # large arrays are formatted in C with the GIL released, so that other queries go on meanwhile
+        text = json_array(a) if json_array is not None and a.size > 64 else json.dumps(a.tolist()).encode()
+        parts.append(json.dumps(k).encode() + b": " + text)
+    rest = {**(extra or {}), "checksum": checksum}
+    parts += [json.dumps(k).encode() + b": " + json.dumps(v).encode() for k, v in rest.items()]
+    return b"{" + b", ".join(parts) + b"}"

@@ -15,6 +15,7 @@ from typing import NamedTuple
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from client._compiled import json_array
 from client._recording import MESSAGE_ENCODING, SCHEMA_BYTES, SCHEMA_ENCODING, SCHEMA_NAME, topic
 
 from .errors import RecorderError
@@ -42,27 +43,34 @@ class EncodedRecord(NamedTuple):
     data: bytes
 
 
-# Arrays are formatted this many values per call, so that no single call holds the GIL for long: the query
-# threads get it back between calls (the server's switch interval is 1 ms).
+# Without the compiled extension, arrays are formatted this many values per call, so that no single call
+# holds the GIL for long: the query threads get it back between calls (the server's switch interval is 1 ms).
 _PIECE = 2048
 # JSON bytes per float64 of a record, at most, for the queue's byte bound.
 _JSON_PER_BYTE = 26 / 8
 
 
-def _dumps(obj) -> str:
-    """Compact JSON of a record, as ``json.dumps(separators=(",", ":"))`` gives, refusing NaN and infinity.
+def _dumps(obj) -> bytes:
+    """Compact JSON of a record, refusing NaN and infinity with ``ValueError``.
 
-    Arrays (numpy, from the query path) are formatted piece by piece.
+    Float arrays (numpy, from the query path) are formatted in C with the GIL released, or in pieces.
     """
-    if isinstance(obj, dict):
-        return "{" + ",".join(f"{json.dumps(str(k))}:{_dumps(v)}" for k, v in obj.items()) + "}"
+    if isinstance(obj, dict):  # one join: each copy of a large record holds the GIL
+        parts = [b"{"]
+        for k, v in obj.items():
+            parts += [b"," if len(parts) > 1 else b"", json.dumps(str(k)).encode(), b":", _dumps(v)]
+        parts.append(b"}")
+        return b"".join(parts)
     if isinstance(obj, np.ndarray):
+        if json_array is not None and obj.dtype == np.float64 and obj.size:
+            return json_array(np.ascontiguousarray(obj))
         if obj.size <= _PIECE or (obj.ndim == 1 and obj.size <= 4 * _PIECE):
-            return json.dumps(obj.tolist(), allow_nan=False, separators=(",", ":"))
+            return json.dumps(obj.tolist(), allow_nan=False, separators=(",", ":")).encode()
         if obj.ndim == 1:
-            return "[" + ",".join(_dumps(obj[i : i + _PIECE])[1:-1] for i in range(0, obj.size, _PIECE)) + "]"
-        return "[" + ",".join(_dumps(row) for row in obj) + "]"
-    return json.dumps(obj, allow_nan=False, separators=(",", ":"))
+            pieces = (_dumps(obj[i : i + _PIECE])[1:-1] for i in range(0, obj.size, _PIECE))
+            return b"[" + b",".join(pieces) + b"]"
+        return b"[" + b",".join(_dumps(row) for row in obj) + b"]"
+    return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode()
 
 
 def _weight(record) -> int:
@@ -255,13 +263,13 @@ class Recorder:
             robot, kind, log_time = record["robot"], record["kind"], record["received_ns"]
             publish_time = record.get("replied_ns", log_time)
             try:
-                data = _dumps(record).encode()
+                data = _dumps(record)
             except ValueError as e:  # NaN or infinity: a record is always valid JSON
                 keep = {k: v for k, v in record.items() if k not in ("request", "reply")}
                 keep["request"] = keep["reply"] = None
                 was = f"; the query's error: {record['error']}" if record.get("error") else ""
                 keep["error"] = f"record not representable as JSON: {e}{was}"
-                data = _dumps(keep).encode()
+                data = _dumps(keep)
         self._writer.add_message(
             self._channel(robot, kind),
             log_time=log_time,

@@ -5,6 +5,8 @@ from __future__ import annotations
 import base64
 import json
 import logging
+import queue
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,6 +28,13 @@ log = logging.getLogger("csm.server")
 _JSON = zenoh.Encoding.APPLICATION_JSON
 _BINARY = zenoh.Encoding.ZENOH_SERIALIZED
 _TEXT = zenoh.Encoding.TEXT_PLAIN
+# Queries with payloads larger than this [bytes] are answered on the service's bulk thread, so that the
+# Zenoh thread goes on answering the small ones meanwhile.
+BULK_BYTES = 64 * 1024
+# Large queries waiting for the bulk thread; past that, they are refused as busy.
+BULK_QUEUE = 8
+_PRIORITY = zenoh.Priority.DATA
+_BULK_PRIORITY = zenoh.Priority.DATA_LOW
 
 
 def key_prefix(robot: str) -> str:
@@ -84,6 +93,11 @@ class RobotService:
         self._extra_info = extra_info
         self._provenance = provenance
         self._state = self._prepare(table)
+        self._bulk: queue.Queue = queue.Queue(BULK_QUEUE)
+        self._bulk_thread = threading.Thread(
+            target=self._run_bulk, name=f"csm-bulk-{table.robot}", daemon=True
+        )
+        self._bulk_thread.start()
         self._queryables = [
             session.declare_queryable(f"{self.prefix}/{kind}", self._handler(kind), complete=True)
             for kind in ("torque", "terms", "info")
@@ -129,14 +143,40 @@ class RobotService:
         self._state = self._prepare(table)
         return old
 
-    def close(self) -> None:
-        """Undeclare the queryables."""
+    def close(self, timeout: float = 60.0) -> None:
+        """Undeclare the queryables, then answer the large queries still waiting (within ``timeout`` [s])."""
         for q in self._queryables:
             try:
                 q.undeclare()
             except zenoh.ZError:  # the session is already closed
                 pass
         self._queryables = []
+        if self._bulk_thread.is_alive():
+            self._bulk.put(None)
+            self._bulk_thread.join(timeout)
+
+    def _run_bulk(self) -> None:
+        while True:
+            item = self._bulk.get()
+            if item is None:
+                return
+            st, kind, key, query, received = item
+            with query:
+                record = self._answer(st, kind, key, query, received)
+            if record is not None:
+                self.recorder.submit(record)
+
+    def _to_bulk(self, st: _Served, kind: str, key, query: zenoh.Query, received: int) -> bool:
+        """Hand a large query to the bulk thread; ``False`` if it is small, so the caller answers it."""
+        payload = query.payload
+        if payload is None or len(payload) <= BULK_BYTES:
+            return False
+        try:
+            self._bulk.put_nowait((st, kind, key, query, received))
+        except queue.Full:
+            with query:
+                self._fail(query, kind, f"server busy: {BULK_QUEUE} large queries are waiting; retry later")
+        return True
 
     def info(self) -> dict:
         """Metadata and health served on ``info``."""
@@ -170,6 +210,8 @@ class RobotService:
         def handle(query: zenoh.Query) -> None:
             received = time.time_ns()
             st = self._state
+            if self._to_bulk(st, kind, key, query, received):
+                return
             with query:
                 record = self._answer(st, kind, key, query, received)
             if record is not None:
@@ -186,8 +228,14 @@ class RobotService:
         def handle_torque(query: zenoh.Query) -> None:
             received = time_ns()
             st = self._state
+            payload = query.payload
+            if (
+                payload is not None
+                and len(payload) > BULK_BYTES
+                and self._to_bulk(st, kind, key, query, received)
+            ):
+                return
             with query:
-                payload = query.payload
                 body = None
                 if (
                     st.wire is not None
@@ -261,7 +309,9 @@ class RobotService:
                     max_reply=self.limits.max_reply,
                 )
                 body, reply_doc = self._evaluate(st, kind, req)
-                query.reply(key, body, encoding=_JSON if req.json else _BINARY)
+                # large replies go at a lower priority, so that Zenoh sends small ones past them
+                priority = _BULK_PRIORITY if len(body) > BULK_BYTES else _PRIORITY
+                query.reply(key, body, encoding=_JSON if req.json else _BINARY, priority=priority)
                 record = {
                     "request": _request_doc(req),
                     "reply": reply_doc,
@@ -311,6 +361,12 @@ class RobotService:
                 else wire.encode_torque_reply(st.checksum_wire, tau)
             )
             return body, {"tau": tau}
+        if not req.json:
+            body = t.terms_wire(req.q, st.checksum_wire)  # evaluated and written in C, GIL released
+            if body is not None:
+                _, (g, j, c, _drives) = wire.decode_reply("terms", body)  # views of the reply, for the record
+                n = t.dof
+                return body, {"G": g.reshape(-1, n), "J": j.reshape(-1, n, n), "C": c.reshape(-1, n, n, n)}
         terms = t.terms(req.q)
         if req.json:
             drives = {k: v.tolist() for k, v in terms.drives._asdict().items()}

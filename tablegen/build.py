@@ -21,7 +21,14 @@ from .model import RobotModel
 from .sampler import Sampler, sample_points
 from .verify import VerifyResult, verify_table
 
-__all__ = ["DEFAULT_POINTS", "DEFAULT_TOLERANCE", "DTYPES", "BuildReport", "build_table"]
+__all__ = [
+    "DEFAULT_POINTS",
+    "DEFAULT_TOLERANCE",
+    "DTYPES",
+    "BuildReport",
+    "build_table",
+    "singular_mass_matrix",
+]
 
 DEFAULT_POINTS = 17
 # Declared tolerance, as a fraction of max(1, effort limit) per joint.
@@ -42,6 +49,7 @@ class BuildReport(NamedTuple):
         nbytes: size of the sampled data [bytes].
         seconds: wall-clock build time [s].
         verification: error against Pinocchio.
+        singular: where the mass matrix was found singular (``q`` and the smallest eigenvalue), or ``None``.
     """
 
     path: Path
@@ -52,6 +60,36 @@ class BuildReport(NamedTuple):
     nbytes: int
     seconds: float
     verification: VerifyResult
+    singular: dict | None = None
+
+
+def singular_mass_matrix(robot: RobotModel, samples: int = 64, seed: int = 0) -> dict | None:
+    """Look for a configuration where the mass matrix (rotor inertia included) is singular.
+
+    Inverse dynamics is defined there, but forward dynamics is not: a massless link at the tip, say.
+
+    Returns:
+        ``{"q": [...], "min_eigenvalue": ..., "relative": ...}`` at the worst of ``samples`` random
+        configurations within the joint limits if the smallest eigenvalue is below 1e-12 of the largest,
+        else ``None``.
+    """
+    rng = np.random.default_rng(seed)
+    lo = np.array([j.lower for j in robot.joints])
+    hi = np.array([j.upper for j in robot.joints])
+    data = robot.model.createData()
+    worst = None
+    for _ in range(samples):
+        q = rng.uniform(lo, hi)
+        m = pin.crba(robot.model, data, robot.pin_q(q))
+        m = np.triu(m) + np.triu(m, 1).T
+        ev = np.linalg.eigvalsh(m)
+        rel = ev[0] / max(ev[-1], 1e-300)
+        if worst is None or rel < worst[0]:
+            worst = (rel, q, ev[0])
+    rel, q, e0 = worst
+    if rel > 1e-12:
+        return None
+    return {"q": q.tolist(), "min_eigenvalue": float(e0), "relative": float(rel)}
 
 
 def _grid(axes, ref: np.ndarray) -> np.ndarray:
@@ -186,6 +224,9 @@ def build_table(
     }
     check = verify_table(Table.from_arrays(meta, tensors), robot, samples=verify_samples, seed=seed)
     meta["verification"] = check.to_json()
+    singular = singular_mass_matrix(robot, seed=seed)
+    if singular is not None:
+        meta["singular_mass_matrix"] = singular
     seconds = time.perf_counter() - t0
     meta["build"]["seconds"] = round(seconds, 3)
     if not check.ok:
@@ -206,4 +247,5 @@ def build_table(
         sum(t.nbytes for t in tensors.values()),
         seconds,
         check,
+        singular,
     )

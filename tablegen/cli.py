@@ -73,6 +73,16 @@ def cmd_build(args: argparse.Namespace) -> int:
     )
     t = open_table(rep.path)
     print(f"wrote {rep.path} for {robot.name!r} ({robot.dof} joints, {args.mode} mode)")
+    if rep.singular:
+        q = ", ".join(f"{x:.4g}" for x in rep.singular["q"])
+        print(
+            f"warning: the mass matrix is singular (smallest eigenvalue {rep.singular['min_eigenvalue']:.3g})"
+            f" at q = [{q}]: torques are exact, but no forward dynamics exists there (a massless link at the "
+            "tip?)",
+            file=sys.stderr,
+        )
+    for text in robot.nonphysical:
+        print(f"warning: built with --allow-nonphysical: {text}", file=sys.stderr)
     print(f"  axes: {', '.join(rep.axes) or 'none'} ({rep.groups} term groups)")
     if robot.drive_source:
         print(f"  drives: {robot.drive_source['file']}")

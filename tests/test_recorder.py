@@ -149,10 +149,15 @@ def test_every_record_is_valid_json_whatever_its_values(tmp_path_factory, values
         assert got[0]["request"] is None and "not representable as JSON" in got[0]["error"]
 
 
-def test_large_records_are_formatted_exactly_in_pieces():
-    from server.recorder import _dumps
+@pytest.mark.parametrize("compiled", [True, False])
+def test_large_records_are_formatted_exactly(monkeypatch, compiled):
+    from server import recorder
 
+    if not compiled:
+        monkeypatch.setattr(recorder, "json_array", None)  # the pure-Python pieces
     rng = np.random.default_rng(0)
     for shape in [(3,), (5000,), (20000,), (3, 6, 6, 6), (900, 6, 6, 6)]:
-        doc = {"request": {"q": rng.normal(size=shape)}, "n": 1, "s": "x", "e": None}
-        assert _dumps(doc) == json.dumps(doc, separators=(",", ":"), default=lambda a: a.tolist())
+        a = rng.normal(size=shape) * 10.0 ** rng.integers(-300, 300, size=shape)
+        doc = {"request": {"q": a}, "n": 1, "s": "x", "e": None}
+        got = json.loads(recorder._dumps(doc), parse_constant=pytest.fail)
+        assert got == {"request": {"q": a.tolist()}, "n": 1, "s": "x", "e": None}  # exact, value for value

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import gc
 import json
+import re
 import signal
 import time
 
@@ -325,9 +326,9 @@ def test_sigterm_loses_no_acknowledged_record_however_much_is_queued(server_fact
     rec = tmp_path / "rec"
     server = server_factory([puma_table], record=rec)
     rng = np.random.default_rng(0)
-    big = rng.uniform(-2, 2, (8000, 6))
+    big = rng.uniform(-2, 2, (2000, 6))  # the largest the default reply limit allows
     with Client("puma560", server.endpoint, multicast_scouting=False, timeout=30) as c:
-        for _ in range(3):
+        for _ in range(10):
             c.terms(big)
         for i in range(100):
             c.torque(big[i], big[i], big[i])
@@ -335,10 +336,10 @@ def test_sigterm_loses_no_acknowledged_record_however_much_is_queued(server_fact
     files = recording_files([rec])
     records = [r for f in files for r in iter_records(f)]
     kinds = [r["kind"] for r in records]
-    assert kinds.count("terms") == 3 and kinds.count("torque") == 100
-    assert all(np.asarray(r["reply"]["C"]).shape == (8000, 6, 6, 6) for r in records if r["kind"] == "terms")
+    assert kinds.count("terms") == 10 and kinds.count("torque") == 100
+    assert all(np.asarray(r["reply"]["C"]).shape == (2000, 6, 6, 6) for r in records if r["kind"] == "terms")
     report = replay([rec], open_table(puma_table))
-    assert report.compared == 103 and report.max_deviation == 0.0 and not report.truncated
+    assert report.compared == 110 and report.max_deviation == 0.0 and not report.truncated
 
 
 def test_records_lost_to_a_full_queue_are_counted_and_set_the_exit_status(
@@ -420,3 +421,64 @@ def test_a_server_started_with_sigint_ignored_still_stops_on_sigint(puma_table):
     finally:
         signal.signal(signal.SIGINT, previous)
     assert server.stop(signal.SIGINT, timeout=15) == 0
+
+
+# -- URDFs ------------------------------------------------------------------------------------------------
+
+
+def two_link(inertial2: str, mimic: str = "") -> str:
+    return f"""<?xml version="1.0"?>
+<robot name="two">
+  <link name="base"/>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="l1"/><axis xyz="0 0 1"/>
+    <limit lower="-3" upper="3" effort="10" velocity="1"/></joint>
+  <link name="l1"><inertial><origin xyz="0.1 0 0"/><mass value="1"/>
+    <inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.01"/></inertial></link>
+  <joint name="j2" type="revolute"><parent link="l1"/><child link="l2"/><origin xyz="0.3 0 0"/>
+    <axis xyz="0 1 0"/><limit lower="-3" upper="3" effort="10" velocity="1"/>{mimic}</joint>
+  <link name="l2">{inertial2}</link>
+</robot>"""
+
+
+def inertial(mass="0.5", ixx="0.002", iyy="0.002", izz="0.002") -> str:
+    return (
+        f'<inertial><origin xyz="0.1 0 0"/><mass value="{mass}"/>'
+        f'<inertia ixx="{ixx}" ixy="0" ixz="0" iyy="{iyy}" iyz="0" izz="{izz}"/></inertial>'
+    )
+
+
+@pytest.mark.parametrize(
+    ("link2", "mimic", "message"),
+    [
+        (inertial(mass="nan"), "", r"link 'l2': <inertial><mass value='nan'> is not a finite number"),
+        (inertial(mass="heavy"), "", r"link 'l2': <inertial><mass value='heavy'> is not a number"),
+        (inertial(mass="-1"), "", r"link 'l2': mass -1.0 < 0"),
+        (inertial(ixx="-0.5"), "", r"link 'l2' has an inertia .* eigenvalue -0.5 < 0"),
+        (inertial(ixx="0.001", iyy="0.001", izz="0.01"), "", r"link 'l2' has principal moments .* triangle"),
+        (inertial(), '<mimic joint="j1"/>', r"joint 'j2' mimics 'j1'; mimic joints are not supported"),
+    ],
+)
+def test_urdfs_that_would_build_a_wrong_table_are_refused(tmp_path, link2, mimic, message):
+    (tmp_path / "two.urdf").write_text(two_link(link2, mimic))
+    r = run_cli("tablegen", "build", tmp_path / "two.urdf", "-o", tmp_path / "t.csm", "--workers", "1")
+    assert r.returncode == 2 and re.search(message, r.stderr), r.stderr
+    (tmp_path / "ok.urdf").write_text(two_link(inertial()))  # positive control
+    r = run_cli("tablegen", "build", tmp_path / "ok.urdf", "-o", tmp_path / "t.csm", "--workers", "1")
+    assert r.returncode == 0 and "singular" not in r.stderr, r.stderr
+
+
+def test_non_physical_links_build_on_request_and_are_recorded(tmp_path):
+    (tmp_path / "two.urdf").write_text(two_link(inertial(ixx="0.001", iyy="0.001", izz="0.01")))
+    args = ("-o", tmp_path / "t.csm", "--workers", "1", "--allow-nonphysical")
+    r = run_cli("tablegen", "build", tmp_path / "two.urdf", *args)
+    assert r.returncode == 0 and "warning: built with --allow-nonphysical: link 'l2'" in r.stderr
+    assert "triangle inequality" in open_table(tmp_path / "t.csm").meta["source"]["nonphysical"][0]
+    v = run_cli("tablegen", "verify", tmp_path / "t.csm", "--urdf", tmp_path / "two.urdf", "--samples", "50")
+    assert v.returncode == 0, v.stderr  # verify rebuilds the model the way the table was built
+
+
+def test_a_singular_mass_matrix_is_reported_at_build_time(tmp_path):
+    (tmp_path / "tip.urdf").write_text(two_link(""))  # a massless tip: j2 moves nothing
+    r = run_cli("tablegen", "build", tmp_path / "tip.urdf", "-o", tmp_path / "t.csm", "--workers", "1")
+    assert r.returncode == 0 and "warning: the mass matrix is singular" in r.stderr, r.stderr
+    assert open_table(tmp_path / "t.csm").meta["singular_mass_matrix"]["relative"] <= 1e-12
