@@ -184,4 +184,24 @@ def zenoh_peer_config(connect: str):
     return zenoh_config(mode="peer", connect=[connect], multicast_scouting=False)
 
 
+def raw_get(server, key, payload, encoding=None, parameters=None):
+    """One query from a bare Zenoh session, as zenoh's z_get example sends it: ``(ok, body, encoding)``.
+
+    ``server`` is a :class:`ServerProcess` or an endpoint.
+    """
+    import zenoh
+
+    endpoint = server if isinstance(server, str) else server.endpoint
+    with zenoh.open(zenoh_peer_config(endpoint)) as s:
+        deadline = time.monotonic() + 10
+        with s.declare_querier(key, timeout=10) as querier:
+            while not querier.matching_status.matching and time.monotonic() < deadline:
+                time.sleep(0.01)
+            for reply in querier.get(payload=payload, encoding=encoding, parameters=parameters):
+                if reply.ok is not None:
+                    return True, reply.ok.payload.to_bytes(), str(reply.ok.encoding)
+                return False, reply.err.payload.to_bytes(), str(reply.err.encoding)
+    raise AssertionError(f"no reply on {key}")
+
+
 os.environ.setdefault("PYTHONUNBUFFERED", "1")

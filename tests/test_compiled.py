@@ -187,3 +187,45 @@ def test_one_state_packing_matches_the_codec():
     assert pack_state(6, q, qd, qdd) == wire.encode_torque_request(q[None], qd[None], qdd[None])
     for bad in ([0.0] * 6, q.astype(np.float32), q[::2], np.full(6, np.inf), q[None], np.zeros(5)):
         assert pack_state(6, bad, qd, qdd) is None  # the client's general path handles these
+
+
+def test_terms_replies_written_in_c_match_the_reference_bit_for_bit(puma_table):
+    from client import wire
+
+    fast, ref = pair(puma_table)
+    head = wire.encode_string(fast.checksum)
+    rng = np.random.default_rng(5)
+    for b in (1, 3, 8, 9, 100):
+        q = rng.uniform(-3, 3, (b, 6))
+        g, j, c, d = ref.terms(q)
+        want = wire.encode_terms_reply(ref.checksum, g, j, c, np.stack(d))
+        got = fast.terms_wire(q, head)
+        assert len(got) == len(want)
+        for a, w in zip(wire.decode_reply("terms", got)[1], wire.decode_reply("terms", want)[1], strict=True):
+            np.testing.assert_allclose(a, w, rtol=1e-12, atol=1e-12)
+        g2, j2, c2, _ = fast.terms(q)  # the same bits as the in-process terms
+        assert got == wire.encode_terms_reply(fast.checksum, g2, j2, c2, np.stack(d))
+    assert ref.terms_wire(q, head) is None
+
+
+def test_terms_replies_refuse_out_of_domain_states():
+    t = open_table(TEST_DATA / "tiny.csm")
+    with pytest.raises(RangeError, match="joint 'slide' q=5"):
+        t.terms_wire(np.array([[0.0, 0.1], [0.0, 5.0]]), b"h")
+
+
+def test_json_arrays_are_exact_and_refuse_what_json_cannot_hold():
+    import json
+
+    from client._compiled import json_array
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(4, 3, 5)) * 10.0 ** rng.integers(-300, 300, size=(4, 3, 5))
+    assert json.loads(json_array(a)) == a.tolist()
+    raw = bytearray(8 * 7 + 3)
+    view = np.frombuffer(raw, dtype="<f8", count=7, offset=3)  # misaligned, as in a reply
+    raw[3:] = np.arange(7.0).tobytes()
+    assert json.loads(json_array(view)) == list(range(7))
+    for bad in (np.nan, np.inf, -np.inf):
+        with pytest.raises(ValueError, match="not JSON compliant"):
+            json_array(np.array([[1.0, bad]]))

@@ -20,7 +20,7 @@ import struct
 import numpy as np
 import pytest
 
-from client import CsmError, InputError, TableError, open_table
+from client import CsmError, InputError, TableError, open_table, wire
 from tablegen import build_table, load_urdf
 
 from .conftest import TEST_DATA
@@ -141,8 +141,18 @@ def outcome(fn):
         return type(e)
 
 
+def wire_terms(t, q):
+    """The binary terms reply's arrays: written in C by the compiled table, from ``terms`` by numpy."""
+    body = t.terms_wire(q, wire.encode_string(t.checksum))
+    if body is None:
+        g, j, c, d = t.terms(q)
+        body = wire.encode_terms_reply(t.checksum, g, j, c, np.stack(d))
+    return np.concatenate(wire.decode_reply("terms", body)[1])
+
+
 def evaluations(t, q, qd, qdd) -> list:
     return [
+        outcome(lambda: wire_terms(t, q)),
         outcome(lambda: t.torque(q, qd, qdd)),
         outcome(lambda: t.torque(q[0], qd[0], qdd[0])),
         outcome(lambda: t.torque(q, qd, qdd, rigid=True)),

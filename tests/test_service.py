@@ -23,25 +23,11 @@ from client import (
 )
 from client.replay import recording_files
 
-from .conftest import PUMA_URDF, run_cli, zenoh_peer_config
+from .conftest import PUMA_URDF, raw_get, run_cli
 
 
 def connect(server, robot="puma560", **kw):
     return Client(robot, server.endpoint, multicast_scouting=False, timeout=10, **kw)
-
-
-def raw_get(server, key, payload, encoding=None, parameters=None):
-    """One query from a bare Zenoh session, as zenoh's z_get example sends it."""
-    with zenoh.open(zenoh_peer_config(server.endpoint)) as s:
-        deadline = time.monotonic() + 10
-        with s.declare_querier(key, timeout=10) as querier:
-            while not querier.matching_status.matching and time.monotonic() < deadline:
-                time.sleep(0.01)
-            for reply in querier.get(payload=payload, encoding=encoding, parameters=parameters):
-                if reply.ok is not None:
-                    return True, reply.ok.payload.to_bytes(), str(reply.ok.encoding)
-                return False, reply.err.payload.to_bytes(), str(reply.err.encoding)
-    raise AssertionError(f"no reply on {key}")
 
 
 def test_end_to_end_query_record_stop_replay(server_factory, puma_table, tmp_path):

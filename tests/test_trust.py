@@ -18,21 +18,7 @@ from client.replay import recording_files
 from tablegen import build_table, load_urdf
 
 from .chains import chain_urdf
-from .conftest import PUMA_URDF, TEST_DATA, ServerProcess, run_cli, zenoh_peer_config
-
-
-def raw_get(endpoint, key, payload, encoding=None, parameters=None):
-    """One query from a bare Zenoh session; returns ``(ok, body bytes)``."""
-    with zenoh.open(zenoh_peer_config(endpoint)) as s:
-        deadline = time.monotonic() + 10
-        with s.declare_querier(key, timeout=10) as querier:
-            while not querier.matching_status.matching and time.monotonic() < deadline:
-                time.sleep(0.01)
-            for reply in querier.get(payload=payload, encoding=encoding, parameters=parameters):
-                if reply.ok is not None:
-                    return True, reply.ok.payload.to_bytes()
-                return False, reply.err.payload.to_bytes()
-    raise AssertionError(f"no reply on {key}")
+from .conftest import PUMA_URDF, TEST_DATA, ServerProcess, raw_get, run_cli
 
 
 def binary(*rows) -> bytes:
@@ -76,9 +62,9 @@ def test_overflowing_states_are_errors_that_name_the_state(server_factory, puma_
             with pytest.raises(RemoteError, match="state 1: tau is not finite"):
                 c.torque(np.zeros((2, 6)), np.stack([z, qd]), np.stack([z, qdd]))
     doc = {"q": z.tolist(), "qd": huge_qd.tolist(), "qdd": z.tolist()}
-    ok, body = raw_get(server.endpoint, "csm/puma560/torque", json.dumps(doc), "application/json")
+    ok, body, _ = raw_get(server.endpoint, "csm/puma560/torque", json.dumps(doc), "application/json")
     assert not ok and b"tau is not finite" in body
-    ok, body = raw_get(server.endpoint, "csm/puma560/torque", binary(z, huge_qd, z), SERIALIZED)
+    ok, body, _ = raw_get(server.endpoint, "csm/puma560/torque", binary(z, huge_qd, z), SERIALIZED)
     assert not ok and b"tau is not finite" in body
     assert server.stop() == 0
     records = list(iter_records(recording_files([rec])[0]))  # strict JSON: no NaN anywhere
@@ -187,7 +173,7 @@ def test_malformed_queries_get_specific_errors(server_factory, puma_table, tmp_p
     server = server_factory([puma_table])
     ep = server.endpoint
     z = [0.0] * 6
-    ok, body = raw_get(ep, "csm/puma560/torque", json.dumps({"q": z, "qd": z, "qdd": z}))
+    ok, body, _ = raw_get(ep, "csm/puma560/torque", json.dumps({"q": z, "qd": z, "qdd": z}))
     assert ok, body  # positive control
     cases = [
         ("torque", '{"q": ' + "[" * 100_000 + "]" * 100_000 + "}", None, "JSON nested too deeply"),
@@ -205,7 +191,7 @@ def test_malformed_queries_get_specific_errors(server_factory, puma_table, tmp_p
         ("torque", bytes([0x12]) + b"\xff" * 144, "application/json", "JSON query is not UTF-8 text"),
     ]  # fmt: skip
     for kind, payload, encoding, match in cases:
-        ok, body = raw_get(ep, f"csm/puma560/{kind}", payload, encoding)
+        ok, body, _ = raw_get(ep, f"csm/puma560/{kind}", payload, encoding)
         text = body.decode()
         assert not ok and any(m in text for m in match.split("|")), (payload[:40], text)
         assert "internal server error" not in text
@@ -215,9 +201,9 @@ def test_malformed_queries_get_specific_errors(server_factory, puma_table, tmp_p
         ("info", "x=1", "unknown selector parameter 'x' for info"),
     ]:
         payload = binary(z, z, z) if kind == "torque" else binary(z) if kind == "terms" else None
-        ok, body = raw_get(ep, f"csm/puma560/{kind}", payload, SERIALIZED, parameters=params)
+        ok, body, _ = raw_get(ep, f"csm/puma560/{kind}", payload, SERIALIZED, parameters=params)
         assert not ok and match in body.decode(), body
-    ok, body = raw_get(ep, "csm/puma560/torque", binary(z, z, z), SERIALIZED, parameters="rigid=true")
+    ok, body, _ = raw_get(ep, "csm/puma560/torque", binary(z, z, z), SERIALIZED, parameters="rigid=true")
     assert ok
     with Client("puma560", ep, multicast_scouting=False, timeout=10) as c:
         assert c.info()["server"]["failed"] == len(cases) + 3  # and it is still serving
@@ -232,7 +218,7 @@ def test_json_without_its_encoding_is_never_read_as_binary(server_factory, tmp_p
     doc = json.dumps({"q": rows}, separators=(",", ":"))
     doc = doc[:-1] + " " * (985 - len(doc)) + "}"
     assert len(doc) == 985 and doc[0] == "{"
-    ok, body = raw_get(server.endpoint, "csm/c3/terms", doc)
+    ok, body, _ = raw_get(server.endpoint, "csm/c3/terms", doc)
     assert ok, body
     reply = json.loads(body)
     assert np.asarray(reply["G"]).shape == (27, 3)
