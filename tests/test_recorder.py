@@ -161,3 +161,32 @@ def test_large_records_are_formatted_exactly(monkeypatch, compiled):
         doc = {"request": {"q": a}, "n": 1, "s": "x", "e": None}
         got = json.loads(recorder._dumps(doc), parse_constant=pytest.fail)
         assert got == {"request": {"q": a.tolist()}, "n": 1, "s": "x", "e": None}  # exact, value for value
+
+
+def test_an_overloaded_recorder_still_hands_data_to_the_os_every_flush_interval(tmp_path):
+    import threading
+    import time
+
+    rec = Recorder(RecorderConfig(tmp_path, flush_seconds=0.05, queue_bytes=40_000_000))
+    big = record(0)
+    big["reply"] = {"C": np.random.default_rng(0).normal(size=(300, 6, 6, 6))}  # ~1.4 MB of JSON each
+    stop = threading.Event()
+
+    def flood():  # faster than the recorder can write: its queue never empties
+        while not stop.is_set():
+            rec.submit(dict(big))
+            time.sleep(0.001)
+
+    producer = threading.Thread(target=flood)
+    producer.start()
+    sizes, t_end = [], time.monotonic() + 2.0
+    while time.monotonic() < t_end:
+        sizes.append((time.monotonic(), rec.files[0].stat().st_size if rec.files else 0))
+        time.sleep(0.01)
+    stop.set()
+    producer.join()
+    assert rec.status["queued"] > 10 and rec.dropped > 0  # overloaded: the case under test
+    growth = [t for (t, s), (_, s0) in zip(sizes[1:], sizes[:-1], strict=True) if s > s0]
+    gaps = np.diff([sizes[0][0], *growth, sizes[-1][0]])
+    assert len(growth) >= 10 and gaps.max() < 0.3, gaps.max()  # what kill -9 can lose stays bounded
+    rec.close()
