@@ -683,6 +683,11 @@ static PyObject *py_reply_tau(PyObject *self, PyObject *const *args, Py_ssize_t 
     const char *b = PyBytes_AS_STRING(args[0]);
     if (PyBytes_GET_SIZE(args[0]) != hl + 8 * n || memcmp(b, PyBytes_AS_STRING(args[1]), (size_t)hl) != 0)
         Py_RETURN_NONE;
+    for (long long i = 0; i < n; i++) { /* a NaN from any server is the general path's error to report */
+        double x;
+        memcpy(&x, b + hl + 8 * i, 8);
+        if (!isfinite(x)) Py_RETURN_NONE;
+    }
     return PyByteArray_FromStringAndSize(b + hl, (Py_ssize_t)(8 * n));
 }
 

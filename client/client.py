@@ -100,9 +100,15 @@ class Client:
         except BaseException:
             self.close()
             raise
-        self.dof = int(self.meta["dof"])
-        self.joint_names = [j["name"] for j in self.meta["joints"]]
-        self.checksum: str = self.meta["checksum"]
+        try:
+            self.dof = int(self.meta["dof"])
+            self.joint_names = [str(j["name"]) for j in self.meta["joints"]]
+            self.checksum: str = str(self.meta["checksum"])
+            if not 1 <= self.dof == len(self.joint_names):
+                raise ValueError(f"dof {self.dof} but {len(self.joint_names)} joints")
+        except (KeyError, TypeError, ValueError) as e:
+            self.close()
+            raise ServiceError(f"malformed info reply from csm/{robot}: {e!r}") from None
         self._check(self.checksum)
         self._set_checksum(self.checksum)
         self._one_state = wire.encode_floats(np.zeros(3 * self.dof))[: -24 * self.dof]  # the count, 3 n
@@ -183,7 +189,13 @@ class Client:
 
     def info(self) -> dict:
         """The server's metadata for this robot: table header, checksum, server and recorder health."""
-        return json.loads(self._get("info", None))
+        try:
+            doc = json.loads(self._get("info", None))
+        except ValueError as e:
+            raise ServiceError(f"malformed info reply from csm/{self.robot}: {e}") from None
+        if not isinstance(doc, dict):
+            raise ServiceError(f"malformed info reply from csm/{self.robot}: a JSON {type(doc).__name__}")
+        return doc
 
     def torque(
         self, q: npt.ArrayLike, qd: npt.ArrayLike, qdd: npt.ArrayLike, *, rigid: bool = False
@@ -208,7 +220,7 @@ class Client:
         payload = pack_state(self.dof, q, qd, qdd)  # one finite float64 state, packed in C
         if payload is not None:
             if rigid:
-                return self._torque_reply(self._get("torque", payload, _BINARY, "rigid=true"))
+                return self._torque_reply(self._get("torque", payload, _BINARY, "rigid=true"), 1)
             # The control-loop case, in as few Python steps as possible: one query, and the reply's tau
             # taken in C when it comes from the known table. Anything else goes the general way.
             t0 = time.monotonic()
@@ -219,37 +231,60 @@ class Client:
                         raise RemoteError(reply.err.payload.to_string())
                     body = ok.payload.to_bytes()
                     tau = reply_tau(body, self._reply_head, self.dof)
-                    return _F8_FROM(tau) if tau is not None else self._torque_reply(body)
+                    return _F8_FROM(tau) if tau is not None else self._torque_reply(body, 1)
             except zenoh.ZError as e:
                 raise ServiceError(f"query csm/{self.robot}/torque failed: {e}") from e
-            return self._torque_reply(self._get("torque", payload, _BINARY, tried=1, t0=t0))
+            return self._torque_reply(self._get("torque", payload, _BINARY, tried=1, t0=t0), 1)
         s = stacked_states(q, qd, qdd, self.dof)
         if s is not None:
             single = s.ndim == 2
+            states = 1 if single else s.shape[1]
             # On the wire each state is [q, qd, qdd]: (3, n) is that already; (3, B, n) becomes (B, 3, n).
             payload = self._one_state + s.tobytes() if single else wire.encode_floats(s.transpose(1, 0, 2))
         else:
             qa, qda, qdda, single = as_batch(q, qd, qdd, self.dof, self.joint_names)
             payload = wire.encode_torque_request(qa, qda, qdda)
+            states = qa.shape[0]
         body = self._get("torque", payload, _BINARY, "rigid=true" if rigid else None)
-        tau = self._torque_reply(body)
+        tau = self._torque_reply(body, states)
         return tau if single else tau.reshape(-1, self.dof)
 
-    def _torque_reply(self, body: bytes) -> np.ndarray:
+    def _torque_reply(self, body: bytes, states: int) -> np.ndarray:
+        """The torques of a reply for ``states`` states, after checking its size and values."""
         # The checksum rarely changes: compare its bytes before decoding anything.
         head = self._reply_head
+        tau = None
         if len(body) == len(head) + 8 * self.dof and body.startswith(head):  # one state, the known table
-            return np.frombuffer(body, dtype="<f8", offset=len(head)).copy()
-        size = body[0] if body else 0
-        if size < 0x80 and body[1 : 1 + size] == self._checksum_bytes and len(body) > 2 + size:
-            pos = 1 + size
-            count, pos = wire.read_length(body, pos)
-            if len(body) == pos + 8 * count:
-                return np.frombuffer(body, dtype="<f8", count=count, offset=pos).copy()
-        checksum, (tau,) = wire.decode_reply("torque", body)
-        self._check(checksum)
-        self._set_checksum(checksum)
-        return tau.copy()
+            tau = np.frombuffer(body, dtype="<f8", offset=len(head)).copy()
+        else:
+            size = body[0] if body else 0
+            if size < 0x80 and body[1 : 1 + size] == self._checksum_bytes and len(body) > 2 + size:
+                pos = 1 + size
+                count, pos = wire.read_length(body, pos)
+                if len(body) == pos + 8 * count:
+                    tau = np.frombuffer(body, dtype="<f8", count=count, offset=pos).copy()
+        if tau is None:
+            checksum, (tau,) = self._decode("torque", body)
+            self._check(checksum)
+            self._set_checksum(checksum)
+            tau = tau.copy()
+        self._check_values("torque", tau, states * self.dof)
+        return tau
+
+    def _decode(self, kind: str, body: bytes):
+        try:
+            return wire.decode_reply(kind, body)
+        except InputError as e:
+            raise ServiceError(f"malformed {kind} reply from csm/{self.robot}: {e}") from None
+
+    def _check_values(self, kind: str, values: np.ndarray, expected: int, what: str = "values") -> None:
+        """A reply is never used unless it has the values asked for, all finite."""
+        if values.size != expected:
+            raise ServiceError(
+                f"malformed {kind} reply from csm/{self.robot}: {values.size} {what}, expected {expected}"
+            )
+        if not np.isfinite(values).all():
+            raise ServiceError(f"{kind} reply from csm/{self.robot} has non-finite {what}")
 
     def _set_checksum(self, checksum: str) -> None:
         self.checksum = checksum
@@ -271,10 +306,12 @@ class Client:
         """
         qa, single = as_states("q", q, self.dof, self.joint_names)
         body = self._get("terms", wire.encode_terms_request(qa), _BINARY)
-        checksum, (g, j, c, d) = wire.decode_reply("terms", body)
+        checksum, (g, j, c, d) = self._decode("terms", body)
         self._check(checksum)
         self._set_checksum(checksum)
         b, n = qa.shape
+        for name, a, size in (("G", g, b * n), ("J", j, b * n * n), ("C", c, b * n**3), ("drives", d, 4 * n)):
+            self._check_values("terms", a, size, name)
         drives = Drives(*d.reshape(4, n))
         if single:
             return Terms(g.reshape(n), j.reshape(n, n), c.reshape(n, n, n), drives)

@@ -161,10 +161,13 @@ class RobotService:
             if item is None:
                 return
             st, kind, key, query, received = item
-            with query:
-                record = self._answer(st, kind, key, query, received)
-            if record is not None:
-                self.recorder.submit(record)
+            try:
+                with query:
+                    record = self._answer(st, kind, key, query, received)
+                if record is not None:
+                    self.recorder.submit(record)
+            except Exception:  # the bulk thread must outlive any one query (_answer reports its own errors)
+                log.exception("bulk thread: finalizing a %s query failed", kind)
 
     def _to_bulk(self, st: _Served, kind: str, key, query: zenoh.Query, received: int) -> bool:
         """Hand a large query to the bulk thread; ``False`` if it is small, so the caller answers it."""

@@ -468,3 +468,55 @@ def test_a_singular_mass_matrix_is_reported_at_build_time(tmp_path):
     r = run_cli("tablegen", "build", tmp_path / "tip.urdf", "-o", tmp_path / "t.csm", "--workers", "1")
     assert r.returncode == 0 and "warning: the mass matrix is singular" in r.stderr, r.stderr
     assert open_table(tmp_path / "t.csm").meta["singular_mass_matrix"]["relative"] <= 1e-12
+
+
+# -- a client never believes a malformed reply -------------------------------------------------------------
+
+
+def test_the_client_refuses_malformed_replies_from_a_rogue_server():
+    from client import ServiceError, wire
+    from client.config import zenoh_config
+
+    from .conftest import free_port
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    meta = {"dof": 2, "joints": [{"name": "a"}, {"name": "b"}], "checksum": "sha256:x"}
+    replies = {"info": json.dumps(meta).encode()}
+
+    def answer(kind):
+        def handle(query):
+            with query:
+                query.reply(f"csm/rogue/{kind}", replies[kind])
+
+        return handle
+
+    head = wire.encode_string("sha256:x")
+    cases = [
+        ("torque", head + wire.encode_floats(np.zeros(4)), "4 values, expected 2"),
+        ("torque", head + wire.encode_floats(np.array([np.nan, 0.0])), "non-finite values"),
+        ("torque", head + b"\x05\x80\x80\x80\x40", "malformed torque reply"),
+        ("torque", b"\xff" * 3, "malformed torque reply"),
+        ("terms", b"".join([head, *(wire.encode_floats(np.zeros(k)) for k in (2, 4, 8, 7))]), "7 drives"),
+        ("terms", b"".join([head, *(wire.encode_floats(np.zeros(k)) for k in (2, 3, 8, 8))]), "3 J"),
+    ]
+    with zenoh.open(zenoh_config(mode="peer", listen=[ep], multicast_scouting=False)) as rogue:
+        qs = [rogue.declare_queryable(f"csm/rogue/{k}", answer(k)) for k in ("torque", "terms", "info")]
+        with Client("rogue", ep, multicast_scouting=False, timeout=5) as c:
+            replies["torque"] = head + wire.encode_floats(np.array([1.5, -2.0]))  # positive control
+            np.testing.assert_array_equal(c.torque([0, 0], [0, 0], [0, 0]), [1.5, -2.0])
+            for kind, body, message in cases:
+                replies[kind] = body
+                with pytest.raises(ServiceError, match=re.escape(message)):
+                    if kind == "torque":
+                        c.torque([0, 0], [0, 0], [0, 0])
+                    else:
+                        c.terms([0, 0])
+            replies["torque"] = head + wire.encode_floats(np.zeros(2))
+            with pytest.raises(ServiceError, match="4 values, expected 6"):  # a batch of 3 gets 2 states
+                replies["torque"] = head + wire.encode_floats(np.zeros(4))
+                c.torque(np.zeros((3, 2)), np.zeros((3, 2)), np.zeros((3, 2)))
+        replies["info"] = b'{"dof": 3, "joints": []}'
+        with pytest.raises(ServiceError, match="malformed info reply"):
+            Client("rogue", ep, multicast_scouting=False, timeout=5)
+        for q in qs:
+            q.undeclare()
