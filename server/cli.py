@@ -68,6 +68,12 @@ def parser() -> argparse.ArgumentParser:
         help="recorder queue bound; past it records are dropped and counted (256)",
     )
     p.add_argument(
+        "--mmap",
+        action="store_true",
+        help="memory-map tables instead of reading them into memory (for very large tables; the files "
+        "must then not change while served)",
+    )
+    p.add_argument(
         "--info-provenance",
         action="store_true",
         help="serve the build command line and recording paths on info (withheld by default)",
@@ -116,7 +122,7 @@ class StopFlag:
                     on_reload()
 
 
-def reload_tables(paths: list[str], services: list[RobotService]) -> bool:
+def reload_tables(paths: list[str], services: list[RobotService], mmap: bool = False) -> bool:
     """Validate every table file again and switch each service to its new table, or to none at all.
 
     Returns:
@@ -125,7 +131,7 @@ def reload_tables(paths: list[str], services: list[RobotService]) -> bool:
     fresh = []
     for path, service in zip(paths, services, strict=True):
         try:
-            t = open_table(path)
+            t = open_table(path, mmap=mmap)
         except TableError as e:
             log.error("reload failed, still serving %s: %s", ", ".join(s.table.checksum for s in services), e)
             return False
@@ -152,7 +158,7 @@ def serve(args: argparse.Namespace, stop: StopFlag) -> int:
     tables = []
     for path in args.tables:
         try:
-            tables.append(open_table(path))
+            tables.append(open_table(path, mmap=args.mmap))
         except TableError as e:
             raise ConfigError(f"refusing to serve: {e}") from e
     names = [t.robot for t in tables]
@@ -209,7 +215,7 @@ def serve(args: argparse.Namespace, stop: StopFlag) -> int:
             f"ready: serving {', '.join(names)} on {', '.join(args.listen or ['default endpoints'])}",
             flush=True,
         )
-        stop.wait(on_reload=lambda: reload_tables(args.tables, services))
+        stop.wait(on_reload=lambda: reload_tables(args.tables, services, args.mmap))
         log.info("stopping")
     finally:
         for s in services:
