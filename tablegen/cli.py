@@ -126,6 +126,8 @@ def cmd_info(args: argparse.Namespace) -> int:
     )
     print(f"  checksum: {m['checksum']}" + ("" if args.no_checksum else " (verified)"))
     print(f"  data: {_fmt_bytes(table.nbytes)}, {m['dtype']}, {len(table.groups)} term groups")
+    why = f" ({table.evaluator_reason})" if table.evaluator == "numpy" else ""
+    print(f"  evaluator: {table.evaluator}{why}")
     print(f"  gravity: {m['gravity']} m/s^2")
     src = m["source"]
     print(f"  source: {src['urdf']} sha256 {src['urdf_sha256']}, pin {src['pin_version']}")

@@ -23,7 +23,7 @@ import pytest
 from client import CsmError, InputError, TableError, open_table, wire
 from tablegen import build_table, load_urdf
 
-from .conftest import TEST_DATA
+from .conftest import TEST_DATA, run_cli
 
 MUTANTS = int(os.environ.get("CSM_FUZZ_MUTANTS", "3400"))
 SEED = int(os.environ.get("CSM_FUZZ_SEED", "1000"))
@@ -290,6 +290,8 @@ def test_a_table_the_kernel_cannot_take_falls_back_to_numpy(tmp_path):
     build_table(robot, out, mode="grid", points=65, workers=1, verify_samples=20)
     t = open_table(out)
     assert t.evaluator == "numpy" and "64 points" in t.evaluator_reason
+    info = run_cli("tablegen", "info", out)
+    assert info.returncode == 0 and "evaluator: numpy (" in info.stdout and "64 points at most" in info.stdout
     ref = open_table(out, compiled=False)
     q = np.array([0.3, 0.1])
     np.testing.assert_array_equal(t.torque(q, q, q), ref.torque(q, q, q))
