@@ -24,6 +24,7 @@ from .errors import (
     TableVersionError,
 )
 from .interpolation import RULES, Axis
+from .payload import Payload
 from .replay import RecordingFile, ReplayReport, iter_records, replay
 from .table import FORMAT, FORMAT_VERSION, Joint, Table, TermGroup, Terms, open_table, write_table
 
@@ -41,6 +42,7 @@ __all__ = [
     "Drives",
     "InputError",
     "Joint",
+    "Payload",
     "QueryTimeoutError",
     "RangeError",
     "RecordingError",

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import re
+from collections import defaultdict
 from typing import Any
 
 from .errors import TableFormatError
@@ -184,6 +185,32 @@ def validate_header(where: str, meta: Any, index: Any, data_size: int) -> None:
     if "gravity" in meta:
         for i, g in enumerate(f.list_(meta["gravity"], "gravity", 3)):
             f.real(g, f"gravity[{i}]")
+    if not isinstance(meta.get("gravity_basis", False), bool):
+        f.fail("gravity_basis", meta["gravity_basis"], "true or false")
+    payload = meta.get("payload")
+    if payload is not None:
+        if meta.get("version") == 1:
+            f.fail("payload", "...", "no payload in a version 1 table")
+        joint = f.int_(f.get(payload, "joint", "payload"), "payload.joint", 0, n - 1)
+        f.str_(f.get(payload, "link", "payload"), "payload.link")
+        if f.get(payload, "joint_name", "payload", names[joint]) != names[joint]:
+            f.fail(
+                "payload.joint_name", payload["joint_name"], f"{names[joint]!r}, the name of joint {joint}"
+            )
+        place = f.get(payload, "placement", "payload")
+        rot = f.list_(f.get(place, "rotation", "payload.placement"), "payload.placement.rotation", 3)
+        r = [
+            [f.real(x, f"payload.placement.rotation[{i}][{j}]") for j, x in enumerate(f.list_(row, "row", 3))]
+            for i, row in enumerate(rot)
+        ]
+        if any(
+            abs(sum(r[i][k] * r[j][k] for k in range(3)) - (i == j)) > 1e-9
+            for i in range(3)
+            for j in range(3)
+        ):
+            f.fail("payload.placement.rotation", rot, "a rotation matrix (orthonormal)")
+        for i, x in enumerate(f.list_(f.get(place, "translation", "payload.placement"), "translation", 3)):
+            f.real(x, f"payload.placement.translation[{i}]")
 
     if not isinstance(index, dict):
         f.fail("tensor index", index, "an object")
@@ -197,11 +224,30 @@ def validate_header(where: str, meta: Any, index: Any, data_size: int) -> None:
 
     terms = f.list_(f.get(meta, "terms", ""), "terms")
     used_tensors: dict[str, int] = {}
-    used_entries: dict[str, dict[int, int]] = {q: {} for q in _QUANTITIES}
+    used_entries: dict[tuple, dict[int, int]] = defaultdict(dict)
+    axis_of: dict[tuple[str, int], dict] = {}
     for gi, g in enumerate(terms):
         p = f"terms[{gi}]"
         quantity = f.str_(f.get(g, "quantity", p), f"{p}.quantity", _QUANTITIES)
         size = _packed_size(quantity, n)
+        factor = f.get(g, "factor", p, {})
+        if not isinstance(factor, dict) or set(factor) - {"payload", "gravity"}:
+            f.fail(f"{p}.factor", factor, 'an object with "payload" and/or "gravity"')
+        unit_p = factor.get("payload")
+        unit_g = factor.get("gravity")
+        if factor and meta.get("version") == 1:
+            f.fail(f"{p}.factor", factor, "no unit terms in a version 1 table")
+        if unit_p is not None:
+            f.int_(unit_p, f"{p}.factor.payload", 0, 9)
+            if payload is None:
+                f.fail(f"{p}.factor.payload", unit_p, "no payload term in a table without a payload link")
+        if unit_g is not None:
+            f.int_(unit_g, f"{p}.factor.gravity", 0, 2)
+        if (unit_g is not None or unit_p is not None) and (quantity == "G") != (unit_g is not None):
+            f.fail(
+                f"{p}.quantity", quantity, "G for a gravity term, J or C for a payload term without gravity"
+            )
+        key = (quantity, unit_p, unit_g)
         entries = f.list_(f.get(g, "entries", p), f"{p}.entries")
         if not entries:
             f.fail(f"{p}.entries", entries, "at least one entry")
@@ -210,12 +256,12 @@ def validate_header(where: str, meta: Any, index: Any, data_size: int) -> None:
                 f.fail(
                     f"{p}.entries[{k}]", e, f"0 <= entry < {size} (packed size of {quantity} for {n} joints)"
                 )
-            if e in used_entries[quantity]:
-                other = used_entries[quantity][e]
+            if e in used_entries[key]:
+                other = used_entries[key][e]
                 f.fail(
                     f"{p}.entries[{k}]", e, f"an entry of {quantity} that no other group has (terms[{other}])"
                 )
-            used_entries[quantity][e] = gi
+            used_entries[key][e] = gi
         axes = f.list_(f.get(g, "axes", p), f"{p}.axes")
         seen_joints: set[int] = set()
         for k, a in enumerate(axes):
@@ -245,6 +291,12 @@ def validate_header(where: str, meta: Any, index: Any, data_size: int) -> None:
                 f.fail(f"{pa}.points", points, "an odd count on a periodic harmonic axis")
             if rule == "polynomial" and periodic:
                 f.fail(f"{pa}.periodic", periodic, "false for a polynomial axis")
+            # terms of one quantity combine on one grid per joint: every axis of it on a joint is the same
+            same = {k: a.get(k) for k in ("rule", "points", "lower", "upper", "periodic")}
+            same["extrapolate"] = a.get("extrapolate", "error")
+            first = axis_of.setdefault((quantity, joint), same)
+            if first != same:
+                f.fail(pa, same, f"the same axis as the other {quantity} axes on joint {joint} ({first})")
         tensor = f.str_(f.get(g, "tensor", p), f"{p}.tensor")
         if tensor not in index:
             f.fail(f"{p}.tensor", tensor, f"one of the file's tensors {sorted(index)[:8]}")

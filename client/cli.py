@@ -40,6 +40,34 @@ def _add_session_args(p: argparse.ArgumentParser, robot_required: bool = True) -
     )
 
 
+def _add_payload_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--payload-mass", type=float, help="payload mass [kg], fixed to the table's payload link")
+    p.add_argument("--payload-com", nargs=3, help="payload centre of mass [m], in the payload link's frame")
+    p.add_argument(
+        "--payload-inertia",
+        nargs=6,
+        help="payload inertia about its centre of mass [kg m^2]: Ixx Ixy Ixz Iyy Iyz Izz",
+    )
+    p.add_argument(
+        "--gravity", nargs=3, help="gravity vector in the base frame [m/s^2] (default: the table's)"
+    )
+
+
+def _options(args: argparse.Namespace) -> dict:
+    from .payload import Payload
+
+    out = {}
+    if args.payload_mass is not None:
+        com = _floats(args.payload_com) if args.payload_com else [0.0] * 3
+        inertia = _floats(args.payload_inertia) if args.payload_inertia else [0.0] * 6
+        out["payload"] = Payload(args.payload_mass, com, inertia)
+    elif args.payload_com or args.payload_inertia:
+        raise CsmError("--payload-com and --payload-inertia need --payload-mass")
+    if args.gravity:
+        out["gravity"] = _floats(args.gravity)
+    return out
+
+
 def _client(args: argparse.Namespace):
     from .client import Client
     from .config import use_compact_runtime
@@ -69,7 +97,7 @@ def cmd_torque(args: argparse.Namespace) -> int:
         q = np.array(_floats(args.q))
         qd = np.array(_floats(args.qd)) if args.qd else np.zeros_like(q)
         qdd = np.array(_floats(args.qdd)) if args.qdd else np.zeros_like(q)
-        tau = c.torque(q, qd, qdd, rigid=args.rigid)
+        tau = c.torque(q, qd, qdd, rigid=args.rigid, **_options(args))
         if args.json:
             print(json.dumps({"robot": c.robot, "tau": tau.tolist(), "checksum": c.checksum}))
         else:
@@ -80,7 +108,7 @@ def cmd_torque(args: argparse.Namespace) -> int:
 
 def cmd_terms(args: argparse.Namespace) -> int:
     with _client(args) as c:
-        t = c.terms(np.array(_floats(args.q)))
+        t = c.terms(np.array(_floats(args.q)), **_options(args))
         if args.json:
             print(
                 json.dumps(
@@ -166,11 +194,13 @@ def parser() -> argparse.ArgumentParser:
         "--rigid", action="store_true", help="rigid-body torque only (no rotor inertia, no friction)"
     )
     t.add_argument("--json", action="store_true", help="machine-readable output")
+    _add_payload_args(t)
     t.set_defaults(func=cmd_torque)
     m = sub.add_parser("terms", help="G, J and C at q")
     _add_session_args(m)
     m.add_argument("--q", nargs="+", required=True, help="joint positions [rad or m]")
     m.add_argument("--json", action="store_true")
+    _add_payload_args(m)
     m.set_defaults(func=cmd_terms)
     i = sub.add_parser("info", help="the server's metadata for a robot")
     _add_session_args(i)

@@ -17,6 +17,7 @@ from ._states import as_batch, as_states, stacked_states
 from .config import zenoh_config
 from .drives import Drives
 from .errors import ChecksumMismatchError, InputError, QueryTimeoutError, RemoteError, ServiceError
+from .payload import Payload
 from .table import Terms
 
 __all__ = ["Client"]
@@ -112,6 +113,7 @@ class Client:
         self._check(self.checksum)
         self._set_checksum(self.checksum)
         self._one_state = wire.encode_floats(np.zeros(3 * self.dof))[: -24 * self.dof]  # the count, 3 n
+        self._last_options: tuple = (None, None, b"")
 
     def __enter__(self) -> Client:
         return self
@@ -198,7 +200,14 @@ class Client:
         return doc
 
     def torque(
-        self, q: npt.ArrayLike, qd: npt.ArrayLike, qdd: npt.ArrayLike, *, rigid: bool = False
+        self,
+        q: npt.ArrayLike,
+        qd: npt.ArrayLike,
+        qdd: npt.ArrayLike,
+        *,
+        rigid: bool = False,
+        payload: Payload | None = None,
+        gravity: npt.ArrayLike | None = None,
     ) -> np.ndarray:
         """Inverse dynamics from the server, rotor inertia and friction included.
 
@@ -207,6 +216,8 @@ class Client:
             qd: joint velocities [rad/s or m/s], same shape.
             qdd: joint accelerations [rad/s^2 or m/s^2], same shape.
             rigid: rigid-body torque only, without rotor inertia and friction.
+            payload: a rigid body fixed to the table's payload link, for every state; ``None`` for none.
+            gravity: gravity vector in the base frame [m/s^2], for every state; ``None`` for the table's.
 
         Returns:
             tau: joint torques [N m] (forces [N] for prismatic joints), the shape of ``q``.
@@ -217,15 +228,16 @@ class Client:
             QueryTimeoutError: no reply in time.
             ChecksumMismatchError: the reply came from another table than the pinned one.
         """
-        payload = pack_state(self.dof, q, qd, qdd)  # one finite float64 state, packed in C
-        if payload is not None:
+        options = self._options(payload, gravity)
+        message = None if options else pack_state(self.dof, q, qd, qdd)  # one finite state, packed in C
+        if message is not None:
             if rigid:
-                return self._torque_reply(self._get("torque", payload, _BINARY, "rigid=true"), 1)
+                return self._torque_reply(self._get("torque", message, _BINARY, "rigid=true"), 1)
             # The control-loop case, in as few Python steps as possible: one query, and the reply's tau
             # taken in C when it comes from the known table. Anything else goes the general way.
             t0 = time.monotonic()
             try:
-                for reply in self._torque_querier.get(payload=payload, encoding=_BINARY):
+                for reply in self._torque_querier.get(payload=message, encoding=_BINARY):
                     ok = reply.ok
                     if ok is None:
                         raise RemoteError(reply.err.payload.to_string())
@@ -234,18 +246,18 @@ class Client:
                     return _F8_FROM(tau) if tau is not None else self._torque_reply(body, 1)
             except zenoh.ZError as e:
                 raise ServiceError(f"query csm/{self.robot}/torque failed: {e}") from e
-            return self._torque_reply(self._get("torque", payload, _BINARY, tried=1, t0=t0), 1)
+            return self._torque_reply(self._get("torque", message, _BINARY, tried=1, t0=t0), 1)
         s = stacked_states(q, qd, qdd, self.dof)
         if s is not None:
             single = s.ndim == 2
             states = 1 if single else s.shape[1]
             # On the wire each state is [q, qd, qdd]: (3, n) is that already; (3, B, n) becomes (B, 3, n).
-            payload = self._one_state + s.tobytes() if single else wire.encode_floats(s.transpose(1, 0, 2))
+            message = self._one_state + s.tobytes() if single else wire.encode_floats(s.transpose(1, 0, 2))
         else:
             qa, qda, qdda, single = as_batch(q, qd, qdd, self.dof, self.joint_names)
-            payload = wire.encode_torque_request(qa, qda, qdda)
+            message = wire.encode_torque_request(qa, qda, qdda)
             states = qa.shape[0]
-        body = self._get("torque", payload, _BINARY, "rigid=true" if rigid else None)
+        body = self._get("torque", message + options, _BINARY, "rigid=true" if rigid else None)
         tau = self._torque_reply(body, states)
         return tau if single else tau.reshape(-1, self.dof)
 
@@ -294,18 +306,40 @@ class Client:
             wire.encode_string(checksum) + wire.encode_floats(np.zeros(self.dof))[: -8 * self.dof]
         )
 
-    def terms(self, q: npt.ArrayLike) -> Terms:
+    def _options(self, payload: Payload | None, gravity) -> bytes:
+        """The bytes that follow the states in a query: payload and gravity, encoded once per value."""
+        if payload is None and gravity is None:
+            return b""
+        last = self._last_options
+        if last[0] is payload and last[1] is gravity:
+            return last[2]
+        if payload is not None and not isinstance(payload, Payload):
+            raise InputError(f"payload must be a client.Payload, got {type(payload).__name__}")
+        g = None
+        if gravity is not None:
+            g = np.array(gravity, dtype=np.float64)
+            if g.shape != (3,) or not np.isfinite(g).all():
+                raise InputError(f"gravity {np.asarray(gravity).tolist()} must be 3 finite numbers [m/s^2]")
+        out = wire.encode_options(payload, g)
+        self._last_options = (payload, gravity, out)
+        return out
+
+    def terms(
+        self, q: npt.ArrayLike, *, payload: Payload | None = None, gravity: npt.ArrayLike | None = None
+    ) -> Terms:
         """G, J and C from the server.
 
         Args:
             q: joint positions [rad or m], shape ``(n,)`` or ``(B, n)``.
+            payload: a rigid body fixed to the table's payload link; ``None`` for none.
+            gravity: gravity vector in the base frame [m/s^2]; ``None`` for the table's.
 
         Returns:
             :class:`Terms` (G [N m], J and C [kg m^2], drives), with a leading batch axis when ``q`` is
             a batch.
         """
         qa, single = as_states("q", q, self.dof, self.joint_names)
-        body = self._get("terms", wire.encode_terms_request(qa), _BINARY)
+        body = self._get("terms", wire.encode_terms_request(qa) + self._options(payload, gravity), _BINARY)
         checksum, (g, j, c, d) = self._decode("terms", body)
         self._check(checksum)
         self._set_checksum(checksum)

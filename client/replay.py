@@ -15,6 +15,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from ._recording import SCHEMA_NAME
 from ._validate import loads_strict
 from .errors import CsmError, RecordingError
+from .payload import Payload
 
 __all__ = ["RecordingFile", "ReplayReport", "iter_records", "recording_files", "replay"]
 
@@ -220,9 +221,15 @@ class ReplayReport:
 
 def _evaluate(evaluator, rec: dict) -> dict:
     req = rec["request"]
+    options = {}
+    if req.get("payload") is not None:
+        options["payload"] = Payload.from_json(req["payload"])
+    if req.get("gravity") is not None:
+        options["gravity"] = req["gravity"]
     if rec["kind"] == "torque":
-        return {"tau": evaluator.torque(req["q"], req["qd"], req["qdd"], rigid=bool(req.get("rigid", False)))}
-    t = evaluator.terms(req["q"])
+        rigid = bool(req.get("rigid", False))
+        return {"tau": evaluator.torque(req["q"], req["qd"], req["qdd"], rigid=rigid, **options)}
+    t = evaluator.terms(req["q"], **options)
     return {"G": t.G, "J": t.J, "C": t.C}
 
 

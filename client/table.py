@@ -22,6 +22,7 @@ import math
 import os
 import struct
 import tempfile
+from collections import OrderedDict, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -33,8 +34,16 @@ from . import _compiled
 from ._states import as_batch, as_states, stacked_states
 from ._validate import check_robot_name, loads_strict, validate_header
 from .drives import Drives
-from .errors import RangeError, ResultError, TableChecksumError, TableFormatError, TableVersionError
+from .errors import (
+    InputError,
+    RangeError,
+    ResultError,
+    TableChecksumError,
+    TableFormatError,
+    TableVersionError,
+)
 from .interpolation import _RANGE_SLACK, Axis, evaluate_group
+from .payload import Payload, inertial_parameters
 
 __all__ = [
     "FORMAT",
@@ -50,11 +59,15 @@ __all__ = [
 ]
 
 FORMAT = "csm-table"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: Versions this reader opens: 1 (no gravity basis, no payload terms) and 2.
+READABLE_VERSIONS = (1, 2)
 QUANTITIES = ("G", "J", "C")
 JOINT_TYPES = ("revolute", "continuous", "prismatic")
 _DTYPES = {"F64": np.dtype("<f8"), "F32": np.dtype("<f4")}
 _MAX_HEADER = 100 * 1024 * 1024
+# Combinations of payload and gravity kept per table.
+_VARIANTS = 8
 #: Largest sample magnitude a table may hold: far above any torque [N m] or inertia [kg m^2] of a robot, and
 #: far enough below float64's limit that evaluating the table never overflows.
 MAX_SAMPLE = 1e100
@@ -104,7 +117,10 @@ class TermGroup:
         entries: indices into the quantity's packed vector (see :func:`packed_size`).
         axes: grid axes, in the order of the leading dimensions of ``values``.
         tensor: name of the tensor in the file.
-        values: samples, shape ``(*points, len(entries))``; read-only, usually memory-mapped.
+        values: samples, shape ``(*points, len(entries))``; read-only.
+        factor: ``(payload parameter, gravity axis)``, each ``None`` or an index: a unit term, which counts
+            with the weight of that parameter of the payload and that component of the gravity vector;
+            ``(None, None)`` for the robot's own terms.
     """
 
     quantity: str
@@ -112,15 +128,23 @@ class TermGroup:
     axes: tuple[Axis, ...]
     tensor: str
     values: np.ndarray
+    factor: tuple[int | None, int | None] = (None, None)
 
     def to_json(self) -> dict:
         """The group as stored in a table header."""
-        return {
+        doc = {
             "quantity": self.quantity,
             "entries": [int(i) for i in self.entries],
             "axes": [a.to_json() for a in self.axes],
             "tensor": self.tensor,
         }
+        p, k = self.factor
+        if p is not None or k is not None:
+            doc["factor"] = {
+                **({"payload": p} if p is not None else {}),
+                **({"gravity": k} if k is not None else {}),
+            }
+        return doc
 
 
 class Terms(NamedTuple):
@@ -235,10 +259,11 @@ def _read_header(path: Path, raw: bytes | None = None) -> tuple[int, dict]:
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         fmt = meta.get("format") if isinstance(meta, dict) else meta
         raise TableFormatError(f"{path}: not a csm table (format {fmt!r}, expected {FORMAT!r})")
-    if meta.get("version") != FORMAT_VERSION:
+    version = meta.get("version")
+    if isinstance(version, bool) or version not in READABLE_VERSIONS:
         raise TableVersionError(
-            f"{path}: table format version {meta.get('version')!r} unsupported; this reader reads "
-            f"version {FORMAT_VERSION}"
+            f"{path}: table format version {version!r} unsupported; this reader reads versions "
+            f"{', '.join(map(str, READABLE_VERSIONS))}"
         )
     if not isinstance(meta.get("checksum"), str):
         raise TableFormatError(f"{path}: checksum = {meta.get('checksum')!r}, expected 'sha256:<hex>'")
@@ -265,7 +290,18 @@ class Table:
         self.joints = tuple(Joint(**j) for j in meta["joints"])
         self.dof = len(self.joints)
         self.checksum: str = meta["checksum"]
-        self.groups = groups
+        #: Every group in the file, the unit terms of gravity and payload included.
+        self.all_groups = groups
+        #: The robot's own terms: what is evaluated without a payload or gravity vector.
+        self.groups = tuple(g for g in groups if g.factor == (None, None))
+        self.gravity = np.array(meta.get("gravity", (0.0, 0.0, -9.81)), dtype=np.float64)
+        #: Whether any gravity vector can be given (the table holds G per unit gravity vector).
+        self.gravity_basis = any(g.factor[1] is not None for g in groups) or bool(meta.get("gravity_basis"))
+        #: Where a payload can be fixed, ``{"link", "joint", "joint_name", "placement"}``, or ``None``.
+        self.payload_link: dict | None = meta.get("payload") or None
+        self._variants: OrderedDict = OrderedDict()
+        self._last_variant: tuple = (None, None, self)
+        groups = self.groups
         n = self.dof
         self.drives = Drives.from_json(meta["drives"]) if meta.get("drives") else Drives.zeros(n)
         self._names = [j.name for j in self.joints]
@@ -279,6 +315,7 @@ class Table:
         slack = _RANGE_SLACK * np.maximum(1.0, np.where(np.isfinite(hi - lo), hi - lo, 1.0))
         self._domain_bounds = np.ascontiguousarray(np.stack([lo - slack, hi + slack], axis=1))
         self._plan = None
+        self._compiled = compiled
         #: Why the numpy reference evaluates this table, when it does.
         self.evaluator_reason = ""
         if compiled is False:
@@ -307,8 +344,67 @@ class Table:
 
     @property
     def nbytes(self) -> int:
-        """Size of the sampled data [bytes]."""
-        return sum(g.values.nbytes for g in self.groups)
+        """Size of the sampled data [bytes], unit terms included."""
+        return sum(g.values.nbytes for g in self.all_groups)
+
+    def variant(self, payload: Payload | None = None, gravity: npt.ArrayLike | None = None) -> Table:
+        """This table with a payload and a gravity vector combined into its terms, exactly.
+
+        The unit terms are combined once per distinct payload and gravity, and the last few are kept, so a
+        controller that holds one payload pays for it once. Evaluating the result costs what evaluating
+        this table does.
+
+        Args:
+            payload: a rigid body fixed to the payload link (see :attr:`payload_link`), or ``None``.
+            gravity: gravity vector in the base frame [m/s^2], or ``None`` for the table's own.
+
+        Returns:
+            A :class:`Table` (this one when both are ``None``).
+
+        Raises:
+            InputError: the table was built without payload support or without a gravity basis, or the
+                gravity vector is not 3 finite numbers.
+        """
+        if payload is None and gravity is None:
+            return self
+        last_payload, last_gravity, last = self._last_variant
+        if payload is last_payload and gravity is last_gravity:  # a controller's steady state
+            return last
+        g = None
+        if gravity is not None:
+            g = np.array(gravity, dtype=np.float64)
+            if g.shape != (3,) or not np.isfinite(g).all():
+                raise InputError(f"gravity {np.asarray(gravity).tolist()} must be 3 finite numbers [m/s^2]")
+            if not self.gravity_basis:
+                raise InputError(
+                    f"table {self.checksum[:19]}… of {self.robot!r} has no gravity basis (format version "
+                    f"{self.meta.get('version')}); rebuild it to give a gravity vector"
+                )
+        pi = None
+        if payload is not None:
+            if not isinstance(payload, Payload):
+                raise InputError(f"payload must be a client.Payload, got {type(payload).__name__}")
+            if self.payload_link is None:
+                raise InputError(
+                    f"table {self.checksum[:19]}… of {self.robot!r} was built without payload support; "
+                    "rebuild it with tablegen build --payload-link"
+                )
+            place = self.payload_link["placement"]
+            pi = inertial_parameters(payload, np.array(place["rotation"]), np.array(place["translation"]))
+        key = (None if pi is None else pi.tobytes(), None if g is None else g.tobytes())
+        variant = self._variants.get(key)
+        if variant is None:
+            variant = Table(
+                self.path, self.meta, _combine(self.all_groups, pi, g, self.gravity), self._compiled
+            )
+            variant.domain, variant._domain_bounds = self.domain, self._domain_bounds
+            self._variants[key] = variant
+            while len(self._variants) > _VARIANTS:
+                self._variants.popitem(last=False)
+        else:
+            self._variants.move_to_end(key)
+        self._last_variant = (payload, gravity, variant)
+        return variant
 
     def _packed(self, q: np.ndarray) -> dict[str, np.ndarray]:
         n = self.dof
@@ -343,15 +439,21 @@ class Table:
         j[:, self._triu[1], self._triu[0]] = jp
         return j
 
-    def terms(self, q: npt.ArrayLike) -> Terms:
+    def terms(
+        self, q: npt.ArrayLike, *, payload: Payload | None = None, gravity: npt.ArrayLike | None = None
+    ) -> Terms:
         """Interpolate G, J and C.
 
         Args:
             q: joint positions [rad or m], shape ``(n,)`` or ``(B, n)``.
+            payload: a rigid body fixed to the payload link, or ``None``.
+            gravity: gravity vector in the base frame [m/s^2], or ``None`` for the table's.
 
         Returns:
             :class:`Terms`, with a leading batch axis when ``q`` is a batch.
         """
+        if payload is not None or gravity is not None:
+            return self.variant(payload, gravity).terms(q)
         qa, single = as_states("q", q, self.dof, self._names)
         n, b = self.dof, qa.shape[0]
         if self._plan is not None:
@@ -367,7 +469,14 @@ class Table:
         return Terms(p["G"], self._unpack_j(p["J"]), c, self.drives)
 
     def torque(
-        self, q: npt.ArrayLike, qd: npt.ArrayLike, qdd: npt.ArrayLike, *, rigid: bool = False
+        self,
+        q: npt.ArrayLike,
+        qd: npt.ArrayLike,
+        qdd: npt.ArrayLike,
+        *,
+        rigid: bool = False,
+        payload: Payload | None = None,
+        gravity: npt.ArrayLike | None = None,
     ) -> np.ndarray:
         """Inverse dynamics ``tau = G(q) + J(q) qdd + [qd^T C_i(q) qd]_i + friction(qd)``.
 
@@ -378,10 +487,14 @@ class Table:
             qd: joint velocities [rad/s or m/s], same shape.
             qdd: joint accelerations [rad/s^2 or m/s^2], same shape.
             rigid: rigid-body torque only, without rotor inertia and friction.
+            payload: a rigid body fixed to the payload link, or ``None``.
+            gravity: gravity vector in the base frame [m/s^2], or ``None`` for the table's.
 
         Returns:
             tau: joint torques [N m] (forces [N] for prismatic joints), the shape of ``q``.
         """
+        if payload is not None or gravity is not None:
+            return self.variant(payload, gravity).torque(q, qd, qdd, rigid=rigid)
         if self._plan is not None:
             tau = self._plan.torque_one(q, qd, qdd, rigid)  # one finite float64 state, all in C
             if tau is not None:
@@ -586,7 +699,17 @@ def _groups(path: Path, meta: dict, arrays: dict[str, np.ndarray]) -> tuple[Term
             raise TableFormatError(
                 f"{path}: term group {g['tensor']!r} has an axis outside joints 0..{n - 1}"
             )
-        groups.append(TermGroup(g["quantity"], entries, axes, g["tensor"], values))
+        factor = g.get("factor") or {}
+        groups.append(
+            TermGroup(
+                g["quantity"],
+                entries,
+                axes,
+                g["tensor"],
+                values,
+                (factor.get("payload"), factor.get("gravity")),
+            )
+        )
     return tuple(groups)
 
 
@@ -623,3 +746,52 @@ def _check_finite(name: str, a: np.ndarray) -> None:
             f"state {s}: {name} is not finite (float64 overflow); its velocities or accelerations are "
             "too large for this robot"
         )
+
+
+def _combine(
+    groups: tuple[TermGroup, ...], pi: np.ndarray | None, g: np.ndarray | None, table_gravity: np.ndarray
+) -> tuple[TermGroup, ...]:
+    """The robot's terms with a payload's inertial parameters ``pi`` and a gravity vector ``g`` combined in.
+
+    Each group counts with its weight: the robot's J and C with 1, its G with 1 without ``g`` (else its unit
+    gravity terms with ``g``), a payload's unit J and C with ``pi[p]`` and its unit G with ``pi[p] g[k]``.
+    The weighted samples of each entry are summed on the union of their axes (a term that does not depend
+    on an axis is constant along it), so the result has no more groups than a table has.
+    """
+    gravity = table_gravity if g is None else g
+    weighted = []
+    for grp in groups:
+        p, k = grp.factor
+        if p is None and k is None:
+            w = 1.0 if (grp.quantity != "G" or g is None) else 0.0
+        elif p is None:
+            w = 0.0 if g is None else float(g[k])
+        elif pi is None:
+            w = 0.0
+        else:
+            w = float(pi[p]) * (1.0 if k is None else float(gravity[k]))
+        if w != 0.0:
+            weighted.append((grp, w))
+    contributions = defaultdict(list)
+    for grp, w in weighted:
+        for col, e in enumerate(grp.entries):
+            contributions[(grp.quantity, int(e))].append((grp, col, w))
+    buckets = defaultdict(list)
+    for (quantity, e), parts in contributions.items():
+        axes = {a.joint: a for grp, _, _ in parts for a in grp.axes}
+        buckets[(quantity, tuple(axes[j] for j in sorted(axes)))].append((e, parts))
+    out = []
+    order = {q: i for i, q in enumerate(QUANTITIES)}
+    for (quantity, axes), items in sorted(buckets.items(), key=lambda kv: (order[kv[0][0]], len(kv[0][1]))):
+        joints = [a.joint for a in axes]
+        shape = tuple(a.points for a in axes)
+        values = np.zeros((*shape, len(items)))
+        for c, (_, parts) in enumerate(items):
+            for grp, col, w in parts:
+                own = [a.joint for a in grp.axes]
+                v = np.transpose(np.asarray(grp.values[..., col], dtype=np.float64), np.argsort(own))
+                values[..., c] += w * v.reshape([shape[i] if j in own else 1 for i, j in enumerate(joints)])
+        values.flags.writeable = False
+        name = f"{quantity}." + ("-".join(map(str, joints)) or "const")
+        out.append(TermGroup(quantity, np.array([e for e, _ in items], dtype=np.int64), axes, name, values))
+    return tuple(out)

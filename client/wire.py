@@ -38,6 +38,7 @@ import numpy as np
 from ._compiled import json_array
 from ._validate import loads_strict
 from .errors import InputError
+from .payload import Payload
 
 __all__ = [
     "DEFAULT_MAX_BATCH",
@@ -133,14 +134,24 @@ def decode_string(buf: memoryview, pos: int = 0) -> tuple[str, int]:
         raise InputError(f"string is not UTF-8: {e}") from e
 
 
-def encode_torque_request(q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> bytes:
-    """Binary torque query for states of shape ``(B, n)``."""
-    return encode_floats(np.stack([q, qd, qdd], axis=1))
+def encode_torque_request(
+    q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, payload: Payload | None = None, gravity=None
+) -> bytes:
+    """Binary torque query for states of shape ``(B, n)``, with an optional payload and gravity vector."""
+    return encode_floats(np.stack([q, qd, qdd], axis=1)) + encode_options(payload, gravity)
 
 
-def encode_terms_request(q: np.ndarray) -> bytes:
-    """Binary terms query for configurations of shape ``(B, n)``."""
-    return encode_floats(q)
+def encode_terms_request(q: np.ndarray, payload: Payload | None = None, gravity=None) -> bytes:
+    """Binary terms query for configurations of shape ``(B, n)``, with an optional payload and gravity."""
+    return encode_floats(q) + encode_options(payload, gravity)
+
+
+def encode_options(payload: Payload | None, gravity) -> bytes:
+    """What follows the states: the payload's 10 values (zeros for none, if gravity follows), gravity's 3."""
+    if payload is None and gravity is None:
+        return b""
+    out = encode_floats(payload.to_vector() if payload is not None else np.zeros(10))
+    return out + (encode_floats(np.asarray(gravity, dtype=np.float64)) if gravity is not None else b"")
 
 
 class Request(NamedTuple):
@@ -154,6 +165,8 @@ class Request(NamedTuple):
         json: whether the query was JSON, so the reply must be JSON too.
         rigid: rigid-body torque only (no rotor inertia, no friction).
         states: for binary torque queries, the states as they arrived, shape ``(B, 3, n)``.
+        payload: a payload fixed to the table's payload link, for every state; ``None`` for none.
+        gravity: the gravity vector [m/s^2] in the base frame, for every state; ``None`` for the table's.
     """
 
     q: np.ndarray
@@ -163,6 +176,8 @@ class Request(NamedTuple):
     json: bool
     rigid: bool = False
     states: np.ndarray | None = None
+    payload: Payload | None = None
+    gravity: np.ndarray | None = None
 
 
 #: The encoding of binary (zenoh-serialized) queries and replies.
@@ -292,8 +307,21 @@ def _decode(kind, payload, encoding, n, max_batch, max_payload, rigid) -> Reques
         req = _decode_json(kind, buf, n, max_batch)
         return req._replace(rigid=req.rigid or rigid)
     values, end = decode_floats(buf)
+    payload = gravity = None
     if end != len(buf):
-        raise InputError(f"{len(buf) - end} bytes after the float64 sequence; expected nothing")
+        extra, end = decode_floats(buf, end)
+        if extra.size != 10:
+            raise InputError(
+                f"{extra.size} float64 values after the states; expected 10 for a payload (m, cx, cy, cz, "
+                "Ixx, Ixy, Ixz, Iyy, Iyz, Izz), then optionally 3 for gravity"
+            )
+        payload = None if not extra.any() else Payload.from_vector(extra)  # zeros: no payload
+        if end != len(buf):
+            gravity, end = decode_floats(buf, end)
+            if gravity.size != 3 or not np.isfinite(gravity).all():
+                raise InputError(f"gravity is {gravity.tolist()}, expected 3 finite values [m/s^2]")
+            if end != len(buf):
+                raise InputError(f"{len(buf) - end} bytes after the gravity sequence; expected nothing")
     if values.size == 0 or values.size % per_state:
         raise InputError(
             f"{kind} query has {values.size} float64 values, expected a positive multiple of {per_state} "
@@ -307,12 +335,12 @@ def _decode(kind, payload, encoding, n, max_batch, max_payload, rigid) -> Reques
         q = values.reshape(b, n)
         if not finite:
             _check_values("q", q, n)
-        return Request(q, None, None, False, False)
+        return Request(q, None, None, False, False, payload=payload, gravity=gravity)
     s = values.reshape(b, 3, n)
     if not finite:
         for i, name in enumerate(("q", "qd", "qdd")):
             _check_values(name, s[:, i], n)
-    return Request(s[:, 0], s[:, 1], s[:, 2], False, False, rigid, s)
+    return Request(s[:, 0], s[:, 1], s[:, 2], False, False, rigid, s, payload, gravity)
 
 
 def _decode_json(kind: str, buf: memoryview, n: int, max_batch: int) -> Request:
@@ -333,9 +361,19 @@ def _decode_json(kind: str, buf: memoryview, n: int, max_batch: int) -> Request:
     rigid = doc.pop("rigid", False) if kind == "torque" else False
     if not isinstance(rigid, bool):
         raise InputError(f"'rigid' is {rigid!r}, expected true or false")
+    payload = Payload.from_json(doc.pop("payload")) if doc.get("payload") is not None else None
+    gravity = doc.pop("gravity", None)
+    if gravity is not None:
+        rows, single_g = _numbers("gravity", gravity, 3)
+        if not single_g or len(rows[0]) != 3:
+            raise InputError(f"'gravity' is {_short(gravity)}, expected 3 numbers [m/s^2]")
+        gravity = np.array(rows[0], dtype=np.float64)
+        _check_values("gravity", gravity[None, :], 3)
+    doc.pop("payload", None)
     unknown = sorted(set(doc) - set(names))
     if unknown:
-        raise InputError(f"JSON {kind} query has unknown fields {unknown}; expected {list(names)}")
+        known = [*names, *(["rigid"] if kind == "torque" else []), "payload", "gravity"]
+        raise InputError(f"JSON {kind} query has unknown fields {unknown}; expected {known}")
     arrays = [_json_states(name, doc.get(name), n, max_batch) for name in names]
     shapes = {a.shape for a, _ in arrays}
     singles = {s for _, s in arrays}
@@ -345,8 +383,8 @@ def _decode_json(kind: str, buf: memoryview, n: int, max_batch: int) -> Request:
     q = arrays[0][0]
     single = arrays[0][1]
     if kind == "terms":
-        return Request(q, None, None, single, True)
-    return Request(q, arrays[1][0], arrays[2][0], single, True, rigid)
+        return Request(q, None, None, single, True, payload=payload, gravity=gravity)
+    return Request(q, arrays[1][0], arrays[2][0], single, True, rigid, None, payload, gravity)
 
 
 def _shape_text(a: np.ndarray, single: bool) -> str:

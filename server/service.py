@@ -352,7 +352,7 @@ class RobotService:
 
     @staticmethod
     def _evaluate(st: _Served, kind: str, req: wire.Request) -> tuple[bytes, dict]:
-        t = st.table
+        t = st.table.variant(req.payload, req.gravity)  # combined once per distinct payload and gravity
         if kind == "torque":
             if req.states is not None:
                 tau = t.torque_rows(req.states, rigid=req.rigid)
@@ -387,6 +387,10 @@ def _request_doc(req: wire.Request) -> dict:
         doc["qd"] = req.qd
         doc["qdd"] = req.qdd
         doc["rigid"] = req.rigid
+    if req.payload is not None:
+        doc["payload"] = req.payload.to_json()
+    if req.gravity is not None:
+        doc["gravity"] = req.gravity.tolist()
     return doc
 
 

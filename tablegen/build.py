@@ -13,6 +13,7 @@ from typing import NamedTuple
 import numpy as np
 import pinocchio as pin
 
+from client.drives import Drives
 from client.table import FORMAT, FORMAT_VERSION, Table, write_table
 
 from .errors import BuildError, VerificationError
@@ -20,6 +21,7 @@ from .grid import MODES, GroupPlan, detect_dependencies, plan_groups
 from .model import RobotModel
 from .sampler import Sampler, sample_points
 from .verify import VerifyResult, verify_table
+from .verify import verify_payloads as verify_payloads_of
 
 __all__ = [
     "DEFAULT_POINTS",
@@ -27,6 +29,7 @@ __all__ = [
     "DTYPES",
     "BuildReport",
     "build_table",
+    "payload_frame",
     "singular_mass_matrix",
 ]
 
@@ -92,6 +95,81 @@ def singular_mass_matrix(robot: RobotModel, samples: int = 64, seed: int = 0) ->
     return {"q": q.tolist(), "min_eigenvalue": float(e0), "relative": float(rel)}
 
 
+def payload_frame(robot: RobotModel, link: str) -> dict:
+    """Where a payload fixed to ``link`` sits: the joint that carries it and the link's frame in that joint's.
+
+    Args:
+        robot: the model.
+        link: a link name, or ``"auto"`` for the deepest link that moves with the last joint.
+
+    Returns:
+        ``{"link", "joint" (table index), "joint_name", "body" (Pinocchio joint id), "placement":
+        {"rotation", "translation" [m]}}``.
+
+    Raises:
+        BuildError: no such link.
+    """
+    m = robot.model
+    links = [f for f in m.frames if f.type == pin.FrameType.BODY]
+    if link == "auto":
+        last = max(range(1, m.njoints), key=lambda j: (m.joints[j].idx_v, j))
+        moving = [f for f in links if f.parentJoint == last]
+        if not moving:
+            raise BuildError(
+                f"no link moves with the last joint {m.names[last]!r}; name one with --payload-link"
+            )
+        frame = moving[-1]
+    else:
+        named = [f for f in links if f.name == link]
+        if not named:
+            movable = [f.name for f in links if f.parentJoint > 0]
+            raise BuildError(
+                f"payload link {link!r} is not a link of {robot.name!r}; links that move: {movable}"
+            )
+        frame = named[0]
+    if frame.parentJoint == 0:
+        raise BuildError(f"payload link {frame.name!r} is fixed to the base: a payload there moves no joint")
+    placement = frame.placement
+    return {
+        "link": frame.name,
+        "joint": frame.parentJoint - 1,
+        "joint_name": m.names[frame.parentJoint],
+        "body": frame.parentJoint,
+        "placement": {"rotation": placement.rotation.tolist(), "translation": placement.translation.tolist()},
+    }
+
+
+def _variant(
+    robot: RobotModel, body: int | None = None, unit: int = 0, gravity: int | None = None
+) -> RobotModel:
+    """The robot with a unit gravity vector, or only a unit inertial parameter on one body (no drives)."""
+    g = np.zeros(3)
+    if gravity is not None:
+        g[gravity] = 1.0
+    if body is None:
+        m = robot.model.copy()
+        m.gravity = pin.Motion(g, np.zeros(3))
+        return dataclasses.replace(robot, model=m)
+    # The unit parameter alone is no body Pinocchio can hold (a first moment without mass), so the term is
+    # the difference of two that it can: a reference body, and the reference plus the unit parameter.
+    reference = np.array([1.0, 0, 0, 0, 1.0, 0, 1.0, 0, 0, 1.0])
+    models = []
+    for params in (reference + np.eye(10)[unit], reference):
+        m = robot.model.copy()
+        for i in range(1, m.njoints):
+            m.inertias[i] = pin.Inertia.Zero()
+        m.inertias[body] = pin.Inertia.FromDynamicParameters(params)
+        m.armature = np.zeros(m.nv)
+        m.gravity = pin.Motion(g, np.zeros(3))
+        models.append(m)
+    return dataclasses.replace(robot, model=models[0], minus=models[1], drives=Drives.zeros(robot.dof))
+
+
+def _prefix(factor: dict) -> str:
+    p, k = factor.get("payload"), factor.get("gravity")
+    return ("" if p is None else f"p{p}") + ("" if k is None else f"g{k}") + ("." if factor else "")
+
+
 def _grid(axes, ref: np.ndarray) -> np.ndarray:
     qs = np.tile(ref, (int(np.prod([a.points for a in axes], dtype=np.int64)), 1))
     if axes:
@@ -115,6 +193,8 @@ def build_table(
     seed: int = 0,
     progress: bool = False,
     command: str = "",
+    payload_link: str | None = None,
+    verify_payloads: int = 100,
 ) -> BuildReport:
     """Build a table for ``robot`` and write it to ``out``.
 
@@ -137,6 +217,10 @@ def build_table(
         seed: seed of the dependency probe and the verification states.
         progress: show a progress bar on stderr.
         command: the command line, recorded in the header.
+        payload_link: the link a payload can be fixed to at run time, or ``"auto"`` for the deepest link
+            that moves with the last joint; ``None`` builds no payload support (the table stays as small as
+            without it). Every table accepts a gravity vector.
+        verify_payloads: with a payload link, random payloads and gravity vectors checked before writing.
 
     Raises:
         BuildError: invalid option.
@@ -156,16 +240,32 @@ def build_table(
     if not tol > 0:
         raise BuildError(f"tolerance {tolerance} must be positive")
     t0 = time.perf_counter()
-    sampler = Sampler(robot)
-    deps = detect_dependencies(sampler, robot.joints, seed=seed)
-    plans = plan_groups(deps, robot.joints, mode, points, extrapolate)
+    payload_info = payload_frame(robot, payload_link) if payload_link is not None else None
     ref = np.array([min(max(0.0, j.lower), j.upper) for j in robot.joints])
+    # The robot's own terms, then the unit terms that combine at run time: G per unit gravity vector (any
+    # mounting), and with a payload link, J and C per unit inertial parameter of the body that carries it
+    # and G per unit mass moment and gravity direction.
+    variants = [({}, robot, ("G", "J", "C"))]
+    variants += [({"gravity": k}, _variant(robot, gravity=k), ("G",)) for k in range(3)]
+    if payload_info is not None:
+        body = payload_info["body"]
+        variants += [({"payload": p}, _variant(robot, body=body, unit=p), ("J", "C")) for p in range(10)]
+        variants += [
+            ({"payload": p, "gravity": k}, _variant(robot, body=body, unit=p, gravity=k), ("G",))
+            for p in range(4)  # G depends on the mass and its first moment only
+            for k in range(3)
+        ]
+    plans: list[tuple[dict, RobotModel, GroupPlan]] = []
+    for factor, model, quantities in variants:
+        deps = detect_dependencies(Sampler(model), robot.joints, seed=seed)
+        plans += [(factor, model, g) for g in plan_groups(deps, robot.joints, mode, points, extrapolate)]
+        plans = [(f, m, g) for f, m, g in plans if f is not factor or g.quantity in quantities]
 
-    # One sampling pass per distinct set of axes: groups of G, J and C that share axes share samples.
-    by_axes: dict[tuple, list[GroupPlan]] = {}
-    for p in plans:
-        by_axes.setdefault(p.axes, []).append(p)
-    total = sum(int(np.prod([a.points for a in axes], dtype=np.int64)) for axes in by_axes)
+    # One sampling pass per model and distinct set of axes: groups that share axes share samples.
+    by_axes: dict[tuple, list] = {}
+    for f, m, g in plans:
+        by_axes.setdefault((id(m), g.axes), [m]).append((f, g))
+    total = sum(int(np.prod([a.points for a in axes], dtype=np.int64)) for _, axes in by_axes)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -173,15 +273,26 @@ def build_table(
         bar = tqdm(total=total, unit="pt", desc=f"sampling {robot.name}", leave=False)
     offsets = np.cumsum([0, robot.dof, robot.dof * (robot.dof + 1) // 2])
     tensors: dict[str, np.ndarray] = {}
+    terms = []
     try:
-        for axes, group_plans in by_axes.items():
-            samples = sample_points(robot, _grid(axes, ref), workers, bar.update if bar else None)
+        for (_, axes), (model, *group_plans) in by_axes.items():
+            samples = sample_points(model, _grid(axes, ref), workers, bar.update if bar else None)
             shape = tuple(a.points for a in axes)
-            for p in group_plans:
+            for factor, p in group_plans:
                 cols = offsets["GJC".index(p.quantity)] + np.asarray(p.entries)
-                tensors[p.tensor] = np.ascontiguousarray(
-                    samples[:, cols].reshape(*shape, len(p.entries)), dtype=dtype
-                )
+                values = samples[:, cols]
+                entries = list(p.entries)
+                if factor:  # unit terms: entries the unit parameter does not reach are exactly zero
+                    keep = np.abs(values).max(axis=0) > 0
+                    values, entries = values[:, keep], [e for e, k in zip(entries, keep, strict=True) if k]
+                    if not entries:
+                        continue
+                name = _prefix(factor) + p.tensor
+                tensors[name] = np.ascontiguousarray(values.reshape(*shape, len(entries)), dtype=dtype)
+                term = {"quantity": p.quantity, "entries": entries, "axes": [a.to_json() for a in p.axes]}
+                if factor:
+                    term["factor"] = factor
+                terms.append({**term, "tensor": name})
     finally:
         if bar:
             bar.close()
@@ -196,15 +307,9 @@ def build_table(
         "gravity": [float(g) for g in robot.model.gravity.linear],
         "dtype": dtype,
         "mode": mode,
-        "terms": [
-            {
-                "quantity": p.quantity,
-                "entries": list(p.entries),
-                "axes": [a.to_json() for a in p.axes],
-                "tensor": p.tensor,
-            }
-            for p in plans
-        ],
+        "terms": terms,
+        "gravity_basis": True,
+        "payload": None if payload_info is None else {k: v for k, v in payload_info.items() if k != "body"},
         "tolerance": {"relative": tol, "absolute": (tol * effort).tolist()},
         "drives": robot.drives.to_json([j.name for j in robot.joints]),
         "locked": robot.locked or {},
@@ -224,6 +329,13 @@ def build_table(
     }
     check = verify_table(Table.from_arrays(meta, tensors), robot, samples=verify_samples, seed=seed)
     meta["verification"] = check.to_json()
+    if verify_payloads > 0:  # payloads (with a payload link) and gravity vectors, against Pinocchio
+        combined = verify_payloads_of(
+            Table.from_arrays(meta, tensors), robot, samples=verify_payloads, seed=seed
+        )
+        meta["verification_payloads"] = combined.to_json()
+        if not combined.ok and mode == "exact":  # a grid table's error grows with the payload: recorded only
+            check = combined
     singular = singular_mass_matrix(robot, seed=seed)
     if singular is not None:
         meta["singular_mass_matrix"] = singular
@@ -237,11 +349,11 @@ def build_table(
             f"({tol:g} x max(1, effort limit)); not written. Use more --points or a larger --tolerance."
         )
     checksum = write_table(out, meta, tensors)
-    axes_used = tuple(robot.joints[j].name for j in sorted({a.joint for p in plans for a in p.axes}))
+    axes_used = tuple(robot.joints[j].name for j in sorted({a.joint for _, _, p in plans for a in p.axes}))
     return BuildReport(
         Path(out),
         checksum,
-        len(plans),
+        len(terms),
         axes_used,
         total,
         sum(t.nbytes for t in tensors.values()),

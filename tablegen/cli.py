@@ -70,6 +70,8 @@ def cmd_build(args: argparse.Namespace) -> int:
         seed=args.seed,
         progress=not args.no_progress,
         command=" ".join(shlex.quote(a) for a in ["python", "-m", "tablegen", *sys.argv[1:]]),
+        payload_link=args.payload_link,
+        verify_payloads=args.verify_payloads,
     )
     t = open_table(rep.path)
     print(f"wrote {rep.path} for {robot.name!r} ({robot.dof} joints, {args.mode} mode)")
@@ -103,13 +105,21 @@ def cmd_verify(args: argparse.Namespace) -> int:
     robot = _robot_of(table, args)
     if robot.source_sha256 != table.meta["source"]["urdf_sha256"]:
         print(f"note: {args.urdf} is not the URDF the table was built from (sha256 differs)", file=sys.stderr)
-    res = verify_table(
-        table, robot, samples=args.samples, seed=args.seed, qdd_max=args.qdd_max, rigid=args.rigid
-    )
+    if args.payloads:
+        from .verify import verify_payloads
+
+        res = verify_payloads(table, robot, samples=args.payloads, seed=args.seed, qdd_max=args.qdd_max)
+    else:
+        res = verify_table(
+            table, robot, samples=args.samples, seed=args.seed, qdd_max=args.qdd_max, rigid=args.rigid
+        )
     if args.json:
         print(json.dumps(res.to_json(), indent=2))
     else:
         print(f"{table.path}: {table.robot}, {table.checksum}")
+        if args.payloads:
+            what = "a random payload and" if table.payload_link else "no payload (no payload link),"
+            print(f"each state with {what} a random gravity vector")
         _print_verification(res.to_json(), table.meta["joints"])
     return 0 if res.ok else 1
 
@@ -125,7 +135,16 @@ def cmd_info(args: argparse.Namespace) -> int:
         f"  robot: {m['robot']}  ({m['dof']} joints, {m['mode']} mode, format {m['format']} v{m['version']})"
     )
     print(f"  checksum: {m['checksum']}" + ("" if args.no_checksum else " (verified)"))
-    print(f"  data: {_fmt_bytes(table.nbytes)}, {m['dtype']}, {len(table.groups)} term groups")
+    print(f"  data: {_fmt_bytes(table.nbytes)}, {m['dtype']}, {len(table.all_groups)} term groups")
+    print(f"  gravity basis: {'yes, any gravity vector' if table.gravity_basis else 'no (format version 1)'}")
+    if table.payload_link:
+        pl = table.payload_link
+        print(
+            f"  payload link: {pl['link']} (on joint {pl['joint_name']}); a payload is given in the frame of "
+            f"link {pl['link']}: its centre of mass [m] and inertia about it [kg m^2] in that link's axes"
+        )
+    else:
+        print("  payload link: none (built without --payload-link)")
     why = f" ({table.evaluator_reason})" if table.evaluator == "numpy" else ""
     print(f"  evaluator: {table.evaluator}{why}")
     print(f"  gravity: {m['gravity']} m/s^2")
@@ -268,6 +287,17 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
     b.add_argument(
+        "--payload-link",
+        nargs="?",
+        const="auto",
+        metavar="LINK",
+        help="accept a payload fixed to LINK at run time (alone: the deepest link that moves with the last "
+        "joint); off by default, which keeps tables small",
+    )
+    b.add_argument(
+        "--verify-payloads", type=int, default=100, help="random payloads and gravity vectors checked (100)"
+    )
+    b.add_argument(
         "--allow-nonphysical",
         action="store_true",
         help="build links whose inertia breaks positive definiteness or the triangle inequality (recorded)",
@@ -292,6 +322,12 @@ def parser() -> argparse.ArgumentParser:
         help=f"accelerations uniform in [-QDD_MAX, QDD_MAX] rad/s^2 ({DEFAULT_QDD_MAX:g})",
     )
     v.add_argument("--rigid", action="store_true", help="compare rigid-body torque only (no drives)")
+    v.add_argument(
+        "--payloads",
+        type=int,
+        metavar="N",
+        help="instead, N states each with a random payload (on the payload link) and gravity vector",
+    )
     v.add_argument("--json", action="store_true")
     _add_drive_args(v)
     v.set_defaults(func=cmd_verify)

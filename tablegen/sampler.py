@@ -29,6 +29,7 @@ class Sampler:
     def __init__(self, robot: RobotModel):
         self.robot = robot
         self.data = robot.model.createData()
+        self.minus = None if robot.minus is None else (robot.minus, robot.minus.createData())
         n = robot.dof
         self.n = n
         self.width = sum(packed_size(k, n) for k in "GJC")
@@ -37,8 +38,14 @@ class Sampler:
 
     def __call__(self, q: np.ndarray) -> np.ndarray:
         """Packed coefficients at joint positions ``q`` [rad or m], shape ``(n,)`` -> ``(width,)``."""
-        m, d, n = self.robot.model, self.data, self.n
         pq = self.robot.pin_q(q)
+        out = self._terms(self.robot.model, self.data, pq)
+        if self.minus is not None:
+            out -= self._terms(*self.minus, pq)
+        return out
+
+    def _terms(self, m: pin.Model, d: pin.Data, pq: np.ndarray) -> np.ndarray:
+        n = self.n
         out = np.empty(self.width)
         out[:n] = pin.computeGeneralizedGravity(m, d, pq)
         jm = pin.crba(m, d, pq)  # upper triangle only

@@ -5,13 +5,25 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
+import pinocchio as pin
 
+from client.payload import Payload
 from client.table import Table
 
 from .errors import VerificationError
 from .model import RobotModel
 
-__all__ = ["DEFAULT_QDD_MAX", "VerifyResult", "random_states", "torque_errors", "verify_table"]
+__all__ = [
+    "DEFAULT_QDD_MAX",
+    "VerifyResult",
+    "random_gravity",
+    "random_payload",
+    "random_states",
+    "torque_errors",
+    "verify_payloads",
+    "verify_table",
+    "with_payload",
+]
 
 # Accelerations are drawn uniformly from [-DEFAULT_QDD_MAX, DEFAULT_QDD_MAX] [rad/s^2 or m/s^2].
 DEFAULT_QDD_MAX = 10.0
@@ -130,3 +142,65 @@ def torque_errors(
     data = robot.model.createData()
     ref = np.stack([robot.reference_torque(q[i], qd[i], qdd[i], data, rigid) for i in range(samples)])
     return np.abs(tau - ref)
+
+
+def random_payload(rng: np.random.Generator, max_mass: float = 10.0) -> Payload:
+    """A random physical payload: mass up to ``max_mass`` [kg], centre of mass within 0.2 m, any inertia."""
+    a, b = rng.uniform(0.001, 0.1, 2)
+    c = rng.uniform(abs(a - b), a + b)  # principal moments that satisfy the triangle inequality
+    r, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    i = r @ np.diag([a, b, c]) @ r.T
+    return Payload(
+        rng.uniform(0, max_mass), rng.uniform(-0.2, 0.2, 3), i[[0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]]
+    )
+
+
+def random_gravity(rng: np.random.Generator) -> np.ndarray:
+    """A random gravity vector [m/s^2]: any direction, magnitude up to 20 m/s^2."""
+    d = rng.normal(size=3)
+    return d / np.linalg.norm(d) * rng.uniform(0.0, 20.0)
+
+
+def with_payload(robot: RobotModel, link: str, payload: Payload | None, gravity: np.ndarray) -> pin.Model:
+    """The robot's Pinocchio model with ``payload`` on the body that carries ``link``, and ``gravity``."""
+    m = robot.model.copy()
+    if payload is not None:
+        frame = m.frames[m.getFrameId(link)]
+        body = pin.Inertia(payload.mass, payload.com, Payload.matrix_of(payload.inertia))
+        m.inertias[frame.parentJoint] += frame.placement.act(body)
+    m.gravity = pin.Motion(np.asarray(gravity, dtype=np.float64), np.zeros(3))
+    return m
+
+
+def verify_payloads(
+    table: Table, robot: RobotModel, samples: int = 100, seed: int = 0, qdd_max: float = DEFAULT_QDD_MAX
+) -> VerifyResult:
+    """Compare ``table.torque`` with a payload and a gravity vector against Pinocchio, drives included.
+
+    Each random state gets its own random payload (when the table has a payload link) and gravity vector;
+    the reference adds the payload's inertia to the body that carries the link and sets the model's gravity.
+
+    Raises:
+        VerificationError: the model's joints are not the table's.
+    """
+    names = [j.name for j in robot.joints]
+    if names != [j.name for j in table.joints]:
+        raise VerificationError(
+            f"model joints {names} differ from table joints {[j.name for j in table.joints]}"
+        )
+    rng = np.random.default_rng(seed + 1)
+    q, qd, qdd = random_states(table, samples, seed, qdd_max)
+    link = table.payload_link["link"] if table.payload_link else None
+    err = np.empty((samples, table.dof))
+    for s in range(samples):
+        payload = random_payload(rng) if link else None
+        gravity = random_gravity(rng)
+        tau = table.torque(q[s], qd[s], qdd[s], payload=payload, gravity=gravity)
+        m = with_payload(robot, link, payload, gravity)
+        ref = pin.rnea(m, m.createData(), robot.pin_q(q[s]), qd[s], qdd[s]) + robot.drives.friction(qd[s])
+        err[s] = np.abs(tau - ref)
+    effort = np.array([max(1.0, j.effort) for j in table.joints])
+    mx = err.max(axis=0)
+    return VerifyResult(
+        samples, seed, qdd_max, mx, np.median(err, axis=0), mx / effort, declared_tolerance(table)
+    )

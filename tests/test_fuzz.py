@@ -158,6 +158,7 @@ def evaluations(t, q, qd, qdd) -> list:
         outcome(lambda: t.torque(q, qd, qdd, rigid=True)),
         outcome(lambda: t.terms(q).J),
         outcome(lambda: t.terms(q[:3]).C),
+        outcome(lambda: t.torque(q, qd, qdd, gravity=[1.0, -2.0, -9.0])),  # the unit gravity terms combined
     ]
 
 
@@ -211,7 +212,7 @@ def test_mutants_are_refused_or_evaluate_like_the_reference(sources, source, tmp
             pytest.fail(f"mutant {i} raised {type(e).__name__}: {e}\n{traceback.format_exc()}")
         opened += 1
         ref = open_table(path, compiled=False)
-        scale = max([float(np.abs(g.values).max(initial=0.0)) for g in ref.groups] or [0.0])
+        scale = max([float(np.abs(g.values).max(initial=0.0)) for g in ref.all_groups] or [0.0])
         s = states(ref, nrng, 9)
         for got, want in zip(evaluations(table, *s), evaluations(ref, *s), strict=True):
             assert agree(got, want, scale), f"mutant {i}: compiled {got} vs numpy {want}"
@@ -264,7 +265,7 @@ def test_misaligned_tensors_are_copied_never_read_misaligned(tmp_path):
         path.write_bytes(assemble(index, meta, data, pad))
         for mmap in (False, True):
             t = open_table(path, mmap=mmap)
-            assert all(g.values.flags.aligned for g in t.groups)
+            assert all(g.values.flags.aligned for g in t.all_groups)
             q = np.array([[0.3, 0.1], [-1.0, 0.2]])
             np.testing.assert_array_equal(t.torque(q, q, q), good.torque(q, q, q))
 

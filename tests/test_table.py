@@ -21,8 +21,8 @@ def test_any_safetensors_reader_opens_a_table(puma_table):
 
     tensors = load_file(str(puma_table))
     table = open_table(puma_table)
-    assert set(tensors) == {g.tensor for g in table.groups}
-    for g in table.groups:
+    assert set(tensors) == {g.tensor for g in table.all_groups}
+    for g in table.all_groups:
         np.testing.assert_array_equal(tensors[g.tensor], g.values)
 
 
@@ -53,7 +53,7 @@ def test_tables_are_private_read_only_copies_by_default(tmp_path, puma_table):
     table = open_table(copy)
     q = np.full(6, 0.3)
     before = table.torque(q, q, q)
-    for g in table.groups:
+    for g in table.all_groups:
         assert not g.values.flags.writeable
         with pytest.raises(ValueError):
             g.values[...] = 0
@@ -63,7 +63,7 @@ def test_tables_are_private_read_only_copies_by_default(tmp_path, puma_table):
 
 def test_arrays_are_read_only_memory_maps_on_request(puma_table):
     table = open_table(puma_table, mmap=True)
-    for g in table.groups:
+    for g in table.all_groups:
         base = g.values
         while base is not None and not isinstance(base, np.memmap):
             base = base.base
@@ -75,7 +75,7 @@ def test_arrays_are_read_only_memory_maps_on_request(puma_table):
 
 def test_write_is_atomic_and_round_trips(tmp_path, puma_table):
     table = open_table(puma_table)
-    tensors = {g.tensor: np.array(g.values) for g in table.groups}
+    tensors = {g.tensor: np.array(g.values) for g in table.all_groups}
     meta = {k: v for k, v in table.meta.items() if k != "checksum"}
     out = tmp_path / "copy.csm"
     checksum = write_table(out, meta, tensors)

@@ -202,7 +202,7 @@ def test_cli_build_info_verify(tmp_path):
     )
     assert r.returncode == 0, r.stderr
     for text in (
-        "axes: joint_2, joint_3, joint_4, joint_5",
+        "axes: joint_1, joint_2, joint_3, joint_4, joint_5",  # joint_1: G for any gravity vector
         "points sampled:",
         "size:",
         "build time:",

@@ -1,0 +1,133 @@
+"""A payload: a rigid body fixed to a table's payload link, and its 10 inertial parameters.
+
+The dynamics are linear in the inertial parameters of any one body, so a table built with payload support
+holds the terms of each of the 10 unit parameters of the body that carries the payload link, and combines
+them with a payload's parameters at run time, exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from .errors import InputError
+
+__all__ = ["Payload", "inertial_parameters"]
+
+# Relative slack of the physical-consistency checks: round-off, not a real violation.
+_SLACK = 1e-12
+
+
+@dataclass(frozen=True, eq=False)
+class Payload:
+    """A rigid body fixed to the table's payload link.
+
+    Attributes:
+        mass: mass [kg], >= 0.
+        com: centre of mass [m], in the payload link's frame, shape ``(3,)``.
+        inertia: inertia about the centre of mass [kg m^2], in the payload link's frame, as
+            ``(Ixx, Ixy, Ixz, Iyy, Iyz, Izz)``; positive semi-definite, with principal moments that satisfy
+            the triangle inequality.
+
+    Raises:
+        InputError: a value is not finite, or the body is not physical; the message says which condition
+            failed.
+    """
+
+    mass: float
+    com: np.ndarray
+    inertia: np.ndarray
+
+    def __init__(self, mass: float, com: npt.ArrayLike = (0.0, 0.0, 0.0), inertia: npt.ArrayLike = (0,) * 6):
+        try:
+            m = float(mass)
+            c = np.array(com, dtype=np.float64).reshape(3)
+            i = np.array(inertia, dtype=np.float64).reshape(6)
+        except (TypeError, ValueError) as e:
+            raise InputError(
+                f"payload needs a mass, a centre of mass of 3 and an inertia of 6 (Ixx, Ixy, Ixz, Iyy, Iyz, "
+                f"Izz): {e}"
+            ) from None
+        if not (np.isfinite(m) and np.isfinite(c).all() and np.isfinite(i).all()):
+            raise InputError(
+                f"payload mass {m}, com {c.tolist()}, inertia {i.tolist()}: expected finite numbers"
+            )
+        if m < 0:
+            raise InputError(f"payload mass {m} kg < 0")
+        check_rotational(self.matrix_of(i))
+        c.flags.writeable = False
+        i.flags.writeable = False
+        object.__setattr__(self, "mass", m)
+        object.__setattr__(self, "com", c)
+        object.__setattr__(self, "inertia", i)
+
+    @staticmethod
+    def matrix_of(i: np.ndarray) -> np.ndarray:
+        """The symmetric 3x3 matrix of ``(Ixx, Ixy, Ixz, Iyy, Iyz, Izz)``."""
+        xx, xy, xz, yy, yz, zz = i
+        return np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]])
+
+    @classmethod
+    def from_json(cls, doc) -> Payload:
+        """From ``{"mass": m, "com": [x, y, z], "inertia": [Ixx, Ixy, Ixz, Iyy, Iyz, Izz]}``."""
+        if not isinstance(doc, dict) or set(doc) - {"mass", "com", "inertia"} or "mass" not in doc:
+            raise InputError(
+                'payload must be {"mass": m, "com": [x, y, z], "inertia": [Ixx, Ixy, Ixz, Iyy, Iyz, Izz]}, '
+                f"got {str(doc)[:120]}"
+            )
+        for k, v in doc.items():
+            values = v if isinstance(v, list) else [v]
+            if any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in values):
+                raise InputError(f"payload {k} is {str(v)[:60]}, expected numbers")
+        return cls(doc["mass"], doc.get("com", (0.0, 0.0, 0.0)), doc.get("inertia", (0.0,) * 6))
+
+    @classmethod
+    def from_vector(cls, v: npt.ArrayLike) -> Payload:
+        """From the wire's 10 values: m, cx, cy, cz, Ixx, Ixy, Ixz, Iyy, Iyz, Izz."""
+        v = np.asarray(v, dtype=np.float64).reshape(10)
+        return cls(v[0], v[1:4], v[4:])
+
+    def to_vector(self) -> np.ndarray:
+        """The wire's 10 values: m, cx, cy, cz, Ixx, Ixy, Ixz, Iyy, Iyz, Izz."""
+        return np.concatenate([[self.mass], self.com, self.inertia])
+
+    def to_json(self) -> dict:
+        """The JSON form of a query."""
+        return {"mass": self.mass, "com": self.com.tolist(), "inertia": self.inertia.tolist()}
+
+
+def check_rotational(i: np.ndarray) -> None:
+    """Raise :class:`InputError` unless ``i`` (3x3, about the centre of mass) is a rigid body's inertia."""
+    ev = np.linalg.eigvalsh((i + i.T) / 2)
+    tol = _SLACK * max(1.0, float(np.abs(ev).max()))
+    if ev[0] < -tol:
+        raise InputError(f"payload inertia has eigenvalue {ev[0]:.6g} < 0; expected positive semi-definite")
+    a, b, c = ev
+    if a + b < c - tol:
+        raise InputError(
+            f"payload principal moments {a:.6g}, {b:.6g}, {c:.6g} break the triangle inequality "
+            f"({a:.6g} + {b:.6g} < {c:.6g}); no rigid body has them"
+        )
+
+
+def inertial_parameters(payload: Payload, rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """The payload's 10 inertial parameters in the frame of the joint that carries its link.
+
+    Args:
+        payload: the payload, in the link's frame.
+        rotation: the link frame's orientation in the joint frame, 3x3.
+        translation: the link frame's origin in the joint frame [m], shape ``(3,)``.
+
+    Returns:
+        ``[m, m cx, m cy, m cz, Ixx, Ixy, Iyy, Ixz, Iyz, Izz]``, the inertia about the joint frame's origin
+        (Pinocchio's ``Inertia.toDynamicParameters`` order).
+    """
+    m = payload.mass
+    c = rotation @ payload.com + translation
+    i_c = rotation @ Payload.matrix_of(payload.inertia) @ rotation.T
+    i_o = i_c + m * (float(c @ c) * np.eye(3) - np.outer(c, c))
+    return np.array(
+        [m, *(m * c), i_o[0, 0], i_o[0, 1], i_o[1, 1], i_o[0, 2], i_o[1, 2], i_o[2, 2]], dtype=np.float64
+    )
