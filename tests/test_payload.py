@@ -1,0 +1,211 @@
+"""Payloads and gravity vectors combined at run time, against Pinocchio with the payload in the model."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from hypothesis import HealthCheck, given, settings
+
+from client import Client, InputError, Payload, iter_records, open_table, replay, wire
+from client.replay import recording_files
+from tablegen import build_table, load_urdf
+from tablegen.verify import random_gravity, random_payload, random_states, verify_payloads, with_payload
+
+from .chains import chains
+from .conftest import PUMA_URDF, TEST_DATA, exact_bound, run_cli
+from .test_models import shipped_urdf
+
+
+@pytest.fixture(scope="module")
+def puma_payload(tmp_path_factory):
+    out = tmp_path_factory.mktemp("payload") / "puma560.csm"
+    build_table(load_urdf(PUMA_URDF, allow_nonphysical=True), out, workers=1, payload_link="auto")
+    return out
+
+
+def reference(robot, link, q, qd, qdd, payload, gravity):
+    m = with_payload(robot, link, payload, gravity)
+    return pin.rnea(m, m.createData(), robot.pin_q(q), qd, qdd) + robot.drives.friction(qd)
+
+
+def test_puma_with_payloads_and_gravity_matches_pinocchio(puma_payload, puma_robot):
+    t = open_table(puma_payload)
+    assert t.payload_link["link"] == "tool0" and t.payload_link["joint_name"] == "joint_6"
+    res = verify_payloads(t, puma_robot, samples=300, seed=4)
+    assert np.all(res.max_abs <= exact_bound(t)), res.max_abs
+    # batches too, one payload and gravity for every state
+    rng = np.random.default_rng(9)
+    q, qd, qdd = random_states(t, 20, seed=9)
+    payload, gravity = random_payload(rng), random_gravity(rng)
+    tau = t.torque(q, qd, qdd, payload=payload, gravity=gravity)
+    ref = np.stack(
+        [reference(puma_robot, "tool0", *s, payload, gravity) for s in zip(q, qd, qdd, strict=True)]
+    )
+    np.testing.assert_allclose(tau, ref, rtol=0, atol=1e-9)
+    # terms: J with the payload is the payload model's mass matrix
+    m = with_payload(puma_robot, "tool0", payload, gravity)
+    j = pin.crba(m, m.createData(), q[0])
+    full = np.triu(j) + np.triu(j, 1).T
+    np.testing.assert_allclose(t.terms(q[0], payload=payload, gravity=gravity).J, full, atol=1e-12)
+    g = pin.computeGeneralizedGravity(m, m.createData(), q[0])
+    np.testing.assert_allclose(t.terms(q[0], payload=payload, gravity=gravity).G, g, atol=1e-11)
+
+
+def test_no_payload_and_the_tables_gravity_give_the_tables_torques(puma_payload):
+    t = open_table(puma_payload)
+    q = np.random.default_rng(1).uniform(-2, 2, (5, 6))
+    base = t.torque(q, q, q)
+    np.testing.assert_allclose(t.torque(q, q, q, payload=Payload(0.0), gravity=t.gravity), base, atol=1e-12)
+    assert t.torque(q, q, q, gravity=None, payload=None) is not None
+    np.testing.assert_array_equal(t.torque(q, q, q), base)  # the plain path is untouched, bit for bit
+
+
+@pytest.mark.parametrize("urdf", ["ur5_robot.urdf", "xarm7.urdf"])
+def test_held_out_arms_with_payloads_match_pinocchio(urdf, tmp_path):
+    robot = load_urdf(shipped_urdf(urdf))
+    out = tmp_path / "t.csm"
+    rep = build_table(robot, out, workers=2, verify_samples=50, payload_link="auto", verify_payloads=5)
+    t = open_table(out)
+    assert t.payload_link["link"] in ("tool0", "link_eef", "link7"), t.payload_link
+    res = verify_payloads(t, robot, samples=20, seed=2)
+    assert np.all(res.max_abs <= exact_bound(t)), res.max_abs
+    assert rep.verification.ok
+
+
+@given(chains(max_joints=3))
+@settings(max_examples=4, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+def test_random_chains_with_payloads_match_pinocchio(tmp_path_factory, chain):
+    d = tmp_path_factory.mktemp("chain")
+    (d / "c.urdf").write_text(chain)
+    robot = load_urdf(d / "c.urdf", allow_nonphysical=True)
+    build_table(robot, d / "c.csm", workers=1, verify_samples=20, payload_link="auto", verify_payloads=5)
+    t = open_table(d / "c.csm")
+    res = verify_payloads(t, robot, samples=30, seed=3)
+    assert np.all(res.max_abs <= exact_bound(t)), res.max_abs
+
+
+def test_a_named_payload_link_and_its_frame(tmp_path, puma_robot):
+    out = tmp_path / "t.csm"
+    build_table(puma_robot, out, workers=1, verify_samples=20, payload_link="link_5", verify_payloads=20)
+    t = open_table(out)
+    assert t.payload_link["link"] == "link_5" and t.payload_link["joint_name"] == "joint_5"
+    info = run_cli("tablegen", "info", out)
+    assert "payload link: link_5 (on joint joint_5)" in info.stdout
+    r = run_cli("tablegen", "build", PUMA_URDF, "--allow-nonphysical", "-o", out, "--payload-link", "nope")
+    assert r.returncode == 2 and "payload link 'nope' is not a link of 'puma560'" in r.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        ((-1.0,), r"payload mass -1.0 kg < 0"),
+        ((1.0, [0, 0, 0], [-1, 0, 0, 1, 0, 1]), r"eigenvalue -1 < 0; expected positive semi-definite"),
+        ((1.0, [0, 0, 0], [0.1, 0, 0, 0.1, 0, 0.5]), r"break the triangle inequality"),
+        ((np.nan,), r"expected finite numbers"),
+        ((1.0, [0, 0]), r"centre of mass of 3"),
+    ],
+)
+def test_non_physical_payloads_are_refused_naming_the_condition(args, message):
+    with pytest.raises(InputError, match=message):
+        Payload(*args)
+    assert Payload(1.0, [0, 0, 0.1], [0.01, 0, 0, 0.01, 0, 0.005]).mass == 1.0  # positive control
+
+
+def test_tables_without_payload_support_or_a_gravity_basis_say_so(puma_table):
+    old = open_table(TEST_DATA / "tiny.csm")  # format version 1
+    with pytest.raises(InputError, match="has no gravity basis \\(format version 1\\); rebuild it"):
+        old.torque([0, 0], [0, 0], [0, 0], gravity=[0, 0, -9.81])
+    t = open_table(puma_table)
+    with pytest.raises(InputError, match="was built without payload support; rebuild it with tablegen build"):
+        t.torque(np.zeros(6), np.zeros(6), np.zeros(6), payload=Payload(1.0))
+    wall = t.torque(
+        np.zeros(6), np.zeros(6), np.zeros(6), gravity=[9.81, 0, 0]
+    )  # every new table: any gravity
+    assert np.isfinite(wall).all() and not np.allclose(wall, t.torque(np.zeros(6), np.zeros(6), np.zeros(6)))
+
+
+def test_payloads_over_the_wire_recorded_and_replayed(server_factory, puma_payload, tmp_path):
+    rec = tmp_path / "rec"
+    server = server_factory([puma_payload], record=rec)
+    t = open_table(puma_payload)
+    payload = Payload(2.5, [0.0, 0.01, 0.08], [0.004, 0.0, 0.0, 0.004, 0.0, 0.002])
+    wall = [0.0, -9.81, 0.0]
+    q = np.random.default_rng(3).uniform(-2, 2, (4, 6))
+    with Client("puma560", server.endpoint, multicast_scouting=False, timeout=10) as c:
+        np.testing.assert_array_equal(c.torque(q[0], q[0], q[0]), t.torque(q[0], q[0], q[0]))  # unchanged
+        for p, g in ((payload, None), (None, wall), (payload, wall)):
+            np.testing.assert_array_equal(
+                c.torque(q, q, q, payload=p, gravity=g), t.torque(q, q, q, payload=p, gravity=g)
+            )
+            np.testing.assert_array_equal(c.torque(q[1], q[1], q[1], payload=p, gravity=g),
+                                          t.torque(q[1], q[1], q[1], payload=p, gravity=g))  # fmt: skip
+            np.testing.assert_array_equal(
+                c.terms(q, payload=p, gravity=g).C, t.terms(q, payload=p, gravity=g).C
+            )
+    from .conftest import raw_get
+
+    bad = wire.encode_torque_request(q[:1], q[:1], q[:1]) + wire.encode_floats(
+        np.array([1, 0, 0, 0, 0.1, 0, 0, 0.1, 0, 0.5])  # principal moments 0.1, 0.1, 0.5
+    )
+    ok, body, _ = raw_get(server, "csm/puma560/torque", bad, "zenoh/serialized")
+    assert not ok and b"break the triangle inequality" in body
+    # JSON, as by hand
+    doc = {
+        "q": q[0].tolist(),
+        "qd": q[0].tolist(),
+        "qdd": q[0].tolist(),
+        "payload": payload.to_json(),
+        "gravity": wall,
+    }
+    ok, body, _ = raw_get(server, "csm/puma560/torque", json.dumps(doc))
+    assert ok, body
+    np.testing.assert_array_equal(
+        json.loads(body)["tau"], t.torque(q[0], q[0], q[0], payload=payload, gravity=wall)
+    )
+    assert server.stop() == 0
+    records = list(iter_records(recording_files([rec])[0]))
+    with_payload_records = [r for r in records if r["request"] and "payload" in r["request"]]
+    assert with_payload_records and all(
+        r["request"]["payload"] == payload.to_json() for r in with_payload_records
+    )
+    assert any(r["request"].get("gravity") == wall for r in records if r["request"])
+    report = replay([rec], t)
+    assert report.compared == len([r for r in records if r["kind"] != "info" and not r["error"]])
+    assert report.max_deviation == 0.0 and report.ok(0.0)
+
+
+def test_the_command_line_takes_a_payload_and_gravity(server_factory, puma_payload):
+    server = server_factory([puma_payload])
+    t = open_table(puma_payload)
+    args = ("--connect", server.endpoint, "--no-multicast-scouting", "--robot", "puma560", "--json")
+    pl = ["--payload-mass", "3", "--payload-com", "0", "0", "0.1", "--gravity", "0", "0", "-9.81"]
+    pl += ["--payload-inertia", "0.01", "0", "0", "0.01", "0", "0.005"]
+    r = run_cli("client", "torque", *args, "--q", "0.1", "0.2", "0.3", "0", "0", "0", *pl)
+    assert r.returncode == 0, r.stderr
+    q = np.array([0.1, 0.2, 0.3, 0, 0, 0])
+    want = t.torque(
+        q, q * 0, q * 0, payload=Payload(3, [0, 0, 0.1], [0.01, 0, 0, 0.01, 0, 0.005]), gravity=[0, 0, -9.81]
+    )
+    np.testing.assert_array_equal(json.loads(r.stdout)["tau"], want)
+    r = run_cli("client", "torque", *args, "--q", "0", "0", "0", "0", "0", "0", "--payload-mass", "-2")
+    assert r.returncode == 2 and "payload mass -2.0 kg < 0" in r.stderr
+
+
+def test_verify_payloads_from_the_command_line(puma_payload):
+    v = run_cli("tablegen", "verify", puma_payload, "--urdf", PUMA_URDF, "--payloads", "50", "--json")
+    assert v.returncode == 0, v.stderr
+    assert json.loads(v.stdout)["ok"] and max(json.loads(v.stdout)["max_abs"]) < 1e-9
+
+
+def test_combinations_are_cached_per_payload_and_gravity(puma_payload):
+    t = open_table(puma_payload)
+    p, g = Payload(1.0, [0, 0, 0.05]), [0.0, 0.0, -9.81]
+    v = t.variant(p, g)
+    assert t.variant(p, g) is v  # the same objects: no work at all
+    assert t.variant(Payload(1.0, [0, 0, 0.05]), [0.0, 0.0, -9.81]) is v  # equal values: the cached one
+    for k in range(10):
+        t.variant(Payload(1.0 + k), g)
+    assert len(t._variants) <= 8
