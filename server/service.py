@@ -33,6 +33,8 @@ _TEXT = zenoh.Encoding.TEXT_PLAIN
 BULK_BYTES = 64 * 1024
 # Large queries waiting for the bulk thread; past that, they are refused as busy.
 BULK_QUEUE = 8
+# Payload and gravity combinations whose one-state queries are answered in C.
+_OPTION_CACHE = 8
 _PRIORITY = zenoh.Priority.DATA
 _BULK_PRIORITY = zenoh.Priority.DATA_LOW
 
@@ -68,6 +70,9 @@ class _Served(NamedTuple):
     reply_head: bytes  # a one-state torque reply is these bytes, then tau
     wire: Callable[[bytes], bytes | None] | None  # one-state binary torque, all in C
     record_prefix: bytes  # a one-state torque record is these bytes, then the value of "request" and the rest
+    state_len: int  # bytes of one binary state (count and q, qd, qdd)
+    # the bytes that follow one state (payload, gravity) -> the one-state evaluator of that combination
+    options: dict
 
 
 class RobotService:
@@ -126,6 +131,8 @@ class RobotService:
             head,
             table.wire_evaluator(head) if one_state_fits else None,
             (json.dumps(constant, separators=(",", ":"))[:-1] + ',"request":').encode(),
+            1 + 24 * table.dof,
+            {},
         )
 
     def swap(self, table: Table) -> Table:
@@ -248,6 +255,14 @@ class RobotService:
                 ):
                     raw = payload.to_bytes()
                     body = st.wire(raw)  # None unless one finite, in-range state with a finite result
+                    if body is None and len(raw) > st.state_len:  # a payload or gravity seen before
+                        fn = st.options.get(raw[st.state_len :])
+                        if fn is not None and (body := fn(raw[: st.state_len])) is not None:
+                            query.reply(key, body, encoding=_BINARY)
+                            self.served += 1
+                            if submit is not None:
+                                submit((self._option_record, (st, key, raw, body, received, time_ns())))
+                            return
                 if body is None:
                     record = self._answer(st, kind, key, query, received)
                 else:
@@ -263,6 +278,13 @@ class RobotService:
                 self.recorder.submit(record)
 
         return handle_torque
+
+    def _option_record(self, st: _Served, key, raw: bytes, body: bytes, received: int, replied: int) -> dict:
+        # A one-state query with a payload or gravity, answered in C: recorded as any other, decoded here.
+        req = wire.decode_request("torque", raw, wire.SERIALIZED, st.table.dof)
+        tau = np.frombuffer(body, dtype="<f8", offset=len(st.reply_head))[None, :]
+        record = {"request": _request_doc(req), "reply": {"tau": tau}, "error": None, "encoding": "binary"}
+        return self._stamp(st, record, "torque", key, received, replied)
 
     def _fast_record(
         self, st: _Served, raw: bytes, body: bytes, received: int, replied: int
@@ -312,6 +334,17 @@ class RobotService:
                     max_reply=self.limits.max_reply,
                 )
                 body, reply_doc = self._evaluate(st, kind, req)
+                if (
+                    kind == "torque"
+                    and not req.json
+                    and not req.rigid
+                    and req.q.shape[0] == 1
+                    and (req.payload is not None or req.gravity is not None)
+                    and len(st.options) < _OPTION_CACHE
+                    and st.table.dof <= 42  # one count byte
+                ):  # the next query with these bytes after its state is answered in C
+                    variant = st.table.variant(req.payload, req.gravity)
+                    st.options[bytes(raw[st.state_len :])] = variant.wire_evaluator(st.reply_head)
                 # large replies go at a lower priority, so that Zenoh sends small ones past them
                 priority = _BULK_PRIORITY if len(body) > BULK_BYTES else _PRIORITY
                 query.reply(key, body, encoding=_JSON if req.json else _BINARY, priority=priority)

@@ -140,8 +140,9 @@ def test_payloads_over_the_wire_recorded_and_replayed(server_factory, puma_paylo
             np.testing.assert_array_equal(
                 c.torque(q, q, q, payload=p, gravity=g), t.torque(q, q, q, payload=p, gravity=g)
             )
-            np.testing.assert_array_equal(c.torque(q[1], q[1], q[1], payload=p, gravity=g),
-                                          t.torque(q[1], q[1], q[1], payload=p, gravity=g))  # fmt: skip
+            for _ in range(2):  # the second is answered in C from the combination the first one made
+                np.testing.assert_array_equal(c.torque(q[1], q[1], q[1], payload=p, gravity=g),
+                                              t.torque(q[1], q[1], q[1], payload=p, gravity=g))  # fmt: skip
             np.testing.assert_array_equal(
                 c.terms(q, payload=p, gravity=g).C, t.terms(q, payload=p, gravity=g).C
             )
