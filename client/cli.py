@@ -137,6 +137,75 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def read_measurements(path: str, names: list[str]) -> dict[str, np.ndarray]:
+    """Read a CSV of measured states and torques.
+
+    It has a header with ``q_<joint>``, ``qd_<joint>``, ``qdd_<joint>`` and ``tau_<joint>`` for every joint
+    [rad, rad/s, rad/s^2, N m, or the prismatic units], then one row a sample.
+
+    Raises:
+        CsmError: the file cannot be read, or a column is missing or not a number.
+    """
+    import csv
+
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.reader(f))
+    except OSError as e:
+        raise CsmError(f"cannot read {path!r}: {e.strerror or e}") from None
+    if len(rows) < 2:
+        raise CsmError(f"{path!r} has no samples: expected a header row, then one row a sample")
+    header = [h.strip() for h in rows[0]]
+    out = {}
+    for kind in ("q", "qd", "qdd", "tau"):
+        cols = []
+        for name in names:
+            col = f"{kind}_{name}"
+            if col not in header:
+                raise CsmError(f"{path!r} has no column {col!r}; expected q_, qd_, qdd_ and tau_ of {names}")
+            cols.append(header.index(col))
+        try:
+            out[kind] = np.array([[float(r[c]) for c in cols] for r in rows[1:]])
+        except (ValueError, IndexError) as e:
+            raise CsmError(f"{path!r}: a {kind} value is missing or not a number ({e})") from None
+    return out
+
+
+def cmd_identify(args: argparse.Namespace) -> int:
+    from .table import open_table
+
+    table = open_table(args.table)
+    data = read_measurements(args.data, [j.name for j in table.joints])
+    gravity = _floats(args.gravity) if args.gravity else None
+    est = table.identify_payload(data["q"], data["qd"], data["qdd"], data["tau"], gravity=gravity)
+    doc = {
+        "payload": est.payload.to_json() if est.payload else None,
+        "parameters": est.parameters.tolist(),
+        "residual_rms": est.residual_rms,
+        "rank": est.rank,
+        "condition": est.condition,
+        "problem": est.problem,
+        "samples": len(data["q"]),
+        "link": table.payload_link["link"],
+    }
+    if args.json:
+        print(json.dumps(doc, indent=2))
+    else:
+        print(f"{len(data['q'])} samples, payload link {doc['link']}")
+        if est.payload:
+            p = est.payload
+            print(f"  mass {p.mass:.6g} kg")
+            print(f"  centre of mass {p.com.round(6).tolist()} m, in the frame of {doc['link']}")
+            print(f"  inertia about it (Ixx Ixy Ixz Iyy Iyz Izz) {p.inertia.round(6).tolist()} kg m^2")
+        else:
+            print(f"  not a physical body: {est.problem}")
+        print(
+            f"  residual rms {est.residual_rms:.3g} N m, regressor rank {est.rank} of 10, "
+            f"condition {est.condition:.3g}"
+        )
+    return 0 if est.payload is not None and est.rank == 10 else 1
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     from .replay import replay
     from .table import open_table
@@ -205,6 +274,12 @@ def parser() -> argparse.ArgumentParser:
     i = sub.add_parser("info", help="the server's metadata for a robot")
     _add_session_args(i)
     i.set_defaults(func=cmd_info)
+    d = sub.add_parser("identify", help="the payload that explains measured torques (CSV), by least squares")
+    d.add_argument("data", help="CSV with q_<joint>, qd_<joint>, qdd_<joint>, tau_<joint> columns")
+    d.add_argument("--table", required=True, help="a table built with tablegen build --payload-link")
+    d.add_argument("--gravity", nargs=3, help="gravity vector during the measurement [m/s^2] (the table's)")
+    d.add_argument("--json", action="store_true")
+    d.set_defaults(func=cmd_identify)
     r = sub.add_parser("replay", help="re-evaluate recorded queries against a table or a live server")
     r.add_argument("logs", nargs="+", help="MCAP files or directories")
     r.add_argument("--table", help="table file to evaluate against (offline)")

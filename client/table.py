@@ -49,6 +49,7 @@ __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
     "Joint",
+    "PayloadEstimate",
     "Table",
     "TermGroup",
     "Terms",
@@ -346,6 +347,65 @@ class Table:
     def nbytes(self) -> int:
         """Size of the sampled data [bytes], unit terms included."""
         return sum(g.values.nbytes for g in self.all_groups)
+
+    def identify_payload(
+        self,
+        q: npt.ArrayLike,
+        qd: npt.ArrayLike,
+        qdd: npt.ArrayLike,
+        tau: npt.ArrayLike,
+        *,
+        gravity: npt.ArrayLike | None = None,
+    ) -> PayloadEstimate:
+        """The payload that explains measured torques best, by least squares.
+
+        The torques are linear in the payload's 10 inertial parameters: ``tau - tau_robot = Y pi``, where
+        the columns of ``Y`` are the table's unit payload terms at each state.
+
+        Args:
+            q: joint positions [rad or m], shape ``(B, n)``.
+            qd: joint velocities [rad/s or m/s], shape ``(B, n)``.
+            qdd: joint accelerations [rad/s^2 or m/s^2], shape ``(B, n)``.
+            tau: measured joint torques [N m or N], shape ``(B, n)``, friction included as the table has it.
+            gravity: gravity vector in the base frame [m/s^2] during the measurement, or ``None`` for the
+                table's.
+
+        Returns:
+            :class:`PayloadEstimate`.
+
+        Raises:
+            InputError: the table has no payload link, or the arrays are malformed.
+        """
+        if self.payload_link is None:
+            raise InputError(
+                f"table {self.checksum[:19]}… of {self.robot!r} was built without payload support; "
+                "rebuild it with tablegen build --payload-link"
+            )
+        qa, qda, qdda, _ = as_batch(q, qd, qdd, self.dof, self._names)
+        measured, _ = as_states("tau", tau, self.dof, self._names)
+        if measured.shape != qa.shape:
+            raise InputError(f"tau has shape {measured.shape}, expected {qa.shape} like q")
+        g = None if gravity is None else np.asarray(gravity, dtype=np.float64)
+        residual = measured - self.torque(qa, qda, qdda, gravity=g)
+        columns = []
+        for p in range(10):  # the torque of each unit inertial parameter of the payload's body
+            unit = Table(
+                self.path,
+                self.meta,
+                _combine(self.all_groups, np.eye(10)[p], g, self.gravity, robot=False),
+                False,
+            )
+            t = unit.terms(qa)
+            tau_p = t.G + np.einsum("bij,bj->bi", t.J, qdda) + np.einsum("bj,bijk,bk->bi", qda, t.C, qda)
+            columns.append(tau_p.ravel())
+        y = np.stack(columns, axis=1)
+        pi, _, rank, sv = np.linalg.lstsq(y, residual.ravel(), rcond=None)
+        rms = float(np.sqrt(np.mean((y @ pi - residual.ravel()) ** 2)))
+        cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+        place = self.payload_link["placement"]
+        return _estimate(
+            pi, np.array(place["rotation"]), np.array(place["translation"]), rms, int(rank), cond
+        )
 
     def variant(self, payload: Payload | None = None, gravity: npt.ArrayLike | None = None) -> Table:
         """This table with a payload and a gravity vector combined into its terms, exactly.
@@ -749,7 +809,11 @@ def _check_finite(name: str, a: np.ndarray) -> None:
 
 
 def _combine(
-    groups: tuple[TermGroup, ...], pi: np.ndarray | None, g: np.ndarray | None, table_gravity: np.ndarray
+    groups: tuple[TermGroup, ...],
+    pi: np.ndarray | None,
+    g: np.ndarray | None,
+    table_gravity: np.ndarray,
+    robot: bool = True,
 ) -> tuple[TermGroup, ...]:
     """The robot's terms with a payload's inertial parameters ``pi`` and a gravity vector ``g`` combined in.
 
@@ -762,7 +826,9 @@ def _combine(
     weighted = []
     for grp in groups:
         p, k = grp.factor
-        if p is None and k is None:
+        if p is None and not robot:  # the payload's part alone
+            w = 0.0
+        elif p is None and k is None:
             w = 1.0 if (grp.quantity != "G" or g is None) else 0.0
         elif p is None:
             w = 0.0 if g is None else float(g[k])
@@ -795,3 +861,44 @@ def _combine(
         name = f"{quantity}." + ("-".join(map(str, joints)) or "const")
         out.append(TermGroup(quantity, np.array([e for e, _ in items], dtype=np.int64), axes, name, values))
     return tuple(out)
+
+
+class PayloadEstimate(NamedTuple):
+    """A payload identified from measured torques.
+
+    Attributes:
+        payload: the payload, in the payload link's frame, or ``None`` when the estimate is not a physical
+            body (see ``problem``).
+        parameters: the 10 inertial parameters in the frame of the joint that carries the link,
+            ``[m, m cx, m cy, m cz, Ixx, Ixy, Iyy, Ixz, Iyz, Izz]`` (inertia about the joint frame's origin).
+        residual_rms: root mean square of the torques the estimate leaves unexplained [N m or N].
+        rank: rank of the regressor; 10 when the states excite every parameter.
+        condition: condition number of the regressor (large: poor excitation).
+        problem: why the estimate is not a physical body, or ``""``.
+    """
+
+    payload: Payload | None
+    parameters: np.ndarray
+    residual_rms: float
+    rank: int
+    condition: float
+    problem: str
+
+
+def _estimate(pi, rotation, translation, rms: float, rank: int, cond: float) -> PayloadEstimate:
+    m = float(pi[0])
+    problem = ""
+    payload = None
+    if m <= 0:
+        problem = f"mass {m:.6g} kg <= 0"
+    else:
+        c = pi[1:4] / m
+        i_o = np.array([[pi[4], pi[5], pi[7]], [pi[5], pi[6], pi[8]], [pi[7], pi[8], pi[9]]])
+        i_c = i_o - m * (float(c @ c) * np.eye(3) - np.outer(c, c))
+        com = rotation.T @ (c - translation)
+        i_link = rotation.T @ i_c @ rotation
+        try:
+            payload = Payload(m, com, i_link[[0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]])
+        except InputError as e:
+            problem = str(e)
+    return PayloadEstimate(payload, pi, rms, rank, cond, problem)

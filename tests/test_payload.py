@@ -210,3 +210,48 @@ def test_combinations_are_cached_per_payload_and_gravity(puma_payload):
     for k in range(10):
         t.variant(Payload(1.0 + k), g)
     assert len(t._variants) <= 8
+
+
+def synthesized(robot, t, payload, states: int, noise: float, seed: int):
+    """Torques of the robot holding ``payload``, from Pinocchio, with Gaussian noise [N m]."""
+    q, qd, qdd = random_states(t, states, seed=seed)
+    m = with_payload(robot, t.payload_link["link"], payload, t.gravity)
+    d = m.createData()
+    tau = np.stack(
+        [pin.rnea(m, d, q[i], qd[i], qdd[i]) + robot.drives.friction(qd[i]) for i in range(states)]
+    )
+    return q, qd, qdd, tau + np.random.default_rng(seed).normal(0.0, noise, tau.shape)
+
+
+def test_identify_recovers_a_payload_from_noisy_torques(puma_payload, puma_robot):
+    t = open_table(puma_payload)
+    truth = Payload(2.5, [0.02, -0.01, 0.08], [0.004, 0.0005, 0.0, 0.005, 0.0, 0.003])
+    exact = t.identify_payload(*synthesized(puma_robot, t, truth, 200, 0.0, 1))
+    assert exact.rank == 10 and exact.residual_rms < 1e-10 and exact.problem == ""
+    np.testing.assert_allclose(exact.payload.to_vector(), truth.to_vector(), atol=1e-9)
+    est = t.identify_payload(*synthesized(puma_robot, t, truth, 400, 0.5, 2))  # 0.5 N m of noise
+    mass, com = est.parameters[0], est.parameters[1:4] / est.parameters[0]  # tool0 is joint_6's frame
+    assert abs(mass - truth.mass) < 0.02 and np.abs(com - truth.com).max() < 0.003, (mass, com, est.problem)
+    assert 0.4 < est.residual_rms < 0.6  # the noise is what is left
+    # a robot holding nothing: mass near zero, and reported as not a physical body when it comes out negative
+    none = t.identify_payload(*synthesized(puma_robot, t, Payload(0.0), 200, 0.0, 3))
+    assert abs(none.parameters[0]) < 1e-9
+
+
+def test_identify_from_the_command_line(puma_payload, puma_robot, tmp_path):
+    t = open_table(puma_payload)
+    held = Payload(1.2, [0.0, 0.0, 0.05], [0.002, 0, 0, 0.002, 0, 0.001])
+    q, qd, qdd, tau = synthesized(puma_robot, t, held, 150, 0.01, 4)
+    names = [j.name for j in t.joints]
+    header = [f"{k}_{n}" for k in ("q", "qd", "qdd", "tau") for n in names]
+    rows = np.hstack([q, qd, qdd, tau])
+    (tmp_path / "m.csv").write_text(
+        ",".join(header) + "\n" + "\n".join(",".join(map(repr, r.tolist())) for r in rows)
+    )
+    r = run_cli("client", "identify", tmp_path / "m.csv", "--table", puma_payload, "--json")
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert abs(doc["payload"]["mass"] - 1.2) < 0.01 and doc["rank"] == 10 and doc["samples"] == 150
+    (tmp_path / "bad.csv").write_text("q_joint_1\n0.1\n")
+    r = run_cli("client", "identify", tmp_path / "bad.csv", "--table", puma_payload)
+    assert r.returncode == 2 and "has no column 'q_joint_2'" in r.stderr
