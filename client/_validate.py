@@ -200,7 +200,10 @@ def validate_header(where: str, meta: Any, index: Any, data_size: int) -> None:
         place = f.get(payload, "placement", "payload")
         rot = f.list_(f.get(place, "rotation", "payload.placement"), "payload.placement.rotation", 3)
         r = [
-            [f.real(x, f"payload.placement.rotation[{i}][{j}]") for j, x in enumerate(f.list_(row, "row", 3))]
+            [
+                f.real(x, f"payload.placement.rotation[{i}][{j}]")
+                for j, x in enumerate(f.list_(row, f"payload.placement.rotation[{i}]", 3))
+            ]
             for i, row in enumerate(rot)
         ]
         if any(

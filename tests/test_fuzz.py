@@ -4,7 +4,8 @@ An attacker can recompute the checksum (its algorithm is documented), so every m
 one. Each mutant must either be refused at open with a table error, or evaluate, in the compiled evaluator
 and in the numpy reference alike, to the same finite values, or to the same error.
 
-``CSM_FUZZ_MUTANTS`` sets the number of mutants per source table (default 3400, three sources: over 10,000),
+``CSM_FUZZ_MUTANTS`` sets the number of mutants per source table (default 3400 for each of three sources, a
+sixth of that for a table with payload terms: over 10,000 in all),
 ``CSM_FUZZ_SEED`` the seed (default 1000), to explore further.
 """
 
@@ -20,7 +21,7 @@ import struct
 import numpy as np
 import pytest
 
-from client import CsmError, InputError, TableError, open_table, wire
+from client import CsmError, InputError, Payload, TableError, open_table, wire
 from tablegen import build_table, load_urdf
 
 from .conftest import TEST_DATA, run_cli
@@ -159,6 +160,7 @@ def evaluations(t, q, qd, qdd) -> list:
         outcome(lambda: t.terms(q).J),
         outcome(lambda: t.terms(q[:3]).C),
         outcome(lambda: t.torque(q, qd, qdd, gravity=[1.0, -2.0, -9.0])),  # the unit gravity terms combined
+        outcome(lambda: t.torque(q, qd, qdd, payload=HELD)),  # and the unit payload terms
     ]
 
 
@@ -181,10 +183,16 @@ def sources(tmp_path_factory):
         p = d / f"grid-{dtype}.csm"
         build_table(robot, p, mode="grid", points=4, dtype=dtype, workers=1, verify_samples=10, tolerance=1e3)
         out.append(p.read_bytes())
+    p = d / "payload.csm"  # format version 2 with payload terms
+    build_table(robot, p, workers=1, verify_samples=10, payload_link="auto", verify_payloads=2)
+    out.append(p.read_bytes())
     return out
 
 
-@pytest.mark.parametrize("source", [0, 1, 2], ids=["exact", "grid-f64", "grid-f32"])
+HELD = Payload(1.5, [0.01, 0.0, 0.02], [0.002, 0.0, 0.0, 0.003, 0.0, 0.002])
+
+
+@pytest.mark.parametrize("source", [0, 1, 2, 3], ids=["exact", "grid-f64", "grid-f32", "exact-payload"])
 def test_mutants_are_refused_or_evaluate_like_the_reference(sources, source, tmp_path):
     index, meta, data = split(sources[source])
     rng = random.Random(SEED + source)
@@ -192,7 +200,8 @@ def test_mutants_are_refused_or_evaluate_like_the_reference(sources, source, tmp
     path = tmp_path / "mutant.csm"
     refused = opened = 0
     reasons: dict[str, int] = {}
-    for i in range(MUTANTS):
+    mutants = MUTANTS if source < 3 else MUTANTS // 6  # each payload mutant combines its terms twice
+    for i in range(mutants):
         mi, mm, md, pad = mutate(rng, index, meta, data)
         try:
             raw = assemble(mi, mm, md, pad)
@@ -217,8 +226,8 @@ def test_mutants_are_refused_or_evaluate_like_the_reference(sources, source, tmp
         for got, want in zip(evaluations(table, *s), evaluations(ref, *s), strict=True):
             assert agree(got, want, scale), f"mutant {i}: compiled {got} vs numpy {want}"
     top = sorted(reasons.items(), key=lambda kv: -kv[1])[:8]
-    print(f"\nsource {source}: {MUTANTS} mutants, {refused} refused, {opened} opened; refused by {top}")
-    assert refused > MUTANTS // 4 and opened > MUTANTS // 20  # the mutator reaches both outcomes
+    print(f"\nsource {source}: {mutants} mutants, {refused} refused, {opened} opened; refused by {top}")
+    assert refused > mutants // 4 and opened > mutants // 20  # the mutator reaches both outcomes
 
 
 def test_refusals_name_the_field(tmp_path):

@@ -63,7 +63,21 @@ def test_json_requests_single_and_batch():
             "",
             r"5 float64 values, expected a positive multiple of 6",
         ),
-        ("torque", wire.encode_floats(np.zeros(6)) + b"x", "", "1 bytes after the float64 sequence"),
+        ("torque", wire.encode_floats(np.zeros(6)) + b"x", "", "sequence says 120 float64 values"),
+        (
+            "torque",
+            wire.encode_floats(np.zeros(6)) + wire.encode_floats(np.zeros(1)),
+            "",
+            "expected 10 for a payload",
+        ),
+        (
+            "torque",
+            wire.encode_floats(np.zeros(6))
+            + wire.encode_floats(np.zeros(10))
+            + wire.encode_floats(np.zeros(2)),
+            "",
+            r"gravity is \[0.0, 0.0\], expected 3 finite values",
+        ),
         ("terms", wire.encode_floats(np.array([1.0, np.nan])), "", r"q\[0\]\[1\] is nan"),
         ("torque", wire.encode_floats(np.array([0, 0, np.inf, 0, 0, 0])), "", r"qd\[0\]\[0\] is inf"),
         ("torque", b"\xff\xff\xff\xff\xff\xff\xff\xff\xff\xff", "", "length prefix"),
