@@ -297,7 +297,7 @@ class Table:
         self.groups = tuple(g for g in groups if g.factor == (None, None))
         self.gravity = np.array(meta.get("gravity", (0.0, 0.0, -9.81)), dtype=np.float64)
         #: Whether any gravity vector can be given (the table holds G per unit gravity vector).
-        self.gravity_basis = any(g.factor[1] is not None for g in groups) or bool(meta.get("gravity_basis"))
+        self.gravity_basis = any(g.factor[0] is None and g.factor[1] is not None for g in groups)
         #: Where a payload can be fixed, ``{"link", "joint", "joint_name", "placement"}``, or ``None``.
         self.payload_link: dict | None = meta.get("payload") or None
         self._variants: OrderedDict = OrderedDict()
@@ -436,9 +436,10 @@ class Table:
             if g.shape != (3,) or not np.isfinite(g).all():
                 raise InputError(f"gravity {np.asarray(gravity).tolist()} must be 3 finite numbers [m/s^2]")
             if not self.gravity_basis:
+                how = "format version 1" if self.meta.get("version") == 1 else "built without --gravity-basis"
                 raise InputError(
-                    f"table {self.checksum[:19]}… of {self.robot!r} has no gravity basis (format version "
-                    f"{self.meta.get('version')}); rebuild it to give a gravity vector"
+                    f"table {self.checksum[:19]}… of {self.robot!r} has no gravity basis ({how}); rebuild it "
+                    "to give a gravity vector"
                 )
         pi = None
         if payload is not None:

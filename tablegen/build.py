@@ -195,6 +195,7 @@ def build_table(
     command: str = "",
     payload_link: str | None = None,
     verify_payloads: int = 100,
+    gravity_basis: bool | None = None,
 ) -> BuildReport:
     """Build a table for ``robot`` and write it to ``out``.
 
@@ -221,6 +222,8 @@ def build_table(
             that moves with the last joint; ``None`` builds no payload support (the table stays as small as
             without it). Every table accepts a gravity vector.
         verify_payloads: with a payload link, random payloads and gravity vectors checked before writing.
+        gravity_basis: hold G per unit gravity vector, so that any gravity vector can be given at run time
+            (``None``: in exact mode, where it adds about a tenth; a grid table would gain an axis).
 
     Raises:
         BuildError: invalid option.
@@ -245,8 +248,11 @@ def build_table(
     # The robot's own terms, then the unit terms that combine at run time: G per unit gravity vector (any
     # mounting), and with a payload link, J and C per unit inertial parameter of the body that carries it
     # and G per unit mass moment and gravity direction.
+    if gravity_basis is None:
+        gravity_basis = mode == "exact"
     variants = [({}, robot, ("G", "J", "C"))]
-    variants += [({"gravity": k}, _variant(robot, gravity=k), ("G",)) for k in range(3)]
+    if gravity_basis:
+        variants += [({"gravity": k}, _variant(robot, gravity=k), ("G",)) for k in range(3)]
     if payload_info is not None:
         body = payload_info["body"]
         variants += [({"payload": p}, _variant(robot, body=body, unit=p), ("J", "C")) for p in range(10)]
@@ -308,7 +314,7 @@ def build_table(
         "dtype": dtype,
         "mode": mode,
         "terms": terms,
-        "gravity_basis": True,
+        "gravity_basis": bool(gravity_basis),
         "payload": None if payload_info is None else {k: v for k, v in payload_info.items() if k != "body"},
         "tolerance": {"relative": tol, "absolute": (tol * effort).tolist()},
         "drives": robot.drives.to_json([j.name for j in robot.joints]),
@@ -329,7 +335,7 @@ def build_table(
     }
     check = verify_table(Table.from_arrays(meta, tensors), robot, samples=verify_samples, seed=seed)
     meta["verification"] = check.to_json()
-    if verify_payloads > 0:  # payloads (with a payload link) and gravity vectors, against Pinocchio
+    if verify_payloads > 0 and (payload_info or gravity_basis):  # payloads and gravity, against Pinocchio
         combined = verify_payloads_of(
             Table.from_arrays(meta, tensors), robot, samples=verify_payloads, seed=seed
         )

@@ -72,6 +72,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         command=" ".join(shlex.quote(a) for a in ["python", "-m", "tablegen", *sys.argv[1:]]),
         payload_link=args.payload_link,
         verify_payloads=args.verify_payloads,
+        gravity_basis=args.gravity_basis,
     )
     t = open_table(rep.path)
     print(f"wrote {rep.path} for {robot.name!r} ({robot.dof} joints, {args.mode} mode)")
@@ -296,6 +297,12 @@ def parser() -> argparse.ArgumentParser:
     )
     b.add_argument(
         "--verify-payloads", type=int, default=100, help="random payloads and gravity vectors checked (100)"
+    )
+    b.add_argument(
+        "--gravity-basis",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="accept any gravity vector at run time (default: in exact mode; a grid table gains an axis)",
     )
     b.add_argument(
         "--allow-nonphysical",

@@ -194,9 +194,9 @@ def verify_payloads(
     err = np.empty((samples, table.dof))
     for s in range(samples):
         payload = random_payload(rng) if link else None
-        gravity = random_gravity(rng)
+        gravity = random_gravity(rng) if table.gravity_basis else None
         tau = table.torque(q[s], qd[s], qdd[s], payload=payload, gravity=gravity)
-        m = with_payload(robot, link, payload, gravity)
+        m = with_payload(robot, link, payload, table.gravity if gravity is None else gravity)
         ref = pin.rnea(m, m.createData(), robot.pin_q(q[s]), qd[s], qdd[s]) + robot.drives.friction(qd[s])
         err[s] = np.abs(tau - ref)
     effort = np.array([max(1.0, j.effort) for j in table.joints])

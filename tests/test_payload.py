@@ -255,3 +255,18 @@ def test_identify_from_the_command_line(puma_payload, puma_robot, tmp_path):
     (tmp_path / "bad.csv").write_text("q_joint_1\n0.1\n")
     r = run_cli("client", "identify", tmp_path / "bad.csv", "--table", puma_payload)
     assert r.returncode == 2 and "has no column 'q_joint_2'" in r.stderr
+
+
+def test_grid_tables_take_a_gravity_vector_only_when_built_for_it(tmp_path):
+    robot = load_urdf(TEST_DATA / "tiny.urdf")
+    plain, based = tmp_path / "g.csm", tmp_path / "gb.csm"
+    build_table(robot, plain, mode="grid", points=5, workers=1, verify_samples=10, tolerance=1e3)
+    build_table(
+        robot, based, mode="grid", points=5, workers=1, verify_samples=10, tolerance=1e3, gravity_basis=True
+    )
+    q = [0.3, 0.1]
+    with pytest.raises(InputError, match=r"has no gravity basis \(built without --gravity-basis\)"):
+        open_table(plain).torque(q, q, q, gravity=[9.81, 0, 0])
+    t = open_table(based)
+    np.testing.assert_allclose(t.torque(q, q, q, gravity=t.gravity), t.torque(q, q, q), atol=1e-12)
+    assert open_table(based).nbytes > open_table(plain).nbytes
