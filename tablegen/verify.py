@@ -173,12 +173,18 @@ def with_payload(robot: RobotModel, link: str, payload: Payload | None, gravity:
 
 
 def verify_payloads(
-    table: Table, robot: RobotModel, samples: int = 100, seed: int = 0, qdd_max: float = DEFAULT_QDD_MAX
+    table: Table,
+    robot: RobotModel,
+    samples: int = 100,
+    seed: int = 0,
+    qdd_max: float = DEFAULT_QDD_MAX,
+    per_payload: int = 10,
 ) -> VerifyResult:
     """Compare ``table.torque`` with a payload and a gravity vector against Pinocchio, drives included.
 
-    Each random state gets its own random payload (when the table has a payload link) and gravity vector;
-    the reference adds the payload's inertia to the body that carries the link and sets the model's gravity.
+    Every ``per_payload`` random states share a random payload (when the table has a payload link) and
+    gravity vector (when it has a gravity basis); the reference adds the payload's inertia to the body that
+    carries the link and sets the model's gravity.
 
     Raises:
         VerificationError: the model's joints are not the table's.
@@ -192,13 +198,16 @@ def verify_payloads(
     q, qd, qdd = random_states(table, samples, seed, qdd_max)
     link = table.payload_link["link"] if table.payload_link else None
     err = np.empty((samples, table.dof))
-    for s in range(samples):
+    for s0 in range(0, samples, per_payload):
         payload = random_payload(rng) if link else None
         gravity = random_gravity(rng) if table.gravity_basis else None
-        tau = table.torque(q[s], qd[s], qdd[s], payload=payload, gravity=gravity)
+        sl = slice(s0, min(samples, s0 + per_payload))
+        tau = table.torque(q[sl], qd[sl], qdd[sl], payload=payload, gravity=gravity)
         m = with_payload(robot, link, payload, table.gravity if gravity is None else gravity)
-        ref = pin.rnea(m, m.createData(), robot.pin_q(q[s]), qd[s], qdd[s]) + robot.drives.friction(qd[s])
-        err[s] = np.abs(tau - ref)
+        d = m.createData()
+        for k, s in enumerate(range(sl.start, sl.stop)):
+            ref = pin.rnea(m, d, robot.pin_q(q[s]), qd[s], qdd[s]) + robot.drives.friction(qd[s])
+            err[s] = np.abs(tau[k] - ref)
     effort = np.array([max(1.0, j.effort) for j in table.joints])
     mx = err.max(axis=0)
     return VerifyResult(
