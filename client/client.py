@@ -171,7 +171,10 @@ class Client:
                     ok = reply.ok
                     if ok is not None:
                         return ok.payload.to_bytes()
-                    raise RemoteError(reply.err.payload.to_string())
+                    message = reply.err.payload.to_string()
+                    if message.startswith("csm "):  # the server's answer: never retried
+                        raise RemoteError(message)
+                    break  # Zenoh's own error (a router whose route timed out): as no reply, retried
             except zenoh.ZError as e:
                 raise ServiceError(f"query csm/{self.robot}/{kind} failed: {e}") from e
             if attempt < self.retries:
@@ -240,7 +243,10 @@ class Client:
                 for reply in self._torque_querier.get(payload=message, encoding=_BINARY):
                     ok = reply.ok
                     if ok is None:
-                        raise RemoteError(reply.err.payload.to_string())
+                        text = reply.err.payload.to_string()
+                        if text.startswith("csm "):
+                            raise RemoteError(text)
+                        break  # Zenoh's own error, as no reply: the general path retries
                     body = ok.payload.to_bytes()
                     tau = reply_tau(body, self._reply_head, self.dof)
                     return _F8_FROM(tau) if tau is not None else self._torque_reply(body, 1)
