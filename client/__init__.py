@@ -26,7 +26,17 @@ from .errors import (
 from .interpolation import RULES, Axis
 from .payload import Payload
 from .replay import RecordingFile, ReplayReport, iter_records, replay
-from .table import FORMAT, FORMAT_VERSION, Joint, Table, TermGroup, Terms, open_table, write_table
+from .table import (
+    FORMAT,
+    FORMAT_VERSION,
+    Joint,
+    PayloadEstimate,
+    Table,
+    TermGroup,
+    Terms,
+    open_table,
+    write_table,
+)
 
 __all__ = [
     "COMPACT_RUNTIME",
@@ -43,6 +53,7 @@ __all__ = [
     "InputError",
     "Joint",
     "Payload",
+    "PayloadEstimate",
     "QueryTimeoutError",
     "RangeError",
     "RecordingError",

@@ -17,7 +17,7 @@ from ._states import as_batch, as_states, stacked_states
 from .config import zenoh_config
 from .drives import Drives
 from .errors import ChecksumMismatchError, InputError, QueryTimeoutError, RemoteError, ServiceError
-from .payload import Payload
+from .payload import Payload, as_gravity
 from .table import Terms
 
 __all__ = ["Client"]
@@ -321,12 +321,7 @@ class Client:
             return last[2]
         if payload is not None and not isinstance(payload, Payload):
             raise InputError(f"payload must be a client.Payload, got {type(payload).__name__}")
-        g = None
-        if gravity is not None:
-            g = np.array(gravity, dtype=np.float64)
-            if g.shape != (3,) or not np.isfinite(g).all():
-                raise InputError(f"gravity {np.asarray(gravity).tolist()} must be 3 finite numbers [m/s^2]")
-        out = wire.encode_options(payload, g)
+        out = wire.encode_options(payload, None if gravity is None else as_gravity(gravity))
         self._last_options = (payload, gravity, out)
         return out
 

@@ -14,7 +14,7 @@ import numpy.typing as npt
 
 from .errors import InputError
 
-__all__ = ["Payload", "inertial_parameters"]
+__all__ = ["Payload", "as_gravity", "inertial_parameters"]
 
 # Relative slack of the physical-consistency checks: round-off, not a real violation.
 _SLACK = 1e-12
@@ -131,3 +131,14 @@ def inertial_parameters(payload: Payload, rotation: np.ndarray, translation: np.
     return np.array(
         [m, *(m * c), i_o[0, 0], i_o[0, 1], i_o[1, 1], i_o[0, 2], i_o[1, 2], i_o[2, 2]], dtype=np.float64
     )
+
+
+def as_gravity(gravity: npt.ArrayLike) -> np.ndarray:
+    """``gravity`` as 3 finite float64 values [m/s^2], or :class:`InputError` saying what it was."""
+    try:
+        g = np.array(gravity, dtype=np.float64)
+    except (TypeError, ValueError):
+        g = np.zeros(0)
+    if g.shape != (3,) or not np.isfinite(g).all():
+        raise InputError(f"gravity {np.asarray(gravity).tolist()} must be 3 finite numbers [m/s^2]")
+    return g

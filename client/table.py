@@ -43,7 +43,7 @@ from .errors import (
     TableVersionError,
 )
 from .interpolation import _RANGE_SLACK, Axis, evaluate_group
-from .payload import Payload, inertial_parameters
+from .payload import Payload, as_gravity, inertial_parameters
 
 __all__ = [
     "FORMAT",
@@ -432,9 +432,7 @@ class Table:
             return last
         g = None
         if gravity is not None:
-            g = np.array(gravity, dtype=np.float64)
-            if g.shape != (3,) or not np.isfinite(g).all():
-                raise InputError(f"gravity {np.asarray(gravity).tolist()} must be 3 finite numbers [m/s^2]")
+            g = as_gravity(gravity)
             if not self.gravity_basis:
                 how = "format version 1" if self.meta.get("version") == 1 else "built without --gravity-basis"
                 raise InputError(

@@ -69,6 +69,14 @@ class VerifyResult(NamedTuple):
         }
 
 
+def _check_joints(table: Table, robot: RobotModel) -> None:
+    names = [j.name for j in robot.joints]
+    if names != [j.name for j in table.joints]:
+        raise VerificationError(
+            f"model joints {names} differ from table joints {[j.name for j in table.joints]}"
+        )
+
+
 def random_states(table: Table, samples: int, seed: int = 0, qdd_max: float = DEFAULT_QDD_MAX):
     """Seeded random states within the table's range.
 
@@ -132,11 +140,7 @@ def torque_errors(
     Raises:
         VerificationError: the model's joints are not the table's.
     """
-    names = [j.name for j in robot.joints]
-    if names != [j.name for j in table.joints]:
-        raise VerificationError(
-            f"model joints {names} differ from table joints {[j.name for j in table.joints]}"
-        )
+    _check_joints(table, robot)
     q, qd, qdd = random_states(table, samples, seed, qdd_max)
     tau = table.torque(q, qd, qdd, rigid=rigid)
     data = robot.model.createData()
@@ -189,11 +193,7 @@ def verify_payloads(
     Raises:
         VerificationError: the model's joints are not the table's.
     """
-    names = [j.name for j in robot.joints]
-    if names != [j.name for j in table.joints]:
-        raise VerificationError(
-            f"model joints {names} differ from table joints {[j.name for j in table.joints]}"
-        )
+    _check_joints(table, robot)
     rng = np.random.default_rng(seed + 1)
     q, qd, qdd = random_states(table, samples, seed, qdd_max)
     link = table.payload_link["link"] if table.payload_link else None
