@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
         t2 = time.perf_counter()
         t = open_table(withp)
         heavy = dataclasses.replace(
-            robot, model=with_payload(robot, t.payload_link["link"], payload, t.gravity)
+            robot, model=with_payload(robot, t.payload_link["link"], payload, t.gravity_vector)
         )
         build_table(heavy, rebuilt, verify_samples=100, verify_payloads=0)
         base, rb = open_table(plain), open_table(rebuilt)

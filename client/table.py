@@ -295,12 +295,14 @@ class Table:
         self.all_groups = groups
         #: The robot's own terms: what is evaluated without a payload or gravity vector.
         self.groups = tuple(g for g in groups if g.factor == (None, None))
-        self.gravity = np.array(meta.get("gravity", (0.0, 0.0, -9.81)), dtype=np.float64)
+        #: The gravity vector the table was built for [m/s^2], in the base frame.
+        self.gravity_vector = np.array(meta.get("gravity", (0.0, 0.0, -9.81)), dtype=np.float64)
         #: Whether any gravity vector can be given (the table holds G per unit gravity vector).
         self.gravity_basis = any(g.factor[0] is None and g.factor[1] is not None for g in groups)
         #: Where a payload can be fixed, ``{"link", "joint", "joint_name", "placement"}``, or ``None``.
         self.payload_link: dict | None = meta.get("payload") or None
         self._variants: OrderedDict = OrderedDict()
+        self._quantity_tables: dict[str, Table] = {}
         self._last_variant: tuple = (None, None, self)
         groups = self.groups
         n = self.dof
@@ -392,7 +394,7 @@ class Table:
             unit = Table(
                 self.path,
                 self.meta,
-                _combine(self.all_groups, np.eye(10)[p], g, self.gravity, robot=False),
+                _combine(self.all_groups, np.eye(10)[p], g, self.gravity_vector, robot=False),
                 False,
             )
             t = unit.terms(qa)
@@ -454,7 +456,7 @@ class Table:
         variant = self._variants.get(key)
         if variant is None:
             variant = Table(
-                self.path, self.meta, _combine(self.all_groups, pi, g, self.gravity), self._compiled
+                self.path, self.meta, _combine(self.all_groups, pi, g, self.gravity_vector), self._compiled
             )
             variant.domain, variant._domain_bounds = self.domain, self._domain_bounds
             self._variants[key] = variant
@@ -577,6 +579,121 @@ class Table:
                 tau += self.drives.friction(qda)
         _check_finite("tau", tau)
         return tau[0] if single else tau
+
+    def _only(self, quantity: str) -> Table:
+        """This table with the groups of one quantity alone: evaluating it costs only what they do."""
+        sub = self._quantity_tables.get(quantity)
+        if sub is None:
+            groups = tuple(g for g in self.groups if g.quantity == quantity)
+            sub = Table(self.path, self.meta, groups, self._compiled)
+            sub.domain, sub._domain_bounds = self.domain, self._domain_bounds
+            self._quantity_tables[quantity] = sub
+        return sub
+
+    def inertia(
+        self, q: npt.ArrayLike, *, payload: Payload | None = None, gravity: npt.ArrayLike | None = None
+    ) -> np.ndarray:
+        """The joint-space mass matrix J, rotor inertia included [kg m^2], ``(n, n)`` or ``(B, n, n)``.
+
+        Args:
+            q: joint positions [rad or m], shape ``(n,)`` or ``(B, n)``.
+            payload: a rigid body fixed to the payload link, or ``None``.
+            gravity: accepted for symmetry with the other quantities; J does not depend on it.
+        """
+        return self.variant(payload, None)._only("J").terms(q).J
+
+    def gravity(
+        self, q: npt.ArrayLike, *, payload: Payload | None = None, gravity: npt.ArrayLike | None = None
+    ) -> np.ndarray:
+        """The gravity torque G [N m or N], ``(n,)`` or ``(B, n)``; only G's terms are evaluated.
+
+        Args:
+            q: joint positions [rad or m], shape ``(n,)`` or ``(B, n)``.
+            payload: a rigid body fixed to the payload link, or ``None``.
+            gravity: gravity vector in the base frame [m/s^2], or ``None`` for the table's.
+        """
+        return self.variant(payload, gravity)._only("G").terms(q).G
+
+    def coriolis(
+        self,
+        q: npt.ArrayLike,
+        qd: npt.ArrayLike,
+        *,
+        payload: Payload | None = None,
+        gravity: npt.ArrayLike | None = None,
+    ) -> np.ndarray:
+        """The velocity torque ``h = [qd^T C_i(q) qd]_i`` [N m or N], the shape of ``q``.
+
+        Args:
+            q: joint positions [rad or m], shape ``(n,)`` or ``(B, n)``.
+            qd: joint velocities [rad/s or m/s], same shape.
+            payload: a rigid body fixed to the payload link, or ``None``.
+            gravity: accepted for symmetry; h does not depend on it.
+        """
+        qa, single = as_states("q", q, self.dof, self._names)
+        qda, _ = as_states("qd", qd, self.dof, self._names)
+        if qa.shape != qda.shape:
+            raise InputError(f"q and qd shapes differ: {np.shape(q)}, {np.shape(qd)}")
+        c = self.variant(payload, None)._only("C").terms(qa).C
+        with np.errstate(over="ignore", invalid="ignore"):
+            h = np.einsum("bj,bijk,bk->bi", qda, c, qda)
+        _check_finite("h", h)
+        return h[0] if single else h
+
+    def friction(self, qd: npt.ArrayLike) -> np.ndarray:
+        """The drives' friction torque at velocities ``qd`` [rad/s or m/s]: [N m or N], shaped as ``qd``."""
+        qda, single = as_states("qd", qd, self.dof, self._names)
+        f = self.drives.friction(qda)
+        return f[0] if single else f
+
+    def accel(
+        self,
+        q: npt.ArrayLike,
+        qd: npt.ArrayLike,
+        tau: npt.ArrayLike,
+        *,
+        rigid: bool = False,
+        payload: Payload | None = None,
+        gravity: npt.ArrayLike | None = None,
+    ) -> np.ndarray:
+        """Forward dynamics ``qdd = J^-1 (tau - G - h - friction)``, J factored by Cholesky.
+
+        Args:
+            q: joint positions [rad or m], shape ``(n,)`` or ``(B, n)``.
+            qd: joint velocities [rad/s or m/s], same shape.
+            tau: joint torques [N m or N], same shape.
+            rigid: the rigid body alone: no rotor inertia in J, no friction.
+            payload: a rigid body fixed to the payload link, or ``None``.
+            gravity: gravity vector in the base frame [m/s^2], or ``None`` for the table's.
+
+        Returns:
+            qdd: joint accelerations [rad/s^2 or m/s^2], the shape of ``q``.
+
+        Raises:
+            InputError: a state whose mass matrix is not positive definite (no acceleration exists there),
+                or a malformed state.
+        """
+        qa, qda, taua, single = as_batch(q, qd, tau, self.dof, self._names)
+        g, j, c, _ = self.variant(payload, gravity).terms(qa)
+        with np.errstate(over="ignore", invalid="ignore"):
+            rest = taua - g - np.einsum("bj,bijk,bk->bi", qda, c, qda)
+            if rigid:
+                j = j - np.einsum("i,ij->ij", self.drives.armature, np.eye(self.dof))[None]
+            else:
+                rest -= self.drives.friction(qda)
+        _check_finite("tau - G - h - friction", rest)
+        try:
+            chol = np.linalg.cholesky(j)
+        except np.linalg.LinAlgError:
+            bad = next(s for s in range(len(j)) if not np.all(np.linalg.eigvalsh(j[s]) > 0))
+            raise InputError(
+                f"state {bad}: the mass matrix is not positive definite (smallest eigenvalue "
+                f"{np.linalg.eigvalsh(j[bad])[0]:.3g}); no acceleration exists there (a massless link?)"
+            ) from None
+        y = np.linalg.solve(chol, rest[..., None])
+        qdd = np.linalg.solve(np.swapaxes(chol, 1, 2), y)[..., 0]
+        _check_finite("qdd", qdd)
+        return qdd[0] if single else qdd
 
     def torque_rows(self, states: np.ndarray, *, rigid: bool = False) -> np.ndarray:
         """Inverse dynamics of states laid out as on the wire.

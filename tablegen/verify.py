@@ -203,7 +203,7 @@ def verify_payloads(
         gravity = random_gravity(rng) if table.gravity_basis else None
         sl = slice(s0, min(samples, s0 + per_payload))
         tau = table.torque(q[sl], qd[sl], qdd[sl], payload=payload, gravity=gravity)
-        m = with_payload(robot, link, payload, table.gravity if gravity is None else gravity)
+        m = with_payload(robot, link, payload, table.gravity_vector if gravity is None else gravity)
         d = m.createData()
         for k, s in enumerate(range(sl.start, sl.stop)):
             ref = pin.rnea(m, d, robot.pin_q(q[s]), qd[s], qdd[s]) + robot.drives.friction(qd[s])

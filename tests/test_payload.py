@@ -58,7 +58,9 @@ def test_no_payload_and_the_tables_gravity_give_the_tables_torques(puma_payload)
     t = open_table(puma_payload)
     q = np.random.default_rng(1).uniform(-2, 2, (5, 6))
     base = t.torque(q, q, q)
-    np.testing.assert_allclose(t.torque(q, q, q, payload=Payload(0.0), gravity=t.gravity), base, atol=1e-12)
+    np.testing.assert_allclose(
+        t.torque(q, q, q, payload=Payload(0.0), gravity=t.gravity_vector), base, atol=1e-12
+    )
     assert t.torque(q, q, q, gravity=None, payload=None) is not None
     np.testing.assert_array_equal(t.torque(q, q, q), base)  # the plain path is untouched, bit for bit
 
@@ -215,7 +217,7 @@ def test_combinations_are_cached_per_payload_and_gravity(puma_payload):
 def synthesized(robot, t, payload, states: int, noise: float, seed: int):
     """Torques of the robot holding ``payload``, from Pinocchio, with Gaussian noise [N m]."""
     q, qd, qdd = random_states(t, states, seed=seed)
-    m = with_payload(robot, t.payload_link["link"], payload, t.gravity)
+    m = with_payload(robot, t.payload_link["link"], payload, t.gravity_vector)
     d = m.createData()
     tau = np.stack(
         [pin.rnea(m, d, q[i], qd[i], qdd[i]) + robot.drives.friction(qd[i]) for i in range(states)]
@@ -268,5 +270,5 @@ def test_grid_tables_take_a_gravity_vector_only_when_built_for_it(tmp_path):
     with pytest.raises(InputError, match=r"has no gravity basis \(built without --gravity-basis\)"):
         open_table(plain).torque(q, q, q, gravity=[9.81, 0, 0])
     t = open_table(based)
-    np.testing.assert_allclose(t.torque(q, q, q, gravity=t.gravity), t.torque(q, q, q), atol=1e-12)
+    np.testing.assert_allclose(t.torque(q, q, q, gravity=t.gravity_vector), t.torque(q, q, q), atol=1e-12)
     assert open_table(based).nbytes > open_table(plain).nbytes

@@ -1,0 +1,107 @@
+"""Named quantities and forward dynamics of a table, in process, against Pinocchio."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from hypothesis import HealthCheck, given, settings
+
+from client import InputError, Payload, open_table
+from tablegen import build_table, load_urdf
+from tablegen.verify import random_states, with_payload
+
+from .chains import chains
+from .conftest import TEST_DATA
+
+
+def pinocchio_quantities(robot, q, qd):
+    m, d = robot.model, robot.model.createData()
+    pq = robot.pin_q(q)
+    j = pin.crba(m, d, pq)
+    j = np.triu(j) + np.triu(j, 1).T
+    g = pin.computeGeneralizedGravity(m, d, pq)
+    h = pin.nonLinearEffects(m, d, pq, qd) - g
+    return j, g, h
+
+
+def check_against_pinocchio(t, robot, states: int, seed: int) -> None:
+    q, qd, qdd = random_states(t, states, seed=seed)
+    scale = 1e-9 * np.array([max(1.0, j.effort) for j in t.joints])
+    j_all, g_all, h_all = t.inertia(q), t.gravity(q), t.coriolis(q, qd)
+    for s in range(states):
+        j, g, h = pinocchio_quantities(robot, q[s], qd[s])
+        np.testing.assert_allclose(j_all[s], j, rtol=0, atol=1e-9 * max(1.0, np.abs(j).max()))
+        np.testing.assert_allclose(g_all[s], g, rtol=0, atol=scale.max())
+        np.testing.assert_allclose(h_all[s], h, rtol=0, atol=scale.max())
+    if t.evaluator == "compiled":  # one state: the same bits as in the batch (numpy's BLAS may differ)
+        np.testing.assert_array_equal(t.inertia(q[0]), j_all[0])
+    np.testing.assert_allclose(t.friction(qd), robot.drives.friction(qd))
+    # forward dynamics: the rigid body against aba, and the inverse of torque with the drives
+    rigid = robot.model.copy()
+    rigid.armature = np.zeros(rigid.nv)
+    tau = np.random.default_rng(seed).uniform(-20, 20, q.shape)
+    for s in range(states):
+        want = pin.aba(rigid, rigid.createData(), robot.pin_q(q[s]), qd[s], tau[s])
+        got = t.accel(q[s], qd[s], tau[s], rigid=True)
+        assert np.abs(got - want).max() <= 1e-9 * max(1.0, np.abs(want).max()), (got, want)
+    away = np.where(np.abs(qd) < 0.05, 0.05 * np.sign(qd + 1e-12), qd)  # off the Coulomb discontinuity
+    back = t.accel(q, away, t.torque(q, away, qdd))
+    np.testing.assert_allclose(back, qdd, rtol=0, atol=1e-9 * max(1.0, np.abs(qdd).max()))
+
+
+def test_puma_quantities_match_pinocchio(puma_table, puma_robot):
+    check_against_pinocchio(open_table(puma_table), puma_robot, 100, seed=1)
+    check_against_pinocchio(open_table(puma_table, compiled=False), puma_robot, 10, seed=2)
+
+
+@given(chains(max_joints=4))
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+def test_random_chains_quantities_match_pinocchio(tmp_path_factory, chain):
+    d = tmp_path_factory.mktemp("q")
+    (d / "c.urdf").write_text(chain)
+    robot = load_urdf(d / "c.urdf", allow_nonphysical=True)
+    build_table(robot, d / "c.csm", workers=1, verify_samples=20, verify_payloads=0)
+    check_against_pinocchio(open_table(d / "c.csm"), robot, 20, seed=3)
+
+
+def test_gravity_evaluates_only_the_gravity_terms(puma_table):
+    t = open_table(puma_table)
+    g_only = t._only("G")
+    assert {grp.quantity for grp in g_only.groups} == {"G"}
+    assert g_only._plan.nnz < t._plan.nnz / 4  # a fraction of what torque evaluates
+    q = np.random.default_rng(0).uniform(-2, 2, (5, 6))
+    np.testing.assert_array_equal(t.gravity(q), t.terms(q).G)
+
+
+def test_quantities_take_a_payload_and_gravity(tmp_path, puma_robot):
+    out = tmp_path / "p.csm"
+    build_table(puma_robot, out, workers=1, verify_samples=20, payload_link="auto", verify_payloads=0)
+    t = open_table(out)
+    payload, wall = (
+        Payload(2.0, [0.0, 0.01, 0.05], [0.004, 0, 0, 0.004, 0, 0.002]),
+        np.array([0.0, 9.81, 0.0]),
+    )
+    q, qd, _ = random_states(t, 3, seed=7)
+    m = with_payload(puma_robot, "tool0", payload, wall)
+    d = m.createData()
+    for s in range(3):
+        j = pin.crba(m, d, q[s])
+        np.testing.assert_allclose(t.inertia(q[s], payload=payload), np.triu(j) + np.triu(j, 1).T, atol=1e-11)
+        g = pin.computeGeneralizedGravity(m, d, q[s])
+        np.testing.assert_allclose(t.gravity(q[s], payload=payload, gravity=wall), g, atol=1e-10)
+        h = pin.nonLinearEffects(m, d, q[s], qd[s]) - g
+        np.testing.assert_allclose(t.coriolis(q[s], qd[s], payload=payload), h, atol=1e-10)
+
+
+def test_a_singular_mass_matrix_has_no_acceleration(tmp_path):
+    from .test_trust import two_link
+
+    (tmp_path / "tip.urdf").write_text(two_link(""))  # a massless tip
+    build_table(load_urdf(tmp_path / "tip.urdf"), tmp_path / "t.csm", workers=1, verify_samples=10)
+    t = open_table(tmp_path / "t.csm")
+    z = np.zeros(2)
+    with pytest.raises(InputError, match=r"state 0: the mass matrix is not positive definite"):
+        t.accel(z, z, z)
+    tiny = open_table(TEST_DATA / "tiny.csm")
+    assert np.isfinite(tiny.accel(z, z, [1.0, 0.5])).all()  # positive control
