@@ -131,6 +131,37 @@ def cmd_terms(args: argparse.Namespace) -> int:
     return 0
 
 
+# command -> (the arrays it takes, the reply's name, its unit)
+_QUANTITIES = {
+    "inertia": (("q",), "J", "kg m^2"),
+    "gravity": (("q",), "G", "N m"),
+    "coriolis": (("q", "qd"), "h", "N m"),
+    "friction": (("qd",), "friction", "N m"),
+    "accel": (("q", "qd", "tau"), "qdd", "rad/s^2"),
+}
+
+
+def cmd_quantity(args: argparse.Namespace) -> int:
+    fields, name, unit = _QUANTITIES[args.command]
+    with _client(args) as c:
+        arrays = {f: np.array(_floats(getattr(args, f))) for f in fields}
+        options = _options(args) if args.command != "friction" else {}
+        if args.command in ("inertia", "coriolis"):  # neither depends on gravity
+            options.pop("gravity", None)
+        extra = {"rigid": args.rigid} if args.command == "accel" else {}
+        value = getattr(c, args.command)(*arrays.values(), **options, **extra)
+        if args.json:
+            print(json.dumps({"robot": c.robot, name: value.tolist(), "checksum": c.checksum}))
+        elif value.ndim == 2:
+            np.set_printoptions(precision=6, suppress=True, linewidth=120)
+            print(f"{name} [{unit}]:\n{value}")
+            print(f"table {c.checksum}")
+        else:
+            _print_vec(name, value, c.joint_names, unit)
+            print(f"table {c.checksum}")
+    return 0
+
+
 def cmd_info(args: argparse.Namespace) -> int:
     with _client(args) as c:
         print(json.dumps(c.info(), indent=2))
@@ -271,6 +302,26 @@ def parser() -> argparse.ArgumentParser:
     m.add_argument("--json", action="store_true")
     _add_payload_args(m)
     m.set_defaults(func=cmd_terms)
+    helps = {
+        "inertia": "the mass matrix J(q)",
+        "gravity": "the gravity torque G(q)",
+        "coriolis": "the velocity torque h(q, qd)",
+        "friction": "the drives' friction torque at qd",
+        "accel": "forward dynamics qdd(q, qd, tau)",
+    }
+    for command, (fields, _, _) in _QUANTITIES.items():
+        x = sub.add_parser(command, help=helps[command])
+        _add_session_args(x)
+        for f in fields:
+            x.add_argument(f"--{f}", nargs="+", required=True, help=f"{f} per joint")
+        if command == "accel":
+            x.add_argument(
+                "--rigid", action="store_true", help="the rigid body alone: no rotor inertia, no friction"
+            )
+        x.add_argument("--json", action="store_true")
+        if command != "friction":
+            _add_payload_args(x)
+        x.set_defaults(func=cmd_quantity)
     i = sub.add_parser("info", help="the server's metadata for a robot")
     _add_session_args(i)
     i.set_defaults(func=cmd_info)

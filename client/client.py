@@ -93,7 +93,7 @@ class Client:
         try:
             self._queriers = {
                 k: session.declare_querier(f"csm/{robot}/{k}", timeout=self.timeout)
-                for k in ("torque", "terms", "info")
+                for k in (*wire.FIELDS, "info")
             }
             self._torque_querier = self._queriers["torque"]
             self._wait_for_server()
@@ -324,6 +324,66 @@ class Client:
         out = wire.encode_options(payload, None if gravity is None else as_gravity(gravity))
         self._last_options = (payload, gravity, out)
         return out
+
+    def _quantity(
+        self, kind: str, names: dict, shape: tuple, options: bytes, rigid: bool = False
+    ) -> np.ndarray:
+        """One named quantity from the server: the states of ``names`` in wire order, then ``options``."""
+        states = {}
+        single = None
+        for name, value in names.items():
+            a, one = as_states(name, value, self.dof, self.joint_names)
+            states[name], single = a, one if single is None else single
+        shapes = {a.shape for a in states.values()}
+        if len(shapes) > 1:
+            raise InputError(f"{', '.join(names)} shapes differ: {[np.shape(v) for v in names.values()]}")
+        stacked = np.stack(list(states.values()), axis=1)  # (B, fields, n)
+        body = self._get(
+            kind, wire.encode_floats(stacked) + options, _BINARY, "rigid=true" if rigid else None
+        )
+        checksum, (values,) = self._decode("torque", body)  # the same layout: checksum, then the values
+        self._check(checksum)
+        self._set_checksum(checksum)
+        b = stacked.shape[0]
+        self._check_values(kind, values, b * int(np.prod(shape)))
+        out = values.reshape(b, *shape).copy()
+        return out[0] if single else out
+
+    def inertia(self, q: npt.ArrayLike, *, payload: Payload | None = None) -> np.ndarray:
+        """The joint-space mass matrix J [kg m^2], rotor inertia included: ``(n, n)`` or ``(B, n, n)``."""
+        return self._quantity("inertia", {"q": q}, (self.dof, self.dof), self._options(payload, None))
+
+    def gravity(
+        self, q: npt.ArrayLike, *, payload: Payload | None = None, gravity: npt.ArrayLike | None = None
+    ) -> np.ndarray:
+        """The gravity torque G [N m or N], shaped as ``q``; the server evaluates only G's terms."""
+        return self._quantity("gravity", {"q": q}, (self.dof,), self._options(payload, gravity))
+
+    def coriolis(self, q: npt.ArrayLike, qd: npt.ArrayLike, *, payload: Payload | None = None) -> np.ndarray:
+        """The velocity torque ``h = [qd^T C_i(q) qd]_i`` [N m or N], shaped as ``q``."""
+        return self._quantity("coriolis", {"q": q, "qd": qd}, (self.dof,), self._options(payload, None))
+
+    def friction(self, qd: npt.ArrayLike) -> np.ndarray:
+        """The drives' friction torque at ``qd`` [rad/s or m/s]: [N m or N], shaped as ``qd``."""
+        return self._quantity("friction", {"qd": qd}, (self.dof,), b"")
+
+    def accel(
+        self,
+        q: npt.ArrayLike,
+        qd: npt.ArrayLike,
+        tau: npt.ArrayLike,
+        *,
+        rigid: bool = False,
+        payload: Payload | None = None,
+        gravity: npt.ArrayLike | None = None,
+    ) -> np.ndarray:
+        """Forward dynamics ``qdd = J^-1 (tau - G - h - friction)`` [rad/s^2 or m/s^2], shaped as ``q``.
+
+        Raises:
+            RemoteError: a state whose mass matrix is not positive definite (the server names it).
+        """
+        options = self._options(payload, gravity)
+        return self._quantity("accel", {"q": q, "qd": qd, "tau": tau}, (self.dof,), options, rigid)
 
     def terms(
         self, q: npt.ArrayLike, *, payload: Payload | None = None, gravity: npt.ArrayLike | None = None

@@ -19,6 +19,9 @@ from .payload import Payload
 
 __all__ = ["RecordingFile", "ReplayReport", "iter_records", "recording_files", "replay"]
 
+# Record kinds that replay re-evaluates.
+_KINDS = ("torque", "terms", "inertia", "gravity", "coriolis", "friction", "accel")
+
 
 @dataclass
 class RecordingFile:
@@ -226,9 +229,20 @@ def _evaluate(evaluator, rec: dict) -> dict:
         options["payload"] = Payload.from_json(req["payload"])
     if req.get("gravity") is not None:
         options["gravity"] = req["gravity"]
-    if rec["kind"] == "torque":
-        rigid = bool(req.get("rigid", False))
+    kind = rec["kind"]
+    rigid = bool(req.get("rigid", False))
+    if kind == "torque":
         return {"tau": evaluator.torque(req["q"], req["qd"], req["qdd"], rigid=rigid, **options)}
+    if kind == "inertia":
+        return {"J": evaluator.inertia(req["q"], **options)}
+    if kind == "gravity":
+        return {"G": evaluator.gravity(req["q"], **options)}
+    if kind == "coriolis":
+        return {"h": evaluator.coriolis(req["q"], req["qd"], **options)}
+    if kind == "friction":
+        return {"friction": evaluator.friction(req["qd"])}
+    if kind == "accel":
+        return {"qdd": evaluator.accel(req["q"], req["qd"], req["tau"], rigid=rigid, **options)}
     t = evaluator.terms(req["q"], **options)
     return {"G": t.G, "J": t.J, "C": t.C}
 
@@ -253,7 +267,7 @@ def replay(paths: Iterable[str | Path], evaluator, robot: str | None = None) -> 
         for i, rec in enumerate(iter_records(path, status)):
             if (
                 (robot and rec.get("robot") != robot)
-                or rec.get("kind") not in ("torque", "terms")
+                or rec.get("kind") not in _KINDS
                 or rec.get("request") is None
             ):
                 report.skipped += 1

@@ -62,8 +62,23 @@ DEFAULT_MAX_PAYLOAD = 64 * 1024 * 1024
 DEFAULT_MAX_REPLY = 4 * 1024 * 1024
 # Bytes a JSON reply takes per value, at most: a 17-digit float with sign, exponent and separator.
 JSON_BYTES_PER_VALUE = 26
+#: What each kind of query carries per state, in order.
+FIELDS = {
+    "torque": ("q", "qd", "qdd"),
+    "terms": ("q",),
+    "inertia": ("q",),
+    "gravity": ("q",),
+    "coriolis": ("q", "qd"),
+    "friction": ("qd",),
+    "accel": ("q", "qd", "tau"),
+}
 #: Selector parameters each query kind accepts.
-PARAMETERS = {"torque": ("rigid",), "terms": (), "info": ()}
+PARAMETERS = {
+    "torque": ("rigid",),
+    "accel": ("rigid",),
+    "info": (),
+    **{k: () for k in FIELDS if k not in ("torque", "accel")},
+}
 _F8 = np.dtype("<f8")
 
 
@@ -178,6 +193,13 @@ class Request(NamedTuple):
     states: np.ndarray | None = None
     payload: Payload | None = None
     gravity: np.ndarray | None = None
+    tau: np.ndarray | None = None
+
+    @property
+    def batch(self) -> int:
+        """Number of states."""
+        first = next(a for a in (self.q, self.qd, self.tau) if a is not None)
+        return first.shape[0]
 
 
 #: The encoding of binary (zenoh-serialized) queries and replies.
@@ -271,7 +293,7 @@ def decode_request(
     req = _decode(kind, payload, encoding, n, max_batch, max_payload, rigid)
     if max_reply is not None:
         per_value = JSON_BYTES_PER_VALUE if req.json else 8
-        b = req.q.shape[0]
+        b = req.batch
         size = b * reply_values(kind, n) * per_value
         if size > max_reply:
             fit = max(1, max_reply // (reply_values(kind, n) * per_value))
@@ -283,12 +305,14 @@ def decode_request(
 
 
 def _decode(kind, payload, encoding, n, max_batch, max_payload, rigid) -> Request:
-    per_state = 3 * n if kind == "torque" else n
+    if kind not in FIELDS:
+        raise InputError(f"no query kind {kind!r}; expected one of {list(FIELDS)}")
+    per_state = len(FIELDS[kind]) * n
     size = len(payload)
     as_json = is_json_encoding(encoding) or (
         not encoding.startswith(SERIALIZED) and bytes(payload[:64]).lstrip()[:1] == b"{"
     )
-    if 1 < size <= max_payload and payload[0] < 0x80 and not as_json:
+    if 1 < size <= max_payload and payload[0] < 0x80 and not as_json and kind in ("torque", "terms"):
         # Fast path: a small binary query (one-byte count), finite, the right size.
         count = payload[0]
         if count and size == 1 + 8 * count and count % per_state == 0 and count // per_state <= max_batch:
@@ -325,22 +349,30 @@ def _decode(kind, payload, encoding, n, max_batch, max_payload, rigid) -> Reques
     if values.size == 0 or values.size % per_state:
         raise InputError(
             f"{kind} query has {values.size} float64 values, expected a positive multiple of {per_state} "
-            f"({'q, qd, qdd' if kind == 'torque' else 'q'} for {n} joints per state)"
+            f"({', '.join(FIELDS[kind])} for {n} joints per state)"
         )
     b = values.size // per_state
     if b > max_batch:
         raise InputError(f"{kind} query has {b} states, more than the limit of {max_batch}")
     finite = bool(np.isfinite(values).all())  # one pass; the slow checks below only name the culprit
-    if kind == "terms":
-        q = values.reshape(b, n)
-        if not finite:
-            _check_values("q", q, n)
-        return Request(q, None, None, False, False, payload=payload, gravity=gravity)
-    s = values.reshape(b, 3, n)
+    names = FIELDS[kind]
+    s = values.reshape(b, len(names), n)
     if not finite:
-        for i, name in enumerate(("q", "qd", "qdd")):
+        for i, name in enumerate(names):
             _check_values(name, s[:, i], n)
-    return Request(s[:, 0], s[:, 1], s[:, 2], False, False, rigid, s, payload, gravity)
+    a = {name: s[:, i] for i, name in enumerate(names)}
+    return Request(
+        a.get("q"),
+        a.get("qd"),
+        a.get("qdd"),
+        False,
+        False,
+        rigid,
+        s if kind == "torque" else None,
+        payload,
+        gravity,
+        a.get("tau"),
+    )
 
 
 def _decode_json(kind: str, buf: memoryview, n: int, max_batch: int) -> Request:
@@ -357,8 +389,8 @@ def _decode_json(kind: str, buf: memoryview, n: int, max_batch: int) -> Request:
         raise InputError(f"invalid JSON query: {e}") from None
     if not isinstance(doc, dict):
         raise InputError(f'JSON query must be an object like {{"q": [...]}}, got {type(doc).__name__}')
-    names = ("q", "qd", "qdd") if kind == "torque" else ("q",)
-    rigid = doc.pop("rigid", False) if kind == "torque" else False
+    names = FIELDS[kind]
+    rigid = doc.pop("rigid", False) if "rigid" in PARAMETERS[kind] else False
     if not isinstance(rigid, bool):
         raise InputError(f"'rigid' is {rigid!r}, expected true or false")
     payload = Payload.from_json(doc.pop("payload")) if doc.get("payload") is not None else None
@@ -372,7 +404,7 @@ def _decode_json(kind: str, buf: memoryview, n: int, max_batch: int) -> Request:
     doc.pop("payload", None)
     unknown = sorted(set(doc) - set(names))
     if unknown:
-        known = [*names, *(["rigid"] if kind == "torque" else []), "payload", "gravity"]
+        known = [*names, *(["rigid"] if "rigid" in PARAMETERS[kind] else []), "payload", "gravity"]
         raise InputError(f"JSON {kind} query has unknown fields {unknown}; expected {known}")
     arrays = [_json_states(name, doc.get(name), n, max_batch) for name in names]
     shapes = {a.shape for a, _ in arrays}
@@ -380,11 +412,11 @@ def _decode_json(kind: str, buf: memoryview, n: int, max_batch: int) -> Request:
     if len(shapes) > 1 or len(singles) > 1:
         got = ", ".join(f"{name} {_shape_text(a, s)}" for name, (a, s) in zip(names, arrays, strict=True))
         raise InputError(f"{', '.join(names)} must have the same shape, got {got}")
-    q = arrays[0][0]
     single = arrays[0][1]
-    if kind == "terms":
-        return Request(q, None, None, single, True, payload=payload, gravity=gravity)
-    return Request(q, arrays[1][0], arrays[2][0], single, True, rigid, None, payload, gravity)
+    a = {name: arr for name, (arr, _) in zip(names, arrays, strict=True)}
+    return Request(
+        a.get("q"), a.get("qd"), a.get("qdd"), single, True, rigid, None, payload, gravity, a.get("tau")
+    )
 
 
 def _shape_text(a: np.ndarray, single: bool) -> str:
@@ -392,8 +424,8 @@ def _shape_text(a: np.ndarray, single: bool) -> str:
 
 
 def reply_values(kind: str, n: int) -> int:
-    """Float values a reply carries per state: ``n`` for torque, ``n + n^2 + n^3`` for terms."""
-    return n if kind == "torque" else n + n * n + n**3
+    """Float values a reply carries per state: n + n^2 + n^3 for terms, n^2 for inertia, else n."""
+    return {"terms": n + n * n + n**3, "inertia": n * n}.get(kind, n)
 
 
 def encode_torque_reply(checksum: str | bytes, tau: np.ndarray) -> bytes:

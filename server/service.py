@@ -22,7 +22,10 @@ from client.table import Table
 
 from .recorder import EncodedRecord, Recorder
 
-__all__ = ["Limits", "RobotService", "key_prefix"]
+__all__ = ["QUANTITY_NAMES", "Limits", "RobotService", "key_prefix"]
+
+#: The named quantities served beside torque and terms, and the name of each reply's array.
+QUANTITY_NAMES = {"inertia": "J", "gravity": "G", "coriolis": "h", "friction": "friction", "accel": "qdd"}
 
 log = logging.getLogger("csm.server")
 _JSON = zenoh.Encoding.APPLICATION_JSON
@@ -105,7 +108,7 @@ class RobotService:
         self._bulk_thread.start()
         self._queryables = [
             session.declare_queryable(f"{self.prefix}/{kind}", self._handler(kind), complete=True)
-            for kind in ("torque", "terms", "info")
+            for kind in (*wire.FIELDS, "info")
         ]
 
     @property
@@ -386,6 +389,18 @@ class RobotService:
     @staticmethod
     def _evaluate(st: _Served, kind: str, req: wire.Request) -> tuple[bytes, dict]:
         t = st.table.variant(req.payload, req.gravity)  # combined once per distinct payload and gravity
+        if kind in QUANTITY_NAMES:
+            name = QUANTITY_NAMES[kind]
+            value = {
+                "inertia": lambda: t.inertia(req.q),
+                "gravity": lambda: t.gravity(req.q),
+                "coriolis": lambda: t.coriolis(req.q, req.qd),
+                "friction": lambda: t.friction(req.qd),
+                "accel": lambda: t.accel(req.q, req.qd, req.tau, rigid=req.rigid),
+            }[kind]()
+            if req.json:
+                return wire.json_reply(kind, t.checksum, req.single, **{name: value}), {name: value}
+            return wire.encode_torque_reply(st.checksum_wire, value), {name: value}
         if kind == "torque":
             if req.states is not None:
                 tau = t.torque_rows(req.states, rigid=req.rigid)
@@ -415,10 +430,10 @@ class RobotService:
 
 
 def _request_doc(req: wire.Request) -> dict:
-    doc = {"q": req.q}
-    if req.qd is not None:
-        doc["qd"] = req.qd
-        doc["qdd"] = req.qdd
+    doc = {
+        k: v for k, v in (("q", req.q), ("qd", req.qd), ("qdd", req.qdd), ("tau", req.tau)) if v is not None
+    }
+    if req.qdd is not None or req.tau is not None:
         doc["rigid"] = req.rigid
     if req.payload is not None:
         doc["payload"] = req.payload.to_json()

@@ -105,3 +105,46 @@ def test_a_singular_mass_matrix_has_no_acceleration(tmp_path):
         t.accel(z, z, z)
     tiny = open_table(TEST_DATA / "tiny.csm")
     assert np.isfinite(tiny.accel(z, z, [1.0, 0.5])).all()  # positive control
+
+
+def test_each_quantity_over_the_wire_recorded_and_replayed(server_factory, puma_table, tmp_path):
+    import json
+
+    from client import Client, RemoteError, replay
+
+    from .conftest import raw_get, run_cli
+
+    rec = tmp_path / "rec"
+    server = server_factory([puma_table], record=rec)
+    t = open_table(puma_table)
+    rng = np.random.default_rng(4)
+    q, qd, tau = rng.uniform(-2, 2, (3, 5, 6))
+    with Client("puma560", server.endpoint, multicast_scouting=False, timeout=10) as c:
+        for one in (slice(0, 1), slice(None)):
+            pick = (lambda a: a[0]) if one.stop == 1 else (lambda a: a)
+            np.testing.assert_array_equal(c.inertia(pick(q)), t.inertia(pick(q)))
+            np.testing.assert_array_equal(c.gravity(pick(q)), t.gravity(pick(q)))
+            np.testing.assert_array_equal(c.coriolis(pick(q), pick(qd)), t.coriolis(pick(q), pick(qd)))
+            np.testing.assert_array_equal(c.friction(pick(qd)), t.friction(pick(qd)))
+            np.testing.assert_array_equal(
+                c.accel(pick(q), pick(qd), pick(tau)), t.accel(pick(q), pick(qd), pick(tau))
+            )
+        np.testing.assert_array_equal(c.accel(q, qd, tau, rigid=True), t.accel(q, qd, tau, rigid=True))
+        np.testing.assert_array_equal(c.gravity(q, gravity=[9.81, 0, 0]), t.gravity(q, gravity=[9.81, 0, 0]))
+        with pytest.raises(RemoteError, match="unknown selector parameter 'rigid' for gravity"):
+            c._get("gravity", bytes([6]) + q[0].tobytes(), None, "rigid=true")
+    ok, body, _ = raw_get(
+        server, "csm/puma560/coriolis", json.dumps({"q": q[0].tolist(), "qd": qd[0].tolist()})
+    )
+    assert ok and np.allclose(json.loads(body)["h"], t.coriolis(q[0], qd[0]), rtol=0, atol=1e-15)
+    ok, body, _ = raw_get(server, "csm/puma560/inertia", json.dumps({"q": q[:2].tolist()}))
+    assert ok and np.asarray(json.loads(body)["J"]).shape == (2, 6, 6)
+    args = ("--connect", server.endpoint, "--no-multicast-scouting", "--robot", "puma560", "--json")
+    r = run_cli(
+        "client", "accel", *args, "--q", *map(str, q[0]), "--qd", *map(str, qd[0]), "--tau", *map(str, tau[0])
+    )
+    assert r.returncode == 0, r.stderr
+    np.testing.assert_array_equal(json.loads(r.stdout)["qdd"], t.accel(q[0], qd[0], tau[0]))
+    assert server.stop() == 0
+    report = replay([rec], t)
+    assert report.compared >= 14 and report.max_deviation == 0.0 and report.ok(0.0), report.to_json()
