@@ -1,0 +1,93 @@
+"""Each named quantity in process, against the Pinocchio call it replaces: `python -m bench.quantities`.
+
+PUMA 560 exact table, one state and a batch of 1000, side by side in one run. The Pinocchio figures are its
+Python bindings, one call per state.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+from .run import PUMA
+
+
+def _best(fn, n: int, reps: int = 7) -> float:
+    out = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        out.append((time.perf_counter() - t0) / n)
+    return min(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.quantities", description=__doc__.splitlines()[0])
+    p.add_argument("--json", type=Path, help="write the results as JSON")
+    args = p.parse_args(argv)
+    import pinocchio as pin
+
+    from client import open_table
+    from tablegen import build_table, load_urdf
+    from tablegen.verify import random_states
+
+    robot = load_urdf(PUMA, allow_nonphysical=True)
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "puma560.csm"
+        build_table(robot, path, verify_samples=100, verify_payloads=0)
+        t = open_table(path)
+    m, data = robot.model, robot.model.createData()
+    q, qd, qdd = random_states(t, 1000, seed=0)
+    tau = t.torque(q, qd, qdd)
+    q0, qd0, qdd0, tau0 = q[0], qd[0], qdd[0], tau[0]
+    rows = {
+        "torque": (
+            lambda: t.torque(q0, qd0, qdd0),
+            lambda: t.torque(q, qd, qdd),
+            lambda: pin.rnea(m, data, q0, qd0, qdd0),
+            "rnea",
+        ),
+        "inertia": (lambda: t.inertia(q0), lambda: t.inertia(q), lambda: pin.crba(m, data, q0), "crba"),
+        "gravity": (
+            lambda: t.gravity(q0),
+            lambda: t.gravity(q),
+            lambda: pin.computeGeneralizedGravity(m, data, q0),
+            "computeGeneralizedGravity",
+        ),
+        "coriolis": (
+            lambda: t.coriolis(q0, qd0),
+            lambda: t.coriolis(q, qd),
+            lambda: pin.nonLinearEffects(m, data, q0, qd0),
+            "nonLinearEffects",
+        ),
+        "friction": (lambda: t.friction(qd0), lambda: t.friction(qd), None, ""),
+        "accel": (
+            lambda: t.accel(q0, qd0, tau0),
+            lambda: t.accel(q, qd, tau),
+            lambda: pin.aba(m, data, q0, qd0, tau0),
+            "aba",
+        ),
+    }
+    res = {}
+    print("| quantity | one state | batch of 1000, per state | Pinocchio, one call | ratio (batch) |")
+    print("|---|---|---|---|---|")
+    for name, (one, batch, ref, ref_name) in rows.items():
+        a = _best(one, 2000) * 1e6
+        b = _best(batch, 10) / 1000 * 1e6
+        r = _best(ref, 5000) * 1e6 if ref else None
+        res[name] = {"one_us": a, "batch_us": b, "pinocchio_us": r, "pinocchio": ref_name}
+        ref_text = f"{ref_name} {r:.2f} us" if ref else ""
+        ratio = f"{b / r:.2f}" if ref else ""
+        print(f"| {name} | {a:.2f} us | {b:.2f} us | {ref_text} | {ratio} |")
+    print(f"gravity costs {res['gravity']['batch_us'] / res['torque']['batch_us']:.2f} of torque in batches")
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
