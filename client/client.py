@@ -316,13 +316,15 @@ class Client:
         """The bytes that follow the states in a query: payload and gravity, encoded once per value."""
         if payload is None and gravity is None:
             return b""
+        g = None if gravity is None else as_gravity(gravity)  # by value: arrays may change in place
+        g_bytes = None if g is None else g.tobytes()
         last = self._last_options
-        if last[0] is payload and last[1] is gravity:
+        if last[0] is payload and last[1] == g_bytes:
             return last[2]
         if payload is not None and not isinstance(payload, Payload):
             raise InputError(f"payload must be a client.Payload, got {type(payload).__name__}")
-        out = wire.encode_options(payload, None if gravity is None else as_gravity(gravity))
-        self._last_options = (payload, gravity, out)
+        out = wire.encode_options(payload, g)
+        self._last_options = (payload, g_bytes, out)
         return out
 
     def _quantity(

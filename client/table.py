@@ -429,12 +429,14 @@ class Table:
         """
         if payload is None and gravity is None:
             return self
+        # Payloads are immutable, so the same object is the same payload; a gravity vector is compared by
+        # value, since a controller may update its array in place (an IMU's reading, say).
+        g = None if gravity is None else as_gravity(gravity)
+        g_bytes = None if g is None else g.tobytes()
         last_payload, last_gravity, last = self._last_variant
-        if payload is last_payload and gravity is last_gravity:  # a controller's steady state
+        if payload is last_payload and g_bytes == last_gravity:  # a controller's steady state
             return last
-        g = None
-        if gravity is not None:
-            g = as_gravity(gravity)
+        if g is not None:
             if not self.gravity_basis:
                 how = "format version 1" if self.meta.get("version") == 1 else "built without --gravity-basis"
                 raise InputError(
@@ -464,7 +466,7 @@ class Table:
                 self._variants.popitem(last=False)
         else:
             self._variants.move_to_end(key)
-        self._last_variant = (payload, gravity, variant)
+        self._last_variant = (payload, g_bytes, variant)
         return variant
 
     def _packed(self, q: np.ndarray) -> dict[str, np.ndarray]:

@@ -272,3 +272,21 @@ def test_grid_tables_take_a_gravity_vector_only_when_built_for_it(tmp_path):
     t = open_table(based)
     np.testing.assert_allclose(t.torque(q, q, q, gravity=t.gravity_vector), t.torque(q, q, q), atol=1e-12)
     assert open_table(based).nbytes > open_table(plain).nbytes
+
+
+def test_a_gravity_array_updated_in_place_is_read_anew(server_factory, puma_payload):
+    t = open_table(puma_payload)
+    q = np.full(6, 0.3)
+    g = np.array([0.0, 0.0, -9.81])
+    imu = [t.torque(q, q, q, gravity=g)]
+    g[:] = [9.81, 0.0, 0.0]  # the controller's IMU array, updated in place
+    imu.append(t.torque(q, q, q, gravity=g))
+    np.testing.assert_allclose(imu[1], t.torque(q, q, q, gravity=[9.81, 0.0, 0.0]), atol=1e-12)
+    assert not np.allclose(imu[0], imu[1])
+    server = server_factory([puma_payload])
+    with Client("puma560", server.endpoint, multicast_scouting=False, timeout=10) as c:
+        g[:] = [0.0, 0.0, -9.81]
+        first = c.torque(q, q, q, gravity=g)
+        g[:] = [9.81, 0.0, 0.0]
+        np.testing.assert_array_equal(c.torque(q, q, q, gravity=g), t.torque(q, q, q, gravity=[9.81, 0, 0]))
+        np.testing.assert_array_equal(first, t.torque(q, q, q, gravity=[0, 0, -9.81]))
