@@ -17,17 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .run import PUMA, Proc, _client, _port
-
-
-def _best(fn, n: int, reps: int = 7) -> float:
-    out = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        out.append((time.perf_counter() - t0) / n)
-    return min(out)
+from .run import PUMA, Proc, _client, _port, best_of
 
 
 def _round_trips(c, n: int, **options) -> float:
@@ -78,21 +68,21 @@ def main(argv: list[str] | None = None) -> int:
             first.append(time.perf_counter() - s)
         res["first_query_ms"] = float(np.median(first) * 1e3)
         one = {
-            "no payload": _best(lambda: t.torque(q1, q1, q1), 2000),
-            "gravity vector": _best(lambda: t.torque(q1, q1, q1, gravity=wall), 2000),
-            "payload and gravity, held": _best(
+            "no payload": best_of(lambda: t.torque(q1, q1, q1), 2000),
+            "gravity vector": best_of(lambda: t.torque(q1, q1, q1, gravity=wall), 2000),
+            "payload and gravity, held": best_of(
                 lambda: t.torque(q1, q1, q1, payload=payload, gravity=wall), 2000
             ),
-            "table rebuilt with the payload": _best(lambda: rb.torque(q1, q1, q1), 2000),
+            "table rebuilt with the payload": best_of(lambda: rb.torque(q1, q1, q1), 2000),
         }
         batch = {
-            "no payload": _best(lambda: t.torque(qb, qb, qb), 20) / 1000,
-            "gravity vector": _best(lambda: t.torque(qb, qb, qb, gravity=wall), 20) / 1000,
-            "payload and gravity, held": _best(
+            "no payload": best_of(lambda: t.torque(qb, qb, qb), 20) / 1000,
+            "gravity vector": best_of(lambda: t.torque(qb, qb, qb, gravity=wall), 20) / 1000,
+            "payload and gravity, held": best_of(
                 lambda: t.torque(qb, qb, qb, payload=payload, gravity=wall), 20
             )
             / 1000,
-            "table rebuilt with the payload": _best(lambda: rb.torque(qb, qb, qb), 20) / 1000,
+            "table rebuilt with the payload": best_of(lambda: rb.torque(qb, qb, qb), 20) / 1000,
         }
         res["in_process_one_us"] = {k: v * 1e6 for k, v in one.items()}
         res["in_process_batch_us"] = {k: v * 1e6 for k, v in batch.items()}

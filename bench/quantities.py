@@ -9,20 +9,9 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
-import time
 from pathlib import Path
 
-from .run import PUMA
-
-
-def _best(fn, n: int, reps: int = 7) -> float:
-    out = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        out.append((time.perf_counter() - t0) / n)
-    return min(out)
+from .run import PUMA, best_of
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -76,9 +65,9 @@ def main(argv: list[str] | None = None) -> int:
     print("| quantity | one state | batch of 1000, per state | Pinocchio, one call | ratio (batch) |")
     print("|---|---|---|---|---|")
     for name, (one, batch, ref, ref_name) in rows.items():
-        a = _best(one, 2000) * 1e6
-        b = _best(batch, 10) / 1000 * 1e6
-        r = _best(ref, 5000) * 1e6 if ref else None
+        a = best_of(one, 2000) * 1e6
+        b = best_of(batch, 10) / 1000 * 1e6
+        r = best_of(ref, 5000) * 1e6 if ref else None
         res[name] = {"one_us": a, "batch_us": b, "pinocchio_us": r, "pinocchio": ref_name}
         ref_text = f"{ref_name} {r:.2f} us" if ref else ""
         ratio = f"{b / r:.2f}" if ref else ""

@@ -81,6 +81,17 @@ def _server(table: Path, record_dir: Path | None = None) -> tuple[Proc, str]:
     return Proc(args), ep
 
 
+def best_of(fn, n: int, reps: int = 7) -> float:
+    """The fastest of ``reps`` timings of ``n`` calls of ``fn``, per call [s]."""
+    out = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        out.append((time.perf_counter() - t0) / n)
+    return min(out)
+
+
 def _pct(lat: list[float]) -> dict:
     a = np.array(lat) * 1e6
     return {"p50_us": float(np.percentile(a, 50)), "p99_us": float(np.percentile(a, 99)), "n": len(a)}

@@ -231,7 +231,8 @@ class Client:
             QueryTimeoutError: no reply in time.
             ChecksumMismatchError: the reply came from another table than the pinned one.
         """
-        options = self._options(payload, gravity)
+        # no call on the controller's common path, which has neither
+        options = b"" if payload is None and gravity is None else self._options(payload, gravity)
         message = None if options else pack_state(self.dof, q, qd, qdd)  # one finite state, packed in C
         if message is not None:
             if rigid:
@@ -331,11 +332,9 @@ class Client:
         self, kind: str, names: dict, shape: tuple, options: bytes, rigid: bool = False
     ) -> np.ndarray:
         """One named quantity from the server: the states of ``names`` in wire order, then ``options``."""
-        states = {}
-        single = None
-        for name, value in names.items():
-            a, one = as_states(name, value, self.dof, self.joint_names)
-            states[name], single = a, one if single is None else single
+        checked = {name: as_states(name, value, self.dof, self.joint_names) for name, value in names.items()}
+        single = next(iter(checked.values()))[1]
+        states = {name: a for name, (a, _) in checked.items()}
         shapes = {a.shape for a in states.values()}
         if len(shapes) > 1:
             raise InputError(f"{', '.join(names)} shapes differ: {[np.shape(v) for v in names.values()]}")

@@ -398,7 +398,7 @@ class Table:
                 False,
             )
             t = unit.terms(qa)
-            tau_p = t.G + np.einsum("bij,bj->bi", t.J, qdda) + np.einsum("bj,bijk,bk->bi", qda, t.C, qda)
+            tau_p = t.G + np.einsum("bij,bj->bi", t.J, qdda) + _velocity_torque(qda, t.C)
             columns.append(tau_p.ravel())
         y = np.stack(columns, axis=1)
         pi, _, rank, sv = np.linalg.lstsq(y, residual.ravel(), rcond=None)
@@ -638,7 +638,7 @@ class Table:
             raise InputError(f"q and qd shapes differ: {np.shape(q)}, {np.shape(qd)}")
         c = self.variant(payload, None)._only("C").terms(qa).C
         with np.errstate(over="ignore", invalid="ignore"):
-            h = np.einsum("bj,bijk,bk->bi", qda, c, qda)
+            h = _velocity_torque(qda, c)
         _check_finite("h", h)
         return h[0] if single else h
 
@@ -678,19 +678,20 @@ class Table:
         qa, qda, taua, single = as_batch(q, qd, tau, self.dof, self._names)
         g, j, c, _ = self.variant(payload, gravity).terms(qa)
         with np.errstate(over="ignore", invalid="ignore"):
-            rest = taua - g - np.einsum("bj,bijk,bk->bi", qda, c, qda)
+            rest = taua - g - _velocity_torque(qda, c)
             if rigid:
-                j = j - np.einsum("i,ij->ij", self.drives.armature, np.eye(self.dof))[None]
+                j = j - np.diag(self.drives.armature)
             else:
                 rest -= self.drives.friction(qda)
         _check_finite("tau - G - h - friction", rest)
         try:
             chol = np.linalg.cholesky(j)
         except np.linalg.LinAlgError:
-            bad = next(s for s in range(len(j)) if not np.all(np.linalg.eigvalsh(j[s]) > 0))
+            smallest = np.linalg.eigvalsh(j)[:, 0]
+            bad = int(np.flatnonzero(~(smallest > 0))[0])
             raise InputError(
                 f"state {bad}: the mass matrix is not positive definite (smallest eigenvalue "
-                f"{np.linalg.eigvalsh(j[bad])[0]:.3g}); no acceleration exists there (a massless link?)"
+                f"{smallest[bad]:.3g}); no acceleration exists there (a massless link?)"
             ) from None
         y = np.linalg.solve(chol, rest[..., None])
         qdd = np.linalg.solve(np.swapaxes(chol, 1, 2), y)[..., 0]
@@ -914,6 +915,11 @@ def _domains(meta: dict, joints: tuple[Joint, ...], groups) -> tuple[tuple[float
         else:
             out.append((j.lower, j.upper))
     return tuple(out)
+
+
+def _velocity_torque(qd: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """``h = [qd^T C_i qd]_i`` per state: ``qd`` ``(B, n)``, ``c`` ``(B, n, n, n)``."""
+    return np.einsum("bj,bijk,bk->bi", qd, c, qd)
 
 
 def _check_finite(name: str, a: np.ndarray) -> None:

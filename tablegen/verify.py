@@ -69,6 +69,15 @@ class VerifyResult(NamedTuple):
         }
 
 
+def _result(table: Table, err: np.ndarray, seed: int, qdd_max: float) -> VerifyResult:
+    """The summary of absolute errors ``err`` [N m or N], shape ``(samples, n)``."""
+    effort = np.array([max(1.0, j.effort) for j in table.joints])
+    mx = err.max(axis=0)
+    return VerifyResult(
+        len(err), seed, qdd_max, mx, np.median(err, axis=0), mx / effort, declared_tolerance(table)
+    )
+
+
 def _check_joints(table: Table, robot: RobotModel) -> None:
     names = [j.name for j in robot.joints]
     if names != [j.name for j in table.joints]:
@@ -120,11 +129,7 @@ def verify_table(
         VerificationError: the model's joints are not the table's.
     """
     err = torque_errors(table, robot, samples, seed, qdd_max, rigid)
-    effort = np.array([max(1.0, j.effort) for j in table.joints])
-    mx = err.max(axis=0)
-    return VerifyResult(
-        samples, seed, qdd_max, mx, np.median(err, axis=0), mx / effort, declared_tolerance(table)
-    )
+    return _result(table, err, seed, qdd_max)
 
 
 def torque_errors(
@@ -208,8 +213,4 @@ def verify_payloads(
         for k, s in enumerate(range(sl.start, sl.stop)):
             ref = pin.rnea(m, d, robot.pin_q(q[s]), qd[s], qdd[s]) + robot.drives.friction(qd[s])
             err[s] = np.abs(tau[k] - ref)
-    effort = np.array([max(1.0, j.effort) for j in table.joints])
-    mx = err.max(axis=0)
-    return VerifyResult(
-        samples, seed, qdd_max, mx, np.median(err, axis=0), mx / effort, declared_tolerance(table)
-    )
+    return _result(table, err, seed, qdd_max)
