@@ -167,15 +167,15 @@ def test_an_overloaded_recorder_still_hands_data_to_the_os_every_flush_interval(
     import threading
     import time
 
-    rec = Recorder(RecorderConfig(tmp_path, flush_seconds=0.05, queue_bytes=40_000_000))
-    big = record(0)
-    big["reply"] = {"C": np.random.default_rng(0).normal(size=(300, 6, 6, 6))}  # ~1.4 MB of JSON each
+    # Chunks far larger than two seconds of records: only flushes can hand anything to the OS.
+    rec = Recorder(RecorderConfig(tmp_path, flush_seconds=0.05, queue_size=20_000, chunk_size=1 << 30))
     stop = threading.Event()
 
     def flood():  # faster than the recorder can write: its queue never empties
+        i = 0
         while not stop.is_set():
-            rec.submit(dict(big))
-            time.sleep(0.001)
+            rec.submit(record(i))
+            i += 1
 
     producer = threading.Thread(target=flood)
     producer.start()
