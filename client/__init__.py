@@ -26,6 +26,7 @@ from .errors import (
 from .interpolation import RULES, Axis
 from .payload import Payload
 from .replay import RecordingFile, ReplayReport, iter_records, replay
+from .simulation import PDController, SimulationError, TorqueProfile, Trajectory, simulate
 from .table import (
     FORMAT,
     FORMAT_VERSION,
@@ -52,6 +53,7 @@ __all__ = [
     "Drives",
     "InputError",
     "Joint",
+    "PDController",
     "Payload",
     "PayloadEstimate",
     "QueryTimeoutError",
@@ -62,6 +64,7 @@ __all__ = [
     "ReplayReport",
     "ResultError",
     "ServiceError",
+    "SimulationError",
     "Table",
     "TableChecksumError",
     "TableError",
@@ -69,9 +72,12 @@ __all__ = [
     "TableVersionError",
     "TermGroup",
     "Terms",
+    "TorqueProfile",
+    "Trajectory",
     "iter_records",
     "open_table",
     "replay",
+    "simulate",
     "use_compact_runtime",
     "write_table",
     "zenoh_config",

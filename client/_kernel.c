@@ -745,17 +745,22 @@ static PyObject *py_torque_record(PyObject *self, PyObject *const *args, Py_ssiz
         }
     }
     Py_ssize_t plen = PyBytes_GET_SIZE(args[0]);
-    size_t cap = (size_t)plen + (size_t)n * 4 * 34 + 256;
+    size_t cap = (size_t)plen + (size_t)n * 4 * 34 + 512;
     char *buf = (char *)malloc(cap);
     if (!buf) return PyErr_NoMemory();
     char *o = buf;
     memcpy(o, PyBytes_AS_STRING(args[0]), (size_t)plen);
     o += plen;
     Py_BEGIN_ALLOW_THREADS
-    o = json_row(o, "{\"q\":[[", pay + 1, n, "]],");
-    o = json_row(o, "\"qd\":[[", pay + 1 + 8 * n, n, "]],");
-    o = json_row(o, "\"qdd\":[[", pay + 1 + 16 * n, n, "]],\"rigid\":false},");
-    o = json_row(o, "\"reply\":{\"tau\":[[", rep + head, n, "]]},");
+    /* the record layout's flat arrays, each with its shape beside it */
+    o = json_row(o, "{\"q\":[", pay + 1, n, "]");
+    o += sprintf(o, ",\"q_shape\":[%lld],", n);
+    o = json_row(o, "\"qd\":[", pay + 1 + 8 * n, n, "]");
+    o += sprintf(o, ",\"qd_shape\":[%lld],", n);
+    o = json_row(o, "\"qdd\":[", pay + 1 + 16 * n, n, "]");
+    o += sprintf(o, ",\"qdd_shape\":[%lld],\"rigid\":false},", n);
+    o = json_row(o, "\"reply\":{\"tau\":[", rep + head, n, "]");
+    o += sprintf(o, ",\"tau_shape\":[%lld]},", n);
     o += sprintf(o, "\"received_ns\":%lld,\"replied_ns\":%lld,\"latency_us\":", received, replied);
     o += json_double(o, (double)(replied - received) / 1e3);
     *o++ = '}';

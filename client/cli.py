@@ -1,4 +1,4 @@
-"""Command line: ``python -m client torque|terms|info|replay``."""
+"""Command line: ``python -m client torque|terms|inertia|...|simulate|identify|replay``."""
 
 from __future__ import annotations
 
@@ -168,15 +168,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
-def read_measurements(path: str, names: list[str]) -> dict[str, np.ndarray]:
-    """Read a CSV of measured states and torques.
-
-    It has a header with ``q_<joint>``, ``qd_<joint>``, ``qdd_<joint>`` and ``tau_<joint>`` for every joint
-    [rad, rad/s, rad/s^2, N m, or the prismatic units], then one row a sample.
-
-    Raises:
-        CsmError: the file cannot be read, or a column is missing or not a number.
-    """
+def _read_csv(path: str) -> tuple[list[str], list[list[str]]]:
     import csv
 
     try:
@@ -186,19 +178,167 @@ def read_measurements(path: str, names: list[str]) -> dict[str, np.ndarray]:
         raise CsmError(f"cannot read {path!r}: {e.strerror or e}") from None
     if len(rows) < 2:
         raise CsmError(f"{path!r} has no samples: expected a header row, then one row a sample")
-    header = [h.strip() for h in rows[0]]
-    out = {}
-    for kind in ("q", "qd", "qdd", "tau"):
-        cols = []
-        for name in names:
-            col = f"{kind}_{name}"
-            if col not in header:
-                raise CsmError(f"{path!r} has no column {col!r}; expected q_, qd_, qdd_ and tau_ of {names}")
-            cols.append(header.index(col))
+    return [h.strip() for h in rows[0]], rows[1:]
+
+
+def _column_block(path: str, header: list[str], rows: list[list[str]], columns: list[str], expected: str):
+    cols = []
+    for col in columns:
+        if col not in header:
+            raise CsmError(f"{path!r} has no column {col!r}; expected {expected}")
+        cols.append(header.index(col))
+    try:
+        return np.array([[float(r[c]) for c in cols] for r in rows])
+    except (ValueError, IndexError) as e:
+        raise CsmError(f"{path!r}: a value of {columns[0]}... is missing or not a number ({e})") from None
+
+
+def read_measurements(path: str, names: list[str]) -> dict[str, np.ndarray]:
+    """Read a CSV of measured states and torques.
+
+    It has a header with ``q_<joint>``, ``qd_<joint>``, ``qdd_<joint>`` and ``tau_<joint>`` for every joint
+    [rad, rad/s, rad/s^2, N m, or the prismatic units], then one row a sample.
+
+    Raises:
+        CsmError: the file cannot be read, or a column is missing or not a number.
+    """
+    header, rows = _read_csv(path)
+    expected = f"q_, qd_, qdd_ and tau_ of {names}"
+    return {
+        kind: _column_block(path, header, rows, [f"{kind}_{n}" for n in names], expected)
+        for kind in ("q", "qd", "qdd", "tau")
+    }
+
+
+def read_series(path: str, kinds: tuple[str, ...], names: list[str], optional: tuple[str, ...] = ()) -> dict:
+    """Read a time series CSV: a ``t`` column [s], then ``<kind>_<joint>`` columns for every joint.
+
+    Args:
+        path: the file.
+        kinds: column prefixes that must be there, e.g. ``("tau",)``.
+        names: the joints, in table order.
+        optional: prefixes read when every joint has one, e.g. ``("qd",)``.
+
+    Returns:
+        ``{"t": (m,), kind: (m, n), ...}``.
+
+    Raises:
+        CsmError: the file cannot be read, or a column is missing or not a number.
+    """
+    header, rows = _read_csv(path)
+    expected = "t [s], then " + " and ".join(f"{k}_<joint>" for k in kinds) + f" for the joints {names}"
+    out = {"t": _column_block(path, header, rows, ["t"], expected)[:, 0]}
+    for kind in kinds + tuple(k for k in optional if all(f"{k}_{n}" in header for n in names)):
+        out[kind] = _column_block(path, header, rows, [f"{kind}_{n}" for n in names], expected)
+    return out
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    import time
+
+    from .simulation import PDController, SimulationError, TorqueProfile, plot_trajectory, simulate
+    from .simulation import write_trajectory as write_mcap
+
+    if bool(args.table) == bool(args.robot):
+        raise CsmError("simulate needs exactly one of --table FILE (in process) or --robot NAME (a server)")
+    if args.table:
+        from .table import open_table
+
+        dyn = open_table(args.table)
+        context = None
+    else:
+        dyn = context = _client(args)
+    try:
+        names = dyn.joint_names
+        n = len(names)
+        if args.initial:
+            init = read_series_rows(args.initial, names)
+            q0, qd0 = init["q"], init.get("qd")
+        else:
+            q0 = np.array(_floats(args.q0)) if args.q0 else np.zeros(n)
+            qd0 = np.array(_floats(args.qd0)) if args.qd0 else None
+        options = _options(args)
+        options["rigid"] = args.rigid
+        gravity_options = {k: v for k, v in options.items() if k != "rigid"}
+        if args.torque_csv and args.track_csv:
+            raise CsmError("give one of --torque-csv and --track-csv, not both")
+        if args.track_csv:
+            ref = read_series(args.track_csv, ("q",), names, optional=("qd",))
+            comp = (lambda q: dyn.gravity(q, **gravity_options)) if args.gravity_compensation else None
+            controller = PDController.of(
+                ref["t"], ref["q"], _floats(args.kp), _floats(args.kd), ref.get("qd"), comp
+            )
+            how = f"PD tracking {args.track_csv}" + (" with gravity compensation" if comp else "")
+        elif args.torque_csv:
+            prof = read_series(args.torque_csv, ("tau",), names)
+            controller = TorqueProfile.of(prof["t"], prof["tau"])
+            how = f"torque profile {args.torque_csv}"
+        else:
+            controller = TorqueProfile.of([0.0], np.zeros((1, n)))
+            how = "zero torque"
+        steps = round(args.duration / args.dt)
+        start_ns, started = time.time_ns(), time.perf_counter()
+        error = None
         try:
-            out[kind] = np.array([[float(r[c]) for c in cols] for r in rows[1:]])
-        except (ValueError, IndexError) as e:
-            raise CsmError(f"{path!r}: a {kind} value is missing or not a number ({e})") from None
+            traj = simulate(dyn, q0, qd0, controller, dt=args.dt, steps=steps, method=args.method, **options)
+        except SimulationError as e:
+            traj, error = e.trajectory, str(e)
+        elapsed = time.perf_counter() - started
+        checksum = dyn.checksum
+        robot = dyn.robot
+    finally:
+        if context is not None:
+            context.close()
+    meta = {
+        "robot": robot,
+        "table": checksum,
+        "method": args.method,
+        "dt_s": repr(args.dt),
+        "steps": str(steps),
+        "controller": how,
+        "rigid": str(args.rigid).lower(),
+        "evaluated": "in process" if args.table else "server",
+    }
+    topics = write_mcap(args.mcap, traj, robot, meta, start_ns) if args.mcap else []
+    if args.png and len(traj.t):
+        plot_trajectory(args.png, traj, names, f"{robot}: {how}, {args.method}, dt={args.dt:g} s")
+    done = len(traj.t) - 1
+    summary = {
+        **meta,
+        "steps_done": max(done, 0),
+        "batch": 1 if traj.q.ndim == 2 else traj.q.shape[1],
+        "final_q": traj.q[-1].tolist() if len(traj.t) else None,
+        "wall_s": elapsed,
+        "steps_per_s": max(done, 0) / elapsed if elapsed > 0 else None,
+        "mcap": args.mcap,
+        "topics": topics,
+        "png": args.png,
+        "error": error,
+    }
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(f"{robot}: {summary['steps_done']} of {steps} steps of {args.dt:g} s ({args.method}), {how}")
+        print(
+            f"  {summary['steps_done'] / elapsed:.0f} steps/s, evaluated {meta['evaluated']}, "
+            f"table {checksum}"
+        )
+        if len(traj.t):
+            _print_vec("final q", np.atleast_2d(traj.q[-1])[0], names, "rad or m")
+        for path in filter(None, (args.mcap, args.png)):
+            print(f"  wrote {path}")
+        if error:
+            print(f"FAIL: {error}")
+    return 1 if error else 0
+
+
+def read_series_rows(path: str, names: list[str]) -> dict[str, np.ndarray]:
+    """Initial states from a CSV: ``q_<joint>`` and optionally ``qd_<joint>`` columns, a row each."""
+    header, rows = _read_csv(path)
+    expected = f"q_<joint> (and qd_<joint>) for the joints {names}"
+    out = {"q": _column_block(path, header, rows, [f"q_{n}" for n in names], expected)}
+    if all(f"qd_{n}" in header for n in names):
+        out["qd"] = _column_block(path, header, rows, [f"qd_{n}" for n in names], expected)
     return out
 
 
@@ -331,6 +471,30 @@ def parser() -> argparse.ArgumentParser:
     d.add_argument("--gravity", nargs=3, help="gravity vector during the measurement [m/s^2] (the table's)")
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_identify)
+    s = sub.add_parser(
+        "simulate", help="integrate forward dynamics under a torque profile or a PD controller"
+    )
+    s.add_argument("--table", help="table file: simulate in process (or --robot NAME: against a server)")
+    _add_session_args(s, robot_required=False)
+    s.add_argument("--duration", type=float, default=1.0, help="simulated time [s] (1)")
+    s.add_argument("--dt", type=float, default=0.001, help="fixed step [s] (0.001)")
+    s.add_argument("--method", choices=("rk4", "euler"), default="rk4", help="integrator (rk4)")
+    s.add_argument("--q0", nargs="+", help="initial joint positions [rad or m] (default 0)")
+    s.add_argument("--qd0", nargs="+", help="initial joint velocities [rad/s or m/s] (default 0)")
+    s.add_argument(
+        "--initial", help="CSV of initial states, q_<joint> (and qd_<joint>) columns, one row each: a batch"
+    )
+    s.add_argument("--torque-csv", help="CSV: t [s], tau_<joint> [N m]; linear between rows")
+    s.add_argument("--track-csv", help="CSV: t [s], q_<joint> (and qd_<joint>): a PD controller tracks it")
+    s.add_argument("--kp", nargs="+", default=["100"], help="PD position gain(s) [N m/rad] (100)")
+    s.add_argument("--kd", nargs="+", default=["20"], help="PD velocity gain(s) [N m s/rad] (20)")
+    s.add_argument("--gravity-compensation", action="store_true", help="PD: add the table's G(q)")
+    s.add_argument("--rigid", action="store_true", help="the rigid body alone: no rotor inertia, no friction")
+    _add_payload_args(s)
+    s.add_argument("--mcap", help="write the trajectory here (Foxglove plots /csm/<robot>/simulation)")
+    s.add_argument("--png", help="write a plot of q, qd and tau per joint here (needs matplotlib)")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_simulate)
     r = sub.add_parser("replay", help="re-evaluate recorded queries against a table or a live server")
     r.add_argument("logs", nargs="+", help="MCAP files or directories")
     r.add_argument("--table", help="table file to evaluate against (offline)")

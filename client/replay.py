@@ -12,10 +12,10 @@ from mcap.exceptions import McapError
 from mcap.records import Channel, Chunk, Message, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 
-from ._recording import SCHEMA_NAME
 from ._validate import loads_strict
 from .errors import CsmError, RecordingError
 from .payload import Payload
+from .recording import SCHEMA_NAME, unflatten
 
 __all__ = ["RecordingFile", "ReplayReport", "iter_records", "recording_files", "replay"]
 
@@ -222,14 +222,12 @@ class ReplayReport:
         }
 
 
-def _evaluate(evaluator, rec: dict) -> dict:
-    req = rec["request"]
+def _evaluate(evaluator, req: dict, kind: str) -> dict:
     options = {}
     if req.get("payload") is not None:
         options["payload"] = Payload.from_json(req["payload"])
     if req.get("gravity") is not None:
         options["gravity"] = req["gravity"]
-    kind = rec["kind"]
     rigid = bool(req.get("rigid", False))
     if kind == "torque":
         return {"tau": evaluator.torque(req["q"], req["qd"], req["qdd"], rigid=rigid, **options)}
@@ -275,20 +273,28 @@ def replay(paths: Iterable[str | Path], evaluator, robot: str | None = None) -> 
             if rec.get("checksum") != evaluator.checksum:
                 report.other_table += 1
             try:
-                got = _evaluate(evaluator, rec)
+                request, reply = unflatten(rec["request"]), unflatten(rec.get("reply"))
+            except (TypeError, ValueError, AttributeError) as e:
+                status.bad_records.append(f"record {i}: an array does not fit its shape: {e}")
+                continue
+            try:
+                got = _evaluate(evaluator, request, rec["kind"])
             except CsmError:
                 if rec.get("error") is not None:
                     report.errors_reproduced += 1
                 else:
                     report.errors_differ += 1
                 continue
-            if rec.get("error") is not None or rec.get("reply") is None:
+            except (KeyError, TypeError) as e:
+                status.bad_records.append(f"record {i}: request lacks a field its kind needs: {e}")
+                continue
+            if rec.get("error") is not None or reply is None:
                 report.errors_differ += 1
                 continue
             report.compared += 1
             for k, v in got.items():
                 try:
-                    want = np.asarray(rec["reply"][k], dtype=np.float64)
+                    want = np.asarray(reply[k], dtype=np.float64)
                     have = np.asarray(v, dtype=np.float64).reshape(want.shape)
                 except (KeyError, TypeError, ValueError):
                     report.errors_differ += 1  # the recorded reply does not have this quantity's shape

@@ -336,6 +336,11 @@ class Table:
                 self.evaluator_reason = str(e)
 
     @property
+    def joint_names(self) -> list[str]:
+        """The joints' names, in table order (as :attr:`client.Client.joint_names`)."""
+        return list(self._names)
+
+    @property
     def evaluator(self) -> str:
         """``compiled`` (the C kernel) or ``numpy`` (the reference implementation)."""
         return "compiled" if self._plan is not None else "numpy"

@@ -16,7 +16,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from client._compiled import json_array
-from client._recording import MESSAGE_ENCODING, SCHEMA_BYTES, SCHEMA_ENCODING, SCHEMA_NAME, topic
+from client.recording import MESSAGE_ENCODING, SCHEMA_BYTES, SCHEMA_ENCODING, SCHEMA_NAME, topic
 
 from .errors import RecorderError
 

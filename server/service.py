@@ -18,6 +18,7 @@ import zenoh
 from client import wire
 from client._compiled import torque_record
 from client.errors import CsmError, InputError
+from client.recording import RECORD_VERSION, flatten
 from client.table import Table
 
 from .recorder import EncodedRecord, Recorder
@@ -121,6 +122,8 @@ class RobotService:
         head = checksum_wire + wire.encode_floats(np.zeros(table.dof))[: -8 * table.dof]
         one_state_fits = self.limits.max_payload >= 1 + 24 * table.dof and self.limits.max_batch >= 1
         constant = {
+            "version": RECORD_VERSION,
+            "batch": 1,
             "robot": table.robot,
             "kind": "torque",
             "key": f"{self.prefix}/torque",
@@ -300,8 +303,20 @@ class RobotService:
 
     @staticmethod
     def _stamp(st: _Served, record: dict, kind: str, key, received: int, replied: int) -> dict:
-        """Add what every record carries: robot, kind, key, table and times (ns since the Unix epoch)."""
+        """Add what every record carries: layout, robot, kind, key, table and times (ns since the Unix epoch).
+
+        Arrays become flat, with their shapes beside them (:func:`client.recording.flatten`).
+        """
+        arrays = [
+            v for part in (record["request"], record["reply"]) if part for v in part.values()
+            if isinstance(v, np.ndarray) and v.ndim
+        ]
+        batch = arrays[0].shape[0] if arrays else None
+        record["request"] = flatten(record["request"], batch)
+        record["reply"] = flatten(record["reply"], batch)
         record.update(
+            version=RECORD_VERSION,
+            batch=batch,
             robot=st.table.robot,
             kind=kind,
             key=str(key),

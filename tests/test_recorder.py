@@ -13,7 +13,7 @@ from mcap.reader import make_reader
 
 from client import iter_records
 from client._compiled import torque_record
-from client._recording import SCHEMA
+from client.recording import SCHEMA
 from server import Recorder, RecorderConfig
 
 from .conftest import ROOT
@@ -112,16 +112,19 @@ def test_one_state_records_are_formatted_exactly(values, received, latency_ns):
     doc = json.loads(data, parse_constant=pytest.fail)
     assert doc["robot"] == "r"
     assert doc["request"] == {
-        "q": [states[0].tolist()],
-        "qd": [states[1].tolist()],
-        "qdd": [states[2].tolist()],
+        "q": states[0].tolist(),
+        "q_shape": [n],
+        "qd": states[1].tolist(),
+        "qd_shape": [n],
+        "qdd": states[2].tolist(),
+        "qdd_shape": [n],
         "rigid": False,
     }
-    assert doc["reply"] == {"tau": [tau.tolist()]}
+    assert doc["reply"] == {"tau": tau.tolist(), "tau_shape": [n]}
     assert (doc["received_ns"], doc["replied_ns"]) == (received, received + latency_ns)
     assert doc["latency_us"] == latency_ns / 1e3
-    assert all(type(v) is float for row in doc["request"].values() if isinstance(row, list) for v in row[0])
-    assert all(np.signbit(a) == np.signbit(b) for a, b in zip(doc["request"]["q"][0], states[0], strict=True))
+    assert all(type(v) is float for k in ("q", "qd", "qdd") for v in doc["request"][k])
+    assert all(np.signbit(a) == np.signbit(b) for a, b in zip(doc["request"]["q"], states[0], strict=True))
 
 
 def test_one_state_record_formatter_refuses_a_wrong_size():

@@ -323,7 +323,10 @@ def test_sigterm_loses_no_acknowledged_record_however_much_is_queued(server_fact
     records = [r for f in files for r in iter_records(f)]
     kinds = [r["kind"] for r in records]
     assert kinds.count("terms") == 10 and kinds.count("torque") == 100
-    assert all(np.asarray(r["reply"]["C"]).shape == (2000, 6, 6, 6) for r in records if r["kind"] == "terms")
+    terms = [r for r in records if r["kind"] == "terms"]
+    assert terms and all(
+        r["reply"]["C_shape"] == [2000, 6, 6, 6] and len(r["reply"]["C"]) == 2000 * 216 for r in terms
+    )
     report = replay([rec], open_table(puma_table))
     assert report.compared == 110 and report.max_deviation == 0.0 and not report.truncated
 
@@ -364,12 +367,16 @@ def test_replay_reads_past_a_damaged_chunk_and_counts_a_nan(tmp_path):
     from mcap.stream_reader import StreamReader
     from mcap.writer import CompressionType, Writer
 
-    from client._recording import MESSAGE_ENCODING, SCHEMA_BYTES, SCHEMA_ENCODING, SCHEMA_NAME, topic
+    from client.recording import MESSAGE_ENCODING, SCHEMA_BYTES, SCHEMA_ENCODING, SCHEMA_NAME, topic
 
     golden = [r for r in iter_records(TEST_DATA / "small.mcap") if r["kind"] == "torque" and not r["error"]]
     path = tmp_path / "d.mcap"
     # JSON has no NaN, but a number too large for float64 reads as infinity
-    nan = json.dumps({**golden[0], "reply": {"tau": [[12345.0, 0.0]]}}).encode().replace(b"12345.0", b"1e999")
+    nan = (
+        json.dumps({**golden[0], "reply": {"tau": [12345.0, 0.0], "tau_shape": [2]}})
+        .encode()
+        .replace(b"12345.0", b"1e999")
+    )
     docs = [*(json.dumps(g).encode() for g in golden), json.dumps(golden[0]).encode(), b"not json {"]
     docs += [json.dumps(golden[0]).encode(), nan]
     with open(path, "wb") as f:

@@ -1,8 +1,11 @@
 """Regenerate the golden files in this folder: ``python tests/data/make_golden.py``.
 
-- ``tiny.csm``: exact table of ``tiny.urdf``;
+- ``tiny.csm``: exact table of ``tiny.urdf`` (kept when it exists: delete it to rebuild);
 - ``small.mcap``: a recording made by a real server answering a few queries, one of them malformed;
 - ``expected.json``: torques from Pinocchio at fixed states, and what ``small.mcap`` holds.
+
+``small_v1.mcap`` is a recording in the first record layout (nested arrays), made by an earlier server; it is
+kept as it is, with its records under ``records_v1``, so that replay is proven to read old recordings.
 """
 
 import json
@@ -21,7 +24,8 @@ from tests.conftest import ServerProcess  # noqa: E402
 
 def main() -> None:
     robot = load_urdf(HERE / "tiny.urdf")
-    build_table(robot, HERE / "tiny.csm", workers=1, command="python tests/data/make_golden.py")
+    if not (HERE / "tiny.csm").exists():
+        build_table(robot, HERE / "tiny.csm", workers=1, command="python tests/data/make_golden.py")
     states = np.array([[0.3, 0.1, 0.5, -0.2, 1.0, 2.0], [-1.5, 0.25, -0.4, 0.3, 0.0, -3.0]])
     q, qd, qdd = states[:, :2], states[:, 2:4], states[:, 4:]
     tau = np.stack([robot.rnea(q[i], qd[i], qdd[i]) for i in range(2)])
@@ -34,6 +38,8 @@ def main() -> None:
             c.torque(q[0], qd[0], qdd[0])
             c.torque(q, qd, qdd)
             c.terms(q[1])
+            c.inertia(q[0])
+            c.gravity(q)
             try:
                 c.torque([0.0, 0.5], [0, 0], [0, 0])  # slide q=0.5 is outside [-0.1, 0.3] only in grid
             except Exception:
@@ -45,11 +51,13 @@ def main() -> None:
     path.rename(HERE / "small.mcap")
     rec.rmdir()
     records = list(iter_records(HERE / "small.mcap"))
+    old = json.loads((HERE / "expected.json").read_text()) if (HERE / "expected.json").exists() else {}
     expected = {
         "checksum": open_table(HERE / "tiny.csm").checksum,
         "states": states.tolist(),
         "tau": tau.tolist(),
         "records": [{"kind": r["kind"], "error": r["error"], "reply": r["reply"]} for r in records],
+        "records_v1": old.get("records_v1", []),
     }
     (HERE / "expected.json").write_text(json.dumps(expected, indent=1) + "\n")
 
