@@ -18,7 +18,16 @@ try:  # built by pip install when a C compiler is present
 except ImportError:  # pragma: no cover - depends on the build
     _kernel = None
 
-__all__ = ["Plan", "Unsupported", "available", "json_array", "pack_state", "reply_tau", "torque_record"]
+__all__ = [
+    "Plan",
+    "Unsupported",
+    "available",
+    "json_array",
+    "pack_state",
+    "reply_tau",
+    "spd_solve",
+    "torque_record",
+]
 
 _RULES = {"linear": 0, "harmonic": 1, "polynomial": 2}
 _EXTRAP = {"error": 0, "clamp": 1, "extend": 2}
@@ -46,6 +55,9 @@ torque_record = _kernel.torque_record if _kernel is not None else None
 # json_array(buffer): a float64 buffer of any shape as nested JSON lists (bytes), formatted with the GIL
 # released; ValueError for NaN or infinity (None without the extension).
 json_array = _kernel.json_array if _kernel is not None else None
+# spd_solve(a, x): solve a[s] x[s] = b[s] in place by Cholesky for (B, n, n) and (B, n) float64; None, or
+# the first state whose matrix is not positive definite (None without the extension).
+spd_solve = _kernel.spd_solve if _kernel is not None else None
 
 
 class Unsupported(ValueError):

@@ -454,6 +454,36 @@ int csm_torque(int64_t b, int64_t n, int64_t stride, const double *q, const doub
     return rc;
 }
 
+/* Solve A x = b for one symmetric positive-definite n x n matrix A (row-major; only its lower triangle is
+ * read), by Cholesky, A = L L^T. work holds n*n doubles for L; x holds b on entry and the solution on return.
+ * Returns 0, or 6 when A is not positive definite (a pivot is not > 0, or not finite). */
+int csm_spd_solve(int64_t n, const double *a, double *x, double *work) {
+    double *l = work;
+    for (int64_t i = 0; i < n; i++) {
+        for (int64_t j = 0; j <= i; j++) {
+            double s = a[i * n + j];
+            for (int64_t k = 0; k < j; k++) s -= l[i * n + k] * l[j * n + k];
+            if (i == j) {
+                if (!(s > 0.0) || !isfinite(s)) return 6;
+                l[i * n + i] = sqrt(s);
+            } else {
+                l[i * n + j] = s / l[j * n + j];
+            }
+        }
+    }
+    for (int64_t i = 0; i < n; i++) { /* L y = b */
+        double s = x[i];
+        for (int64_t k = 0; k < i; k++) s -= l[i * n + k] * x[k];
+        x[i] = s / l[i * n + i];
+    }
+    for (int64_t i = n - 1; i >= 0; i--) { /* L^T x = y */
+        double s = x[i];
+        for (int64_t k = i + 1; k < n; k++) s -= l[k * n + i] * x[k];
+        x[i] = s / l[i * n + i];
+    }
+    return 0;
+}
+
 /* ---- Python entry points ------------------------------------------------------------------------------
  * plan: int64 buffer [n, n_axes, axd, axi, n_groups, gi, gstart, groups, 0, max_corners, max_entries,
  * drives] (pointers as integers, into arrays the caller keeps alive). */
@@ -796,6 +826,53 @@ static PyObject *py_torque_one(PyObject *self, PyObject *const *args, Py_ssize_t
     return PyByteArray_FromStringAndSize((const char *)tau, (Py_ssize_t)(sizeof(double) * (size_t)n));
 }
 
+/* spd_solve(a, x) -> None, or the index of the first state whose matrix is not positive definite.
+ * a: (B, n, n) float64, x: (B, n) float64, right-hand sides on entry, solutions on return. */
+static PyObject *py_spd_solve(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "spd_solve(a, x)");
+        return NULL;
+    }
+    Py_buffer a, x;
+    if (get_f64(args[0], &a, "a") < 0) return NULL;
+    if (get_f64(args[1], &x, "x") < 0) {
+        PyBuffer_Release(&a);
+        return NULL;
+    }
+    PyObject *res = NULL;
+    if (x.readonly || x.ndim != 2 || a.ndim != 3 || a.shape[0] != x.shape[0] || a.shape[1] != x.shape[1] ||
+        a.shape[2] != x.shape[1]) {
+        PyErr_SetString(PyExc_ValueError, "spd_solve: expected a (B, n, n) and a writable x (B, n)");
+        goto done;
+    }
+    int64_t b = x.shape[0], n = x.shape[1], bad = -1;
+    double *work = (double *)malloc(sizeof(double) * (size_t)(n * n > 0 ? n * n : 1));
+    if (!work) {
+        res = PyErr_NoMemory();
+        goto done;
+    }
+    Py_BEGIN_ALLOW_THREADS
+    for (int64_t s = 0; s < b; s++) {
+        if (csm_spd_solve(n, (const double *)a.buf + s * n * n, (double *)x.buf + s * n, work)) {
+            bad = s;
+            break;
+        }
+    }
+    Py_END_ALLOW_THREADS
+    free(work);
+    if (bad >= 0) {
+        res = PyLong_FromLongLong((long long)bad);
+    } else {
+        Py_INCREF(Py_None);
+        res = Py_None;
+    }
+done:
+    PyBuffer_Release(&x);
+    PyBuffer_Release(&a);
+    return res;
+}
+
 /* packed(plan, q, out) -> None, or (code, bad_state, bad_axis) */
 static PyObject *py_packed(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
@@ -1061,6 +1138,7 @@ static PyMethodDef methods[] = {
     {"torque_record", (PyCFunction)(void (*)(void))py_torque_record, METH_FASTCALL,
      "torque_record(prefix, payload, reply, head, n, received_ns, replied_ns)"},
     {"reply_tau", (PyCFunction)(void (*)(void))py_reply_tau, METH_FASTCALL, "reply_tau(body, head, n)"},
+    {"spd_solve", (PyCFunction)(void (*)(void))py_spd_solve, METH_FASTCALL, "spd_solve(a, x)"},
     {"torque_one", (PyCFunction)(void (*)(void))py_torque_one, METH_FASTCALL, "torque_one(plan, q, qd, qdd, rigid)"},
     {"torque_rows", (PyCFunction)(void (*)(void))py_torque_rows, METH_FASTCALL,
      "torque_rows(plan, states, tau, rigid)"},

@@ -641,7 +641,11 @@ class Table:
         qda, _ = as_states("qd", qd, self.dof, self._names)
         if qa.shape != qda.shape:
             raise InputError(f"q and qd shapes differ: {np.shape(q)}, {np.shape(qd)}")
-        c = self.variant(payload, None)._only("C").terms(qa).C
+        only_c = self.variant(payload, None)._only("C")
+        if only_c._plan is not None:  # C's groups alone, in C: the rigid torque at qdd = 0 is h
+            h = only_c._plan.torque(qa, qda, np.zeros_like(qa), True)
+            return h[0] if single else h
+        c = only_c.terms(qa).C
         with np.errstate(over="ignore", invalid="ignore"):
             h = _velocity_torque(qda, c)
         _check_finite("h", h)
@@ -681,7 +685,11 @@ class Table:
                 or a malformed state.
         """
         qa, qda, taua, single = as_batch(q, qd, tau, self.dof, self._names)
-        g, j, c, _ = self.variant(payload, gravity).terms(qa)
+        t = self.variant(payload, gravity)
+        if t._plan is not None and _compiled.spd_solve is not None:
+            qdd = t._accel_compiled(qa, qda, taua, rigid)
+            return qdd[0] if single else qdd
+        g, j, c, _ = t.terms(qa)
         with np.errstate(over="ignore", invalid="ignore"):
             rest = taua - g - _velocity_torque(qda, c)
             if rigid:
@@ -692,16 +700,31 @@ class Table:
         try:
             chol = np.linalg.cholesky(j)
         except np.linalg.LinAlgError:
-            smallest = np.linalg.eigvalsh(j)[:, 0]
-            bad = int(np.flatnonzero(~(smallest > 0))[0])
-            raise InputError(
-                f"state {bad}: the mass matrix is not positive definite (smallest eigenvalue "
-                f"{smallest[bad]:.3g}); no acceleration exists there (a massless link?)"
-            ) from None
+            _not_positive_definite(j, None)
         y = np.linalg.solve(chol, rest[..., None])
         qdd = np.linalg.solve(np.swapaxes(chol, 1, 2), y)[..., 0]
         _check_finite("qdd", qdd)
         return qdd[0] if single else qdd
+
+    def _accel_compiled(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray, rigid: bool) -> np.ndarray:
+        """:meth:`accel` of validated batches, in C: one torque evaluation, J's groups, a Cholesky solve."""
+        # With qdd = 0 the torque is G + h (+ friction): what tau must overcome, in one kernel call.
+        try:
+            rest = self._plan.torque(q, qd, np.zeros_like(q), rigid)
+        except ResultError as e:
+            raise ResultError(str(e).replace("tau is not finite", "G + h + friction is not finite")) from None
+        with np.errstate(over="ignore", invalid="ignore"):
+            rest = tau - rest
+        _check_finite("tau - G - h - friction", rest)
+        only_j = self._only("J")
+        j = only_j._plan.terms(q)[1] if only_j._plan is not None else only_j.terms(q).J
+        if rigid:
+            j = j - np.diag(self.drives.armature)
+        bad = _compiled.spd_solve(j, rest)  # rest becomes qdd
+        if bad is not None:
+            _not_positive_definite(j, bad)
+        _check_finite("qdd", rest)
+        return rest
 
     def torque_rows(self, states: np.ndarray, *, rigid: bool = False) -> np.ndarray:
         """Inverse dynamics of states laid out as on the wire.
@@ -920,6 +943,18 @@ def _domains(meta: dict, joints: tuple[Joint, ...], groups) -> tuple[tuple[float
         else:
             out.append((j.lower, j.upper))
     return tuple(out)
+
+
+def _not_positive_definite(j: np.ndarray, bad: int | None):
+    """Raise the error of a state whose mass matrix has no Cholesky factor (the first such, if not given)."""
+    with np.errstate(invalid="ignore"):
+        smallest = np.linalg.eigvalsh(j)[:, 0] if np.isfinite(j).all() else np.full(len(j), np.nan)
+    if bad is None:
+        bad = int(np.flatnonzero(~(smallest > 0))[0])
+    raise InputError(
+        f"state {bad}: the mass matrix is not positive definite (smallest eigenvalue "
+        f"{smallest[bad]:.3g}); no acceleration exists there (a massless link?)"
+    )
 
 
 def _velocity_torque(qd: np.ndarray, c: np.ndarray) -> np.ndarray:
