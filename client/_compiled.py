@@ -43,8 +43,8 @@ def _none(*args) -> None:
 
 
 # The C functions themselves, with no Python frame around them: a controller calls them once per query.
-# pack_state(n, q, qd, qdd): a one-state binary torque query (bytes) when q, qd, qdd are finite float64
-# vectors of n; else None.
+# pack_state(n, q[, qd[, qdd]]): a one-state binary query of 1 to 3 vectors (bytes) when each is a finite
+# float64 vector of n; else None.
 pack_state = _kernel.pack_state if _kernel is not None else _none
 # reply_tau(body, head, n): the n doubles of tau (a bytearray) when body is exactly head and then them;
 # else None.

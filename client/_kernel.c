@@ -677,25 +677,27 @@ done:
     return res;
 }
 
-/* pack_state(n, q, qd, qdd) -> bytes or None: a one-state binary torque query (count 3n, then q, qd, qdd),
- * when each argument is a one-dimensional contiguous float64 buffer of n finite values; None otherwise, for
- * the caller's general path to convert or name the problem. */
+/* pack_state(n, q[, qd[, qdd]]) -> bytes or None: a one-state binary query of k = 1..3 vectors (count kn,
+ * then the vectors: q, qd, qdd for torque, q, qd, tau for accel, ...), when each argument is a
+ * one-dimensional contiguous float64 buffer of n finite values; None otherwise, for the caller's general
+ * path to convert or name the problem. */
 static PyObject *py_pack_state(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
-    if (nargs != 4) {
-        PyErr_SetString(PyExc_TypeError, "pack_state(n, q, qd, qdd)");
+    if (nargs < 2 || nargs > 4) {
+        PyErr_SetString(PyExc_TypeError, "pack_state(n, q[, qd[, qdd]])");
         return NULL;
     }
     long long n = PyLong_AsLongLong(args[0]);
     if (n == -1 && PyErr_Occurred()) return NULL;
-    if (n <= 0 || 3 * n >= 0x80) Py_RETURN_NONE;
+    int k = (int)nargs - 1;
+    if (n <= 0 || k * n >= 0x80) Py_RETURN_NONE;
     double st[3 * 42];
-    for (int k = 0; k < 3; k++)
-        if (!take_state(args[1 + k], n, st + k * n)) Py_RETURN_NONE;
+    for (int i = 0; i < k; i++)
+        if (!take_state(args[1 + i], n, st + i * n)) Py_RETURN_NONE;
     char out[1 + 24 * 42];
-    out[0] = (char)(3 * n);
-    memcpy(out + 1, st, (size_t)(24 * n));
-    return PyBytes_FromStringAndSize(out, (Py_ssize_t)(1 + 24 * n));
+    out[0] = (char)(k * n);
+    memcpy(out + 1, st, (size_t)(8 * k * n));
+    return PyBytes_FromStringAndSize(out, (Py_ssize_t)(1 + 8 * k * n));
 }
 
 /* reply_tau(body, head, n) -> bytearray of n doubles, or None: the tau of a one-state torque reply, when body
@@ -1134,7 +1136,7 @@ static PyMethodDef methods[] = {
     {"torque", (PyCFunction)(void (*)(void))py_torque, METH_FASTCALL, "torque(plan, q, qd, qdd, tau, rigid)"},
     {"packed", (PyCFunction)(void (*)(void))py_packed, METH_FASTCALL, "packed(plan, q, out)"},
     {"torque_wire", (PyCFunction)(void (*)(void))py_torque_wire, METH_FASTCALL, "torque_wire(plan, head, payload)"},
-    {"pack_state", (PyCFunction)(void (*)(void))py_pack_state, METH_FASTCALL, "pack_state(n, q, qd, qdd)"},
+    {"pack_state", (PyCFunction)(void (*)(void))py_pack_state, METH_FASTCALL, "pack_state(n, q[, qd[, qdd]])"},
     {"torque_record", (PyCFunction)(void (*)(void))py_torque_record, METH_FASTCALL,
      "torque_record(prefix, payload, reply, head, n, received_ns, replied_ns)"},
     {"reply_tau", (PyCFunction)(void (*)(void))py_reply_tau, METH_FASTCALL, "reply_tau(body, head, n)"},

@@ -306,12 +306,14 @@ class Client:
             raise ServiceError(f"{kind} reply from csm/{self.robot} has non-finite {what}")
 
     def _set_checksum(self, checksum: str) -> None:
+        if checksum == getattr(self, "checksum", None) and hasattr(self, "_reply_head"):
+            return
         self.checksum = checksum
         self._checksum_bytes = checksum.encode()
+        self._checksum_wire = wire.encode_string(checksum)
         # A one-state reply from this table starts with exactly these bytes.
-        self._reply_head = (
-            wire.encode_string(checksum) + wire.encode_floats(np.zeros(self.dof))[: -8 * self.dof]
-        )
+        self._reply_head = self._checksum_wire + wire.encode_floats(np.zeros(self.dof))[: -8 * self.dof]
+        self._quantity_heads: dict[int, bytes] = {}  # the same for each reply size of the named quantities
 
     def _options(self, payload: Payload | None, gravity) -> bytes:
         """The bytes that follow the states in a query: payload and gravity, encoded once per value."""
@@ -332,6 +334,19 @@ class Client:
         self, kind: str, names: dict, shape: tuple, options: bytes, rigid: bool = False
     ) -> np.ndarray:
         """One named quantity from the server: the states of ``names`` in wire order, then ``options``."""
+        if not options and not rigid:
+            message = pack_state(self.dof, *names.values())  # one finite state, packed in C
+            if message is not None:
+                size = int(np.prod(shape))
+                body = self._get(kind, message, _BINARY)
+                head = self._quantity_heads.get(size)
+                if head is None:  # the known table's checksum, then the count
+                    head = self._checksum_wire + wire.encode_floats(np.zeros(size))[: -8 * size]
+                    self._quantity_heads[size] = head
+                values = reply_tau(body, head, size)  # taken in C when it comes from the known table
+                if values is not None:
+                    return _F8_FROM(values).reshape(shape)
+                return self._quantity_reply(kind, body, 1, shape)[0]
         checked = {name: as_states(name, value, self.dof, self.joint_names) for name, value in names.items()}
         single = next(iter(checked.values()))[1]
         states = {name: a for name, (a, _) in checked.items()}
@@ -342,13 +357,16 @@ class Client:
         body = self._get(
             kind, wire.encode_floats(stacked) + options, _BINARY, "rigid=true" if rigid else None
         )
+        out = self._quantity_reply(kind, body, stacked.shape[0], shape)
+        return out[0] if single else out
+
+    def _quantity_reply(self, kind: str, body: bytes, b: int, shape: tuple) -> np.ndarray:
+        """A named quantity's reply for ``b`` states, checked, shape ``(b, *shape)``."""
         checksum, (values,) = self._decode("torque", body)  # the same layout: checksum, then the values
         self._check(checksum)
         self._set_checksum(checksum)
-        b = stacked.shape[0]
         self._check_values(kind, values, b * int(np.prod(shape)))
-        out = values.reshape(b, *shape).copy()
-        return out[0] if single else out
+        return values.reshape(b, *shape).copy()
 
     def inertia(self, q: npt.ArrayLike, *, payload: Payload | None = None) -> np.ndarray:
         """The joint-space mass matrix J [kg m^2], rotor inertia included: ``(n, n)`` or ``(B, n, n)``."""

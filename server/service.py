@@ -233,6 +233,8 @@ class RobotService:
             if record is not None:
                 self.recorder.submit(record)
 
+        if kind in QUANTITY_NAMES:
+            return self._quantity_handler(kind, key, handle)
         if kind != "torque":
             return handle
         submit = self.recorder.submit if self.recorder else None
@@ -285,6 +287,61 @@ class RobotService:
 
         return handle_torque
 
+    def _quantity_handler(self, kind: str, key, general):
+        """A named quantity's handler: one binary state and no parameters straight to the table.
+
+        Anything else, and any state the table refuses, goes to ``general``, which names the problem.
+        """
+        fields = wire.FIELDS[kind]
+        width = len(fields)
+        name = QUANTITY_NAMES[kind]
+        evaluate = {
+            "inertia": lambda t, s: t.inertia(s[:, 0]),
+            "gravity": lambda t, s: t.gravity(s[:, 0]),
+            "coriolis": lambda t, s: t.coriolis(s[:, 0], s[:, 1]),
+            "friction": lambda t, s: t.friction(s[:, 0]),
+            "accel": lambda t, s: t.accel(s[:, 0], s[:, 1], s[:, 2]),
+        }[kind]
+        time_ns = time.time_ns
+
+        def handle_quantity(query: zenoh.Query) -> None:
+            received = time_ns()
+            st = self._state
+            payload = query.payload
+            count = width * st.table.dof
+            if (
+                payload is not None
+                and count < 128  # one LEB128 byte
+                and len(payload) == 1 + 8 * count
+                and query.encoding == _BINARY
+                and query.parameters.is_empty()
+            ):
+                raw = payload.to_bytes()
+                if raw[0] == count:
+                    states = np.frombuffer(raw, "<f8", offset=1).reshape(1, width, st.table.dof)
+                    try:
+                        value = evaluate(st.table, states)
+                    except CsmError:
+                        value = None  # the general path answers with the error that names it
+                    if value is not None:
+                        with query:
+                            query.reply(key, st.checksum_wire + wire.encode_floats(value), encoding=_BINARY)
+                        self.served += 1
+                        if self.recorder is not None:
+                            args = (st, kind, key, states, name, value, received, time_ns())
+                            self.recorder.submit((self._quantity_record, args))
+                        return
+            general(query)
+
+        return handle_quantity
+
+    def _quantity_record(self, st, kind, key, states, name, value, received, replied) -> dict:
+        request = {f: states[:, i] for i, f in enumerate(wire.FIELDS[kind])}
+        if kind == "accel":
+            request["rigid"] = False
+        record = {"request": request, "reply": {name: value}, "error": None, "encoding": "binary"}
+        return self._stamp(st, record, kind, key, received, replied)
+
     def _option_record(self, st: _Served, key, raw: bytes, body: bytes, received: int, replied: int) -> dict:
         # A one-state query with a payload or gravity, answered in C: recorded as any other, decoded here.
         req = wire.decode_request("torque", raw, wire.SERIALIZED, st.table.dof)
@@ -308,7 +365,10 @@ class RobotService:
         Arrays become flat, with their shapes beside them (:func:`client.recording.flatten`).
         """
         arrays = [
-            v for part in (record["request"], record["reply"]) if part for v in part.values()
+            v
+            for part in (record["request"], record["reply"])
+            if part
+            for v in part.values()
             if isinstance(v, np.ndarray) and v.ndim
         ]
         batch = arrays[0].shape[0] if arrays else None

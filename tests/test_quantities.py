@@ -133,6 +133,13 @@ def test_each_quantity_over_the_wire_recorded_and_replayed(server_factory, puma_
         np.testing.assert_array_equal(c.gravity(q, gravity=[9.81, 0, 0]), t.gravity(q, gravity=[9.81, 0, 0]))
         with pytest.raises(RemoteError, match="unknown selector parameter 'rigid' for gravity"):
             c._get("gravity", bytes([6]) + q[0].tobytes(), None, "rigid=true")
+        # one state the server's fast path cannot take goes to its general path, which names the problem
+        nan = q[0].copy()
+        nan[2] = np.nan
+        with pytest.raises(RemoteError, match=r"gravity: .*q.*not finite|gravity: .*nan"):
+            c._get("gravity", bytes([6]) + nan.tobytes(), None)
+        with pytest.raises(RemoteError, match="6 float64 values, expected a positive multiple of 12"):
+            c._get("coriolis", bytes([6]) + q[0].tobytes(), None)
     ok, body, _ = raw_get(
         server, "csm/puma560/coriolis", json.dumps({"q": q[0].tolist(), "qd": qd[0].tolist()})
     )
@@ -146,5 +153,12 @@ def test_each_quantity_over_the_wire_recorded_and_replayed(server_factory, puma_
     assert r.returncode == 0, r.stderr
     np.testing.assert_array_equal(json.loads(r.stdout)["qdd"], t.accel(q[0], qd[0], tau[0]))
     assert server.stop() == 0
+    from client import iter_records
+    from client.replay import recording_files
+
+    records = [r for f in recording_files([rec]) for r in iter_records(f)]
+    one = [r for r in records if r["kind"] == "accel" and r["batch"] == 1 and r["error"] is None]
+    assert one and all(len(r["request"]["tau"]) == 6 and r["request"]["rigid"] is False for r in one)
+    assert all(r["reply"]["qdd_shape"] == [6] for r in one)
     report = replay([rec], t)
     assert report.compared >= 14 and report.max_deviation == 0.0 and report.ok(0.0), report.to_json()
