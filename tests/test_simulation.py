@@ -1,4 +1,4 @@
-"""Simulation: the table's forward dynamics integrated, against the same integrator stepping Pinocchio's aba."""
+"""Simulation: the table's forward dynamics integrated, against the same integrator stepping Pinocchio."""
 
 from __future__ import annotations
 
@@ -137,7 +137,7 @@ def test_bad_simulation_inputs_are_named(puma_table):
     zero = TorqueProfile.of([0.0], np.zeros((1, 6)))
     with pytest.raises(InputError, match="method 'verlet'"):
         simulate(t, np.zeros(6), None, zero, dt=0.001, steps=1, method="verlet")
-    with pytest.raises(InputError, match="dt=-0.1"):
+    with pytest.raises(InputError, match=r"dt=-0\.1"):
         simulate(t, np.zeros(6), None, zero, dt=-0.1, steps=1)
     with pytest.raises(InputError, match=r"t\[2\]=0.1 <= t\[1\]=0.2"):
         TorqueProfile.of([0.0, 0.2, 0.1], np.zeros((3, 6)))
