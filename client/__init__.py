@@ -6,8 +6,10 @@ This package needs numpy, eclipse-zenoh and mcap; it never imports Pinocchio.
 from ._validate import ROBOT_NAME
 from .client import Client
 from .config import COMPACT_RUNTIME, use_compact_runtime, zenoh_config
+from .discovery import RobotListing, ServerToken, ServerWatch, list_robots
 from .drives import Drives
 from .errors import (
+    AmbiguousTableError,
     ChecksumMismatchError,
     ConfigError,
     CsmError,
@@ -45,6 +47,7 @@ __all__ = [
     "FORMAT_VERSION",
     "ROBOT_NAME",
     "RULES",
+    "AmbiguousTableError",
     "Axis",
     "ChecksumMismatchError",
     "Client",
@@ -63,6 +66,9 @@ __all__ = [
     "RemoteError",
     "ReplayReport",
     "ResultError",
+    "RobotListing",
+    "ServerToken",
+    "ServerWatch",
     "ServiceError",
     "SimulationError",
     "Table",
@@ -75,6 +81,7 @@ __all__ = [
     "TorqueProfile",
     "Trajectory",
     "iter_records",
+    "list_robots",
     "open_table",
     "replay",
     "simulate",

@@ -162,6 +162,36 @@ def cmd_quantity(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_list(args: argparse.Namespace) -> int:
+    from .config import use_compact_runtime
+    from .discovery import list_robots
+
+    use_compact_runtime()
+    robots = list_robots(
+        args.connect,
+        robot=args.robot,
+        mode=args.mode,
+        config=args.config,
+        listen=args.listen,
+        multicast_scouting=False if args.no_multicast_scouting else None,
+        timeout=args.timeout,
+    )
+    if args.json:
+        print(json.dumps([r.to_json() for r in robots], indent=2))
+    elif not robots:
+        print("no csm server found" + (f" for robot {args.robot!r}" if args.robot else ""))
+    for r in robots if not args.json else ():
+        for checksum, servers in r.tables.items():
+            hosts = ", ".join(f"{s.host} ({s.server[:8]})" for s in servers)
+            print(f"{r.robot:<16} {r.dof} joints  {checksum}  {len(servers)} server(s): {hosts}")
+        if r.conflict:
+            print(
+                f"  CONFLICT: {r.robot} is served with {len(r.tables)} tables; a client must pin one "
+                "(--checksum) or it refuses to query"
+            )
+    return 1 if any(r.conflict for r in robots) else 0
+
+
 def cmd_info(args: argparse.Namespace) -> int:
     with _client(args) as c:
         print(json.dumps(c.info(), indent=2))
@@ -462,6 +492,10 @@ def parser() -> argparse.ArgumentParser:
         if command != "friction":
             _add_payload_args(x)
         x.set_defaults(func=cmd_quantity)
+    ls = sub.add_parser("list", help="every robot served on the network, its tables and servers")
+    _add_session_args(ls, robot_required=False)
+    ls.add_argument("--json", action="store_true")
+    ls.set_defaults(func=cmd_list)
     i = sub.add_parser("info", help="the server's metadata for a robot")
     _add_session_args(i)
     i.set_defaults(func=cmd_info)

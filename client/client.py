@@ -15,8 +15,16 @@ from . import wire
 from ._compiled import pack_state, reply_tau
 from ._states import as_batch, as_states, stacked_states
 from .config import zenoh_config
+from .discovery import LIVE_PREFIX, ServerToken, ServerWatch
 from .drives import Drives
-from .errors import ChecksumMismatchError, InputError, QueryTimeoutError, RemoteError, ServiceError
+from .errors import (
+    AmbiguousTableError,
+    ChecksumMismatchError,
+    InputError,
+    QueryTimeoutError,
+    RemoteError,
+    ServiceError,
+)
 from .payload import Payload, as_gravity
 from .table import Terms
 
@@ -24,6 +32,26 @@ __all__ = ["Client"]
 
 _BINARY = zenoh.Encoding.ZENOH_SERIALIZED
 _F8_FROM = functools.partial(np.frombuffer, dtype=np.dtype("<f8"))  # a writable array over a bytearray
+
+
+def _from_table(body: bytes, checksum_wire: bytes, checksum: str) -> bool:
+    """Whether a reply body (binary, or JSON for info) comes from the table of ``checksum``."""
+    if body.startswith(checksum_wire):
+        return True
+    if body[:1] == b"{":
+        try:
+            return json.loads(body).get("checksum") == checksum
+        except (ValueError, AttributeError):
+            return False
+    return False
+
+
+def _replier(reply) -> str | None:
+    try:
+        rid = reply.replier_id
+        return None if rid is None else str(rid.zid)
+    except AttributeError:  # pragma: no cover - older zenoh
+        return None
 
 
 def _as_list(v: str | Sequence[str] | None) -> list[str] | None:
@@ -90,13 +118,20 @@ class Client:
                     f"cannot open Zenoh session ({connect or 'default endpoints'}): {e}"
                 ) from e
         self.session = session
+        #: Whether live servers serve this robot with more than one table (see :attr:`tables`).
+        self._tables_differ = False
+        self._all_queriers: dict = {}
+        #: The session id of the server whose reply the general query path took last.
+        self.last_server: str | None = None
         try:
             self._queriers = {
                 k: session.declare_querier(f"csm/{robot}/{k}", timeout=self.timeout)
                 for k in (*wire.FIELDS, "info")
             }
             self._torque_querier = self._queriers["torque"]
+            self._watch = ServerWatch(session, robot, self._servers_changed)
             self._wait_for_server()
+            self._seed_servers()
             self.meta = self.info()
         except BaseException:
             self.close()
@@ -121,14 +156,54 @@ class Client:
     def __exit__(self, *exc) -> None:
         self.close()
 
+    @property
+    def tables(self) -> dict[str, tuple[ServerToken, ...]]:
+        """The tables live servers serve for this robot: checksum -> servers, from their liveliness tokens.
+
+        Empty for servers that declare no token. More than one entry means answers could come from either
+        table: without a pinned checksum every query then raises :class:`AmbiguousTableError`; with one,
+        queries go to every server and the pinned table's reply is taken.
+        """
+        return self._watch.tables
+
+    def _seed_servers(self) -> None:
+        # The subscriber's history arrives in its own time; one liveliness query makes the start certain.
+        try:
+            for reply in self.session.liveliness().get(
+                f"{LIVE_PREFIX}/{self.robot}/**", timeout=self.timeout
+            ):
+                if reply.ok is not None:
+                    self._watch.update(reply.ok)
+        except zenoh.ZError:
+            pass
+
+    def _servers_changed(self, watch: ServerWatch) -> None:
+        self._tables_differ = len(watch.tables) > 1
+
+    def _refuse_ambiguity(self) -> None:
+        tables = self._watch.tables
+        if len(tables) > 1 and self.pinned is None:
+            listed = "; ".join(
+                f"{c} (server {', '.join(f'{t.server[:8]} on {t.host}' for t in ts)})"
+                for c, ts in tables.items()
+            )
+            raise AmbiguousTableError(
+                f"robot {self.robot!r} is served with {len(tables)} tables: {listed}. Answers could come "
+                "from either; pin one with checksum=... (--checksum), or stop the server of the other"
+            )
+
     def close(self) -> None:
         """Undeclare the queriers and close the session, if this client opened it."""
-        for q in getattr(self, "_queriers", {}).values():
+        watch = getattr(self, "_watch", None)
+        if watch is not None:
+            watch.close()
+        for q in (*getattr(self, "_queriers", {}).values(), *getattr(self, "_all_queriers", {}).values()):
             try:
                 q.undeclare()
             except zenoh.ZError:
                 pass
         self._queriers = {}
+        self._all_queriers = {}
         session = getattr(self, "session", None)
         if self._own_session and session is not None and not session.is_closed():
             session.close()
@@ -163,18 +238,32 @@ class Client:
         """The reply body of a query, after ``tried`` attempts already made since ``t0`` (monotonic [s])."""
         t0 = time.monotonic() if t0 is None else t0
         querier = self._queriers[kind]
+        pinned = None
+        if self._tables_differ:
+            self._refuse_ambiguity()
+            querier, pinned = self._all_querier(kind), wire.encode_string(self.pinned)
+        if self._watch.seen and not self._watch.servers:
+            self._await_server(kind)
         if 0 < tried <= self.retries:
             self._await_route(querier)
         for attempt in range(tried, self.retries + 1):
             try:
+                other = None
                 for reply in querier.get(payload=payload, encoding=encoding, parameters=parameters):
                     ok = reply.ok
                     if ok is not None:
-                        return ok.payload.to_bytes()
+                        body = ok.payload.to_bytes()
+                        if pinned is not None and not _from_table(body, pinned, self.pinned):
+                            other = body  # another table's answer: the pinned one's may follow
+                            continue
+                        self.last_server = _replier(reply)
+                        return body
                     message = reply.err.payload.to_string()
                     if message.startswith("csm "):  # the server's answer: never retried
                         raise RemoteError(message)
                     break  # Zenoh's own error (a router whose route timed out): as no reply, retried
+                if other is not None:
+                    return other  # no server of the pinned table answered: the caller names the mismatch
             except zenoh.ZError as e:
                 raise ServiceError(f"query csm/{self.robot}/{kind} failed: {e}") from e
             if attempt < self.retries:
@@ -184,6 +273,30 @@ class Client:
             f"no reply from csm/{self.robot}/{kind} after {waited:.3f} s "
             f"({self.retries + 1} attempt(s), timeout {self.timeout:g} s each)"
         )
+
+    def _all_querier(self, kind: str):
+        """A querier that asks every server, for when servers of this robot serve different tables."""
+        q = self._all_queriers.get(kind)
+        if q is None:
+            q = self._all_queriers[kind] = self.session.declare_querier(
+                f"csm/{self.robot}/{kind}",
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,  # every server's reply, not the latest one
+                timeout=self.timeout,
+            )
+        return q
+
+    def _await_server(self, kind: str) -> None:
+        """Every server that declared a token went away: wait up to the timeout for one, or say which left."""
+        if self._watch.wait_for_server(self.timeout):
+            return
+        when, last = self._watch.lost or (time.monotonic(), None)
+        who = (
+            f"; the last, {last.server[:8]} on {last.host}, went away {time.monotonic() - when:.2f} s ago"
+            if last
+            else ""
+        )
+        raise QueryTimeoutError(f"no csm server for csm/{self.robot}/{kind} within {self.timeout:g} s{who}")
 
     def _await_route(self, querier) -> None:
         """Before a retry: the server went away, or its route is being replaced. Wait for a route."""
@@ -234,7 +347,7 @@ class Client:
         # no call on the controller's common path, which has neither
         options = b"" if payload is None and gravity is None else self._options(payload, gravity)
         message = None if options else pack_state(self.dof, q, qd, qdd)  # one finite state, packed in C
-        if message is not None:
+        if message is not None and not self._tables_differ:
             if rigid:
                 return self._torque_reply(self._get("torque", message, _BINARY, "rigid=true"), 1)
             # The control-loop case, in as few Python steps as possible: one query, and the reply's tau

@@ -76,5 +76,9 @@ class ChecksumMismatchError(ServiceError):
     """The reply came from a table other than the one the client pinned."""
 
 
+class AmbiguousTableError(ServiceError):
+    """The robot is served with more than one table and the client pinned none: answers could be either's."""
+
+
 class RecordingError(CsmError):
     """A recording cannot be read."""

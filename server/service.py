@@ -17,6 +17,7 @@ import zenoh
 
 from client import wire
 from client._compiled import torque_record
+from client.discovery import ServerToken, ServerWatch, server_token
 from client.errors import CsmError, InputError
 from client.recording import RECORD_VERSION, flatten
 from client.table import Table
@@ -111,6 +112,13 @@ class RobotService:
             session.declare_queryable(f"{self.prefix}/{kind}", self._handler(kind), complete=True)
             for kind in (*wire.FIELDS, "info")
         ]
+        # Discovery: a liveliness token for this table, declared once it is served; and the other servers
+        # of this robot, followed, to warn of any that serves another table under the same name.
+        self._session = session
+        self.token: ServerToken = server_token(session, table.robot, table.dof, table.checksum)
+        self._warned: set[tuple[str, str]] = set()
+        self._token = session.liveliness().declare_token(self.token.key)
+        self._watch = ServerWatch(session, table.robot, self._others_changed, exclude=self.token.server)
 
     @property
     def table(self) -> Table:
@@ -141,6 +149,25 @@ class RobotService:
             {},
         )
 
+    @property
+    def conflicts(self) -> list[ServerToken]:
+        """Live servers of this robot whose table differs from the one served here."""
+        return [t for t in self._watch.servers.values() if t.checksum != self.table.checksum]
+
+    def _others_changed(self, watch: ServerWatch) -> None:
+        for t in list(watch.servers.values()):
+            if t.checksum != self.table.checksum and (t.server, t.checksum) not in self._warned:
+                self._warned.add((t.server, t.checksum))
+                log.warning(
+                    "robot %r is also served by %s (%s) with another table, %s; this server's is %s. "
+                    "Clients that do not pin a checksum will refuse to query it until one of them stops",
+                    self.table.robot,
+                    t.server,
+                    t.host,
+                    t.checksum,
+                    self.table.checksum,
+                )
+
     def swap(self, table: Table) -> Table:
         """Serve ``table`` from now on, atomically; queries in flight finish on the old one.
 
@@ -154,16 +181,24 @@ class RobotService:
             raise ValueError(f"table is for robot {table.robot!r}, this service serves {self.table.robot!r}")
         old = self._state.table
         self._state = self._prepare(table)
+        if table.checksum != old.checksum:  # the token names the table: replace it
+            token = server_token(self._session, table.robot, table.dof, table.checksum)
+            fresh = self._session.liveliness().declare_token(token.key)
+            self._token.undeclare()
+            self._token, self.token = fresh, token
+            self._warned.clear()
+            self._others_changed(self._watch)
         return old
 
     def close(self, timeout: float = 60.0) -> None:
         """Undeclare the queryables, then answer the large queries still waiting (within ``timeout`` [s])."""
-        for q in self._queryables:
+        for q in (*self._queryables, self._token):
             try:
                 q.undeclare()
             except zenoh.ZError:  # the session is already closed
                 pass
         self._queryables = []
+        self._watch.close()
         if self._bulk_thread.is_alive():
             self._bulk.put(None)
             self._bulk_thread.join(timeout)
@@ -206,6 +241,13 @@ class RobotService:
                 "max_reply": self.limits.max_reply,
             },
             "evaluator": self.table.evaluator,
+            "id": self.token.server,
+            "host": self.token.host,
+            "others": [
+                {"id": t.server, "host": t.host, "checksum": t.checksum}
+                for t in sorted(self._watch.servers.values())
+            ],
+            "conflicts": [{"id": t.server, "host": t.host, "checksum": t.checksum} for t in self.conflicts],
         }
         doc["recorder"] = self.recorder.status if self.recorder else None
         if not self._provenance:  # the operator's command line and paths stay on the server

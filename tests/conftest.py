@@ -205,3 +205,52 @@ def raw_get(server, key, payload, encoding=None, parameters=None):
 
 
 os.environ.setdefault("PYTHONUNBUFFERED", "1")
+
+
+ROUTER = """
+import json, signal, sys, time, zenoh
+conf = zenoh.Config()
+conf.insert_json5("mode", '"router"')
+conf.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
+conf.insert_json5("scouting/multicast/enabled", "false")
+for key, value in zip(sys.argv[2::2], sys.argv[3::2]):
+    conf.insert_json5(key, value)
+stop = []  # a list, not threading.Event: the handler must take no lock
+signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+with zenoh.open(conf):
+    print("ready", flush=True)
+    while not stop:
+        time.sleep(0.05)
+"""
+
+
+class RouterProcess:
+    """A Zenoh router subprocess listening on one endpoint, multicast scouting off.
+
+    ``settings`` are extra ``(key, json5 value)`` pairs of its configuration.
+    """
+
+    def __init__(self, endpoint: str | None = None, settings=(), prefix=()):
+        self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+        args = [x for kv in settings for x in kv]
+        self.proc = subprocess.Popen(
+            [*prefix, sys.executable, "-c", ROUTER, self.endpoint, *args],
+            stdout=subprocess.PIPE,
+            text=True,
+            cwd=ROOT,
+            preexec_fn=default_signals,
+        )
+        line = self.proc.stdout.readline()
+        if not line.startswith("ready"):
+            self.stop()
+            raise RuntimeError(f"router did not start: {line!r}")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self.proc.stdout.close()

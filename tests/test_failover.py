@@ -1,8 +1,6 @@
 """Two servers behind one Zenoh router: kill one while a client runs; the client's retries carry it over."""
 
 import signal
-import subprocess
-import sys
 import threading
 import time
 
@@ -10,29 +8,14 @@ import numpy as np
 
 from client import Client, QueryTimeoutError, open_table
 
-from .conftest import ServerProcess, free_port
-
-ROUTER = """
-import json, signal, sys, time, zenoh
-conf = zenoh.Config()
-conf.insert_json5("mode", '"router"')
-conf.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
-conf.insert_json5("scouting/multicast/enabled", "false")
-stop = []  # a list, not threading.Event: the handler must take no lock
-signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
-with zenoh.open(conf):
-    print("ready", flush=True)
-    while not stop:
-        time.sleep(0.05)
-"""
+from .conftest import RouterProcess, ServerProcess
 
 
 def test_failover_behind_a_router(puma_table):
-    router_ep = f"tcp/127.0.0.1:{free_port()}"
-    router = subprocess.Popen([sys.executable, "-c", ROUTER, router_ep], stdout=subprocess.PIPE, text=True)
+    router = RouterProcess()
+    router_ep = router.endpoint
     servers = []
     try:
-        assert router.stdout.readline().startswith("ready")
         for _ in range(2):
             s = ServerProcess([puma_table], extra=["--mode", "client", "--connect", router_ep])
             servers.append(s.wait_ready())
@@ -87,7 +70,5 @@ def test_failover_behind_a_router(puma_table):
         )
     finally:
         for s in servers:
-            s.kill()
-        router.send_signal(signal.SIGTERM)
-        router.wait(10)
-        router.stdout.close()
+            s.stop(signal.SIGKILL)
+        router.stop()

@@ -1,0 +1,141 @@
+"""Discovery: liveliness tokens, client list, two tables under one robot name, servers that come and go."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from client import AmbiguousTableError, Client, list_robots, open_table
+
+from .conftest import PUMA_URDF, RouterProcess, ServerProcess, run_cli
+
+
+@pytest.fixture(scope="module")
+def rigid_puma(tmp_path_factory):
+    """The PUMA under its own name, built without its drive file: another table for the same robot."""
+    from tablegen import build_table, load_urdf
+
+    out = tmp_path_factory.mktemp("other") / "puma560_rigid.csm"
+    build_table(load_urdf(PUMA_URDF, drives=None, allow_nonphysical=True), out, workers=1, verify_samples=10)
+    return out
+
+
+@pytest.fixture
+def router():
+    r = RouterProcess()
+    yield r
+    r.stop()
+
+
+def behind(router, *tables) -> list[ServerProcess]:
+    return [
+        ServerProcess(list(t), extra=["--mode", "client", "--connect", router.endpoint]).wait_ready()
+        for t in tables
+    ]
+
+
+def client(router, **kw) -> Client:
+    return Client("puma560", router.endpoint, mode="client", multicast_scouting=False, timeout=3, **kw)
+
+
+def wait_until(predicate, timeout: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
+def test_list_shows_robots_tables_and_servers(router, puma_table, tmp_path):
+    servers = behind(router, [puma_table], [puma_table])
+    try:
+        checksum = open_table(puma_table).checksum
+        (robot,) = list_robots(router.endpoint, mode="client", multicast_scouting=False, timeout=2)
+        assert robot.robot == "puma560" and robot.dof == 6 and not robot.conflict
+        assert list(robot.tables) == [checksum] and len(robot.tables[checksum]) == 2
+        ids = {s.server for s in robot.tables[checksum]}
+        r = run_cli(
+            "client", "list", "-e", router.endpoint, "-m", "client", "--no-multicast-scouting", "--json"
+        )
+        assert r.returncode == 0, r.stderr
+        (doc,) = json.loads(r.stdout)
+        assert doc["conflict"] is False and {s["id"] for s in doc["tables"][0]["servers"]} == ids
+        with client(router) as c:
+            info = c.info()["server"]
+            assert info["id"] in ids and [o["id"] for o in info["others"]] == sorted(ids - {info["id"]})
+            assert info["conflicts"] == [] and set(c.tables) == {checksum}
+        assert list_robots(router.endpoint, robot="ur5", mode="client", multicast_scouting=False) == []
+    finally:
+        for s in servers:
+            s.stop()
+
+
+def test_two_tables_under_one_name_are_flagged_and_never_mixed(router, puma_table, rigid_puma):
+    ours, theirs = open_table(puma_table), open_table(rigid_puma)
+    assert ours.checksum != theirs.checksum
+    first, second = behind(router, [puma_table], [rigid_puma])
+    try:
+        # the server that started second warns, and both say so in info
+        assert wait_until(lambda: any("also served by" in line for line in second.stderr))
+        assert "another table, " + ours.checksum in "".join(second.stderr)
+        r = run_cli("client", "list", "-e", router.endpoint, "-m", "client", "--no-multicast-scouting")
+        assert r.returncode == 1 and "CONFLICT: puma560 is served with 2 tables" in r.stdout
+        assert ours.checksum in r.stdout and theirs.checksum in r.stdout
+        # without a pinned checksum the client refuses, naming both tables
+        with pytest.raises(AmbiguousTableError, match=r"served with 2 tables.*pin one") as e:
+            client(router)
+        assert ours.checksum in str(e.value) and theirs.checksum in str(e.value)
+        # pinned, every answer comes from the pinned table, for either pin
+        rng = np.random.default_rng(0)
+        for table in (ours, theirs):
+            with client(router, checksum=table.checksum) as c:
+                assert c.info()["server"]["conflicts"][0]["checksum"] != table.checksum
+                for _ in range(30):
+                    q, qd, qdd = rng.uniform(-1, 1, (3, 6))
+                    np.testing.assert_array_equal(c.torque(q, qd, qdd), table.torque(q, qd, qdd))
+                    np.testing.assert_array_equal(c.gravity(q), table.gravity(q))
+                assert c.checksum == table.checksum
+        # once the other server stops, the unpinned client works again
+        second.stop()
+        with client(router) as c:
+            assert wait_until(lambda: len(c.tables) == 1)
+            np.testing.assert_array_equal(c.torque(q, qd, qdd), ours.torque(q, qd, qdd))
+    finally:
+        first.stop()
+        second.stop()
+
+
+def test_the_client_sees_servers_go_and_come_back_without_querying(router, puma_table):
+    a, b = behind(router, [puma_table], [puma_table])
+    try:
+        with client(router, retries=1) as c:
+            assert wait_until(lambda: sum(len(s) for s in c.tables.values()) == 2)
+            a.stop(signal.SIGKILL)
+            t0 = time.monotonic()
+            assert wait_until(lambda: sum(len(s) for s in c.tables.values()) == 1)
+            noticed = time.monotonic() - t0
+            assert noticed < 5, noticed
+            q = np.zeros(6)
+            c.torque(q, q, q)  # the other server answers
+            b.stop(signal.SIGKILL)
+            assert wait_until(lambda: not c.tables)
+            t0 = time.monotonic()
+            with pytest.raises(Exception, match=r"went away .* s ago") as e:
+                c.torque(q, q, q)
+            assert type(e.value).__name__ == "QueryTimeoutError" and time.monotonic() - t0 < 3 * c.timeout + 1
+            # a server coming back is seen, and used
+            back = behind(router, [puma_table])[0]
+            try:
+                assert wait_until(lambda: len(c.tables) == 1)
+                np.testing.assert_array_equal(c.torque(q, q, q), open_table(puma_table).torque(q, q, q))
+                assert c.info()["server"]["id"] == next(iter(c.tables.values()))[0].server
+            finally:
+                back.stop()
+    finally:
+        a.stop()
+        b.stop()
