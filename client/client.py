@@ -247,9 +247,12 @@ class Client:
         if 0 < tried <= self.retries:
             self._await_route(querier)
         for attempt in range(tried, self.retries + 1):
+            # A retry asks every server and takes the first answer: the one that did not answer may be cut
+            # off, and the router keeps routing to it until its session's lease runs out.
+            ask = querier if attempt == 0 else self._all_querier(kind)
             try:
                 other = None
-                for reply in querier.get(payload=payload, encoding=encoding, parameters=parameters):
+                for reply in ask.get(payload=payload, encoding=encoding, parameters=parameters):
                     ok = reply.ok
                     if ok is not None:
                         body = ok.payload.to_bytes()

@@ -57,11 +57,19 @@ class ServerProcess:
     """A `python -m server` subprocess on a loopback endpoint, with multicast scouting off."""
 
     def __init__(
-        self, tables, port: int | None = None, record: Path | None = None, extra=(), preexec_fn=None
+        self,
+        tables,
+        port: int | None = None,
+        record: Path | None = None,
+        extra=(),
+        preexec_fn=None,
+        prefix=(),
+        listen: str | None = None,
     ):
         self.port = port or free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.endpoint = listen or f"tcp/127.0.0.1:{self.port}"
         cmd = [
+            *prefix,
             sys.executable,
             "-m",
             "server",
