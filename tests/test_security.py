@@ -48,14 +48,21 @@ def server_config(tmp_path, ca, key, cert, endpoint) -> str:
                     "messages": ["query", "reply", "declare_queryable"],
                     "key_exprs": ["csm/**"],
                 },
+                {
+                    "id": "discovery",
+                    "permission": "allow",
+                    "flows": ["ingress", "egress"],
+                    "messages": ["liveliness_token", "liveliness_query", "declare_liveliness_subscriber"],
+                    "key_exprs": ["csm/live/**"],
+                },
             ],
             "subjects": [
                 {"id": "controllers", "cert_common_names": ["controller-1"]},
                 {"id": "auditors", "cert_common_names": ["auditor-1"]},
             ],
             "policies": [
-                {"rules": ["torque and info"], "subjects": ["controllers"]},
-                {"rules": ["everything"], "subjects": ["auditors"]},
+                {"rules": ["torque and info", "discovery"], "subjects": ["controllers"]},
+                {"rules": ["everything", "discovery"], "subjects": ["auditors"]},
             ],
         },
     }
@@ -112,6 +119,7 @@ def test_a_client_with_a_valid_certificate_gets_torques_but_not_terms(secure_ser
     with Client("puma560", endpoint, config=conf, timeout=5) as c:
         q = np.full(6, 0.1)
         np.testing.assert_array_equal(c.torque(q, q, q), open_table(puma_table).torque(q, q, q))
+        assert list(c.tables) == [open_table(puma_table).checksum]  # discovery works through the policy
         c.timeout = 0.5
         with pytest.raises(QueryTimeoutError):
             c.terms(q)
