@@ -1,8 +1,8 @@
 """Does spreading one large batch over two servers pay off? `python -m bench.spread`.
 
-Two servers with the same PUMA table on loopback, each reached by its own client. One batch of torque
-queries answered by one server, against the same batch cut in two halves sent at once, one to each
-server, and merged in order; best of 5 each, in one run.
+Two servers with the same PUMA table on loopback and one client connected to both. One batch of torque
+queries answered by one server, against ``Client.torque(..., spread=True)``: the same batch in two
+halves sent at once, one to each server, merged in order; best of 5 each, in one run.
 """
 
 from __future__ import annotations
@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -32,25 +31,22 @@ def main(argv: list[str] | None = None) -> int:
     table = open_table(path)
     procs = [_server(path) for _ in range(2)]
     try:
-        clients = [
-            Client("puma560", ep, multicast_scouting=False, timeout=30, checksum=table.checksum)
-            for _, ep in procs
-        ]
-        pool = ThreadPoolExecutor(2)
+        c = Client(
+            "puma560", [ep for _, ep in procs], multicast_scouting=False, timeout=30, checksum=table.checksum
+        )
+        deadline = time.monotonic() + 10
+        while sum(len(s) for s in c.tables.values()) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
         print("| states | one server | two servers, half each | speed-up |")
         print("|---|---|---|---|")
         for n in args.states:
             q, qd, qdd = random_states(table, n, seed=1)
-            halves = (slice(0, n // 2), slice(n // 2, None))
 
             def one(q=q, qd=qd, qdd=qdd) -> np.ndarray:
-                return clients[0].torque(q, qd, qdd)
+                return c.torque(q, qd, qdd)
 
-            def two(q=q, qd=qd, qdd=qdd, halves=halves) -> np.ndarray:
-                parts = [
-                    pool.submit(c.torque, q[s], qd[s], qdd[s]) for c, s in zip(clients, halves, strict=True)
-                ]
-                return np.concatenate([f.result() for f in parts])
+            def two(q=q, qd=qd, qdd=qdd) -> np.ndarray:
+                return c.torque(q, qd, qdd, spread=True)
 
             np.testing.assert_array_equal(one(), two())  # merged in order, the same bits
             times = {}
@@ -65,8 +61,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"| {n:,} | {times['one'] * 1e3:.1f} ms | {times['two'] * 1e3:.1f} ms | "
                 f"{times['one'] / times['two']:.2f} |"
             )
-        for c in clients:
-            c.close()
+        c.close()
     finally:
         for proc, _ in procs:
             proc.stop()

@@ -327,6 +327,7 @@ class Client:
         rigid: bool = False,
         payload: Payload | None = None,
         gravity: npt.ArrayLike | None = None,
+        spread: bool = False,
     ) -> np.ndarray:
         """Inverse dynamics from the server, rotor inertia and friction included.
 
@@ -337,6 +338,9 @@ class Client:
             rigid: rigid-body torque only, without rotor inertia and friction.
             payload: a rigid body fixed to the table's payload link, for every state; ``None`` for none.
             gravity: gravity vector in the base frame [m/s^2], for every state; ``None`` for the table's.
+            spread: send a batch in one share per live server of this table (their liveliness tokens), all
+                at once, and merge the replies in order; it pays off from about 10,000 states. A share
+                whose server does not answer is sent again the usual way.
 
         Returns:
             tau: joint torques [N m] (forces [N] for prismatic joints), the shape of ``q``.
@@ -349,6 +353,10 @@ class Client:
         """
         # no call on the controller's common path, which has neither
         options = b"" if payload is None and gravity is None else self._options(payload, gravity)
+        if spread:
+            tau = self._spread_torque(q, qd, qdd, rigid, options)
+            if tau is not None:
+                return tau
         message = None if options else pack_state(self.dof, q, qd, qdd)  # one finite state, packed in C
         if message is not None and not self._tables_differ:
             if rigid:
@@ -383,6 +391,45 @@ class Client:
         body = self._get("torque", message + options, _BINARY, "rigid=true" if rigid else None)
         tau = self._torque_reply(body, states)
         return tau if single else tau.reshape(-1, self.dof)
+
+    def _spread_torque(self, q, qd, qdd, rigid: bool, options: bytes) -> np.ndarray | None:
+        """A batch in one share per live server of the known table, sent at once; ``None`` if it cannot be."""
+        qa, qda, qdda, single = as_batch(q, qd, qdd, self.dof, self.joint_names)
+        self._refuse_ambiguity()
+        table = self.pinned or self.checksum
+        servers = sorted(t.server for t in self._watch.servers.values() if t.checksum == table)
+        if single or len(servers) < 2 or qa.shape[0] < 2:
+            return None
+        shares = np.array_split(np.arange(qa.shape[0]), min(len(servers), qa.shape[0]))
+        params = "?rigid=true" if rigid else ""
+        sent = []
+        for server, idx in zip(servers, shares, strict=False):
+            message = wire.encode_torque_request(qa[idx], qda[idx], qdda[idx]) + options
+            try:
+                replies = self.session.get(
+                    f"csm/{self.robot}/server/{server}/torque{params}",
+                    payload=message,
+                    encoding=_BINARY,
+                    timeout=self.timeout,
+                )
+            except zenoh.ZError as e:
+                raise ServiceError(f"query csm/{self.robot}/server/{server}/torque failed: {e}") from e
+            sent.append((idx, message, replies))
+        parts = []
+        for idx, message, replies in sent:  # every share is on its way: collect them in order
+            body = None
+            for reply in replies:
+                if reply.ok is not None:
+                    body = reply.ok.payload.to_bytes()
+                else:
+                    text = reply.err.payload.to_string()
+                    if text.startswith("csm "):
+                        raise RemoteError(text)
+                break
+            if body is None:  # that server did not answer in time: its share goes the usual way
+                body = self._get("torque", message, _BINARY, "rigid=true" if rigid else None)
+            parts.append(self._torque_reply(body, len(idx)).reshape(len(idx), self.dof))
+        return np.concatenate(parts)
 
     def _torque_reply(self, body: bytes, states: int) -> np.ndarray:
         """The torques of a reply for ``states`` states, after checking its size and values."""

@@ -108,14 +108,20 @@ class RobotService:
             target=self._run_bulk, name=f"csm-bulk-{table.robot}", daemon=True
         )
         self._bulk_thread.start()
+        self.token: ServerToken = server_token(session, table.robot, table.dof, table.checksum)
+        # Each query kind on the robot's key, and again on this server's own key, so that a client can send
+        # each server its share of a large batch (Client.torque(..., spread=True)).
+        own = f"{self.prefix}/server/{self.token.server}"
         self._queryables = [
-            session.declare_queryable(f"{self.prefix}/{kind}", self._handler(kind), complete=True)
+            session.declare_queryable(
+                f"{prefix}/{kind}", self._handler(kind, f"{prefix}/{kind}"), complete=True
+            )
             for kind in (*wire.FIELDS, "info")
+            for prefix in (self.prefix, own)
         ]
         # Discovery: a liveliness token for this table, declared once it is served; and the other servers
         # of this robot, followed, to warn of any that serves another table under the same name.
         self._session = session
-        self.token: ServerToken = server_token(session, table.robot, table.dof, table.checksum)
         self._warned: set[tuple[str, str]] = set()
         self._token = session.liveliness().declare_token(self.token.key)
         self._watch = ServerWatch(session, table.robot, self._others_changed, exclude=self.token.server)
@@ -260,8 +266,8 @@ class RobotService:
             doc["server"].update(self._extra_info())
         return doc
 
-    def _handler(self, kind: str):
-        key = zenoh.KeyExpr(f"{self.prefix}/{kind}")  # parsed once, not on every reply
+    def _handler(self, kind: str, key_text: str):
+        key = zenoh.KeyExpr(key_text)  # parsed once, not on every reply
 
         # Records are handed to the recorder after the query is finalized, so that its final message is
         # not held back by the bookkeeping.
@@ -281,6 +287,7 @@ class RobotService:
             return handle
         submit = self.recorder.submit if self.recorder else None
         time_ns = time.time_ns
+        robot_key = key_text == f"{self.prefix}/{kind}"
 
         # The common case, one binary state and no parameters, in as few Python steps as possible: each step
         # before the reply costs several times its warm cost when a query wakes the interpreter, and delays
@@ -323,7 +330,10 @@ class RobotService:
                         replied = time_ns()
             if body is not None:
                 if submit is not None:  # the record is built on the recorder thread
-                    submit((self._fast_record, (st, raw, body, received, replied)))
+                    if robot_key:
+                        submit((self._fast_record, (st, raw, body, received, replied)))
+                    else:  # the fast record's prefix names the robot's key, not this server's own
+                        submit((self._option_record, (st, key, raw, body, received, replied)))
             elif record is not None:
                 self.recorder.submit(record)
 
@@ -385,7 +395,8 @@ class RobotService:
         return self._stamp(st, record, kind, key, received, replied)
 
     def _option_record(self, st: _Served, key, raw: bytes, body: bytes, received: int, replied: int) -> dict:
-        # A one-state query with a payload or gravity, answered in C: recorded as any other, decoded here.
+        # A one-state query answered in C (with a payload or gravity, or on this server's own key): recorded
+        # as any other, decoded here.
         req = wire.decode_request("torque", raw, wire.SERIALIZED, st.table.dof)
         tau = np.frombuffer(body, dtype="<f8", offset=len(st.reply_head))[None, :]
         record = {"request": _request_doc(req), "reply": {"tau": tau}, "error": None, "encoding": "binary"}

@@ -139,3 +139,42 @@ def test_the_client_sees_servers_go_and_come_back_without_querying(router, puma_
     finally:
         a.stop()
         b.stop()
+
+
+def test_a_batch_spread_over_two_servers_comes_back_whole_and_in_order(router, puma_table, tmp_path):
+    from client import iter_records
+    from client.replay import recording_files
+
+    servers = [
+        ServerProcess(
+            [puma_table],
+            record=tmp_path / f"rec{i}",
+            extra=["--mode", "client", "--connect", router.endpoint],
+        ).wait_ready()
+        for i in range(2)
+    ]
+    table = open_table(puma_table)
+    rng = np.random.default_rng(5)
+    q, qd, qdd = rng.uniform(-1, 1, (3, 3001, 6))
+    try:
+        with client(router) as c:
+            assert wait_until(lambda: sum(len(s) for s in c.tables.values()) == 2)
+            np.testing.assert_array_equal(c.torque(q, qd, qdd, spread=True), table.torque(q, qd, qdd))
+            np.testing.assert_array_equal(
+                c.torque(q[:5], qd[:5], qdd[:5], spread=True, rigid=True),
+                table.torque(q[:5], qd[:5], qdd[:5], rigid=True),
+            )
+            # one server gone: its share is sent again the usual way
+            time.sleep(0.3)  # past the recorder's flush interval: what it answered is on disk
+            servers[0].stop(signal.SIGKILL)
+            np.testing.assert_array_equal(c.torque(q, qd, qdd, spread=True), table.torque(q, qd, qdd))
+    finally:
+        for s in servers:
+            s.stop()
+    shares = {}
+    for i in range(2):
+        for r in (r for f in recording_files([tmp_path / f"rec{i}"]) for r in iter_records(f)):
+            if r["kind"] == "torque":
+                shares.setdefault(i, []).append((r["batch"], r["key"].split("/")[2]))
+    assert sorted(b for b, _ in shares[0] + shares[1])[:2] == [2, 3]  # the five rigid states, in two shares
+    assert (1500, "server") in shares[0] + shares[1] and (1501, "server") in shares[0] + shares[1]
