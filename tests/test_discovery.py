@@ -83,6 +83,7 @@ def test_two_tables_under_one_name_are_flagged_and_never_mixed(router, puma_tabl
         # the server that started second warns, and both say so in info
         assert wait_until(lambda: any("also served by" in line for line in second.stderr))
         assert "another table, " + ours.checksum in "".join(second.stderr)
+        assert wait_until(lambda: any("another table, " + theirs.checksum in line for line in first.stderr))
         r = run_cli("client", "list", "-e", router.endpoint, "-m", "client", "--no-multicast-scouting")
         assert r.returncode == 1 and "CONFLICT: puma560 is served with 2 tables" in r.stdout
         assert ours.checksum in r.stdout and theirs.checksum in r.stdout
