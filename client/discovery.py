@@ -180,7 +180,6 @@ class ServerWatch:
 
     Attributes:
         robot: the robot watched.
-        servers: server id -> its :class:`ServerToken`, for the servers alive now.
         seen: whether any server was ever seen (servers that predate discovery declare no token).
         lost: ``(when, token)`` of the last server that went away (monotonic [s]), or ``None``.
     """
@@ -193,15 +192,19 @@ class ServerWatch:
         exclude: str | None = None,
     ):
         self.robot = robot
-        self.servers: dict[str, ServerToken] = {}
+        self._tokens: dict[
+            str, ServerToken
+        ] = {}  # by key: a server replaces its token when its table changes
         self.seen = False
         self.lost: tuple[float, ServerToken] | None = None
         self._exclude = exclude
         self._on_change = on_change
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)
+        # Called on Zenoh's own thread (indirect=False): a Python thread of its own would keep the interpreter
+        # from exiting while a Client that was never closed is alive.
         self._sub = session.liveliness().declare_subscriber(
-            f"{LIVE_PREFIX}/{robot}/**", self.update, history=True
+            f"{LIVE_PREFIX}/{robot}/**", zenoh.handlers.Callback(self.update, indirect=False), history=True
         )
 
     def update(self, sample: zenoh.Sample) -> None:
@@ -211,21 +214,25 @@ class ServerWatch:
             return
         with self._lock:
             if sample.kind == zenoh.SampleKind.DELETE:
-                gone = self.servers.pop(t.server, None)
-                if gone is not None:
+                gone = self._tokens.pop(t.key, None)
+                if gone is not None and not self.servers:
                     self.lost = (time.monotonic(), gone)
             else:
-                self.servers[t.server] = t
+                self._tokens[t.key] = t
                 self.seen = True
             self._changed.notify_all()
         if self._on_change is not None:
             self._on_change(self)
 
     @property
+    def servers(self) -> dict[str, ServerToken]:
+        """Server id -> its :class:`ServerToken`, for the servers alive now."""
+        return {t.server: t for t in list(self._tokens.values())}
+
+    @property
     def tables(self) -> dict[str, tuple[ServerToken, ...]]:
         """Checksum -> the live servers serving that table."""
-        with self._lock:
-            servers = list(self.servers.values())
+        servers = list(self.servers.values())
         out: dict[str, list[ServerToken]] = {}
         for s in sorted(servers):
             out.setdefault(s.checksum, []).append(s)
@@ -235,7 +242,7 @@ class ServerWatch:
         """Wait until some server is alive, up to ``timeout`` [s]; whether one is."""
         deadline = time.monotonic() + timeout
         with self._lock:
-            while not self.servers:
+            while not self._tokens:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False

@@ -188,10 +188,10 @@ class RobotService:
         old = self._state.table
         self._state = self._prepare(table)
         if table.checksum != old.checksum:  # the token names the table: replace it
+            # The old token goes first: no client may see this server serve two tables at once.
             token = server_token(self._session, table.robot, table.dof, table.checksum)
-            fresh = self._session.liveliness().declare_token(token.key)
             self._token.undeclare()
-            self._token, self.token = fresh, token
+            self._token, self.token = self._session.liveliness().declare_token(token.key), token
             self._warned.clear()
             self._others_changed(self._watch)
         return old

@@ -80,16 +80,16 @@ def test_two_tables_under_one_name_are_flagged_and_never_mixed(router, puma_tabl
     assert ours.checksum != theirs.checksum
     first, second = behind(router, [puma_table], [rigid_puma])
     try:
-        # the server that started second warns, and both say so in info
-        assert wait_until(lambda: any("also served by" in line for line in second.stderr))
-        assert "another table, " + ours.checksum in "".join(second.stderr)
+        # both servers warn, whichever started first
+        assert wait_until(lambda: any("another table, " + ours.checksum in line for line in second.stderr))
         assert wait_until(lambda: any("another table, " + theirs.checksum in line for line in first.stderr))
         r = run_cli("client", "list", "-e", router.endpoint, "-m", "client", "--no-multicast-scouting")
         assert r.returncode == 1 and "CONFLICT: puma560 is served with 2 tables" in r.stdout
         assert ours.checksum in r.stdout and theirs.checksum in r.stdout
         # without a pinned checksum the client refuses, naming both tables
         with pytest.raises(AmbiguousTableError, match=r"served with 2 tables.*pin one") as e:
-            client(router)
+            with client(router):  # closed, should it open: a session left open would hold the run at exit
+                pass
         assert ours.checksum in str(e.value) and theirs.checksum in str(e.value)
         # pinned, every answer comes from the pinned table, for either pin
         rng = np.random.default_rng(0)
@@ -179,3 +179,19 @@ def test_a_batch_spread_over_two_servers_comes_back_whole_and_in_order(router, p
                 shares.setdefault(i, []).append((r["batch"], r["key"].split("/")[2]))
     assert sorted(b for b, _ in shares[0] + shares[1])[:2] == [2, 3]  # the five rigid states, in two shares
     assert (1500, "server") in shares[0] + shares[1] and (1501, "server") in shares[0] + shares[1]
+
+
+def test_a_csm_server_in_router_mode_routes_for_the_others(puma_table):
+    from .conftest import TEST_DATA
+
+    hub = ServerProcess([TEST_DATA / "tiny.csm"], extra=["--mode", "router"]).wait_ready()
+    other = ServerProcess([puma_table], extra=["--mode", "client", "--connect", hub.endpoint]).wait_ready()
+    try:
+        listed = list_robots(hub.endpoint, mode="client", multicast_scouting=False, timeout=2)
+        assert [(r.robot, len(r.tables)) for r in listed] == [("puma560", 1), ("tiny", 1)]
+        with Client("puma560", hub.endpoint, mode="client", multicast_scouting=False, timeout=3) as c:
+            q = np.full(6, 0.2)
+            np.testing.assert_array_equal(c.torque(q, q, q), open_table(puma_table).torque(q, q, q))
+    finally:
+        other.stop()
+        hub.stop()

@@ -142,13 +142,15 @@ def test_clients_without_a_valid_certificate_cannot_query(secure_server, tmp_pat
     ) as c:
         assert c.torque(np.zeros(6), np.zeros(6), np.zeros(6)).shape == (6,)
     with pytest.raises(QueryTimeoutError):  # no client certificate: the TLS handshake is refused
-        Client("puma560", endpoint, config=client_config(tmp_path, "anonymous", ca.path), timeout=1.5)
+        Client("puma560", endpoint, config=client_config(tmp_path, "anonymous", ca.path), timeout=1.5).close()
     rogue = Authority(tmp_path, "rogue-ca")
     key, cert = rogue.issue("controller-1")  # the right name, from the wrong authority
     with pytest.raises(QueryTimeoutError):
-        Client("puma560", endpoint, config=client_config(tmp_path, "rogue", ca.path, key, cert), timeout=1.5)
+        Client(
+            "puma560", endpoint, config=client_config(tmp_path, "rogue", ca.path, key, cert), timeout=1.5
+        ).close()
     key, cert = ca.issue("stranger")  # a valid certificate whose name no policy lists
     with pytest.raises(QueryTimeoutError):
         Client(
             "puma560", endpoint, config=client_config(tmp_path, "stranger", ca.path, key, cert), timeout=1.5
-        )
+        ).close()

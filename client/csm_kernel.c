@@ -1,0 +1,484 @@
+/* The csm evaluation kernel: the same arithmetic as client/interpolation.py and client/table.py (which stay
+ * the reference), in one call per batch. Pure C, no Python: the Python extension (_kernel.c) calls it, and
+ * so can any native program. See csm_kernel.h for the calls.
+ *
+ * Every array is C-contiguous. Thread-safe: scratch memory is allocated per call, and nothing is shared.
+ */
+#include "csm_kernel.h"
+
+#include <math.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#define RULE_LINEAR 0
+#define RULE_HARMONIC 1
+#define RULE_POLYNOMIAL 2
+#define EXTRAP_ERROR 0
+#define EXTRAP_CLAMP 1
+#define EXTRAP_EXTEND 2
+
+static const double TWO_PI = 6.283185307179586476925286766559;
+
+/* Axis description, one per distinct axis: doubles [lower, upper], ints [joint, rule, points, periodic,
+ * extrapolate]. Writes the axis's weights for one coordinate: for linear axes the two nodes around x and
+ * their weights, for harmonic and polynomial axes the basis values of the coefficient form (the plan stores
+ * those groups as coefficients). Returns 0, or 1 when x is outside an axis whose policy is "error". */
+static int axis_weights(const double *ad, const int64_t *ai, double x, int64_t *idx, double *w, int64_t *k) {
+    double lower = ad[0], upper = ad[1];
+    int64_t rule = ai[1], n = ai[2], periodic = ai[3], extrap = ai[4];
+    double t;
+    if (periodic) {
+        double u = fmod(x - lower, TWO_PI);
+        if (u < 0) u += TWO_PI;
+        t = u * ((double)n / TWO_PI);
+        /* the reduced angle, as the numpy reference sees it: results do not drift with |x| */
+        x = lower + u;
+    } else {
+        double span = upper - lower;
+        if (extrap != EXTRAP_EXTEND) {
+            double slack = 1e-9 * (span > 1.0 ? span : 1.0);
+            if (x < lower - slack || x > upper + slack) {
+                if (extrap == EXTRAP_ERROR) return 1;
+            }
+            if (x < lower) x = lower;
+            if (x > upper) x = upper;
+        }
+        t = (x - lower) * ((double)(n - 1) / span);
+    }
+    if (rule == RULE_LINEAR) {
+        double fl = floor(t);
+        int64_t i = (int64_t)fl;
+        double f;
+        int64_t j;
+        if (periodic) {
+            f = t - fl;
+            i %= n;
+            if (i < 0) i += n;
+            j = (i + 1) % n;
+        } else {
+            if (i < 0) i = 0;
+            if (i > n - 2) i = n - 2;
+            f = t - (double)i;
+            j = i + 1;
+        }
+        idx[0] = i;
+        w[0] = 1.0 - f;
+        idx[1] = j;
+        w[1] = f;
+        *k = 2;
+        return 0;
+    }
+    if (rule == RULE_HARMONIC) {
+        /* trigonometric basis [1, cos x, sin x, cos 2x, sin 2x, ...] of the coefficient form */
+        double c1 = cos(x), s1 = sin(x), c = 1.0, sn = 0.0;
+        idx[0] = 0;
+        w[0] = 1.0;
+        for (int64_t m = 1; 2 * m - 1 < n; m++) {
+            double cm = c * c1 - sn * s1, sm = sn * c1 + c * s1;
+            c = cm;
+            sn = sm;
+            idx[2 * m - 1] = 2 * m - 1;
+            w[2 * m - 1] = c;
+            idx[2 * m] = 2 * m;
+            w[2 * m] = sn;
+        }
+        *k = n;
+        return 0;
+    }
+    /* polynomial basis [1, t, t^2, ...] in the node coordinate t */
+    double pw = 1.0;
+    for (int64_t m = 0; m < n; m++) {
+        idx[m] = m;
+        w[m] = pw;
+        pw *= t;
+    }
+    *k = n;
+    return 0;
+}
+
+#define BLOCK CSM_BLOCK
+#define CHUNK 8
+
+/* Scratch for one block of states. */
+typedef struct {
+    int64_t *idx;  /* corners: flat sample index, [block][max_corners] */
+    double *w;     /* corners: weight, [block][max_corners]; or basis products, [rows][block] */
+    double *sum;   /* [block][max_entries] */
+    int64_t *widx; /* axis weights: node index, [block][n_axes][maxp] */
+    double *ww;    /* axis weights: weight, [block][n_axes][maxp] */
+    int64_t *wk;   /* axis weights: count, [block][n_axes] */
+    int64_t maxp;  /* largest point count of any axis */
+    int64_t n_axes;
+    int64_t block; /* states per block: 1, or BLOCK */
+} scratch_t;
+
+static void scratch_free(scratch_t *sc) {
+    if (!sc) return;
+    free(sc->idx);
+    free(sc->w);
+    free(sc->sum);
+    free(sc->widx);
+    free(sc->ww);
+    free(sc->wk);
+    free(sc);
+}
+
+#if defined(__GNUC__) && !defined(__clang__) && __GNUC__ >= 12 && defined(__x86_64__) && defined(__linux__)
+#if defined(__has_attribute) && __has_attribute(target_clones)
+/* one build for any x86-64, with a version for AVX2 and FMA picked at load time where the CPU has them */
+#define WIDE __attribute__((target_clones("arch=x86-64-v3", "default")))
+#endif
+#endif
+#ifndef WIDE
+#define WIDE
+#endif
+
+/* sum[i] = sum over the corners p of cw[p] * v[ci[p] * e + i], for i < e: entries in chunks held in registers
+ * across all corners, rather than a read-modify-write of the sums for every corner. */
+#define CORNER_SUMS(NAME, T, ATTR)                                                                            \
+    ATTR static void NAME(const T *v, int64_t e, const int64_t *ci, const double *cw, int64_t count, double *sum) { \
+        int64_t i = 0;                                                                                        \
+        for (; i + CHUNK <= e; i += CHUNK) {                                                                  \
+            double acc[CHUNK] = {0.0};                                                                        \
+            for (int64_t p = 0; p < count; p++) {                                                             \
+                const T *row = v + ci[p] * e + i;                                                             \
+                double wp = cw[p];                                                                            \
+                for (int k = 0; k < CHUNK; k++) acc[k] += wp * (double)row[k];                                \
+            }                                                                                                 \
+            for (int k = 0; k < CHUNK; k++) sum[i + k] = acc[k];                                              \
+        }                                                                                                     \
+        for (; i < e; i++) {                                                                                  \
+            double acc = 0.0;                                                                                 \
+            for (int64_t p = 0; p < count; p++) acc += cw[p] * (double)v[ci[p] * e + i];                     \
+            sum[i] = acc;                                                                                     \
+        }                                                                                                     \
+    }
+/* AVX2 only for float32 rows: with float64 rows it measured slower here (1.29-1.37 times rnea in batches,
+ * against 1.00-1.14 without), and faster with float32 (0.83-0.88, against 1.02-1.12) */
+CORNER_SUMS(corner_sums_f64, double, )
+CORNER_SUMS(corner_sums_f32, float, WIDE)
+
+static void corners(const int64_t *h, int64_t d, const int64_t *points, const int64_t *widx, const double *ww,
+                    const int64_t *wk, int64_t maxp, int64_t *cidx, double *cw, int64_t *count_out) {
+    int64_t count = 1;
+    cidx[0] = 0;
+    cw[0] = 1.0;
+    for (int64_t c = 0; c < d; c++) {
+        int64_t a = h[3 + c], k = wk[a], np = points[a];
+        const int64_t *ia = widx + a * maxp;
+        const double *wa = ww + a * maxp;
+        /* expand in place, last first, so that unread entries are never overwritten */
+        for (int64_t p = count - 1; p >= 0; p--) {
+            int64_t base = cidx[p] * np;
+            double wb = cw[p];
+            for (int64_t m = k - 1; m >= 0; m--) {
+                cidx[p * k + m] = base + ia[m];
+                cw[p * k + m] = wb * wa[m];
+            }
+        }
+        count *= k;
+    }
+    *count_out = count;
+}
+
+/* Packed coefficients of states q[0..m) (m <= BLOCK) into out[m][width].
+ * gi + gstart[g]: ints [offset, E, d, axis_0, ..., axis_{d-1}, nrows] of group g.
+ * groups + 7 g: [values, entries, factors, colptr, rowidx, single, same]: pointers (factors, colptr and rowidx
+ * int32, entries int64), then two flags. Multilinear groups (factors = 0) sum the sample values at their
+ * corners; single is 1 when those values are float32 (stored so, to halve the memory a lookup reads), and same
+ * is 1 when the group before is multilinear on the same axes, whose corners it reuses. The others hold sparse
+ * coefficients by entry (CSC): entry i has coefficients values[colptr[i] .. colptr[i + 1]) of the basis
+ * products rowidx[...]; basis product r is the product of the axis weights at factors[r * (d + 1) + 1 ...],
+ * and factors[r * (d + 1)] counts the leading factors it shares with row r - 1. */
+WIDE static int eval_block(int64_t m, int64_t n, const double *q, const double *domain, int64_t n_axes,
+                      const double *axd, const int64_t *axi,
+                      int64_t n_groups, const int64_t *gi, const int64_t *gstart, const uint64_t *groups,
+                      const int64_t *points, int64_t max_corners,
+                      int64_t max_entries, double *out, int64_t width, scratch_t *sc, int64_t *bad_state,
+                      int64_t *bad_axis) {
+    int64_t maxp = sc->maxp, ws = n_axes * maxp;
+    for (int64_t s = 0; s < m; s++) {
+        /* every joint within its validity domain (bounds with slack; +-inf where unbounded) */
+        for (int64_t j = 0; j < n; j++) {
+            double x = q[s * n + j];
+            if (!(x >= domain[2 * j] && x <= domain[2 * j + 1])) {
+                *bad_state = s;
+                *bad_axis = j;
+                return 4;
+            }
+        }
+        memset(out + s * width, 0, sizeof(double) * (size_t)width);
+        for (int64_t a = 0; a < n_axes; a++) {
+            if (axis_weights(axd + 2 * a, axi + 5 * a, q[s * n + axi[a * 5]], sc->widx + s * ws + a * maxp,
+                             sc->ww + s * ws + a * maxp, sc->wk + s * n_axes + a)) {
+                *bad_state = s;
+                *bad_axis = a;
+                return 1;
+            }
+        }
+    }
+    int64_t count = 1;
+    for (int64_t g = 0; g < n_groups; g++) {
+        const int64_t *h = gi + gstart[g];
+        int64_t offset = h[0], e = h[1], d = h[2];
+        const uint64_t *gp = groups + 7 * g;
+        const double *v = (const double *)gp[0];
+        const int64_t *ent = (const int64_t *)gp[1];
+        const int32_t *factors = (const int32_t *)gp[2];
+        if (factors) {
+            /* coefficient form, sparse: first each row's basis product (the product of its d axis weights, at
+             * the flat scratch indices factors[r * d ...]) for every state of the block, bp[r * BLOCK + s];
+             * then each entry, a dot product of its coefficients with the basis products of their rows
+             * (column-major, so that the sums stay in registers) */
+            const int32_t *colptr = (const int32_t *)gp[3], *rowidx = (const int32_t *)gp[4];
+            int64_t nrows = h[3 + d];
+            double *bp = sc->w;
+            /* rows come in lexicographic order of their factors, each row [shared, f_0 .. f_{d-1}]. One state:
+             * rows are formed independently, which keeps them in flight together. A block: a row reuses the
+             * partial products of the `shared` leading factors it has in common with the row before, which the
+             * block's states keep in flight instead. */
+            if (sc->block == 1) {
+                const double *wt = sc->ww;
+                for (int64_t r = 0; r < nrows; r++) {
+                    const int32_t *f = factors + r * (d + 1) + 1;
+                    double p = d ? wt[f[0]] : 1.0;
+                    for (int64_t c = 1; c < d; c++) p *= wt[f[c]];
+                    bp[r] = p;
+                }
+            } else {
+                double prefix[(MAX_AXES + 1) * BLOCK];
+                for (int s = 0; s < BLOCK; s++) prefix[s] = 1.0;
+                for (int64_t r = 0; r < nrows; r++) {
+                    const int32_t *f = factors + r * (d + 1);
+                    for (int64_t c = f[0]; c < d; c++)
+                        for (int64_t s = 0; s < m; s++)
+                            prefix[(c + 1) * BLOCK + s] = prefix[c * BLOCK + s] * sc->ww[s * ws + f[1 + c]];
+                    for (int64_t s = 0; s < m; s++) bp[r * BLOCK + s] = prefix[d * BLOCK + s];
+                    for (int64_t s = m; s < BLOCK; s++) bp[r * BLOCK + s] = 0.0;
+                }
+            }
+            if (sc->block == 1) {
+                for (int64_t i = 0; i < e; i++) {
+                    double a0 = 0.0, a1 = 0.0, a2 = 0.0, a3 = 0.0;
+                    int32_t k = colptr[i], k1 = colptr[i + 1];
+                    for (; k + 4 <= k1; k += 4) {
+                        a0 += v[k] * bp[rowidx[k]];
+                        a1 += v[k + 1] * bp[rowidx[k + 1]];
+                        a2 += v[k + 2] * bp[rowidx[k + 2]];
+                        a3 += v[k + 3] * bp[rowidx[k + 3]];
+                    }
+                    for (; k < k1; k++) a0 += v[k] * bp[rowidx[k]];
+                    sc->sum[i] = (a0 + a1) + (a2 + a3);
+                }
+            } else {
+                /* the same four interleaved sums as one state, in the same order, so that a state gives the
+                 * same bits alone and in a batch */
+                for (int64_t i = 0; i < e; i++) {
+                    double a0[BLOCK] = {0.0}, a1[BLOCK] = {0.0}, a2[BLOCK] = {0.0}, a3[BLOCK] = {0.0};
+                    int32_t k = colptr[i], k1 = colptr[i + 1];
+                    for (; k + 4 <= k1; k += 4) {
+                        const double *r0 = bp + (int64_t)rowidx[k] * BLOCK, *r1 = bp + (int64_t)rowidx[k + 1] * BLOCK;
+                        const double *r2 = bp + (int64_t)rowidx[k + 2] * BLOCK, *r3 = bp + (int64_t)rowidx[k + 3] * BLOCK;
+                        double c0 = v[k], c1 = v[k + 1], c2 = v[k + 2], c3 = v[k + 3];
+                        for (int s = 0; s < BLOCK; s++) {
+                            a0[s] += c0 * r0[s];
+                            a1[s] += c1 * r1[s];
+                            a2[s] += c2 * r2[s];
+                            a3[s] += c3 * r3[s];
+                        }
+                    }
+                    for (; k < k1; k++) {
+                        const double *row = bp + (int64_t)rowidx[k] * BLOCK;
+                        double c = v[k];
+                        for (int s = 0; s < BLOCK; s++) a0[s] += c * row[s];
+                    }
+                    for (int64_t s = 0; s < m; s++) sc->sum[s * max_entries + i] = (a0[s] + a1[s]) + (a2[s] + a3[s]);
+                }
+            }
+        } else {
+            if (!gp[6]) /* else the previous group had these axes: its corners are still in the scratch */
+                for (int64_t s = 0; s < m; s++)
+                    corners(h, d, points, sc->widx + s * ws, sc->ww + s * ws, sc->wk + s * n_axes, maxp,
+                            sc->idx + s * max_corners, sc->w + s * max_corners, &count);
+            for (int64_t s = 0; s < m; s++) {
+                double *sum = sc->sum + s * max_entries;
+                const int64_t *ci = sc->idx + s * max_corners;
+                const double *cw = sc->w + s * max_corners;
+                if (gp[5])
+                    corner_sums_f32((const float *)gp[0], e, ci, cw, count, sum);
+                else
+                    corner_sums_f64(v, e, ci, cw, count, sum);
+            }
+        }
+        for (int64_t s = 0; s < m; s++)
+            for (int64_t i = 0; i < e; i++) out[s * width + offset + ent[i]] = sc->sum[s * max_entries + i];
+    }
+    return 0;
+}
+
+static scratch_t *scratch_new(int64_t block, int64_t n_axes, const int64_t *points, int64_t max_corners,
+                              int64_t max_entries) {
+    scratch_t *sc = (scratch_t *)calloc(1, sizeof(scratch_t));
+    if (!sc) return NULL;
+    int64_t maxp = 1;
+    for (int64_t a = 0; a < n_axes; a++)
+        if (points[a] > maxp) maxp = points[a];
+    sc->maxp = maxp;
+    sc->n_axes = n_axes;
+    block = block > 1 ? BLOCK : 1; /* a batch's last block may hold fewer states, in scratch of full width */
+    sc->block = block;
+    size_t na = (size_t)(n_axes > 0 ? n_axes : 1);
+    sc->idx = (int64_t *)malloc(sizeof(int64_t) * (size_t)(block * max_corners));
+    sc->w = (double *)malloc(sizeof(double) * (size_t)(block * max_corners));
+    sc->sum = (double *)malloc(sizeof(double) * (size_t)(block * max_entries));
+    sc->widx = (int64_t *)malloc(sizeof(int64_t) * (size_t)block * na * (size_t)maxp);
+    sc->ww = (double *)malloc(sizeof(double) * (size_t)block * na * (size_t)maxp);
+    sc->wk = (int64_t *)malloc(sizeof(int64_t) * (size_t)block * na);
+    if (!sc->idx || !sc->w || !sc->sum || !sc->widx || !sc->ww || !sc->wk) {
+        scratch_free(sc);
+        return NULL;
+    }
+    return sc;
+}
+
+/* Packed coefficients [G, triu(J), triu(C_1..C_n)] of B states: out (B, width).
+ * Returns 0; 1 with *bad_state, *bad_axis set for a position outside an "error" axis; 2 when out of memory. */
+int csm_packed(int64_t b, int64_t n, const double *q, const double *domain, int64_t n_axes, const double *axd,
+               const int64_t *axi, int64_t n_groups, const int64_t *gi, const int64_t *gstart,
+               const uint64_t *groups, int64_t max_corners, int64_t max_entries, double *out,
+               int64_t width, int64_t *bad_state, int64_t *bad_axis) {
+    if (n_axes > MAX_AXES) return 3;
+    int64_t points[MAX_AXES];
+    for (int64_t a = 0; a < n_axes; a++) points[a] = axi[a * 5 + 2];
+    scratch_t *sc = scratch_new(b < BLOCK ? b : BLOCK, n_axes, points, max_corners, max_entries);
+    if (!sc) return 2;
+    int rc = 0;
+    for (int64_t s0 = 0; s0 < b && rc == 0; s0 += BLOCK) {
+        int64_t m = b - s0 < BLOCK ? b - s0 : BLOCK;
+        rc = eval_block(m, n, q + s0 * n, domain, n_axes, axd, axi, n_groups, gi, gstart, groups, points,
+                        max_corners, max_entries, out + s0 * width, width, sc, bad_state, bad_axis);
+        if (rc) {
+            *bad_state += s0;
+            break;
+        }
+        for (int64_t r = 0; r < m && rc == 0; r++)
+            for (int64_t i = 0; i < width; i++)
+                if (!isfinite(out[(s0 + r) * width + i])) {
+                    *bad_state = s0 + r;
+                    rc = 5;
+                    break;
+                }
+    }
+    scratch_free(sc);
+    return rc;
+}
+
+/* tau (B, n) = G + J qdd + [qd^T C_i qd]_i, then minus armature * qdd (rigid) or plus friction.
+ * State s reads q + s * stride, qd + s * stride, qdd + s * stride: stride n for separate (B, n) arrays, 3 n for
+ * interleaved (B, 3, n) rows [q, qd, qdd] as they arrive on the wire. */
+int csm_torque(int64_t b, int64_t n, int64_t stride, const double *q, const double *qd, const double *qdd,
+               const double *domain, int64_t n_axes,
+               const double *axd, const int64_t *axi, int64_t n_groups, const int64_t *gi, const int64_t *gstart,
+               const uint64_t *groups, int64_t max_corners, int64_t max_entries, const double *drives,
+               int64_t rigid, double *tau, int64_t *bad_state,
+               int64_t *bad_axis) {
+    if (n_axes > MAX_AXES) return 3;
+    int64_t tri = n * (n + 1) / 2, width = n + tri + n * tri;
+    int64_t points[MAX_AXES];
+    for (int64_t a = 0; a < n_axes; a++) points[a] = axi[a * 5 + 2];
+    scratch_t *sc = scratch_new(b < BLOCK ? b : BLOCK, n_axes, points, max_corners, max_entries);
+    double *pk = (double *)malloc(sizeof(double) * (size_t)((b < BLOCK ? b : BLOCK) * width));
+    double *pairs = (double *)malloc(sizeof(double) * (size_t)tri);
+    /* positions of interleaved rows, gathered block by block */
+    double *qb = stride != n ? (double *)malloc(sizeof(double) * (size_t)(BLOCK * n)) : NULL;
+    int rc = (sc && pk && pairs && (qb || stride == n)) ? 0 : 2;
+    const double *arm = drives, *visc = drives + n, *cpos = drives + 2 * n, *cneg = drives + 3 * n;
+    for (int64_t s0 = 0; s0 < b && rc == 0; s0 += BLOCK) {
+        int64_t m = b - s0 < BLOCK ? b - s0 : BLOCK;
+        const double *qblock = q + s0 * stride;
+        if (stride != n) { /* gather the block's positions into (m, n) */
+            for (int64_t r = 0; r < m; r++) memcpy(qb + r * n, q + (s0 + r) * stride, sizeof(double) * (size_t)n);
+            qblock = qb;
+        }
+        rc = eval_block(m, n, qblock, domain, n_axes, axd, axi, n_groups, gi, gstart, groups, points,
+                        max_corners, max_entries, pk, width, sc, bad_state, bad_axis);
+        if (rc) {
+            *bad_state += s0;
+            break;
+        }
+        for (int64_t r = 0; r < m; r++) {
+            int64_t s = s0 + r;
+            const double *qds = qd + s * stride, *qdds = qdd + s * stride, *pr = pk + r * width;
+            int64_t p = 0;
+            for (int64_t i = 0; i < n; i++)
+                for (int64_t j = i; j < n; j++, p++) pairs[p] = qds[i] * qds[j] * (i == j ? 1.0 : 2.0);
+            double *ts = tau + s * n;
+            for (int64_t i = 0; i < n; i++) ts[i] = pr[i];
+            p = 0;
+            const double *jp = pr + n;
+            for (int64_t i = 0; i < n; i++)
+                for (int64_t j = i; j < n; j++, p++) {
+                    ts[i] += jp[p] * qdds[j];
+                    if (j != i) ts[j] += jp[p] * qdds[i];
+                }
+            const double *cp = pr + n + tri;
+            for (int64_t i = 0; i < n; i++) {
+                double acc = 0.0;
+                const double *ci = cp + i * tri;
+                for (int64_t k = 0; k < tri; k++) acc += ci[k] * pairs[k];
+                ts[i] += acc;
+            }
+            for (int64_t i = 0; i < n; i++) {
+                if (rigid) {
+                    ts[i] -= arm[i] * qdds[i];
+                } else {
+                    double v = qds[i];
+                    ts[i] += visc[i] * v + (v > 0 ? cpos[i] : (v < 0 ? cneg[i] : 0.0));
+                }
+                if (!isfinite(ts[i]) && rc == 0) { /* overflow: an error that names the state, never a NaN */
+                    *bad_state = s;
+                    rc = 5;
+                }
+            }
+            if (rc) break;
+        }
+    }
+    scratch_free(sc);
+    free(pk);
+    free(pairs);
+    free(qb);
+    return rc;
+}
+
+/* Solve A x = b for one symmetric positive-definite n x n matrix A (row-major; only its lower triangle is
+ * read), by Cholesky, A = L L^T. work holds n*n doubles for L; x holds b on entry and the solution on return.
+ * Returns 0, or 6 when A is not positive definite (a pivot is not > 0, or not finite). */
+int csm_spd_solve(int64_t n, const double *a, double *x, double *work) {
+    double *l = work;
+    for (int64_t i = 0; i < n; i++) {
+        for (int64_t j = 0; j <= i; j++) {
+            double s = a[i * n + j];
+            for (int64_t k = 0; k < j; k++) s -= l[i * n + k] * l[j * n + k];
+            if (i == j) {
+                if (!(s > 0.0) || !isfinite(s)) return 6;
+                l[i * n + i] = sqrt(s);
+            } else {
+                l[i * n + j] = s / l[j * n + j];
+            }
+        }
+    }
+    for (int64_t i = 0; i < n; i++) { /* L y = b */
+        double s = x[i];
+        for (int64_t k = 0; k < i; k++) s -= l[i * n + k] * x[k];
+        x[i] = s / l[i * n + i];
+    }
+    for (int64_t i = n - 1; i >= 0; i--) { /* L^T x = y */
+        double s = x[i];
+        for (int64_t k = i + 1; k < n; k++) s -= l[k * n + i] * x[k];
+        x[i] = s / l[i * n + i];
+    }
+    return 0;
+}
+

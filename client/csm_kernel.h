@@ -1,0 +1,38 @@
+/* The csm evaluation kernel, pure C: table evaluation (packed coefficients, torques) and the Cholesky solve
+ * of forward dynamics. Used by the Python extension (client/_kernel.c); the plan arrays it reads are made by
+ * client/_compiled.py, which documents their layout.
+ *
+ * Return codes: 0 success; 1 a position outside an axis whose policy is "error" (*bad_state, *bad_axis
+ * set); 2 out of memory; 3 more axes than MAX_AXES; 4 a position outside a joint's domain (*bad_state,
+ * *bad_axis = the joint); 5 a result that is not finite (*bad_state set); 6 a mass matrix that is not
+ * positive definite.
+ */
+#ifndef CSM_KERNEL_H
+#define CSM_KERNEL_H
+
+#include <stdint.h>
+
+/* Most axes one table may have, as the kernel's fixed-size buffers hold them. */
+#define MAX_AXES 32
+/* States evaluated together: a caller that evaluates a batch block by block uses blocks of this size. */
+#define CSM_BLOCK 8
+
+/* Packed coefficients [G, triu(J), triu(C_1..C_n)] of B states at q (B, n): out (B, width). */
+int csm_packed(int64_t b, int64_t n, const double *q, const double *domain, int64_t n_axes, const double *axd,
+               const int64_t *axi, int64_t n_groups, const int64_t *gi, const int64_t *gstart,
+               const uint64_t *groups, int64_t max_corners, int64_t max_entries, double *out,
+               int64_t width, int64_t *bad_state, int64_t *bad_axis);
+
+/* tau (B, n) = G + J qdd + [qd^T C_i qd]_i, then minus armature * qdd (rigid) or plus friction; state s reads
+ * q, qd, qdd at s * stride. drives: armature, viscous, coulomb_pos, coulomb_neg, n each. */
+int csm_torque(int64_t b, int64_t n, int64_t stride, const double *q, const double *qd, const double *qdd,
+               const double *domain, int64_t n_axes, const double *axd, const int64_t *axi, int64_t n_groups,
+               const int64_t *gi, const int64_t *gstart, const uint64_t *groups, int64_t max_corners,
+               int64_t max_entries, const double *drives, int64_t rigid, double *tau, int64_t *bad_state,
+               int64_t *bad_axis);
+
+/* Solve A x = b for one symmetric positive-definite n x n matrix A (row-major, lower triangle read) by
+ * Cholesky; work holds n*n doubles; x holds b on entry and the solution on return. Returns 0 or 6. */
+int csm_spd_solve(int64_t n, const double *a, double *x, double *work);
+
+#endif
