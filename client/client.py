@@ -145,7 +145,11 @@ class Client:
         except (KeyError, TypeError, ValueError) as e:
             self.close()
             raise ServiceError(f"malformed info reply from csm/{robot}: {e!r}") from None
-        self._check(self.checksum)
+        try:
+            self._check(self.checksum)
+        except ChecksumMismatchError:
+            self.close()  # a client that is refused leaves no session behind
+            raise
         self._set_checksum(self.checksum)
         self._one_state = wire.encode_floats(np.zeros(3 * self.dof))[: -24 * self.dof]  # the count, 3 n
         self._last_options: tuple = (None, None, b"")

@@ -195,3 +195,21 @@ def test_a_csm_server_in_router_mode_routes_for_the_others(puma_table):
     finally:
         other.stop()
         hub.stop()
+
+
+def test_a_client_never_closed_does_not_hold_the_interpreter_at_exit(server_factory, puma_table):
+    import subprocess
+    import sys
+
+    from .conftest import ROOT
+
+    server = server_factory([puma_table])
+    script = (
+        "import numpy as np\n"
+        "from client import Client\n"
+        f"c = Client('puma560', {server.endpoint!r}, multicast_scouting=False, timeout=5)\n"
+        "c.torque(np.zeros(6), np.zeros(6), np.zeros(6))\n"
+        "print('leaving', flush=True)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 0 and "leaving" in r.stdout, r.stderr
