@@ -372,11 +372,51 @@ def read_series_rows(path: str, names: list[str]) -> dict[str, np.ndarray]:
     return out
 
 
+def read_measurement_log(path: str, n: int, topics: list[str] | None = None) -> dict[str, np.ndarray]:
+    """Read measured states and torques from an MCAP file of JSON messages.
+
+    Every message (on ``topics``, default all) with ``q``, ``qd``, ``qdd`` and ``tau`` as flat arrays of n
+    numbers is one sample, e.g. what ``python -m client simulate --mcap`` writes, or a robot's own log in
+    that shape.
+
+    Raises:
+        CsmError: the file cannot be read, or holds no such message.
+    """
+    import json as _json
+
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    rows: dict[str, list] = {k: [] for k in ("q", "qd", "qdd", "tau")}
+    try:
+        with open(path, "rb") as f:
+            for _, _, message in make_reader(f).iter_messages(topics=topics):
+                try:
+                    doc = _json.loads(message.data)
+                    values = [np.asarray(doc[k], dtype=np.float64) for k in rows]
+                except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+                    continue  # not a measurement message
+                if all(v.shape == (n,) for v in values):
+                    for k, v in zip(rows, values, strict=True):
+                        rows[k].append(v)
+    except (OSError, McapError, EOFError) as e:
+        raise CsmError(f"cannot read {path!r}: {e}") from None
+    if not rows["q"]:
+        raise CsmError(
+            f"{path!r} has no message with q, qd, qdd and tau of {n} values each"
+            + (f" on {topics}" if topics else "")
+        )
+    return {k: np.stack(v) for k, v in rows.items()}
+
+
 def cmd_identify(args: argparse.Namespace) -> int:
     from .table import open_table
 
     table = open_table(args.table)
-    data = read_measurements(args.data, [j.name for j in table.joints])
+    if args.data.endswith(".mcap"):
+        data = read_measurement_log(args.data, table.dof, args.topic)
+    else:
+        data = read_measurements(args.data, [j.name for j in table.joints])
     gravity = _floats(args.gravity) if args.gravity else None
     est = table.identify_payload(data["q"], data["qd"], data["qdd"], data["tau"], gravity=gravity)
     doc = {
@@ -499,8 +539,15 @@ def parser() -> argparse.ArgumentParser:
     i = sub.add_parser("info", help="the server's metadata for a robot")
     _add_session_args(i)
     i.set_defaults(func=cmd_info)
-    d = sub.add_parser("identify", help="the payload that explains measured torques (CSV), by least squares")
-    d.add_argument("data", help="CSV with q_<joint>, qd_<joint>, qdd_<joint>, tau_<joint> columns")
+    d = sub.add_parser(
+        "identify", help="the payload that explains measured torques (CSV or MCAP), by least squares"
+    )
+    d.add_argument(
+        "data",
+        help="CSV with q_<joint>, qd_<joint>, qdd_<joint>, tau_<joint> columns, or an MCAP file of JSON "
+        "messages with q, qd, qdd and tau arrays (e.g. from simulate --mcap)",
+    )
+    d.add_argument("--topic", action="append", help="MCAP: read only this topic (repeatable)")
     d.add_argument("--table", required=True, help="a table built with tablegen build --payload-link")
     d.add_argument("--gravity", nargs=3, help="gravity vector during the measurement [m/s^2] (the table's)")
     d.add_argument("--json", action="store_true")

@@ -290,3 +290,23 @@ def test_a_gravity_array_updated_in_place_is_read_anew(server_factory, puma_payl
         g[:] = [9.81, 0.0, 0.0]
         np.testing.assert_array_equal(c.torque(q, q, q, gravity=g), t.torque(q, q, q, gravity=[9.81, 0, 0]))
         np.testing.assert_array_equal(first, t.torque(q, q, q, gravity=[0, 0, -9.81]))
+
+
+def test_identify_from_a_simulation_log(puma_payload, tmp_path):
+    from client import PDController, simulate
+    from client.simulation import write_trajectory
+
+    t = open_table(puma_payload)
+    held = Payload(1.7, [0.01, 0.0, 0.06], [0.003, 0, 0, 0.003, 0, 0.0015])
+    times = np.linspace(0, 2, 81)
+    ref = 0.5 * np.sin(2 * np.pi * times[:, None] * np.array([0.5, 0.7, 0.9, 1.1, 1.3, 1.7]) + np.arange(6))
+    pd = PDController.of(times, ref, kp=[400, 400, 400, 40, 40, 40], kd=[40, 40, 40, 4, 4, 4])
+    traj = simulate(t, ref[0], None, pd, dt=0.002, steps=1000, payload=held)
+    write_trajectory(tmp_path / "sim.mcap", traj, t.robot)
+    r = run_cli("client", "identify", tmp_path / "sim.mcap", "--table", puma_payload, "--json")
+    assert r.returncode == 0, r.stdout + r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["samples"] == 1001 and doc["rank"] == 10
+    np.testing.assert_allclose(Payload.from_json(doc["payload"]).to_vector(), held.to_vector(), atol=1e-6)
+    r = run_cli("client", "identify", tmp_path / "sim.mcap", "--table", puma_payload, "--topic", "/nothing")
+    assert r.returncode == 2 and "no message with q, qd, qdd and tau of 6 values" in r.stderr
