@@ -10,7 +10,7 @@ import numpy as np
 from ._cli import run
 from .errors import CsmError
 
-__all__ = ["main"]
+__all__ = ["main", "run"]
 
 
 def _floats(values: list[str]) -> list[float]:

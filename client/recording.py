@@ -14,6 +14,8 @@ import json
 
 import numpy as np
 
+from ._compiled import json_array, torque_record
+
 __all__ = [
     "KINDS",
     "MESSAGE_ENCODING",
@@ -23,9 +25,15 @@ __all__ = [
     "SCHEMA_ENCODING",
     "SCHEMA_NAME",
     "flatten",
+    "json_array",
     "topic",
+    "torque_record",
     "unflatten",
 ]
+
+# The record formatters the server's recorder uses, in C (None without the compiled extension):
+# json_array(buffer) formats a float64 buffer of any shape as nested JSON lists with the GIL released, and
+# torque_record(prefix, payload, reply, head, n, received_ns, replied_ns) a one-state torque record.
 
 SCHEMA_NAME = "csm.QueryRecord"
 SCHEMA_ENCODING = "jsonschema"

@@ -15,8 +15,14 @@ from typing import NamedTuple
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from client._compiled import json_array
-from client.recording import MESSAGE_ENCODING, SCHEMA_BYTES, SCHEMA_ENCODING, SCHEMA_NAME, topic
+from client.recording import (
+    MESSAGE_ENCODING,
+    SCHEMA_BYTES,
+    SCHEMA_ENCODING,
+    SCHEMA_NAME,
+    json_array,
+    topic,
+)
 
 from .errors import RecorderError
 

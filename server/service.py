@@ -16,10 +16,9 @@ import numpy as np
 import zenoh
 
 from client import wire
-from client._compiled import torque_record
 from client.discovery import ServerToken, ServerWatch, server_token
 from client.errors import CsmError, InputError
-from client.recording import RECORD_VERSION, flatten
+from client.recording import RECORD_VERSION, flatten, torque_record
 from client.table import Table
 
 from .recorder import EncodedRecord, Recorder

@@ -8,7 +8,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from client._cli import run
+from client.cli import run
 from client.errors import CsmError
 from client.table import open_table
 
