@@ -73,3 +73,14 @@ def chains(draw, min_joints: int = 2, max_joints: int = 7):
     fixed = draw(st.lists(st.booleans(), min_size=n, max_size=n))
     seed = draw(st.integers(0, 2**32 - 1))
     return chain_urdf(seed, n, types, fixed)
+
+
+def chain_table(tmp_path_factory, chain: str, **build):
+    """Build the table of a random chain's URDF: ``(robot, table path)``; ``build`` goes to build_table."""
+    from tablegen import build_table, load_urdf
+
+    d = tmp_path_factory.mktemp("chain")
+    (d / "c.urdf").write_text(chain)
+    robot = load_urdf(d / "c.urdf", allow_nonphysical=True)
+    build_table(robot, d / "c.csm", workers=1, **build)
+    return robot, d / "c.csm"

@@ -14,7 +14,7 @@ from client.replay import recording_files
 from tablegen import build_table, load_urdf
 from tablegen.verify import random_gravity, random_payload, random_states, verify_payloads, with_payload
 
-from .chains import chains
+from .chains import chain_table, chains
 from .conftest import PUMA_URDF, TEST_DATA, exact_bound, run_cli
 from .test_models import shipped_urdf
 
@@ -80,11 +80,10 @@ def test_held_out_arms_with_payloads_match_pinocchio(urdf, tmp_path):
 @given(chains(max_joints=3))
 @settings(max_examples=4, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 def test_random_chains_with_payloads_match_pinocchio(tmp_path_factory, chain):
-    d = tmp_path_factory.mktemp("chain")
-    (d / "c.urdf").write_text(chain)
-    robot = load_urdf(d / "c.urdf", allow_nonphysical=True)
-    build_table(robot, d / "c.csm", workers=1, verify_samples=20, payload_link="auto", verify_payloads=5)
-    t = open_table(d / "c.csm")
+    robot, path = chain_table(
+        tmp_path_factory, chain, verify_samples=20, payload_link="auto", verify_payloads=5
+    )
+    t = open_table(path)
     res = verify_payloads(t, robot, samples=30, seed=3)
     assert np.all(res.max_abs <= exact_bound(t)), res.max_abs
 

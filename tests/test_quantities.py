@@ -11,7 +11,7 @@ from client import InputError, Payload, open_table
 from tablegen import build_table, load_urdf
 from tablegen.verify import random_states, with_payload
 
-from .chains import chains
+from .chains import chain_table, chains
 from .conftest import TEST_DATA
 
 
@@ -58,11 +58,8 @@ def test_puma_quantities_match_pinocchio(puma_table, puma_robot):
 @given(chains(max_joints=4))
 @settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 def test_random_chains_quantities_match_pinocchio(tmp_path_factory, chain):
-    d = tmp_path_factory.mktemp("q")
-    (d / "c.urdf").write_text(chain)
-    robot = load_urdf(d / "c.urdf", allow_nonphysical=True)
-    build_table(robot, d / "c.csm", workers=1, verify_samples=20, verify_payloads=0)
-    check_against_pinocchio(open_table(d / "c.csm"), robot, 20, seed=3)
+    robot, path = chain_table(tmp_path_factory, chain, verify_samples=20, verify_payloads=0)
+    check_against_pinocchio(open_table(path), robot, 20, seed=3)
 
 
 def test_gravity_evaluates_only_the_gravity_terms(puma_table):

@@ -12,9 +12,8 @@ from mcap.reader import make_reader
 
 from client import Client, InputError, open_table
 from client.simulation import PDController, SimulationError, TorqueProfile, simulate
-from tablegen import build_table, load_urdf
 
-from .chains import chains
+from .chains import chain_table, chains
 from .conftest import DATA, TEST_DATA, run_cli
 
 
@@ -92,11 +91,8 @@ def test_the_integrator_on_the_table_follows_it_on_pinocchio_aba(puma_table, pum
 @given(chains(max_joints=5))
 @settings(max_examples=5, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 def test_random_chains_simulate_as_pinocchio_does(tmp_path_factory, chain):
-    d = tmp_path_factory.mktemp("sim")
-    (d / "c.urdf").write_text(chain)
-    robot = load_urdf(d / "c.urdf", allow_nonphysical=True)
-    build_table(robot, d / "c.csm", workers=1, verify_samples=10, verify_payloads=0)
-    t = open_table(d / "c.csm")
+    robot, path = chain_table(tmp_path_factory, chain, verify_samples=10, verify_payloads=0)
+    t = open_table(path)
     q0, qd0 = start(t, 2)
     controller = tracking(t, t.dof, seconds=0.2)
     kw = {"dt": 0.001, "steps": 60, "method": "rk4", "rigid": True}
