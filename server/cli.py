@@ -13,6 +13,7 @@ from pathlib import Path
 
 import zenoh
 
+from client import wire
 from client.config import use_compact_runtime, zenoh_config
 from client.errors import ConfigError as ClientConfigError
 from client.errors import TableError
@@ -210,7 +211,9 @@ def serve(args: argparse.Namespace, stop: StopFlag) -> int:
                     provenance=args.info_provenance,
                 )
             )
-            log.info("serving %s (%s) on csm/%s/{torque,terms,info}", t.robot, t.checksum, t.robot)
+            log.info(
+                "serving %s (%s) on csm/%s/{%s,info}", t.robot, t.checksum, t.robot, ",".join(wire.FIELDS)
+            )
         print(
             f"ready: serving {', '.join(names)} on {', '.join(args.listen or ['default endpoints'])}",
             flush=True,
