@@ -607,7 +607,12 @@ class Table:
             payload: a rigid body fixed to the payload link, or ``None``.
             gravity: accepted for symmetry with the other quantities; J does not depend on it.
         """
-        return self.variant(payload, None)._only("J").terms(q).J
+        only_j = self.variant(payload, None)._only("J")
+        if only_j._plan is not None:  # J alone: neither G nor the n^3 values of C are unpacked
+            qa, single = as_states("q", q, self.dof, self._names)
+            j = only_j._plan.inertia(qa)
+            return j[0] if single else j
+        return only_j.terms(q).J
 
     def gravity(
         self, q: npt.ArrayLike, *, payload: Payload | None = None, gravity: npt.ArrayLike | None = None
@@ -717,7 +722,7 @@ class Table:
             rest = tau - rest
         _check_finite("tau - G - h - friction", rest)
         only_j = self._only("J")
-        j = only_j._plan.terms(q)[1] if only_j._plan is not None else only_j.terms(q).J
+        j = only_j._plan.inertia(q) if only_j._plan is not None else only_j.terms(q).J
         if rigid:
             j = j - np.diag(self.drives.armature)
         bad = _compiled.spd_solve(j, rest)  # rest becomes qdd
