@@ -199,7 +199,6 @@ class Plan:
         self.gptr = np.array(gptr or [[0] * 7], dtype=np.uint64)
         self.drives = np.ascontiguousarray(np.stack(table.drives), dtype=np.float64)
         self.n = n
-        self._triu = np.triu_indices(n)
         self.width = n + n * (n + 1) // 2 * (n + 1)
         self.nnz = sum(len(k[0]) for k in self._keep if len(k) == 5)  # stored coefficients
         max_entries = max([len(g.entries) for g in table.groups] or [1])
@@ -266,16 +265,6 @@ class Plan:
         g, j, c = np.empty((b, n)), np.empty((b, n, n)), np.empty((b, n, n, n))
         _kernel.expand(packed, g, j, c)
         return g, j, c
-
-    def inertia(self, q: np.ndarray) -> np.ndarray:
-        """J ``(B, n, n)`` alone at validated positions ``(B, n)``: no G or C arrays are made."""
-        packed = self.packed(q)
-        n, (rows, cols) = self.n, self._triu
-        jp = packed[:, n : n + len(rows)]
-        j = np.empty((packed.shape[0], n, n))
-        j[:, rows, cols] = jp
-        j[:, cols, rows] = jp
-        return j
 
     def terms_reply(self, head: bytes, q: np.ndarray) -> bytes:
         """The binary terms reply at validated positions ``(B, n)``: ``head``, then G, J, C and drives."""

@@ -246,7 +246,7 @@ class Client:
         if self._tables_differ:
             self._refuse_ambiguity()
             querier, pinned = self._all_querier(kind), wire.encode_string(self.pinned)
-        if self._watch.seen and not self._watch.servers:
+        if self._watch.seen and not self._watch.alive:
             self._await_server(kind)
         if 0 < tried <= self.retries:
             self._await_route(querier)

@@ -230,13 +230,15 @@ class ServerWatch:
         return {t.server: t for t in list(self._tokens.values())}
 
     @property
+    def alive(self) -> bool:
+        """Whether any server is alive now (cheap: for every query's path)."""
+        return bool(self._tokens)
+
+    @property
     def tables(self) -> dict[str, tuple[ServerToken, ...]]:
         """Checksum -> the live servers serving that table."""
-        servers = list(self.servers.values())
-        out: dict[str, list[ServerToken]] = {}
-        for s in sorted(servers):
-            out.setdefault(s.checksum, []).append(s)
-        return {c: tuple(s) for c, s in out.items()}
+        listed = _listings(list(self.servers.values()))
+        return listed[0].tables if listed else {}
 
     def wait_for_server(self, timeout: float) -> bool:
         """Wait until some server is alive, up to ``timeout`` [s]; whether one is."""

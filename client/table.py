@@ -607,12 +607,15 @@ class Table:
             payload: a rigid body fixed to the payload link, or ``None``.
             gravity: accepted for symmetry with the other quantities; J does not depend on it.
         """
-        only_j = self.variant(payload, None)._only("J")
-        if only_j._plan is not None:  # J alone: neither G nor the n^3 values of C are unpacked
-            qa, single = as_states("q", q, self.dof, self._names)
-            j = only_j._plan.inertia(qa)
-            return j[0] if single else j
-        return only_j.terms(q).J
+        qa, single = as_states("q", q, self.dof, self._names)
+        j = self.variant(payload, None)._only("J")._inertia(qa)
+        return j[0] if single else j
+
+    def _inertia(self, q: np.ndarray) -> np.ndarray:
+        """J ``(B, n, n)`` at validated positions ``(B, n)``; in C only J is unpacked, not G or C's n^3."""
+        if self._plan is None:
+            return self.terms(q).J
+        return self._unpack_j(self._plan.packed(q)[:, self.dof : self.dof + self._tri])
 
     def gravity(
         self, q: npt.ArrayLike, *, payload: Payload | None = None, gravity: npt.ArrayLike | None = None
@@ -721,8 +724,7 @@ class Table:
         with np.errstate(over="ignore", invalid="ignore"):
             rest = tau - rest
         _check_finite("tau - G - h - friction", rest)
-        only_j = self._only("J")
-        j = only_j._plan.inertia(q) if only_j._plan is not None else only_j.terms(q).J
+        j = self._only("J")._inertia(q)
         if rigid:
             j = j - np.diag(self.drives.armature)
         bad = _compiled.spd_solve(j, rest)  # rest becomes qdd

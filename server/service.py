@@ -346,13 +346,6 @@ class RobotService:
         fields = wire.FIELDS[kind]
         width = len(fields)
         name = QUANTITY_NAMES[kind]
-        evaluate = {
-            "inertia": lambda t, s: t.inertia(s[:, 0]),
-            "gravity": lambda t, s: t.gravity(s[:, 0]),
-            "coriolis": lambda t, s: t.coriolis(s[:, 0], s[:, 1]),
-            "friction": lambda t, s: t.friction(s[:, 0]),
-            "accel": lambda t, s: t.accel(s[:, 0], s[:, 1], s[:, 2]),
-        }[kind]
         time_ns = time.time_ns
 
         def handle_quantity(query: zenoh.Query) -> None:
@@ -371,7 +364,7 @@ class RobotService:
                 if raw[0] == count:
                     states = np.frombuffer(raw, "<f8", offset=1).reshape(1, width, st.table.dof)
                     try:
-                        value = evaluate(st.table, states)
+                        value = _quantity(st.table, kind, [states[:, i] for i in range(width)])
                     except CsmError:
                         value = None  # the general path answers with the error that names it
                     if value is not None:
@@ -518,13 +511,7 @@ class RobotService:
         t = st.table.variant(req.payload, req.gravity)  # combined once per distinct payload and gravity
         if kind in QUANTITY_NAMES:
             name = QUANTITY_NAMES[kind]
-            value = {
-                "inertia": lambda: t.inertia(req.q),
-                "gravity": lambda: t.gravity(req.q),
-                "coriolis": lambda: t.coriolis(req.q, req.qd),
-                "friction": lambda: t.friction(req.qd),
-                "accel": lambda: t.accel(req.q, req.qd, req.tau, rigid=req.rigid),
-            }[kind]()
+            value = _quantity(t, kind, [getattr(req, f) for f in wire.FIELDS[kind]], req.rigid)
             if req.json:
                 return wire.json_reply(kind, t.checksum, req.single, **{name: value}), {name: value}
             return wire.encode_torque_reply(st.checksum_wire, value), {name: value}
@@ -554,6 +541,13 @@ class RobotService:
         else:
             body = wire.encode_terms_reply(t.checksum, terms.G, terms.J, terms.C, np.stack(terms.drives))
         return body, {"G": terms.G, "J": terms.J, "C": terms.C}
+
+
+def _quantity(table: Table, kind: str, arrays: list[np.ndarray], rigid: bool = False) -> np.ndarray:
+    """A named quantity of the table: the method of that name, on the arrays of the kind's wire fields."""
+    if kind == "accel":
+        return table.accel(*arrays, rigid=rigid)
+    return getattr(table, kind)(*arrays)
 
 
 def _request_doc(req: wire.Request) -> dict:
