@@ -7,7 +7,10 @@ one call per batch. It is used when the extension was built and ``CSM_KERNEL`` i
 from __future__ import annotations
 
 import functools
+import hashlib
 import os
+import struct
+from typing import NamedTuple
 
 import numpy as np
 
@@ -112,6 +115,44 @@ def _sparse_coefficients(axes, values: np.ndarray):
     return vals, rows, rowptr, cols
 
 
+class Coefficients(NamedTuple):
+    """A coefficient group in the kernel's layout: sparse coefficients by entry (CSC) over basis products.
+
+    Attributes:
+        vals: coefficients, float64 ``(nnz,)``, entry by entry.
+        digits: each basis product's node index on each of the group's axes, int32 ``(nrows, d)``, rows in
+            lexicographic order.
+        colptr: entry ``i`` has coefficients ``colptr[i]:colptr[i + 1]``, int32 ``(E + 1,)``.
+        rowidx: the basis product (row) of each coefficient, int32 ``(nnz,)``.
+    """
+
+    vals: np.ndarray
+    digits: np.ndarray
+    colptr: np.ndarray
+    rowidx: np.ndarray
+
+
+def coefficients(group) -> Coefficients:
+    """A harmonic or polynomial group's samples as :class:`Coefficients` (basis inversion, then sparsity)."""
+    vals, rows, rowptr, cols = _sparse_coefficients(group.axes, np.asarray(group.values, dtype=np.float64))
+    if not np.isfinite(vals).all():
+        raise Unsupported("a group's coefficients overflow float64")
+    if len(vals) >= 2**31:
+        raise Unsupported("more than 2^31 coefficients in one group")
+    d = len(group.axes)
+    digits = np.stack(np.unravel_index(rows, [a.points for a in group.axes]), axis=1) if d else np.zeros((len(rows), 0))
+    row_of = np.repeat(np.arange(len(rows)), np.diff(rowptr))
+    by_entry = np.argsort(cols, kind="stable")
+    colptr = np.zeros(len(group.entries) + 1, dtype=np.int32)
+    colptr[1:] = np.cumsum(np.bincount(cols, minlength=len(group.entries)))
+    return Coefficients(
+        np.ascontiguousarray(vals[by_entry]),
+        np.ascontiguousarray(digits, dtype=np.int32).reshape(len(rows), d),
+        colptr,
+        np.ascontiguousarray(row_of[by_entry], dtype=np.int32),
+    )
+
+
 class Plan:
     """A table's groups and axes as flat arrays for the kernel. Keeps the arrays it points into alive."""
 
@@ -138,6 +179,8 @@ class Plan:
         offsets = {"G": 0, "J": n, "C": n + n * (n + 1) // 2}
         gi, gstart, gptr = [], [], []
         self._keep = []
+        #: The coefficient groups in evaluation order: (group, axis ids, factors, Coefficients).
+        self.records = []
         max_corners = 1
         # Multilinear groups on the same axes (G, J and C often are) go one after another and share corners.
         order = sorted(range(len(table.groups)), key=lambda i: [axes.index(a) for a in table.groups[i].axes])
@@ -155,37 +198,26 @@ class Plan:
                 arrays = [values, entries]
                 nrows = 0
             else:
-                vals, rows, rowptr, cols = _sparse_coefficients(
-                    g.axes, np.asarray(g.values, dtype=np.float64)
-                )
-                if not np.isfinite(vals).all():
-                    raise Unsupported("a group's coefficients overflow float64")
+                coef = g.coefficients if g.coefficients is not None else coefficients(g)
                 # Each row's basis product as the flat indices of its factors in the kernel's axis-weight
                 # scratch (axis * maxp + basis index), so that only the products that are used get formed.
                 # Rows are in lexicographic order; each also says how many leading factors it shares with the
                 # row before, whose partial products the kernel reuses.
-                digits = np.unravel_index(rows, [a.points for a in g.axes]) if ids else ()
-                factors = np.zeros((len(rows), len(ids) + 1), dtype=np.int32)
-                for c, (a, dg) in enumerate(zip(ids, digits, strict=True)):
-                    factors[:, 1 + c] = a * maxp + dg
+                nrows = len(coef.digits)
+                factors = np.zeros((nrows, len(ids) + 1), dtype=np.int32)
+                factors[:, 1:] = coef.digits + np.array(ids, dtype=np.int32) * maxp
                 equal = factors[1:, 1:] == factors[:-1, 1:]
                 factors[1:, 0] = np.cumprod(equal, axis=1).sum(axis=1)
-                if len(vals) >= 2**31:
-                    raise Unsupported("more than 2^31 coefficients in one group")
-                # By entry (CSC), for the kernel's per-entry dot products.
-                row_of = np.repeat(np.arange(len(rows)), np.diff(rowptr))
-                by_entry = np.argsort(cols, kind="stable")
-                colptr = np.zeros(len(g.entries) + 1, dtype=np.int32)
-                colptr[1:] = np.cumsum(np.bincount(cols, minlength=len(g.entries)))
                 arrays = [
-                    np.ascontiguousarray(vals[by_entry]),
+                    coef.vals,
                     entries,
                     # never empty: a null pointer is what marks a multilinear group to the kernel
                     np.concatenate([factors.ravel(), np.zeros(1, dtype=np.int32)]),
-                    colptr,
-                    np.ascontiguousarray(row_of[by_entry], dtype=np.int32),
+                    coef.colptr,
+                    coef.rowidx,
                 ]
-                nrows, single = len(rows), False
+                single = False
+                self.records.append((g, ids, factors, coef))
             self._keep.append(arrays)
             gstart.append(len(gi))
             gi += [offsets[g.quantity], len(g.entries), len(ids), *ids, nrows]
@@ -224,6 +256,7 @@ class Plan:
         header.flags.writeable = False
         self.header = header
         self.names = [j.name for j in table.joints]
+        self.robot = table.robot
         self.bounds = table.domain
 
     def _raise(self, err, q: np.ndarray, what: str = "tau") -> None:
@@ -317,3 +350,97 @@ class Plan:
         """Joint torques of one state given as finite float64 vectors of ``n``; ``None`` for anything else."""
         out = _kernel.torque_one(self.header, q, qd, qdd, rigid)
         return None if out is None else np.frombuffer(out, dtype=np.float64)
+
+
+_PLAN_MAGIC = b"CSMPLAN1"
+_QUANTITY_CODE = {"G": 0, "J": 1, "C": 2}
+
+
+def _padded(a: np.ndarray) -> bytes:
+    raw = np.ascontiguousarray(a).astype(a.dtype.newbyteorder("<"), copy=False).tobytes()
+    return raw + b"\0" * (-len(raw) % 8)
+
+
+def encode_plan(plan: Plan) -> bytes:
+    """A table's compiled plan as the bytes of its ``plan`` tensor (layout: ``client/csm_plan.h``).
+
+    Args:
+        plan: the plan of a table's own terms, every group in coefficient form.
+
+    Raises:
+        Unsupported: a group is multilinear (a grid table has no compiled plan).
+    """
+    if len(plan.records) != len(plan._keep):
+        raise Unsupported("a multilinear group has no coefficient form")
+    names = b"".join(name.encode() + b"\0" for name in [plan.robot, *plan.names])
+    names += b"\0" * (-len(names) % 8)
+    maxp = max([a.points for a in plan.axes] or [1])
+    body = [
+        struct.pack("<8q", plan.n, len(plan.axes), len(plan.records), len(names), maxp, 0, 0, 0),
+        names,
+        _padded(plan.domain),
+        _padded(np.array([[d[0], d[1]] if d else [-np.inf, np.inf] for d in plan.bounds], dtype=np.float64)),
+        _padded(plan.drives),
+        _padded(plan.axd),
+        _padded(plan.axi),
+    ]
+    for g, ids, factors, coef in plan.records:
+        e = len(g.entries)
+        body += [
+            struct.pack("<8q", _QUANTITY_CODE[g.quantity], e, len(ids), len(factors), len(coef.vals), 0, 0, 0),
+            _padded(np.array(ids, dtype=np.int64)),
+            _padded(np.asarray(g.entries, dtype=np.int64)),
+            _padded(factors),
+            _padded(coef.colptr),
+            _padded(coef.rowidx),
+            _padded(coef.vals),
+        ]
+    rest = b"".join(body)
+    size = 48 + len(rest)
+    return _PLAN_MAGIC + struct.pack("<Q", size) + hashlib.sha256(rest).digest() + rest
+
+
+def decode_plan(blob: np.ndarray) -> dict:
+    """Validate a table's ``plan`` tensor in C and view its sections.
+
+    Args:
+        blob: the tensor's bytes, uint8, 8-byte aligned.
+
+    Returns:
+        ``{"robot", "joints", "domain", "bounds", "drives", "axd", "axi", "groups"}``, arrays viewing ``blob``;
+        each group ``(quantity, entries, axis ids, Coefficients)``.
+
+    Raises:
+        ValueError: the plan is malformed; the message names the field.
+    """
+    if _kernel is None:
+        raise Unsupported("the compiled evaluator is not built")
+    layout = _kernel.plan_layout(blob)  # validates every invariant, or raises ValueError
+
+    def view(off, count, dtype, shape=None):
+        a = np.frombuffer(blob, dtype=dtype, count=count, offset=off)
+        return a if shape is None else a.reshape(shape)
+
+    n, n_axes, robot, joints, (od, ob, odr, oaxd, oaxi), groups = layout
+    out = {
+        "robot": robot,
+        "joints": list(joints),
+        "domain": view(od, 2 * n, "<f8", (n, 2)),
+        "bounds": view(ob, 2 * n, "<f8", (n, 2)),
+        "drives": view(odr, 4 * n, "<f8", (4, n)),
+        "axd": view(oaxd, 2 * n_axes, "<f8", (n_axes, 2)),
+        "axi": view(oaxi, 5 * n_axes, "<i8", (n_axes, 5)),
+        "groups": [],
+    }
+    quantities = "GJC"
+    maxp = max([int(p) for p in out["axi"][:, 2]] or [1])
+    for q, e, d, nrows, nnz, o_axes, o_entries, o_factors, o_colptr, o_rowidx, o_vals in groups:
+        factors = view(o_factors, nrows * (d + 1), "<i4", (nrows, d + 1))
+        coef = Coefficients(
+            view(o_vals, nnz, "<f8"),
+            np.ascontiguousarray(factors[:, 1:] % maxp, dtype=np.int32),
+            view(o_colptr, e + 1, "<i4"),
+            view(o_rowidx, nnz, "<i4"),
+        )
+        out["groups"].append((quantities[q], view(o_entries, e, "<i8"), view(o_axes, d, "<i8"), coef))
+    return out

@@ -10,6 +10,7 @@
 #include <string.h>
 
 #include "csm_kernel.h"
+#include "csm_plan.h"
 
 /* ---- Python entry points ------------------------------------------------------------------------------
  * plan: int64 buffer [n, n_axes, axd, axi, n_groups, gi, gstart, groups, 0, max_corners, max_entries,
@@ -656,7 +657,52 @@ static PyObject *py_json_array(PyObject *self, PyObject *arg) {
     return res;
 }
 
+/* plan_layout(blob) -> (n, n_axes, robot, joints, (domain, bounds, drives, axd, axi offsets), groups): the plan
+ * validated by csm_plan_parse, with each group as (quantity, E, d, nrows, nnz, offsets of axes, entries,
+ * factors, colptr, rowidx, vals); ValueError naming what is wrong. */
+static PyObject *py_plan_layout(PyObject *self, PyObject *arg) {
+    (void)self;
+    Py_buffer b;
+    if (PyObject_GetBuffer(arg, &b, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    csm_plan p;
+    char err[512];
+    int rc;
+    Py_BEGIN_ALLOW_THREADS rc = csm_plan_parse(b.buf, (size_t)b.len, &p, err, sizeof err);
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&b);
+    if (rc == -2) return PyErr_NoMemory();
+    if (rc) {
+        PyErr_SetString(PyExc_ValueError, err);
+        return NULL;
+    }
+    PyObject *joints = PyTuple_New(p.n), *groups = PyList_New(p.n_groups), *res = NULL;
+    if (!joints || !groups) goto out;
+    for (int64_t j = 0; j < p.n; j++) {
+        PyObject *name = PyUnicode_DecodeUTF8(p.joints[j], (Py_ssize_t)strlen(p.joints[j]), "strict");
+        if (!name) goto out;
+        PyTuple_SET_ITEM(joints, j, name);
+    }
+    for (int64_t g = 0; g < p.n_groups; g++) {
+        const csm_plan_group *gr = p.groups + g;
+        PyObject *t = Py_BuildValue("(LLLLLLLLLLL)", (long long)gr->quantity, (long long)gr->e, (long long)gr->d,
+                                    (long long)gr->nrows, (long long)gr->nnz, (long long)gr->off_axes,
+                                    (long long)gr->off_entries, (long long)gr->off_factors,
+                                    (long long)gr->off_colptr, (long long)gr->off_rowidx, (long long)gr->off_vals);
+        if (!t) goto out;
+        PyList_SET_ITEM(groups, g, t);
+    }
+    res = Py_BuildValue("(LLs#O(LLLLL)O)", (long long)p.n, (long long)p.n_axes, p.robot, (Py_ssize_t)strlen(p.robot),
+                        joints, (long long)p.off_domain, (long long)p.off_bounds, (long long)p.off_drives,
+                        (long long)p.off_axd, (long long)p.off_axi, groups);
+out:
+    Py_XDECREF(joints);
+    Py_XDECREF(groups);
+    csm_plan_release(&p);
+    return res;
+}
+
 static PyMethodDef methods[] = {
+    {"plan_layout", (PyCFunction)py_plan_layout, METH_O, "plan_layout(blob)"},
     {"expand", (PyCFunction)(void (*)(void))py_expand, METH_FASTCALL, "expand(packed, G, J, C)"},
     {"terms_reply", (PyCFunction)(void (*)(void))py_terms_reply, METH_FASTCALL, "terms_reply(plan, head, q)"},
     {"json_array", (PyCFunction)py_json_array, METH_O, "json_array(buffer)"},

@@ -30,6 +30,8 @@ _DRIVE_FIELDS = ("armature", "viscous", "coulomb_pos", "coulomb_neg")
 # Larger grids than these are not built by tablegen, and would not fit the memory a table may take.
 MAX_POINTS = 1 << 16
 MAX_JOINTS = 1024
+#: The tensor that holds a table's compiled plan (format version 3).
+PLAN_TENSOR = "plan"
 # Axis ranges [rad or m]: no joint moves further, and none has a range narrower.
 MAX_COORDINATE = 1e6
 MIN_SPAN = 1e-6
@@ -219,7 +221,15 @@ def validate_header(where: str, meta: Any, index: Any, data_size: int) -> None:
         f.fail("tensor index", index, "an object")
     for name, v in index.items():
         p = f"tensor {name!r}"
-        f.str_(f.get(v, "dtype", p), f"{p}.dtype", _DTYPES)
+        if name == PLAN_TENSOR:  # the compiled plan: bytes, at the start of the data buffer
+            if not isinstance(meta.get("version"), int) or meta["version"] < 3:
+                f.fail(p, name, "no plan tensor before format version 3")
+            f.str_(f.get(v, "dtype", p), f"{p}.dtype", ("U8",))
+            f.list_(f.get(v, "shape", p), f"{p}.shape", 1)
+            if f.list_(f.get(v, "data_offsets", p), f"{p}.data_offsets", 2)[0] != 0:
+                f.fail(f"{p}.data_offsets[0]", v["data_offsets"][0], "0 (the plan starts the data buffer)")
+        else:
+            f.str_(f.get(v, "dtype", p), f"{p}.dtype", _DTYPES)
         for k, s in enumerate(f.list_(f.get(v, "shape", p), f"{p}.shape")):
             f.int_(s, f"{p}.shape[{k}]", 0, data_size)
         for k, o in enumerate(f.list_(f.get(v, "data_offsets", p), f"{p}.data_offsets", 2)):
@@ -301,6 +311,8 @@ def validate_header(where: str, meta: Any, index: Any, data_size: int) -> None:
             if first != same:
                 f.fail(pa, same, f"the same axis as the other {quantity} axes on joint {joint} ({first})")
         tensor = f.str_(f.get(g, "tensor", p), f"{p}.tensor")
+        if tensor == PLAN_TENSOR:
+            f.fail(f"{p}.tensor", tensor, f"a tensor of samples, not the plan {PLAN_TENSOR!r}")
         if tensor not in index:
             f.fail(f"{p}.tensor", tensor, f"one of the file's tensors {sorted(index)[:8]}")
         if tensor in used_tensors:
@@ -314,6 +326,6 @@ def validate_header(where: str, meta: Any, index: Any, data_size: int) -> None:
                 shape,
                 f"{expect} (the points of terms[{gi}]'s axes, then its entries)",
             )
-    unused = sorted(set(index) - set(used_tensors))
+    unused = sorted(set(index) - set(used_tensors) - {PLAN_TENSOR})
     if unused:
         f.fail("tensor index", unused, "only tensors that a term group uses")

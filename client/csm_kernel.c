@@ -2,7 +2,8 @@
  * the reference), in one call per batch. Pure C, no Python: the Python extension (_kernel.c) calls it, and
  * so can any native program. See csm_kernel.h for the calls.
  *
- * Every array is C-contiguous. Thread-safe: scratch memory is allocated per call, and nothing is shared.
+ * Every array is C-contiguous. Thread-safe: the *_ws calls use only the caller's workspace (csm_work_bytes of
+ * it, one per concurrent caller) and allocate nothing; csm_packed and csm_torque allocate one per call.
  */
 #include "csm_kernel.h"
 
@@ -113,17 +114,6 @@ typedef struct {
     int64_t n_axes;
     int64_t block; /* states per block: 1, or BLOCK */
 } scratch_t;
-
-static void scratch_free(scratch_t *sc) {
-    if (!sc) return;
-    free(sc->idx);
-    free(sc->w);
-    free(sc->sum);
-    free(sc->widx);
-    free(sc->ww);
-    free(sc->wk);
-    free(sc);
-}
 
 #if defined(__GNUC__) && !defined(__clang__) && __GNUC__ >= 12 && defined(__x86_64__) && defined(__linux__)
 #if defined(__has_attribute) && __has_attribute(target_clones)
@@ -318,47 +308,67 @@ WIDE static int eval_block(int64_t m, int64_t n, const double *q, const double *
     return 0;
 }
 
-static scratch_t *scratch_new(int64_t block, int64_t n_axes, const int64_t *points, int64_t max_corners,
-                              int64_t max_entries) {
-    scratch_t *sc = (scratch_t *)calloc(1, sizeof(scratch_t));
-    if (!sc) return NULL;
+static int64_t max_points(int64_t n_axes, const int64_t *points) {
     int64_t maxp = 1;
     for (int64_t a = 0; a < n_axes; a++)
         if (points[a] > maxp) maxp = points[a];
-    sc->maxp = maxp;
-    sc->n_axes = n_axes;
-    block = block > 1 ? BLOCK : 1; /* a batch's last block may hold fewer states, in scratch of full width */
-    sc->block = block;
-    size_t na = (size_t)(n_axes > 0 ? n_axes : 1);
-    sc->idx = (int64_t *)malloc(sizeof(int64_t) * (size_t)(block * max_corners));
-    sc->w = (double *)malloc(sizeof(double) * (size_t)(block * max_corners));
-    sc->sum = (double *)malloc(sizeof(double) * (size_t)(block * max_entries));
-    sc->widx = (int64_t *)malloc(sizeof(int64_t) * (size_t)block * na * (size_t)maxp);
-    sc->ww = (double *)malloc(sizeof(double) * (size_t)block * na * (size_t)maxp);
-    sc->wk = (int64_t *)malloc(sizeof(int64_t) * (size_t)block * na);
-    if (!sc->idx || !sc->w || !sc->sum || !sc->widx || !sc->ww || !sc->wk) {
-        scratch_free(sc);
-        return NULL;
-    }
-    return sc;
+    return maxp;
 }
 
-/* Packed coefficients [G, triu(J), triu(C_1..C_n)] of B states: out (B, width).
- * Returns 0; 1 with *bad_state, *bad_axis set for a position outside an "error" axis; 2 when out of memory. */
-int csm_packed(int64_t b, int64_t n, const double *q, const double *domain, int64_t n_axes, const double *axd,
-               const int64_t *axi, int64_t n_groups, const int64_t *gi, const int64_t *gstart,
-               const uint64_t *groups, int64_t max_corners, int64_t max_entries, double *out,
-               int64_t width, int64_t *bad_state, int64_t *bad_axis) {
+/* Carve the scratch of a full block out of work (csm_work_bytes of it, 8-byte aligned). */
+static void scratch_init(scratch_t *sc, void *work, int64_t b, int64_t n, int64_t n_axes, const int64_t *points,
+                         int64_t max_corners, int64_t max_entries, double **pk, double **pairs, double **qb) {
+    int64_t maxp = max_points(n_axes, points), na = n_axes > 0 ? n_axes : 1;
+    int64_t tri = n * (n + 1) / 2, width = n + tri + n * tri;
+    char *p = (char *)work;
+    sc->maxp = maxp;
+    sc->n_axes = n_axes;
+    sc->block = b > 1 ? BLOCK : 1; /* a batch's last block may hold fewer states, in scratch of full width */
+    sc->idx = (int64_t *)p;
+    p += sizeof(int64_t) * (size_t)(BLOCK * max_corners);
+    sc->w = (double *)p;
+    p += sizeof(double) * (size_t)(BLOCK * max_corners);
+    sc->sum = (double *)p;
+    p += sizeof(double) * (size_t)(BLOCK * max_entries);
+    sc->widx = (int64_t *)p;
+    p += sizeof(int64_t) * (size_t)(BLOCK * na * maxp);
+    sc->ww = (double *)p;
+    p += sizeof(double) * (size_t)(BLOCK * na * maxp);
+    sc->wk = (int64_t *)p;
+    p += sizeof(int64_t) * (size_t)(BLOCK * na);
+    *pk = (double *)p;
+    p += sizeof(double) * (size_t)(BLOCK * width);
+    *pairs = (double *)p;
+    p += sizeof(double) * (size_t)tri;
+    *qb = (double *)p;
+}
+
+size_t csm_work_bytes(int64_t n, int64_t n_axes, const int64_t *axi, int64_t max_corners, int64_t max_entries) {
+    int64_t points[MAX_AXES];
+    if (n_axes > MAX_AXES) return 0;
+    for (int64_t a = 0; a < n_axes; a++) points[a] = axi[a * 5 + 2];
+    int64_t maxp = max_points(n_axes, points), na = n_axes > 0 ? n_axes : 1;
+    int64_t tri = n * (n + 1) / 2, width = n + tri + n * tri;
+    int64_t words = 2 * BLOCK * max_corners + BLOCK * max_entries + 2 * BLOCK * na * maxp + BLOCK * na +
+                    BLOCK * width + tri + BLOCK * n;
+    return sizeof(double) * (size_t)words;
+}
+
+int csm_packed_ws(int64_t b, int64_t n, const double *q, const double *domain, int64_t n_axes, const double *axd,
+                  const int64_t *axi, int64_t n_groups, const int64_t *gi, const int64_t *gstart,
+                  const uint64_t *groups, int64_t max_corners, int64_t max_entries, double *out,
+                  int64_t width, int64_t *bad_state, int64_t *bad_axis, void *work) {
     if (n_axes > MAX_AXES) return 3;
     int64_t points[MAX_AXES];
     for (int64_t a = 0; a < n_axes; a++) points[a] = axi[a * 5 + 2];
-    scratch_t *sc = scratch_new(b < BLOCK ? b : BLOCK, n_axes, points, max_corners, max_entries);
-    if (!sc) return 2;
+    scratch_t sc;
+    double *pk, *pairs, *qb;
+    scratch_init(&sc, work, b, n, n_axes, points, max_corners, max_entries, &pk, &pairs, &qb);
     int rc = 0;
     for (int64_t s0 = 0; s0 < b && rc == 0; s0 += BLOCK) {
         int64_t m = b - s0 < BLOCK ? b - s0 : BLOCK;
         rc = eval_block(m, n, q + s0 * n, domain, n_axes, axd, axi, n_groups, gi, gstart, groups, points,
-                        max_corners, max_entries, out + s0 * width, width, sc, bad_state, bad_axis);
+                        max_corners, max_entries, out + s0 * width, width, &sc, bad_state, bad_axis);
         if (rc) {
             *bad_state += s0;
             break;
@@ -371,29 +381,38 @@ int csm_packed(int64_t b, int64_t n, const double *q, const double *domain, int6
                     break;
                 }
     }
-    scratch_free(sc);
+    return rc;
+}
+
+int csm_packed(int64_t b, int64_t n, const double *q, const double *domain, int64_t n_axes, const double *axd,
+               const int64_t *axi, int64_t n_groups, const int64_t *gi, const int64_t *gstart,
+               const uint64_t *groups, int64_t max_corners, int64_t max_entries, double *out,
+               int64_t width, int64_t *bad_state, int64_t *bad_axis) {
+    if (n_axes > MAX_AXES) return 3;
+    void *work = malloc(csm_work_bytes(n, n_axes, axi, max_corners, max_entries));
+    if (!work) return 2;
+    int rc = csm_packed_ws(b, n, q, domain, n_axes, axd, axi, n_groups, gi, gstart, groups, max_corners,
+                           max_entries, out, width, bad_state, bad_axis, work);
+    free(work);
     return rc;
 }
 
 /* tau (B, n) = G + J qdd + [qd^T C_i qd]_i, then minus armature * qdd (rigid) or plus friction.
  * State s reads q + s * stride, qd + s * stride, qdd + s * stride: stride n for separate (B, n) arrays, 3 n for
  * interleaved (B, 3, n) rows [q, qd, qdd] as they arrive on the wire. */
-int csm_torque(int64_t b, int64_t n, int64_t stride, const double *q, const double *qd, const double *qdd,
-               const double *domain, int64_t n_axes,
-               const double *axd, const int64_t *axi, int64_t n_groups, const int64_t *gi, const int64_t *gstart,
-               const uint64_t *groups, int64_t max_corners, int64_t max_entries, const double *drives,
-               int64_t rigid, double *tau, int64_t *bad_state,
-               int64_t *bad_axis) {
+int csm_torque_ws(int64_t b, int64_t n, int64_t stride, const double *q, const double *qd, const double *qdd,
+                  const double *domain, int64_t n_axes, const double *axd, const int64_t *axi, int64_t n_groups,
+                  const int64_t *gi, const int64_t *gstart, const uint64_t *groups, int64_t max_corners,
+                  int64_t max_entries, const double *drives, int64_t rigid, double *tau, int64_t *bad_state,
+                  int64_t *bad_axis, void *work) {
     if (n_axes > MAX_AXES) return 3;
     int64_t tri = n * (n + 1) / 2, width = n + tri + n * tri;
     int64_t points[MAX_AXES];
     for (int64_t a = 0; a < n_axes; a++) points[a] = axi[a * 5 + 2];
-    scratch_t *sc = scratch_new(b < BLOCK ? b : BLOCK, n_axes, points, max_corners, max_entries);
-    double *pk = (double *)malloc(sizeof(double) * (size_t)((b < BLOCK ? b : BLOCK) * width));
-    double *pairs = (double *)malloc(sizeof(double) * (size_t)tri);
-    /* positions of interleaved rows, gathered block by block */
-    double *qb = stride != n ? (double *)malloc(sizeof(double) * (size_t)(BLOCK * n)) : NULL;
-    int rc = (sc && pk && pairs && (qb || stride == n)) ? 0 : 2;
+    scratch_t sc;
+    double *pk, *pairs, *qb;
+    scratch_init(&sc, work, b, n, n_axes, points, max_corners, max_entries, &pk, &pairs, &qb);
+    int rc = 0;
     const double *arm = drives, *visc = drives + n, *cpos = drives + 2 * n, *cneg = drives + 3 * n;
     for (int64_t s0 = 0; s0 < b && rc == 0; s0 += BLOCK) {
         int64_t m = b - s0 < BLOCK ? b - s0 : BLOCK;
@@ -403,7 +422,7 @@ int csm_torque(int64_t b, int64_t n, int64_t stride, const double *q, const doub
             qblock = qb;
         }
         rc = eval_block(m, n, qblock, domain, n_axes, axd, axi, n_groups, gi, gstart, groups, points,
-                        max_corners, max_entries, pk, width, sc, bad_state, bad_axis);
+                        max_corners, max_entries, pk, width, &sc, bad_state, bad_axis);
         if (rc) {
             *bad_state += s0;
             break;
@@ -445,10 +464,20 @@ int csm_torque(int64_t b, int64_t n, int64_t stride, const double *q, const doub
             if (rc) break;
         }
     }
-    scratch_free(sc);
-    free(pk);
-    free(pairs);
-    free(qb);
+    return rc;
+}
+
+int csm_torque(int64_t b, int64_t n, int64_t stride, const double *q, const double *qd, const double *qdd,
+               const double *domain, int64_t n_axes, const double *axd, const int64_t *axi, int64_t n_groups,
+               const int64_t *gi, const int64_t *gstart, const uint64_t *groups, int64_t max_corners,
+               int64_t max_entries, const double *drives, int64_t rigid, double *tau, int64_t *bad_state,
+               int64_t *bad_axis) {
+    if (n_axes > MAX_AXES) return 3;
+    void *work = malloc(csm_work_bytes(n, n_axes, axi, max_corners, max_entries));
+    if (!work) return 2;
+    int rc = csm_torque_ws(b, n, stride, q, qd, qdd, domain, n_axes, axd, axi, n_groups, gi, gstart, groups,
+                           max_corners, max_entries, drives, rigid, tau, bad_state, bad_axis, work);
+    free(work);
     return rc;
 }
 

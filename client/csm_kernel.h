@@ -10,6 +10,7 @@
 #ifndef CSM_KERNEL_H
 #define CSM_KERNEL_H
 
+#include <stddef.h>
 #include <stdint.h>
 
 /* Most axes one table may have, as the kernel's fixed-size buffers hold them. */
@@ -30,6 +31,22 @@ int csm_torque(int64_t b, int64_t n, int64_t stride, const double *q, const doub
                const int64_t *gi, const int64_t *gstart, const uint64_t *groups, int64_t max_corners,
                int64_t max_entries, const double *drives, int64_t rigid, double *tau, int64_t *bad_state,
                int64_t *bad_axis);
+
+/* Workspace one *_ws call needs [bytes], for a table's n, axes and largest group sizes (0 if n_axes > MAX_AXES).
+ * A caller that holds one per thread evaluates with no allocation and no lock. */
+size_t csm_work_bytes(int64_t n, int64_t n_axes, const int64_t *axi, int64_t max_corners, int64_t max_entries);
+
+/* csm_packed and csm_torque in the caller's workspace (8-byte aligned, csm_work_bytes long): they never
+ * allocate, and never return 2. */
+int csm_packed_ws(int64_t b, int64_t n, const double *q, const double *domain, int64_t n_axes, const double *axd,
+                  const int64_t *axi, int64_t n_groups, const int64_t *gi, const int64_t *gstart,
+                  const uint64_t *groups, int64_t max_corners, int64_t max_entries, double *out,
+                  int64_t width, int64_t *bad_state, int64_t *bad_axis, void *work);
+int csm_torque_ws(int64_t b, int64_t n, int64_t stride, const double *q, const double *qd, const double *qdd,
+                  const double *domain, int64_t n_axes, const double *axd, const int64_t *axi, int64_t n_groups,
+                  const int64_t *gi, const int64_t *gstart, const uint64_t *groups, int64_t max_corners,
+                  int64_t max_entries, const double *drives, int64_t rigid, double *tau, int64_t *bad_state,
+                  int64_t *bad_axis, void *work);
 
 /* Solve A x = b for one symmetric positive-definite n x n matrix A (row-major, lower triangle read) by
  * Cholesky; work holds n*n doubles; x holds b on entry and the solution on return. Returns 0 or 6. */

@@ -23,7 +23,7 @@ import os
 import struct
 import tempfile
 from collections import OrderedDict, defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -32,7 +32,7 @@ import numpy.typing as npt
 
 from . import _compiled
 from ._states import as_batch, as_states, stacked_states
-from ._validate import check_robot_name, loads_strict, validate_header
+from ._validate import PLAN_TENSOR, check_robot_name, loads_strict, validate_header
 from .drives import Drives
 from .errors import (
     InputError,
@@ -49,6 +49,7 @@ __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
     "Joint",
+    "PLAN_TENSOR",
     "PayloadEstimate",
     "Table",
     "TermGroup",
@@ -60,12 +61,12 @@ __all__ = [
 ]
 
 FORMAT = "csm-table"
-FORMAT_VERSION = 2
-#: Versions this reader opens: 1 (no gravity basis, no payload terms) and 2.
-READABLE_VERSIONS = (1, 2)
+FORMAT_VERSION = 3
+#: Versions this reader opens: 1 (no gravity basis, no payload terms), 2 (no compiled plan) and 3.
+READABLE_VERSIONS = (1, 2, 3)
 QUANTITIES = ("G", "J", "C")
 JOINT_TYPES = ("revolute", "continuous", "prismatic")
-_DTYPES = {"F64": np.dtype("<f8"), "F32": np.dtype("<f4")}
+_DTYPES = {"F64": np.dtype("<f8"), "F32": np.dtype("<f4"), "U8": np.dtype("u1")}
 _MAX_HEADER = 100 * 1024 * 1024
 # Combinations of payload and gravity kept per table.
 _VARIANTS = 8
@@ -122,6 +123,8 @@ class TermGroup:
         factor: ``(payload parameter, gravity axis)``, each ``None`` or an index: a unit term, which counts
             with the weight of that parameter of the payload and that component of the gravity vector;
             ``(None, None)`` for the robot's own terms.
+        coefficients: the group's coefficient form as the table file's plan stores it, or ``None`` (computed
+            from ``values`` when the table opens).
     """
 
     quantity: str
@@ -130,6 +133,7 @@ class TermGroup:
     tensor: str
     values: np.ndarray
     factor: tuple[int | None, int | None] = (None, None)
+    coefficients: Any = field(default=None, compare=False, repr=False)
 
     def to_json(self) -> dict:
         """The group as stored in a table header."""
@@ -193,11 +197,13 @@ def write_table(path: str | os.PathLike, meta: dict, tensors: dict[str, np.ndarr
     index: dict[str, dict] = {}
     arrays = []
     offset = 0
-    for name in sorted(tensors):
+    for name in sorted(tensors, key=lambda k: (k != PLAN_TENSOR, k)):  # the plan starts the data buffer
         a = np.ascontiguousarray(tensors[name])
-        code = {np.dtype("float64"): "F64", np.dtype("float32"): "F32"}.get(a.dtype)
-        if code is None:
-            raise TableFormatError(f"tensor {name!r} dtype {a.dtype} not one of float64, float32")
+        code = {np.dtype("float64"): "F64", np.dtype("float32"): "F32", np.dtype("uint8"): "U8"}.get(a.dtype)
+        if code is None or (code == "U8") != (name == PLAN_TENSOR):
+            raise TableFormatError(
+                f"tensor {name!r} dtype {a.dtype} not one of float64, float32 (uint8 for {PLAN_TENSOR!r})"
+            )
         a = a.astype(_DTYPES[code], copy=False)
         index[name] = {"dtype": code, "shape": list(a.shape), "data_offsets": [offset, offset + a.nbytes]}
         offset += a.nbytes
@@ -788,6 +794,20 @@ class Table:
         """
         return self._plan.torque_wire_fn(head) if self._plan is not None else None
 
+    def compiled_plan(self) -> np.ndarray | None:
+        """The robot's own terms in the kernel's coefficient form, as a table file stores them (the ``plan``
+        tensor of format version 3, laid out as ``client/csm_plan.h`` says).
+
+        Returns:
+            The plan's bytes (uint8), or ``None`` for a table with multilinear (grid) terms, which have no
+            coefficient form.
+        """
+        try:
+            plan = self._plan if self._plan is not None else _compiled.Plan(self)
+            return np.frombuffer(_compiled.encode_plan(plan), dtype=np.uint8)
+        except (_compiled.Unsupported, np.linalg.LinAlgError):
+            return None
+
     @classmethod
     def from_arrays(cls, meta: dict, tensors: dict[str, np.ndarray], compiled: bool | None = None) -> Table:
         """An in-memory table, before it is written (used to verify a build)."""
@@ -886,6 +906,7 @@ def open_table(
         got = _digest(meta, index, (buf[i : i + step] for i in range(start, size, step)))
         if got != meta.get("checksum"):
             raise TableChecksumError(f"{path}: checksum {got} does not match header {meta.get('checksum')}")
+    plan = arrays.pop(PLAN_TENSOR, None)
     for name, a in arrays.items():
         bad = ~(np.abs(a) <= np.float64(MAX_SAMPLE))  # NaN too; float64, so that float32 tables compare
         if bad.any():
@@ -894,7 +915,81 @@ def open_table(
                 f"{path}: tensor {name!r} sample {list(map(int, at))} is {a[at]}, expected a finite number "
                 f"of magnitude at most {MAX_SAMPLE:g}"
             )
-    return Table(path, meta, _groups(path, meta, arrays), compiled)
+    table = Table(path, meta, _groups(path, meta, arrays), compiled)
+    if plan is not None and table._plan is not None:
+        table = _with_plan(table, plan, compiled)
+    return table
+
+
+def _with_plan(table: Table, plan: np.ndarray, compiled: bool | None) -> Table:
+    """The table evaluated from its stored plan, after checking that the plan is its samples' own.
+
+    The plan is what native programs evaluate, so Python evaluates it too (the same bits). It is validated
+    structurally in C, then compared with the plan computed from the samples here: the same groups, axes,
+    domain, drives and names, and coefficients within round-off.
+    """
+    path = table.path
+    blob = np.empty(len(plan) // 8 + 1, dtype=np.uint64).view(np.uint8)[: len(plan)]  # 8-byte aligned
+    blob[:] = plan
+    blob.flags.writeable = False
+    try:
+        stored = _compiled.decode_plan(blob)
+    except ValueError as e:
+        raise TableFormatError(f"{path}: {e}") from None
+    own = table._plan
+
+    def differ(what: str, got, expected) -> TableFormatError:
+        return TableFormatError(f"{path}: table plan {what} {got!r} disagrees with the samples' {expected!r}")
+
+    if stored["robot"] != table.robot:
+        raise differ("robot", stored["robot"], table.robot)
+    if stored["joints"] != own.names:
+        raise differ("joints", stored["joints"], own.names)
+    for key, expected in (
+        ("domain", own.domain),
+        ("drives", own.drives),
+        ("axd", own.axd),
+        ("axi", own.axi),
+        ("bounds", np.array([d if d else (-np.inf, np.inf) for d in own.bounds], dtype=np.float64)),
+    ):
+        if stored[key].shape != expected.shape or not np.array_equal(stored[key], expected):
+            raise differ(key, stored[key].tolist(), np.asarray(expected).tolist())
+    if len(stored["groups"]) != len(own.records) or len(own.records) != len(own._keep):
+        raise differ("group count", len(stored["groups"]), len(own.records))
+    coefficients = {}
+    for k, ((quantity, entries, ids, coef), (g, own_ids, _, own_coef)) in enumerate(
+        zip(stored["groups"], own.records, strict=True)
+    ):
+        if quantity != g.quantity or not np.array_equal(entries, g.entries) or list(ids) != list(own_ids):
+            raise differ(f"group {k}", (quantity, entries.tolist(), ids.tolist()), (g.quantity, g.entries.tolist()))
+        worst = _coefficient_difference(coef, own_coef, [a.points for a in g.axes], len(g.entries))
+        if worst > 1e-11:
+            raise TableFormatError(
+                f"{path}: table plan group {k} ({g.tensor!r}) coefficients differ from its samples' by "
+                f"{worst:.3g} of the largest, expected round-off (1e-11 at most)"
+            )
+        coefficients[id(g)] = coef
+    groups = tuple(
+        replace(g, coefficients=coefficients[id(g)]) if id(g) in coefficients else g for g in table.all_groups
+    )
+    return Table(path, table.meta, groups, compiled)
+
+
+def _coefficient_difference(a, b, points: list[int], e: int) -> float:
+    """Largest difference between two groups' sparse coefficients, relative to the largest coefficient."""
+
+    def keyed(c):
+        rows = np.ravel_multi_index(tuple(c.digits.T), points) if points else np.zeros(len(c.digits), np.int64)
+        col = np.repeat(np.arange(e), np.diff(c.colptr))
+        return rows[c.rowidx].astype(np.int64) * e + col, np.asarray(c.vals)
+
+    (ka, va), (kb, vb) = keyed(a), keyed(b)
+    keys = np.union1d(ka, kb)
+    da, db = np.zeros(len(keys)), np.zeros(len(keys))
+    da[np.searchsorted(keys, ka)] = va
+    db[np.searchsorted(keys, kb)] = vb
+    scale = max(float(np.abs(db).max(initial=0.0)), 1e-300)
+    return float(np.abs(da - db).max(initial=0.0)) / scale
 
 
 def _groups(path: Path, meta: dict, arrays: dict[str, np.ndarray]) -> tuple[TermGroup, ...]:

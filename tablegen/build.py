@@ -14,7 +14,7 @@ import numpy as np
 import pinocchio as pin
 
 from client.drives import Drives
-from client.table import FORMAT, FORMAT_VERSION, Table, write_table
+from client.table import FORMAT, FORMAT_VERSION, PLAN_TENSOR, Table, write_table
 
 from .errors import BuildError, VerificationError
 from .grid import MODES, GroupPlan, detect_dependencies, plan_groups
@@ -354,6 +354,9 @@ def build_table(
             f"max error {check.max_abs[worst]:.3g} > {check.tolerance[worst]:.3g} "
             f"({tol:g} x max(1, effort limit)); not written. Use more --points or a larger --tolerance."
         )
+    plan = Table.from_arrays(meta, tensors).compiled_plan()  # what native programs evaluate
+    if plan is not None:
+        tensors[PLAN_TENSOR] = plan
     checksum = write_table(out, meta, tensors)
     axes_used = tuple(robot.joints[j].name for j in sorted({a.joint for _, _, p in plans for a in p.axes}))
     return BuildReport(

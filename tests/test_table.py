@@ -21,9 +21,10 @@ def test_any_safetensors_reader_opens_a_table(puma_table):
 
     tensors = load_file(str(puma_table))
     table = open_table(puma_table)
-    assert set(tensors) == {g.tensor for g in table.all_groups}
+    assert set(tensors) == {g.tensor for g in table.all_groups} | {"plan"}
     for g in table.all_groups:
         np.testing.assert_array_equal(tensors[g.tensor], g.values)
+    np.testing.assert_array_equal(tensors["plan"], table.compiled_plan())  # uint8, the compiled plan
 
 
 def test_header_is_self_describing(puma_table):
@@ -76,6 +77,7 @@ def test_arrays_are_read_only_memory_maps_on_request(puma_table):
 def test_write_is_atomic_and_round_trips(tmp_path, puma_table):
     table = open_table(puma_table)
     tensors = {g.tensor: np.array(g.values) for g in table.all_groups}
+    tensors["plan"] = table.compiled_plan()
     meta = {k: v for k, v in table.meta.items() if k != "checksum"}
     out = tmp_path / "copy.csm"
     checksum = write_table(out, meta, tensors)

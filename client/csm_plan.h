@@ -1,0 +1,69 @@
+/* The compiled plan of a csm table (format version 3): the coefficient form of the robot's own terms, as the
+ * kernel (csm_kernel.h) evaluates them, stored in the table file as the tensor "plan" at the start of the data
+ * buffer. Pure C. Python (client/_compiled.py) writes it; this reads and validates it, for the Python extension
+ * and for libcsm alike.
+ *
+ * Layout, all little-endian, every section 8-byte aligned (i32 sections are zero-padded to 8 bytes):
+ *
+ *   0    magic "CSMPLAN1"
+ *   8    u64 size: bytes of the whole plan, a multiple of 8
+ *   16   sha256 of bytes [48, size)
+ *   48   i64 n (joints), n_axes, n_groups, names_bytes, maxp, 0, 0, 0
+ *   112  names: the robot, then each joint, each NUL-terminated; zero-padded to names_bytes
+ *        f64 domain[n][2]   each joint's valid positions, range slack included (-inf/inf: unbounded)
+ *        f64 bounds[n][2]   the same without slack, for messages
+ *        f64 drives[4][n]   armature, viscous, coulomb_pos, coulomb_neg
+ *        f64 axd[n_axes][2] axis lower, upper
+ *        i64 axi[n_axes][5] axis joint, rule (1 harmonic, 2 polynomial), points, periodic, extrapolate
+ *        then each group:
+ *          i64 quantity (0 G, 1 J, 2 C), E, d, nrows, nnz, 0, 0, 0
+ *          i64 axes[d]             indices into the axes above, distinct
+ *          i64 entries[E]          strictly increasing, below the quantity's packed size
+ *          i32 factors[nrows][d+1] [shared, axes[c] * maxp + digit ...], rows strictly increasing
+ *          i32 colptr[E + 1]       0 = colptr[0] <= ... <= colptr[E] = nnz
+ *          i32 rowidx[nnz]         below nrows
+ *          f64 vals[nnz]           finite, |v| <= CSM_MAX_VALUE
+ */
+#ifndef CSM_PLAN_H
+#define CSM_PLAN_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#define CSM_PLAN_MAGIC "CSMPLAN1"
+#define CSM_PLAN_HEADER 112
+#define CSM_MAX_JOINTS 1024
+#define CSM_MAX_GROUPS 65536
+#define CSM_MAX_POINTS 64
+#define CSM_MAX_VALUE 1e100
+
+typedef struct {
+    int64_t quantity, e, d, nrows, nnz;
+    const int64_t *axes, *entries;
+    const int32_t *factors, *colptr, *rowidx;
+    const double *vals;
+    /* offsets of the sections above from the plan's start [bytes] */
+    int64_t off_axes, off_entries, off_factors, off_colptr, off_rowidx, off_vals;
+} csm_plan_group;
+
+typedef struct {
+    int64_t n, n_axes, n_groups, maxp, size;
+    int64_t max_rows, max_entries; /* largest nrows and E of any group (at least 1) */
+    const char *robot;
+    const char **joints; /* n names */
+    const double *domain, *bounds, *drives, *axd;
+    const int64_t *axi;
+    int64_t off_domain, off_bounds, off_drives, off_axd, off_axi; /* [bytes] */
+    csm_plan_group *groups;
+} csm_plan;
+
+/* Validate a plan of len bytes at blob (8-byte aligned) and describe it in *out, whose pointers point into
+ * blob. Returns 0; or -1 with a message in err (naming the bad field and what was expected), or -2 when out of
+ * memory. On success free with csm_plan_release. */
+int csm_plan_parse(const void *blob, size_t len, csm_plan *out, char *err, size_t err_len);
+void csm_plan_release(csm_plan *p);
+
+/* SHA-256 of len bytes into digest[32]. */
+void csm_sha256(const void *data, size_t len, uint8_t digest[32]);
+
+#endif
