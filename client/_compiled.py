@@ -140,7 +140,11 @@ def coefficients(group) -> Coefficients:
     if len(vals) >= 2**31:
         raise Unsupported("more than 2^31 coefficients in one group")
     d = len(group.axes)
-    digits = np.stack(np.unravel_index(rows, [a.points for a in group.axes]), axis=1) if d else np.zeros((len(rows), 0))
+    digits = (
+        np.stack(np.unravel_index(rows, [a.points for a in group.axes]), axis=1)
+        if d
+        else np.zeros((len(rows), 0))
+    )
     row_of = np.repeat(np.arange(len(rows)), np.diff(rowptr))
     by_entry = np.argsort(cols, kind="stable")
     colptr = np.zeros(len(group.entries) + 1, dtype=np.int32)
@@ -387,7 +391,9 @@ def encode_plan(plan: Plan) -> bytes:
     for g, ids, factors, coef in plan.records:
         e = len(g.entries)
         body += [
-            struct.pack("<8q", _QUANTITY_CODE[g.quantity], e, len(ids), len(factors), len(coef.vals), 0, 0, 0),
+            struct.pack(
+                "<8q", _QUANTITY_CODE[g.quantity], e, len(ids), len(factors), len(coef.vals), 0, 0, 0
+            ),
             _padded(np.array(ids, dtype=np.int64)),
             _padded(np.asarray(g.entries, dtype=np.int64)),
             _padded(factors),
@@ -407,8 +413,8 @@ def decode_plan(blob: np.ndarray) -> dict:
         blob: the tensor's bytes, uint8, 8-byte aligned.
 
     Returns:
-        ``{"robot", "joints", "domain", "bounds", "drives", "axd", "axi", "groups"}``, arrays viewing ``blob``;
-        each group ``(quantity, entries, axis ids, Coefficients)``.
+        ``{"robot", "joints", "domain", "bounds", "drives", "axd", "axi", "groups"}``, the arrays viewing
+        ``blob``; each group ``(quantity, entries, axis ids, Coefficients)``.
 
     Raises:
         ValueError: the plan is malformed; the message names the field.

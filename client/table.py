@@ -48,8 +48,8 @@ from .payload import Payload, as_gravity, inertial_parameters
 __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
-    "Joint",
     "PLAN_TENSOR",
+    "Joint",
     "PayloadEstimate",
     "Table",
     "TermGroup",
@@ -290,7 +290,14 @@ class Table:
         groups: the sampled term groups.
     """
 
-    def __init__(self, path: Path, meta: dict, groups: tuple[TermGroup, ...], compiled: bool | None = None):
+    def __init__(
+        self,
+        path: Path,
+        meta: dict,
+        groups: tuple[TermGroup, ...],
+        compiled: bool | None = None,
+        domain_of: Table | None = None,
+    ):
         self.path = path
         self.meta = meta
         self.robot: str = meta["robot"]
@@ -318,12 +325,17 @@ class Table:
         self._tri = n * (n + 1) // 2
         # Off-diagonal pairs appear twice in qd^T C_i qd.
         self._pair_weight = np.where(self._triu[0] == self._triu[1], 1.0, 2.0)
-        self.domain = _domains(meta, self.joints, groups)
-        lo = np.array([d[0] if d else -np.inf for d in self.domain])
-        hi = np.array([d[1] if d else np.inf for d in self.domain])
-        slack = _RANGE_SLACK * np.maximum(1.0, np.where(np.isfinite(hi - lo), hi - lo, 1.0))
-        self._domain_bounds = np.ascontiguousarray(np.stack([lo - slack, hi + slack], axis=1))
+        if domain_of is not None:  # a part or variant of a table has the whole table's domain
+            self.domain, self._domain_bounds = domain_of.domain, domain_of._domain_bounds
+        else:
+            self.domain = _domains(meta, self.joints, groups)
+            lo = np.array([d[0] if d else -np.inf for d in self.domain])
+            hi = np.array([d[1] if d else np.inf for d in self.domain])
+            slack = _RANGE_SLACK * np.maximum(1.0, np.where(np.isfinite(hi - lo), hi - lo, 1.0))
+            self._domain_bounds = np.ascontiguousarray(np.stack([lo - slack, hi + slack], axis=1))
         self._plan = None
+        #: Size of the compiled plan the file stores and this table evaluates [bytes]; 0 if none.
+        self.plan_nbytes = 0
         self._compiled = compiled
         #: Why the numpy reference evaluates this table, when it does.
         self.evaluator_reason = ""
@@ -469,9 +481,12 @@ class Table:
         variant = self._variants.get(key)
         if variant is None:
             variant = Table(
-                self.path, self.meta, _combine(self.all_groups, pi, g, self.gravity_vector), self._compiled
+                self.path,
+                self.meta,
+                _combine(self.all_groups, pi, g, self.gravity_vector),
+                self._compiled,
+                domain_of=self,
             )
-            variant.domain, variant._domain_bounds = self.domain, self._domain_bounds
             self._variants[key] = variant
             while len(self._variants) > _VARIANTS:
                 self._variants.popitem(last=False)
@@ -598,8 +613,7 @@ class Table:
         sub = self._quantity_tables.get(quantity)
         if sub is None:
             groups = tuple(g for g in self.groups if g.quantity == quantity)
-            sub = Table(self.path, self.meta, groups, self._compiled)
-            sub.domain, sub._domain_bounds = self.domain, self._domain_bounds
+            sub = Table(self.path, self.meta, groups, self._compiled, domain_of=self)
             self._quantity_tables[quantity] = sub
         return sub
 
@@ -795,8 +809,9 @@ class Table:
         return self._plan.torque_wire_fn(head) if self._plan is not None else None
 
     def compiled_plan(self) -> np.ndarray | None:
-        """The robot's own terms in the kernel's coefficient form, as a table file stores them (the ``plan``
-        tensor of format version 3, laid out as ``client/csm_plan.h`` says).
+        """The robot's own terms in the kernel's coefficient form, as a table file stores them.
+
+        This is the ``plan`` tensor of format version 3, laid out as ``client/csm_plan.h`` says.
 
         Returns:
             The plan's bytes (uint8), or ``None`` for a table with multilinear (grid) terms, which have no
@@ -961,7 +976,9 @@ def _with_plan(table: Table, plan: np.ndarray, compiled: bool | None) -> Table:
         zip(stored["groups"], own.records, strict=True)
     ):
         if quantity != g.quantity or not np.array_equal(entries, g.entries) or list(ids) != list(own_ids):
-            raise differ(f"group {k}", (quantity, entries.tolist(), ids.tolist()), (g.quantity, g.entries.tolist()))
+            raise differ(
+                f"group {k}", (quantity, entries.tolist(), ids.tolist()), (g.quantity, g.entries.tolist())
+            )
         worst = _coefficient_difference(coef, own_coef, [a.points for a in g.axes], len(g.entries))
         if worst > 1e-11:
             raise TableFormatError(
@@ -972,14 +989,18 @@ def _with_plan(table: Table, plan: np.ndarray, compiled: bool | None) -> Table:
     groups = tuple(
         replace(g, coefficients=coefficients[id(g)]) if id(g) in coefficients else g for g in table.all_groups
     )
-    return Table(path, table.meta, groups, compiled)
+    out = Table(path, table.meta, groups, compiled)
+    out.plan_nbytes = len(plan)
+    return out
 
 
 def _coefficient_difference(a, b, points: list[int], e: int) -> float:
     """Largest difference between two groups' sparse coefficients, relative to the largest coefficient."""
 
     def keyed(c):
-        rows = np.ravel_multi_index(tuple(c.digits.T), points) if points else np.zeros(len(c.digits), np.int64)
+        rows = (
+            np.ravel_multi_index(tuple(c.digits.T), points) if points else np.zeros(len(c.digits), np.int64)
+        )
         col = np.repeat(np.arange(e), np.diff(c.colptr))
         return rows[c.rowidx].astype(np.int64) * e + col, np.asarray(c.vals)
 

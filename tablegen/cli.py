@@ -1,4 +1,4 @@
-"""Command line: ``python -m tablegen build|verify|info``."""
+"""Command line: ``python -m tablegen build|verify|report|plan|info``."""
 
 from __future__ import annotations
 
@@ -125,6 +125,29 @@ def cmd_verify(args: argparse.Namespace) -> int:
     return 0 if res.ok else 1
 
 
+def cmd_plan(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from client.table import FORMAT_VERSION, PLAN_TENSOR, write_table
+
+    table = open_table(args.table)
+    plan = table.compiled_plan()
+    if plan is None:
+        raise TablegenError(
+            f"{args.table}: a {table.meta.get('mode', 'grid')} table has multilinear terms, which have no "
+            "compiled plan; only exact tables do"
+        )
+    meta = {k: v for k, v in table.meta.items() if k != "checksum"}
+    old = meta.get("version")
+    meta["version"] = FORMAT_VERSION
+    tensors = {g.tensor: np.array(g.values) for g in table.all_groups}
+    tensors[PLAN_TENSOR] = plan
+    out = args.output or args.table
+    checksum = write_table(out, meta, tensors)
+    print(f"{out}: format version {old} -> {FORMAT_VERSION}, plan {_fmt_bytes(len(plan))}, {checksum}")
+    return 0
+
+
 def cmd_info(args: argparse.Namespace) -> int:
     table = open_table(args.table, verify_checksum=not args.no_checksum)
     m = table.meta
@@ -137,6 +160,10 @@ def cmd_info(args: argparse.Namespace) -> int:
     )
     print(f"  checksum: {m['checksum']}" + ("" if args.no_checksum else " (verified)"))
     print(f"  data: {_fmt_bytes(table.nbytes)}, {m['dtype']}, {len(table.all_groups)} term groups")
+    if table.plan_nbytes:
+        print(f"  compiled plan: {_fmt_bytes(table.plan_nbytes)}, evaluated in Python and by libcsm")
+    else:
+        print("  compiled plan: none (libcsm needs one: tablegen plan adds it to an exact table)")
     print(f"  gravity basis: {'yes, any gravity vector' if table.gravity_basis else 'no (format version 1)'}")
     if table.payload_link:
         pl = table.payload_link
@@ -346,6 +373,14 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=1)
     _add_drive_args(r)
     r.set_defaults(func=cmd_report)
+    pl = sub.add_parser(
+        "plan", help="add the compiled plan that native programs (libcsm) read: format version 3"
+    )
+    pl.add_argument("table", help="an exact table of any format version")
+    pl.add_argument(
+        "-o", "--output", help="table file to write (default: rewrite TABLE in place, atomically)"
+    )
+    pl.set_defaults(func=cmd_plan)
     i = sub.add_parser("info", help="print a table's metadata")
     i.add_argument("table")
     i.add_argument("--json", action="store_true")

@@ -2,7 +2,13 @@
 
 - ``tiny.csm``: exact table of ``tiny.urdf`` (kept when it exists: delete it to rebuild);
 - ``small.mcap``: a recording made by a real server answering a few queries, one of them malformed;
-- ``expected.json``: torques from Pinocchio at fixed states, and what ``small.mcap`` holds.
+- ``expected.json``: torques from Pinocchio at fixed states, and what ``small.mcap`` holds;
+- ``tiny3.csm``: the same robot's exact table in format version 3, with its compiled plan (kept when it
+  exists);
+- ``tiny3.expected``: evaluation cases of every kind and what the Python ``Table`` gives for them, bit for
+  bit, which libcsm's own tests (``client/native/tests``) compare with.
+
+``tiny.csm`` stays a format version 2 table, the recordings' table, and so proves that version 2 still opens.
 
 ``small_v1.mcap`` is a recording in the first record layout (nested arrays), made by an earlier server; it is
 kept as it is, with its records under ``records_v1``, so that replay is proven to read old recordings.
@@ -22,7 +28,29 @@ from tablegen import build_table, load_urdf  # noqa: E402
 from tests.conftest import ServerProcess  # noqa: E402
 
 
+def native_cases() -> None:
+    """``tiny3.csm`` and ``tiny3.expected``."""
+    from tests.native import KINDS, case_text, python_outputs, random_inputs
+
+    if not (HERE / "tiny3.csm").exists():
+        build_table(
+            load_urdf(HERE / "tiny.urdf"),
+            HERE / "tiny3.csm",
+            workers=1,
+            command="python tests/data/make_golden.py",
+        )
+    table = open_table(HERE / "tiny3.csm")
+    rng = np.random.default_rng(3)
+    text = []
+    for kind in KINDS:
+        for b in (1, 11):
+            inputs = random_inputs(table, kind, b, rng)
+            text.append(case_text(kind, inputs + python_outputs(table, kind, inputs)))
+    (HERE / "tiny3.expected").write_text("".join(text))
+
+
 def main() -> None:
+    native_cases()
     robot = load_urdf(HERE / "tiny.urdf")
     if not (HERE / "tiny.csm").exists():
         build_table(robot, HERE / "tiny.csm", workers=1, command="python tests/data/make_golden.py")

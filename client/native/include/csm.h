@@ -1,0 +1,129 @@
+/* csm: CSM table dynamics for native controllers, in process (csm_table) and over Zenoh (csm_client).
+ *
+ * Units: positions [rad or m], velocities [rad/s or m/s], accelerations [rad/s^2 or m/s^2], torques [N m]
+ * (forces [N] for prismatic joints), inertias [kg m^2]. Arrays are row-major: a batch of B states of an
+ * n-joint robot is B * n doubles, state after state; J is B * n * n, C is B * n * n * n (C[s][i][j][k], the
+ * velocity torque of joint i being qd^T C_i qd).
+ *
+ * Every call that can fail returns 0 (CSM_OK) or an error code, and writes a message naming the bad value and
+ * what was expected into err (err_len bytes, NUL-terminated; err may be NULL). Calls on one csm_table are
+ * safe from any number of threads at once; evaluation allocates nothing and takes no lock.
+ */
+#ifndef CSM_H
+#define CSM_H
+
+#include <stddef.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+#define CSM_VERSION "0.3.0"
+
+enum {
+    CSM_OK = 0,
+    CSM_EINVAL = 1,    /* a bad argument: a null pointer, a non-finite input, a bad option */
+    CSM_ERANGE = 2,    /* a position outside the table's range */
+    CSM_ERESULT = 3,   /* a result that is not finite (float64 overflow) */
+    CSM_ESINGULAR = 4, /* a mass matrix that is not positive definite (accel) */
+    CSM_EFORMAT = 5,   /* a file that is not a valid csm table of format version 3 with a compiled plan */
+    CSM_EIO = 6,       /* a file that cannot be read */
+    CSM_ENOMEM = 7,    /* out of memory */
+    CSM_ETIMEOUT = 8,  /* no reply within the timeout (client) */
+    CSM_ESERVER = 9,   /* the server refused the query, or its reply is malformed (client) */
+    CSM_ECHECKSUM = 10, /* a reply from a table other than the pinned one (client) */
+    CSM_ECONNECT = 11, /* the Zenoh session cannot be opened, or the configuration is invalid (client) */
+};
+
+/* The name of an error code, e.g. "CSM_ERANGE". */
+const char *csm_strerror(int code);
+
+/* ---- In process: a table file ---------------------------------------------------------------------------- */
+
+typedef struct csm_table csm_table;
+
+/* Open a table file (format version 3, exact mode) read-only: it is read once into private memory and its
+ * compiled plan validated (sha256, then every structural invariant). NULL on error, with the message in err. */
+csm_table *csm_table_open(const char *path, char *err, size_t err_len);
+/* As csm_table_open, with workspaces for `readers` concurrent callers (csm_table_open: twice the CPUs, at
+ * least 4). A caller beyond them allocates a workspace for its call. */
+csm_table *csm_table_open_readers(const char *path, int readers, char *err, size_t err_len);
+void csm_table_close(csm_table *t);
+
+int csm_table_dof(const csm_table *t);
+const char *csm_table_robot(const csm_table *t);
+/* Joint i's name (0 <= i < dof), or NULL. */
+const char *csm_table_joint_name(const csm_table *t, int i);
+/* Joint i's valid positions [rad or m]; -inf/inf where unbounded (a periodic revolute joint). */
+int csm_table_range(const csm_table *t, int i, double *lower, double *upper);
+/* Drive parameters of joint i: rotor inertia [kg m^2], viscous [N m s/rad], Coulomb for qd > 0 and qd < 0 [N m]. */
+int csm_table_drive(const csm_table *t, int i, double *armature, double *viscous, double *coulomb_pos,
+                    double *coulomb_neg);
+/* Stored coefficients the table evaluates; workspaces in its pool. */
+size_t csm_table_coefficients(const csm_table *t);
+int csm_table_readers(const csm_table *t);
+/* Calls that allocated a workspace because the pool was busy, since open. */
+size_t csm_table_pool_misses(const csm_table *t);
+
+/* tau = G + J qdd + [qd^T C_i qd]_i + friction(qd), J with the rotor inertia: B states. */
+int csm_table_torque(const csm_table *t, size_t batch, const double *q, const double *qd, const double *qdd,
+                     double *tau, char *err, size_t err_len);
+/* The rigid body alone: no rotor inertia, no friction. */
+int csm_table_rigid_torque(const csm_table *t, size_t batch, const double *q, const double *qd,
+                           const double *qdd, double *tau, char *err, size_t err_len);
+/* G (B n), J (B n n) and C (B n n n); any of them may be NULL. */
+int csm_table_terms(const csm_table *t, size_t batch, const double *q, double *g, double *j, double *c,
+                    char *err, size_t err_len);
+/* The mass matrix J with the rotor inertia (B n n). */
+int csm_table_inertia(const csm_table *t, size_t batch, const double *q, double *j, char *err, size_t err_len);
+/* The gravity torque G (B n). */
+int csm_table_gravity(const csm_table *t, size_t batch, const double *q, double *g, char *err, size_t err_len);
+/* The velocity torque h = [qd^T C_i qd]_i (B n). */
+int csm_table_coriolis(const csm_table *t, size_t batch, const double *q, const double *qd, double *h,
+                       char *err, size_t err_len);
+/* The drives' friction torque at qd (B n). */
+int csm_table_friction(const csm_table *t, size_t batch, const double *qd, double *f, char *err, size_t err_len);
+/* Forward dynamics qdd = J^-1 (tau - G - h - friction), J factored by Cholesky (B n). */
+int csm_table_accel(const csm_table *t, size_t batch, const double *q, const double *qd, const double *tau,
+                    double *qdd, char *err, size_t err_len);
+/* The rigid body alone: J without rotor inertia, no friction. */
+int csm_table_rigid_accel(const csm_table *t, size_t batch, const double *q, const double *qd, const double *tau,
+                          double *qdd, char *err, size_t err_len);
+
+/* ---- Over Zenoh: the csm service --------------------------------------------------------------------------- */
+
+typedef struct csm_client csm_client;
+
+/* Connect to the csm service for `robot`. endpoint: e.g. "tcp/10.0.0.2:7447", or NULL to rely on the
+ * configuration; zenoh_config_or_null: a Zenoh JSON5 configuration file (TLS, access control, mode), or NULL
+ * for a client-mode session with multicast scouting off; timeout_s: per query [s]. It asks the server for its
+ * table's dof and checksum before returning. NULL on error. */
+csm_client *csm_client_open(const char *robot, const char *endpoint, const char *zenoh_config_or_null,
+                            double timeout_s, char *err, size_t err_len);
+/* As csm_client_open, with the Zenoh mode ("client" or "peer", NULL: client) and a table checksum
+ * ("sha256:<hex>", NULL: any) that every reply must carry. */
+csm_client *csm_client_open_ex(const char *robot, const char *endpoint, const char *zenoh_config_or_null,
+                               const char *mode, const char *checksum, double timeout_s, char *err,
+                               size_t err_len);
+void csm_client_close(csm_client *c);
+int csm_client_dof(const csm_client *c);
+/* The served table's checksum, "sha256:<hex>". */
+const char *csm_client_checksum(const csm_client *c);
+
+int csm_client_torque(csm_client *c, size_t batch, const double *q, const double *qd, const double *qdd,
+                      double *tau, char *err, size_t err_len);
+int csm_client_terms(csm_client *c, size_t batch, const double *q, double *g, double *j, double *cc, char *err,
+                     size_t err_len);
+int csm_client_inertia(csm_client *c, size_t batch, const double *q, double *j, char *err, size_t err_len);
+int csm_client_gravity(csm_client *c, size_t batch, const double *q, double *g, char *err, size_t err_len);
+int csm_client_coriolis(csm_client *c, size_t batch, const double *q, const double *qd, double *h, char *err,
+                        size_t err_len);
+int csm_client_friction(csm_client *c, size_t batch, const double *qd, double *f, char *err, size_t err_len);
+int csm_client_accel(csm_client *c, size_t batch, const double *q, const double *qd, const double *tau,
+                     double *qdd, char *err, size_t err_len);
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif

@@ -1,0 +1,545 @@
+/* libcsm, in process: open a table file, validate its compiled plan, and evaluate it with the shared kernel
+ * (client/csm_kernel.c). Evaluation takes a workspace from a pool made at open: no allocation, no lock. */
+#include <math.h>
+#include <stdarg.h>
+#include <stdatomic.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <unistd.h>
+
+#include "csm.h"
+#include "csm_kernel.h"
+#include "csm_plan.h"
+
+#define MAX_HEADER (100u * 1024u * 1024u)
+
+/* One set of kernel inputs: the table's axes and a subset of its groups. */
+typedef struct {
+    int64_t n_groups;
+    int64_t *gi, *gstart;
+    uint64_t *groups;
+} subplan;
+
+enum { ALL = 0, ONLY_G, ONLY_J, ONLY_C, SUBPLANS };
+
+struct csm_table {
+    void *file; /* the whole file, 8-byte aligned */
+    size_t file_len;
+    csm_plan plan;
+    subplan sub[SUBPLANS];
+    int64_t n, tri, width, max_corners, max_entries;
+    size_t coefficients;
+    /* workspaces: kernel scratch, then per-state buffers (see work_extra) */
+    int readers;
+    size_t work_bytes;
+    char *pool;
+    atomic_flag *busy;
+    atomic_size_t misses;
+};
+
+static const char *NAMES[] = {"CSM_OK", "CSM_EINVAL", "CSM_ERANGE", "CSM_ERESULT", "CSM_ESINGULAR", "CSM_EFORMAT",
+                              "CSM_EIO", "CSM_ENOMEM", "CSM_ETIMEOUT", "CSM_ESERVER", "CSM_ECHECKSUM", "CSM_ECONNECT"};
+
+const char *csm_strerror(int code) {
+    if (code < 0 || code >= (int)(sizeof NAMES / sizeof *NAMES)) return "CSM_EUNKNOWN";
+    return NAMES[code];
+}
+
+static int fail(int code, char *err, size_t err_len, const char *fmt, ...) {
+    if (err && err_len) {
+        va_list ap;
+        va_start(ap, fmt);
+        vsnprintf(err, err_len, fmt, ap);
+        va_end(ap);
+    }
+    return code;
+}
+
+static void subplan_free(subplan *s) {
+    free(s->gi);
+    free(s->gstart);
+    free(s->groups);
+}
+
+/* The kernel inputs of the groups of one quantity (or all of them: quantity < 0). */
+static int subplan_build(subplan *s, const csm_plan *p, int64_t quantity) {
+    int64_t n = p->n, tri = n * (n + 1) / 2, offsets[3] = {0, n, n + tri}, count = 0, ints = 1;
+    for (int64_t g = 0; g < p->n_groups; g++)
+        if (quantity < 0 || p->groups[g].quantity == quantity) {
+            count++;
+            ints += 4 + p->groups[g].d;
+        }
+    s->n_groups = count;
+    s->gi = (int64_t *)calloc((size_t)ints, sizeof(int64_t));
+    s->gstart = (int64_t *)calloc((size_t)(count + 1), sizeof(int64_t));
+    s->groups = (uint64_t *)calloc((size_t)(7 * (count + 1)), sizeof(uint64_t));
+    if (!s->gi || !s->gstart || !s->groups) return -1;
+    int64_t at = 0, k = 0;
+    for (int64_t g = 0; g < p->n_groups; g++) {
+        const csm_plan_group *gr = p->groups + g;
+        if (quantity >= 0 && gr->quantity != quantity) continue;
+        s->gstart[k] = at;
+        s->gi[at++] = offsets[gr->quantity];
+        s->gi[at++] = gr->e;
+        s->gi[at++] = gr->d;
+        for (int64_t c = 0; c < gr->d; c++) s->gi[at++] = gr->axes[c];
+        s->gi[at++] = gr->nrows;
+        uint64_t *gp = s->groups + 7 * k;
+        gp[0] = (uint64_t)(uintptr_t)gr->vals;
+        gp[1] = (uint64_t)(uintptr_t)gr->entries;
+        gp[2] = (uint64_t)(uintptr_t)gr->factors; /* never null: the mark of a coefficient group */
+        gp[3] = (uint64_t)(uintptr_t)gr->colptr;
+        gp[4] = (uint64_t)(uintptr_t)gr->rowidx;
+        gp[5] = 0; /* float64 */
+        gp[6] = 0; /* corners of the group before: multilinear groups only */
+        k++;
+    }
+    return 0;
+}
+
+/* Per-call buffers beyond the kernel's scratch [doubles]: a packed block, J and its Cholesky factor, a state. */
+static size_t work_extra(int64_t n, int64_t width) { return (size_t)(CSM_BLOCK * width + 2 * n * n + 3 * n); }
+
+void csm_table_close(csm_table *t) {
+    if (!t) return;
+    for (int k = 0; k < SUBPLANS; k++) subplan_free(&t->sub[k]);
+    csm_plan_release(&t->plan);
+    free(t->file);
+    free(t->pool);
+    free((void *)t->busy);
+    free(t);
+}
+
+static int read_file(const char *path, void **out, size_t *len, char *err, size_t err_len) {
+    FILE *f = fopen(path, "rb");
+    if (!f) return fail(CSM_EIO, err, err_len, "%s: cannot open table file", path);
+    if (fseek(f, 0, SEEK_END) != 0) {
+        fclose(f);
+        return fail(CSM_EIO, err, err_len, "%s: cannot seek", path);
+    }
+    long size = ftell(f);
+    if (size < 0 || fseek(f, 0, SEEK_SET) != 0) {
+        fclose(f);
+        return fail(CSM_EIO, err, err_len, "%s: cannot read its size", path);
+    }
+    /* 8-byte aligned: the plan's sections are read in place */
+    void *buf = malloc((size_t)size + 8);
+    if (!buf) {
+        fclose(f);
+        return fail(CSM_ENOMEM, err, err_len, "%s: %ld bytes: out of memory", path, size);
+    }
+    size_t got = fread(buf, 1, (size_t)size, f);
+    fclose(f);
+    if (got != (size_t)size) {
+        free(buf);
+        return fail(CSM_EIO, err, err_len, "%s: read %zu of %ld bytes", path, got, size);
+    }
+    *out = buf;
+    *len = (size_t)size;
+    return 0;
+}
+
+csm_table *csm_table_open(const char *path, char *err, size_t err_len) {
+    long cpus = sysconf(_SC_NPROCESSORS_ONLN);
+    int readers = cpus > 2 ? (int)(2 * cpus) : 4;
+    return csm_table_open_readers(path, readers, err, err_len);
+}
+
+csm_table *csm_table_open_readers(const char *path, int readers, char *err, size_t err_len) {
+    if (!path) {
+        fail(CSM_EINVAL, err, err_len, "path is NULL, expected a table file");
+        return NULL;
+    }
+    if (readers < 1 || readers > 4096) {
+        fail(CSM_EINVAL, err, err_len, "readers = %d, expected 1 to 4096", readers);
+        return NULL;
+    }
+    csm_table *t = (csm_table *)calloc(1, sizeof *t);
+    if (!t) {
+        fail(CSM_ENOMEM, err, err_len, "out of memory");
+        return NULL;
+    }
+    if (read_file(path, &t->file, &t->file_len, err, err_len)) goto fail;
+    const uint8_t *b = (const uint8_t *)t->file;
+    uint64_t header = 0;
+    if (t->file_len < 8) {
+        fail(CSM_EFORMAT, err, err_len, "%s: %zu bytes, too short for a table header", path, t->file_len);
+        goto fail;
+    }
+    memcpy(&header, b, 8);
+    if (header > t->file_len - 8 || header > MAX_HEADER || header % 8) {
+        fail(CSM_EFORMAT, err, err_len, "%s: header length %llu, expected a multiple of 8 within the file (%zu bytes)",
+             path, (unsigned long long)header, t->file_len);
+        goto fail;
+    }
+    if (memchr(b + 8, 0, (size_t)header)) {
+        fail(CSM_EFORMAT, err, err_len, "%s: header holds a NUL byte, expected JSON text", path);
+        goto fail;
+    }
+    size_t start = 8 + (size_t)header;
+    if (t->file_len - start < 16 || memcmp(b + start, CSM_PLAN_MAGIC, 8) != 0) {
+        fail(CSM_EFORMAT, err, err_len,
+             "%s: no compiled plan at the start of the data buffer; libcsm reads exact tables of format version 3 "
+             "(rebuild the table with tablegen build, or add a plan with tablegen plan)",
+             path);
+        goto fail;
+    }
+    uint64_t plan_len;
+    memcpy(&plan_len, b + start + 8, 8);
+    if (plan_len > t->file_len - start) {
+        fail(CSM_EFORMAT, err, err_len, "%s: table plan of %llu bytes runs past the end of the file", path,
+             (unsigned long long)plan_len);
+        goto fail;
+    }
+    char perr[400];
+    int rc = csm_plan_parse(b + start, (size_t)plan_len, &t->plan, perr, sizeof perr);
+    if (rc) {
+        fail(rc == -2 ? CSM_ENOMEM : CSM_EFORMAT, err, err_len, "%s: %s", path, rc == -2 ? "out of memory" : perr);
+        goto fail;
+    }
+    int64_t n = t->plan.n;
+    t->n = n;
+    t->tri = n * (n + 1) / 2;
+    t->width = n + t->tri + n * t->tri;
+    t->max_corners = t->plan.max_rows;
+    t->max_entries = t->plan.max_entries;
+    for (int64_t g = 0; g < t->plan.n_groups; g++) t->coefficients += (size_t)t->plan.groups[g].nnz;
+    for (int k = 0; k < SUBPLANS; k++)
+        if (subplan_build(&t->sub[k], &t->plan, k - 1)) {
+            fail(CSM_ENOMEM, err, err_len, "out of memory");
+            goto fail;
+        }
+    t->work_bytes = csm_work_bytes(n, t->plan.n_axes, t->plan.axi, t->max_corners, t->max_entries) +
+                    sizeof(double) * work_extra(n, t->width);
+    t->work_bytes = (t->work_bytes + 63) & ~(size_t)63;
+    t->readers = readers;
+    t->pool = (char *)aligned_alloc(64, t->work_bytes * (size_t)readers);
+    t->busy = (atomic_flag *)calloc((size_t)readers, sizeof(atomic_flag));
+    if (!t->pool || !t->busy) {
+        fail(CSM_ENOMEM, err, err_len, "out of memory for %d workspaces of %zu bytes", readers, t->work_bytes);
+        goto fail;
+    }
+    memset(t->pool, 0, t->work_bytes * (size_t)readers); /* touch every page now, not in the first call */
+    for (int k = 0; k < readers; k++) atomic_flag_clear(&t->busy[k]);
+    atomic_init(&t->misses, 0);
+    return t;
+fail:
+    csm_table_close(t);
+    return NULL;
+}
+
+int csm_table_dof(const csm_table *t) { return t ? (int)t->n : 0; }
+const char *csm_table_robot(const csm_table *t) { return t ? t->plan.robot : NULL; }
+const char *csm_table_joint_name(const csm_table *t, int i) {
+    return t && i >= 0 && i < t->n ? t->plan.joints[i] : NULL;
+}
+int csm_table_range(const csm_table *t, int i, double *lower, double *upper) {
+    if (!t || i < 0 || i >= t->n) return CSM_EINVAL;
+    if (lower) *lower = t->plan.bounds[2 * i];
+    if (upper) *upper = t->plan.bounds[2 * i + 1];
+    return CSM_OK;
+}
+int csm_table_drive(const csm_table *t, int i, double *armature, double *viscous, double *coulomb_pos,
+                    double *coulomb_neg) {
+    if (!t || i < 0 || i >= t->n) return CSM_EINVAL;
+    const double *d = t->plan.drives;
+    if (armature) *armature = d[i];
+    if (viscous) *viscous = d[t->n + i];
+    if (coulomb_pos) *coulomb_pos = d[2 * t->n + i];
+    if (coulomb_neg) *coulomb_neg = d[3 * t->n + i];
+    return CSM_OK;
+}
+size_t csm_table_coefficients(const csm_table *t) { return t ? t->coefficients : 0; }
+int csm_table_readers(const csm_table *t) { return t ? t->readers : 0; }
+size_t csm_table_pool_misses(const csm_table *t) { return t ? atomic_load(&((csm_table *)t)->misses) : 0; }
+
+/* ---- evaluation ------------------------------------------------------------------------------------------ */
+
+typedef struct {
+    char *mem;
+    int slot; /* -1: allocated for this call */
+} lease;
+
+static int acquire(const csm_table *tc, lease *l) {
+    csm_table *t = (csm_table *)tc;
+    for (int k = 0; k < t->readers; k++)
+        if (!atomic_flag_test_and_set_explicit(&t->busy[k], memory_order_acquire)) {
+            l->slot = k;
+            l->mem = t->pool + (size_t)k * t->work_bytes;
+            return 0;
+        }
+    atomic_fetch_add(&t->misses, 1);
+    l->slot = -1;
+    l->mem = (char *)aligned_alloc(64, t->work_bytes);
+    return l->mem ? 0 : -1;
+}
+
+static void release(const csm_table *tc, lease *l) {
+    csm_table *t = (csm_table *)tc;
+    if (l->slot >= 0)
+        atomic_flag_clear_explicit(&t->busy[l->slot], memory_order_release);
+    else
+        free(l->mem);
+}
+
+/* Where a lease's buffers start beyond the kernel's scratch. */
+static double *extra(const csm_table *t, const lease *l) {
+    return (double *)(l->mem + csm_work_bytes(t->n, t->plan.n_axes, t->plan.axi, t->max_corners, t->max_entries));
+}
+
+static int check_args(const csm_table *t, size_t batch, const double *const *in, const char *const *names, int k,
+                      char *err, size_t err_len) {
+    if (!t) return fail(CSM_EINVAL, err, err_len, "table is NULL");
+    if (batch > (size_t)INT64_MAX / (size_t)(t->n * t->n * t->n + 1))
+        return fail(CSM_EINVAL, err, err_len, "batch of %zu states is too large", batch);
+    for (int a = 0; a < k; a++) {
+        if (!in[a]) return fail(CSM_EINVAL, err, err_len, "%s is NULL, expected %zu x %lld doubles", names[a], batch, (long long)t->n);
+        for (size_t s = 0; s < batch; s++)
+            for (int64_t j = 0; j < t->n; j++) {
+                double x = in[a][s * (size_t)t->n + (size_t)j];
+                if (!isfinite(x))
+                    return fail(CSM_EINVAL, err, err_len, "%s[%zu, %lld] (joint '%s') is %g, expected a finite number",
+                                names[a], s, (long long)j, t->plan.joints[j], x);
+            }
+    }
+    return CSM_OK;
+}
+
+/* The kernel's error as the Python Table words it. */
+static int kernel_error(const csm_table *t, int rc, size_t batch, int64_t state, int64_t axis, const double *q,
+                        const char *what, char *err, size_t err_len) {
+    char where[48] = "";
+    if (batch > 1) snprintf(where, sizeof where, " (state %lld)", (long long)state);
+    if (rc == 1) {
+        const int64_t *ai = t->plan.axi + 5 * axis;
+        const double *ad = t->plan.axd + 2 * axis;
+        return fail(CSM_ERANGE, err, err_len, "joint '%s' q=%.6g outside table range [%.6g, %.6g]%s",
+                    t->plan.joints[ai[0]], q[state * t->n + ai[0]], ad[0], ad[1], where);
+    }
+    if (rc == 4)
+        return fail(CSM_ERANGE, err, err_len, "joint '%s' q=%.6g outside table range [%.6g, %.6g]%s",
+                    t->plan.joints[axis], q[state * t->n + axis], t->plan.bounds[2 * axis],
+                    t->plan.bounds[2 * axis + 1], where);
+    if (rc == 5)
+        return fail(CSM_ERESULT, err, err_len,
+                    "state %lld: %s is not finite (float64 overflow); its velocities or accelerations are too large "
+                    "for this robot",
+                    (long long)state, what);
+    if (rc == 6) return fail(CSM_ESINGULAR, err, err_len, "state %lld: the mass matrix is not positive definite", (long long)state);
+    return fail(CSM_ENOMEM, err, err_len, "kernel failed with code %d", rc);
+}
+
+static int torque_of(const csm_table *t, int which, size_t batch, const double *q, const double *qd,
+                     const double *qdd, int rigid, double *tau, void *work, int64_t *bs, int64_t *ba) {
+    const csm_plan *p = &t->plan;
+    const subplan *s = &t->sub[which];
+    return csm_torque_ws((int64_t)batch, t->n, t->n, q, qd, qdd, p->domain, p->n_axes, p->axd, p->axi, s->n_groups,
+                         s->gi, s->gstart, s->groups, t->max_corners, t->max_entries, p->drives, rigid, tau, bs, ba,
+                         work);
+}
+
+static int packed_of(const csm_table *t, int which, size_t batch, const double *q, double *out, void *work,
+                     int64_t *bs, int64_t *ba) {
+    const csm_plan *p = &t->plan;
+    const subplan *s = &t->sub[which];
+    return csm_packed_ws((int64_t)batch, t->n, q, p->domain, p->n_axes, p->axd, p->axi, s->n_groups, s->gi, s->gstart,
+                         s->groups, t->max_corners, t->max_entries, out, t->width, bs, ba, work);
+}
+
+static int torque_call(const csm_table *t, int which, size_t batch, const double *q, const double *qd,
+                       const double *qdd, int rigid, double *tau, const char *what, char *err, size_t err_len) {
+    const double *in[3] = {q, qd, qdd};
+    static const char *names[3] = {"q", "qd", "qdd"};
+    int rc = check_args(t, batch, in, names, 3, err, err_len);
+    if (rc) return rc;
+    if (!tau) return fail(CSM_EINVAL, err, err_len, "the output is NULL");
+    if (batch == 0) return CSM_OK;
+    lease l;
+    if (acquire(t, &l)) return fail(CSM_ENOMEM, err, err_len, "out of memory for a workspace");
+    int64_t bs = 0, ba = 0;
+    rc = torque_of(t, which, batch, q, qd, qdd, rigid, tau, l.mem, &bs, &ba);
+    release(t, &l);
+    return rc ? kernel_error(t, rc, batch, bs, ba, q, what, err, err_len) : CSM_OK;
+}
+
+int csm_table_torque(const csm_table *t, size_t batch, const double *q, const double *qd, const double *qdd,
+                     double *tau, char *err, size_t err_len) {
+    return torque_call(t, ALL, batch, q, qd, qdd, 0, tau, "tau", err, err_len);
+}
+
+int csm_table_rigid_torque(const csm_table *t, size_t batch, const double *q, const double *qd,
+                           const double *qdd, double *tau, char *err, size_t err_len) {
+    return torque_call(t, ALL, batch, q, qd, qdd, 1, tau, "tau", err, err_len);
+}
+
+/* Packed coefficients of one subplan, block by block into the lease, each block handed to emit. */
+typedef void (*emit_fn)(const csm_table *t, const double *packed, size_t state, void *ctx);
+
+static int packed_call(const csm_table *t, int which, size_t batch, const double *q, emit_fn emit, void *ctx,
+                       char *err, size_t err_len) {
+    const double *in[1] = {q};
+    static const char *names[1] = {"q"};
+    int rc = check_args(t, batch, in, names, 1, err, err_len);
+    if (rc || batch == 0) return rc;
+    lease l;
+    if (acquire(t, &l)) return fail(CSM_ENOMEM, err, err_len, "out of memory for a workspace");
+    double *pk = extra(t, &l);
+    int64_t bs = 0, ba = 0;
+    for (size_t s0 = 0; s0 < batch && rc == 0; s0 += CSM_BLOCK) {
+        size_t m = batch - s0 < CSM_BLOCK ? batch - s0 : CSM_BLOCK;
+        rc = packed_of(t, which, m, q + s0 * (size_t)t->n, pk, l.mem, &bs, &ba);
+        if (rc) {
+            bs += (int64_t)s0;
+            break;
+        }
+        for (size_t r = 0; r < m; r++) emit(t, pk + r * (size_t)t->width, s0 + r, ctx);
+    }
+    release(t, &l);
+    return rc ? kernel_error(t, rc, batch, bs, ba, q, "a model term", err, err_len) : CSM_OK;
+}
+
+typedef struct {
+    double *g, *j, *c;
+} terms_out;
+
+static void unpack_j(const csm_table *t, const double *jp, double *j) {
+    int64_t n = t->n, p = 0;
+    for (int64_t a = 0; a < n; a++)
+        for (int64_t b = a; b < n; b++, p++) j[a * n + b] = j[b * n + a] = jp[p];
+}
+
+static void emit_terms(const csm_table *t, const double *pk, size_t s, void *ctx) {
+    terms_out *o = (terms_out *)ctx;
+    int64_t n = t->n, tri = t->tri;
+    if (o->g) memcpy(o->g + s * (size_t)n, pk, sizeof(double) * (size_t)n);
+    if (o->j) unpack_j(t, pk + n, o->j + s * (size_t)(n * n));
+    if (o->c)
+        for (int64_t i = 0; i < n; i++) unpack_j(t, pk + n + tri + i * tri, o->c + s * (size_t)(n * n * n) + i * n * n);
+}
+
+int csm_table_terms(const csm_table *t, size_t batch, const double *q, double *g, double *j, double *c,
+                    char *err, size_t err_len) {
+    terms_out o = {g, j, c};
+    return packed_call(t, ALL, batch, q, emit_terms, &o, err, err_len);
+}
+
+int csm_table_inertia(const csm_table *t, size_t batch, const double *q, double *j, char *err, size_t err_len) {
+    if (!j) return fail(CSM_EINVAL, err, err_len, "the output is NULL");
+    terms_out o = {NULL, j, NULL};
+    return packed_call(t, ONLY_J, batch, q, emit_terms, &o, err, err_len);
+}
+
+int csm_table_gravity(const csm_table *t, size_t batch, const double *q, double *g, char *err, size_t err_len) {
+    if (!g) return fail(CSM_EINVAL, err, err_len, "the output is NULL");
+    terms_out o = {g, NULL, NULL};
+    return packed_call(t, ONLY_G, batch, q, emit_terms, &o, err, err_len);
+}
+
+int csm_table_coriolis(const csm_table *t, size_t batch, const double *q, const double *qd, double *h,
+                       char *err, size_t err_len) {
+    const double *in[2] = {q, qd};
+    static const char *names[2] = {"q", "qd"};
+    int rc = check_args(t, batch, in, names, 2, err, err_len);
+    if (rc) return rc;
+    if (!h) return fail(CSM_EINVAL, err, err_len, "the output is NULL");
+    if (batch == 0) return CSM_OK;
+    lease l;
+    if (acquire(t, &l)) return fail(CSM_ENOMEM, err, err_len, "out of memory for a workspace");
+    /* C's groups alone, rigid, at qdd = 0: h, block by block with a block of zero accelerations */
+    double *zero = extra(t, &l);
+    memset(zero, 0, sizeof(double) * (size_t)(CSM_BLOCK * t->n));
+    int64_t bs = 0, ba = 0;
+    for (size_t s0 = 0; s0 < batch && rc == 0; s0 += CSM_BLOCK) {
+        size_t m = batch - s0 < CSM_BLOCK ? batch - s0 : CSM_BLOCK;
+        rc = torque_of(t, ONLY_C, m, q + s0 * (size_t)t->n, qd + s0 * (size_t)t->n, zero, 1, h + s0 * (size_t)t->n,
+                       l.mem, &bs, &ba);
+        if (rc) bs += (int64_t)s0;
+    }
+    release(t, &l);
+    return rc ? kernel_error(t, rc, batch, bs, ba, q, "tau", err, err_len) : CSM_OK;
+}
+
+int csm_table_friction(const csm_table *t, size_t batch, const double *qd, double *f, char *err, size_t err_len) {
+    const double *in[1] = {qd};
+    static const char *names[1] = {"qd"};
+    int rc = check_args(t, batch, in, names, 1, err, err_len);
+    if (rc) return rc;
+    if (!f) return fail(CSM_EINVAL, err, err_len, "the output is NULL");
+    const double *d = t->plan.drives;
+    int64_t n = t->n;
+    for (size_t s = 0; s < batch; s++)
+        for (int64_t i = 0; i < n; i++) {
+            double v = qd[s * (size_t)n + (size_t)i];
+            f[s * (size_t)n + (size_t)i] = d[n + i] * v + (v > 0 ? d[2 * n + i] : (v < 0 ? d[3 * n + i] : 0.0));
+        }
+    return CSM_OK;
+}
+
+static int accel_call(const csm_table *t, size_t batch, const double *q, const double *qd, const double *tau,
+                      int rigid, double *qdd, char *err, size_t err_len) {
+    const double *in[3] = {q, qd, tau};
+    static const char *names[3] = {"q", "qd", "tau"};
+    int rc = check_args(t, batch, in, names, 3, err, err_len);
+    if (rc) return rc;
+    if (!qdd) return fail(CSM_EINVAL, err, err_len, "the output is NULL");
+    if (batch == 0) return CSM_OK;
+    lease l;
+    if (acquire(t, &l)) return fail(CSM_ENOMEM, err, err_len, "out of memory for a workspace");
+    int64_t n = t->n, bs = 0, ba = 0;
+    double *pk = extra(t, &l), *j = pk + CSM_BLOCK * t->width, *chol = j + n * n, *zero = chol + n * n;
+    memset(zero, 0, sizeof(double) * (size_t)n);
+    const char *what = "G + h + friction";
+    for (size_t s = 0; s < batch && rc == 0; s++) {
+        const double *qs = q + s * (size_t)n, *qds = qd + s * (size_t)n;
+        double *out = qdd + s * (size_t)n;
+        /* with qdd = 0 the torque is G + h (+ friction): what tau must overcome */
+        rc = torque_of(t, ALL, 1, qs, qds, zero, rigid, out, l.mem, &bs, &ba);
+        if (rc) {
+            bs = (int64_t)s;
+            break;
+        }
+        for (int64_t i = 0; i < n; i++) {
+            out[i] = tau[s * (size_t)n + (size_t)i] - out[i];
+            if (!isfinite(out[i])) {
+                rc = 5;
+                what = "tau - G - h - friction";
+                bs = (int64_t)s;
+            }
+        }
+        if (rc) break;
+        rc = packed_of(t, ONLY_J, 1, qs, pk, l.mem, &bs, &ba);
+        if (rc) {
+            bs = (int64_t)s;
+            what = "a model term";
+            break;
+        }
+        unpack_j(t, pk + n, j);
+        if (rigid)
+            for (int64_t i = 0; i < n; i++) j[i * n + i] -= t->plan.drives[i];
+        rc = csm_spd_solve(n, j, out, chol);
+        if (rc) {
+            bs = (int64_t)s;
+            break;
+        }
+        for (int64_t i = 0; i < n && rc == 0; i++)
+            if (!isfinite(out[i])) {
+                rc = 5;
+                what = "qdd";
+                bs = (int64_t)s;
+            }
+    }
+    release(t, &l);
+    return rc ? kernel_error(t, rc, batch, bs, ba, q, what, err, err_len) : CSM_OK;
+}
+
+int csm_table_accel(const csm_table *t, size_t batch, const double *q, const double *qd, const double *tau,
+                    double *qdd, char *err, size_t err_len) {
+    return accel_call(t, batch, q, qd, tau, 0, qdd, err, err_len);
+}
+
+int csm_table_rigid_accel(const csm_table *t, size_t batch, const double *q, const double *qd, const double *tau,
+                          double *qdd, char *err, size_t err_len) {
+    return accel_call(t, batch, q, qd, tau, 1, qdd, err, err_len);
+}

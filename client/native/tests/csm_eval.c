@@ -1,0 +1,53 @@
+/* csm_eval TABLE: evaluate cases read from stdin (see cases.h) and print each result: "ok", then each output
+ * array as hexadecimal floats on a line; or "error <code name> <message>". Exit 2 when the table cannot be
+ * opened (the message on stderr). */
+#include "cases.h"
+
+int main(int argc, char **argv) {
+    if (argc != 2) {
+        fprintf(stderr, "usage: csm_eval TABLE < cases\n");
+        return 2;
+    }
+    char err[512];
+    csm_table *t = csm_table_open(argv[1], err, sizeof err);
+    if (!t) {
+        fprintf(stderr, "%s\n", err);
+        return 2;
+    }
+    int n = csm_table_dof(t);
+    char name[64];
+    size_t b;
+    while (fscanf(stdin, "%63s %zu", name, &b) == 2) {
+        const kind_t *k = find_kind(name);
+        if (!k || b > 1000000) {
+            fprintf(stderr, "bad case %s %zu\n", name, b);
+            return 2;
+        }
+        double *in[3] = {0}, *out[3] = {0};
+        for (int i = 0; i < k->inputs; i++) {
+            in[i] = malloc(sizeof(double) * (b * per_state(k->in_size[i], n) + 1));
+            if (read_doubles(stdin, in[i], b * per_state(k->in_size[i], n))) {
+                fprintf(stderr, "bad input of %s\n", name);
+                return 2;
+            }
+        }
+        for (int i = 0; i < k->outputs; i++) out[i] = malloc(sizeof(double) * (b * per_state(k->out_size[i], n) + 1));
+        int rc = run_case(t, k, b, in, out, err, sizeof err);
+        if (rc) {
+            printf("error %s %s\n", csm_strerror(rc), err);
+        } else {
+            printf("ok\n");
+            for (int i = 0; i < k->outputs; i++) {
+                size_t m = b * per_state(k->out_size[i], n);
+                for (size_t j = 0; j < m; j++) printf(j ? " %a" : "%a", out[i][j]);
+                printf("\n");
+            }
+        }
+        for (int i = 0; i < 3; i++) {
+            free(in[i]);
+            free(out[i]);
+        }
+    }
+    csm_table_close(t);
+    return 0;
+}

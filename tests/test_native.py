@@ -1,0 +1,233 @@
+"""libcsm, the native library, built with CMake as the README says.
+
+It gives the Python Table's bits, refuses crafted plans as Python does, and installs as a CMake and pkg-config
+package that C and C++ programs build on.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import subprocess
+from hashlib import sha256
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+
+from client import TableChecksumError, TableFormatError, open_table, write_table
+from tests.chains import chain_table, chains
+from tests.conftest import run_cli
+from tests.native import (
+    KINDS,
+    SOURCE,
+    build,
+    case_text,
+    cmake_available,
+    parse_outputs,
+    python_outputs,
+    random_inputs,
+)
+
+pytestmark = pytest.mark.skipif(not cmake_available(), reason="needs cmake and a C/C++ compiler")
+DATA = SOURCE.parents[1] / "tests" / "data"
+
+
+@pytest.fixture(scope="module")
+def native(tmp_path_factory):
+    return build(tmp_path_factory.mktemp("native-build"))
+
+
+def evaluate(native, table_path, cases: list[tuple[str, list[np.ndarray]]]):
+    """Run ``csm_eval`` on cases; returns its answer to each (outputs, or an error line)."""
+    text = "".join(case_text(kind, inputs) for kind, inputs in cases)
+    res = subprocess.run(
+        [str(native / "csm_eval"), str(table_path)], input=text, capture_output=True, text=True, timeout=60
+    )
+    assert res.returncode == 0, res.stderr
+    answers, lines = [], res.stdout.splitlines()
+    n = open_table(table_path).dof
+    for kind, inputs in cases:
+        count = 1 if not lines[0] == "ok" else 1 + len(KINDS[kind][1])
+        answers.append(parse_outputs("\n".join(lines[:count]), kind, len(inputs[0]), n))
+        lines = lines[count:]
+    return answers
+
+
+def assert_same_bits(native, path, seed=0, batches=(1, 3, 17)):
+    table = open_table(path)
+    rng = np.random.default_rng(seed)
+    cases = [(k, random_inputs(table, k, b, rng)) for k in KINDS for b in batches]
+    for (kind, inputs), got in zip(cases, evaluate(native, path, cases), strict=True):
+        want = python_outputs(table, kind, inputs)
+        assert not isinstance(got, str), f"{kind}: {got}"
+        for g, w in zip(got, want, strict=True):
+            assert g.tobytes() == np.ascontiguousarray(w).tobytes(), f"{kind} B={len(inputs[0])} differs"
+
+
+def test_ctest_passes(native):
+    res = subprocess.run(
+        ["ctest", "--test-dir", str(native), "--output-on-failure"], capture_output=True, text=True
+    )
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "100% tests passed" in res.stdout
+
+
+def test_puma_every_kind_has_the_python_bits(native, puma_table):
+    assert_same_bits(native, puma_table)
+
+
+@settings(max_examples=4, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(chain=chains(min_joints=2, max_joints=6))
+def test_random_chains_have_the_python_bits(native, tmp_path_factory, chain):
+    _, path = chain_table(tmp_path_factory, chain)
+    assert_same_bits(native, path, batches=(1, 9))
+
+
+def test_errors_are_the_python_messages(native, tmp_path):
+    table = open_table(DATA / "tiny3.csm")
+    lo, hi = table.domain[1]
+    cases = [("torque", [np.array([[0.3, hi + 0.5]]), np.zeros((1, 2)), np.zeros((1, 2))])]
+    cases.append(("gravity", [np.array([[0.1, 0.0], [0.2, lo - 1.0]])]))
+    answers = evaluate(native, DATA / "tiny3.csm", cases)
+    for (kind, inputs), got in zip(cases, answers, strict=True):
+        with pytest.raises(Exception) as e:
+            python_outputs(table, kind, inputs)
+        assert got == f"error CSM_ERANGE {e.value}"
+
+
+def test_a_table_without_plan_is_refused_with_the_way_to_add_one(native, tmp_path):
+    res = subprocess.run(
+        [str(native / "csm_eval"), str(DATA / "tiny.csm")], input="", capture_output=True, text=True
+    )
+    assert res.returncode == 2 and "no compiled plan" in res.stderr and "tablegen plan" in res.stderr
+    out = tmp_path / "tiny.csm"
+    res = run_cli("tablegen", "plan", str(DATA / "tiny.csm"), "-o", str(out))
+    assert res.returncode == 0 and "format version 1 -> 3" in res.stdout, res.stderr
+    assert open_table(out).meta["version"] == 3
+    res = subprocess.run(
+        [str(native / "test_table"), str(out), str(DATA / "tiny3.expected")], capture_output=True
+    )
+    assert res.returncode == 0, res.stderr  # the version 1 table, given a plan, has the golden bits
+
+
+def _resign(blob: bytearray) -> None:
+    blob[16:48] = sha256(bytes(blob[48:])).digest()
+
+
+def _with_plan(path, out, blob: bytes) -> None:
+    raw = bytearray(path.read_bytes())
+    (n,) = struct.unpack("<Q", raw[:8])
+    start = 8 + n
+    (size,) = struct.unpack("<Q", raw[start + 8 : start + 16])
+    raw[start : start + size] = blob
+    out.write_bytes(bytes(raw))
+
+
+def test_crafted_plans_are_refused_alike_by_python_and_libcsm(native, tmp_path):
+    """Mutations of the plan with its sha256 recomputed, as an attacker would: libcsm refuses each one that
+    Python's validator (the same C code) refuses, never crashes, and answers what it accepts."""
+    path = DATA / "tiny3.csm"
+    raw = path.read_bytes()
+    (n,) = struct.unpack("<Q", raw[:8])
+    (size,) = struct.unpack("<Q", raw[8 + n + 8 : 8 + n + 16])
+    plan = raw[8 + n : 8 + n + size]
+    rng = np.random.default_rng(7)
+    reference, reference_numpy = open_table(path), open_table(path, compiled=False)
+    refused = accepted = 0
+    for trial in range(120):
+        blob = bytearray(plan)
+        at = int(rng.integers(48, size))
+        if trial % 3 == 0:  # an 8-byte field set to an extreme integer
+            at -= at % 8
+            blob[at : at + 8] = struct.pack("<q", int(rng.choice([-1, 2**31, 2**62, 7, 0])))
+        else:
+            blob[at] ^= 1 << int(rng.integers(0, 8))
+        _resign(blob)
+        if bytes(blob) == plan:  # the extreme value was the value there
+            continue
+        out = tmp_path / f"crafted{trial}.csm"
+        _with_plan(path, out, bytes(blob))
+        from client import _compiled
+
+        try:
+            _compiled.decode_plan(np.frombuffer(bytes(blob), dtype=np.uint8).copy())
+            python_ok = True
+        except ValueError:
+            python_ok = False
+        q = np.zeros((1, 2))
+        res = subprocess.run(
+            [str(native / "csm_eval"), str(out)],
+            input=case_text("torque", [q, q, q]),
+            capture_output=True,
+            text=True,
+        )
+        assert res.returncode in (0, 2), f"trial {trial}: exit {res.returncode} {res.stderr}"
+        assert (res.returncode == 0) == python_ok, f"trial {trial}: libcsm and Python disagree: {res.stderr}"
+        if python_ok:
+            accepted += 1
+            with pytest.raises(
+                TableChecksumError
+            ):  # Python still refuses: the file's checksum no longer matches
+                open_table(out)
+            # With the file's checksum recomputed too, Python compares the plan with the samples: it refuses
+            # it, or what it serves is the samples' dynamics to round-off.
+            tensors = {g.tensor: np.array(g.values) for g in reference.all_groups}
+            tensors["plan"] = np.frombuffer(bytes(blob), dtype=np.uint8)
+            write_table(out, {k: v for k, v in reference.meta.items() if k != "checksum"}, tensors)
+            try:
+                served = open_table(out)
+            except TableFormatError:
+                continue
+            qs = np.random.default_rng(trial).uniform(-0.1, 0.3, (5, 2))
+            want = reference_numpy.torque(qs, qs, qs)
+            assert np.abs(served.torque(qs, qs, qs) - want).max() <= 1e-9 * max(1.0, np.abs(want).max())
+        else:
+            refused += 1
+            assert "table plan:" in res.stderr
+    assert refused > 80, (refused, accepted)
+
+
+def test_installed_package_builds_c_and_cpp_programs(native, tmp_path):
+    prefix = tmp_path / "prefix"
+    subprocess.run(
+        ["cmake", "--install", str(native), "--prefix", str(prefix)], check=True, capture_output=True
+    )
+    lib = next(p for p in (prefix / "lib", prefix / "lib64") if p.exists())
+    for f in ("include/csm.h", "include/csm.hpp"):
+        assert (prefix / f).exists()
+    assert (lib / "cmake" / "csm" / "csmConfig.cmake").exists() and (lib / "pkgconfig" / "csm.pc").exists()
+    # CMake: find_package(csm)
+    build_dir = tmp_path / "examples"
+    subprocess.run(
+        ["cmake", "-S", str(SOURCE / "examples"), "-B", str(build_dir), f"-DCMAKE_PREFIX_PATH={prefix}"],
+        check=True,
+        capture_output=True,
+    )
+    subprocess.run(["cmake", "--build", str(build_dir)], check=True, capture_output=True)
+    env = {**os.environ, "LD_LIBRARY_PATH": str(lib)}
+    res = subprocess.run(
+        [str(build_dir / "table_eval"), str(DATA / "tiny3.csm"), "0.3", "0.1"],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
+    assert res.returncode == 0, res.stderr
+    tau = open_table(DATA / "tiny3.csm").torque([0.3, 0.1], [0.1, 0.1], [0.2, 0.2])
+    assert f"tau = {tau[0]:12.6f}" in res.stdout
+    res = subprocess.run(
+        [str(build_dir / "table_loop"), str(DATA / "tiny3.csm"), "0.05"], capture_output=True, env=env
+    )
+    assert res.returncode == 0 and b"ticks at 1 kHz" in res.stdout
+    # pkg-config, by hand
+    flags = subprocess.run(
+        ["pkg-config", "--cflags", "--libs", "csm"],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PKG_CONFIG_PATH": str(lib / "pkgconfig")},
+        check=True,
+    ).stdout.split()
+    exe = tmp_path / "table_eval_pc"
+    subprocess.run(["cc", str(SOURCE / "examples" / "table_eval.c"), "-o", str(exe), *flags], check=True)
+    res = subprocess.run([str(exe), str(DATA / "tiny3.csm")], capture_output=True, text=True, env=env)
+    assert res.returncode == 0 and "tiny, 2 joints" in res.stdout
