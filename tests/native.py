@@ -6,6 +6,7 @@ hexadecimal floats, so that bits survive the text.
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -36,12 +37,13 @@ def cmake_available() -> bool:
 
 def build(build_dir: Path) -> Path:
     """Configure and build libcsm and its tests into ``build_dir``; returns it."""
-    subprocess.run(
-        ["cmake", "-S", str(SOURCE), "-B", str(build_dir), "-DCMAKE_BUILD_TYPE=Release"],
-        check=True,
-        capture_output=True,
-    )
-    subprocess.run(["cmake", "--build", str(build_dir), "-j2"], check=True, capture_output=True)
+    args = ["cmake", "-S", str(SOURCE), "-B", str(build_dir), "-DCMAKE_BUILD_TYPE=Release"]
+    if os.environ.get("CSM_CARGO_DIR"):  # reuse a cargo target directory (the client's first build is long)
+        args.append(f"-DCSM_CARGO_DIR={os.environ['CSM_CARGO_DIR']}")
+    subprocess.run(args, check=True, capture_output=True)
+    res = subprocess.run(["cmake", "--build", str(build_dir), "-j2"], capture_output=True, text=True)
+    if res.returncode:
+        raise RuntimeError(f"libcsm build failed:\n{res.stdout[-4000:]}\n{res.stderr[-4000:]}")
     return build_dir
 
 

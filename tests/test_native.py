@@ -231,3 +231,119 @@ def test_installed_package_builds_c_and_cpp_programs(native, tmp_path):
     subprocess.run(["cc", str(SOURCE / "examples" / "table_eval.c"), "-o", str(exe), *flags], check=True)
     res = subprocess.run([str(exe), str(DATA / "tiny3.csm")], capture_output=True, text=True, env=env)
     assert res.returncode == 0 and "tiny, 2 joints" in res.stdout
+
+
+# ---- the native Zenoh client ------------------------------------------------------------------------------
+
+
+def ask(native, robot, endpoint, cases, checksum=None, timeout=60, memory=None):
+    """Run ``client_check`` on cases against a server: ``(returncode, first line, answers, stderr)``.
+
+    ``memory`` limits the client's address space [bytes].
+    """
+    import resource
+
+    text = "".join(case_text(kind, inputs) for kind, inputs in cases)
+    args = [str(native / "client_check"), robot, endpoint] + ([checksum] if checksum else [])
+    limit = (lambda: resource.setrlimit(resource.RLIMIT_AS, (memory, memory))) if memory else None
+    res = subprocess.run(args, input=text, capture_output=True, text=True, timeout=timeout, preexec_fn=limit)
+    if res.returncode:
+        return res.returncode, "", [], res.stderr
+    lines = res.stdout.splitlines()
+    head, lines = lines[0], lines[1:]
+    n = int(head.split()[1])
+    answers = []
+    for kind, inputs in cases:
+        count = 1 if lines[0] != "ok" else 1 + len(KINDS[kind][1])
+        answers.append(parse_outputs("\n".join(lines[:count]), kind, len(inputs[0]), n))
+        lines = lines[count:]
+    return 0, head, answers, res.stderr
+
+
+@pytest.fixture(scope="module")
+def served(puma_table):
+    from tests.conftest import ServerProcess
+
+    server = ServerProcess([puma_table, DATA / "tiny3.csm"]).wait_ready()
+    yield server
+    server.stop()
+
+
+def test_client_every_kind_has_the_table_bits_over_zenoh(native, served, puma_table):
+    for robot, path in (("puma560", puma_table), ("tiny", DATA / "tiny3.csm")):
+        table = open_table(path)
+        rng = np.random.default_rng(5)
+        cases = [(k, random_inputs(table, k, b, rng)) for k in KINDS for b in (1, 6)]
+        rc, head, answers, err = ask(native, robot, served.endpoint, cases)
+        assert rc == 0, err
+        assert head == f"connected {table.dof} {table.checksum}"
+        for (kind, inputs), got in zip(cases, answers, strict=True):
+            assert not isinstance(got, str), f"{robot} {kind}: {got}"
+            for g, w in zip(got, python_outputs(table, kind, inputs), strict=True):
+                assert g.tobytes() == np.ascontiguousarray(w).tobytes(), f"{robot} {kind} differs"
+
+
+def test_client_errors_are_named(native, served, puma_table):
+    table = open_table(DATA / "tiny3.csm")
+    bad_q = np.array([[0.0, table.domain[1][1] + 1.0]])
+    rc, _, answers, err = ask(native, "tiny", served.endpoint, [("gravity", [bad_q])])
+    assert rc == 0, err
+    assert answers[0].startswith("error CSM_ESERVER") and "outside table range" in answers[0]
+    # a pinned checksum that the server's table does not have
+    rc, _, _, err = ask(native, "tiny", served.endpoint, [], checksum="sha256:" + "0" * 64)
+    assert rc == 2 and "expected the pinned sha256:000" in err
+    rc, head, _, err = ask(native, "tiny", served.endpoint, [], checksum=table.checksum)
+    assert rc == 0 and table.checksum in head
+    # nobody serves this robot: a timeout that says what it waited for
+    rc, _, _, err = ask(native, "ghost", served.endpoint, [])
+    assert rc == 2 and "no csm server for csm/ghost/info reachable within 5 s" in err
+    rc, _, _, err = ask(native, "bad robot", served.endpoint, [])
+    assert rc == 2 and "not one key-expression chunk" in err
+
+
+def test_client_refuses_crafted_replies_without_reserving_their_counts(native, tmp_path):
+    """A fake server answers torque queries with crafted bytes; zenoh-ext's decoders would reserve count x 8
+    bytes first (1 GB for the first one). The client refuses each, within an address space of 1 GB."""
+    import json
+
+    import zenoh
+
+    from tests.conftest import free_port
+
+    port = free_port()
+    conf = zenoh.Config.from_json5(
+        json.dumps(
+            {
+                "mode": "peer",
+                "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+                "scouting": {"multicast": {"enabled": False}},
+            }
+        )
+    )
+    crafted = [
+        bytes([0x00, 0x80, 0x80, 0x80, 0x40]),  # no checksum, then a count of 2^27 doubles and no data
+        bytes([0x47]) + b"x" * 3,  # a checksum cut short
+        bytes([0x01, 0x63, 0xFF, 0xFF, 0xFF, 0xFF, 0x0F]),  # 2^32 - 1 doubles, none there
+        bytes([0x01, 0x63, 0x01]) + b"\0" * 8,  # one double where two are due
+        bytes([0x01, 0x63, 0x02]) + b"\0" * 17,  # two doubles and a byte too many
+    ]
+    answers = iter(crafted)
+
+    def reply(query):
+        with query:
+            if str(query.key_expr).endswith("/info"):
+                query.reply(query.key_expr, json.dumps({"dof": 2, "checksum": "c"}))
+            else:
+                query.reply(query.key_expr, next(answers))
+
+    with zenoh.open(conf) as session:
+        queryable = session.declare_queryable("csm/evil/**", reply)
+        q = np.zeros((1, 2))
+        endpoint = f"tcp/127.0.0.1:{port}"
+        cases = [("torque", [q, q, q])] * len(crafted)
+        rc, _, got, err = ask(native, "evil", endpoint, cases, memory=1 << 30)
+        queryable.undeclare()
+    assert rc == 0, err
+    for g in got:
+        assert isinstance(g, str) and g.startswith("error CSM_ESERVER"), g
+    assert "only 0 bytes follow" in got[0] and "expected 2" in got[3] and "unexpected bytes" in got[4]

@@ -91,6 +91,8 @@ int csm_table_rigid_accel(const csm_table *t, size_t batch, const double *q, con
                           double *qdd, char *err, size_t err_len);
 
 /* ---- Over Zenoh: the csm service --------------------------------------------------------------------------- */
+/* In libcsm_client (CMake: csm::client; pkg-config: add -lcsm_client). One csm_client is used by one thread at a
+ * time; open one per thread for concurrent queries. Outputs are written only after the whole reply is checked. */
 
 typedef struct csm_client csm_client;
 
@@ -112,6 +114,9 @@ const char *csm_client_checksum(const csm_client *c);
 
 int csm_client_torque(csm_client *c, size_t batch, const double *q, const double *qd, const double *qdd,
                       double *tau, char *err, size_t err_len);
+int csm_client_rigid_torque(csm_client *c, size_t batch, const double *q, const double *qd, const double *qdd,
+                            double *tau, char *err, size_t err_len);
+/* g, j or cc may be NULL. */
 int csm_client_terms(csm_client *c, size_t batch, const double *q, double *g, double *j, double *cc, char *err,
                      size_t err_len);
 int csm_client_inertia(csm_client *c, size_t batch, const double *q, double *j, char *err, size_t err_len);
@@ -121,6 +126,8 @@ int csm_client_coriolis(csm_client *c, size_t batch, const double *q, const doub
 int csm_client_friction(csm_client *c, size_t batch, const double *qd, double *f, char *err, size_t err_len);
 int csm_client_accel(csm_client *c, size_t batch, const double *q, const double *qd, const double *tau,
                      double *qdd, char *err, size_t err_len);
+int csm_client_rigid_accel(csm_client *c, size_t batch, const double *q, const double *qd, const double *tau,
+                           double *qdd, char *err, size_t err_len);
 
 #ifdef __cplusplus
 }

@@ -1,10 +1,11 @@
 // csm: CSM table dynamics for native controllers, C++17, header-only over the C API (csm.h).
 //
-// csm::Table evaluates a table file in process. Its calls are shaped like ros2_control's
-// inverse_dynamics_solver::InverseDynamicsSolver (getInertiaMatrix, getCoriolisVector, getGravityVector,
-// getFrictionVector, getTorques), so a ros2_control plugin is a thin adapter. Arguments are any contiguous
-// containers of double (std::vector, std::array, Eigen vectors, raw csm::view); with Eigen included before this
-// header, the value-returning calls return Eigen types. Errors throw csm::Error, which carries the C code.
+// csm::Table evaluates a table file in process; csm::Client asks the csm service over Zenoh. Both have the same
+// calls, shaped like ros2_control's inverse_dynamics_solver::InverseDynamicsSolver (getInertiaMatrix,
+// getCoriolisVector, getGravityVector, getFrictionVector, getTorques), so a ros2_control plugin is a thin adapter
+// and switching between the two is one type. Arguments are any contiguous containers of double (std::vector,
+// std::array, Eigen vectors, raw csm::view); with Eigen included before this header, the value-returning calls
+// return Eigen types. Errors throw csm::Error, which carries the C code.
 //
 // Units: [rad or m], [rad/s or m/s], [rad/s^2 or m/s^2], torques [N m or N], inertia [kg m^2].
 #ifndef CSM_HPP
@@ -228,6 +229,55 @@ private:
         void operator()(csm_table *t) const { csm_table_close(t); }
     };
     std::unique_ptr<csm_table, Close> t_;
+};
+
+/// The csm service over Zenoh (link csm::client). One Client is used by one thread at a time.
+class Client : public Solver<Client> {
+public:
+    /// Connect to the service of `robot`; endpoint: e.g. "tcp/10.0.0.2:7447" (empty: the configuration's);
+    /// zenoh_config: a Zenoh JSON5 file (empty: client mode, no multicast scouting); mode: "client" or "peer"
+    /// (empty: client, or the configuration's); checksum: the table every reply must come from (empty: any).
+    explicit Client(const std::string &robot, const std::string &endpoint = "", const std::string &zenoh_config = "",
+                    double timeout_s = 1.0, const std::string &mode = "", const std::string &checksum = "") {
+        char err[512];
+        auto opt = [](const std::string &s) { return s.empty() ? nullptr : s.c_str(); };
+        csm_client *c = csm_client_open_ex(robot.c_str(), opt(endpoint), opt(zenoh_config), opt(mode), opt(checksum),
+                                           timeout_s, err, sizeof err);
+        if (!c) throw Error(CSM_ECONNECT, err);
+        c_.reset(c);
+    }
+    std::size_t dof() const { return static_cast<std::size_t>(csm_client_dof(c_.get())); }
+    /// The served table's checksum, "sha256:<hex>".
+    std::string checksum() const { return csm_client_checksum(c_.get()); }
+    csm_client *get() const { return c_.get(); }
+
+    int c_torque(std::size_t b, const double *q, const double *qd, const double *qdd, double *tau, char *e, std::size_t l) {
+        return csm_client_torque(c_.get(), b, q, qd, qdd, tau, e, l);
+    }
+    int c_inertia(std::size_t b, const double *q, double *j, char *e, std::size_t l) {
+        return csm_client_inertia(c_.get(), b, q, j, e, l);
+    }
+    int c_gravity(std::size_t b, const double *q, double *g, char *e, std::size_t l) {
+        return csm_client_gravity(c_.get(), b, q, g, e, l);
+    }
+    int c_coriolis(std::size_t b, const double *q, const double *qd, double *h, char *e, std::size_t l) {
+        return csm_client_coriolis(c_.get(), b, q, qd, h, e, l);
+    }
+    int c_friction(std::size_t b, const double *qd, double *f, char *e, std::size_t l) {
+        return csm_client_friction(c_.get(), b, qd, f, e, l);
+    }
+    int c_accel(std::size_t b, const double *q, const double *qd, const double *tau, double *qdd, char *e, std::size_t l) {
+        return csm_client_accel(c_.get(), b, q, qd, tau, qdd, e, l);
+    }
+    int c_terms(std::size_t b, const double *q, double *g, double *j, double *c, char *e, std::size_t l) {
+        return csm_client_terms(c_.get(), b, q, g, j, c, e, l);
+    }
+
+private:
+    struct Close {
+        void operator()(csm_client *c) const { csm_client_close(c); }
+    };
+    std::unique_ptr<csm_client, Close> c_;
 };
 
 }  // namespace csm
