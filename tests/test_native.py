@@ -10,6 +10,7 @@ import os
 import struct
 import subprocess
 from hashlib import sha256
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -35,6 +36,8 @@ DATA = SOURCE.parents[1] / "tests" / "data"
 
 @pytest.fixture(scope="module")
 def native(tmp_path_factory):
+    if os.environ.get("CSM_NATIVE_BUILD"):  # one built already (under the sanitizers, say)
+        return Path(os.environ["CSM_NATIVE_BUILD"])
     return build(tmp_path_factory.mktemp("native-build"))
 
 

@@ -6,6 +6,15 @@
 
 #include "cases.h"
 
+#if defined(__SANITIZE_ADDRESS__)
+#define CSM_SANITIZED 1
+#elif defined(__has_feature)
+#if __has_feature(address_sanitizer)
+#define CSM_SANITIZED 1
+#endif
+#endif
+
+#ifndef CSM_SANITIZED
 /* Count allocations: every call of the allocator while `counting` is set. */
 extern void *__libc_malloc(size_t);
 extern void *__libc_calloc(size_t, size_t);
@@ -29,6 +38,7 @@ void *aligned_alloc(size_t a, size_t s) {
     if (atomic_load(&counting)) atomic_fetch_add(&allocations, 1);
     return __libc_memalign(a, s);
 }
+#endif
 
 static int failures;
 #define CHECK(cond, ...)                                  \
@@ -93,6 +103,10 @@ static void golden(const csm_table *t, const char *path) {
 }
 
 static void no_allocation(const csm_table *t) {
+#ifdef CSM_SANITIZED
+    (void)t; /* the sanitizer owns the allocator: counted in the plain build */
+    return;
+#else
     int n = csm_table_dof(t);
     char err[256];
     double *out[3];
@@ -113,6 +127,7 @@ static void no_allocation(const csm_table *t) {
     free(probe);
     CHECK(atomic_load(&allocations) == 1, "the allocation counter missed a malloc");
     for (int i = 0; i < 3; i++) free(out[i]);
+#endif
 }
 
 typedef struct {
