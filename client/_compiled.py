@@ -327,6 +327,28 @@ class Plan:
             self._raise(err, q)
         return tau
 
+    def accel(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray, rigid: bool) -> tuple | None:
+        """Forward dynamics of validated float64 batches ``(B, n)``, in one kernel call.
+
+        Returns:
+            ``(qdd, None)``, or ``(None, (code, state, stage))`` when the kernel refuses: code 5 with the stage
+            that overflowed (0 G + h + friction, 1 tau - G - h - friction, 2 qdd), 6 for a mass matrix that is
+            not positive definite, or a range code (raised here).
+        """
+        q = np.ascontiguousarray(q, dtype=np.float64)
+        qdd = np.empty(q.shape)
+        err = _kernel.accel(
+            self.header,
+            q,
+            np.ascontiguousarray(qd, dtype=np.float64),
+            np.ascontiguousarray(tau, dtype=np.float64),
+            qdd,
+            rigid,
+        )
+        if err is not None and err[0] in (1, 4):
+            self._raise(err, q)
+        return (qdd, None) if err is None else (None, err)
+
     def torque_rows(self, states: np.ndarray, rigid: bool) -> np.ndarray:
         """Joint torques for validated float64 states of shape ``(B, 3, n)``, rows ``[q, qd, qdd]``."""
         states = np.ascontiguousarray(states, dtype=np.float64)

@@ -119,6 +119,59 @@ fail0:
     return NULL;
 }
 
+/* accel(plan, q, qd, tau, qdd, rigid) -> None, or (code, bad_state, bad_axis): csm_accel_ws */
+static PyObject *py_accel(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError, "accel(plan, q, qd, tau, qdd, rigid)");
+        return NULL;
+    }
+    Py_buffer pl, q, qd, tau, qdd;
+    const int64_t *h = get_plan(args[0], &pl);
+    if (!h) return NULL;
+    if (get_f64(args[1], &q, "q") < 0) goto fail0;
+    if (get_f64(args[2], &qd, "qd") < 0) goto fail1;
+    if (get_f64(args[3], &tau, "tau") < 0) goto fail2;
+    if (get_f64(args[4], &qdd, "qdd") < 0) goto fail3;
+    int rigid = PyObject_IsTrue(args[5]);
+    int64_t n = h[0];
+    if (n <= 0 || qdd.readonly || q.len != qd.len || q.len != tau.len || q.len != qdd.len || (q.len / 8) % n) {
+        PyErr_SetString(PyExc_ValueError, "q, qd, tau, qdd must have the same size, a multiple of n");
+        goto fail4;
+    }
+    int64_t b = (int64_t)(q.len / 8) / n, bad_state = 0, bad_axis = 0;
+    size_t bytes = csm_work_bytes(n, h[1], (const int64_t *)h[3], h[9], h[10]);
+    void *work = malloc(bytes ? bytes : 8);
+    if (!work) {
+        PyErr_NoMemory();
+        goto fail4;
+    }
+    int rc;
+    Py_BEGIN_ALLOW_THREADS
+    rc = csm_accel_ws(b, n, q.buf, qd.buf, tau.buf, (const double *)h[8], h[1], (const double *)h[2],
+                      (const int64_t *)h[3], h[4], (const int64_t *)h[5], (const int64_t *)h[6], (const uint64_t *)h[7],
+                      h[9], h[10], (const double *)h[11], rigid, qdd.buf, &bad_state, &bad_axis, work);
+    Py_END_ALLOW_THREADS
+    free(work);
+    PyBuffer_Release(&qdd);
+    PyBuffer_Release(&tau);
+    PyBuffer_Release(&qd);
+    PyBuffer_Release(&q);
+    PyBuffer_Release(&pl);
+    return result(rc, bad_state, bad_axis);
+fail4:
+    PyBuffer_Release(&qdd);
+fail3:
+    PyBuffer_Release(&tau);
+fail2:
+    PyBuffer_Release(&qd);
+fail1:
+    PyBuffer_Release(&q);
+fail0:
+    PyBuffer_Release(&pl);
+    return NULL;
+}
+
 /* torque_rows(plan, states, tau, rigid) -> None, or (code, bad_state, bad_axis); states (B, 3, n) */
 static PyObject *py_torque_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
@@ -714,6 +767,7 @@ static PyMethodDef methods[] = {
      "torque_record(prefix, payload, reply, head, n, received_ns, replied_ns)"},
     {"reply_tau", (PyCFunction)(void (*)(void))py_reply_tau, METH_FASTCALL, "reply_tau(body, head, n)"},
     {"spd_solve", (PyCFunction)(void (*)(void))py_spd_solve, METH_FASTCALL, "spd_solve(a, x)"},
+    {"accel", (PyCFunction)(void (*)(void))py_accel, METH_FASTCALL, "accel(plan, q, qd, tau, qdd, rigid)"},
     {"torque_one", (PyCFunction)(void (*)(void))py_torque_one, METH_FASTCALL, "torque_one(plan, q, qd, qdd, rigid)"},
     {"torque_rows", (PyCFunction)(void (*)(void))py_torque_rows, METH_FASTCALL,
      "torque_rows(plan, states, tau, rigid)"},

@@ -340,7 +340,7 @@ static void scratch_init(scratch_t *sc, void *work, int64_t b, int64_t n, int64_
     p += sizeof(double) * (size_t)(BLOCK * width);
     *pairs = (double *)p;
     p += sizeof(double) * (size_t)tri;
-    *qb = (double *)p;
+    *qb = (double *)p; /* BLOCK n, then the 2 n^2 of a mass matrix and its factor (accel) */
 }
 
 size_t csm_work_bytes(int64_t n, int64_t n_axes, const int64_t *axi, int64_t max_corners, int64_t max_entries) {
@@ -350,7 +350,7 @@ size_t csm_work_bytes(int64_t n, int64_t n_axes, const int64_t *axi, int64_t max
     int64_t maxp = max_points(n_axes, points), na = n_axes > 0 ? n_axes : 1;
     int64_t tri = n * (n + 1) / 2, width = n + tri + n * tri;
     int64_t words = 2 * BLOCK * max_corners + BLOCK * max_entries + 2 * BLOCK * na * maxp + BLOCK * na +
-                    BLOCK * width + tri + BLOCK * n;
+                    BLOCK * width + tri + BLOCK * n + 2 * n * n;
     return sizeof(double) * (size_t)words;
 }
 
@@ -465,6 +465,73 @@ int csm_torque_ws(int64_t b, int64_t n, int64_t stride, const double *q, const d
         }
     }
     return rc;
+}
+
+/* Forward dynamics of B states: one evaluation of every group gives G, J and C; then rest = tau - (G + h
+ * [+ friction]) and J (minus the rotor inertia when rigid) solved by Cholesky. Code 5 sets *bad_axis to the
+ * stage that overflowed: 0 G + h + friction, 1 tau - G - h - friction, 2 qdd. */
+int csm_accel_ws(int64_t b, int64_t n, const double *q, const double *qd, const double *tau, const double *domain,
+                 int64_t n_axes, const double *axd, const int64_t *axi, int64_t n_groups, const int64_t *gi,
+                 const int64_t *gstart, const uint64_t *groups, int64_t max_corners, int64_t max_entries,
+                 const double *drives, int64_t rigid, double *qdd, int64_t *bad_state, int64_t *bad_axis,
+                 void *work) {
+    if (n_axes > MAX_AXES) return 3;
+    int64_t tri = n * (n + 1) / 2, width = n + tri + n * tri;
+    int64_t points[MAX_AXES];
+    for (int64_t a = 0; a < n_axes; a++) points[a] = axi[a * 5 + 2];
+    scratch_t sc;
+    double *pk, *pairs, *qb;
+    scratch_init(&sc, work, b, n, n_axes, points, max_corners, max_entries, &pk, &pairs, &qb);
+    double *jm = qb + BLOCK * n, *chol = jm + n * n;
+    const double *arm = drives, *visc = drives + n, *cpos = drives + 2 * n, *cneg = drives + 3 * n;
+    for (int64_t s0 = 0; s0 < b; s0 += BLOCK) {
+        int64_t m = b - s0 < BLOCK ? b - s0 : BLOCK;
+        int rc = eval_block(m, n, q + s0 * n, domain, n_axes, axd, axi, n_groups, gi, gstart, groups, points,
+                            max_corners, max_entries, pk, width, &sc, bad_state, bad_axis);
+        if (rc) {
+            *bad_state += s0;
+            return rc;
+        }
+        for (int64_t r = 0; r < m; r++) {
+            int64_t s = s0 + r;
+            const double *qds = qd + s * n, *taus = tau + s * n, *pr = pk + r * width;
+            double *out = qdd + s * n;
+            int64_t p = 0;
+            for (int64_t i = 0; i < n; i++)
+                for (int64_t j = i; j < n; j++, p++) pairs[p] = qds[i] * qds[j] * (i == j ? 1.0 : 2.0);
+            const double *cp = pr + n + tri;
+            for (int64_t i = 0; i < n; i++) {
+                double acc = 0.0, v = qds[i];
+                const double *ci = cp + i * tri;
+                for (int64_t k = 0; k < tri; k++) acc += ci[k] * pairs[k];
+                double known = pr[i] + acc; /* G + h */
+                if (!rigid) known += visc[i] * v + (v > 0 ? cpos[i] : (v < 0 ? cneg[i] : 0.0));
+                out[i] = taus[i] - known;
+                if (!isfinite(known) || !isfinite(out[i])) {
+                    *bad_state = s;
+                    *bad_axis = isfinite(known) ? 1 : 0;
+                    return 5;
+                }
+            }
+            p = 0;
+            const double *jp = pr + n;
+            for (int64_t i = 0; i < n; i++)
+                for (int64_t j = i; j < n; j++, p++) jm[i * n + j] = jm[j * n + i] = jp[p];
+            if (rigid)
+                for (int64_t i = 0; i < n; i++) jm[i * n + i] -= arm[i];
+            if (csm_spd_solve(n, jm, out, chol)) {
+                *bad_state = s;
+                return 6;
+            }
+            for (int64_t i = 0; i < n; i++)
+                if (!isfinite(out[i])) {
+                    *bad_state = s;
+                    *bad_axis = 2;
+                    return 5;
+                }
+        }
+    }
+    return 0;
 }
 
 int csm_torque(int64_t b, int64_t n, int64_t stride, const double *q, const double *qd, const double *qdd,

@@ -48,6 +48,16 @@ int csm_torque_ws(int64_t b, int64_t n, int64_t stride, const double *q, const d
                   int64_t max_entries, const double *drives, int64_t rigid, double *tau, int64_t *bad_state,
                   int64_t *bad_axis, void *work);
 
+/* Forward dynamics qdd (B, n) = J^-1 (tau - G - h [- friction]) from one evaluation of every group, J minus the
+ * rotor inertia when rigid, solved by Cholesky. Returns 0; 1, 4 as csm_torque; 5 with *bad_axis the stage that
+ * overflowed (0 G + h + friction, 1 tau - G - h - friction, 2 qdd); 6 for a mass matrix that is not positive
+ * definite. Never allocates. */
+int csm_accel_ws(int64_t b, int64_t n, const double *q, const double *qd, const double *tau, const double *domain,
+                 int64_t n_axes, const double *axd, const int64_t *axi, int64_t n_groups, const int64_t *gi,
+                 const int64_t *gstart, const uint64_t *groups, int64_t max_corners, int64_t max_entries,
+                 const double *drives, int64_t rigid, double *qdd, int64_t *bad_state, int64_t *bad_axis,
+                 void *work);
+
 /* Solve A x = b for one symmetric positive-definite n x n matrix A (row-major, lower triangle read) by
  * Cholesky; work holds n*n doubles; x holds b on entry and the solution on return. Returns 0 or 6. */
 int csm_spd_solve(int64_t n, const double *a, double *x, double *work);

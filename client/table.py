@@ -735,23 +735,21 @@ class Table:
         return qdd[0] if single else qdd
 
     def _accel_compiled(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray, rigid: bool) -> np.ndarray:
-        """:meth:`accel` of validated batches, in C: one torque evaluation, J's groups, a Cholesky solve."""
-        # With qdd = 0 the torque is G + h (+ friction): what tau must overcome, in one kernel call.
-        try:
-            rest = self._plan.torque(q, qd, np.zeros_like(q), rigid)
-        except ResultError as e:
-            raise ResultError(str(e).replace("tau is not finite", "G + h + friction is not finite")) from None
-        with np.errstate(over="ignore", invalid="ignore"):
-            rest = tau - rest
-        _check_finite("tau - G - h - friction", rest)
-        j = self._only("J")._inertia(q)
-        if rigid:
-            j = j - np.diag(self.drives.armature)
-        bad = _compiled.spd_solve(j, rest)  # rest becomes qdd
-        if bad is not None:
-            _not_positive_definite(j, bad)
-        _check_finite("qdd", rest)
-        return rest
+        """:meth:`accel` of validated batches, in one kernel call: every group once, then a Cholesky solve."""
+        qdd, err = self._plan.accel(q, qd, tau, rigid)
+        if err is None:
+            return qdd
+        code, state, stage = err
+        if code == 6:
+            j = self._only("J")._inertia(q[state : state + 1])
+            if rigid:
+                j = j - np.diag(self.drives.armature)
+            _not_positive_definite(j, 0, state)
+        what = ("G + h + friction", "tau - G - h - friction", "qdd")[stage]
+        raise ResultError(
+            f"state {state}: {what} is not finite (float64 overflow); its velocities or accelerations are too "
+            "large for this robot"
+        )
 
     def torque_rows(self, states: np.ndarray, *, rigid: bool = False) -> np.ndarray:
         """Inverse dynamics of states laid out as on the wire.
@@ -1068,14 +1066,17 @@ def _domains(meta: dict, joints: tuple[Joint, ...], groups) -> tuple[tuple[float
     return tuple(out)
 
 
-def _not_positive_definite(j: np.ndarray, bad: int | None):
-    """Raise the error of a state whose mass matrix has no Cholesky factor (the first such, if not given)."""
+def _not_positive_definite(j: np.ndarray, bad: int | None, state: int | None = None):
+    """Raise the error of a state whose mass matrix has no Cholesky factor (the first such, if not given).
+
+    ``state`` is the state's index in the caller's batch, when ``j`` holds only some of its states.
+    """
     with np.errstate(invalid="ignore"):
         smallest = np.linalg.eigvalsh(j)[:, 0] if np.isfinite(j).all() else np.full(len(j), np.nan)
     if bad is None:
         bad = int(np.flatnonzero(~(smallest > 0))[0])
     raise InputError(
-        f"state {bad}: the mass matrix is not positive definite (smallest eigenvalue "
+        f"state {bad if state is None else state}: the mass matrix is not positive definite (smallest eigenvalue "
         f"{smallest[bad]:.3g}); no acceleration exists there (a massless link?)"
     )
 

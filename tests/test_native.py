@@ -30,7 +30,11 @@ from tests.native import (
     random_inputs,
 )
 
-pytestmark = pytest.mark.skipif(not cmake_available(), reason="needs cmake and a C/C++ compiler")
+pytestmark = [
+    pytest.mark.skipif(not cmake_available(), reason="needs cmake and a C/C++ compiler"),
+    # the first test builds libcsm, and the Zenoh client's first cargo build takes 6 to 7 minutes
+    pytest.mark.timeout(1500),
+]
 DATA = SOURCE.parents[1] / "tests" / "data"
 
 

@@ -78,69 +78,69 @@ template <class Derived>
 class Solver {
 public:
     /// J(q) with the rotor inertia [kg m^2].
-    Matrix getInertiaMatrix(view q) {
+    Matrix getInertiaMatrix(view q) const {
         Matrix j = make_matrix(self().dof());
         inertia(q, out_view(j.data(), static_cast<std::size_t>(j.size())));
         return j;
     }
     /// h = [qd^T C_i(q) qd]_i, the Coriolis and centrifugal torque [N m].
-    Vector getCoriolisVector(view q, view qd) {
+    Vector getCoriolisVector(view q, view qd) const {
         Vector h = make_vector(self().dof());
         coriolis(q, qd, out_view(h.data(), static_cast<std::size_t>(h.size())));
         return h;
     }
     /// G(q) [N m].
-    Vector getGravityVector(view q) {
+    Vector getGravityVector(view q) const {
         Vector g = make_vector(self().dof());
         gravity(q, out_view(g.data(), static_cast<std::size_t>(g.size())));
         return g;
     }
     /// The drives' friction at qd [N m].
-    Vector getFrictionVector(view qd) {
+    Vector getFrictionVector(view qd) const {
         Vector f = make_vector(self().dof());
         friction(qd, out_view(f.data(), static_cast<std::size_t>(f.size())));
         return f;
     }
     /// Inverse dynamics: G + J qdd + h + friction [N m].
-    Vector getTorques(view q, view qd, view qdd) {
+    Vector getTorques(view q, view qd, view qdd) const {
         Vector tau = make_vector(self().dof());
         torque(q, qd, qdd, out_view(tau.data(), static_cast<std::size_t>(tau.size())));
         return tau;
     }
 
     // Batches (B states, row-major, B inferred from the sizes) and results written in place: no allocation.
-    void torque(view q, view qd, view qdd, out_view tau) {
+    void torque(view q, view qd, view qdd, out_view tau) const {
         char err[512];
         std::size_t b = batch(q, {qd, qdd}, tau, 1);
         detail::check(self().c_torque(b, q.data, qd.data, qdd.data, tau.data, err, sizeof err), err);
     }
-    void inertia(view q, out_view j) {
+    void inertia(view q, out_view j) const {
         char err[512];
         std::size_t b = batch(q, {}, j, self().dof());
         detail::check(self().c_inertia(b, q.data, j.data, err, sizeof err), err);
     }
-    void gravity(view q, out_view g) {
+    void gravity(view q, out_view g) const {
         char err[512];
         std::size_t b = batch(q, {}, g, 1);
         detail::check(self().c_gravity(b, q.data, g.data, err, sizeof err), err);
     }
-    void coriolis(view q, view qd, out_view h) {
+    void coriolis(view q, view qd, out_view h) const {
         char err[512];
         std::size_t b = batch(q, {qd}, h, 1);
         detail::check(self().c_coriolis(b, q.data, qd.data, h.data, err, sizeof err), err);
     }
-    void friction(view qd, out_view f) {
+    void friction(view qd, out_view f) const {
         char err[512];
         std::size_t b = batch(qd, {}, f, 1);
         detail::check(self().c_friction(b, qd.data, f.data, err, sizeof err), err);
     }
-    void accel(view q, view qd, view tau, out_view qdd) {
+    void accel(view q, view qd, view tau, out_view qdd) const {
         char err[512];
         std::size_t b = batch(q, {qd, tau}, qdd, 1);
         detail::check(self().c_accel(b, q.data, qd.data, tau.data, qdd.data, err, sizeof err), err);
     }
     /// G (B n), J (B n n) and C (B n n n).
-    void terms(view q, out_view g, out_view j, out_view c) {
+    void terms(view q, out_view g, out_view j, out_view c) const {
         char err[512];
         std::size_t n = self().dof(), b = batch(q, {}, g, 1);
         if (j.size != b * n * n || c.size != b * n * n * n)
@@ -148,16 +148,16 @@ public:
         detail::check(self().c_terms(b, q.data, g.data, j.data, c.data, err, sizeof err), err);
     }
     /// Forward dynamics of one state.
-    Vector getAccelerations(view q, view qd, view tau) {
+    Vector getAccelerations(view q, view qd, view tau) const {
         Vector qdd = make_vector(self().dof());
         accel(q, qd, tau, out_view(qdd.data(), static_cast<std::size_t>(qdd.size())));
         return qdd;
     }
 
 private:
-    Derived &self() { return static_cast<Derived &>(*this); }
+    const Derived &self() const { return static_cast<const Derived &>(*this); }
     // The batch size of inputs of B n doubles each and an output of B n * per doubles, or throw.
-    std::size_t batch(view first, std::initializer_list<view> more, out_view out, std::size_t per) {
+    std::size_t batch(view first, std::initializer_list<view> more, out_view out, std::size_t per) const {
         std::size_t n = self().dof();
         if (n == 0 || first.size % n || first.size == 0)
             throw Error(CSM_EINVAL, "an input of " + std::to_string(first.size) + " doubles, expected B x " +
@@ -202,25 +202,25 @@ public:
     const csm_table *get() const { return t_.get(); }
 
     // The C calls Solver uses.
-    int c_torque(std::size_t b, const double *q, const double *qd, const double *qdd, double *tau, char *e, std::size_t l) {
+    int c_torque(std::size_t b, const double *q, const double *qd, const double *qdd, double *tau, char *e, std::size_t l) const {
         return csm_table_torque(t_.get(), b, q, qd, qdd, tau, e, l);
     }
-    int c_inertia(std::size_t b, const double *q, double *j, char *e, std::size_t l) {
+    int c_inertia(std::size_t b, const double *q, double *j, char *e, std::size_t l) const {
         return csm_table_inertia(t_.get(), b, q, j, e, l);
     }
-    int c_gravity(std::size_t b, const double *q, double *g, char *e, std::size_t l) {
+    int c_gravity(std::size_t b, const double *q, double *g, char *e, std::size_t l) const {
         return csm_table_gravity(t_.get(), b, q, g, e, l);
     }
-    int c_coriolis(std::size_t b, const double *q, const double *qd, double *h, char *e, std::size_t l) {
+    int c_coriolis(std::size_t b, const double *q, const double *qd, double *h, char *e, std::size_t l) const {
         return csm_table_coriolis(t_.get(), b, q, qd, h, e, l);
     }
-    int c_friction(std::size_t b, const double *qd, double *f, char *e, std::size_t l) {
+    int c_friction(std::size_t b, const double *qd, double *f, char *e, std::size_t l) const {
         return csm_table_friction(t_.get(), b, qd, f, e, l);
     }
-    int c_accel(std::size_t b, const double *q, const double *qd, const double *tau, double *qdd, char *e, std::size_t l) {
+    int c_accel(std::size_t b, const double *q, const double *qd, const double *tau, double *qdd, char *e, std::size_t l) const {
         return csm_table_accel(t_.get(), b, q, qd, tau, qdd, e, l);
     }
-    int c_terms(std::size_t b, const double *q, double *g, double *j, double *c, char *e, std::size_t l) {
+    int c_terms(std::size_t b, const double *q, double *g, double *j, double *c, char *e, std::size_t l) const {
         return csm_table_terms(t_.get(), b, q, g, j, c, e, l);
     }
 
@@ -251,25 +251,25 @@ public:
     std::string checksum() const { return csm_client_checksum(c_.get()); }
     csm_client *get() const { return c_.get(); }
 
-    int c_torque(std::size_t b, const double *q, const double *qd, const double *qdd, double *tau, char *e, std::size_t l) {
+    int c_torque(std::size_t b, const double *q, const double *qd, const double *qdd, double *tau, char *e, std::size_t l) const {
         return csm_client_torque(c_.get(), b, q, qd, qdd, tau, e, l);
     }
-    int c_inertia(std::size_t b, const double *q, double *j, char *e, std::size_t l) {
+    int c_inertia(std::size_t b, const double *q, double *j, char *e, std::size_t l) const {
         return csm_client_inertia(c_.get(), b, q, j, e, l);
     }
-    int c_gravity(std::size_t b, const double *q, double *g, char *e, std::size_t l) {
+    int c_gravity(std::size_t b, const double *q, double *g, char *e, std::size_t l) const {
         return csm_client_gravity(c_.get(), b, q, g, e, l);
     }
-    int c_coriolis(std::size_t b, const double *q, const double *qd, double *h, char *e, std::size_t l) {
+    int c_coriolis(std::size_t b, const double *q, const double *qd, double *h, char *e, std::size_t l) const {
         return csm_client_coriolis(c_.get(), b, q, qd, h, e, l);
     }
-    int c_friction(std::size_t b, const double *qd, double *f, char *e, std::size_t l) {
+    int c_friction(std::size_t b, const double *qd, double *f, char *e, std::size_t l) const {
         return csm_client_friction(c_.get(), b, qd, f, e, l);
     }
-    int c_accel(std::size_t b, const double *q, const double *qd, const double *tau, double *qdd, char *e, std::size_t l) {
+    int c_accel(std::size_t b, const double *q, const double *qd, const double *tau, double *qdd, char *e, std::size_t l) const {
         return csm_client_accel(c_.get(), b, q, qd, tau, qdd, e, l);
     }
-    int c_terms(std::size_t b, const double *q, double *g, double *j, double *c, char *e, std::size_t l) {
+    int c_terms(std::size_t b, const double *q, double *g, double *j, double *c, char *e, std::size_t l) const {
         return csm_client_terms(c_.get(), b, q, g, j, c, e, l);
     }
 

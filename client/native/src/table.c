@@ -99,8 +99,8 @@ static int subplan_build(subplan *s, const csm_plan *p, int64_t quantity) {
     return 0;
 }
 
-/* Per-call buffers beyond the kernel's scratch [doubles]: a packed block, J and its Cholesky factor, a state. */
-static size_t work_extra(int64_t n, int64_t width) { return (size_t)(CSM_BLOCK * width + 2 * n * n + 3 * n); }
+/* Per-call buffers beyond the kernel's scratch [doubles]: a packed block (terms), zero accelerations (coriolis). */
+static size_t work_extra(int64_t n, int64_t width) { return (size_t)(CSM_BLOCK * width + CSM_BLOCK * n); }
 
 void csm_table_close(csm_table *t) {
     if (!t) return;
@@ -487,51 +487,17 @@ static int accel_call(const csm_table *t, size_t batch, const double *q, const d
     if (batch == 0) return CSM_OK;
     lease l;
     if (acquire(t, &l)) return fail(CSM_ENOMEM, err, err_len, "out of memory for a workspace");
-    int64_t n = t->n, bs = 0, ba = 0;
-    double *pk = extra(t, &l), *j = pk + CSM_BLOCK * t->width, *chol = j + n * n, *zero = chol + n * n;
-    memset(zero, 0, sizeof(double) * (size_t)n);
-    const char *what = "G + h + friction";
-    for (size_t s = 0; s < batch && rc == 0; s++) {
-        const double *qs = q + s * (size_t)n, *qds = qd + s * (size_t)n;
-        double *out = qdd + s * (size_t)n;
-        /* with qdd = 0 the torque is G + h (+ friction): what tau must overcome */
-        rc = torque_of(t, ALL, 1, qs, qds, zero, rigid, out, l.mem, &bs, &ba);
-        if (rc) {
-            bs = (int64_t)s;
-            break;
-        }
-        for (int64_t i = 0; i < n; i++) {
-            out[i] = tau[s * (size_t)n + (size_t)i] - out[i];
-            if (!isfinite(out[i])) {
-                rc = 5;
-                what = "tau - G - h - friction";
-                bs = (int64_t)s;
-            }
-        }
-        if (rc) break;
-        rc = packed_of(t, ONLY_J, 1, qs, pk, l.mem, &bs, &ba);
-        if (rc) {
-            bs = (int64_t)s;
-            what = "a model term";
-            break;
-        }
-        unpack_j(t, pk + n, j);
-        if (rigid)
-            for (int64_t i = 0; i < n; i++) j[i * n + i] -= t->plan.drives[i];
-        rc = csm_spd_solve(n, j, out, chol);
-        if (rc) {
-            bs = (int64_t)s;
-            break;
-        }
-        for (int64_t i = 0; i < n && rc == 0; i++)
-            if (!isfinite(out[i])) {
-                rc = 5;
-                what = "qdd";
-                bs = (int64_t)s;
-            }
-    }
+    const csm_plan *p = &t->plan;
+    const subplan *s = &t->sub[ALL];
+    int64_t bs = 0, ba = 0;
+    rc = csm_accel_ws((int64_t)batch, t->n, q, qd, tau, p->domain, p->n_axes, p->axd, p->axi, s->n_groups, s->gi,
+                      s->gstart, s->groups, t->max_corners, t->max_entries, p->drives, rigid, qdd, &bs, &ba, l.mem);
     release(t, &l);
-    return rc ? kernel_error(t, rc, batch, bs, ba, q, what, err, err_len) : CSM_OK;
+    if (rc == 5) {
+        static const char *what[3] = {"G + h + friction", "tau - G - h - friction", "qdd"};
+        return kernel_error(t, rc, batch, bs, 0, q, what[ba >= 0 && ba < 3 ? ba : 0], err, err_len);
+    }
+    return rc ? kernel_error(t, rc, batch, bs, ba, q, "qdd", err, err_len) : CSM_OK;
 }
 
 int csm_table_accel(const csm_table *t, size_t batch, const double *q, const double *qd, const double *tau,
