@@ -71,9 +71,8 @@ def main(argv: list[str] | None = None) -> int:
         ).stdout
         rows = [json.loads(line) for line in out.splitlines()]
         results[name] = rows
-    print(
-        "| robot | csm call | vs Pinocchio C++ | one state | ratio | batch of 1000, per state | ratio | target |"
-    )
+    head = "| robot | csm call | vs Pinocchio C++ | one state | ratio | batch of 1000, per state | ratio |"
+    print(head + " target |")
     print("|---|---|---|---|---|---|---|---|")
     for name, rows in results.items():
         for r in rows:
@@ -85,13 +84,13 @@ def main(argv: list[str] | None = None) -> int:
             bar = f"<= {target[0]:g} / <= {target[1]:g}" if target else ""
             print(
                 f"| {name} | {mine} | {theirs} | {r['csm_one_ns']:.0f} ns vs {r['pin_one_ns']:.0f} ns | "
-                f"{one:.2f} | {r['csm_batch_ns']:.0f} ns vs {r['pin_batch_ns']:.0f} ns | {batch:.2f} | {bar} |"
+                f"{one:.2f} | {r['csm_batch_ns']:.0f} ns vs {r['pin_batch_ns']:.0f} ns | {batch:.2f} | "
+                f"{bar} |"
             )
         worst = max(r["max_abs_diff"] for r in rows if "measure" in r)
         coefficients = next(r["coefficients"] for r in rows if "coefficients" in r)
-        print(
-            f"|   | {coefficients:,} coefficients; largest difference from Pinocchio {worst:.1e} | | | | | | |"
-        )
+        note = f"{coefficients:,} coefficients; largest difference from Pinocchio {worst:.1e}"
+        print(f"|   | {note} | | | | | | |")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1) + "\n")
     return 0

@@ -331,9 +331,9 @@ class Plan:
         """Forward dynamics of validated float64 batches ``(B, n)``, in one kernel call.
 
         Returns:
-            ``(qdd, None)``, or ``(None, (code, state, stage))`` when the kernel refuses: code 5 with the stage
-            that overflowed (0 G + h + friction, 1 tau - G - h - friction, 2 qdd), 6 for a mass matrix that is
-            not positive definite, or a range code (raised here).
+            ``(qdd, None)``, or ``(None, (code, state, stage))`` when the kernel refuses: code 5 with the
+            stage that overflowed (0 G + h + friction, 1 tau - G - h - friction, 2 qdd), or 6 for a mass
+            matrix that is not positive definite. A range error is raised here.
         """
         q = np.ascontiguousarray(q, dtype=np.float64)
         qdd = np.empty(q.shape)

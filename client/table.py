@@ -747,8 +747,8 @@ class Table:
             _not_positive_definite(j, 0, state)
         what = ("G + h + friction", "tau - G - h - friction", "qdd")[stage]
         raise ResultError(
-            f"state {state}: {what} is not finite (float64 overflow); its velocities or accelerations are too "
-            "large for this robot"
+            f"state {state}: {what} is not finite (float64 overflow); its velocities or accelerations are "
+            "too large for this robot"
         )
 
     def torque_rows(self, states: np.ndarray, *, rigid: bool = False) -> np.ndarray:
@@ -1075,8 +1075,9 @@ def _not_positive_definite(j: np.ndarray, bad: int | None, state: int | None = N
         smallest = np.linalg.eigvalsh(j)[:, 0] if np.isfinite(j).all() else np.full(len(j), np.nan)
     if bad is None:
         bad = int(np.flatnonzero(~(smallest > 0))[0])
+    where = bad if state is None else state
     raise InputError(
-        f"state {bad if state is None else state}: the mass matrix is not positive definite (smallest eigenvalue "
+        f"state {where}: the mass matrix is not positive definite (smallest eigenvalue "
         f"{smallest[bad]:.3g}); no acceleration exists there (a massless link?)"
     )
 
