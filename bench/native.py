@@ -2,7 +2,9 @@
 
 The PUMA 560 and the xArm7 (7-DOF, from example-robot-data), exact tables. One C++ program (bench/native)
 times libcsm's torque, inertia and accel against Pinocchio's rnea, crba and aba, header-only at -O3 with the
-pin wheel's flags, on the same 1000 random states: one state at a time, and a batch of 1000. It needs
+pin wheel's flags, on the same 1000 random states: one state at a time, and a batch of 1000. With
+``--zenoh S``, also round trips at 1 kHz: the native client to a csm server and to a native echo, and the
+Python client to the server, in the same run. It needs
 CMake, a C++ compiler, and Eigen and the URDF headers from PyPI: `pip install cmeel-eigen==3.4.1
 cmeel-urdfdom-headers==3.0.0` (the `native-bench` extra).
 """
@@ -11,14 +13,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
-from .run import PUMA, ROOT, _seven_dof
+from .run import PUMA, ROOT, _port, _server, _seven_dof
 
-TARGETS = {  # the issue's bar, csm / Pinocchio: (one state, batch)
+TARGETS = {  # what csm / Pinocchio should be at most, by dof: (one state, batch of 1000)
     6: (1.0, 0.5),
     7: (25.0, 10.0),
 }
@@ -33,11 +38,100 @@ def _prefix() -> Path:
     return prefix
 
 
+_RTT = re.compile(r"round trip p50 (\d+) us, p99 (\d+) us")
+
+
+def _loop(client_loop: Path, robot: str, endpoint: str, seconds: float) -> dict:
+    out = subprocess.run(
+        [str(client_loop), robot, endpoint, str(seconds)], check=True, capture_output=True, text=True
+    ).stdout
+    m = _RTT.search(out)
+    return {"p50_us": float(m.group(1)), "p99_us": float(m.group(2))}
+
+
+def over_zenoh(work: Path, table: Path, seconds: float) -> dict:
+    """Round trips at 1 kHz, one PUMA state: the native client to the csm server and to a native echo with
+    the same reply size, and the Python client to the csm server, in one run."""
+    import numpy as np
+
+    from client import Client
+    from tests.native import build
+
+    native = work / "client-build"
+    if not (native / "client_loop").exists():
+        build(native)
+    cargo_dir = os.environ.get("CSM_CARGO_DIR") or str(native / "cargo")
+    subprocess.run(
+        [
+            "cargo",
+            "build",
+            "--release",
+            "--locked",
+            "--example",
+            "echo",
+            "--manifest-path",
+            str(ROOT / "client" / "native" / "rust" / "Cargo.toml"),
+        ],
+        check=True,
+        capture_output=True,
+        env={**os.environ, "CARGO_TARGET_DIR": cargo_dir},
+    )
+    res = {}
+    proc, ep = _server(table)
+    try:
+        res["native client, csm server"] = _loop(native / "client_loop", "puma560", ep, seconds)
+        with Client("puma560", ep, multicast_scouting=False, timeout=5) as c:
+            q = np.zeros(6)
+            lat, next_t = [], time.perf_counter()
+            while len(lat) < seconds * 1000:
+                t0 = time.perf_counter()
+                c.torque(q, q, q)
+                lat.append(time.perf_counter() - t0)
+                next_t += 1e-3
+                time.sleep(max(0.0, next_t - time.perf_counter()))
+        a = np.array(lat) * 1e6
+        res["Python client, csm server"] = {
+            "p50_us": float(np.median(a)),
+            "p99_us": float(np.percentile(a, 99)),
+        }
+    finally:
+        proc.stop()
+    echo_ep = f"tcp/127.0.0.1:{_port()}"
+    echo = subprocess.Popen(
+        [str(Path(cargo_dir) / "release" / "examples" / "echo"), echo_ep, "echo", "6"],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        echo.stdout.readline()  # ready
+        res["native client, native echo"] = _loop(native / "client_loop", "echo", echo_ep, seconds)
+    finally:
+        echo.stdin.close()
+        echo.wait(10)
+    share = res["native client, csm server"]["p50_us"] - res["native client, native echo"]["p50_us"]
+    print()
+    print("| over Zenoh, loopback, 1 kHz, one PUMA state | p50 | p99 |")
+    print("|---|---|---|")
+    for k, v in res.items():
+        print(f"| {k} | {v['p50_us']:.0f} us | {v['p99_us']:.0f} us |")
+    print(f"|   | the server's own share (p50, csm server minus echo): {share:.0f} us | |")
+    res["server_share_p50_us"] = share
+    return res
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.native", description=__doc__.splitlines()[0])
     p.add_argument("--rounds", type=int, default=7, help="timing rounds; the median is reported")
     p.add_argument("--json", type=Path, help="write the results as JSON")
     p.add_argument("--work", type=Path, help="keep the build and tables here")
+    p.add_argument(
+        "--zenoh",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="also round trips over Zenoh for this long each (builds the native client)",
+    )
     args = p.parse_args(argv)
     from tablegen import build_table, load_urdf
 
@@ -61,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, urdf in robots.items():
         table = work / f"{name}.csm"
         if not table.exists():
-            robot = load_urdf(urdf, allow_nonphysical=True, drives=None)  # the rigid body, as rnea has it
+            robot = load_urdf(urdf, allow_nonphysical=True, drives=None)  # timed rigid: no friction either
             build_table(robot, table, verify_samples=50, verify_payloads=0)
         out = subprocess.run(
             [str(build / "bench_native"), str(table), str(urdf), str(args.rounds)],
@@ -91,6 +185,8 @@ def main(argv: list[str] | None = None) -> int:
         coefficients = next(r["coefficients"] for r in rows if "coefficients" in r)
         note = f"{coefficients:,} coefficients; largest difference from Pinocchio {worst:.1e}"
         print(f"|   | {note} | | | | | | |")
+    if args.zenoh > 0:
+        results["zenoh"] = over_zenoh(work, work / "puma560.csm", args.zenoh)
     if args.json:
         args.json.write_text(json.dumps(results, indent=1) + "\n")
     return 0

@@ -1,4 +1,5 @@
-// libcsm and Pinocchio's C++ algorithms, side by side in one process, on the same states.
+// libcsm and Pinocchio's C++ algorithms, side by side in one process, on the same states. csm evaluates the
+// rigid body (no rotor inertia, no friction), as rnea, crba and aba do.
 // Usage: bench_native TABLE URDF ROUNDS. Prints one JSON object per measure: ns per state for one state at a
 // time and for a batch of 1000, csm against its Pinocchio counterpart, and the largest disagreement.
 #include <algorithm>
@@ -62,7 +63,7 @@ int main(int argc, char **argv) {
     auto qv = [&](const std::vector<double> &x, int s) { return V(x.data() + s * n, n); };
     // agreement first: the same robot, to round-off
     double worst = 0;
-    csm_table_torque(t, B, q.data(), qd.data(), qdd.data(), tau.data(), err, sizeof err);
+    csm_table_rigid_torque(t, B, q.data(), qd.data(), qdd.data(), tau.data(), err, sizeof err);
     for (int s = 0; s < B; s++) {
         const Eigen::VectorXd &r = pinocchio::rnea(model, data, qv(q, s), qv(qd, s), qv(qdd, s));
         for (int j = 0; j < n; j++) worst = std::max(worst, std::abs(r[j] - tau[s * n + j]));
@@ -76,14 +77,14 @@ int main(int argc, char **argv) {
     };
     double c1 = best_ns(rounds, calls, [&](int i) {
         int s = i % B;
-        csm_table_torque(t, 1, &q[s * n], &qd[s * n], &qdd[s * n], &out[0], err, sizeof err);
+        csm_table_rigid_torque(t, 1, &q[s * n], &qd[s * n], &qdd[s * n], &out[0], err, sizeof err);
         sink = sink + out[0];
     });
     double p1 = best_ns(rounds, calls, [&](int i) {
         int s = i % B;
         sink = sink + pinocchio::rnea(model, data, qv(q, s), qv(qd, s), qv(qdd, s))[0];
     });
-    double cb = best_ns(rounds, 20, [&](int) { csm_table_torque(t, B, q.data(), qd.data(), qdd.data(), tau.data(), err, sizeof err); }) / B;
+    double cb = best_ns(rounds, 20, [&](int) { csm_table_rigid_torque(t, B, q.data(), qd.data(), qdd.data(), tau.data(), err, sizeof err); }) / B;
     double pb = best_ns(rounds, 20, [&](int) {
         for (int s = 0; s < B; s++) sink = sink + pinocchio::rnea(model, data, qv(q, s), qv(qd, s), qv(qdd, s))[0];
     }) / B;
@@ -109,21 +110,21 @@ int main(int argc, char **argv) {
     row("inertia vs crba", c1, p1, cb, pb, wj);
     // forward dynamics, from the torques above
     double wa = 0;
-    csm_table_accel(t, B, q.data(), qd.data(), tau.data(), out.data(), err, sizeof err);
+    csm_table_rigid_accel(t, B, q.data(), qd.data(), tau.data(), out.data(), err, sizeof err);
     for (int s = 0; s < B; s += 10) {
         const Eigen::VectorXd &a = pinocchio::aba(model, data, qv(q, s), qv(qd, s), qv(tau, s));
         for (int j = 0; j < n; j++) wa = std::max(wa, std::abs(a[j] - out[s * n + j]));
     }
     c1 = best_ns(rounds, calls / 4, [&](int i) {
         int s = i % B;
-        csm_table_accel(t, 1, &q[s * n], &qd[s * n], &tau[s * n], &out[0], err, sizeof err);
+        csm_table_rigid_accel(t, 1, &q[s * n], &qd[s * n], &tau[s * n], &out[0], err, sizeof err);
         sink = sink + out[0];
     });
     p1 = best_ns(rounds, calls / 4, [&](int i) {
         int s = i % B;
         sink = sink + pinocchio::aba(model, data, qv(q, s), qv(qd, s), qv(tau, s))[0];
     });
-    cb = best_ns(rounds, 10, [&](int) { csm_table_accel(t, B, q.data(), qd.data(), tau.data(), out.data(), err, sizeof err); }) / B;
+    cb = best_ns(rounds, 10, [&](int) { csm_table_rigid_accel(t, B, q.data(), qd.data(), tau.data(), out.data(), err, sizeof err); }) / B;
     pb = best_ns(rounds, 10, [&](int) {
         for (int s = 0; s < B; s++) sink = sink + pinocchio::aba(model, data, qv(q, s), qv(qd, s), qv(tau, s))[0];
     }) / B;
