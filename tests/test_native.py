@@ -195,7 +195,7 @@ def test_crafted_plans_are_refused_alike_by_python_and_libcsm(native, tmp_path):
     assert refused > 80, (refused, accepted)
 
 
-def test_installed_package_builds_c_and_cpp_programs(native, tmp_path):
+def test_installed_package_builds_c_and_cpp_programs(native, tmp_path, request):
     prefix = tmp_path / "prefix"
     subprocess.run(
         ["cmake", "--install", str(native), "--prefix", str(prefix)], check=True, capture_output=True
@@ -238,6 +238,16 @@ def test_installed_package_builds_c_and_cpp_programs(native, tmp_path):
     subprocess.run(["cc", str(SOURCE / "examples" / "table_eval.c"), "-o", str(exe), *flags], check=True)
     res = subprocess.run([str(exe), str(DATA / "tiny3.csm")], capture_output=True, text=True, env=env)
     assert res.returncode == 0 and "tiny, 2 joints" in res.stdout
+    # the Zenoh client, when it was built: the C++ loop against a real server
+    if (build_dir / "client_loop").exists():
+        served = request.getfixturevalue("served")
+        res = subprocess.run(
+            [str(build_dir / "client_loop"), "tiny", served.endpoint, "0.2"],
+            capture_output=True,
+            text=True,
+            env=env,
+        )
+        assert res.returncode == 0 and "queries at 1 kHz from table sha256:" in res.stdout, res.stderr
 
 
 # ---- the native Zenoh client ------------------------------------------------------------------------------
@@ -306,6 +316,35 @@ def test_client_errors_are_named(native, served, puma_table):
     assert rc == 2 and "no csm server for csm/ghost/info reachable within 5 s" in err
     rc, _, _, err = ask(native, "bad robot", served.endpoint, [])
     assert rc == 2 and "not one key-expression chunk" in err
+
+
+def test_client_connects_with_a_zenoh_configuration_file(native, served, tmp_path):
+    """The configuration says where and how (mode, endpoints, scouting): what TLS and access control need."""
+    import json
+
+    conf = tmp_path / "zenoh.json5"
+    conf.write_text(
+        json.dumps(
+            {
+                "mode": "client",
+                "connect": {"endpoints": [served.endpoint]},
+                "scouting": {"multicast": {"enabled": False}},
+            }
+        )
+    )
+    q = np.array([[0.1, 0.2]])
+    rc, _, answers, err = ask(native, "tiny", f"config:{conf}", [("gravity", [q])])
+    assert rc == 0, err
+    want = open_table(DATA / "tiny3.csm").gravity(q)
+    assert answers[0][0].tobytes() == want.tobytes()
+    conf.write_text(
+        "{mode: 'router', connect: {endpoints: ['tcp/127.0.0.1:1']}, scouting: {multicast: {enabled: false}}}"
+    )
+    rc, _, _, err = ask(native, "tiny", f"config:{conf}", [])
+    assert rc == 2 and err.strip()  # a router-mode client and nothing to reach: refused with a reason
+    conf.write_text("{not json")
+    rc, _, _, err = ask(native, "tiny", f"config:{conf}", [])
+    assert rc == 2 and "Zenoh configuration" in err
 
 
 def test_client_refuses_crafted_replies_without_reserving_their_counts(native, tmp_path):

@@ -8,3 +8,7 @@ add_executable(table_eval table_eval.c)
 target_link_libraries(table_eval PRIVATE csm::csm)
 add_executable(table_loop table_loop.cpp)
 target_link_libraries(table_loop PRIVATE csm::csm)
+if(TARGET csm::client)  # installed with the Zenoh client
+  add_executable(client_loop client_loop.cpp)
+  target_link_libraries(client_loop PRIVATE csm::client)
+endif()

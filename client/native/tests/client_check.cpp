@@ -1,4 +1,5 @@
-// client_check ROBOT ENDPOINT [CHECKSUM]: the native client against a running server. Reads cases from stdin
+// client_check ROBOT ENDPOINT [CHECKSUM]: the native client against a running server (ENDPOINT
+// "config:FILE" connects with a Zenoh configuration file instead). Reads cases from stdin
 // (see cases.h), queries each over Zenoh, and prints "ok" and the outputs as hexadecimal floats, or
 // "error <code name> <message>". Exit 2 when the client cannot connect (the message on stderr).
 #include <cstdio>
@@ -32,7 +33,9 @@ int main(int argc, char **argv) {
         return 2;
     }
     char err[512];
-    csm_client *c = csm_client_open_ex(argv[1], argv[2], nullptr, nullptr, argc > 3 ? argv[3] : nullptr, 5.0, err, sizeof err);
+    bool config = std::strncmp(argv[2], "config:", 7) == 0;
+    csm_client *c = csm_client_open_ex(argv[1], config ? nullptr : argv[2], config ? argv[2] + 7 : nullptr, nullptr,
+                                       argc > 3 && argv[3][0] ? argv[3] : nullptr, 5.0, err, sizeof err);
     if (!c) {
         std::fprintf(stderr, "%s\n", err);
         return 2;
