@@ -109,6 +109,7 @@ typedef struct {
     double *sum;   /* [block][max_entries] */
     int64_t *widx; /* axis weights: node index, [block][n_axes][maxp] */
     double *ww;    /* axis weights: weight, [block][n_axes][maxp] */
+    double *wt;    /* the same, state-minor for a block: [n_axes][maxp][BLOCK] */
     int64_t *wk;   /* axis weights: count, [block][n_axes] */
     int64_t maxp;  /* largest point count of any axis */
     int64_t n_axes;
@@ -209,6 +210,15 @@ WIDE static int eval_block(int64_t m, int64_t n, const double *q, const double *
             }
         }
     }
+    if (sc->block > 1) { /* state-minor weights, so that a basis product is formed for the block in one pass;
+                            lanes past m get ones, whose products are finite and never read */
+        for (int64_t a = 0; a < n_axes; a++)
+            for (int64_t k = 0; k < maxp; k++) {
+                double *dst = sc->wt + (a * maxp + k) * BLOCK;
+                for (int64_t s = 0; s < BLOCK; s++)
+                    dst[s] = s < m && k < sc->wk[s * n_axes + a] ? sc->ww[s * ws + a * maxp + k] : 1.0;
+            }
+    }
     int64_t count = 1;
     for (int64_t g = 0; g < n_groups; g++) {
         const int64_t *h = gi + gstart[g];
@@ -225,28 +235,33 @@ WIDE static int eval_block(int64_t m, int64_t n, const double *q, const double *
             const int32_t *colptr = (const int32_t *)gp[3], *rowidx = (const int32_t *)gp[4];
             int64_t nrows = h[3 + d];
             double *bp = sc->w;
-            /* rows come in lexicographic order of their factors, each row [shared, f_0 .. f_{d-1}]. One state:
-             * rows are formed independently, which keeps them in flight together. A block: a row reuses the
-             * partial products of the `shared` leading factors it has in common with the row before, which the
-             * block's states keep in flight instead. */
+            /* rows come in lexicographic order of their factors, each row [shared, f_0 .. f_{d-1}]: a row reuses
+             * the partial products of the `shared` leading factors it has in common with the row before. A
+             * product starts from 1.0 (exact), so a state gets the same bits alone and in a block. */
             if (sc->block == 1) {
+                /* the same prefix reuse for one state: the same products, in the same order */
                 const double *wt = sc->ww;
+                double prefix[MAX_AXES + 1];
+                prefix[0] = 1.0;
                 for (int64_t r = 0; r < nrows; r++) {
-                    const int32_t *f = factors + r * (d + 1) + 1;
-                    double p = d ? wt[f[0]] : 1.0;
-                    for (int64_t c = 1; c < d; c++) p *= wt[f[c]];
-                    bp[r] = p;
+                    const int32_t *f = factors + r * (d + 1);
+                    for (int64_t c = f[0]; c < d; c++) prefix[c + 1] = prefix[c] * wt[f[1 + c]];
+                    bp[r] = prefix[d];
                 }
             } else {
                 double prefix[(MAX_AXES + 1) * BLOCK];
                 for (int s = 0; s < BLOCK; s++) prefix[s] = 1.0;
                 for (int64_t r = 0; r < nrows; r++) {
                     const int32_t *f = factors + r * (d + 1);
-                    for (int64_t c = f[0]; c < d; c++)
-                        for (int64_t s = 0; s < m; s++)
-                            prefix[(c + 1) * BLOCK + s] = prefix[c * BLOCK + s] * sc->ww[s * ws + f[1 + c]];
-                    for (int64_t s = 0; s < m; s++) bp[r * BLOCK + s] = prefix[d * BLOCK + s];
-                    for (int64_t s = m; s < BLOCK; s++) bp[r * BLOCK + s] = 0.0;
+                    for (int64_t c = f[0]; c < d; c++) {
+                        const double *w = sc->wt + (int64_t)f[1 + c] * BLOCK;
+                        double *dst = prefix + (c + 1) * BLOCK;
+                        const double *src = prefix + c * BLOCK;
+                        for (int s = 0; s < BLOCK; s++) dst[s] = src[s] * w[s];
+                    }
+                    double *row = bp + r * BLOCK;
+                    const double *last = prefix + d * BLOCK;
+                    for (int s = 0; s < BLOCK; s++) row[s] = last[s];
                 }
             }
             if (sc->block == 1) {
@@ -260,7 +275,7 @@ WIDE static int eval_block(int64_t m, int64_t n, const double *q, const double *
                         a3 += v[k + 3] * bp[rowidx[k + 3]];
                     }
                     for (; k < k1; k++) a0 += v[k] * bp[rowidx[k]];
-                    sc->sum[i] = (a0 + a1) + (a2 + a3);
+                    out[offset + ent[i]] = (a0 + a1) + (a2 + a3);
                 }
             } else {
                 /* the same four interleaved sums as one state, in the same order, so that a state gives the
@@ -284,9 +299,10 @@ WIDE static int eval_block(int64_t m, int64_t n, const double *q, const double *
                         double c = v[k];
                         for (int s = 0; s < BLOCK; s++) a0[s] += c * row[s];
                     }
-                    for (int64_t s = 0; s < m; s++) sc->sum[s * max_entries + i] = (a0[s] + a1[s]) + (a2[s] + a3[s]);
+                    for (int64_t s = 0; s < m; s++) out[s * width + offset + ent[i]] = (a0[s] + a1[s]) + (a2[s] + a3[s]);
                 }
             }
+            continue; /* written in place: the scatter below is for multilinear groups */
         } else {
             if (!gp[6]) /* else the previous group had these axes: its corners are still in the scratch */
                 for (int64_t s = 0; s < m; s++)
@@ -334,6 +350,8 @@ static void scratch_init(scratch_t *sc, void *work, int64_t b, int64_t n, int64_
     p += sizeof(int64_t) * (size_t)(BLOCK * na * maxp);
     sc->ww = (double *)p;
     p += sizeof(double) * (size_t)(BLOCK * na * maxp);
+    sc->wt = (double *)p;
+    p += sizeof(double) * (size_t)(BLOCK * na * maxp);
     sc->wk = (int64_t *)p;
     p += sizeof(int64_t) * (size_t)(BLOCK * na);
     *pk = (double *)p;
@@ -349,7 +367,7 @@ size_t csm_work_bytes(int64_t n, int64_t n_axes, const int64_t *axi, int64_t max
     for (int64_t a = 0; a < n_axes; a++) points[a] = axi[a * 5 + 2];
     int64_t maxp = max_points(n_axes, points), na = n_axes > 0 ? n_axes : 1;
     int64_t tri = n * (n + 1) / 2, width = n + tri + n * tri;
-    int64_t words = 2 * BLOCK * max_corners + BLOCK * max_entries + 2 * BLOCK * na * maxp + BLOCK * na +
+    int64_t words = 2 * BLOCK * max_corners + BLOCK * max_entries + 3 * BLOCK * na * maxp + BLOCK * na +
                     BLOCK * width + tri + BLOCK * n + 2 * n * n;
     return sizeof(double) * (size_t)words;
 }
