@@ -1,10 +1,15 @@
 """The PUMA 560 in the spirit of the seed review's Table 1: table size, build time, error and arithmetic.
 
     python -m bench.table1 [--points 5 9 17] [--samples 10000] [--workers N] [--quick] [--json FILE]
+    python -m bench.table1 --formulations [--json FILE] [--plot FILE.png]
 
 Prints a Markdown table. Errors are against Pinocchio's RNEA plus the drive friction, at seeded random
 states within the joint and velocity limits and |qdd| <= 10 rad/s^2. Operation counts are counted from
 the evaluation algorithm (see ``tablegen.cost``), for one state.
+
+With ``--formulations``, every formulation of the review's Table 1 runs instead (``bench.formulations``): on
+the PUMA 560 from its DH table beside the review's figures, then on random DH chains of n = 2..12, each
+checked against Pinocchio's ``rnea`` and counted by an instrumented scalar, with the fitted growth exponents.
 """
 
 from __future__ import annotations
@@ -101,14 +106,73 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def formulations(json_path: Path | None, plot_path: Path | None, ns=range(2, 13)) -> list[dict]:
+    """Table 1 reproduced by running implementations: the PUMA rows, the sweep, the exponents, a plot."""
+    from .formulations import FORMULATIONS, dh
+    from .formulations.run import fit_exponent, measure, sweep
+
+    puma = dh.puma560()
+    general = dh.random_chain(6, 6)
+    print(
+        "| formulation | review: mult. | review: add. | PUMA 560: mult. | add. | trig | general 6-DOF: mult. "
+        "| add. | error vs rnea |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, (m, a, _, _) in FORMULATIONS.items():
+        r, g = measure(name, puma), measure(name, general)
+        err = max(r["max_rel_error_vs_rnea"], g["max_rel_error_vs_rnea"])
+        print(
+            f"| {name} | {m:,} | {a:,} | {r['multiplications']:,} | {r['additions']:,} | {r['trig']} | "
+            f"{g['multiplications']:,} | {g['additions']:,} | {err:.1e} |"
+        )
+    rows = sweep(ns)
+    print()
+    print(
+        "| formulation | fitted growth, multiplications | additions | review's claim | worst error vs rnea |"
+    )
+    print("|---|---|---|---|---|")
+    for name, (_, _, claim, _) in FORMULATIONS.items():
+        em, ea = fit_exponent(rows, name), fit_exponent(rows, name, "additions")
+        worst = max(r["max_rel_error_vs_rnea"] for r in rows if r["formulation"] == name)
+        print(f"| {name} | n^{em:.2f} | n^{ea:.2f} | n^{claim} | {worst:.1e} |")
+    if json_path:
+        json_path.write_text(json.dumps(rows, indent=1) + "\n")
+    if plot_path:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(8, 6))
+        for k, (name, (m, _, claim, _)) in enumerate(FORMULATIONS.items()):
+            pts = [(r["n"], r["multiplications"]) for r in rows if r["formulation"] == name]
+            color = f"C{k}"
+            label = f"{name}: n^{fit_exponent(rows, name):.2f} (review: n^{claim})"
+            ax.loglog(*zip(*pts, strict=True), "o-", color=color, label=label, ms=3)
+            ax.loglog([6], [m], "*", color=color, ms=12, mec="k")
+        ax.set_xlabel("joints n")
+        ax.set_ylabel("multiplications per state")
+        ax.set_title("Counted on random DH chains; stars: the review's Table 1 at n = 6")
+        ax.legend(fontsize=7)
+        ax.grid(True, which="both", alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(plot_path, dpi=120)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.table1", description=__doc__.splitlines()[0])
+    p.add_argument("--formulations", action="store_true", help="run the review's formulations instead")
+    p.add_argument("--plot", type=Path, help="with --formulations: a log-log plot of the counts (PNG)")
     p.add_argument("--points", type=int, nargs="+", default=[5, 9, 17])
     p.add_argument("--samples", type=int, default=10_000)
     p.add_argument("--workers", type=int, default=None)
     p.add_argument("--quick", action="store_true", help="small grids and few samples, to check it runs")
     p.add_argument("--json", type=Path, help="also write the rows as JSON")
     args = p.parse_args(argv)
+    if args.formulations:
+        formulations(args.json, args.plot)
+        return 0
     if args.quick:
         args.points, args.samples = [3], 200
     robot = load_urdf(ROOT / "data" / "puma560.urdf", allow_nonphysical=True)
