@@ -106,6 +106,36 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def designed_tables() -> str:
+    """CSM as this product runs it: the PUMA's exact table and the Yang/Tzeng arm's, evaluated over counted
+    numbers the way the kernel does (basis, products, coefficients, then the torque)."""
+    import numpy as np
+
+    from .formulations.csm import table_torque
+    from .formulations.scalar import Counted, count, value
+
+    lines = [
+        "| csm table, evaluated as the kernel does | coefficients | multiplications | additions | trig | "
+        "error vs the table |",
+        "|---|---|---|---|---|---|",
+    ]
+    with tempfile.TemporaryDirectory() as d:
+        for name, urdf in (("PUMA 560", "puma560.urdf"), ("Yang/Tzeng design", "yang_tzeng.urdf")):
+            path = Path(d) / "t.csm"
+            robot = load_urdf(ROOT / "data" / urdf, allow_nonphysical=True, drives=None)
+            build_table(robot, path, verify_samples=100, verify_payloads=0)
+            table = open_table(path)
+            q, qd, qdd = np.random.default_rng(0).uniform(-1.5, 1.5, (3, table.dof))
+            with count() as ops:
+                tau = table_torque(table, *([Counted(x) for x in v] for v in (q, qd, qdd)))
+            err = float(np.abs(np.array([value(x) for x in tau]) - table.torque(q, qd, qdd)).max())
+            lines.append(
+                f"| {name} ({urdf}) | {table._plan.nnz:,} | {ops.multiplications:,} | {ops.additions:,} | "
+                f"{ops.trig} | {err:.1e} |"
+            )
+    return "\n".join(lines)
+
+
 def formulations(json_path: Path | None, plot_path: Path | None, ns=range(2, 13)) -> list[dict]:
     """Table 1 reproduced by running implementations: the PUMA rows, the sweep, the exponents, a plot."""
     from .formulations import FORMULATIONS, dh
@@ -125,6 +155,8 @@ def formulations(json_path: Path | None, plot_path: Path | None, ns=range(2, 13)
             f"| {name} | {m:,} | {a:,} | {r['multiplications']:,} | {r['additions']:,} | {r['trig']} | "
             f"{g['multiplications']:,} | {g['additions']:,} | {err:.1e} |"
         )
+    print()
+    print(designed_tables())
     rows = sweep(ns)
     print()
     print(

@@ -164,7 +164,8 @@ def cmd_info(args: argparse.Namespace) -> int:
         print(f"  compiled plan: {_fmt_bytes(table.plan_nbytes)}, evaluated in Python and by libcsm")
     else:
         print("  compiled plan: none (libcsm needs one: tablegen plan adds it to an exact table)")
-    print(f"  gravity basis: {'yes, any gravity vector' if table.gravity_basis else 'no (format version 1)'}")
+    why = "format version 1" if m.get("version") == 1 else "built without --gravity-basis"
+    print(f"  gravity basis: {'yes, any gravity vector' if table.gravity_basis else f'no ({why})'}")
     if table.payload_link:
         pl = table.payload_link
         print(

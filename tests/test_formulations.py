@@ -88,3 +88,27 @@ def test_the_bench_writes_the_json_and_the_plot(tmp_path):
         "max_rel_error_vs_rnea",
     }
     assert (tmp_path / "t1.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_yang_tzeng_design_leaves_a_table_of_a_few_numbers(tmp_path):
+    """Every axis through one point, every centre of mass there, isotropic inertias: tablegen finds G and most
+    of C constant (zero) and drops their axes; what is left costs a fraction of the PUMA's table."""
+    from bench.formulations.csm import table_torque
+    from bench.formulations.scalar import Counted, count, value
+    from client import open_table
+    from tablegen import build_table, load_urdf
+
+    root = dh.__file__.rsplit("/bench/", 1)[0]
+    robot = load_urdf(f"{root}/data/yang_tzeng.urdf", drives=None)
+    build_table(robot, tmp_path / "yt.csm", workers=1, verify_samples=200)
+    table = open_table(tmp_path / "yt.csm")
+    assert all(not g.axes and not np.abs(g.values).any() for g in table.groups if g.quantity == "G")
+    joints = {a.joint for g in table.groups for a in g.axes}
+    assert joints == {1, 2, 3, 4}  # neither the first joint nor the last moves any term
+    assert table._plan.nnz < 150  # the PUMA's table has 808
+    q, qd, qdd = np.random.default_rng(0).uniform(-2, 2, (3, 6))
+    np.testing.assert_allclose(table.torque(q, qd, qdd), robot.rnea(q, qd, qdd), atol=1e-12)
+    with count() as ops:
+        tau = table_torque(table, *([Counted(x) for x in v] for v in (q, qd, qdd)))
+    np.testing.assert_allclose([value(x) for x in tau], table.torque(q, qd, qdd), atol=1e-13)
+    assert ops.multiplications < 400 and ops.trig == 8

@@ -11,8 +11,10 @@ fn main() {
     let (endpoint, robot, dof) = (&args[1], &args[2], args[3].parse::<usize>().expect("DOF"));
     let mut conf = zenoh::Config::default();
     conf.insert_json5("mode", "\"peer\"").unwrap();
-    conf.insert_json5("listen/endpoints", &format!("[\"{endpoint}\"]")).unwrap();
-    conf.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    conf.insert_json5("listen/endpoints", &format!("[\"{endpoint}\"]"))
+        .unwrap();
+    conf.insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
     let session = zenoh::open(conf).wait().expect("session");
     let checksum = format!("sha256:{}", "0".repeat(64));
     let info = format!("{{\"dof\": {dof}, \"checksum\": \"{checksum}\"}}");
@@ -24,7 +26,11 @@ fn main() {
     let queryable = session
         .declare_queryable(&key)
         .callback(move |query| {
-            let body = if query.key_expr().as_str().ends_with("/info") { info.clone().into_bytes() } else { reply.clone() };
+            let body = if query.key_expr().as_str().ends_with("/info") {
+                info.clone().into_bytes()
+            } else {
+                reply.clone()
+            };
             let _ = query.reply(query.key_expr().clone(), body).wait();
         })
         .wait()

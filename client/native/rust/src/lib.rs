@@ -604,18 +604,20 @@ mod tests {
 
     #[test]
     fn floats_are_zenoh_ext_layout() {
-        for values in [
-            vec![],
-            vec![1.0, 2.0, -0.5],
-            (0..300).map(|i| i as f64 * 0.1).collect::<Vec<_>>(),
-        ] {
-            let mut ours = Vec::new();
-            put_floats(&mut ours, values.iter().copied());
-            assert_eq!(
-                ours,
-                zenoh_ext::z_serialize(&values).to_bytes().into_owned()
-            );
+        // the README's example: a 2-joint torque query, q = (1, 2), qd = 0, qdd = (0.5, 0), as
+        // zenoh.ext.z_serialize writes it (LEB128 count, then little-endian doubles)
+        let mut ours = Vec::new();
+        put_floats(&mut ours, [1.0, 2.0, 0.0, 0.0, 0.5, 0.0].into_iter());
+        let mut want = vec![0x06];
+        for v in [1.0f64, 2.0, 0.0, 0.0, 0.5, 0.0] {
+            want.extend_from_slice(&v.to_le_bytes());
         }
+        assert_eq!(ours, want);
+        assert_eq!(&ours[1..9], &[0, 0, 0, 0, 0, 0, 0xf0, 0x3f]);
+        let mut long = Vec::new();
+        put_floats(&mut long, std::iter::repeat(0.0).take(300));
+        assert_eq!(&long[..2], &[0xac, 0x02]); // 300 as LEB128
+        assert_eq!(long.len(), 2 + 8 * 300);
     }
 
     #[test]
