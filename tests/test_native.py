@@ -260,6 +260,8 @@ def ask(native, robot, endpoint, cases, checksum=None, timeout=60, memory=None):
     """
     import resource
 
+    if not (native / "client_check").exists():
+        pytest.skip("libcsm was built without its Zenoh client (no cargo)")
     text = "".join(case_text(kind, inputs) for kind, inputs in cases)
     args = [str(native / "client_check"), robot, endpoint] + ([checksum] if checksum else [])
     limit = (lambda: resource.setrlimit(resource.RLIMIT_AS, (memory, memory))) if memory else None
