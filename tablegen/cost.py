@@ -134,7 +134,15 @@ def _count_compiled(table: Table, include_assembly: bool) -> OperationCount:
             adds += (k - 1) * e
             continue
         vals, rows, _, _ = _sparse_coefficients(g.axes, np.asarray(g.values, dtype=np.float64))
-        mults += len(rows) * max(0, len(g.axes) - 1)  # the basis products that have coefficients
+        # the basis products that have coefficients: rows in lexicographic order, each reusing the partial
+        # product of the leading factors it shares with the row before (the first factor costs nothing)
+        d = len(g.axes)
+        if d and len(rows):
+            digits = np.stack(np.unravel_index(rows, [a.points for a in g.axes]), axis=1)
+            shared = np.zeros(len(rows), dtype=np.int64)
+            if len(rows) > 1:
+                shared[1:] = np.cumprod(digits[1:] == digits[:-1], axis=1).sum(axis=1)
+            mults += int(np.sum(d - np.maximum(shared, 1)))
         mults += len(vals)
         adds += len(vals)
     m, a = _assembly(table) if include_assembly else (0, 0)
