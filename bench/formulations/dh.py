@@ -10,7 +10,7 @@ the base frame [m/s^2].
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -138,10 +138,3 @@ def random_chain(n: int, seed: int, prismatic: list[bool] | None = None) -> Chai
 def _random_rotation(rng) -> np.ndarray:
     q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
     return q * np.sign(np.linalg.det(q))
-
-
-@dataclass
-class State:
-    q: list = field(default_factory=list)
-    qd: list = field(default_factory=list)
-    qdd: list = field(default_factory=list)
