@@ -99,6 +99,42 @@ static int axis_weights(const double *ad, const int64_t *ai, double x, int64_t *
     return 0;
 }
 
+/* A harmonic axis on the same joint, from the same lower bound, as an earlier one has the same basis values
+ * (the same reduced angle, the same recurrence): copy them, and go on with the recurrence where this axis has
+ * more points. No sine or cosine, and the same bits. Returns 1 when it filled axis a's weights. */
+static int harmonic_from_earlier(const double *axd, const int64_t *axi, int64_t a, int64_t *widx, double *ww,
+                                 int64_t *wk, int64_t maxp) {
+    if (axi[5 * a + 1] != RULE_HARMONIC) return 0;
+    for (int64_t b = 0; b < a; b++) {
+        if (axi[5 * b] != axi[5 * a] || axi[5 * b + 1] != RULE_HARMONIC || axd[2 * b] != axd[2 * a]) continue;
+        int64_t np = axi[5 * a + 2], nb = axi[5 * b + 2];
+        if (np > nb && nb < 3) return 0; /* no first harmonic to go on from */
+        const double *src = ww + b * maxp;
+        int64_t *idx = widx + a * maxp;
+        double *w = ww + a * maxp;
+        int64_t k = np < nb ? np : nb;
+        for (int64_t i = 0; i < k; i++) {
+            idx[i] = i;
+            w[i] = src[i];
+        }
+        if (np > nb) {
+            double c1 = src[1], s1 = src[2], c = src[nb - 2], sn = src[nb - 1];
+            for (int64_t m = (nb - 1) / 2 + 1; 2 * m - 1 < np; m++) {
+                double cm = c * c1 - sn * s1, sm = sn * c1 + c * s1;
+                c = cm;
+                sn = sm;
+                idx[2 * m - 1] = 2 * m - 1;
+                w[2 * m - 1] = c;
+                idx[2 * m] = 2 * m;
+                w[2 * m] = sn;
+            }
+        }
+        wk[a] = np;
+        return 1;
+    }
+    return 0;
+}
+
 #define BLOCK CSM_BLOCK
 #define CHUNK 8
 
@@ -202,6 +238,8 @@ WIDE static int eval_block(int64_t m, int64_t n, const double *q, const double *
         }
         memset(out + s * width, 0, sizeof(double) * (size_t)width);
         for (int64_t a = 0; a < n_axes; a++) {
+            if (harmonic_from_earlier(axd, axi, a, sc->widx + s * ws, sc->ww + s * ws, sc->wk + s * n_axes, maxp))
+                continue;
             if (axis_weights(axd + 2 * a, axi + 5 * a, q[s * n + axi[a * 5]], sc->widx + s * ws + a * maxp,
                              sc->ww + s * ws + a * maxp, sc->wk + s * n_axes + a)) {
                 *bad_state = s;
