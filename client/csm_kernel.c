@@ -22,6 +22,20 @@
 
 static const double TWO_PI = 6.283185307179586476925286766559;
 
+/* Harmonic basis values m = m0 .. while 2m - 1 < n, by the recurrence from (cos, sin) of m0 - 1 = (c, sn) and
+ * of the angle (c1, s1): w[2m - 1] = cos(m x), w[2m] = sin(m x). */
+static void harmonic_terms(double c1, double s1, double c, double sn, int64_t m0, int64_t n, int64_t *idx, double *w) {
+    for (int64_t m = m0; 2 * m - 1 < n; m++) {
+        double cm = c * c1 - sn * s1, sm = sn * c1 + c * s1;
+        c = cm;
+        sn = sm;
+        idx[2 * m - 1] = 2 * m - 1;
+        w[2 * m - 1] = c;
+        idx[2 * m] = 2 * m;
+        w[2 * m] = sn;
+    }
+}
+
 /* Axis description, one per distinct axis: doubles [lower, upper], ints [joint, rule, points, periodic,
  * extrapolate]. Writes the axis's weights for one coordinate: for linear axes the two nodes around x and
  * their weights, for harmonic and polynomial axes the basis values of the coefficient form (the plan stores
@@ -73,18 +87,9 @@ static int axis_weights(const double *ad, const int64_t *ai, double x, int64_t *
     }
     if (rule == RULE_HARMONIC) {
         /* trigonometric basis [1, cos x, sin x, cos 2x, sin 2x, ...] of the coefficient form */
-        double c1 = cos(x), s1 = sin(x), c = 1.0, sn = 0.0;
         idx[0] = 0;
         w[0] = 1.0;
-        for (int64_t m = 1; 2 * m - 1 < n; m++) {
-            double cm = c * c1 - sn * s1, sm = sn * c1 + c * s1;
-            c = cm;
-            sn = sm;
-            idx[2 * m - 1] = 2 * m - 1;
-            w[2 * m - 1] = c;
-            idx[2 * m] = 2 * m;
-            w[2 * m] = sn;
-        }
+        harmonic_terms(cos(x), sin(x), 1.0, 0.0, 1, n, idx, w);
         *k = n;
         return 0;
     }
@@ -100,39 +105,33 @@ static int axis_weights(const double *ad, const int64_t *ai, double x, int64_t *
 }
 
 /* A harmonic axis on the same joint, from the same lower bound, as an earlier one has the same basis values
- * (the same reduced angle, the same recurrence): copy them, and go on with the recurrence where this axis has
- * more points. No sine or cosine, and the same bits. Returns 1 when it filled axis a's weights. */
-static int harmonic_from_earlier(const double *axd, const int64_t *axi, int64_t a, int64_t *widx, double *ww,
-                                 int64_t *wk, int64_t maxp) {
-    if (axi[5 * a + 1] != RULE_HARMONIC) return 0;
-    for (int64_t b = 0; b < a; b++) {
-        if (axi[5 * b] != axi[5 * a] || axi[5 * b + 1] != RULE_HARMONIC || axd[2 * b] != axd[2 * a]) continue;
-        int64_t np = axi[5 * a + 2], nb = axi[5 * b + 2];
-        if (np > nb && nb < 3) return 0; /* no first harmonic to go on from */
-        const double *src = ww + b * maxp;
-        int64_t *idx = widx + a * maxp;
-        double *w = ww + a * maxp;
-        int64_t k = np < nb ? np : nb;
-        for (int64_t i = 0; i < k; i++) {
-            idx[i] = i;
-            w[i] = src[i];
-        }
-        if (np > nb) {
-            double c1 = src[1], s1 = src[2], c = src[nb - 2], sn = src[nb - 1];
-            for (int64_t m = (nb - 1) / 2 + 1; 2 * m - 1 < np; m++) {
-                double cm = c * c1 - sn * s1, sm = sn * c1 + c * s1;
-                c = cm;
-                sn = sm;
-                idx[2 * m - 1] = 2 * m - 1;
-                w[2 * m - 1] = c;
-                idx[2 * m] = 2 * m;
-                w[2 * m] = sn;
-            }
-        }
-        wk[a] = np;
-        return 1;
+ * (the same reduced angle, the same recurrence). src[a] is that earlier axis, or -1: a property of the axes,
+ * found once per call. */
+static void harmonic_sources(const double *axd, const int64_t *axi, int64_t n_axes, int64_t *src) {
+    for (int64_t a = 0; a < n_axes; a++) {
+        src[a] = -1;
+        if (axi[5 * a + 1] != RULE_HARMONIC) continue;
+        for (int64_t b = 0; b < a && src[a] < 0; b++)
+            if (axi[5 * b] == axi[5 * a] && axi[5 * b + 1] == RULE_HARMONIC && axd[2 * b] == axd[2 * a] &&
+                (axi[5 * b + 2] >= axi[5 * a + 2] || axi[5 * b + 2] >= 3)) /* a first harmonic to go on from */
+                src[a] = b;
     }
-    return 0;
+}
+
+/* Axis a's weights from those of its source b: copied, then the recurrence goes on where a has more points.
+ * No sine or cosine, and the same bits. */
+static void harmonic_copy(const int64_t *axi, int64_t a, int64_t b, int64_t *widx, double *ww, int64_t *wk,
+                          int64_t maxp) {
+    int64_t np = axi[5 * a + 2], nb = axi[5 * b + 2], k = np < nb ? np : nb;
+    const double *from = ww + b * maxp;
+    int64_t *idx = widx + a * maxp;
+    double *w = ww + a * maxp;
+    for (int64_t i = 0; i < k; i++) {
+        idx[i] = i;
+        w[i] = from[i];
+    }
+    if (np > nb) harmonic_terms(from[1], from[2], from[nb - 2], from[nb - 1], (nb - 1) / 2 + 1, np, idx, w);
+    wk[a] = np;
 }
 
 #define BLOCK CSM_BLOCK
@@ -225,7 +224,8 @@ WIDE static int eval_block(int64_t m, int64_t n, const double *q, const double *
                       const int64_t *points, int64_t max_corners,
                       int64_t max_entries, double *out, int64_t width, scratch_t *sc, int64_t *bad_state,
                       int64_t *bad_axis) {
-    int64_t maxp = sc->maxp, ws = n_axes * maxp;
+    int64_t maxp = sc->maxp, ws = n_axes * maxp, src[MAX_AXES];
+    harmonic_sources(axd, axi, n_axes, src);
     for (int64_t s = 0; s < m; s++) {
         /* every joint within its validity domain (bounds with slack; +-inf where unbounded) */
         for (int64_t j = 0; j < n; j++) {
@@ -238,8 +238,10 @@ WIDE static int eval_block(int64_t m, int64_t n, const double *q, const double *
         }
         memset(out + s * width, 0, sizeof(double) * (size_t)width);
         for (int64_t a = 0; a < n_axes; a++) {
-            if (harmonic_from_earlier(axd, axi, a, sc->widx + s * ws, sc->ww + s * ws, sc->wk + s * n_axes, maxp))
+            if (src[a] >= 0) {
+                harmonic_copy(axi, a, src[a], sc->widx + s * ws, sc->ww + s * ws, sc->wk + s * n_axes, maxp);
                 continue;
+            }
             if (axis_weights(axd + 2 * a, axi + 5 * a, q[s * n + axi[a * 5]], sc->widx + s * ws + a * maxp,
                              sc->ww + s * ws + a * maxp, sc->wk + s * n_axes + a)) {
                 *bad_state = s;
