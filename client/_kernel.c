@@ -75,101 +75,73 @@ static PyObject *result(int rc, int64_t bad_state, int64_t bad_axis) {
     return Py_BuildValue("(iLL)", rc, (long long)bad_state, (long long)bad_axis);
 }
 
+/* The arguments of a (plan, x, y, z, out, rigid) call: the plan header, and in b[0..4) four float64 buffers of
+ * one size, a multiple of n, the last writable; or NULL with an exception set and nothing held. */
+static const int64_t *get_plan_and_states(PyObject *const *args, Py_ssize_t nargs, const char *usage, Py_buffer *pl,
+                                          Py_buffer *b, const char *const *names) {
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError, usage);
+        return NULL;
+    }
+    const int64_t *h = get_plan(args[0], pl);
+    if (!h) return NULL;
+    int held = 0;
+    for (; held < 4; held++)
+        if (get_f64(args[1 + held], &b[held], names[held]) < 0) break;
+    if (held == 4 && (h[0] <= 0 || b[3].readonly || b[0].len != b[1].len || b[0].len != b[2].len ||
+                      b[0].len != b[3].len || (b[0].len / 8) % h[0])) {
+        PyErr_Format(PyExc_ValueError, "%s, %s, %s, %s must have the same size, a multiple of n, and %s be writable",
+                     names[0], names[1], names[2], names[3], names[3]);
+    } else if (held == 4) {
+        return h;
+    }
+    while (held > 0) PyBuffer_Release(&b[--held]);
+    PyBuffer_Release(pl);
+    return NULL;
+}
+
+static PyObject *release_all(Py_buffer *pl, Py_buffer *b, PyObject *res) {
+    for (int i = 3; i >= 0; i--) PyBuffer_Release(&b[i]);
+    PyBuffer_Release(pl);
+    return res;
+}
+
 /* torque(plan, q, qd, qdd, tau, rigid) -> None, or (code, bad_state, bad_axis) */
 static PyObject *py_torque(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
-    if (nargs != 6) {
-        PyErr_SetString(PyExc_TypeError, "torque(plan, q, qd, qdd, tau, rigid)");
-        return NULL;
-    }
-    Py_buffer pl, q, qd, qdd, tau;
-    const int64_t *h = get_plan(args[0], &pl);
+    static const char *names[4] = {"q", "qd", "qdd", "tau"};
+    Py_buffer pl, b[4];
+    const int64_t *h = get_plan_and_states(args, nargs, "torque(plan, q, qd, qdd, tau, rigid)", &pl, b, names);
     if (!h) return NULL;
-    if (get_f64(args[1], &q, "q") < 0) goto fail0;
-    if (get_f64(args[2], &qd, "qd") < 0) goto fail1;
-    if (get_f64(args[3], &qdd, "qdd") < 0) goto fail2;
-    if (get_f64(args[4], &tau, "tau") < 0) goto fail3;
     int rigid = PyObject_IsTrue(args[5]);
-    int64_t n = h[0];
-    if (n <= 0 || q.len != qd.len || q.len != qdd.len || q.len != tau.len || (q.len / 8) % n) {
-        PyErr_SetString(PyExc_ValueError, "q, qd, qdd, tau must have the same size, a multiple of n");
-        goto fail4;
-    }
-    int64_t b = (int64_t)(q.len / 8) / n, bad_state = 0, bad_axis = 0;
+    int64_t n = h[0], batch = (int64_t)(b[0].len / 8) / n, bad_state = 0, bad_axis = 0;
     int rc;
     Py_BEGIN_ALLOW_THREADS
-    rc = plan_torque(h, b, n, q.buf, qd.buf, qdd.buf, rigid, tau.buf, &bad_state, &bad_axis);
+    rc = plan_torque(h, batch, n, b[0].buf, b[1].buf, b[2].buf, rigid, b[3].buf, &bad_state, &bad_axis);
     Py_END_ALLOW_THREADS
-    PyBuffer_Release(&tau);
-    PyBuffer_Release(&qdd);
-    PyBuffer_Release(&qd);
-    PyBuffer_Release(&q);
-    PyBuffer_Release(&pl);
-    return result(rc, bad_state, bad_axis);
-fail4:
-    PyBuffer_Release(&tau);
-fail3:
-    PyBuffer_Release(&qdd);
-fail2:
-    PyBuffer_Release(&qd);
-fail1:
-    PyBuffer_Release(&q);
-fail0:
-    PyBuffer_Release(&pl);
-    return NULL;
+    return release_all(&pl, b, result(rc, bad_state, bad_axis));
 }
 
 /* accel(plan, q, qd, tau, qdd, rigid) -> None, or (code, bad_state, bad_axis): csm_accel_ws */
 static PyObject *py_accel(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
-    if (nargs != 6) {
-        PyErr_SetString(PyExc_TypeError, "accel(plan, q, qd, tau, qdd, rigid)");
-        return NULL;
-    }
-    Py_buffer pl, q, qd, tau, qdd;
-    const int64_t *h = get_plan(args[0], &pl);
+    static const char *names[4] = {"q", "qd", "tau", "qdd"};
+    Py_buffer pl, b[4];
+    const int64_t *h = get_plan_and_states(args, nargs, "accel(plan, q, qd, tau, qdd, rigid)", &pl, b, names);
     if (!h) return NULL;
-    if (get_f64(args[1], &q, "q") < 0) goto fail0;
-    if (get_f64(args[2], &qd, "qd") < 0) goto fail1;
-    if (get_f64(args[3], &tau, "tau") < 0) goto fail2;
-    if (get_f64(args[4], &qdd, "qdd") < 0) goto fail3;
     int rigid = PyObject_IsTrue(args[5]);
-    int64_t n = h[0];
-    if (n <= 0 || qdd.readonly || q.len != qd.len || q.len != tau.len || q.len != qdd.len || (q.len / 8) % n) {
-        PyErr_SetString(PyExc_ValueError, "q, qd, tau, qdd must have the same size, a multiple of n");
-        goto fail4;
-    }
-    int64_t b = (int64_t)(q.len / 8) / n, bad_state = 0, bad_axis = 0;
+    int64_t n = h[0], batch = (int64_t)(b[0].len / 8) / n, bad_state = 0, bad_axis = 0;
     size_t bytes = csm_work_bytes(n, h[1], (const int64_t *)h[3], h[9], h[10]);
     void *work = malloc(bytes ? bytes : 8);
-    if (!work) {
-        PyErr_NoMemory();
-        goto fail4;
-    }
+    if (!work) return release_all(&pl, b, PyErr_NoMemory());
     int rc;
     Py_BEGIN_ALLOW_THREADS
-    rc = csm_accel_ws(b, n, q.buf, qd.buf, tau.buf, (const double *)h[8], h[1], (const double *)h[2],
+    rc = csm_accel_ws(batch, n, b[0].buf, b[1].buf, b[2].buf, (const double *)h[8], h[1], (const double *)h[2],
                       (const int64_t *)h[3], h[4], (const int64_t *)h[5], (const int64_t *)h[6], (const uint64_t *)h[7],
-                      h[9], h[10], (const double *)h[11], rigid, qdd.buf, &bad_state, &bad_axis, work);
+                      h[9], h[10], (const double *)h[11], rigid, b[3].buf, &bad_state, &bad_axis, work);
     Py_END_ALLOW_THREADS
     free(work);
-    PyBuffer_Release(&qdd);
-    PyBuffer_Release(&tau);
-    PyBuffer_Release(&qd);
-    PyBuffer_Release(&q);
-    PyBuffer_Release(&pl);
-    return result(rc, bad_state, bad_axis);
-fail4:
-    PyBuffer_Release(&qdd);
-fail3:
-    PyBuffer_Release(&tau);
-fail2:
-    PyBuffer_Release(&qd);
-fail1:
-    PyBuffer_Release(&q);
-fail0:
-    PyBuffer_Release(&pl);
-    return NULL;
+    return release_all(&pl, b, result(rc, bad_state, bad_axis));
 }
 
 /* torque_rows(plan, states, tau, rigid) -> None, or (code, bad_state, bad_axis); states (B, 3, n) */
