@@ -307,6 +307,19 @@ static int check_args(const csm_table *t, size_t batch, const double *const *in,
     return CSM_OK;
 }
 
+/* A call's common start: its inputs checked, its output not NULL, and a workspace leased. Returns CSM_OK with
+ * l->mem set; CSM_OK with l->mem NULL for an empty batch, which has nothing to do; or an error code. */
+static int begin(const csm_table *t, size_t batch, const double *const *in, const char *const *names, int k,
+                 const void *out, lease *l, char *err, size_t err_len) {
+    l->mem = NULL;
+    int rc = check_args(t, batch, in, names, k, err, err_len);
+    if (rc) return rc;
+    if (!out) return fail(CSM_EINVAL, err, err_len, "the output is NULL");
+    if (batch == 0) return CSM_OK;
+    if (acquire(t, l)) return fail(CSM_ENOMEM, err, err_len, "out of memory for a workspace");
+    return CSM_OK;
+}
+
 /* The kernel's error as the Python Table words it. */
 static int kernel_error(const csm_table *t, int rc, size_t batch, int64_t state, int64_t axis, const double *q,
                         const char *what, char *err, size_t err_len) {
@@ -352,12 +365,9 @@ static int torque_call(const csm_table *t, int which, size_t batch, const double
                        const double *qdd, int rigid, double *tau, const char *what, char *err, size_t err_len) {
     const double *in[3] = {q, qd, qdd};
     static const char *names[3] = {"q", "qd", "qdd"};
-    int rc = check_args(t, batch, in, names, 3, err, err_len);
-    if (rc) return rc;
-    if (!tau) return fail(CSM_EINVAL, err, err_len, "the output is NULL");
-    if (batch == 0) return CSM_OK;
     lease l;
-    if (acquire(t, &l)) return fail(CSM_ENOMEM, err, err_len, "out of memory for a workspace");
+    int rc = begin(t, batch, in, names, 3, tau, &l, err, err_len);
+    if (rc || !l.mem) return rc;
     int64_t bs = 0, ba = 0;
     rc = torque_of(t, which, batch, q, qd, qdd, rigid, tau, l.mem, &bs, &ba);
     release(t, &l);
@@ -381,10 +391,9 @@ static int packed_call(const csm_table *t, int which, size_t batch, const double
                        char *err, size_t err_len) {
     const double *in[1] = {q};
     static const char *names[1] = {"q"};
-    int rc = check_args(t, batch, in, names, 1, err, err_len);
-    if (rc || batch == 0) return rc;
     lease l;
-    if (acquire(t, &l)) return fail(CSM_ENOMEM, err, err_len, "out of memory for a workspace");
+    int rc = begin(t, batch, in, names, 1, ctx, &l, err, err_len);
+    if (rc || !l.mem) return rc;
     double *pk = extra(t, &l);
     int64_t bs = 0, ba = 0;
     for (size_t s0 = 0; s0 < batch && rc == 0; s0 += CSM_BLOCK) {
@@ -441,12 +450,9 @@ int csm_table_coriolis(const csm_table *t, size_t batch, const double *q, const 
                        char *err, size_t err_len) {
     const double *in[2] = {q, qd};
     static const char *names[2] = {"q", "qd"};
-    int rc = check_args(t, batch, in, names, 2, err, err_len);
-    if (rc) return rc;
-    if (!h) return fail(CSM_EINVAL, err, err_len, "the output is NULL");
-    if (batch == 0) return CSM_OK;
     lease l;
-    if (acquire(t, &l)) return fail(CSM_ENOMEM, err, err_len, "out of memory for a workspace");
+    int rc = begin(t, batch, in, names, 2, h, &l, err, err_len);
+    if (rc || !l.mem) return rc;
     /* C's groups alone, rigid, at qdd = 0: h, block by block with a block of zero accelerations */
     double *zero = extra(t, &l);
     memset(zero, 0, sizeof(double) * (size_t)(CSM_BLOCK * t->n));
@@ -481,12 +487,9 @@ static int accel_call(const csm_table *t, size_t batch, const double *q, const d
                       int rigid, double *qdd, char *err, size_t err_len) {
     const double *in[3] = {q, qd, tau};
     static const char *names[3] = {"q", "qd", "tau"};
-    int rc = check_args(t, batch, in, names, 3, err, err_len);
-    if (rc) return rc;
-    if (!qdd) return fail(CSM_EINVAL, err, err_len, "the output is NULL");
-    if (batch == 0) return CSM_OK;
     lease l;
-    if (acquire(t, &l)) return fail(CSM_ENOMEM, err, err_len, "out of memory for a workspace");
+    int rc = begin(t, batch, in, names, 3, qdd, &l, err, err_len);
+    if (rc || !l.mem) return rc;
     const csm_plan *p = &t->plan;
     const subplan *s = &t->sub[ALL];
     int64_t bs = 0, ba = 0;
