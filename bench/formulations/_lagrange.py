@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from .scalar import add, constant_trig, cos, matmul, sin
+from .dh import frame
+from .scalar import add, matmul
 
 QR = [[0.0, -1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0] * 4, [0.0] * 4]  # d/dq of a rotation about z
 QP = [[0.0] * 4, [0.0] * 4, [0.0, 0.0, 0.0, 1.0], [0.0] * 4]  # d/dq of a translation along z
@@ -11,16 +12,8 @@ I4 = [[1.0 if r == c else 0.0 for c in range(4)] for r in range(4)]
 
 def link(ln, q):
     """^{i-1}A_i(q) = Rz(theta) Tz(d) Tx(a) Rx(alpha), 4x4."""
-    theta = ln.theta if ln.prismatic else q + ln.theta
-    d = q + ln.d if ln.prismatic else ln.d
-    c, s = cos(theta), sin(theta)
-    ca, sa = constant_trig(ln.alpha)
-    return [
-        [c, -s * ca, s * sa, ln.a * c],
-        [s, c * ca, -c * sa, ln.a * s],
-        [0.0, sa, ca, d],
-        [0.0, 0.0, 0.0, 1.0],
-    ]
+    r, b = frame(ln, q)
+    return [[*r[0], b[0]], [*r[1], b[1]], [*r[2], b[2]], [0.0, 0.0, 0.0, 1.0]]
 
 
 def pseudo_inertia(ln):

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Chain", "Link", "puma560", "random_chain"]
+__all__ = ["Chain", "Link", "frame", "puma560", "random_chain"]
 
 
 @dataclass(frozen=True)
@@ -66,6 +66,24 @@ class Chain:
 
         model = self.pinocchio()
         return pin.rnea(model, model.createData(), np.asarray(q), np.asarray(qd), np.asarray(qdd))
+
+
+def frame(ln: Link, q, origin: bool = True):
+    """Joint i's frame change at position ``q``, over counted numbers.
+
+    Returns:
+        ``(R, b)``: ``R = ^{i-1}R_i = Rz(theta) Rx(alpha)`` and ``b = (a cos theta, a sin theta, d)``, the
+        origin of frame i in frame i-1; ``(R, d)`` without ``origin``, whose two products are then not formed.
+        sin and cos of alpha are constants.
+    """
+    from .scalar import constant_trig, cos, sin
+
+    theta = ln.theta if ln.prismatic else q + ln.theta
+    d = q + ln.d if ln.prismatic else ln.d
+    c, s = cos(theta), sin(theta)
+    ca, sa = constant_trig(ln.alpha)
+    r = [[c, -s * ca, s * sa], [s, c * ca, -c * sa], [0.0, sa, ca]]
+    return (r, (ln.a * c, ln.a * s, d)) if origin else (r, d)
 
 
 def _rz(t):

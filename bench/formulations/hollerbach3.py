@@ -14,7 +14,8 @@ eqs. 10-13: the 4x4 recursion of :mod:`.hollerbach4` written for the blocks that
 
 from __future__ import annotations
 
-from .scalar import add, constant_trig, cos, dot, matmul, matvec, sin, transpose, vadd
+from .dh import frame
+from .scalar import add, dot, matmul, matvec, transpose, vadd
 
 __all__ = ["torque"]
 
@@ -51,12 +52,8 @@ def torque(chain, q, qd, qdd):
     rdd, pdd = [_Z3], [[0.0, 0.0, 0.0]]
     loc = []
     for i, ln in enumerate(links):
-        theta = ln.theta if ln.prismatic else q[i] + ln.theta
-        d = q[i] + ln.d if ln.prismatic else ln.d
-        c, s = cos(theta), sin(theta)
-        ca, sa = constant_trig(ln.alpha)
-        r = [[c, -s * ca, s * sa], [s, c * ca, -c * sa], [0.0, sa, ca]]
-        b = [ln.a * c, ln.a * s, d]
+        r, b = frame(ln, q[i])
+        b = list(b)
         loc.append((r, b))
         if ln.prismatic:
             dr, ddr = _Z3, _Z3

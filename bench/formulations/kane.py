@@ -12,7 +12,8 @@ body's frame and rotated back).
 
 from __future__ import annotations
 
-from .scalar import constant_trig, cos, cross, dot, matmul, matvec, sin, tmatvec, vadd, vsub
+from .dh import frame
+from .scalar import cross, dot, matmul, matvec, tmatvec, vadd, vsub
 
 __all__ = ["torque"]
 
@@ -23,13 +24,9 @@ def torque(chain, q, qd, qdd):
     rot = [[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]]
     org = [[0.0, 0.0, 0.0]]
     for i, ln in enumerate(links):
-        theta = ln.theta if ln.prismatic else q[i] + ln.theta
-        d = q[i] + ln.d if ln.prismatic else ln.d
-        c, s = cos(theta), sin(theta)
-        ca, sa = constant_trig(ln.alpha)
-        r = [[c, -s * ca, s * sa], [s, c * ca, -c * sa], [0.0, sa, ca]]
+        r, b = frame(ln, q[i])
         rot.append(matmul(rot[i], r))
-        org.append(vadd(org[i], matvec(rot[i], [ln.a * c, ln.a * s, d])))
+        org.append(vadd(org[i], matvec(rot[i], list(b))))
     z = [[rot[i][0][2], rot[i][1][2], rot[i][2][2]] for i in range(n)]  # z_{i-1}, the axis of joint i
     w, al = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
     acc = [0.0, 0.0, 0.0]  # of the origin of the frame before

@@ -21,16 +21,10 @@ Precomputed: sin and cos of alpha_i, p*_i, and the constant theta of prismatic j
 
 from __future__ import annotations
 
-from .scalar import add, constant_trig, cos, cross, matvec, scale, sin, tmatvec, vadd
+from .dh import frame
+from .scalar import add, cross, matvec, scale, tmatvec, vadd
 
 __all__ = ["torque"]
-
-
-def _rotation(theta, alpha):
-    """^{i-1}R_i = Rz(theta) Rx(alpha)."""
-    c, s = cos(theta), sin(theta)
-    ca, sa = constant_trig(alpha)
-    return [[c, -s * ca, s * sa], [s, c * ca, -c * sa], [0.0, sa, ca]]
 
 
 def torque(chain, q, qd, qdd):
@@ -38,9 +32,7 @@ def torque(chain, q, qd, qdd):
     n = chain.n
     rot, pstar = [], []
     for i, ln in enumerate(chain.links):
-        theta = ln.theta if ln.prismatic else q[i] + ln.theta
-        d = q[i] + ln.d if ln.prismatic else ln.d
-        r = _rotation(theta, ln.alpha)
+        r, d = frame(ln, q[i], origin=False)
         rot.append(r)
         pstar.append([ln.a, d * r[2][1], d * r[2][2]])  # (a, d sin alpha, d cos alpha)
     w, dw = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
