@@ -6,6 +6,7 @@ one call per batch. It is used when the extension was built and ``CSM_KERNEL`` i
 
 from __future__ import annotations
 
+import copy
 import functools
 import hashlib
 import os
@@ -160,9 +161,14 @@ def coefficients(group) -> Coefficients:
 class Plan:
     """A table's groups and axes as flat arrays for the kernel. Keeps the arrays it points into alive."""
 
-    def __init__(self, table):
+    def __init__(self, table, groups=None, width: int | None = None, kin_offset: int = 0):
+        """Compile a table's own groups, or ``groups`` indexing a packed vector of ``width``.
+
+        Kinematic groups' entries start at ``kin_offset`` of it.
+        """
+        groups = table.groups if groups is None else tuple(groups)
         axes = []
-        for g in table.groups:
+        for g in groups:
             for a in g.axes:
                 if a not in axes:
                     axes.append(a)
@@ -180,16 +186,17 @@ class Plan:
             dtype=np.int64,
         )
         n = table.dof
-        offsets = {"G": 0, "J": n, "C": n + n * (n + 1) // 2}
+        # Kinematic entries follow the robot's in a plan of both (kin_offset), and start at 0 alone.
+        offsets = {"G": 0, "J": n, "C": n + n * (n + 1) // 2, "K": kin_offset}
         gi, gstart, gptr = [], [], []
         self._keep = []
         #: The coefficient groups in evaluation order: (group, axis ids, factors, Coefficients).
         self.records = []
         max_corners = 1
         # Multilinear groups on the same axes (G, J and C often are) go one after another and share corners.
-        order = sorted(range(len(table.groups)), key=lambda i: [axes.index(a) for a in table.groups[i].axes])
+        order = sorted(range(len(groups)), key=lambda i: [axes.index(a) for a in groups[i].axes])
         previous = None
-        for g in (table.groups[i] for i in order):
+        for g in (groups[i] for i in order):
             rules = {a.rule for a in g.axes}
             if "linear" in rules and len(rules) > 1:
                 raise Unsupported("a group mixes multilinear and other axes")
@@ -235,9 +242,9 @@ class Plan:
         self.gptr = np.array(gptr or [[0] * 7], dtype=np.uint64)
         self.drives = np.ascontiguousarray(np.stack(table.drives), dtype=np.float64)
         self.n = n
-        self.width = n + n * (n + 1) // 2 * (n + 1)
+        self.width = n + n * (n + 1) // 2 * (n + 1) if width is None else int(width)
         self.nnz = sum(len(k[0]) for k in self._keep if len(k) == 5)  # stored coefficients
-        max_entries = max([len(g.entries) for g in table.groups] or [1])
+        max_entries = max([len(g.entries) for g in groups] or [1])
         self.domain = np.ascontiguousarray(table._domain_bounds, dtype=np.float64)  # (n, 2), slack included
         header = np.array(
             [
@@ -245,7 +252,7 @@ class Plan:
                 len(axes),
                 _addr(self.axd),
                 _addr(self.axi),
-                len(table.groups),
+                len(groups),
                 _addr(self.gi),
                 _addr(self.gstart),
                 _addr(self.gptr),
@@ -253,15 +260,34 @@ class Plan:
                 max_corners,
                 max_entries,
                 _addr(self.drives),
+                0 if width is None else self.width,
+                0,  # the payload's stage, when one is loaded
             ],
             dtype=np.int64,
         ).view(_Header)
         header.plan = self
         header.flags.writeable = False
         self.header = header
+        #: With a payload loaded (:meth:`loaded`): the payload's 18 values.
+        self.stage: np.ndarray | None = None
         self.names = [j.name for j in table.joints]
         self.robot = table.robot
         self.bounds = table.domain
+
+    def loaded(self, stage: np.ndarray) -> Plan:
+        """This plan of a table's own and kinematic terms with a payload: its torques include the payload's.
+
+        Args:
+            stage: the 18 float64 values of the payload and gravity vector (``Stage.vector``).
+        """
+        out = copy.copy(self)
+        stage = np.ascontiguousarray(stage, dtype=np.float64)
+        header = np.array(self.header).view(_Header)
+        header[13] = _addr(stage)
+        header.plan = out
+        header.flags.writeable = False
+        out.header, out.stage = header, stage
+        return out
 
     def _raise(self, err, q: np.ndarray, what: str = "tau") -> None:
         code, state, axis = err
@@ -274,8 +300,8 @@ class Plan:
                 f"joint {a.name!r} q={v:.6g} outside table range [{a.lower:.6g}, {a.upper:.6g}]{where}"
             )
         if code == 4:
-            lo, hi = self.bounds[axis]
             v = float(q[state, axis])
+            lo, hi = self.bounds[axis]
             raise RangeError(
                 f"joint {self.names[axis]!r} q={v:.6g} outside table range [{lo:.6g}, {hi:.6g}]{where}"
             )

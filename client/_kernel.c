@@ -13,8 +13,9 @@
 #include "csm_plan.h"
 
 /* ---- Python entry points ------------------------------------------------------------------------------
- * plan: int64 buffer [n, n_axes, axd, axi, n_groups, gi, gstart, groups, 0, max_corners, max_entries,
- * drives] (pointers as integers, into arrays the caller keeps alive). */
+ * plan: int64 buffer [n, n_axes, axd, axi, n_groups, gi, gstart, groups, domain, max_corners, max_entries,
+ * drives, width (0: the robot's terms), payload stage (0: none)] (pointers as integers, into arrays the
+ * caller keeps alive). */
 
 /* Whether a buffer holds float64: format "d", little-endian or native (the same on supported hosts). */
 static int is_f64(const Py_buffer *b) {
@@ -36,7 +37,7 @@ static int get_f64(PyObject *o, Py_buffer *b, const char *name) {
 /* The plan header, or NULL with an exception set. */
 static const int64_t *get_plan(PyObject *o, Py_buffer *pl) {
     if (PyObject_GetBuffer(o, pl, PyBUF_C_CONTIGUOUS) < 0) return NULL;
-    if (pl->len < 12 * 8) {
+    if (pl->len < 14 * 8) {
         PyBuffer_Release(pl);
         PyErr_SetString(PyExc_ValueError, "plan too short");
         return NULL;
@@ -44,12 +45,33 @@ static const int64_t *get_plan(PyObject *o, Py_buffer *pl) {
     return (const int64_t *)pl->buf;
 }
 
+/* The packed width of a plan: h[12] when set (a plan of the kinematic terms), else the robot's terms'. */
+static int64_t plan_width(const int64_t *h) {
+    int64_t n = h[0], tri = n * (n + 1) / 2;
+    return h[12] > 0 ? h[12] : n + tri + n * tri;
+}
+
+static int plan_packed(const int64_t *h, int64_t b, const double *q, double *out, int64_t *bad_state,
+                       int64_t *bad_axis) {
+    return csm_packed(b, h[0], q, (const double *)h[8], h[1], (const double *)h[2], (const int64_t *)h[3], h[4],
+                      (const int64_t *)h[5], (const int64_t *)h[6], (const uint64_t *)h[7], h[9], h[10], out,
+                      plan_width(h), bad_state, bad_axis);
+}
+
+/* The robot's torques; with a payload (h[13]: the 18 values of csm_payload_torque, the plan's groups then also
+ * filling the kinematic entries after the robot's), the payload's too. */
 static int plan_torque(const int64_t *h, int64_t b, int64_t stride, const double *q, const double *qd,
                        const double *qdd, int rigid, double *tau, int64_t *bad_state, int64_t *bad_axis) {
+    int64_t n = h[0], own = n + n * (n + 1) / 2 * (n + 1);
+    if (h[13] ? h[12] != own + 6 * n + 9 : h[12] != 0) return 3; /* torques only from a table's own plan */
+    if (h[13])
+        return csm_torque_payload(b, h[0], stride, q, qd, qdd, (const double *)h[8], h[1], (const double *)h[2],
+                                  (const int64_t *)h[3], h[4], (const int64_t *)h[5], (const int64_t *)h[6],
+                                  (const uint64_t *)h[7], h[9], h[10], (const double *)h[11], rigid,
+                                  (const double *)h[13], tau, bad_state, bad_axis);
     return csm_torque(b, h[0], stride, q, qd, qdd, (const double *)h[8], h[1], (const double *)h[2],
-                      (const int64_t *)h[3], h[4],
-                      (const int64_t *)h[5], (const int64_t *)h[6], (const uint64_t *)h[7], h[9], h[10],
-                      (const double *)h[11], rigid, tau, bad_state, bad_axis);
+                      (const int64_t *)h[3], h[4], (const int64_t *)h[5], (const int64_t *)h[6],
+                      (const uint64_t *)h[7], h[9], h[10], (const double *)h[11], rigid, tau, bad_state, bad_axis);
 }
 
 /* Copy a one-dimensional contiguous float64 buffer of n finite values into dst; 0 when it is anything else. */
@@ -129,6 +151,10 @@ static PyObject *py_accel(PyObject *self, PyObject *const *args, Py_ssize_t narg
     Py_buffer pl, b[4];
     const int64_t *h = get_plan_and_states(args, nargs, "accel(plan, q, qd, tau, qdd, rigid)", &pl, b, names);
     if (!h) return NULL;
+    if (h[13] || h[12]) {
+        PyErr_SetString(PyExc_ValueError, "accel: only the plan of a table's own terms");
+        return release_all(&pl, b, NULL);
+    }
     int rigid = PyObject_IsTrue(args[5]);
     int64_t n = h[0], batch = (int64_t)(b[0].len / 8) / n, bad_state = 0, bad_axis = 0;
     size_t bytes = csm_work_bytes(n, h[1], (const int64_t *)h[3], h[9], h[10]);
@@ -447,7 +473,7 @@ static PyObject *py_packed(PyObject *self, PyObject *const *args, Py_ssize_t nar
         PyBuffer_Release(&pl);
         return NULL;
     }
-    int64_t n = h[0], tri = n * (n + 1) / 2, width = n + tri + n * tri;
+    int64_t n = h[0], width = plan_width(h);
     int64_t b = n > 0 ? (int64_t)(q.len / 8) / n : 0, bad_state = 0, bad_axis = 0;
     int rc = 0;
     if (n <= 0 || (q.len / 8) % n || out.len / 8 != b * width) {
@@ -455,9 +481,7 @@ static PyObject *py_packed(PyObject *self, PyObject *const *args, Py_ssize_t nar
         rc = -1;
     } else {
         Py_BEGIN_ALLOW_THREADS
-        rc = csm_packed(b, n, q.buf, (const double *)h[8], h[1], (const double *)h[2], (const int64_t *)h[3], h[4],
-                        (const int64_t *)h[5], (const int64_t *)h[6], (const uint64_t *)h[7], h[9], h[10],
-                        out.buf, width, &bad_state, &bad_axis);
+        rc = plan_packed(h, b, q.buf, out.buf, &bad_state, &bad_axis);
         Py_END_ALLOW_THREADS
     }
     PyBuffer_Release(&out);

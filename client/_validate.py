@@ -122,7 +122,7 @@ class _Fields:
 
 def _packed_size(quantity: str, n: int) -> int:
     tri = n * (n + 1) // 2
-    return {"G": n, "J": tri, "C": n * tri}[quantity]
+    return {"G": n, "J": tri, "C": n * tri, "K": 6 * n + 9}[quantity]
 
 
 def validate_header(where: str, meta: Any, index: Any, data_size: int) -> None:
@@ -216,6 +216,15 @@ def validate_header(where: str, meta: Any, index: Any, data_size: int) -> None:
             f.fail("payload.placement.rotation", rot, "a rotation matrix (orthonormal)")
         for i, x in enumerate(f.list_(f.get(place, "translation", "payload.placement"), "translation", 3)):
             f.real(x, f"payload.placement.translation[{i}]")
+        version = meta.get("version")
+        if isinstance(version, int) and version >= 4:  # the payload's joint, applied per state
+            f.str_(f.get(payload, "motion", "payload"), "payload.motion", ("revolute", "prismatic"))
+            u = [
+                f.real(x, f"payload.axis[{i}]")
+                for i, x in enumerate(f.list_(f.get(payload, "axis", "payload"), "payload.axis", 3))
+            ]
+            if abs(sum(x * x for x in u) - 1.0) > 1e-9:
+                f.fail("payload.axis", payload["axis"], "a unit vector")
 
     if not isinstance(index, dict):
         f.fail("tensor index", index, "an object")
@@ -241,7 +250,11 @@ def validate_header(where: str, meta: Any, index: Any, data_size: int) -> None:
     axis_of: dict[tuple[str, int], dict] = {}
     for gi, g in enumerate(terms):
         p = f"terms[{gi}]"
-        quantity = f.str_(f.get(g, "quantity", p), f"{p}.quantity", _QUANTITIES)
+        quantity = f.str_(f.get(g, "quantity", p), f"{p}.quantity", (*_QUANTITIES, "K"))
+        if quantity == "K" and (
+            payload is None or not isinstance(meta.get("version"), int) or meta["version"] < 4
+        ):
+            f.fail(f"{p}.quantity", quantity, "K only in a table of version 4 or later with a payload link")
         size = _packed_size(quantity, n)
         factor = f.get(g, "factor", p, {})
         if not isinstance(factor, dict) or set(factor) - {"payload", "gravity"}:
@@ -250,6 +263,10 @@ def validate_header(where: str, meta: Any, index: Any, data_size: int) -> None:
         unit_g = factor.get("gravity")
         if factor and meta.get("version") == 1:
             f.fail(f"{p}.factor", factor, "no unit terms in a version 1 table")
+        if (unit_p is not None or unit_g is not None) and quantity == "K":
+            f.fail(f"{p}.factor", factor, "no factor on a kinematic term")
+        if unit_p is not None and isinstance(meta.get("version"), int) and meta["version"] >= 4:
+            f.fail(f"{p}.factor.payload", unit_p, "no unit payload terms from format version 4 (K terms)")
         if unit_p is not None:
             f.int_(unit_p, f"{p}.factor.payload", 0, 9)
             if payload is None:

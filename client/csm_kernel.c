@@ -373,9 +373,10 @@ static int64_t max_points(int64_t n_axes, const int64_t *points) {
 
 /* Carve the scratch of a full block out of work (csm_work_bytes of it, 8-byte aligned). */
 static void scratch_init(scratch_t *sc, void *work, int64_t b, int64_t n, int64_t n_axes, const int64_t *points,
-                         int64_t max_corners, int64_t max_entries, double **pk, double **pairs, double **qb) {
+                         int64_t max_corners, int64_t max_entries, int64_t extra, double **pk, double **pairs,
+                         double **qb) {
     int64_t maxp = max_points(n_axes, points), na = n_axes > 0 ? n_axes : 1;
-    int64_t tri = n * (n + 1) / 2, width = n + tri + n * tri;
+    int64_t tri = n * (n + 1) / 2, width = n + tri + n * tri + extra;
     char *p = (char *)work;
     sc->maxp = maxp;
     sc->n_axes = n_axes;
@@ -401,15 +402,20 @@ static void scratch_init(scratch_t *sc, void *work, int64_t b, int64_t n, int64_
     *qb = (double *)p; /* BLOCK n, then the 2 n^2 of a mass matrix and its factor (accel) */
 }
 
-size_t csm_work_bytes(int64_t n, int64_t n_axes, const int64_t *axi, int64_t max_corners, int64_t max_entries) {
+static size_t work_bytes(int64_t n, int64_t n_axes, const int64_t *axi, int64_t max_corners, int64_t max_entries,
+                         int64_t extra) {
     int64_t points[MAX_AXES];
     if (n_axes > MAX_AXES) return 0;
     for (int64_t a = 0; a < n_axes; a++) points[a] = axi[a * 5 + 2];
     int64_t maxp = max_points(n_axes, points), na = n_axes > 0 ? n_axes : 1;
-    int64_t tri = n * (n + 1) / 2, width = n + tri + n * tri;
+    int64_t tri = n * (n + 1) / 2, width = n + tri + n * tri + extra;
     int64_t words = 2 * BLOCK * max_corners + BLOCK * max_entries + 3 * BLOCK * na * maxp + BLOCK * na +
                     BLOCK * width + tri + BLOCK * n + 2 * n * n;
     return sizeof(double) * (size_t)words;
+}
+
+size_t csm_work_bytes(int64_t n, int64_t n_axes, const int64_t *axi, int64_t max_corners, int64_t max_entries) {
+    return work_bytes(n, n_axes, axi, max_corners, max_entries, 0);
 }
 
 int csm_packed_ws(int64_t b, int64_t n, const double *q, const double *domain, int64_t n_axes, const double *axd,
@@ -421,7 +427,7 @@ int csm_packed_ws(int64_t b, int64_t n, const double *q, const double *domain, i
     for (int64_t a = 0; a < n_axes; a++) points[a] = axi[a * 5 + 2];
     scratch_t sc;
     double *pk, *pairs, *qb;
-    scratch_init(&sc, work, b, n, n_axes, points, max_corners, max_entries, &pk, &pairs, &qb);
+    scratch_init(&sc, work, b, n, n_axes, points, max_corners, max_entries, 0, &pk, &pairs, &qb);
     int rc = 0;
     for (int64_t s0 = 0; s0 < b && rc == 0; s0 += BLOCK) {
         int64_t m = b - s0 < BLOCK ? b - s0 : BLOCK;
@@ -458,18 +464,22 @@ int csm_packed(int64_t b, int64_t n, const double *q, const double *domain, int6
 /* tau (B, n) = G + J qdd + [qd^T C_i qd]_i, then minus armature * qdd (rigid) or plus friction.
  * State s reads q + s * stride, qd + s * stride, qdd + s * stride: stride n for separate (B, n) arrays, 3 n for
  * interleaved (B, 3, n) rows [q, qd, qdd] as they arrive on the wire. */
-int csm_torque_ws(int64_t b, int64_t n, int64_t stride, const double *q, const double *qd, const double *qdd,
-                  const double *domain, int64_t n_axes, const double *axd, const int64_t *axi, int64_t n_groups,
-                  const int64_t *gi, const int64_t *gstart, const uint64_t *groups, int64_t max_corners,
-                  int64_t max_entries, const double *drives, int64_t rigid, double *tau, int64_t *bad_state,
-                  int64_t *bad_axis, void *work) {
+static void payload_state(int64_t n, const double *q, const double *qd, const double *qdd, const double *kin,
+                          const double *stage, double *tau);
+
+/* csm_torque_ws, and with a stage the payload's torques from the kinematic entries after the robot's. */
+static int torque_impl(int64_t b, int64_t n, int64_t stride, const double *q, const double *qd, const double *qdd,
+                       const double *domain, int64_t n_axes, const double *axd, const int64_t *axi, int64_t n_groups,
+                       const int64_t *gi, const int64_t *gstart, const uint64_t *groups, int64_t max_corners,
+                       int64_t max_entries, const double *drives, int64_t rigid, const double *stage, double *tau,
+                       int64_t *bad_state, int64_t *bad_axis, void *work) {
     if (n_axes > MAX_AXES) return 3;
-    int64_t tri = n * (n + 1) / 2, width = n + tri + n * tri;
+    int64_t tri = n * (n + 1) / 2, own = n + tri + n * tri, width = own + (stage ? 6 * n + 9 : 0);
     int64_t points[MAX_AXES];
     for (int64_t a = 0; a < n_axes; a++) points[a] = axi[a * 5 + 2];
     scratch_t sc;
     double *pk, *pairs, *qb;
-    scratch_init(&sc, work, b, n, n_axes, points, max_corners, max_entries, &pk, &pairs, &qb);
+    scratch_init(&sc, work, b, n, n_axes, points, max_corners, max_entries, width - own, &pk, &pairs, &qb);
     int rc = 0;
     const double *arm = drives, *visc = drives + n, *cpos = drives + 2 * n, *cneg = drives + 3 * n;
     for (int64_t s0 = 0; s0 < b && rc == 0; s0 += BLOCK) {
@@ -507,6 +517,7 @@ int csm_torque_ws(int64_t b, int64_t n, int64_t stride, const double *q, const d
                 for (int64_t k = 0; k < tri; k++) acc += ci[k] * pairs[k];
                 ts[i] += acc;
             }
+            if (stage) payload_state(n, q + s * stride, qds, qdds, pr + own, stage, ts);
             for (int64_t i = 0; i < n; i++) {
                 if (rigid) {
                     ts[i] -= arm[i] * qdds[i];
@@ -525,6 +536,29 @@ int csm_torque_ws(int64_t b, int64_t n, int64_t stride, const double *q, const d
     return rc;
 }
 
+int csm_torque_ws(int64_t b, int64_t n, int64_t stride, const double *q, const double *qd, const double *qdd,
+                  const double *domain, int64_t n_axes, const double *axd, const int64_t *axi, int64_t n_groups,
+                  const int64_t *gi, const int64_t *gstart, const uint64_t *groups, int64_t max_corners,
+                  int64_t max_entries, const double *drives, int64_t rigid, double *tau, int64_t *bad_state,
+                  int64_t *bad_axis, void *work) {
+    return torque_impl(b, n, stride, q, qd, qdd, domain, n_axes, axd, axi, n_groups, gi, gstart, groups, max_corners,
+                       max_entries, drives, rigid, NULL, tau, bad_state, bad_axis, work);
+}
+
+int csm_torque_payload(int64_t b, int64_t n, int64_t stride, const double *q, const double *qd, const double *qdd,
+                       const double *domain, int64_t n_axes, const double *axd, const int64_t *axi, int64_t n_groups,
+                       const int64_t *gi, const int64_t *gstart, const uint64_t *groups, int64_t max_corners,
+                       int64_t max_entries, const double *drives, int64_t rigid, const double *stage, double *tau,
+                       int64_t *bad_state, int64_t *bad_axis) {
+    if (n_axes > MAX_AXES) return 3;
+    void *work = malloc(work_bytes(n, n_axes, axi, max_corners, max_entries, 6 * n + 9));
+    if (!work) return 2;
+    int rc = torque_impl(b, n, stride, q, qd, qdd, domain, n_axes, axd, axi, n_groups, gi, gstart, groups,
+                         max_corners, max_entries, drives, rigid, stage, tau, bad_state, bad_axis, work);
+    free(work);
+    return rc;
+}
+
 /* Forward dynamics of B states: one evaluation of every group gives G, J and C; then rest = tau - (G + h
  * [+ friction]) and J (minus the rotor inertia when rigid) solved by Cholesky. Code 5 sets *bad_axis to the
  * stage that overflowed: 0 G + h + friction, 1 tau - G - h - friction, 2 qdd. */
@@ -539,7 +573,7 @@ int csm_accel_ws(int64_t b, int64_t n, const double *q, const double *qd, const 
     for (int64_t a = 0; a < n_axes; a++) points[a] = axi[a * 5 + 2];
     scratch_t sc;
     double *pk, *pairs, *qb;
-    scratch_init(&sc, work, b, n, n_axes, points, max_corners, max_entries, &pk, &pairs, &qb);
+    scratch_init(&sc, work, b, n, n_axes, points, max_corners, max_entries, 0, &pk, &pairs, &qb);
     double *jm = qb + BLOCK * n, *chol = jm + n * n;
     const double *arm = drives, *visc = drives + n, *cpos = drives + 2 * n, *cneg = drives + 3 * n;
     for (int64_t s0 = 0; s0 < b; s0 += BLOCK) {
@@ -636,3 +670,99 @@ int csm_spd_solve(int64_t n, const double *a, double *x, double *work) {
     return 0;
 }
 
+
+/* ---- payload ------------------------------------------------------------------------------------------ */
+
+static void cross3(const double *a, const double *b, double *out) {
+    out[0] = a[1] * b[2] - a[2] * b[1];
+    out[1] = a[2] * b[0] - a[0] * b[2];
+    out[2] = a[0] * b[1] - a[1] * b[0];
+}
+
+/* out += v x m for spatial motion vectors [linear, angular]. */
+static void motion_cross_add(const double *v, const double *m, double *out) {
+    double t[3];
+    cross3(v + 3, m, t);
+    for (int i = 0; i < 3; i++) out[i] += t[i];
+    cross3(v, m + 3, t);
+    for (int i = 0; i < 3; i++) out[i] += t[i];
+    cross3(v + 3, m + 3, t);
+    for (int i = 0; i < 3; i++) out[3 + i] += t[i];
+}
+
+/* I x for a body of parameters p = [m, h (3), Ixx, Ixy, Iyy, Ixz, Iyz, Izz] about its frame's origin. */
+static void inertia_act(const double *p, const double *x, double *out) {
+    double t[3];
+    cross3(p + 1, x + 3, t);
+    for (int i = 0; i < 3; i++) out[i] = p[0] * x[i] - t[i];
+    cross3(p + 1, x, t);
+    const double *w = x + 3;
+    out[3] = p[4] * w[0] + p[5] * w[1] + p[7] * w[2] + t[0];
+    out[4] = p[5] * w[0] + p[6] * w[1] + p[8] * w[2] + t[1];
+    out[5] = p[7] * w[0] + p[8] * w[1] + p[9] * w[2] + t[2];
+}
+
+static void payload_state(int64_t n, const double *q, const double *qds, const double *qdds, const double *kj,
+                          const double *stage, double *ts) {
+    int64_t k = (int64_t)stage[0];
+    int prismatic = stage[1] != 0.0;
+    const double *u = stage + 2, *par = stage + 5, *g = stage + 15, *kr = kj + 6 * n;
+    double v[6] = {0, 0, 0, 0, 0, 0}, a[6] = {0, 0, 0, 0, 0, 0};
+    for (int64_t j = 0; j < n; j++) { /* v: what joint j's axis is fixed to, before adding joint j */
+        double col[6];
+        for (int r = 0; r < 6; r++) col[r] = kj[r * n + j] * qds[j];
+        motion_cross_add(v, col, a);
+        for (int r = 0; r < 6; r++) {
+            a[r] += kj[r * n + j] * qdds[j];
+            v[r] += col[r];
+        }
+    }
+    for (int i = 0; i < 3; i++) a[i] -= kr[i] * g[0] + kr[3 + i] * g[1] + kr[6 + i] * g[2];
+    /* joint k's motion: the body's frame in F is (rot, p) */
+    double x = q[k], rot[9], p[3] = {0, 0, 0};
+    if (prismatic) {
+        for (int i = 0; i < 9; i++) rot[i] = (i % 4 == 0) ? 1.0 : 0.0;
+        for (int i = 0; i < 3; i++) p[i] = u[i] * x;
+    } else {
+        double sn = sin(x), c1 = 1.0 - cos(x);
+        double ux[9] = {0, -u[2], u[1], u[2], 0, -u[0], -u[1], u[0], 0};
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) {
+                double sq = 0.0;
+                for (int m = 0; m < 3; m++) sq += ux[i * 3 + m] * ux[m * 3 + j];
+                rot[i * 3 + j] = (i == j ? 1.0 : 0.0) + sn * ux[i * 3 + j] + c1 * sq;
+            }
+    }
+    double vb[6], ab[6], t[3], lin[3];
+    const double *src[2] = {v, a};
+    double *dst[2] = {vb, ab};
+    for (int z = 0; z < 2; z++) { /* into the body's frame: R^T (lin - p x ang), R^T ang */
+        cross3(p, src[z] + 3, t);
+        for (int i = 0; i < 3; i++) lin[i] = src[z][i] - t[i];
+        for (int i = 0; i < 3; i++) {
+            dst[z][i] = rot[i] * lin[0] + rot[3 + i] * lin[1] + rot[6 + i] * lin[2];
+            dst[z][3 + i] = rot[i] * src[z][3] + rot[3 + i] * src[z][4] + rot[6 + i] * src[z][5];
+        }
+    }
+    double mom[6], f[6], fb[6];
+    inertia_act(par, vb, mom);
+    inertia_act(par, ab, f);
+    /* f += v x* (I v) = [w x p_lin, w x p_ang + v x p_lin] */
+    cross3(vb + 3, mom, t);
+    for (int i = 0; i < 3; i++) f[i] += t[i];
+    cross3(vb + 3, mom + 3, t);
+    for (int i = 0; i < 3; i++) f[3 + i] += t[i];
+    cross3(vb, mom, t);
+    for (int i = 0; i < 3; i++) f[3 + i] += t[i];
+    for (int i = 0; i < 3; i++) { /* back into F: R f, R tau + p x R f */
+        fb[i] = rot[i * 3] * f[0] + rot[i * 3 + 1] * f[1] + rot[i * 3 + 2] * f[2];
+        fb[3 + i] = rot[i * 3] * f[3] + rot[i * 3 + 1] * f[4] + rot[i * 3 + 2] * f[5];
+    }
+    cross3(p, fb, t);
+    for (int i = 0; i < 3; i++) fb[3 + i] += t[i];
+    for (int64_t j = 0; j < n; j++) {
+        double acc = 0.0;
+        for (int r = 0; r < 6; r++) acc += kj[r * n + j] * fb[r];
+        ts[j] += acc;
+    }
+}

@@ -62,4 +62,16 @@ int csm_accel_ws(int64_t b, int64_t n, const double *q, const double *qd, const 
  * Cholesky; work holds n*n doubles; x holds b on entry and the solution on return. Returns 0 or 6. */
 int csm_spd_solve(int64_t n, const double *a, double *x, double *work);
 
+/* csm_torque with a payload: the plan's groups also fill the 6 n + 9 kinematic entries of the payload joint's
+ * frame F, after the robot's [G, J, C] (entry offset n + n (n + 1) / 2 (n + 1)): its Jacobian (6, n) in F, then its
+ * orientation in the base (3, 3), row-major. stage: 18 values: the joint k, its motion (0 revolute, 1 prismatic),
+ * its unit axis in F (3), the payload's 10 inertial parameters in the body's frame [m, m c (3), Ixx, Ixy, Iyy, Ixz,
+ * Iyz, Izz] and the gravity vector in the base (3). The payload's torques come from Newton-Euler on its one body
+ * (client/_rigid.py is the reference); friction and rotor inertia are the robot's alone. */
+int csm_torque_payload(int64_t b, int64_t n, int64_t stride, const double *q, const double *qd, const double *qdd,
+                       const double *domain, int64_t n_axes, const double *axd, const int64_t *axi, int64_t n_groups,
+                       const int64_t *gi, const int64_t *gstart, const uint64_t *groups, int64_t max_corners,
+                       int64_t max_entries, const double *drives, int64_t rigid, const double *stage, double *tau,
+                       int64_t *bad_state, int64_t *bad_axis);
+
 #endif

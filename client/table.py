@@ -16,6 +16,7 @@ JSON is ``json.dumps(obj, sort_keys=True, separators=(",", ":"))``.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import math
@@ -31,6 +32,15 @@ import numpy as np
 import numpy.typing as npt
 
 from . import _compiled
+from ._rigid import (
+    MOTIONS,
+    Stage,
+    kinematic_width,
+    payload_inertia,
+    payload_terms,
+    payload_torque,
+    regressor,
+)
 from ._states import as_batch, as_states, stacked_states
 from ._validate import PLAN_TENSOR, check_robot_name, loads_strict, validate_header
 from .drives import Drives
@@ -61,10 +71,14 @@ __all__ = [
 ]
 
 FORMAT = "csm-table"
-FORMAT_VERSION = 3
-#: Versions this reader opens: 1 (no gravity basis, no payload terms), 2 (no compiled plan) and 3.
-READABLE_VERSIONS = (1, 2, 3)
+FORMAT_VERSION = 4
+#: Versions this reader opens: 1 (no gravity basis, no payload terms), 2 (no compiled plan), 3 (payload terms
+#: per unit inertial parameter, which this reader no longer combines) and 4 (kinematic terms for payloads).
+READABLE_VERSIONS = (1, 2, 3, 4)
 QUANTITIES = ("G", "J", "C")
+#: The kinematic terms of a table with a payload link: the Jacobian and orientation of the payload joint's
+#: frame (see ``client/_rigid.py``).
+KINEMATICS = "K"
 JOINT_TYPES = ("revolute", "continuous", "prismatic")
 _DTYPES = {"F64": np.dtype("<f8"), "F32": np.dtype("<f4"), "U8": np.dtype("u1")}
 _MAX_HEADER = 100 * 1024 * 1024
@@ -73,16 +87,18 @@ _VARIANTS = 8
 #: Largest sample magnitude a table may hold: far above any torque [N m] or inertia [kg m^2] of a robot, and
 #: far enough below float64's limit that evaluating the table never overflows.
 MAX_SAMPLE = 1e100
+_F64 = np.dtype(np.float64)
 
 
 def packed_size(quantity: str, n: int) -> int:
     """Number of stored values of one quantity for ``n`` joints.
 
     ``G`` has ``n``; ``J`` is the upper triangle of the mass matrix, row-major (``numpy.triu_indices``);
-    ``C`` is, for each joint ``i`` in turn, the upper triangle of the symmetric matrix ``C_i``.
+    ``C`` is, for each joint ``i`` in turn, the upper triangle of the symmetric matrix ``C_i``; ``K`` is the
+    Jacobian (6, n) of the payload joint's frame, row-major, then its orientation in the base (3, 3).
     """
     tri = n * (n + 1) // 2
-    return {"G": n, "J": tri, "C": n * tri}[quantity]
+    return {"G": n, "J": tri, "C": n * tri, "K": kinematic_width(n)}[quantity]
 
 
 @dataclass(frozen=True)
@@ -115,7 +131,7 @@ class TermGroup:
     """Entries of one quantity sampled on the same axes.
 
     Attributes:
-        quantity: ``G``, ``J`` or ``C``.
+        quantity: ``G``, ``J``, ``C`` or ``K`` (kinematic terms).
         entries: indices into the quantity's packed vector (see :func:`packed_size`).
         axes: grid axes, in the order of the leading dimensions of ``values``.
         tensor: name of the tensor in the file.
@@ -307,7 +323,9 @@ class Table:
         #: Every group in the file, the unit terms of gravity and payload included.
         self.all_groups = groups
         #: The robot's own terms: what is evaluated without a payload or gravity vector.
-        self.groups = tuple(g for g in groups if g.factor == (None, None))
+        self.groups = tuple(g for g in groups if g.factor == (None, None) and g.quantity != KINEMATICS)
+        #: The kinematic terms of the payload joint's frame (format version 4 with a payload link), or ``()``.
+        self.kinematics = tuple(g for g in groups if g.quantity == KINEMATICS)
         #: The gravity vector the table was built for [m/s^2], in the base frame.
         self.gravity_vector = np.array(meta.get("gravity", (0.0, 0.0, -9.81)), dtype=np.float64)
         #: Whether any gravity vector can be given (the table holds G per unit gravity vector).
@@ -317,6 +335,12 @@ class Table:
         self._variants: OrderedDict = OrderedDict()
         self._quantity_tables: dict[str, Table] = {}
         self._last_variant: tuple = (None, None, self)
+        #: The payload and gravity this table adds to the robot's terms (:meth:`variant`), or ``None``.
+        self._stage: Stage | None = None
+        self._base: Table | None = None  # the table this is a variant of
+        self._robot: Table | None = None  # with a payload: the table it is added to
+        self._merged: dict = {}  # plans of the own and kinematic terms, made for the first payload
+        self._kin_plan = None
         groups = self.groups
         n = self.dof
         self.drives = Drives.from_json(meta["drives"]) if meta.get("drives") else Drives.zeros(n)
@@ -348,9 +372,12 @@ class Table:
         else:
             try:
                 self._plan = _compiled.Plan(self)
+                if self.kinematics:
+                    self._kin_plan = _compiled.Plan(self, self.kinematics, kinematic_width(self.dof))
             except (_compiled.Unsupported, np.linalg.LinAlgError) as e:
                 if compiled:
                     raise RuntimeError(f"the compiled evaluator cannot evaluate this table: {e}") from e
+                self._plan = self._kin_plan = None
                 self.evaluator_reason = str(e)
 
     @property
@@ -401,29 +428,15 @@ class Table:
         Raises:
             InputError: the table has no payload link, or the arrays are malformed.
         """
-        if self.payload_link is None:
-            raise InputError(
-                f"table {self.checksum[:19]}… of {self.robot!r} was built without payload support; "
-                "rebuild it with tablegen build --payload-link"
-            )
+        self._check_payload_support()
         qa, qda, qdda, _ = as_batch(q, qd, qdd, self.dof, self._names)
         measured, _ = as_states("tau", tau, self.dof, self._names)
         if measured.shape != qa.shape:
             raise InputError(f"tau has shape {measured.shape}, expected {qa.shape} like q")
-        g = None if gravity is None else np.asarray(gravity, dtype=np.float64)
-        residual = measured - self.torque(qa, qda, qdda, gravity=g)
-        columns = []
-        for p in range(10):  # the torque of each unit inertial parameter of the payload's body
-            unit = Table(
-                self.path,
-                self.meta,
-                _combine(self.all_groups, np.eye(10)[p], g, self.gravity_vector, robot=False),
-                False,
-            )
-            t = unit.terms(qa)
-            tau_p = t.G + np.einsum("bij,bj->bi", t.J, qdda) + _velocity_torque(qda, t.C)
-            columns.append(tau_p.ravel())
-        y = np.stack(columns, axis=1)
+        g = self.gravity_vector if gravity is None else as_gravity(gravity)
+        residual = measured - self.torque(qa, qda, qdda, gravity=None if gravity is None else g)
+        stage = self._stage_of(np.zeros(10), g)
+        y = regressor(stage, self._kin_values(qa), qa, qda, qdda).reshape(-1, 10)
         pi, _, rank, sv = np.linalg.lstsq(y, residual.ravel(), rcond=None)
         rms = float(np.sqrt(np.mean((y @ pi - residual.ravel()) ** 2)))
         cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
@@ -431,6 +444,38 @@ class Table:
         return _estimate(
             pi, np.array(place["rotation"]), np.array(place["translation"]), rms, int(rank), cond
         )
+
+    def _check_payload_support(self) -> None:
+        """Raise :class:`InputError` unless this table can take a payload."""
+        if self.payload_link is None:
+            raise InputError(
+                f"table {self.checksum[:19]}… of {self.robot!r} was built without payload support; "
+                "rebuild it with tablegen build --payload-link"
+            )
+        if not self.kinematics:
+            raise InputError(
+                f"table {self.checksum[:19]}… of {self.robot!r} holds payload terms of format version "
+                f"{self.meta.get('version')} (one per unit inertial parameter), which this reader does not "
+                f"combine; rebuild it with tablegen build --payload-link to give a payload"
+            )
+
+    def _stage_of(self, pi: np.ndarray, g: np.ndarray) -> Stage:
+        link = self.payload_link
+        return Stage(
+            int(link["joint"]), MOTIONS.index(link["motion"]), np.array(link["axis"], dtype=np.float64), pi, g
+        )
+
+    def _kin_values(self, q: np.ndarray) -> np.ndarray:
+        """The kinematic terms ``(B, 6n + 9)`` at validated positions ``(B, n)``."""
+        if self._kin_plan is not None:
+            return self._kin_plan.packed(q)
+        self._check_domain(q)
+        out = np.zeros((q.shape[0], kinematic_width(self.dof)))
+        cache: dict = {}
+        for g in self.kinematics:
+            out[:, g.entries] = evaluate_group(g.axes, g.values, q, cache)
+        _check_finite("a kinematic term", out)
+        return out
 
     def variant(self, payload: Payload | None = None, gravity: npt.ArrayLike | None = None) -> Table:
         """This table with a payload and a gravity vector combined into its terms, exactly.
@@ -452,6 +497,8 @@ class Table:
         """
         if payload is None and gravity is None:
             return self
+        if self._base is not None:  # a variant of a variant is a variant of the table
+            return self._base.variant(payload, gravity)
         # Payloads are immutable, so the same object is the same payload; a gravity vector is compared by
         # value, since a controller may update its array in place (an IMU's reading, say).
         g = None if gravity is None else as_gravity(gravity)
@@ -470,23 +517,20 @@ class Table:
         if payload is not None:
             if not isinstance(payload, Payload):
                 raise InputError(f"payload must be a client.Payload, got {type(payload).__name__}")
-            if self.payload_link is None:
-                raise InputError(
-                    f"table {self.checksum[:19]}… of {self.robot!r} was built without payload support; "
-                    "rebuild it with tablegen build --payload-link"
-                )
+            self._check_payload_support()
             place = self.payload_link["placement"]
             pi = inertial_parameters(payload, np.array(place["rotation"]), np.array(place["translation"]))
-        key = (None if pi is None else pi.tobytes(), None if g is None else g.tobytes())
+        key = (None if pi is None else pi.tobytes(), g_bytes)
         variant = self._variants.get(key)
         if variant is None:
-            variant = Table(
-                self.path,
-                self.meta,
-                _combine(self.all_groups, pi, g, self.gravity_vector),
-                self._compiled,
-                domain_of=self,
-            )
+            if pi is None:
+                variant = Table(
+                    self.path, self.meta, _combine(self.all_groups, g), self._compiled, domain_of=self
+                )
+                variant._base = self
+            else:
+                robot = self if g is None else self.variant(None, g)
+                variant = self._loaded(robot, pi, self.gravity_vector if g is None else g)
             self._variants[key] = variant
             while len(self._variants) > _VARIANTS:
                 self._variants.popitem(last=False)
@@ -494,6 +538,42 @@ class Table:
             self._variants.move_to_end(key)
         self._last_variant = (payload, g_bytes, variant)
         return variant
+
+    def _loaded(self, robot: Table, pi: np.ndarray, g: np.ndarray) -> Table:
+        """``robot`` (this table, or its gravity variant) with a payload of parameters ``pi`` added."""
+        stage = self._stage_of(pi, g)
+        out = copy.copy(robot)
+        out._variants, out._last_variant = OrderedDict(), (None, None, out)
+        out._stage, out._base, out._robot = stage, self, robot
+        out.kinematics, out._kin_plan = self.kinematics, self._kin_plan
+        merged = robot._merged_plan(self.kinematics, g) if self._kin_plan is not None else None
+        out._plan = None if merged is None else merged.loaded(stage.vector())
+        return out
+
+    def _merged_plan(self, kinematics: tuple[TermGroup, ...], g: np.ndarray):
+        """One plan of this table's own terms and the kinematic terms after them, or ``None``.
+
+        Only the orientation rows that gravity ``g`` reaches are evaluated (``K_R^T g`` needs row ``i`` only
+        if ``g[i] != 0``): under the usual vertical gravity, 3 of the 9. Compiled once per such set of rows.
+        """
+        if self._plan is None:
+            return None
+        rows = tuple(bool(x != 0.0) for x in g)
+        merged = self._merged.get(rows)
+        if merged is None:
+            n, own = self.dof, self._plan.width
+            dropped = {6 * n + 3 * i + j for i in range(3) if not rows[i] for j in range(3)}
+            kept = []
+            for grp in kinematics:
+                keep = np.array([int(e) not in dropped for e in grp.entries])
+                if keep.all():
+                    kept.append(grp)
+                elif keep.any():
+                    values = np.ascontiguousarray(grp.values[..., keep])
+                    kept.append(replace(grp, entries=grp.entries[keep], values=values, coefficients=None))
+            merged = _compiled.Plan(self, self.groups + tuple(kept), own + kinematic_width(n), kin_offset=own)
+            self._merged[rows] = merged
+        return merged
 
     def _packed(self, q: np.ndarray) -> dict[str, np.ndarray]:
         n = self.dof
@@ -545,17 +625,26 @@ class Table:
             return self.variant(payload, gravity).terms(q)
         qa, single = as_states("q", q, self.dof, self._names)
         n, b = self.dof, qa.shape[0]
-        if self._plan is not None:
+        if self._stage is not None:
+            g, j, c, _ = self._robot.terms(qa)
+        elif self._plan is not None:
             g, j, c = self._plan.terms(qa)
-            return Terms(g[0], j[0], c[0], self.drives) if single else Terms(g, j, c, self.drives)
-        p = self._packed(qa)
-        cp = p["C"].reshape(b, n, self._tri)
-        c = np.empty((b, n, n, n))
-        c[:, :, self._triu[0], self._triu[1]] = cp
-        c[:, :, self._triu[1], self._triu[0]] = cp
+        else:
+            p = self._packed(qa)
+            cp = p["C"].reshape(b, n, self._tri)
+            c = np.empty((b, n, n, n))
+            c[:, :, self._triu[0], self._triu[1]] = cp
+            c[:, :, self._triu[1], self._triu[0]] = cp
+            g, j = p["G"], self._unpack_j(p["J"])
+        if self._stage is not None:
+            with np.errstate(over="ignore", invalid="ignore"):
+                gp, jp, cp = payload_terms(self._stage, self._kin_values(qa), qa)
+                g, j, c = g + gp, j + jp, c + cp
+            for name, a in (("G", g), ("J", j), ("C", c)):
+                _check_finite(name, a)
         if single:
-            return Terms(p["G"][0], self._unpack_j(p["J"])[0], c[0], self.drives)
-        return Terms(p["G"], self._unpack_j(p["J"]), c, self.drives)
+            return Terms(g[0], j[0], c[0], self.drives)
+        return Terms(g, j, c, self.drives)
 
     def torque(
         self,
@@ -582,20 +671,32 @@ class Table:
         Returns:
             tau: joint torques [N m] (forces [N] for prismatic joints), the shape of ``q``.
         """
-        if payload is not None or gravity is not None:
-            return self.variant(payload, gravity).torque(q, qd, qdd, rigid=rigid)
-        if self._plan is not None:
-            tau = self._plan.torque_one(q, qd, qdd, rigid)  # one finite float64 state, all in C
+        if payload is None and gravity is None:
+            t = self
+        else:  # the last payload and gravity (a controller's steady state), checked inline: no frame more
+            last_payload, last_gravity, t = self._last_variant
+            if payload is not last_payload or not (
+                last_gravity is None
+                if gravity is None
+                else gravity.__class__ is np.ndarray
+                and gravity.dtype is _F64
+                and gravity.shape == (3,)
+                and gravity.tobytes() == last_gravity
+            ):
+                t = self.variant(payload, gravity)
+        plan = t._plan
+        if plan is not None:
+            tau = plan.torque_one(q, qd, qdd, rigid)  # one finite float64 state, all in C
             if tau is not None:
                 return tau
             s = stacked_states(q, qd, qdd, self.dof)
             if s is not None:
-                return self._plan.torque(s[0], s[1], s[2], rigid)
+                return plan.torque(s[0], s[1], s[2], rigid)
         qa, qda, qdda, single = as_batch(q, qd, qdd, self.dof, self._names)
-        if self._plan is not None:
-            tau = self._plan.torque(qa, qda, qdda, rigid)
+        if plan is not None:
+            tau = plan.torque(qa, qda, qdda, rigid)
             return tau[0] if single else tau
-        p = self._packed(qa)
+        p = t._packed(qa)
         b, n = qa.shape
         with np.errstate(over="ignore", invalid="ignore"):
             tau = p["G"] + np.einsum("bij,bj->bi", self._unpack_j(p["J"]), qdda)
@@ -605,6 +706,8 @@ class Table:
                 tau -= self.drives.armature * qdda
             else:
                 tau += self.drives.friction(qda)
+            if t._stage is not None:
+                tau += payload_torque(t._stage, t._kin_values(qa), qa, qda, qdda)
         _check_finite("tau", tau)
         return tau[0] if single else tau
 
@@ -628,8 +731,24 @@ class Table:
             gravity: accepted for symmetry with the other quantities; J does not depend on it.
         """
         qa, single = as_states("q", q, self.dof, self._names)
-        j = self.variant(payload, None)._only("J")._inertia(qa)
+        t = self.variant(payload, None)
+        j = t._only("J")._inertia(qa)
+        if t._stage is not None:
+            j = j + t._payload_part("J", qa)
         return j[0] if single else j
+
+    def _payload_part(self, quantity: str, q: np.ndarray, qd: np.ndarray | None = None) -> np.ndarray:
+        """The payload's share of G ``(B, n)``, J ``(B, n, n)`` or h ``(B, n)`` (at ``qd``), finite."""
+        kin, zero = self._kin_values(q), np.zeros_like(q)
+        with np.errstate(over="ignore", invalid="ignore"):
+            if quantity == "G":
+                out = payload_torque(self._stage, kin, q, zero, zero)
+            elif quantity == "h":
+                out = payload_torque(self._stage, kin, q, qd, zero, gravity=False)
+            else:
+                out = payload_inertia(self._stage, kin, q)
+        _check_finite(quantity, out)
+        return out
 
     def _inertia(self, q: np.ndarray) -> np.ndarray:
         """J ``(B, n, n)`` at validated positions ``(B, n)``; in C only J is unpacked, not G or C's n^3."""
@@ -647,7 +766,12 @@ class Table:
             payload: a rigid body fixed to the payload link, or ``None``.
             gravity: gravity vector in the base frame [m/s^2], or ``None`` for the table's.
         """
-        return self.variant(payload, gravity)._only("G").terms(q).G
+        t = self.variant(payload, gravity)
+        if t._stage is None:
+            return t._only("G").terms(q).G
+        qa, single = as_states("q", q, self.dof, self._names)
+        g = t._only("G").terms(qa).G + t._payload_part("G", qa)
+        return g[0] if single else g
 
     def coriolis(
         self,
@@ -669,14 +793,18 @@ class Table:
         qda, _ = as_states("qd", qd, self.dof, self._names)
         if qa.shape != qda.shape:
             raise InputError(f"q and qd shapes differ: {np.shape(q)}, {np.shape(qd)}")
-        only_c = self.variant(payload, None)._only("C")
+        t = self.variant(payload, None)
+        only_c = t._only("C")
         if only_c._plan is not None:  # C's groups alone, in C: the rigid torque at qdd = 0 is h
             h = only_c._plan.torque(qa, qda, np.zeros_like(qa), True)
-            return h[0] if single else h
-        c = only_c.terms(qa).C
-        with np.errstate(over="ignore", invalid="ignore"):
-            h = _velocity_torque(qda, c)
-        _check_finite("h", h)
+        else:
+            c = only_c.terms(qa).C
+            with np.errstate(over="ignore", invalid="ignore"):
+                h = _velocity_torque(qda, c)
+            _check_finite("h", h)
+        if t._stage is not None:
+            h = h + t._payload_part("h", qa, qda)
+            _check_finite("h", h)
         return h[0] if single else h
 
     def friction(self, qd: npt.ArrayLike) -> np.ndarray:
@@ -714,6 +842,9 @@ class Table:
         """
         qa, qda, taua, single = as_batch(q, qd, tau, self.dof, self._names)
         t = self.variant(payload, gravity)
+        if t._stage is not None:  # the robot's terms, and the payload's from its one body
+            qdd = t._accel_payload(qa, qda, taua, rigid)
+            return qdd[0] if single else qdd
         if t._plan is not None and _compiled.spd_solve is not None:
             qdd = t._accel_compiled(qa, qda, taua, rigid)
             return qdd[0] if single else qdd
@@ -733,6 +864,32 @@ class Table:
         qdd = np.linalg.solve(np.swapaxes(chol, 1, 2), y)[..., 0]
         _check_finite("qdd", qdd)
         return qdd[0] if single else qdd
+
+    def _accel_payload(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray, rigid: bool) -> np.ndarray:
+        """:meth:`accel` of validated batches with this table's payload."""
+        robot = self._robot
+        zero = np.zeros_like(q)
+        with np.errstate(over="ignore", invalid="ignore"):
+            rest = tau - robot.torque(q, qd, zero, rigid=rigid) - self._payload_part("h", q, qd)
+            rest -= self._payload_part("G", q)
+        _check_finite("tau - G - h - friction", rest)
+        j = robot._only("J")._inertia(q) + self._payload_part("J", q)
+        if rigid:
+            j = j - np.diag(self.drives.armature)
+        j = np.ascontiguousarray(j)
+        if _compiled.spd_solve is not None:
+            bad = _compiled.spd_solve(j.copy(), rest)
+            if bad is not None:
+                _not_positive_definite(j[bad : bad + 1], 0, bad)
+            qdd = rest
+        else:
+            try:
+                qdd = np.linalg.solve(j, rest[..., None])[..., 0]
+                np.linalg.cholesky(j)
+            except np.linalg.LinAlgError:
+                _not_positive_definite(j, None)
+        _check_finite("qdd", qdd)
+        return qdd
 
     def _accel_compiled(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray, rigid: bool) -> np.ndarray:
         """:meth:`accel` of validated batches, in one kernel call: every group once, then a Cholesky solve."""
@@ -792,7 +949,7 @@ class Table:
             RangeError: a position outside the table's domain.
             ResultError: a model term is not finite.
         """
-        return self._plan.terms_reply(head, q) if self._plan is not None else None
+        return self._plan.terms_reply(head, q) if self._plan is not None and self._stage is None else None
 
     def wire_evaluator(self, head: bytes = b""):
         """:meth:`torque_wire` as one compiled call, with no Python frame in between.
@@ -1021,7 +1178,7 @@ def _groups(path: Path, meta: dict, arrays: dict[str, np.ndarray]) -> tuple[Term
         expect = (*(a.points for a in axes), len(entries))
         if values.shape != expect:
             raise TableFormatError(f"{path}: tensor {g['tensor']!r} shape {values.shape}, expected {expect}")
-        if g["quantity"] not in QUANTITIES or np.any(entries >= packed_size(g["quantity"], n)):
+        if g["quantity"] not in (*QUANTITIES, KINEMATICS) or np.any(entries >= packed_size(g["quantity"], n)):
             raise TableFormatError(f"{path}: term group {g['tensor']!r} has bad quantity or entries")
         if any(not 0 <= a.joint < n for a in axes):
             raise TableFormatError(
@@ -1097,34 +1254,19 @@ def _check_finite(name: str, a: np.ndarray) -> None:
         )
 
 
-def _combine(
-    groups: tuple[TermGroup, ...],
-    pi: np.ndarray | None,
-    g: np.ndarray | None,
-    table_gravity: np.ndarray,
-    robot: bool = True,
-) -> tuple[TermGroup, ...]:
-    """The robot's terms with a payload's inertial parameters ``pi`` and a gravity vector ``g`` combined in.
+def _combine(groups: tuple[TermGroup, ...], g: np.ndarray) -> tuple[TermGroup, ...]:
+    """The robot's terms with a gravity vector ``g`` combined in.
 
-    Each group counts with its weight: the robot's J and C with 1, its G with 1 without ``g`` (else its unit
-    gravity terms with ``g``), a payload's unit J and C with ``pi[p]`` and its unit G with ``pi[p] g[k]``.
-    The weighted samples of each entry are summed on the union of their axes (a term that does not depend
-    on an axis is constant along it), so the result has no more groups than a table has.
+    Each group counts with its weight: the robot's J and C with 1, its unit gravity terms with ``g``. The
+    weighted samples of each entry are summed on the union of their axes (a term that does not depend on an
+    axis is constant along it), so the result has no more groups than a table has.
     """
-    gravity = table_gravity if g is None else g
     weighted = []
     for grp in groups:
         p, k = grp.factor
-        if p is None and not robot:  # the payload's part alone
-            w = 0.0
-        elif p is None and k is None:
-            w = 1.0 if (grp.quantity != "G" or g is None) else 0.0
-        elif p is None:
-            w = 0.0 if g is None else float(g[k])
-        elif pi is None:
-            w = 0.0
-        else:
-            w = float(pi[p]) * (1.0 if k is None else float(gravity[k]))
+        if grp.quantity == KINEMATICS or p is not None:
+            continue
+        w = (0.0 if grp.quantity == "G" else 1.0) if k is None else float(g[k])
         if w != 0.0:
             weighted.append((grp, w))
     contributions = defaultdict(list)

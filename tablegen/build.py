@@ -13,11 +13,11 @@ from typing import NamedTuple
 import numpy as np
 import pinocchio as pin
 
-from client.drives import Drives
 from client.table import FORMAT, FORMAT_VERSION, PLAN_TENSOR, Table, write_table
 
 from .errors import BuildError, VerificationError
 from .grid import MODES, GroupPlan, detect_dependencies, plan_groups
+from .kinematics import KinematicSampler, joint_motion, kinematic_groups
 from .model import RobotModel
 from .sampler import Sampler, sample_points
 from .verify import VerifyResult, verify_table
@@ -139,30 +139,11 @@ def payload_frame(robot: RobotModel, link: str) -> dict:
     }
 
 
-def _variant(
-    robot: RobotModel, body: int | None = None, unit: int = 0, gravity: int | None = None
-) -> RobotModel:
-    """The robot with a unit gravity vector, or only a unit inertial parameter on one body (no drives)."""
-    g = np.zeros(3)
-    if gravity is not None:
-        g[gravity] = 1.0
-    if body is None:
-        m = robot.model.copy()
-        m.gravity = pin.Motion(g, np.zeros(3))
-        return dataclasses.replace(robot, model=m)
-    # The unit parameter alone is no body Pinocchio can hold (a first moment without mass), so the term is
-    # the difference of two that it can: a reference body, and the reference plus the unit parameter.
-    reference = np.array([1.0, 0, 0, 0, 1.0, 0, 1.0, 0, 0, 1.0])
-    models = []
-    for params in (reference + np.eye(10)[unit], reference):
-        m = robot.model.copy()
-        for i in range(1, m.njoints):
-            m.inertias[i] = pin.Inertia.Zero()
-        m.inertias[body] = pin.Inertia.FromDynamicParameters(params)
-        m.armature = np.zeros(m.nv)
-        m.gravity = pin.Motion(g, np.zeros(3))
-        models.append(m)
-    return dataclasses.replace(robot, model=models[0], minus=models[1], drives=Drives.zeros(robot.dof))
+def _unit_gravity(robot: RobotModel, axis: int) -> RobotModel:
+    """The robot under a unit gravity vector along base axis ``axis``."""
+    m = robot.model.copy()
+    m.gravity = pin.Motion(np.eye(3)[axis], np.zeros(3))
+    return dataclasses.replace(robot, model=m)
 
 
 def _prefix(factor: dict) -> str:
@@ -246,32 +227,31 @@ def build_table(
     payload_info = payload_frame(robot, payload_link) if payload_link is not None else None
     ref = np.array([min(max(0.0, j.lower), j.upper) for j in robot.joints])
     # The robot's own terms, then the unit terms that combine at run time: G per unit gravity vector (any
-    # mounting), and with a payload link, J and C per unit inertial parameter of the body that carries it
-    # and G per unit mass moment and gravity direction.
+    # mounting). With a payload link, the kinematic terms of the payload joint's frame, from which any
+    # payload's dynamics follow per state, exactly.
     if gravity_basis is None:
         gravity_basis = mode == "exact"
     variants = [({}, robot, ("G", "J", "C"))]
     if gravity_basis:
-        variants += [({"gravity": k}, _variant(robot, gravity=k), ("G",)) for k in range(3)]
-    if payload_info is not None:
-        body = payload_info["body"]
-        variants += [({"payload": p}, _variant(robot, body=body, unit=p), ("J", "C")) for p in range(10)]
-        variants += [
-            ({"payload": p, "gravity": k}, _variant(robot, body=body, unit=p, gravity=k), ("G",))
-            for p in range(4)  # G depends on the mass and its first moment only
-            for k in range(3)
-        ]
+        variants += [({"gravity": k}, _unit_gravity(robot, k), ("G",)) for k in range(3)]
     plans: list[tuple[dict, RobotModel, GroupPlan]] = []
     for factor, model, quantities in variants:
         deps = detect_dependencies(Sampler(model), robot.joints, seed=seed)
         plans += [(factor, model, g) for g in plan_groups(deps, robot.joints, mode, points, extrapolate)]
         plans = [(f, m, g) for f, m, g in plans if f is not factor or g.quantity in quantities]
 
+    kin_plans: list[GroupPlan] = []
+    if payload_info is not None:
+        kin = KinematicSampler(robot, payload_info.pop("body"))
+        payload_info["motion"], payload_info["axis"] = joint_motion(kin, payload_info["joint"], ref)
+        kin_plans = kinematic_groups(kin, robot.joints, mode, points, extrapolate, seed=seed)
+
     # One sampling pass per model and distinct set of axes: groups that share axes share samples.
     by_axes: dict[tuple, list] = {}
     for f, m, g in plans:
         by_axes.setdefault((id(m), g.axes), [m]).append((f, g))
     total = sum(int(np.prod([a.points for a in axes], dtype=np.int64)) for _, axes in by_axes)
+    total += sum(int(np.prod([a.points for a in p.axes], dtype=np.int64)) for p in kin_plans)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -299,6 +279,16 @@ def build_table(
                 if factor:
                     term["factor"] = factor
                 terms.append({**term, "tensor": name})
+        for p in kin_plans:
+            values = kin.many(_grid(p.axes, ref))[:, list(p.entries)]
+            shape = tuple(a.points for a in p.axes)
+            tensors[p.tensor] = np.ascontiguousarray(values.reshape(*shape, len(p.entries)), dtype=dtype)
+            terms.append(
+                {"quantity": p.quantity, "entries": list(p.entries), "axes": [a.to_json() for a in p.axes]}
+                | {"tensor": p.tensor}
+            )
+            if bar:
+                bar.update(len(values))
     finally:
         if bar:
             bar.close()
@@ -315,7 +305,7 @@ def build_table(
         "mode": mode,
         "terms": terms,
         "gravity_basis": bool(gravity_basis),
-        "payload": None if payload_info is None else {k: v for k, v in payload_info.items() if k != "body"},
+        "payload": payload_info,
         "tolerance": {"relative": tol, "absolute": (tol * effort).tolist()},
         "drives": robot.drives.to_json([j.name for j in robot.joints]),
         "locked": robot.locked or {},

@@ -60,9 +60,6 @@ class RobotModel:
     drive_source: dict | None = None
     locked: dict | None = None
     nonphysical: tuple[str, ...] = ()
-    # A model whose terms are subtracted from this one's when sampling: a unit inertial parameter is the
-    # difference of two physical bodies (Pinocchio cannot hold a body with a first moment and no mass).
-    minus: pin.Model | None = None
 
     @classmethod
     def from_pinocchio(

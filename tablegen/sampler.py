@@ -29,7 +29,6 @@ class Sampler:
     def __init__(self, robot: RobotModel):
         self.robot = robot
         self.data = robot.model.createData()
-        self.minus = None if robot.minus is None else (robot.minus, robot.minus.createData())
         n = robot.dof
         self.n = n
         self.width = sum(packed_size(k, n) for k in "GJC")
@@ -39,10 +38,7 @@ class Sampler:
     def __call__(self, q: np.ndarray) -> np.ndarray:
         """Packed coefficients at joint positions ``q`` [rad or m], shape ``(n,)`` -> ``(width,)``."""
         pq = self.robot.pin_q(q)
-        out = self._terms(self.robot.model, self.data, pq)
-        if self.minus is not None:
-            out -= self._terms(*self.minus, pq)
-        return out
+        return self._terms(self.robot.model, self.data, pq)
 
     def _terms(self, m: pin.Model, d: pin.Data, pq: np.ndarray) -> np.ndarray:
         n = self.n

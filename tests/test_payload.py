@@ -309,3 +309,68 @@ def test_identify_from_a_simulation_log(puma_payload, tmp_path):
     np.testing.assert_allclose(Payload.from_json(doc["payload"]).to_vector(), held.to_vector(), atol=1e-6)
     r = run_cli("client", "identify", tmp_path / "sim.mcap", "--table", puma_payload, "--topic", "/nothing")
     assert r.returncode == 2 and "no message with q, qd, qdd and tau of 6 values" in r.stderr
+
+
+def test_the_kernel_and_the_numpy_reference_agree_with_a_payload(puma_payload):
+    compiled, reference_ = open_table(puma_payload), open_table(puma_payload, compiled=False)
+    assert compiled.evaluator == "compiled" and reference_.evaluator == "numpy"
+    rng = np.random.default_rng(5)
+    q, qd, qdd = random_states(compiled, 17, seed=5)
+    for payload, gravity in ((random_payload(rng), None), (random_payload(rng), random_gravity(rng))):
+        for rigid in (False, True):
+            a = compiled.torque(q, qd, qdd, payload=payload, gravity=gravity, rigid=rigid)
+            b = reference_.torque(q, qd, qdd, payload=payload, gravity=gravity, rigid=rigid)
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-11)
+            one = compiled.torque(q[3], qd[3], qdd[3], payload=payload, gravity=gravity, rigid=rigid)
+            np.testing.assert_allclose(one, b[3], rtol=0, atol=1e-11)
+        rows = np.ascontiguousarray(np.stack([q, qd, qdd], axis=1))
+        v = compiled.variant(payload, gravity)
+        np.testing.assert_array_equal(v.torque_rows(rows), v.torque(q, qd, qdd))
+    # the payload changes the torque: the check above can fail
+    assert np.abs(compiled.torque(q, qd, qdd, payload=Payload(3.0)) - compiled.torque(q, qd, qdd)).max() > 1
+
+
+def test_payload_support_adds_little_to_a_table(puma_payload, puma_table):
+    with_support, without = open_table(puma_payload), open_table(puma_table)
+    assert with_support.kinematics and not without.kinematics
+    kinematic = sum(g.values.nbytes for g in with_support.kinematics)
+    assert kinematic < 0.1 * without.nbytes, (kinematic, without.nbytes)
+    assert with_support.nbytes < 1.2 * without.nbytes, (with_support.nbytes, without.nbytes)
+
+
+def test_a_table_with_payload_terms_of_format_3_says_to_rebuild(puma_payload):
+    t = open_table(puma_payload)
+    meta = {**t.meta, "version": 3, "terms": [g for g in t.meta["terms"] if g["quantity"] != "K"]}
+    tensors = {g.tensor: np.array(g.values) for g in t.all_groups if g.quantity != "K"}
+    old = type(t).from_arrays(meta, tensors)
+    q = np.zeros(6)
+    np.testing.assert_array_equal(old.torque(q, q, q), t.torque(q, q, q))  # the robot is served as before
+    with pytest.raises(InputError, match=r"format version 3 .*rebuild it with tablegen build --payload-link"):
+        old.torque(q, q, q, payload=Payload(1.0))
+
+
+PRISMATIC_TIP = """<robot name="slider">
+  <link name="base"/>
+  <link name="arm"><inertial><mass value="2"/><origin xyz="0.2 0 0"/>
+    <inertia ixx="0.01" ixy="0" ixz="0" iyy="0.05" iyz="0" izz="0.05"/></inertial></link>
+  <link name="carriage"><inertial><mass value="0.5"/><origin xyz="0 0.03 0"/>
+    <inertia ixx="0.002" ixy="0" ixz="0" iyy="0.002" iyz="0" izz="0.002"/></inertial></link>
+  <joint name="turn" type="revolute"><parent link="base"/><child link="arm"/><axis xyz="0 1 0"/>
+    <limit lower="-3" upper="3" effort="50" velocity="2"/></joint>
+  <joint name="slide" type="prismatic"><parent link="arm"/><child link="carriage"/>
+    <origin xyz="0.3 0 0" rpy="0.2 0 0"/><axis xyz="0.6 0 0.8"/>
+    <limit lower="-0.2" upper="0.4" effort="100" velocity="1"/></joint>
+</robot>
+"""
+
+
+def test_a_payload_on_a_prismatic_joint_matches_pinocchio(tmp_path):
+    (tmp_path / "slider.urdf").write_text(PRISMATIC_TIP)
+    robot = load_urdf(tmp_path / "slider.urdf")
+    out = tmp_path / "slider.csm"
+    build_table(robot, out, workers=1, verify_samples=20, payload_link="auto", verify_payloads=20)
+    t = open_table(out)
+    assert t.payload_link["motion"] == "prismatic" and t.payload_link["link"] == "carriage"
+    np.testing.assert_allclose(t.payload_link["axis"], [0.6, 0.0, 0.8], atol=1e-12)
+    res = verify_payloads(t, robot, samples=50, seed=1)
+    assert np.all(res.max_abs <= exact_bound(t)), res.max_abs

@@ -89,6 +89,22 @@ def test_quantities_take_a_payload_and_gravity(tmp_path, puma_robot):
         np.testing.assert_allclose(t.gravity(q[s], payload=payload, gravity=wall), g, atol=1e-10)
         h = pin.nonLinearEffects(m, d, q[s], qd[s]) - g
         np.testing.assert_allclose(t.coriolis(q[s], qd[s], payload=payload), h, atol=1e-10)
+        terms = t.terms(q[s], payload=payload, gravity=wall)
+        np.testing.assert_allclose(terms.J, np.triu(j) + np.triu(j, 1).T, atol=1e-11)
+        np.testing.assert_allclose(terms.G, g, atol=1e-10)
+        np.testing.assert_allclose(np.einsum("ijk,j,k->i", terms.C, qd[s], qd[s]), h, atol=1e-10)
+        qdd = np.random.default_rng(s).normal(size=t.dof)
+        rigid = pin.rnea(m, d, q[s], qd[s], qdd)  # armature included, as the table's J
+        tau = t.torque(q[s], qd[s], qdd, payload=payload, gravity=wall, rigid=True)
+        np.testing.assert_allclose(tau + t.drives.armature * qdd, rigid, atol=1e-10)
+        back = t.accel(
+            q[s],
+            qd[s],
+            t.torque(q[s], qd[s], qdd, payload=payload, gravity=wall),
+            payload=payload,
+            gravity=wall,
+        )
+        np.testing.assert_allclose(back, qdd, atol=1e-9)
 
 
 def test_a_singular_mass_matrix_has_no_acceleration(tmp_path):
