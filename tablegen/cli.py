@@ -128,7 +128,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
 def cmd_plan(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from client.table import FORMAT_VERSION, PLAN_TENSOR, write_table
+    from client.table import PLAN_TENSOR, write_table
 
     table = open_table(args.table)
     plan = table.compiled_plan()
@@ -139,12 +139,12 @@ def cmd_plan(args: argparse.Namespace) -> int:
         )
     meta = {k: v for k, v in table.meta.items() if k != "checksum"}
     old = meta.get("version")
-    meta["version"] = FORMAT_VERSION
+    meta["version"] = max(old, 3)  # the plan's version; a version 2 table's payload terms stay readable
     tensors = {g.tensor: np.array(g.values) for g in table.all_groups}
     tensors[PLAN_TENSOR] = plan
     out = args.output or args.table
     checksum = write_table(out, meta, tensors)
-    print(f"{out}: format version {old} -> {FORMAT_VERSION}, plan {_fmt_bytes(len(plan))}, {checksum}")
+    print(f"{out}: format version {old} -> {meta['version']}, plan {_fmt_bytes(len(plan))}, {checksum}")
     return 0
 
 
@@ -172,6 +172,17 @@ def cmd_info(args: argparse.Namespace) -> int:
             f"  payload link: {pl['link']} (on joint {pl['joint_name']}); a payload is given in the frame of "
             f"link {pl['link']}: its centre of mass [m] and inertia about it [kg m^2] in that link's axes"
         )
+        if table.kinematics:
+            kin = sum(g.values.nbytes for g in table.kinematics)
+            print(
+                f"  payload terms: the {pl['motion']} joint's frame (axis {pl['axis']}), "
+                f"{len(table.kinematics)} kinematic groups, {_fmt_bytes(kin)}"
+            )
+        else:
+            print(
+                f"  payload terms: format version {m.get('version')} unit terms, which this reader does not "
+                "combine; rebuild with --payload-link to give a payload"
+            )
     else:
         print("  payload link: none (built without --payload-link)")
     why = f" ({table.evaluator_reason})" if table.evaluator == "numpy" else ""
@@ -375,7 +386,7 @@ def parser() -> argparse.ArgumentParser:
     _add_drive_args(r)
     r.set_defaults(func=cmd_report)
     pl = sub.add_parser(
-        "plan", help="add the compiled plan that native programs (libcsm) read: format version 3"
+        "plan", help="add the compiled plan that native programs (libcsm) read (format version 3)"
     )
     pl.add_argument("table", help="an exact table of any format version")
     pl.add_argument(

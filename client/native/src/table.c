@@ -182,7 +182,7 @@ csm_table *csm_table_open_readers(const char *path, int readers, char *err, size
     if (t->file_len - start < 16 || memcmp(b + start, CSM_PLAN_MAGIC, 8) != 0) {
         fail(CSM_EFORMAT, err, err_len,
              "%s: no compiled plan at the start of the data buffer; libcsm reads exact tables of format version 3 "
-             "(rebuild the table with tablegen build, or add a plan with tablegen plan)",
+             "and later (rebuild the table with tablegen build, or add a plan with tablegen plan)",
              path);
         goto fail;
     }
