@@ -464,8 +464,8 @@ int csm_packed(int64_t b, int64_t n, const double *q, const double *domain, int6
 /* tau (B, n) = G + J qdd + [qd^T C_i qd]_i, then minus armature * qdd (rigid) or plus friction.
  * State s reads q + s * stride, qd + s * stride, qdd + s * stride: stride n for separate (B, n) arrays, 3 n for
  * interleaved (B, 3, n) rows [q, qd, qdd] as they arrive on the wire. */
-static void payload_state(int64_t n, const double *q, const double *qd, const double *qdd, const double *kin,
-                          const double *stage, double *tau);
+static void payload_block(int64_t m, int64_t n, int64_t stride, const double *q, const double *qd,
+                          const double *qdd, const double *kin, int64_t width, const double *stage, double *tau);
 
 /* csm_torque_ws, and with a stage the payload's torques from the kinematic entries after the robot's. */
 static int torque_impl(int64_t b, int64_t n, int64_t stride, const double *q, const double *qd, const double *qdd,
@@ -517,7 +517,14 @@ static int torque_impl(int64_t b, int64_t n, int64_t stride, const double *q, co
                 for (int64_t k = 0; k < tri; k++) acc += ci[k] * pairs[k];
                 ts[i] += acc;
             }
-            if (stage) payload_state(n, q + s * stride, qds, qdds, pr + own, stage, ts);
+        }
+        if (stage)
+            payload_block(m, n, stride, q + s0 * stride, qd + s0 * stride, qdd + s0 * stride, pk + own, width, stage,
+                          tau + s0 * n);
+        for (int64_t r = 0; r < m; r++) {
+            int64_t s = s0 + r;
+            const double *qds = qd + s * stride, *qdds = qdd + s * stride;
+            double *ts = tau + s * n;
             for (int64_t i = 0; i < n; i++) {
                 if (rigid) {
                     ts[i] -= arm[i] * qdds[i];
@@ -671,98 +678,146 @@ int csm_spd_solve(int64_t n, const double *a, double *x, double *work) {
 }
 
 
-/* ---- payload ------------------------------------------------------------------------------------------ */
+/* ---- payload ------------------------------------------------------------------------------------------
+ * The payload's torques for a block of m <= BLOCK states, state-minor (x[c][s]: component c of state s) so
+ * that each step is one loop over the block's states. client/_rigid.py is the reference. */
 
-static void cross3(const double *a, const double *b, double *out) {
-    out[0] = a[1] * b[2] - a[2] * b[1];
-    out[1] = a[2] * b[0] - a[0] * b[2];
-    out[2] = a[0] * b[1] - a[1] * b[0];
+#define FOR_S for (int64_t s = 0; s < m; s++)
+
+/* out = a x b for 3-vectors of the block. */
+static inline void cross_b(int64_t m, double a[3][BLOCK], double b[3][BLOCK], double out[3][BLOCK]) {
+    FOR_S {
+        out[0][s] = a[1][s] * b[2][s] - a[2][s] * b[1][s];
+        out[1][s] = a[2][s] * b[0][s] - a[0][s] * b[2][s];
+        out[2][s] = a[0][s] * b[1][s] - a[1][s] * b[0][s];
+    }
 }
 
-/* out += v x m for spatial motion vectors [linear, angular]. */
-static void motion_cross_add(const double *v, const double *m, double *out) {
-    double t[3];
-    cross3(v + 3, m, t);
-    for (int i = 0; i < 3; i++) out[i] += t[i];
-    cross3(v, m + 3, t);
-    for (int i = 0; i < 3; i++) out[i] += t[i];
-    cross3(v + 3, m + 3, t);
-    for (int i = 0; i < 3; i++) out[3 + i] += t[i];
+/* out = R^T x, or R x when !transpose, for rotations rot[9][s] (row-major). */
+static inline void rotate_b(int64_t m, double rot[9][BLOCK], double x[3][BLOCK], double out[3][BLOCK],
+                            int transpose) {
+    for (int i = 0; i < 3; i++) FOR_S {
+            double acc = 0.0;
+            for (int j = 0; j < 3; j++) acc += (transpose ? rot[j * 3 + i][s] : rot[i * 3 + j][s]) * x[j][s];
+            out[i][s] = acc;
+        }
 }
 
-/* I x for a body of parameters p = [m, h (3), Ixx, Ixy, Iyy, Ixz, Iyz, Izz] about its frame's origin. */
-static void inertia_act(const double *p, const double *x, double *out) {
-    double t[3];
-    cross3(p + 1, x + 3, t);
-    for (int i = 0; i < 3; i++) out[i] = p[0] * x[i] - t[i];
-    cross3(p + 1, x, t);
-    const double *w = x + 3;
-    out[3] = p[4] * w[0] + p[5] * w[1] + p[7] * w[2] + t[0];
-    out[4] = p[5] * w[0] + p[6] * w[1] + p[8] * w[2] + t[1];
-    out[5] = p[7] * w[0] + p[8] * w[1] + p[9] * w[2] + t[2];
+/* I x for the body of parameters p = [m, h (3), Ixx, Ixy, Iyy, Ixz, Iyz, Izz] about its frame's origin:
+ * [m lin - h x ang, I ang + h x lin]. */
+static inline void inertia_b(int64_t m, const double *p, double x[6][BLOCK], double out[6][BLOCK]) {
+    FOR_S {
+        double l0 = x[0][s], l1 = x[1][s], l2 = x[2][s], w0 = x[3][s], w1 = x[4][s], w2 = x[5][s];
+        out[0][s] = p[0] * l0 - (p[2] * w2 - p[3] * w1);
+        out[1][s] = p[0] * l1 - (p[3] * w0 - p[1] * w2);
+        out[2][s] = p[0] * l2 - (p[1] * w1 - p[2] * w0);
+        out[3][s] = p[4] * w0 + p[5] * w1 + p[7] * w2 + (p[2] * l2 - p[3] * l1);
+        out[4][s] = p[5] * w0 + p[6] * w1 + p[8] * w2 + (p[3] * l0 - p[1] * l2);
+        out[5][s] = p[7] * w0 + p[8] * w1 + p[9] * w2 + (p[1] * l1 - p[2] * l0);
+    }
 }
 
-static void payload_state(int64_t n, const double *q, const double *qds, const double *qdds, const double *kj,
-                          const double *stage, double *ts) {
+static inline __attribute__((always_inline)) void payload_impl(int64_t m, int64_t n, int64_t stride,
+                                                                const double *q, const double *qd,
+                                                                const double *qdd, const double *kin,
+                                                                int64_t width, const double *stage, double *tau) {
     int64_t k = (int64_t)stage[0];
     int prismatic = stage[1] != 0.0;
-    const double *u = stage + 2, *par = stage + 5, *g = stage + 15, *kr = kj + 6 * n;
-    double v[6] = {0, 0, 0, 0, 0, 0}, a[6] = {0, 0, 0, 0, 0, 0};
+    const double *u = stage + 2, *par = stage + 5, *g = stage + 15;
+    double v[6][BLOCK], a[6][BLOCK], col[6][BLOCK], kj[6][BLOCK], dd[BLOCK], t[3][BLOCK];
+    for (int r = 0; r < 6; r++) FOR_S v[r][s] = a[r][s] = 0.0;
     for (int64_t j = 0; j < n; j++) { /* v: what joint j's axis is fixed to, before adding joint j */
-        double col[6];
-        for (int r = 0; r < 6; r++) col[r] = kj[r * n + j] * qds[j];
-        motion_cross_add(v, col, a);
-        for (int r = 0; r < 6; r++) {
-            a[r] += kj[r * n + j] * qdds[j];
-            v[r] += col[r];
-        }
-    }
-    for (int i = 0; i < 3; i++) a[i] -= kr[i] * g[0] + kr[3 + i] * g[1] + kr[6 + i] * g[2];
-    /* joint k's motion: the body's frame in F is (rot, p) */
-    double x = q[k], rot[9], p[3] = {0, 0, 0};
-    if (prismatic) {
-        for (int i = 0; i < 9; i++) rot[i] = (i % 4 == 0) ? 1.0 : 0.0;
-        for (int i = 0; i < 3; i++) p[i] = u[i] * x;
-    } else {
-        double sn = sin(x), c1 = 1.0 - cos(x);
-        double ux[9] = {0, -u[2], u[1], u[2], 0, -u[0], -u[1], u[0], 0};
-        for (int i = 0; i < 3; i++)
-            for (int j = 0; j < 3; j++) {
-                double sq = 0.0;
-                for (int m = 0; m < 3; m++) sq += ux[i * 3 + m] * ux[m * 3 + j];
-                rot[i * 3 + j] = (i == j ? 1.0 : 0.0) + sn * ux[i * 3 + j] + c1 * sq;
+        FOR_S dd[s] = qdd[s * stride + j];
+        for (int r = 0; r < 6; r++) FOR_S {
+                kj[r][s] = kin[s * width + r * n + j];
+                col[r][s] = kj[r][s] * qd[s * stride + j];
+            }
+        /* a += v x col = [w x col_lin + v_lin x col_ang, w x col_ang] */
+        cross_b(m, v + 3, col, t);
+        for (int i = 0; i < 3; i++) FOR_S a[i][s] += t[i][s];
+        cross_b(m, v, col + 3, t);
+        for (int i = 0; i < 3; i++) FOR_S a[i][s] += t[i][s];
+        cross_b(m, v + 3, col + 3, t);
+        for (int i = 0; i < 3; i++) FOR_S a[3 + i][s] += t[i][s];
+        for (int r = 0; r < 6; r++) FOR_S {
+                a[r][s] += kj[r][s] * dd[s];
+                v[r][s] += col[r][s];
             }
     }
-    double vb[6], ab[6], t[3], lin[3];
-    const double *src[2] = {v, a};
-    double *dst[2] = {vb, ab};
-    for (int z = 0; z < 2; z++) { /* into the body's frame: R^T (lin - p x ang), R^T ang */
-        cross3(p, src[z] + 3, t);
-        for (int i = 0; i < 3; i++) lin[i] = src[z][i] - t[i];
-        for (int i = 0; i < 3; i++) {
-            dst[z][i] = rot[i] * lin[0] + rot[3 + i] * lin[1] + rot[6 + i] * lin[2];
-            dst[z][3 + i] = rot[i] * src[z][3] + rot[3 + i] * src[z][4] + rot[6 + i] * src[z][5];
+    for (int i = 0; i < 3; i++) FOR_S {
+            const double *kr = kin + s * width + 6 * n;
+            a[i][s] -= kr[i] * g[0] + kr[3 + i] * g[1] + kr[6 + i] * g[2];
+        }
+    /* joint k's motion: the body's frame in F is (rot, p); R = c I + s [u]x + (1 - c) u u^T */
+    double rot[9][BLOCK], p[3][BLOCK];
+    FOR_S {
+        double x = q[s * stride + k];
+        if (prismatic) {
+            for (int i = 0; i < 9; i++) rot[i][s] = (i % 4 == 0) ? 1.0 : 0.0;
+            for (int i = 0; i < 3; i++) p[i][s] = u[i] * x;
+        } else {
+            double sn = sin(x), cs = cos(x), c1 = 1.0 - cs;
+            rot[0][s] = cs + c1 * u[0] * u[0];
+            rot[1][s] = c1 * u[0] * u[1] - sn * u[2];
+            rot[2][s] = c1 * u[0] * u[2] + sn * u[1];
+            rot[3][s] = c1 * u[1] * u[0] + sn * u[2];
+            rot[4][s] = cs + c1 * u[1] * u[1];
+            rot[5][s] = c1 * u[1] * u[2] - sn * u[0];
+            rot[6][s] = c1 * u[2] * u[0] - sn * u[1];
+            rot[7][s] = c1 * u[2] * u[1] + sn * u[0];
+            rot[8][s] = cs + c1 * u[2] * u[2];
+            for (int i = 0; i < 3; i++) p[i][s] = 0.0;
         }
     }
-    double mom[6], f[6], fb[6];
-    inertia_act(par, vb, mom);
-    inertia_act(par, ab, f);
-    /* f += v x* (I v) = [w x p_lin, w x p_ang + v x p_lin] */
-    cross3(vb + 3, mom, t);
-    for (int i = 0; i < 3; i++) f[i] += t[i];
-    cross3(vb + 3, mom + 3, t);
-    for (int i = 0; i < 3; i++) f[3 + i] += t[i];
-    cross3(vb, mom, t);
-    for (int i = 0; i < 3; i++) f[3 + i] += t[i];
-    for (int i = 0; i < 3; i++) { /* back into F: R f, R tau + p x R f */
-        fb[i] = rot[i * 3] * f[0] + rot[i * 3 + 1] * f[1] + rot[i * 3 + 2] * f[2];
-        fb[3 + i] = rot[i * 3] * f[3] + rot[i * 3 + 1] * f[4] + rot[i * 3 + 2] * f[5];
+    /* into the body's frame: R^T (lin - p x ang), R^T ang */
+    double vb[6][BLOCK], ab[6][BLOCK], lin[3][BLOCK];
+    double(*src[2])[BLOCK] = {v, a};
+    double(*dst[2])[BLOCK] = {vb, ab};
+    for (int z = 0; z < 2; z++) {
+        cross_b(m, p, src[z] + 3, t);
+        for (int i = 0; i < 3; i++) FOR_S lin[i][s] = src[z][i][s] - t[i][s];
+        rotate_b(m, rot, lin, dst[z], 1);
+        rotate_b(m, rot, src[z] + 3, dst[z] + 3, 1);
     }
-    cross3(p, fb, t);
-    for (int i = 0; i < 3; i++) fb[3 + i] += t[i];
-    for (int64_t j = 0; j < n; j++) {
-        double acc = 0.0;
-        for (int r = 0; r < 6; r++) acc += kj[r * n + j] * fb[r];
-        ts[j] += acc;
-    }
+    double mom[6][BLOCK], f[6][BLOCK], fb[6][BLOCK];
+    inertia_b(m, par, vb, mom);
+    inertia_b(m, par, ab, f);
+    /* f += v x* (I v) = [w x mom_lin, w x mom_ang + v_lin x mom_lin] */
+    cross_b(m, vb + 3, mom, t);
+    for (int i = 0; i < 3; i++) FOR_S f[i][s] += t[i][s];
+    cross_b(m, vb + 3, mom + 3, t);
+    for (int i = 0; i < 3; i++) FOR_S f[3 + i][s] += t[i][s];
+    cross_b(m, vb, mom, t);
+    for (int i = 0; i < 3; i++) FOR_S f[3 + i][s] += t[i][s];
+    /* back into F: R f, R tau + p x R f */
+    rotate_b(m, rot, f, fb, 0);
+    rotate_b(m, rot, f + 3, fb + 3, 0);
+    cross_b(m, p, fb, t);
+    for (int i = 0; i < 3; i++) FOR_S fb[3 + i][s] += t[i][s];
+    for (int64_t j = 0; j < n; j++) FOR_S {
+            double acc = 0.0;
+            for (int r = 0; r < 6; r++) acc += kin[s * width + r * n + j] * fb[r][s];
+            tau[s * n + j] += acc;
+        }
+}
+
+/* payload_impl with m known to the compiler for one state (scalar code) and for a full block (vector code). */
+static void payload_one(int64_t n, int64_t stride, const double *q, const double *qd, const double *qdd,
+                        const double *kin, int64_t width, const double *stage, double *tau) {
+    payload_impl(1, n, stride, q, qd, qdd, kin, width, stage, tau);
+}
+
+WIDE static void payload_full(int64_t n, int64_t stride, const double *q, const double *qd, const double *qdd,
+                              const double *kin, int64_t width, const double *stage, double *tau) {
+    payload_impl(BLOCK, n, stride, q, qd, qdd, kin, width, stage, tau);
+}
+
+static void payload_block(int64_t m, int64_t n, int64_t stride, const double *q, const double *qd,
+                          const double *qdd, const double *kin, int64_t width, const double *stage, double *tau) {
+    if (m == 1)
+        payload_one(n, stride, q, qd, qdd, kin, width, stage, tau);
+    else if (m == BLOCK)
+        payload_full(n, stride, q, qd, qdd, kin, width, stage, tau);
+    else
+        payload_impl(m, n, stride, q, qd, qdd, kin, width, stage, tau);
 }

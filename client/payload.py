@@ -1,8 +1,8 @@
 """A payload: a rigid body fixed to a table's payload link, and its 10 inertial parameters.
 
-The dynamics are linear in the inertial parameters of any one body, so a table built with payload support
-holds the terms of each of the 10 unit parameters of the body that carries the payload link, and combines
-them with a payload's parameters at run time, exactly.
+A table built with payload support holds the kinematic terms of the frame that the payload's joint turns in;
+a payload's torques follow per state from its one body's Newton-Euler equations (``client/_rigid.py``),
+exactly, and are linear in these parameters, which is what identification uses.
 """
 
 from __future__ import annotations

@@ -412,7 +412,8 @@ class Table:
         """The payload that explains measured torques best, by least squares.
 
         The torques are linear in the payload's 10 inertial parameters: ``tau - tau_robot = Y pi``, where
-        the columns of ``Y`` are the table's unit payload terms at each state.
+        the columns of ``Y`` are the payload's torques per unit parameter at each state, from the table's
+        kinematic terms.
 
         Args:
             q: joint positions [rad or m], shape ``(B, n)``.
@@ -478,11 +479,12 @@ class Table:
         return out
 
     def variant(self, payload: Payload | None = None, gravity: npt.ArrayLike | None = None) -> Table:
-        """This table with a payload and a gravity vector combined into its terms, exactly.
+        """This table with a payload and a gravity vector, exactly.
 
-        The unit terms are combined once per distinct payload and gravity, and the last few are kept, so a
-        controller that holds one payload pays for it once. Evaluating the result costs what evaluating
-        this table does.
+        A gravity vector is combined into G's unit terms once per distinct vector; a payload adds its one
+        body's Newton-Euler torques per state, from the kinematic terms of the payload joint's frame. The
+        last few combinations are kept, so a controller that holds one payload and gravity pays for them
+        once.
 
         Args:
             payload: a rigid body fixed to the payload link (see :attr:`payload_link`), or ``None``.
@@ -571,7 +573,9 @@ class Table:
                 elif keep.any():
                     values = np.ascontiguousarray(grp.values[..., keep])
                     kept.append(replace(grp, entries=grp.entries[keep], values=values, coefficients=None))
-            merged = _compiled.Plan(self, self.groups + tuple(kept), own + kinematic_width(n), kin_offset=own)
+            merged = _compiled.Plan(
+                self, self.groups + _one_group(kept), own + kinematic_width(n), kin_offset=own
+            )
             self._merged[rows] = merged
         return merged
 
@@ -1252,6 +1256,32 @@ def _check_finite(name: str, a: np.ndarray) -> None:
             f"state {s}: {name} is not finite (float64 overflow); its velocities or accelerations are "
             "too large for this robot"
         )
+
+
+def _one_group(groups: list[TermGroup]) -> tuple[TermGroup, ...]:
+    """Groups of one quantity as one group on the union of their axes, each constant along the axes it lacks.
+
+    Exact (a constant's coefficients on another axis's harmonics are zero), and a kernel evaluates one
+    group's basis products once where it would evaluate each group's with its own overhead.
+    """
+    if len(groups) <= 1:
+        return tuple(groups)
+    axes = {a.joint: a for grp in groups for a in grp.axes}
+    union = tuple(axes[j] for j in sorted(axes))
+    joints = [a.joint for a in union]
+    shape = tuple(a.points for a in union)
+    columns = []
+    for grp in groups:
+        own = [a.joint for a in grp.axes]
+        v = np.transpose(np.asarray(grp.values, dtype=np.float64), [*np.argsort(own), len(own)])
+        v = v.reshape([shape[i] if j in own else 1 for i, j in enumerate(joints)] + [len(grp.entries)])
+        columns.append(np.broadcast_to(v, (*shape, len(grp.entries))))
+    entries = np.concatenate([grp.entries for grp in groups])
+    order = np.argsort(entries, kind="stable")
+    values = np.ascontiguousarray(np.concatenate(columns, axis=-1)[..., order])
+    values.flags.writeable = False
+    name = f"{groups[0].quantity}." + ("-".join(map(str, joints)) or "const")
+    return (TermGroup(groups[0].quantity, entries[order], union, name, values),)
 
 
 def _combine(groups: tuple[TermGroup, ...], g: np.ndarray) -> tuple[TermGroup, ...]:

@@ -4,8 +4,8 @@ An attacker can recompute the checksum (its algorithm is documented), so every m
 one. Each mutant must either be refused at open with a table error, or evaluate, in the compiled evaluator
 and in the numpy reference alike, to the same finite values, or to the same error.
 
-``CSM_FUZZ_MUTANTS`` sets the number of mutants per source table (default 3400 for each of three sources, a
-sixth of that for a table with payload terms: over 10,000 in all),
+``CSM_FUZZ_MUTANTS`` sets the number of mutants per source table (default 3400 for each of three sources, half
+of that for a table with payload support: over 11,000 in all),
 ``CSM_FUZZ_SEED`` the seed (default 1000), to explore further.
 """
 
@@ -160,7 +160,8 @@ def evaluations(t, q, qd, qdd) -> list:
         outcome(lambda: t.terms(q).J),
         outcome(lambda: t.terms(q[:3]).C),
         outcome(lambda: t.torque(q, qd, qdd, gravity=[1.0, -2.0, -9.0])),  # the unit gravity terms combined
-        outcome(lambda: t.torque(q, qd, qdd, payload=HELD)),  # and the unit payload terms
+        outcome(lambda: t.torque(q, qd, qdd, payload=HELD)),  # and the kinematic terms of the payload joint
+        outcome(lambda: t.torque(q[0], qd[0], qdd[0], payload=HELD)),
     ]
 
 
@@ -183,7 +184,7 @@ def sources(tmp_path_factory):
         p = d / f"grid-{dtype}.csm"
         build_table(robot, p, mode="grid", points=4, dtype=dtype, workers=1, verify_samples=10, tolerance=1e3)
         out.append(p.read_bytes())
-    p = d / "payload.csm"  # format version 2 with payload terms
+    p = d / "payload.csm"  # with the kinematic terms of a payload link
     build_table(robot, p, workers=1, verify_samples=10, payload_link="auto", verify_payloads=2)
     out.append(p.read_bytes())
     return out
@@ -200,7 +201,7 @@ def test_mutants_are_refused_or_evaluate_like_the_reference(sources, source, tmp
     path = tmp_path / "mutant.csm"
     refused = opened = 0
     reasons: dict[str, int] = {}
-    mutants = MUTANTS if source < 3 else MUTANTS // 6  # each payload mutant combines its terms twice
+    mutants = MUTANTS if source < 3 else MUTANTS // 2  # each payload mutant compiles its plan once more
     for i in range(mutants):
         mi, mm, md, pad = mutate(rng, index, meta, data)
         try:
