@@ -21,19 +21,22 @@ import numpy as np
 from .run import PUMA, Proc, _client, _port, _seven_dof, best_of
 
 
-def _round_trips(c, n: int, **options) -> float:
+def _round_trips(c, n: int, cases: dict) -> dict[str, float]:
+    """Median round trip [s] of each case, the cases taking turns query by query (the machine's drift hits
+    all alike)."""
     q = np.full(6, 0.3)
-    lat = []
+    lat: dict[str, list[float]] = {k: [] for k in cases}
     for _ in range(n):
-        t0 = time.perf_counter()
-        c.torque(q, q, q, **options)
-        lat.append(time.perf_counter() - t0)
-    return float(np.median(lat))
+        for k, options in cases.items():
+            t0 = time.perf_counter()
+            c.torque(q, q, q, **options)
+            lat[k].append(time.perf_counter() - t0)
+    return {k: float(np.median(v)) for k, v in lat.items()}
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.payload", description=__doc__.splitlines()[0])
-    p.add_argument("--count", type=int, default=3000, help="queries per round-trip measurement")
+    p.add_argument("--count", type=int, default=2000, help="round trips of each case")
     p.add_argument("--json", type=Path, help="write the results as JSON")
     args = p.parse_args(argv)
     from client import Payload, open_table
@@ -89,12 +92,14 @@ def main(argv: list[str] | None = None) -> int:
         }
         one: dict = {k: [] for k in [*cases, "table rebuilt with the payload"]}
         batch: dict = {k: [] for k in one}
-        for _ in range(3):  # alternating rounds, so that the machine's drift hits all alike
+        for _ in range(9):  # alternating rounds, so that the machine's drift hits all alike
             for k, o in cases.items():
-                one[k].append(best_of(lambda o=o: t.torque(q1, q1, q1, **o), 2000))
-                batch[k].append(best_of(lambda o=o: t.torque(qb, qb, qb, **o), 10) / 1000)
-            one["table rebuilt with the payload"].append(best_of(lambda: rb.torque(q1, q1, q1), 2000))
-            batch["table rebuilt with the payload"].append(best_of(lambda: rb.torque(qb, qb, qb), 10) / 1000)
+                one[k].append(best_of(lambda o=o: t.torque(q1, q1, q1, **o), 1000, 3))
+                batch[k].append(best_of(lambda o=o: t.torque(qb, qb, qb, **o), 5, 3) / 1000)
+            one["table rebuilt with the payload"].append(best_of(lambda: rb.torque(q1, q1, q1), 1000, 3))
+            batch["table rebuilt with the payload"].append(
+                best_of(lambda: rb.torque(qb, qb, qb), 5, 3) / 1000
+            )
         res["in_process_one_us"] = {k: min(v) * 1e6 for k, v in one.items()}
         res["in_process_batch_us"] = {k: min(v) * 1e6 for k, v in batch.items()}
         res["coefficients"] = {
@@ -108,12 +113,8 @@ def main(argv: list[str] | None = None) -> int:
         )
         try:
             with _client(ep) as c:
-                _round_trips(c, 200)
-                rt: dict = {k: [] for k in cases}
-                for _ in range(6):  # alternating blocks, so that the machine's drift hits all alike
-                    for k, o in cases.items():
-                        rt[k].append(_round_trips(c, args.count // 6, **o))
-                res["round_trip_p50_us"] = {k: float(np.median(v)) * 1e6 for k, v in rt.items()}
+                _round_trips(c, 100, cases)
+                res["round_trip_p50_us"] = {k: v * 1e6 for k, v in _round_trips(c, args.count, cases).items()}
         finally:
             server.stop()
     names = [*cases, "table rebuilt with the payload"]

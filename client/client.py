@@ -361,7 +361,9 @@ class Client:
             tau = self._spread_torque(q, qd, qdd, rigid, options)
             if tau is not None:
                 return tau
-        message = None if options else pack_state(self.dof, q, qd, qdd)  # one finite state, packed in C
+        message = pack_state(self.dof, q, qd, qdd)  # one finite state, packed in C
+        if message is not None and options:  # a payload or gravity vector, for the server's cached C path
+            message += options
         if message is not None and not self._tables_differ:
             if rigid:
                 return self._torque_reply(self._get("torque", message, _BINARY, "rigid=true"), 1)
