@@ -685,7 +685,8 @@ int csm_spd_solve(int64_t n, const double *a, double *x, double *work) {
 #define FOR_S for (int64_t s = 0; s < m; s++)
 
 /* out = a x b for 3-vectors of the block. */
-static inline void cross_b(int64_t m, double a[3][BLOCK], double b[3][BLOCK], double out[3][BLOCK]) {
+static inline void cross_b(int64_t m, double (*restrict a)[BLOCK], double (*restrict b)[BLOCK],
+                           double (*restrict out)[BLOCK]) {
     FOR_S {
         out[0][s] = a[1][s] * b[2][s] - a[2][s] * b[1][s];
         out[1][s] = a[2][s] * b[0][s] - a[0][s] * b[2][s];
@@ -694,8 +695,8 @@ static inline void cross_b(int64_t m, double a[3][BLOCK], double b[3][BLOCK], do
 }
 
 /* out = R^T x, or R x when !transpose, for rotations rot[9][s] (row-major). */
-static inline void rotate_b(int64_t m, double rot[9][BLOCK], double x[3][BLOCK], double out[3][BLOCK],
-                            int transpose) {
+static inline void rotate_b(int64_t m, double (*restrict rot)[BLOCK], double (*restrict x)[BLOCK],
+                            double (*restrict out)[BLOCK], int transpose) {
     for (int i = 0; i < 3; i++) FOR_S {
             double acc = 0.0;
             for (int j = 0; j < 3; j++) acc += (transpose ? rot[j * 3 + i][s] : rot[i * 3 + j][s]) * x[j][s];
@@ -705,7 +706,8 @@ static inline void rotate_b(int64_t m, double rot[9][BLOCK], double x[3][BLOCK],
 
 /* I x for the body of parameters p = [m, h (3), Ixx, Ixy, Iyy, Ixz, Iyz, Izz] about its frame's origin:
  * [m lin - h x ang, I ang + h x lin]. */
-static inline void inertia_b(int64_t m, const double *p, double x[6][BLOCK], double out[6][BLOCK]) {
+static inline void inertia_b(int64_t m, const double *restrict p, double (*restrict x)[BLOCK],
+                             double (*restrict out)[BLOCK]) {
     FOR_S {
         double l0 = x[0][s], l1 = x[1][s], l2 = x[2][s], w0 = x[3][s], w1 = x[4][s], w2 = x[5][s];
         out[0][s] = p[0] * l0 - (p[2] * w2 - p[3] * w1);
