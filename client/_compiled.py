@@ -135,7 +135,12 @@ class Coefficients(NamedTuple):
 
 def coefficients(group) -> Coefficients:
     """A harmonic or polynomial group's samples as :class:`Coefficients` (basis inversion, then sparsity)."""
-    vals, rows, rowptr, cols = _sparse_coefficients(group.axes, np.asarray(group.values, dtype=np.float64))
+    values = np.asarray(group.values, dtype=np.float64)
+    if not np.isfinite(
+        values
+    ).all():  # else the sparsity threshold would be infinite, and drop every coefficient
+        raise Unsupported("a group's samples are not finite")
+    vals, rows, rowptr, cols = _sparse_coefficients(group.axes, values)
     if not np.isfinite(vals).all():
         raise Unsupported("a group's coefficients overflow float64")
     if len(vals) >= 2**31:

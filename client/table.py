@@ -521,14 +521,25 @@ class Table:
                 raise InputError(f"payload must be a client.Payload, got {type(payload).__name__}")
             self._check_payload_support()
             place = self.payload_link["placement"]
-            pi = inertial_parameters(payload, np.array(place["rotation"]), np.array(place["translation"]))
+            with np.errstate(over="ignore", invalid="ignore"):
+                pi = inertial_parameters(payload, np.array(place["rotation"]), np.array(place["translation"]))
+            if not np.isfinite(pi).all():
+                raise InputError(
+                    f"payload mass {payload.mass:.6g} kg, com {payload.com.tolist()}: its inertial "
+                    "parameters overflow float64; expected a payload of a physical size"
+                )
         key = (None if pi is None else pi.tobytes(), g_bytes)
         variant = self._variants.get(key)
         if variant is None:
             if pi is None:
-                variant = Table(
-                    self.path, self.meta, _combine(self.all_groups, g), self._compiled, domain_of=self
-                )
+                with np.errstate(over="ignore", invalid="ignore"):
+                    combined = _combine(self.all_groups, g)
+                if not all(np.isfinite(grp.values).all() for grp in combined):
+                    raise InputError(
+                        f"gravity {g.tolist()} m/s^2: G overflows float64 with it; expected a gravity vector "
+                        "of a physical size"
+                    )
+                variant = Table(self.path, self.meta, combined, self._compiled, domain_of=self)
                 variant._base = self
             else:
                 robot = self if g is None else self.variant(None, g)

@@ -374,3 +374,16 @@ def test_a_payload_on_a_prismatic_joint_matches_pinocchio(tmp_path):
     np.testing.assert_allclose(t.payload_link["axis"], [0.6, 0.0, 0.8], atol=1e-12)
     res = verify_payloads(t, robot, samples=50, seed=1)
     assert np.all(res.max_abs <= exact_bound(t)), res.max_abs
+
+
+def test_a_gravity_vector_or_payload_that_overflows_is_refused_not_dropped(puma_payload):
+    t = open_table(puma_payload)
+    q = np.full(6, 0.3)
+    # G combined with this vector overflows: it used to be dropped as round-off, leaving torques without G
+    with pytest.raises(InputError, match=r"gravity \[1e\+308, 0.0, 0.0\] m/s\^2: G overflows float64"):
+        t.torque(q, q, q, gravity=np.array([1e308, 0.0, 0.0]))
+    with pytest.raises(InputError, match=r"payload mass 1e\+200 kg.*overflow float64"):
+        t.torque(q, q, q, payload=Payload(1e200, [1e100, 0.0, 0.0]))
+    huge = t.torque(q, q, q, gravity=np.array([1e200, 0.0, 0.0]))  # large but representable: served
+    assert np.isfinite(huge).all() and np.abs(huge).max() > 1e190
+    np.testing.assert_allclose(t.torque(q, q, q), t.torque(q, q, q, gravity=t.gravity_vector), atol=1e-12)
