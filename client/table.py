@@ -88,6 +88,8 @@ _VARIANTS = 8
 #: far enough below float64's limit that evaluating the table never overflows.
 MAX_SAMPLE = 1e100
 _F64 = np.dtype(np.float64)
+# Largest grid that groups are merged onto (3^7: the kinematic terms of a 7-joint arm on G's axes).
+_UNION_POINTS = 2187
 
 
 def packed_size(quantity: str, n: int) -> int:
@@ -1275,12 +1277,16 @@ def _one_group(groups: list[TermGroup]) -> tuple[TermGroup, ...]:
     Exact (a constant's coefficients on another axis's harmonics are zero), and a kernel evaluates one
     group's basis products once where it would evaluate each group's with its own overhead.
     """
-    if len(groups) <= 1:
-        return tuple(groups)
     axes = {a.joint: a for grp in groups for a in grp.axes}
     union = tuple(axes[j] for j in sorted(axes))
     joints = [a.joint for a in union]
     shape = tuple(a.points for a in union)
+    if (
+        len(groups) <= 1
+        or any(a.rule == "linear" for a in union)  # multilinear groups pay per corner, and grids are large
+        or math.prod(shape) > _UNION_POINTS
+    ):
+        return tuple(groups)
     columns = []
     for grp in groups:
         own = [a.joint for a in grp.axes]
