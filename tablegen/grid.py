@@ -14,7 +14,7 @@ from client.table import QUANTITIES, Joint, packed_size
 from .errors import BuildError
 from .sampler import Sampler
 
-__all__ = ["MODES", "GroupPlan", "axis_for", "detect_dependencies", "plan_groups"]
+__all__ = ["MODES", "GroupPlan", "axis_for", "detect_dependencies", "plan_groups", "probe"]
 
 MODES = ("exact", "grid")
 # Points per axis in exact mode: trigonometric degree 2 (J, C) or 1 (G) per revolute angle,
@@ -56,6 +56,22 @@ def detect_dependencies(
     Returns:
         Boolean array, shape ``(width, n)``: ``deps[e, j]`` is true when entry ``e`` depends on joint ``j``.
     """
+    return probe(sampler, joints, list(_offsets(len(joints)).values()), samples, seed, rtol)[0]
+
+
+def probe(
+    sampler,
+    joints: tuple[Joint, ...],
+    blocks: list[slice],
+    samples: int = 12,
+    seed: int = 0,
+    rtol: float = 1e-10,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Dependencies ``(width, n)`` and non-zero entries ``(width,)`` of ``sampler``'s entries.
+
+    As :func:`detect_dependencies`, relative to the largest magnitude of each entry's block of ``blocks``;
+    ``sampler`` has ``many(qs)`` and ``width``.
+    """
     rng = np.random.default_rng(seed)
     n = len(joints)
     lo = np.array([j.lower for j in joints])
@@ -68,9 +84,9 @@ def detect_dependencies(
         moved[:, j] = rng.uniform(lo[j], hi[j], size=samples)
         diffs[:, j] = np.abs(sampler.many(moved) - f0).max(axis=0)
     scale = np.empty(sampler.width)
-    for sl in _offsets(n).values():
+    for sl in blocks:
         scale[sl] = max(float(np.abs(f0[:, sl]).max()), 1e-300)
-    return diffs > rtol * scale[:, None]
+    return diffs > rtol * scale[:, None], np.abs(f0).max(axis=0) > rtol * scale
 
 
 def axis_for(

@@ -17,7 +17,7 @@ import pinocchio as pin
 from client.table import KINEMATICS, Joint, packed_size
 
 from .errors import BuildError
-from .grid import GroupPlan, axis_for
+from .grid import GroupPlan, axis_for, probe
 from .model import RobotModel
 
 __all__ = ["KinematicSampler", "joint_motion", "kinematic_groups"]
@@ -86,21 +86,9 @@ def kinematic_groups(
     Dependencies are found as :func:`tablegen.grid.detect_dependencies` finds them, relative to the largest
     magnitude of the entry's block (Jacobian linear rows, angular rows, orientation).
     """
-    rng = np.random.default_rng(seed)
     n = len(joints)
-    lo = np.array([j.lower for j in joints])
-    hi = np.array([j.upper for j in joints])
-    base = rng.uniform(lo, hi, size=(samples, n))
-    f0 = sampler.many(base)
-    scale = np.empty(sampler.width)
-    for sl in (slice(0, 3 * n), slice(3 * n, 6 * n), slice(6 * n, 6 * n + 9)):
-        scale[sl] = max(float(np.abs(f0[:, sl]).max()), 1e-300)
-    deps = np.zeros((sampler.width, n), dtype=bool)
-    for j in range(n):
-        moved = base.copy()
-        moved[:, j] = rng.uniform(lo[j], hi[j], size=samples)
-        deps[:, j] = np.abs(sampler.many(moved) - f0).max(axis=0) > rtol * scale
-    nonzero = np.abs(f0).max(axis=0) > rtol * scale
+    blocks = [slice(0, 3 * n), slice(3 * n, 6 * n), slice(6 * n, 6 * n + 9)]
+    deps, nonzero = probe(sampler, joints, blocks, samples, seed, rtol)
     by_set: dict[tuple[int, ...], list[int]] = defaultdict(list)
     for e in np.flatnonzero(nonzero | deps.any(axis=1)):
         by_set[tuple(int(j) for j in np.flatnonzero(deps[e]))].append(int(e))
