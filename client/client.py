@@ -488,9 +488,17 @@ class Client:
         """The bytes that follow the states in a query: payload and gravity, encoded once per value."""
         if payload is None and gravity is None:
             return b""
-        g = None if gravity is None else as_gravity(gravity)  # by value: arrays may change in place
-        g_bytes = None if g is None else g.tobytes()
         last = self._last_options
+        if (
+            last[0] is payload
+            and gravity.__class__ is np.ndarray
+            and gravity.dtype == np.float64
+            and gravity.shape == (3,)
+            and gravity.tobytes() == last[1]
+        ):  # a controller's steady state, checked without a copy; by value: arrays may change in place
+            return last[2]
+        g = None if gravity is None else as_gravity(gravity)
+        g_bytes = None if g is None else g.tobytes()
         if last[0] is payload and last[1] == g_bytes:
             return last[2]
         if payload is not None and not isinstance(payload, Payload):
