@@ -410,7 +410,16 @@ class Plan:
 
 
 _PLAN_MAGIC = b"CSMPLAN1"
-_QUANTITY_CODE = {"G": 0, "J": 1, "C": 2}
+#: A stored group's quantity code: the robot's G, J and C; the kinematic terms; G per unit gravity x, y, z.
+QUANTITY_CODES = ("G", "J", "C", "K", "G/x", "G/y", "G/z")
+#: Values of a plan's payload section (``client/csm_plan.h``).
+PAYLOAD_VALUES = 20
+
+
+def quantity_code(group) -> int:
+    """The stored plan's code of a group: by its quantity, and for a unit gravity term its axis."""
+    k = group.factor[1]
+    return 4 + k if group.quantity == "G" and k is not None else QUANTITY_CODES.index(group.quantity)
 
 
 def _padded(a: np.ndarray) -> bytes:
@@ -418,11 +427,13 @@ def _padded(a: np.ndarray) -> bytes:
     return raw + b"\0" * (-len(raw) % 8)
 
 
-def encode_plan(plan: Plan) -> bytes:
+def encode_plan(plan: Plan, payload: np.ndarray | None = None) -> bytes:
     """A table's compiled plan as the bytes of its ``plan`` tensor (layout: ``client/csm_plan.h``).
 
     Args:
-        plan: the plan of a table's own terms, every group in coefficient form.
+        plan: the plan of a table's own terms, and of its kinematic and unit gravity terms when it has them,
+            every group in coefficient form.
+        payload: the payload section's 20 values, or ``None`` for a table without a payload link.
 
     Raises:
         Unsupported: a group is multilinear (a grid table has no compiled plan).
@@ -433,7 +444,9 @@ def encode_plan(plan: Plan) -> bytes:
     names += b"\0" * (-len(names) % 8)
     maxp = max([a.points for a in plan.axes] or [1])
     body = [
-        struct.pack("<8q", plan.n, len(plan.axes), len(plan.records), len(names), maxp, 0, 0, 0),
+        struct.pack(
+            "<8q", plan.n, len(plan.axes), len(plan.records), len(names), maxp, int(payload is not None), 0, 0
+        ),
         names,
         _padded(plan.domain),
         _padded(np.array([[d[0], d[1]] if d else [-np.inf, np.inf] for d in plan.bounds], dtype=np.float64)),
@@ -441,12 +454,12 @@ def encode_plan(plan: Plan) -> bytes:
         _padded(plan.axd),
         _padded(plan.axi),
     ]
+    if payload is not None:
+        body.append(_padded(np.asarray(payload, dtype=np.float64).reshape(PAYLOAD_VALUES)))
     for g, ids, factors, coef in plan.records:
         e = len(g.entries)
         body += [
-            struct.pack(
-                "<8q", _QUANTITY_CODE[g.quantity], e, len(ids), len(factors), len(coef.vals), 0, 0, 0
-            ),
+            struct.pack("<8q", quantity_code(g), e, len(ids), len(factors), len(coef.vals), 0, 0, 0),
             _padded(np.array(ids, dtype=np.int64)),
             _padded(np.asarray(g.entries, dtype=np.int64)),
             _padded(factors),
@@ -466,8 +479,9 @@ def decode_plan(blob: np.ndarray) -> dict:
         blob: the tensor's bytes, uint8, 8-byte aligned.
 
     Returns:
-        ``{"robot", "joints", "domain", "bounds", "drives", "axd", "axi", "groups"}``, the arrays viewing
-        ``blob``; each group ``(quantity, entries, axis ids, Coefficients)``.
+        ``{"robot", "joints", "domain", "bounds", "drives", "axd", "axi", "payload", "groups"}``, the arrays
+        viewing ``blob`` (``payload`` ``None`` without a payload section); each group ``(quantity code name,
+        entries, axis ids, Coefficients)``, the name one of :data:`QUANTITY_CODES`.
 
     Raises:
         ValueError: the plan is malformed; the message names the field.
@@ -480,7 +494,7 @@ def decode_plan(blob: np.ndarray) -> dict:
         a = np.frombuffer(blob, dtype=dtype, count=count, offset=off)
         return a if shape is None else a.reshape(shape)
 
-    n, n_axes, robot, joints, (od, ob, odr, oaxd, oaxi), groups = layout
+    n, n_axes, robot, joints, (od, ob, odr, oaxd, oaxi, opl), groups = layout
     out = {
         "robot": robot,
         "joints": list(joints),
@@ -489,9 +503,10 @@ def decode_plan(blob: np.ndarray) -> dict:
         "drives": view(odr, 4 * n, "<f8", (4, n)),
         "axd": view(oaxd, 2 * n_axes, "<f8", (n_axes, 2)),
         "axi": view(oaxi, 5 * n_axes, "<i8", (n_axes, 5)),
+        "payload": view(opl, PAYLOAD_VALUES, "<f8") if opl >= 0 else None,
         "groups": [],
     }
-    quantities = "GJC"
+    quantities = QUANTITY_CODES
     maxp = max([int(p) for p in out["axi"][:, 2]] or [1])
     for q, e, d, nrows, nnz, o_axes, o_entries, o_factors, o_colptr, o_rowidx, o_vals in groups:
         factors = view(o_factors, nrows * (d + 1), "<i4", (nrows, d + 1))

@@ -740,9 +740,10 @@ static PyObject *py_plan_layout(PyObject *self, PyObject *arg) {
         if (!t) goto out;
         PyList_SET_ITEM(groups, g, t);
     }
-    res = Py_BuildValue("(LLs#O(LLLLL)O)", (long long)p.n, (long long)p.n_axes, p.robot, (Py_ssize_t)strlen(p.robot),
-                        joints, (long long)p.off_domain, (long long)p.off_bounds, (long long)p.off_drives,
-                        (long long)p.off_axd, (long long)p.off_axi, groups);
+    res = Py_BuildValue("(LLs#O(LLLLLL)O)", (long long)p.n, (long long)p.n_axes, p.robot,
+                        (Py_ssize_t)strlen(p.robot), joints, (long long)p.off_domain, (long long)p.off_bounds,
+                        (long long)p.off_drives, (long long)p.off_axd, (long long)p.off_axi,
+                        (long long)(p.payload ? p.off_payload : -1), groups);
 out:
     Py_XDECREF(joints);
     Py_XDECREF(groups);

@@ -418,6 +418,11 @@ size_t csm_work_bytes(int64_t n, int64_t n_axes, const int64_t *axi, int64_t max
     return work_bytes(n, n_axes, axi, max_corners, max_entries, 0);
 }
 
+size_t csm_work_bytes_loaded(int64_t n, int64_t n_axes, const int64_t *axi, int64_t max_corners,
+                             int64_t max_entries) {
+    return work_bytes(n, n_axes, axi, max_corners, max_entries, 9 * n + 9);
+}
+
 int csm_packed_ws(int64_t b, int64_t n, const double *q, const double *domain, int64_t n_axes, const double *axd,
                   const int64_t *axi, int64_t n_groups, const int64_t *gi, const int64_t *gstart,
                   const uint64_t *groups, int64_t max_corners, int64_t max_entries, double *out,
@@ -467,14 +472,15 @@ int csm_packed(int64_t b, int64_t n, const double *q, const double *domain, int6
 static void payload_block(int64_t m, int64_t n, int64_t stride, const double *q, const double *qd,
                           const double *qdd, const double *kin, int64_t width, const double *stage, double *tau);
 
-/* csm_torque_ws, and with a stage the payload's torques from the kinematic entries after the robot's. */
+/* csm_torque_ws over packed rows of width: with a stage the payload's torques from the kinematic entries after
+ * the robot's, with a gravity vector G from the unit gravity entries after those (instead of the robot's G). */
 static int torque_impl(int64_t b, int64_t n, int64_t stride, const double *q, const double *qd, const double *qdd,
                        const double *domain, int64_t n_axes, const double *axd, const int64_t *axi, int64_t n_groups,
                        const int64_t *gi, const int64_t *gstart, const uint64_t *groups, int64_t max_corners,
-                       int64_t max_entries, const double *drives, int64_t rigid, const double *stage, double *tau,
-                       int64_t *bad_state, int64_t *bad_axis, void *work) {
+                       int64_t max_entries, const double *drives, int64_t rigid, int64_t width, const double *stage,
+                       const double *gravity, double *tau, int64_t *bad_state, int64_t *bad_axis, void *work) {
     if (n_axes > MAX_AXES) return 3;
-    int64_t tri = n * (n + 1) / 2, own = n + tri + n * tri, width = own + (stage ? 6 * n + 9 : 0);
+    int64_t tri = n * (n + 1) / 2, own = n + tri + n * tri, gbase = own + 6 * n + 9;
     int64_t points[MAX_AXES];
     for (int64_t a = 0; a < n_axes; a++) points[a] = axi[a * 5 + 2];
     scratch_t sc;
@@ -502,7 +508,12 @@ static int torque_impl(int64_t b, int64_t n, int64_t stride, const double *q, co
             for (int64_t i = 0; i < n; i++)
                 for (int64_t j = i; j < n; j++, p++) pairs[p] = qds[i] * qds[j] * (i == j ? 1.0 : 2.0);
             double *ts = tau + s * n;
-            for (int64_t i = 0; i < n; i++) ts[i] = pr[i];
+            if (gravity) {
+                const double *gx = pr + gbase, *gy = gx + n, *gz = gy + n;
+                for (int64_t i = 0; i < n; i++) ts[i] = gravity[0] * gx[i] + gravity[1] * gy[i] + gravity[2] * gz[i];
+            } else {
+                for (int64_t i = 0; i < n; i++) ts[i] = pr[i];
+            }
             p = 0;
             const double *jp = pr + n;
             for (int64_t i = 0; i < n; i++)
@@ -548,8 +559,9 @@ int csm_torque_ws(int64_t b, int64_t n, int64_t stride, const double *q, const d
                   const int64_t *gi, const int64_t *gstart, const uint64_t *groups, int64_t max_corners,
                   int64_t max_entries, const double *drives, int64_t rigid, double *tau, int64_t *bad_state,
                   int64_t *bad_axis, void *work) {
+    int64_t tri = n * (n + 1) / 2;
     return torque_impl(b, n, stride, q, qd, qdd, domain, n_axes, axd, axi, n_groups, gi, gstart, groups, max_corners,
-                       max_entries, drives, rigid, NULL, tau, bad_state, bad_axis, work);
+                       max_entries, drives, rigid, n + tri + n * tri, NULL, NULL, tau, bad_state, bad_axis, work);
 }
 
 int csm_torque_payload(int64_t b, int64_t n, int64_t stride, const double *q, const double *qd, const double *qdd,
@@ -560,10 +572,24 @@ int csm_torque_payload(int64_t b, int64_t n, int64_t stride, const double *q, co
     if (n_axes > MAX_AXES) return 3;
     void *work = malloc(work_bytes(n, n_axes, axi, max_corners, max_entries, 6 * n + 9));
     if (!work) return 2;
+    int64_t tri = n * (n + 1) / 2;
     int rc = torque_impl(b, n, stride, q, qd, qdd, domain, n_axes, axd, axi, n_groups, gi, gstart, groups,
-                         max_corners, max_entries, drives, rigid, stage, tau, bad_state, bad_axis, work);
+                         max_corners, max_entries, drives, rigid, n + tri + n * tri + 6 * n + 9, stage, NULL, tau,
+                         bad_state, bad_axis, work);
     free(work);
     return rc;
+}
+
+int csm_torque_loaded_ws(int64_t b, int64_t n, const double *q, const double *qd, const double *qdd,
+                         const double *domain, int64_t n_axes, const double *axd, const int64_t *axi,
+                         int64_t n_groups, const int64_t *gi, const int64_t *gstart, const uint64_t *groups,
+                         int64_t max_corners, int64_t max_entries, const double *drives, int64_t rigid,
+                         const double *stage, const double *gravity, double *tau, int64_t *bad_state,
+                         int64_t *bad_axis, void *work) {
+    int64_t tri = n * (n + 1) / 2;
+    return torque_impl(b, n, n, q, qd, qdd, domain, n_axes, axd, axi, n_groups, gi, gstart, groups, max_corners,
+                       max_entries, drives, rigid, n + tri + n * tri + 9 * n + 9, stage, gravity, tau, bad_state,
+                       bad_axis, work);
 }
 
 /* Forward dynamics of B states: one evaluation of every group gives G, J and C; then rest = tau - (G + h

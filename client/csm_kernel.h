@@ -74,4 +74,17 @@ int csm_torque_payload(int64_t b, int64_t n, int64_t stride, const double *q, co
                        int64_t max_entries, const double *drives, int64_t rigid, const double *stage, double *tau,
                        int64_t *bad_state, int64_t *bad_axis);
 
+/* csm_torque_payload for libcsm, in the caller's workspace (csm_work_bytes_loaded long, 8-byte aligned), states
+ * (B, n): the plan's groups fill the robot's entries, then the 6 n + 9 kinematic entries, then G per unit gravity
+ * vector along base x, y and z (n each). stage: the payload's 18 values, or NULL for none; gravity: 3 values
+ * [m/s^2], G then from the unit entries, or NULL for the robot's own G. Never allocates. */
+int csm_torque_loaded_ws(int64_t b, int64_t n, const double *q, const double *qd, const double *qdd,
+                         const double *domain, int64_t n_axes, const double *axd, const int64_t *axi,
+                         int64_t n_groups, const int64_t *gi, const int64_t *gstart, const uint64_t *groups,
+                         int64_t max_corners, int64_t max_entries, const double *drives, int64_t rigid,
+                         const double *stage, const double *gravity, double *tau, int64_t *bad_state,
+                         int64_t *bad_axis, void *work);
+size_t csm_work_bytes_loaded(int64_t n, int64_t n_axes, const int64_t *axi, int64_t max_corners,
+                             int64_t max_entries);
+
 #endif

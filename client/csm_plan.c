@@ -117,7 +117,8 @@ static int finite_all(const double *v, int64_t count, double bound, int64_t *bad
     return 1;
 }
 
-static const char *QUANTITY[3] = {"G", "J", "C"};
+static const char *QUANTITY[CSM_QUANTITIES] = {"G", "J", "C", "K", "G per unit gravity x", "G per unit gravity y",
+                                               "G per unit gravity z"};
 
 void csm_plan_release(csm_plan *p) {
     if (!p) return;
@@ -143,7 +144,10 @@ int csm_plan_parse(const void *blob, size_t len, csm_plan *out, char *err, size_
     if (memcmp(digest, b + 16, 32) != 0) return fail(err, err_len, "sha256 does not match its contents");
     int64_t n = i64_at(b, 48), n_axes = i64_at(b, 56), n_groups = i64_at(b, 64), names_bytes = i64_at(b, 72);
     int64_t maxp = i64_at(b, 80);
-    for (int k = 0; k < 3; k++)
+    int64_t flags = i64_at(b, 88);
+    if (flags != 0 && flags != CSM_PLAN_PAYLOAD)
+        return fail(err, err_len, "flags %lld, expected 0 or %d (a payload section)", (long long)flags, CSM_PLAN_PAYLOAD);
+    for (int k = 1; k < 3; k++)
         if (i64_at(b, 88 + 8 * k) != 0) return fail(err, err_len, "reserved header field %d is not 0", k);
     if (n < 1 || n > CSM_MAX_JOINTS) return fail(err, err_len, "n = %lld joints, expected 1 to %d", (long long)n, CSM_MAX_JOINTS);
     if (n_axes < 0 || n_axes > MAX_AXES)
@@ -188,7 +192,9 @@ int csm_plan_parse(const void *blob, size_t len, csm_plan *out, char *err, size_
     out->off_drives = take(&c, 4 * n, 8);
     out->off_axd = take(&c, 2 * n_axes, 8);
     out->off_axi = take(&c, 5 * n_axes, 8);
-    if (out->off_domain < 0 || out->off_bounds < 0 || out->off_drives < 0 || out->off_axd < 0 || out->off_axi < 0) {
+    out->off_payload = flags ? take(&c, CSM_PAYLOAD_VALUES, 8) : 0;
+    if (out->off_domain < 0 || out->off_bounds < 0 || out->off_drives < 0 || out->off_axd < 0 || out->off_axi < 0 ||
+        out->off_payload < 0) {
         csm_plan_release(out);
         return fail(err, err_len, "joint and axis sections run past the end");
     }
@@ -197,6 +203,7 @@ int csm_plan_parse(const void *blob, size_t len, csm_plan *out, char *err, size_
     out->drives = (const double *)(b + out->off_drives);
     out->axd = (const double *)(b + out->off_axd);
     out->axi = (const int64_t *)(b + out->off_axi);
+    out->payload = flags ? (const double *)(b + out->off_payload) : NULL;
     int rc = 0;
 #define BAD(...)                                        \
     do {                                                \
@@ -216,6 +223,23 @@ int csm_plan_parse(const void *blob, size_t len, csm_plan *out, char *err, size_
             BAD("drive value %lld is %g, expected a finite number", (long long)bad, out->drives[bad]);
         for (int64_t j = 0; j < 2 * n; j++)
             if (out->drives[j] < 0) BAD("drive value %lld (armature or viscous) is %g, expected >= 0", (long long)j, out->drives[j]);
+    }
+    if (out->payload) { /* joint, motion, axis (3), placement rotation (9) and translation (3), gravity (3) */
+        const double *pl = out->payload;
+        int64_t bad;
+        if (!finite_all(pl, CSM_PAYLOAD_VALUES, 1e6, &bad))
+            BAD("payload value %lld is %g, expected a finite number of magnitude at most 1e6", (long long)bad, pl[bad]);
+        if (pl[0] != floor(pl[0]) || pl[0] < 0 || pl[0] >= (double)n)
+            BAD("payload joint %g, expected an integer 0 to %lld", pl[0], (long long)(n - 1));
+        if (pl[1] != 0.0 && pl[1] != 1.0) BAD("payload motion %g, expected 0 (revolute) or 1 (prismatic)", pl[1]);
+        if (fabs(pl[2] * pl[2] + pl[3] * pl[3] + pl[4] * pl[4] - 1.0) > 1e-9)
+            BAD("payload axis [%g, %g, %g], expected a unit vector", pl[2], pl[3], pl[4]);
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) {
+                double dot = 0.0;
+                for (int k = 0; k < 3; k++) dot += pl[5 + 3 * i + k] * pl[5 + 3 * j + k];
+                if (fabs(dot - (i == j)) > 1e-9) BAD("payload placement rotation is not orthonormal (rows %d, %d)", i, j);
+            }
     }
     int64_t real_maxp = 1;
     for (int64_t a = 0; a < n_axes; a++) {
@@ -247,9 +271,11 @@ int csm_plan_parse(const void *blob, size_t len, csm_plan *out, char *err, size_
         rc = -2;
         goto done;
     }
-    int64_t tri = n * (n + 1) / 2, sizes[3] = {n, tri, n * tri};
+    int64_t tri = n * (n + 1) / 2, own = n + tri + n * tri;
+    int64_t sizes[CSM_QUANTITIES] = {n, tri, n * tri, 6 * n + 9, n, n, n};
+    int64_t bases[CSM_QUANTITIES] = {0, n, n + tri, own, own + 6 * n + 9, own + 7 * n + 9, own + 8 * n + 9};
     /* which packed entries some group already fills: each must be filled once at most */
-    uint8_t *used = (uint8_t *)calloc((size_t)(n + tri + n * tri), 1);
+    uint8_t *used = (uint8_t *)calloc((size_t)(own + 9 * n + 9), 1);
     if (!used) {
         rc = -2;
         goto done;
@@ -274,7 +300,11 @@ int csm_plan_parse(const void *blob, size_t len, csm_plan *out, char *err, size_
         BAD(__VA_ARGS__); \
     } while (0)
         if (!ok) GBAD("group %lld reserved fields are not 0", (long long)g);
-        if (gr->quantity < 0 || gr->quantity > 2) GBAD("group %lld quantity %lld, expected 0 (G), 1 (J) or 2 (C)", (long long)g, (long long)gr->quantity);
+        if (gr->quantity < 0 || gr->quantity >= CSM_QUANTITIES)
+            GBAD("group %lld quantity %lld, expected 0 (G), 1 (J), 2 (C), 3 (K) or 4 to 6 (G per unit gravity)",
+                 (long long)g, (long long)gr->quantity);
+        if (gr->quantity == CSM_KINEMATICS && !out->payload)
+            GBAD("group %lld holds kinematic terms, expected none without a payload section", (long long)g);
         int64_t size = sizes[gr->quantity];
         if (gr->e < 1 || gr->e > size)
             GBAD("group %lld has %lld entries, expected 1 to %lld (packed size of %s)", (long long)g, (long long)gr->e,
@@ -306,7 +336,7 @@ int csm_plan_parse(const void *blob, size_t len, csm_plan *out, char *err, size_
         gr->colptr = (const int32_t *)(b + gr->off_colptr);
         gr->rowidx = (const int32_t *)(b + gr->off_rowidx);
         gr->vals = (const double *)(b + gr->off_vals);
-        int64_t base = gr->quantity == 0 ? 0 : (gr->quantity == 1 ? n : n + tri);
+        int64_t base = bases[gr->quantity];
         for (int64_t i = 0; i < gr->e; i++) {
             int64_t e = gr->entries[i];
             if (e < 0 || e >= size || (i && e <= gr->entries[i - 1]))

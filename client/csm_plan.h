@@ -1,5 +1,6 @@
-/* The compiled plan of a csm table (format version 3): the coefficient form of the robot's own terms, as the
- * kernel (csm_kernel.h) evaluates them, stored in the table file as the tensor "plan" at the start of the data
+/* The compiled plan of a csm table (format version 3 and later): the coefficient form of the robot's own terms,
+ * and of its kinematic terms and G per unit gravity vector when it has them (payloads and gravity vectors), as
+ * the kernel (csm_kernel.h) evaluates them, stored in the table file as the tensor "plan" at the start of the data
  * buffer. Pure C. Python (client/_compiled.py) writes it; this reads and validates it, for the Python extension
  * and for libcsm alike.
  *
@@ -8,15 +9,19 @@
  *   0    magic "CSMPLAN1"
  *   8    u64 size: bytes of the whole plan, a multiple of 8
  *   16   sha256 of bytes [48, size)
- *   48   i64 n (joints), n_axes, n_groups, names_bytes, maxp, 0, 0, 0
+ *   48   i64 n (joints), n_axes, n_groups, names_bytes, maxp, flags (0, or 1: a payload section), 0, 0
  *   112  names: the robot, then each joint, each NUL-terminated; zero-padded to names_bytes
  *        f64 domain[n][2]   each joint's valid positions, range slack included (-inf/inf: unbounded)
  *        f64 bounds[n][2]   the same without slack, for messages
  *        f64 drives[4][n]   armature, viscous, coulomb_pos, coulomb_neg
  *        f64 axd[n_axes][2] axis lower, upper
  *        i64 axi[n_axes][5] axis joint, rule (1 harmonic, 2 polynomial), points, periodic, extrapolate
+ *        f64 payload[20]    with flags 1 only: the payload joint, its motion (0 revolute, 1 prismatic), its unit
+ *                           axis in F (3), the payload link's placement in the joint's frame, rotation (9,
+ *                           row-major) and translation (3) [m], and the table's gravity (3) [m/s^2]
  *        then each group:
- *          i64 quantity (0 G, 1 J, 2 C), E, d, nrows, nnz, 0, 0, 0
+ *          i64 quantity (0 G, 1 J, 2 C; 3 K, the kinematic terms of the payload joint's frame F, with flags 1;
+ *              4, 5, 6 G per unit gravity vector along base x, y, z), E, d, nrows, nnz, 0, 0, 0
  *          i64 axes[d]             indices into the axes above, distinct
  *          i64 entries[E]          strictly increasing, below the quantity's packed size
  *          i32 factors[nrows][d+1] [shared, axes[c] * maxp + digit ...], rows strictly increasing
@@ -36,6 +41,10 @@
 #define CSM_MAX_GROUPS 65536
 #define CSM_MAX_POINTS 64
 #define CSM_MAX_VALUE 1e100
+#define CSM_PLAN_PAYLOAD 1
+#define CSM_PAYLOAD_VALUES 20
+#define CSM_QUANTITIES 7
+#define CSM_KINEMATICS 3
 
 typedef struct {
     int64_t quantity, e, d, nrows, nnz;
@@ -53,7 +62,8 @@ typedef struct {
     const char **joints; /* n names */
     const double *domain, *bounds, *drives, *axd;
     const int64_t *axi;
-    int64_t off_domain, off_bounds, off_drives, off_axd, off_axi; /* [bytes] */
+    const double *payload; /* CSM_PAYLOAD_VALUES, or NULL */
+    int64_t off_domain, off_bounds, off_drives, off_axd, off_axi, off_payload; /* [bytes] */
     csm_plan_group *groups;
 } csm_plan;
 

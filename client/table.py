@@ -983,17 +983,46 @@ class Table:
     def compiled_plan(self) -> np.ndarray | None:
         """The robot's own terms in the kernel's coefficient form, as a table file stores them.
 
-        This is the ``plan`` tensor of format version 3, laid out as ``client/csm_plan.h`` says.
+        This is the ``plan`` tensor of format version 3 and later, laid out as ``client/csm_plan.h`` says:
+        the robot's own terms, and, for native payloads and gravity vectors, the kinematic terms of the
+        payload joint's frame and G per unit gravity vector, with the payload section.
 
         Returns:
             The plan's bytes (uint8), or ``None`` for a table with multilinear (grid) terms, which have no
             coefficient form.
         """
         try:
-            plan = self._plan if self._plan is not None else _compiled.Plan(self)
-            return np.frombuffer(_compiled.encode_plan(plan), dtype=np.uint8)
+            plan = _compiled.Plan(self, self._stored_groups())
+            return np.frombuffer(_compiled.encode_plan(plan, self._payload_section()), dtype=np.uint8)
         except (_compiled.Unsupported, np.linalg.LinAlgError):
             return None
+
+    def _stored_groups(self) -> tuple[TermGroup, ...]:
+        """The groups a stored plan holds: the robot's own, the kinematic terms, G per unit gravity vector."""
+        unit_g = tuple(
+            g
+            for g in self.all_groups
+            if g.quantity == "G" and g.factor[0] is None and g.factor[1] is not None
+        )
+        return self.groups + _one_group(list(self.kinematics)) + unit_g
+
+    def _payload_section(self) -> np.ndarray | None:
+        """A stored plan's payload section (``client/csm_plan.h``), or ``None`` without payload support."""
+        if not self.kinematics:
+            return None
+        link = self.payload_link
+        place = link["placement"]
+        return np.array(
+            [
+                link["joint"],
+                MOTIONS.index(link["motion"]),
+                *link["axis"],
+                *np.ravel(place["rotation"]),
+                *place["translation"],
+                *self.gravity_vector,
+            ],
+            dtype=np.float64,
+        )
 
     @classmethod
     def from_arrays(cls, meta: dict, tensors: dict[str, np.ndarray], compiled: bool | None = None) -> Table:
@@ -1123,7 +1152,13 @@ def _with_plan(table: Table, plan: np.ndarray, compiled: bool | None) -> Table:
         stored = _compiled.decode_plan(blob)
     except ValueError as e:
         raise TableFormatError(f"{path}: {e}") from None
-    own = table._plan
+    # A plan with kinematic or unit gravity terms is compared with the one this reader makes of them too.
+    extras = stored["payload"] is not None or any(q not in QUANTITIES for q, *_ in stored["groups"])
+    try:
+        own = _compiled.Plan(table, table._stored_groups()) if extras else table._plan
+    except (_compiled.Unsupported, np.linalg.LinAlgError) as e:
+        raise TableFormatError(f"{path}: table plan: its terms have no coefficient form ({e})") from None
+    section = table._payload_section() if extras else None
 
     def differ(what: str, got, expected) -> TableFormatError:
         return TableFormatError(f"{path}: table plan {what} {got!r} disagrees with the samples' {expected!r}")
@@ -1141,16 +1176,20 @@ def _with_plan(table: Table, plan: np.ndarray, compiled: bool | None) -> Table:
     ):
         if stored[key].shape != expected.shape or not np.array_equal(stored[key], expected):
             raise differ(key, stored[key].tolist(), np.asarray(expected).tolist())
+    if (stored["payload"] is None) != (section is None) or (
+        section is not None and not np.array_equal(stored["payload"], section)
+    ):
+        got, expected = (None if a is None else np.asarray(a).tolist() for a in (stored["payload"], section))
+        raise differ("payload section", got, expected)
     if len(stored["groups"]) != len(own.records) or len(own.records) != len(own._keep):
         raise differ("group count", len(stored["groups"]), len(own.records))
     coefficients = {}
     for k, ((quantity, entries, ids, coef), (g, own_ids, _, own_coef)) in enumerate(
         zip(stored["groups"], own.records, strict=True)
     ):
-        if quantity != g.quantity or not np.array_equal(entries, g.entries) or list(ids) != list(own_ids):
-            raise differ(
-                f"group {k}", (quantity, entries.tolist(), ids.tolist()), (g.quantity, g.entries.tolist())
-            )
+        code = _compiled.QUANTITY_CODES[_compiled.quantity_code(g)]
+        if quantity != code or not np.array_equal(entries, g.entries) or list(ids) != list(own_ids):
+            raise differ(f"group {k}", (quantity, entries.tolist(), ids.tolist()), (code, g.entries.tolist()))
         worst = _coefficient_difference(coef, own_coef, [a.points for a in g.axes], len(g.entries))
         if worst > 1e-11:
             raise TableFormatError(

@@ -163,6 +163,15 @@ def puma_table(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def puma_payload_table(tmp_path_factory) -> Path:
+    from tablegen import build_table, load_urdf
+
+    out = tmp_path_factory.mktemp("tables") / "puma560_payload.csm"
+    build_table(load_urdf(PUMA_URDF, allow_nonphysical=True), out, workers=1, payload_link="auto")
+    return out
+
+
+@pytest.fixture(scope="session")
 def puma_robot():
     from tablegen import load_urdf
 

@@ -91,6 +91,97 @@ def test_random_chains_have_the_python_bits(native, tmp_path_factory, chain):
     assert_same_bits(native, path, batches=(1, 9))
 
 
+def payload_torques(native, path, cases):
+    """``csm_table_payload_torque`` on cases ``(payload or None, gravity or None, rigid, q, qd, qdd)``."""
+    text = ""
+    for payload, gravity, rigid, q, qd, qdd in cases:
+        options = np.concatenate(
+            [
+                payload.to_vector() if payload is not None else [np.nan] + [0.0] * 9,
+                gravity if gravity is not None else [np.nan, 0.0, 0.0],
+                [float(rigid)],
+            ]
+        )
+        values = np.concatenate([options, q.ravel(), qd.ravel(), qdd.ravel()])
+        text += f"payload_torque {len(q)} " + " ".join(float(x).hex() for x in values) + "\n"
+    res = subprocess.run(
+        [str(native / "csm_eval"), str(path)], input=text, capture_output=True, text=True, timeout=60
+    )
+    assert res.returncode == 0, res.stderr
+    out, lines = [], res.stdout.splitlines()
+    while lines:
+        if lines[0] == "ok":
+            out.append(np.array([float.fromhex(x) for x in lines[1].split()]))
+            lines = lines[2:]
+        else:
+            out.append(lines.pop(0))
+    return out
+
+
+@settings(max_examples=3, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(chain=chains(min_joints=2, max_joints=5))
+def test_payloads_and_gravity_vectors_match_python(native, puma_payload_table, tmp_path_factory, chain):
+    from tablegen.verify import random_gravity, random_payload, random_states
+
+    _, chain_path = chain_table(tmp_path_factory, chain, payload_link="auto", verify_payloads=2)
+    for path in (puma_payload_table, chain_path):
+        table = open_table(path)
+        rng = np.random.default_rng(3)
+        cases = []
+        for b in (1, 11):
+            q, qd, qdd = random_states(table, b, seed=b)
+            for payload, gravity, rigid in (
+                (random_payload(rng), None, False),
+                (None, random_gravity(rng), False),
+                (random_payload(rng), random_gravity(rng), True),
+                (None, None, False),
+            ):
+                cases.append((payload, gravity, rigid, q, qd, qdd))
+        for case, got in zip(cases, payload_torques(native, path, cases), strict=True):
+            payload, gravity, rigid, q, qd, qdd = case
+            want = table.torque(q, qd, qdd, payload=payload, gravity=gravity, rigid=rigid)
+            assert not isinstance(got, str), got
+            # The same kernel; Python evaluates only the orientation rows its gravity reaches and combines a
+            # gravity vector into G before evaluating, libcsm after: round-off apart.
+            np.testing.assert_allclose(got, want.ravel(), rtol=0, atol=1e-12 * (1 + np.abs(want).max()))
+
+
+def test_native_payload_errors_name_the_condition(native, puma_payload_table, puma_table):
+    from client import Payload
+
+    q = np.zeros((1, 6))
+    cases = [
+        (Payload(1.0), None, False, q, q, q),
+        (None, np.array([0.0, 0.0, -9.81]), False, q, q, q),
+    ]
+    negative = payload_torques(native, puma_payload_table, [(Payload(1.0), None, False, q, q, q)])
+    assert not isinstance(negative[0], str)
+    bad = Payload(1.0)
+    object.__setattr__(bad, "mass", -2.0)  # what a C caller may pass: Python's Payload refuses it
+    object.__setattr__(bad, "inertia", np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0]))
+    got = payload_torques(native, puma_payload_table, [(bad, None, False, q, q, q)])
+    assert got == ["error CSM_EINVAL payload mass -2 kg < 0"]
+    object.__setattr__(bad, "mass", 2.0)
+    got = payload_torques(native, puma_payload_table, [(bad, None, False, q, q, q)])
+    assert got == [
+        "error CSM_EINVAL payload principal moments 0, 0, 1 break the triangle inequality (0 + 0 < 1); "
+        "no rigid body has them"
+    ]
+    plain = payload_torques(native, puma_table, cases)
+    assert plain[0] == (
+        "error CSM_EINVAL table of 'puma560' has no payload terms in its plan; rebuild it with tablegen "
+        "build --payload-link"
+    )
+    assert not isinstance(plain[1], str)  # an exact table has a gravity basis: any gravity vector
+    old = payload_torques(
+        native, DATA / "tiny3.csm", [(None, np.array([0.0, 0.0, -9.81]), False, *np.zeros((3, 1, 2)))]
+    )
+    assert old == [
+        "error CSM_EINVAL table of 'tiny' has no gravity basis in its plan; rebuild it to give a gravity "
+        "vector"
+    ]
+
+
 def test_errors_are_the_python_messages(native, tmp_path):
     table = open_table(DATA / "tiny3.csm")
     lo, hi = table.domain[1]

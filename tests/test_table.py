@@ -90,12 +90,17 @@ def test_write_is_atomic_and_round_trips(tmp_path, puma_table):
 
 def test_flipped_data_bit_is_refused(tmp_path, puma_table):
     raw = bytearray(puma_table.read_bytes())
-    raw[-100] ^= 0x10
+    raw[-8] ^= 0x01  # the last sample's lowest mantissa bit
     bad = tmp_path / "flip.csm"
     bad.write_bytes(raw)
     with pytest.raises(TableChecksumError, match=r"flip\.csm: checksum sha256:\w+ does not match header"):
         open_table(bad)
     open_table(bad, verify_checksum=False)  # opt-out exists, for instant opens of trusted files
+    # Every sample is in the plan's groups, so one that changes more than round-off is refused even then.
+    raw[-100] ^= 0x10
+    bad.write_bytes(raw)
+    with pytest.raises(TableFormatError, match=r"coefficients differ from its samples'"):
+        open_table(bad, verify_checksum=False)
 
 
 def test_edited_header_is_refused(tmp_path, puma_table):

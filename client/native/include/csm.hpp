@@ -154,7 +154,7 @@ public:
         return qdd;
     }
 
-private:
+protected:
     const Derived &self() const { return static_cast<const Derived &>(*this); }
     // The batch size of inputs of B n doubles each and an output of B n * per doubles, or throw.
     std::size_t batch(view first, std::initializer_list<view> more, out_view out, std::size_t per) const {
@@ -200,6 +200,19 @@ public:
     }
     /// The C handle, for calls this wrapper does not have.
     const csm_table *get() const { return t_.get(); }
+
+    /// torque() with a payload and a gravity vector for every state of the batch. payload: nullptr, or 10 values,
+    /// m [kg], cx, cy, cz [m], Ixx, Ixy, Ixz, Iyy, Iyz, Izz [kg m^2] in the payload link's frame (the inertia about
+    /// the centre of mass); gravity: nullptr for the table's, or 3 values [m/s^2] in the base frame.
+    void torque(view q, view qd, view qdd, out_view tau, const double *payload, const double *gravity = nullptr,
+                bool rigid = false) const {
+        char err[512];
+        std::size_t b = batch(q, {qd, qdd}, tau, 1);
+        detail::check(csm_table_payload_torque(t_.get(), b, q.data, qd.data, qdd.data, payload, gravity, rigid ? 1 : 0,
+                                               tau.data, err, sizeof err),
+                      err);
+    }
+    using Solver<Table>::torque;
 
     // The C calls Solver uses.
     int c_torque(std::size_t b, const double *q, const double *qd, const double *qdd, double *tau, char *e, std::size_t l) const {

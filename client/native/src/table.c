@@ -14,6 +14,7 @@
 #include "csm_plan.h"
 
 #define MAX_HEADER (100u * 1024u * 1024u)
+#define CSM_PI 3.14159265358979323846
 
 /* One set of kernel inputs: the table's axes and a subset of its groups. */
 typedef struct {
@@ -22,7 +23,8 @@ typedef struct {
     uint64_t *groups;
 } subplan;
 
-enum { ALL = 0, ONLY_G, ONLY_J, ONLY_C, SUBPLANS };
+/* ALL: the robot's own terms; LOADED: with the kinematic and unit gravity terms (payloads, gravity vectors). */
+enum { ALL = 0, ONLY_G, ONLY_J, ONLY_C, LOADED, SUBPLANS };
 
 struct csm_table {
     void *file; /* the whole file, 8-byte aligned */
@@ -30,7 +32,8 @@ struct csm_table {
     csm_plan plan;
     subplan sub[SUBPLANS];
     int64_t n, tri, width, max_corners, max_entries;
-    size_t coefficients;
+    size_t coefficients, scratch_bytes;
+    int kinematic, unit_gravity; /* whether the plan holds the kinematic terms, and G per unit gravity vector */
     /* workspaces: kernel scratch, then per-state buffers (see work_extra) */
     int readers;
     size_t work_bytes;
@@ -63,11 +66,19 @@ static void subplan_free(subplan *s) {
     free(s->groups);
 }
 
-/* The kernel inputs of the groups of one quantity (or all of them: quantity < 0). */
-static int subplan_build(subplan *s, const csm_plan *p, int64_t quantity) {
-    int64_t n = p->n, tri = n * (n + 1) / 2, offsets[3] = {0, n, n + tri}, count = 0, ints = 1;
+/* Whether a group of this quantity code belongs to a subplan. */
+static int in_subplan(int which, int64_t quantity) {
+    if (which == LOADED) return 1;
+    if (which == ALL) return quantity <= 2;
+    return quantity == which - 1;
+}
+
+/* The kernel inputs of one subplan's groups. */
+static int subplan_build(subplan *s, const csm_plan *p, int which) {
+    int64_t n = p->n, tri = n * (n + 1) / 2, own = n + tri + n * tri, count = 0, ints = 1;
+    int64_t offsets[CSM_QUANTITIES] = {0, n, n + tri, own, own + 6 * n + 9, own + 7 * n + 9, own + 8 * n + 9};
     for (int64_t g = 0; g < p->n_groups; g++)
-        if (quantity < 0 || p->groups[g].quantity == quantity) {
+        if (in_subplan(which, p->groups[g].quantity)) {
             count++;
             ints += 4 + p->groups[g].d;
         }
@@ -79,7 +90,7 @@ static int subplan_build(subplan *s, const csm_plan *p, int64_t quantity) {
     int64_t at = 0, k = 0;
     for (int64_t g = 0; g < p->n_groups; g++) {
         const csm_plan_group *gr = p->groups + g;
-        if (quantity >= 0 && gr->quantity != quantity) continue;
+        if (!in_subplan(which, gr->quantity)) continue;
         s->gstart[k] = at;
         s->gi[at++] = offsets[gr->quantity];
         s->gi[at++] = gr->e;
@@ -205,14 +216,20 @@ csm_table *csm_table_open_readers(const char *path, int readers, char *err, size
     t->width = n + t->tri + n * t->tri;
     t->max_corners = t->plan.max_rows;
     t->max_entries = t->plan.max_entries;
-    for (int64_t g = 0; g < t->plan.n_groups; g++) t->coefficients += (size_t)t->plan.groups[g].nnz;
+    for (int64_t g = 0; g < t->plan.n_groups; g++) {
+        int64_t code = t->plan.groups[g].quantity;
+        if (code <= 2) t->coefficients += (size_t)t->plan.groups[g].nnz;
+        t->kinematic |= code == CSM_KINEMATICS;
+        t->unit_gravity |= code > CSM_KINEMATICS;
+    }
     for (int k = 0; k < SUBPLANS; k++)
-        if (subplan_build(&t->sub[k], &t->plan, k - 1)) {
+        if (subplan_build(&t->sub[k], &t->plan, k)) {
             fail(CSM_ENOMEM, err, err_len, "out of memory");
             goto fail;
         }
-    t->work_bytes = csm_work_bytes(n, t->plan.n_axes, t->plan.axi, t->max_corners, t->max_entries) +
-                    sizeof(double) * work_extra(n, t->width);
+    t->scratch_bytes = (t->kinematic || t->unit_gravity ? csm_work_bytes_loaded : csm_work_bytes)(
+        n, t->plan.n_axes, t->plan.axi, t->max_corners, t->max_entries);
+    t->work_bytes = t->scratch_bytes + sizeof(double) * work_extra(n, t->width);
     t->work_bytes = (t->work_bytes + 63) & ~(size_t)63;
     t->readers = readers;
     t->pool = (char *)aligned_alloc(64, t->work_bytes * (size_t)readers);
@@ -286,7 +303,7 @@ static void release(const csm_table *tc, lease *l) {
 
 /* Where a lease's buffers start beyond the kernel's scratch. */
 static double *extra(const csm_table *t, const lease *l) {
-    return (double *)(l->mem + csm_work_bytes(t->n, t->plan.n_axes, t->plan.axi, t->max_corners, t->max_entries));
+    return (double *)(l->mem + t->scratch_bytes);
 }
 
 static int check_args(const csm_table *t, size_t batch, const double *const *in, const char *const *names, int k,
@@ -382,6 +399,120 @@ int csm_table_torque(const csm_table *t, size_t batch, const double *q, const do
 int csm_table_rigid_torque(const csm_table *t, size_t batch, const double *q, const double *qd,
                            const double *qdd, double *tau, char *err, size_t err_len) {
     return torque_call(t, ALL, batch, q, qd, qdd, 1, tau, "tau", err, err_len);
+}
+
+/* ---- payloads and gravity vectors ---------------------------------------------------------------------- */
+
+/* Eigenvalues of a symmetric 3 x 3 matrix, ascending (the trigonometric method). */
+static void eigenvalues3(const double *a, double *ev) {
+    double p1 = a[1] * a[1] + a[2] * a[2] + a[5] * a[5], q = (a[0] + a[4] + a[8]) / 3.0;
+    if (p1 == 0.0) {
+        ev[0] = a[0], ev[1] = a[4], ev[2] = a[8];
+    } else {
+        double p2 = (a[0] - q) * (a[0] - q) + (a[4] - q) * (a[4] - q) + (a[8] - q) * (a[8] - q) + 2.0 * p1;
+        double p = sqrt(p2 / 6.0), bm[9];
+        for (int i = 0; i < 9; i++) bm[i] = (a[i] - (i % 4 == 0 ? q : 0.0)) / p;
+        double r = (bm[0] * (bm[4] * bm[8] - bm[5] * bm[7]) - bm[1] * (bm[3] * bm[8] - bm[5] * bm[6]) +
+                    bm[2] * (bm[3] * bm[7] - bm[4] * bm[6])) /
+                   2.0;
+        double phi = r <= -1.0 ? CSM_PI / 3.0 : (r >= 1.0 ? 0.0 : acos(r) / 3.0);
+        ev[2] = q + 2.0 * p * cos(phi);
+        ev[0] = q + 2.0 * p * cos(phi + 2.0 * CSM_PI / 3.0);
+        ev[1] = 3.0 * q - ev[0] - ev[2];
+    }
+    for (int i = 0; i < 2; i++) /* sort */
+        for (int j = 0; j < 2 - i; j++)
+            if (ev[j] > ev[j + 1]) {
+                double x = ev[j];
+                ev[j] = ev[j + 1];
+                ev[j + 1] = x;
+            }
+}
+
+/* The kernel's 18 payload values from a payload in the link's frame (m, c (3), Ixx, Ixy, Ixz, Iyy, Iyz, Izz) and a
+ * gravity vector, as client/payload.py's inertial_parameters; or an error naming the condition that failed. */
+static int payload_stage(const csm_table *t, const double *pl, const double *g, double *stage, char *err,
+                         size_t err_len) {
+    for (int i = 0; i < 10; i++)
+        if (!isfinite(pl[i]))
+            return fail(CSM_EINVAL, err, err_len, "payload value %d is %g, expected finite numbers", i, pl[i]);
+    double m = pl[0];
+    if (m < 0) return fail(CSM_EINVAL, err, err_len, "payload mass %g kg < 0", m);
+    double ic[9] = {pl[4], pl[5], pl[6], pl[5], pl[7], pl[8], pl[6], pl[8], pl[9]}, ev[3];
+    eigenvalues3(ic, ev);
+    double tol = 1e-12 * fmax(1.0, fmax(fabs(ev[0]), fabs(ev[2])));
+    if (ev[0] < -tol)
+        return fail(CSM_EINVAL, err, err_len, "payload inertia has eigenvalue %.6g < 0; expected positive semi-definite",
+                    ev[0]);
+    if (ev[0] + ev[1] < ev[2] - tol)
+        return fail(CSM_EINVAL, err, err_len,
+                    "payload principal moments %.6g, %.6g, %.6g break the triangle inequality (%.6g + %.6g < %.6g); no "
+                    "rigid body has them",
+                    ev[0], ev[1], ev[2], ev[0], ev[1], ev[2]);
+    const double *sec = t->plan.payload, *rot = sec + 5, *tr = sec + 14;
+    double c[3], ir[9], io[9];
+    for (int i = 0; i < 3; i++) c[i] = rot[3 * i] * pl[1] + rot[3 * i + 1] * pl[2] + rot[3 * i + 2] * pl[3] + tr[i];
+    for (int i = 0; i < 3; i++) /* R Ic R^T */
+        for (int j = 0; j < 3; j++) {
+            double acc = 0.0;
+            for (int k = 0; k < 3; k++)
+                for (int l = 0; l < 3; l++) acc += rot[3 * i + k] * ic[3 * k + l] * rot[3 * j + l];
+            ir[3 * i + j] = acc;
+        }
+    double cc = c[0] * c[0] + c[1] * c[1] + c[2] * c[2];
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) io[3 * i + j] = ir[3 * i + j] + m * ((i == j ? cc : 0.0) - c[i] * c[j]);
+    double par[10] = {m, m * c[0], m * c[1], m * c[2], io[0], io[1], io[4], io[2], io[5], io[8]};
+    for (int i = 0; i < 10; i++)
+        if (!isfinite(par[i]))
+            return fail(CSM_EINVAL, err, err_len,
+                        "payload mass %g kg: its inertial parameters overflow float64; expected a payload of a physical "
+                        "size",
+                        m);
+    stage[0] = sec[0];
+    stage[1] = sec[1];
+    for (int i = 0; i < 3; i++) stage[2 + i] = sec[2 + i];
+    for (int i = 0; i < 10; i++) stage[5 + i] = par[i];
+    for (int i = 0; i < 3; i++) stage[15 + i] = g ? g[i] : sec[17 + i];
+    return CSM_OK;
+}
+
+int csm_table_payload_torque(const csm_table *t, size_t batch, const double *q, const double *qd, const double *qdd,
+                             const double *payload, const double *gravity, int rigid, double *tau, char *err,
+                             size_t err_len) {
+    if (!t) return fail(CSM_EINVAL, err, err_len, "table is NULL");
+    if (payload && !t->kinematic)
+        return fail(CSM_EINVAL, err, err_len,
+                    "table of '%s' has no payload terms in its plan; rebuild it with tablegen build --payload-link",
+                    t->plan.robot);
+    if (gravity && !t->unit_gravity)
+        return fail(CSM_EINVAL, err, err_len,
+                    "table of '%s' has no gravity basis in its plan; rebuild it to give a gravity vector",
+                    t->plan.robot);
+    if (gravity)
+        for (int i = 0; i < 3; i++)
+            if (!isfinite(gravity[i]))
+                return fail(CSM_EINVAL, err, err_len, "gravity [%g, %g, %g] must be 3 finite numbers [m/s^2]",
+                            gravity[0], gravity[1], gravity[2]);
+    double stage[18];
+    if (payload) {
+        int rc = payload_stage(t, payload, gravity, stage, err, err_len);
+        if (rc) return rc;
+    }
+    if (!payload && !gravity) return torque_call(t, ALL, batch, q, qd, qdd, rigid, tau, "tau", err, err_len);
+    const double *in[3] = {q, qd, qdd};
+    static const char *names[3] = {"q", "qd", "qdd"};
+    lease l;
+    int rc = begin(t, batch, in, names, 3, tau, &l, err, err_len);
+    if (rc || !l.mem) return rc;
+    int64_t bs = 0, ba = 0;
+    const csm_plan *p = &t->plan;
+    const subplan *s = &t->sub[LOADED];
+    rc = csm_torque_loaded_ws((int64_t)batch, t->n, q, qd, qdd, p->domain, p->n_axes, p->axd, p->axi, s->n_groups,
+                              s->gi, s->gstart, s->groups, t->max_corners, t->max_entries, p->drives, rigid,
+                              payload ? stage : NULL, gravity, tau, &bs, &ba, l.mem);
+    release(t, &l);
+    return rc ? kernel_error(t, rc, batch, bs, ba, q, "tau", err, err_len) : CSM_OK;
 }
 
 /* Packed coefficients of one subplan, block by block into the lease, each block handed to emit. */

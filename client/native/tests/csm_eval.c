@@ -18,6 +18,25 @@ int main(int argc, char **argv) {
     char name[64];
     size_t b;
     while (fscanf(stdin, "%63s %zu", name, &b) == 2) {
+        if (!strcmp(name, "payload_torque")) { /* payload (10, NaN mass: none), gravity (3, NaN: none), rigid */
+            double opt[14], *st = malloc(sizeof(double) * (3 * b * (size_t)n + 1)), *tau = malloc(sizeof(double) * (b * (size_t)n + 1));
+            if (read_doubles(stdin, opt, 14) || read_doubles(stdin, st, 3 * b * (size_t)n)) {
+                fprintf(stderr, "bad payload_torque case\n");
+                return 2;
+            }
+            int rc = csm_table_payload_torque(t, b, st, st + b * n, st + 2 * b * n, isnan(opt[0]) ? NULL : opt,
+                                              isnan(opt[10]) ? NULL : opt + 10, opt[13] != 0.0, tau, err, sizeof err);
+            if (rc) {
+                printf("error %s %s\n", csm_strerror(rc), err);
+            } else {
+                printf("ok\n");
+                for (size_t j = 0; j < b * (size_t)n; j++) printf(j ? " %a" : "%a", tau[j]);
+                printf("\n");
+            }
+            free(st);
+            free(tau);
+            continue;
+        }
         const kind_t *k = find_kind(name);
         if (!k || b > 1000000) {
             fprintf(stderr, "bad case %s %zu\n", name, b);
