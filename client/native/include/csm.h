@@ -71,14 +71,24 @@ int csm_table_torque(const csm_table *t, size_t batch, const double *q, const do
 /* The rigid body alone: no rotor inertia, no friction. */
 int csm_table_rigid_torque(const csm_table *t, size_t batch, const double *q, const double *qd,
                            const double *qdd, double *tau, char *err, size_t err_len);
-/* csm_table_torque (rigid: csm_table_rigid_torque) with a payload and a gravity vector for every state.
- * payload: NULL for none, or 10 values, m [kg], cx, cy, cz [m], Ixx, Ixy, Ixz, Iyy, Iyz, Izz [kg m^2] in the
- * payload link's frame, the inertia about the centre of mass (the wire's order); any physical body (CSM_EINVAL
- * names the condition that failed). gravity: NULL for the table's, or 3 values [m/s^2] in the base frame. A
- * payload needs a table built with --payload-link, a gravity vector one with a gravity basis (exact tables). */
+/* A payload and a gravity vector, checked and moved into the payload joint's frame once (csm_table_prepare), for
+ * any number of csm_table_payload_torque calls: a controller prepares again only when they change. */
+typedef struct {
+    const csm_table *table; /* the table it was prepared for */
+    int payload, gravity;   /* whether it holds a payload, and a gravity vector other than the table's */
+    double stage[18], g[3];
+} csm_payload;
+
+/* Prepare a payload and a gravity vector for table t. payload: NULL for none, or 10 values, m [kg], cx, cy, cz [m],
+ * Ixx, Ixy, Ixz, Iyy, Iyz, Izz [kg m^2] in the payload link's frame, the inertia about the centre of mass (the
+ * wire's order): any physical body, or CSM_EINVAL naming the condition that failed. gravity: NULL for the table's,
+ * or 3 values [m/s^2] in the base frame. A payload needs a table built with --payload-link, a gravity vector one
+ * with a gravity basis (exact tables do). */
+int csm_table_prepare(const csm_table *t, const double *payload, const double *gravity, csm_payload *out, char *err,
+                      size_t err_len);
+/* csm_table_torque (rigid: csm_table_rigid_torque) with a prepared payload and gravity vector for every state. */
 int csm_table_payload_torque(const csm_table *t, size_t batch, const double *q, const double *qd, const double *qdd,
-                             const double *payload, const double *gravity, int rigid, double *tau, char *err,
-                             size_t err_len);
+                             const csm_payload *payload, int rigid, double *tau, char *err, size_t err_len);
 /* G (B n), J (B n n) and C (B n n n); any of them may be NULL. */
 int csm_table_terms(const csm_table *t, size_t batch, const double *q, double *g, double *j, double *c,
                     char *err, size_t err_len);

@@ -201,14 +201,20 @@ public:
     /// The C handle, for calls this wrapper does not have.
     const csm_table *get() const { return t_.get(); }
 
-    /// torque() with a payload and a gravity vector for every state of the batch. payload: nullptr, or 10 values,
-    /// m [kg], cx, cy, cz [m], Ixx, Ixy, Ixz, Iyy, Iyz, Izz [kg m^2] in the payload link's frame (the inertia about
-    /// the centre of mass); gravity: nullptr for the table's, or 3 values [m/s^2] in the base frame.
-    void torque(view q, view qd, view qdd, out_view tau, const double *payload, const double *gravity = nullptr,
-                bool rigid = false) const {
+    /// A payload and a gravity vector, checked once for any number of torque() calls. payload: nullptr, or 10
+    /// values, m [kg], cx, cy, cz [m], Ixx, Ixy, Ixz, Iyy, Iyz, Izz [kg m^2] in the payload link's frame (the
+    /// inertia about the centre of mass); gravity: nullptr for the table's, or 3 values [m/s^2] in the base frame.
+    csm_payload prepare(const double *payload, const double *gravity = nullptr) const {
+        char err[512];
+        csm_payload p;
+        detail::check(csm_table_prepare(t_.get(), payload, gravity, &p, err, sizeof err), err);
+        return p;
+    }
+    /// torque() with a prepared payload and gravity vector for every state of the batch.
+    void torque(view q, view qd, view qdd, out_view tau, const csm_payload &payload, bool rigid = false) const {
         char err[512];
         std::size_t b = batch(q, {qd, qdd}, tau, 1);
-        detail::check(csm_table_payload_torque(t_.get(), b, q.data, qd.data, qdd.data, payload, gravity, rigid ? 1 : 0,
+        detail::check(csm_table_payload_torque(t_.get(), b, q.data, qd.data, qdd.data, &payload, rigid ? 1 : 0,
                                                tau.data, err, sizeof err),
                       err);
     }

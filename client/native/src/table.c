@@ -23,8 +23,9 @@ typedef struct {
     uint64_t *groups;
 } subplan;
 
-/* ALL: the robot's own terms; LOADED: with the kinematic and unit gravity terms (payloads, gravity vectors). */
-enum { ALL = 0, ONLY_G, ONLY_J, ONLY_C, LOADED, SUBPLANS };
+/* ALL: the robot's own terms; WITH_PAYLOAD: and the kinematic terms; WITH_GRAVITY: J, C and G per unit gravity
+ * vector (not the robot's G); LOADED: J, C, the kinematic terms and G per unit gravity vector. */
+enum { ALL = 0, ONLY_G, ONLY_J, ONLY_C, WITH_PAYLOAD, WITH_GRAVITY, LOADED, SUBPLANS };
 
 struct csm_table {
     void *file; /* the whole file, 8-byte aligned */
@@ -68,9 +69,13 @@ static void subplan_free(subplan *s) {
 
 /* Whether a group of this quantity code belongs to a subplan. */
 static int in_subplan(int which, int64_t quantity) {
-    if (which == LOADED) return 1;
-    if (which == ALL) return quantity <= 2;
-    return quantity == which - 1;
+    switch (which) {
+    case ALL: return quantity <= 2;
+    case WITH_PAYLOAD: return quantity <= CSM_KINEMATICS;
+    case WITH_GRAVITY: return quantity == 1 || quantity == 2 || quantity > CSM_KINEMATICS;
+    case LOADED: return quantity >= 1;
+    default: return quantity == which - 1;
+    }
 }
 
 /* The kernel inputs of one subplan's groups. */
@@ -477,10 +482,10 @@ static int payload_stage(const csm_table *t, const double *pl, const double *g, 
     return CSM_OK;
 }
 
-int csm_table_payload_torque(const csm_table *t, size_t batch, const double *q, const double *qd, const double *qdd,
-                             const double *payload, const double *gravity, int rigid, double *tau, char *err,
-                             size_t err_len) {
-    if (!t) return fail(CSM_EINVAL, err, err_len, "table is NULL");
+int csm_table_prepare(const csm_table *t, const double *payload, const double *gravity, csm_payload *out, char *err,
+                      size_t err_len) {
+    if (!t || !out) return fail(CSM_EINVAL, err, err_len, "table or output is NULL");
+    memset(out, 0, sizeof *out);
     if (payload && !t->kinematic)
         return fail(CSM_EINVAL, err, err_len,
                     "table of '%s' has no payload terms in its plan; rebuild it with tablegen build --payload-link",
@@ -494,12 +499,22 @@ int csm_table_payload_torque(const csm_table *t, size_t batch, const double *q, 
             if (!isfinite(gravity[i]))
                 return fail(CSM_EINVAL, err, err_len, "gravity [%g, %g, %g] must be 3 finite numbers [m/s^2]",
                             gravity[0], gravity[1], gravity[2]);
-    double stage[18];
     if (payload) {
-        int rc = payload_stage(t, payload, gravity, stage, err, err_len);
+        int rc = payload_stage(t, payload, gravity, out->stage, err, err_len);
         if (rc) return rc;
     }
-    if (!payload && !gravity) return torque_call(t, ALL, batch, q, qd, qdd, rigid, tau, "tau", err, err_len);
+    out->table = t;
+    out->payload = payload != NULL;
+    out->gravity = gravity != NULL;
+    if (gravity) memcpy(out->g, gravity, sizeof out->g);
+    return CSM_OK;
+}
+
+int csm_table_payload_torque(const csm_table *t, size_t batch, const double *q, const double *qd, const double *qdd,
+                             const csm_payload *pl, int rigid, double *tau, char *err, size_t err_len) {
+    if (!t || !pl || pl->table != t)
+        return fail(CSM_EINVAL, err, err_len, "payload is NULL or was prepared for another table (csm_table_prepare)");
+    if (!pl->payload && !pl->gravity) return torque_call(t, ALL, batch, q, qd, qdd, rigid, tau, "tau", err, err_len);
     const double *in[3] = {q, qd, qdd};
     static const char *names[3] = {"q", "qd", "qdd"};
     lease l;
@@ -507,10 +522,10 @@ int csm_table_payload_torque(const csm_table *t, size_t batch, const double *q, 
     if (rc || !l.mem) return rc;
     int64_t bs = 0, ba = 0;
     const csm_plan *p = &t->plan;
-    const subplan *s = &t->sub[LOADED];
+    const subplan *s = &t->sub[pl->payload ? (pl->gravity ? LOADED : WITH_PAYLOAD) : WITH_GRAVITY];
     rc = csm_torque_loaded_ws((int64_t)batch, t->n, q, qd, qdd, p->domain, p->n_axes, p->axd, p->axi, s->n_groups,
                               s->gi, s->gstart, s->groups, t->max_corners, t->max_entries, p->drives, rigid,
-                              payload ? stage : NULL, gravity, tau, &bs, &ba, l.mem);
+                              pl->payload ? pl->stage : NULL, pl->gravity ? pl->g : NULL, tau, &bs, &ba, l.mem);
     release(t, &l);
     return rc ? kernel_error(t, rc, batch, bs, ba, q, "tau", err, err_len) : CSM_OK;
 }

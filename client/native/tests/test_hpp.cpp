@@ -105,12 +105,12 @@ int main(int argc, char **argv) {
     }
     {   // no payload and the table's gravity: the plain torque; the golden table's plan has no payload terms
         std::vector<double> q(n, 0.1), tau(n), plain(n);
-        table.torque(q, q, q, tau, nullptr, nullptr);
+        table.torque(q, q, q, tau, table.prepare(nullptr));
         table.torque(q, q, q, plain);
         CHECK(same(tau, plain), "payload_torque without a payload is torque");
         const double payload[10] = {1.0, 0, 0, 0.05, 0, 0, 0, 0, 0, 0};
         try {
-            table.torque(q, q, q, tau, payload);
+            table.prepare(payload);
             CHECK(false, "a payload accepted by a table without payload terms");
         } catch (const csm::Error &e) {
             CHECK(e.code() == CSM_EINVAL && std::string(e.what()).find("--payload-link") != std::string::npos, e.what());
