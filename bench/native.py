@@ -4,7 +4,8 @@ The PUMA 560 and the xArm7 (7-DOF, from example-robot-data), exact tables. One C
 times libcsm's torque, inertia and accel against Pinocchio's rnea, crba and aba, header-only at -O3 with the
 pin wheel's flags, on the same 1000 random states: one state at a time, and a batch of 1000. With
 ``--zenoh S``, also round trips at 1 kHz: the native client to a csm server and to a native echo, and the
-Python client to the server, in the same run. It needs
+Python client to the server, in the same run. Then libcsm's torque with a payload and a gravity vector beside
+the same call without, on a PUMA table built with `--payload-link` (bench/native/payload.c). It needs
 CMake, a C++ compiler, and Eigen and the URDF headers from PyPI: `pip install cmeel-eigen==3.4.1
 cmeel-urdfdom-headers==3.0.0` (the `native-bench` extra).
 """
@@ -185,6 +186,28 @@ def main(argv: list[str] | None = None) -> int:
         coefficients = next(r["coefficients"] for r in rows if "coefficients" in r)
         note = f"{coefficients:,} coefficients; largest difference from Pinocchio {worst:.1e}"
         print(f"|   | {note} | | | | | | |")
+    loaded = work / "puma560_payload.csm"
+    if not loaded.exists():
+        robot = load_urdf(PUMA, allow_nonphysical=True)
+        build_table(robot, loaded, verify_samples=50, payload_link="auto", verify_payloads=10)
+    out = subprocess.run(
+        [str(build / "bench_payload"), str(loaded), str(max(args.rounds, 9))],
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout
+    cases = {r["case"]: r for r in (json.loads(line) for line in out.splitlines())}
+    results["payload"] = cases
+    print()
+    print("| libcsm, PUMA | one state | ratio | batch of 1000, per state | ratio |")
+    print("|---|---|---|---|---|")
+    for name, r in cases.items():
+        base = cases["gravity vector" if "gravity" in name else "no payload"]
+        print(
+            f"| {name} | {r['one_ns']:.0f} ns | {r['one_ns'] / base['one_ns']:.2f} | "
+            f"{r['batch_ns']:.0f} ns | {r['batch_ns'] / base['batch_ns']:.2f} |"
+        )
+    print("(ratios against the same gravity: the table's, or the wall's [0, 9.81, 0])")
     if args.zenoh > 0:
         results["zenoh"] = over_zenoh(work, work / "puma560.csm", args.zenoh)
     if args.json:

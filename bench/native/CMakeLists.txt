@@ -20,3 +20,7 @@ target_link_directories(bench_native PRIVATE ${PIN_PREFIX}/lib)
 target_link_libraries(bench_native PRIVATE csm::csm pinocchio_parsers pinocchio_default urdfdom_model
   boost_filesystem boost_serialization)
 set_target_properties(bench_native PROPERTIES BUILD_RPATH "${PIN_PREFIX}/lib")
+# libcsm with a payload and a gravity vector, beside the call without (no Pinocchio).
+add_executable(bench_payload payload.c)
+target_compile_options(bench_payload PRIVATE -O2 -Wall -Wextra)
+target_link_libraries(bench_payload PRIVATE csm::csm)
