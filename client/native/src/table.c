@@ -366,9 +366,18 @@ static int kernel_error(const csm_table *t, int rc, size_t batch, int64_t state,
     return fail(CSM_ENOMEM, err, err_len, "kernel failed with code %d", rc);
 }
 
+/* Torques of one subplan; with a prepared payload or gravity vector (pl, or NULL), of the subplan they need. */
 static int torque_of(const csm_table *t, int which, size_t batch, const double *q, const double *qd,
-                     const double *qdd, int rigid, double *tau, void *work, int64_t *bs, int64_t *ba) {
+                     const double *qdd, int rigid, const csm_payload *pl, double *tau, void *work, int64_t *bs,
+                     int64_t *ba) {
     const csm_plan *p = &t->plan;
+    if (pl && (pl->payload || pl->gravity)) {
+        const subplan *s = &t->sub[pl->payload ? (pl->gravity ? LOADED : WITH_PAYLOAD) : WITH_GRAVITY];
+        return csm_torque_loaded_ws((int64_t)batch, t->n, q, qd, qdd, p->domain, p->n_axes, p->axd, p->axi,
+                                    s->n_groups, s->gi, s->gstart, s->groups, t->max_corners, t->max_entries,
+                                    p->drives, rigid, pl->payload ? pl->stage : NULL, pl->gravity ? pl->g : NULL,
+                                    tau, bs, ba, work);
+    }
     const subplan *s = &t->sub[which];
     return csm_torque_ws((int64_t)batch, t->n, t->n, q, qd, qdd, p->domain, p->n_axes, p->axd, p->axi, s->n_groups,
                          s->gi, s->gstart, s->groups, t->max_corners, t->max_entries, p->drives, rigid, tau, bs, ba,
@@ -384,26 +393,27 @@ static int packed_of(const csm_table *t, int which, size_t batch, const double *
 }
 
 static int torque_call(const csm_table *t, int which, size_t batch, const double *q, const double *qd,
-                       const double *qdd, int rigid, double *tau, const char *what, char *err, size_t err_len) {
+                       const double *qdd, int rigid, const csm_payload *pl, double *tau, const char *what, char *err,
+                       size_t err_len) {
     const double *in[3] = {q, qd, qdd};
     static const char *names[3] = {"q", "qd", "qdd"};
     lease l;
     int rc = begin(t, batch, in, names, 3, tau, &l, err, err_len);
     if (rc || !l.mem) return rc;
     int64_t bs = 0, ba = 0;
-    rc = torque_of(t, which, batch, q, qd, qdd, rigid, tau, l.mem, &bs, &ba);
+    rc = torque_of(t, which, batch, q, qd, qdd, rigid, pl, tau, l.mem, &bs, &ba);
     release(t, &l);
     return rc ? kernel_error(t, rc, batch, bs, ba, q, what, err, err_len) : CSM_OK;
 }
 
 int csm_table_torque(const csm_table *t, size_t batch, const double *q, const double *qd, const double *qdd,
                      double *tau, char *err, size_t err_len) {
-    return torque_call(t, ALL, batch, q, qd, qdd, 0, tau, "tau", err, err_len);
+    return torque_call(t, ALL, batch, q, qd, qdd, 0, NULL, tau, "tau", err, err_len);
 }
 
 int csm_table_rigid_torque(const csm_table *t, size_t batch, const double *q, const double *qd,
                            const double *qdd, double *tau, char *err, size_t err_len) {
-    return torque_call(t, ALL, batch, q, qd, qdd, 1, tau, "tau", err, err_len);
+    return torque_call(t, ALL, batch, q, qd, qdd, 1, NULL, tau, "tau", err, err_len);
 }
 
 /* ---- payloads and gravity vectors ---------------------------------------------------------------------- */
@@ -514,20 +524,7 @@ int csm_table_payload_torque(const csm_table *t, size_t batch, const double *q, 
                              const csm_payload *pl, int rigid, double *tau, char *err, size_t err_len) {
     if (!t || !pl || pl->table != t)
         return fail(CSM_EINVAL, err, err_len, "payload is NULL or was prepared for another table (csm_table_prepare)");
-    if (!pl->payload && !pl->gravity) return torque_call(t, ALL, batch, q, qd, qdd, rigid, tau, "tau", err, err_len);
-    const double *in[3] = {q, qd, qdd};
-    static const char *names[3] = {"q", "qd", "qdd"};
-    lease l;
-    int rc = begin(t, batch, in, names, 3, tau, &l, err, err_len);
-    if (rc || !l.mem) return rc;
-    int64_t bs = 0, ba = 0;
-    const csm_plan *p = &t->plan;
-    const subplan *s = &t->sub[pl->payload ? (pl->gravity ? LOADED : WITH_PAYLOAD) : WITH_GRAVITY];
-    rc = csm_torque_loaded_ws((int64_t)batch, t->n, q, qd, qdd, p->domain, p->n_axes, p->axd, p->axi, s->n_groups,
-                              s->gi, s->gstart, s->groups, t->max_corners, t->max_entries, p->drives, rigid,
-                              pl->payload ? pl->stage : NULL, pl->gravity ? pl->g : NULL, tau, &bs, &ba, l.mem);
-    release(t, &l);
-    return rc ? kernel_error(t, rc, batch, bs, ba, q, "tau", err, err_len) : CSM_OK;
+    return torque_call(t, ALL, batch, q, qd, qdd, rigid, pl, tau, "tau", err, err_len);
 }
 
 /* Packed coefficients of one subplan, block by block into the lease, each block handed to emit. */
@@ -605,8 +602,8 @@ int csm_table_coriolis(const csm_table *t, size_t batch, const double *q, const 
     int64_t bs = 0, ba = 0;
     for (size_t s0 = 0; s0 < batch && rc == 0; s0 += CSM_BLOCK) {
         size_t m = batch - s0 < CSM_BLOCK ? batch - s0 : CSM_BLOCK;
-        rc = torque_of(t, ONLY_C, m, q + s0 * (size_t)t->n, qd + s0 * (size_t)t->n, zero, 1, h + s0 * (size_t)t->n,
-                       l.mem, &bs, &ba);
+        rc = torque_of(t, ONLY_C, m, q + s0 * (size_t)t->n, qd + s0 * (size_t)t->n, zero, 1, NULL,
+                       h + s0 * (size_t)t->n, l.mem, &bs, &ba);
         if (rc) bs += (int64_t)s0;
     }
     release(t, &l);
