@@ -160,6 +160,25 @@ def _grid(axes, ref: np.ndarray) -> np.ndarray:
     return qs
 
 
+def _provenance(command: str, points: int) -> dict:
+    """The header's ``build`` entry: what made the table, and nothing that differs between identical builds.
+
+    The checksum covers the whole header, and it names the table: two builds of one URDF with the same flags and
+    Pinocchio must give the same bytes, or two colleagues' tables of one robot would be a conflict. So the build
+    time is recorded only when ``SOURCE_DATE_EPOCH`` fixes it (the reproducible-builds convention), and the
+    wall-clock duration, the host and the worker count are not recorded at all.
+    """
+    out: dict = {"command": command, "points_sampled": points}
+    epoch = os.environ.get("SOURCE_DATE_EPOCH")
+    if epoch is not None:
+        try:
+            stamp = datetime.fromtimestamp(int(epoch), timezone.utc)
+        except (ValueError, OverflowError, OSError) as e:
+            raise BuildError(f"SOURCE_DATE_EPOCH={epoch!r} is not a Unix time in whole seconds") from e
+        out["time"] = stamp.isoformat(timespec="seconds")
+    return out
+
+
 def build_table(
     robot: RobotModel,
     out: str | os.PathLike,
@@ -198,7 +217,9 @@ def build_table(
         verify_samples: random states checked against Pinocchio before writing.
         seed: seed of the dependency probe and the verification states.
         progress: show a progress bar on stderr.
-        command: the command line, recorded in the header.
+        command: the command line, recorded in the header; it should name no path, host or machine-dependent
+            setting (the CLI records the URDF by its file name and leaves out ``-o`` and ``--workers``), since the
+            header is covered by the checksum.
         payload_link: the link a payload can be fixed to at run time, or ``"auto"`` for the deepest link
             that moves with the last joint; ``None`` builds no payload support (the table stays as small as
             without it). Every table accepts a gravity vector.
@@ -316,12 +337,7 @@ def build_table(
             "pin_version": pin.__version__,
             "nonphysical": list(robot.nonphysical),
         },
-        "build": {
-            "time": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-            "command": command,
-            "points_sampled": total,
-            "workers": workers or os.cpu_count() or 1,
-        },
+        "build": _provenance(command, total),
     }
     check = verify_table(Table.from_arrays(meta, tensors), robot, samples=verify_samples, seed=seed)
     meta["verification"] = check.to_json()
@@ -336,7 +352,6 @@ def build_table(
     if singular is not None:
         meta["singular_mass_matrix"] = singular
     seconds = time.perf_counter() - t0
-    meta["build"]["seconds"] = round(seconds, 3)
     if not check.ok:
         worst = int(np.argmax(check.max_abs / check.tolerance))
         raise VerificationError(

@@ -46,6 +46,58 @@ def _axes_text(axes: list[dict]) -> str:
     return ", ".join(one(a) for a in axes)
 
 
+#: build options recorded in a table's header (dest -> flag), when they differ from their defaults. The others
+#: (``-o``, ``--workers``, ``--no-progress``) change where and how fast a table is made, not what it holds, and a
+#: recorded path or core count would make identical builds differ in their checksum.
+RECORDED_OPTIONS = {
+    "name": "--name",
+    "mode": "--mode",
+    "points": "--points",
+    "tolerance": "--tolerance",
+    "extrapolate": "--extrapolate",
+    "dtype": "--dtype",
+    "verify_samples": "--verify-samples",
+    "seed": "--seed",
+    "payload_link": "--payload-link",
+    "verify_payloads": "--verify-payloads",
+    "gravity_basis": "--gravity-basis",
+    "allow_nonphysical": "--allow-nonphysical",
+    "lock": "--lock",
+    "drives": "--drives",
+    "no_drives": "--no-drives",
+}
+#: build options that are deliberately not recorded.
+UNRECORDED_OPTIONS = ("urdf", "output", "workers", "no_progress")
+
+
+def recorded_command(args: argparse.Namespace) -> str:
+    """The build's command line as the header records it: files by name only, and no output or worker count.
+
+    Args:
+        args: the parsed ``build`` arguments.
+
+    Returns:
+        A command such as ``python -m tablegen build puma560.urdf --payload-link``.
+    """
+    defaults = parser().parse_args(["build", "robot.urdf", "-o", "table.csm"])
+    words = ["python", "-m", "tablegen", "build", Path(args.urdf).name]
+    for dest, flag in RECORDED_OPTIONS.items():
+        value = getattr(args, dest)
+        if value == getattr(defaults, dest):
+            continue
+        if dest == "lock":
+            words += [w for v in value for w in (flag, v)]
+        elif value is True:
+            words.append(flag)
+        elif dest == "gravity_basis":
+            words.append(flag if value else "--no-gravity-basis")
+        elif dest == "payload_link" and value == "auto":
+            words.append(flag)
+        else:
+            words += [flag, Path(value).name if dest == "drives" else str(value)]
+    return " ".join(shlex.quote(w) for w in words)
+
+
 def cmd_build(args: argparse.Namespace) -> int:
     from .build import build_table
     from .model import load_urdf
@@ -69,7 +121,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         verify_samples=args.verify_samples,
         seed=args.seed,
         progress=not args.no_progress,
-        command=" ".join(shlex.quote(a) for a in ["python", "-m", "tablegen", *sys.argv[1:]]),
+        command=recorded_command(args),
         payload_link=args.payload_link,
         verify_payloads=args.verify_payloads,
         gravity_basis=args.gravity_basis,
@@ -191,7 +243,8 @@ def cmd_info(args: argparse.Namespace) -> int:
     src = m["source"]
     print(f"  source: {src['urdf']} sha256 {src['urdf_sha256']}, pin {src['pin_version']}")
     b = m["build"]
-    print(f"  built: {b['time']} in {b.get('seconds', float('nan')):.2f} s, {b['points_sampled']} points")
+    when = f"{b['time']}, " if b.get("time") else ""  # recorded only under SOURCE_DATE_EPOCH
+    print(f"  built: {when}{b['points_sampled']} points sampled")
     print(f"  command: {b['command']}")
     tol = m["tolerance"]
     print(f"  tolerance: {tol['relative']:g} x max(1, effort limit)")

@@ -38,7 +38,7 @@ def test_header_is_self_describing(puma_table):
         assert {"type", "lower", "upper", "effort", "velocity"} <= set(j)
     assert meta["gravity"] == [0.0, 0.0, -9.81]
     assert meta["source"]["urdf_sha256"] and meta["source"]["pin_version"]
-    assert meta["build"]["time"] and "command" in meta["build"]
+    assert "command" in meta["build"] and meta["build"]["points_sampled"] > 0
     assert meta["checksum"].startswith("sha256:")
     for t in meta["terms"]:
         assert t["quantity"] in "GJC" and t["tensor"] in header

@@ -299,3 +299,75 @@ def test_verify_uses_the_drive_source_the_table_records(tmp_path):
 
 def drives_of(urdf):
     return urdf.with_name(urdf.stem + ".drives.json")
+
+
+def _build_in(directory, urdf, *extra, env=None):
+    import os
+    import subprocess
+    import sys
+
+    directory.mkdir(parents=True, exist_ok=True)
+    res = subprocess.run(
+        [sys.executable, "-m", "tablegen", "build", str(urdf), "-o", "sub/t.csm", "--no-progress", *extra],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=directory,
+        env={k: v for k, v in (env or os.environ).items()},
+    )
+    assert res.returncode == 0, res.stderr
+    return (directory / "sub" / "t.csm").read_bytes()
+
+
+def test_two_builds_of_one_robot_give_the_same_bytes(tmp_path):
+    """Identical dynamics mean an identical file: no time, host, path or core count in what the checksum covers."""
+    import os
+    import shutil
+    import time
+
+    from .conftest import ROOT
+
+    env = {k: v for k, v in os.environ.items() if k != "SOURCE_DATE_EPOCH"}
+    elsewhere = tmp_path / "copy" / "tiny.urdf"
+    elsewhere.parent.mkdir()
+    shutil.copy(ROOT / "tests" / "data" / "tiny.urdf", elsewhere)
+    first = _build_in(tmp_path / "a", ROOT / "tests" / "data" / "tiny.urdf", "--workers", "2", env=env)
+    time.sleep(1.1)  # the header used to hold the build time in whole seconds
+    second = _build_in(
+        tmp_path / "b" / "deeper",
+        os.path.relpath(elsewhere, tmp_path / "b" / "deeper"),
+        "--workers",
+        "1",
+        env=env,
+    )
+    assert first == second
+    meta = open_table(tmp_path / "a" / "sub" / "t.csm").meta
+    assert "time" not in meta["build"] and "workers" not in meta["build"]
+    assert meta["build"]["command"] == "python -m tablegen build tiny.urdf"
+    assert str(tmp_path) not in first.decode("latin-1")
+
+
+def test_source_date_epoch_is_the_recorded_build_time(tmp_path):
+    import os
+
+    from .conftest import ROOT
+
+    urdf = ROOT / "tests" / "data" / "tiny.urdf"
+    env = {**os.environ, "SOURCE_DATE_EPOCH": "1700000000"}
+    first = _build_in(tmp_path / "a", urdf, "--seed", "3", "--lock", "slide=0.1", env=env)
+    meta = open_table(tmp_path / "a" / "sub" / "t.csm").meta
+    assert meta["build"]["time"] == "2023-11-14T22:13:20+00:00"
+    assert meta["build"]["command"] == "python -m tablegen build tiny.urdf --seed 3 --lock slide=0.1"
+    assert _build_in(tmp_path / "b", urdf, "--seed", "3", "--lock", "slide=0.1", env=env) == first
+    bad = run_cli(
+        "tablegen", "build", urdf, "-o", tmp_path / "c.csm", env={**env, "SOURCE_DATE_EPOCH": "soon"}
+    )
+    assert bad.returncode != 0 and "SOURCE_DATE_EPOCH='soon'" in bad.stderr
+
+
+def test_every_build_option_is_recorded_or_deliberately_left_out():
+    from tablegen.cli import RECORDED_OPTIONS, UNRECORDED_OPTIONS, parser
+
+    args = parser().parse_args(["build", "robot.urdf", "-o", "t.csm"])
+    dests = set(vars(args)) - {"func", "command"}
+    assert dests == set(RECORDED_OPTIONS) | set(UNRECORDED_OPTIONS)

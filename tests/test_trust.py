@@ -241,7 +241,7 @@ def test_info_withholds_the_command_line_and_paths_unless_asked(server_factory, 
         c.torque(np.zeros(6), np.zeros(6), np.zeros(6))
         time.sleep(0.3)  # recorded: the recording file exists
         info = c.info()
-    assert "command" not in info["build"] and info["build"]["time"]
+    assert "command" not in info["build"] and info["build"]["points_sampled"] > 0
     assert info["recorder"]["directory"] is None and "/" not in info["recorder"]["file"]
     assert str(tmp_path) not in json.dumps(info)
     server = server_factory([puma_table], record=tmp_path / "rec2", extra=["--info-provenance"])
