@@ -1,0 +1,612 @@
+"""A controller's loop closed on MuJoCo at 1 kHz, fed forward by a csm server: `python -m bench.closed_loop`.
+
+The robot is a URDF from ``example-robot-data`` (UR5, or Panda with its fingers locked) loaded twice: by
+``tablegen`` into a csm table, served by ``python -m server`` with ``--record``, and by MuJoCo, which did
+not build the table and simulates the robot. Every 1 ms of simulated time the controller reads MuJoCo's
+state and applies the computed torque
+
+    tau = ID(q, qd, qdd_ref + Kp (q_ref - q) + Kd (qd_ref - qd))
+
+as ``qfrc_applied``, with ID the csm server's torque over Zenoh, or MuJoCo's own ``mj_inverse`` (the ideal,
+the model that is simulated), or no ID at all (PD only). The table's drives are MuJoCo's: rotor inertia
+``dof_armature``, viscous friction ``dof_damping``, and the Coulomb friction as a passive force with
+csm's law (see :class:`CoulombFriction`).
+
+    python -m bench.closed_loop [--robot ur5|panda] [--seconds 60] [--echo-seconds 60] [--out DIR] [--json F]
+
+prints the tracking error of each feed-forward over the same reference, the payload runs, the round trips
+of the csm run paced at 1 kHz in wall time beside a bare Zenoh echo paced the same way, and the replay of
+every recorded query against the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+import xml.etree.ElementTree as ET
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "data"
+
+#: Control period and simulation step [s].
+DT = 1e-3
+#: Natural frequency [rad/s] and damping ratio of the error dynamics the gains place.
+OMEGA, ZETA = 2 * np.pi * 5.0, 1.0
+#: The payload of the payload runs: 2 kg, 6 cm out along the flange's z axis (the payload link's frame).
+PAYLOAD = {"mass": 2.0, "com": [0.0, 0.0, 0.06], "inertia": [4e-3, 0.0, 0.0, 4e-3, 0.0, 2e-3]}
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """A robot of the example: its URDF in example-robot-data, locks, drives and reference trajectory.
+
+    Attributes:
+        urdf: file name in example-robot-data.
+        lock: joints fixed for the table and in MuJoCo, name -> position [rad or m].
+        drives: drive file in ``data/``.
+        center: reference centre per joint [rad].
+        amplitude: reference amplitude per joint [rad].
+    """
+
+    urdf: str
+    lock: dict[str, float]
+    drives: str
+    center: tuple[float, ...]
+    amplitude: tuple[float, ...]
+
+
+ROBOTS = {
+    "ur5": RobotSpec(
+        "ur5_robot.urdf",
+        {},
+        "ur5.drives.json",
+        (0.0, -1.2, 1.4, -1.6, -1.57, 0.0),
+        (0.6, 0.5, 0.5, 0.6, 0.6, 0.8),
+    ),
+    "panda": RobotSpec(
+        "panda.urdf",
+        {"panda_finger_joint1": 0.02, "panda_finger_joint2": 0.02},
+        "panda.drives.json",
+        (0.0, 0.0, 0.0, -1.6, 0.0, 1.8, 0.8),
+        (0.6, 0.5, 0.6, 0.5, 0.8, 0.5, 0.8),
+    ),
+}
+
+
+def shipped_urdf(name: str) -> Path:
+    """The path of a URDF shipped by the ``example-robot-data`` package."""
+    dist = metadata.distribution("example-robot-data")
+    for f in dist.files or ():
+        if str(f).endswith(f"/{name}"):
+            return Path(dist.locate_file(f))
+    raise LookupError(f"example-robot-data ships no {name!r}")
+
+
+# -- the reference ----------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Reference:
+    """``q_ref(t) = center + amplitude sin(2 pi f t + phase)`` per joint, smooth, with exact derivatives.
+
+    Attributes:
+        center, amplitude: [rad], shape ``(n,)``.
+        freq: [Hz], shape ``(n,)``; phase: [rad], shape ``(n,)``.
+    """
+
+    center: np.ndarray
+    amplitude: np.ndarray
+    freq: np.ndarray
+    phase: np.ndarray
+
+    @classmethod
+    def of(cls, spec: RobotSpec) -> Reference:
+        """The spec's reference: every joint at its own frequency between 0.2 and 0.35 Hz."""
+        n = len(spec.center)
+        return cls(
+            np.array(spec.center),
+            np.array(spec.amplitude),
+            np.linspace(0.2, 0.35, n),
+            np.arange(n, dtype=np.float64),
+        )
+
+    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(q_ref, qd_ref, qdd_ref)`` at time t [s]: [rad], [rad/s], [rad/s^2]."""
+        w = 2 * np.pi * self.freq
+        s, c = np.sin(w * t + self.phase), np.cos(w * t + self.phase)
+        return self.center + self.amplitude * s, self.amplitude * w * c, -self.amplitude * w * w * s
+
+
+# -- the robot in MuJoCo -----------------------------------------------------------------------------------
+
+
+def _rpy_matrix(rpy) -> np.ndarray:
+    r, p, y = rpy
+    rx = np.array([[1, 0, 0], [0, np.cos(r), -np.sin(r)], [0, np.sin(r), np.cos(r)]])
+    ry = np.array([[np.cos(p), 0, np.sin(p)], [0, 1, 0], [-np.sin(p), 0, np.cos(p)]])
+    rz = np.array([[np.cos(y), -np.sin(y), 0], [np.sin(y), np.cos(y), 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def _matrix_rpy(m: np.ndarray) -> np.ndarray:
+    return np.array(
+        [np.arctan2(m[2, 1], m[2, 2]), -np.arcsin(np.clip(m[2, 0], -1, 1)), np.arctan2(m[1, 0], m[0, 0])]
+    )
+
+
+def _floats(s: str | None, default: str) -> np.ndarray:
+    return np.array([float(x) for x in (s or default).split()])
+
+
+def mujoco_urdf(urdf: Path, lock: dict[str, float], payload_link: str | None = None, payload=None) -> str:
+    """The URDF as MuJoCo can load it: meshes gone, locked joints fixed, and optionally a payload welded on.
+
+    MuJoCo cannot follow ``package://`` mesh paths, and the dynamics need none: every ``<visual>`` and
+    ``<collision>`` goes. A locked joint becomes a fixed joint at its lock position (its origin moved along,
+    or turned about, its axis). A payload is a link of its own with the payload's inertial, fixed to
+    ``payload_link`` at its origin, so its centre of mass and inertia are in that link's frame, as csm's
+    :class:`~client.Payload` takes them.
+
+    Args:
+        urdf: the URDF file.
+        lock: joint name -> position [rad or m].
+        payload_link: the link the payload is fixed to.
+        payload: a mapping with ``mass`` [kg], ``com`` [m] and ``inertia`` (Ixx, Ixy, Ixz, Iyy, Iyz, Izz
+            about the centre of mass [kg m^2]), or ``None``.
+
+    Returns:
+        The URDF text.
+    """
+    root = ET.fromstring(urdf.read_text())
+    for link in root.iter("link"):
+        for tag in ("visual", "collision"):
+            for e in link.findall(tag):
+                link.remove(e)
+    for tag in ("transmission", "gazebo"):
+        for e in root.findall(tag):
+            root.remove(e)
+    joints = {j.get("name"): j for j in root.findall("joint")}
+    for name, value in lock.items():
+        j = joints.get(name)
+        if j is None:
+            raise LookupError(f"lock names joint {name!r}, not a joint of {urdf.name}")
+        origin = j.find("origin")
+        if origin is None:
+            origin = ET.SubElement(j, "origin")
+        xyz, rpy = _floats(origin.get("xyz"), "0 0 0"), _floats(origin.get("rpy"), "0 0 0")
+        axis = _floats(j.find("axis").get("xyz") if j.find("axis") is not None else None, "1 0 0")
+        axis = axis / np.linalg.norm(axis)
+        rot = _rpy_matrix(rpy)
+        if j.get("type") == "prismatic":
+            xyz = xyz + rot @ axis * value
+        else:  # revolute or continuous: Rodrigues' rotation about the axis
+            k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+            rot = rot @ (np.eye(3) + np.sin(value) * k + (1 - np.cos(value)) * k @ k)
+            rpy = _matrix_rpy(rot)
+        origin.set("xyz", " ".join(repr(float(x)) for x in xyz))
+        origin.set("rpy", " ".join(repr(float(x)) for x in rpy))
+        j.set("type", "fixed")
+        for tag in ("axis", "limit", "dynamics", "mimic", "safety_controller", "calibration"):
+            for e in j.findall(tag):
+                j.remove(e)
+    for j in root.findall("joint"):
+        for e in j.findall("mimic"):
+            j.remove(e)
+    if payload is not None:
+        link = ET.SubElement(root, "link", name="csm_payload")
+        inertial = ET.SubElement(link, "inertial")
+        ET.SubElement(inertial, "origin", xyz=" ".join(repr(float(x)) for x in payload["com"]), rpy="0 0 0")
+        ET.SubElement(inertial, "mass", value=repr(float(payload["mass"])))
+        i = [float(x) for x in payload["inertia"]]
+        keys = ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")
+        ET.SubElement(inertial, "inertia", **{k: repr(v) for k, v in zip(keys, i, strict=True)})
+        weld = ET.SubElement(root, "joint", name="csm_payload_weld", type="fixed")
+        ET.SubElement(weld, "parent", link=payload_link)
+        ET.SubElement(weld, "child", link="csm_payload")
+        ET.SubElement(weld, "origin", xyz="0 0 0", rpy="0 0 0")
+    return ET.tostring(root, encoding="unicode")
+
+
+def mujoco_model(urdf_text: str, joint_names: list[str], drives, dt: float = DT):
+    """A MuJoCo model of the URDF with the table's drives, stepping by semi-implicit Euler at ``dt`` [s].
+
+    - ``dof_armature`` = the drives' armature (csm samples it into J; MuJoCo adds it to M's diagonal);
+    - ``dof_damping`` = the viscous coefficient (csm adds ``viscous qd`` to tau; MuJoCo's passive force is
+      ``-damping qd``), integrated explicitly (``eulerdamp`` off) so that the step is the same for every
+      feed-forward;
+    - ``dof_frictionloss`` = 0: MuJoCo's dry friction is a soft constraint that sticks near zero velocity and
+      is symmetric, which is not csm's law; :class:`CoulombFriction` adds csm's law instead.
+
+    Raises:
+        ValueError: MuJoCo's joints are not the table's, in the table's order.
+    """
+    import mujoco
+
+    # MuJoCo's compiler runs the passive callback on models that Python cannot wrap, and fails: hold it off.
+    callback = mujoco.get_mjcb_passive()
+    mujoco.set_mjcb_passive(None)
+    try:
+        m = mujoco.MjModel.from_xml_string(urdf_text)
+    finally:
+        mujoco.set_mjcb_passive(callback)
+    names = [m.joint(i).name for i in range(m.njnt)]
+    if names != list(joint_names) or m.nv != len(joint_names):
+        raise ValueError(f"MuJoCo's joints {names} are not the table's {list(joint_names)}")
+    m.dof_armature[:] = drives.armature
+    m.dof_damping[:] = drives.viscous
+    m.dof_frictionloss[:] = 0.0
+    m.opt.timestep = dt
+    m.opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
+    m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+    return m
+
+
+class CoulombFriction:
+    """csm's Coulomb law as MuJoCo's passive force, while in a ``with`` block (MuJoCo's callback is global).
+
+    The force on joint i is ``-coulomb_pos[i]`` while ``qd[i] > 0``, ``-coulomb_neg[i]`` while ``qd[i] < 0``
+    and 0 at rest [N m]: the Coulomb part of the table's ``friction(qd)``, with the opposite sign, since
+    the table's torque is what the drive must supply. ``mj_step`` and ``mj_inverse`` both see it.
+    """
+
+    def __init__(self, drives):
+        self.pos, self.neg = np.asarray(drives.coulomb_pos), np.asarray(drives.coulomb_neg)
+
+    def __call__(self, m, d) -> None:
+        qd = d.qvel
+        d.qfrc_passive -= np.where(qd > 0, self.pos, np.where(qd < 0, self.neg, 0.0))
+
+    def __enter__(self) -> CoulombFriction:
+        import mujoco
+
+        mujoco.set_mjcb_passive(self)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import mujoco
+
+        mujoco.set_mjcb_passive(None)
+
+
+# -- the loop ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class LoopRun:
+    """One closed-loop run.
+
+    Attributes:
+        name: what fed forward.
+        t: time of each tick [s], ``(K,)``.
+        q_ref, q, tau: reference and measured positions [rad] and applied torque [N m], ``(K, n)``.
+        rtt: wall time of each feed-forward call [s], ``(K,)``.
+        late_ticks: ticks whose work ended after the next tick was due (paced runs).
+    """
+
+    name: str
+    t: np.ndarray
+    q_ref: np.ndarray
+    q: np.ndarray
+    tau: np.ndarray
+    rtt: np.ndarray
+    late_ticks: int = 0
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def error(self) -> np.ndarray:
+        """Tracking error q_ref - q [rad], ``(K, n)``."""
+        return self.q_ref - self.q
+
+    def summary(self) -> dict:
+        """RMS and max tracking error over every joint and tick [rad]."""
+        e = self.error
+        return {"rms_rad": float(np.sqrt(np.mean(e * e))), "max_rad": float(np.max(np.abs(e)))}
+
+
+def gains(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Acceleration-level gains ``(Kp [1/s^2], Kd [1/s])`` placing every joint's error at OMEGA, ZETA."""
+    return np.full(n, OMEGA**2), np.full(n, 2 * ZETA * OMEGA)
+
+
+def mj_inverse(m) -> Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
+    """MuJoCo's inverse dynamics of model ``m`` as a feed-forward: ``(q, qd, qdd) -> tau`` [N m]."""
+    import mujoco
+
+    d = mujoco.MjData(m)
+
+    def ff(q, qd, qdd):
+        d.qpos[:], d.qvel[:], d.qacc[:] = q, qd, qdd
+        mujoco.mj_inverse(m, d)
+        return d.qfrc_inverse.copy()
+
+    return ff
+
+
+def run_loop(
+    m,
+    ref: Reference,
+    steps: int,
+    feedforward: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None,
+    *,
+    name: str,
+    pd_gains: tuple[np.ndarray, np.ndarray] | None = None,
+    paced: bool = False,
+) -> LoopRun:
+    """Track ``ref`` for ``steps`` ticks of ``m.opt.timestep`` from the reference's initial state.
+
+    With a feed-forward, ``tau = feedforward(q, qd, qdd_ref + Kp e + Kd edot)`` (computed torque, gains from
+    :func:`gains`); without one, ``tau = Kp e + Kd edot`` with the torque-level ``pd_gains``. ``paced`` runs
+    one tick per timestep of wall time, as a real controller does.
+    """
+    import mujoco
+
+    n = m.nv
+    kp, kd = gains(n) if feedforward is not None else pd_gains
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:], _ = ref(0.0)
+    mujoco.mj_forward(m, d)
+    dt = m.opt.timestep
+    out_t, out_ref, out_q, out_tau = (
+        np.empty(steps),
+        np.empty((steps, n)),
+        np.empty((steps, n)),
+        np.empty((steps, n)),
+    )
+    rtt = np.zeros(steps)
+    late = 0
+    start = time.perf_counter()
+    for k in range(steps):
+        t = k * dt
+        q, qd = d.qpos.copy(), d.qvel.copy()
+        q_ref, qd_ref, qdd_ref = ref(t)
+        e, ed = q_ref - q, qd_ref - qd
+        if feedforward is None:
+            tau = kp * e + kd * ed
+        else:
+            t0 = time.perf_counter()
+            tau = feedforward(q, qd, qdd_ref + kp * e + kd * ed)
+            rtt[k] = time.perf_counter() - t0
+        d.qfrc_applied[:] = tau
+        mujoco.mj_step(m, d)
+        out_t[k], out_ref[k], out_q[k], out_tau[k] = t, q_ref, q, tau
+        if paced:
+            delay = start + (k + 1) * dt - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                late += 1
+    return LoopRun(name, out_t, out_ref, out_q, out_tau, rtt, late)
+
+
+def paced_echo(endpoint: str, request: bytes, steps: int, dt: float = DT) -> np.ndarray:
+    """Round trips [s] of ``steps`` queries to ``bench.echo``, one per ``dt`` of wall time."""
+    import zenoh
+
+    from client.config import zenoh_config
+
+    rtt = np.empty(steps)
+    conf = zenoh_config(mode="peer", connect=[endpoint], multicast_scouting=False)
+    with zenoh.open(conf) as s, s.declare_querier("bench/echo", timeout=5) as querier:
+        while not querier.matching_status.matching:
+            time.sleep(0.01)
+        for _ in querier.get(payload=request, encoding=zenoh.Encoding.ZENOH_SERIALIZED):
+            pass  # warm up
+        start = time.perf_counter()
+        for k in range(steps):
+            t0 = time.perf_counter()
+            for r in querier.get(payload=request, encoding=zenoh.Encoding.ZENOH_SERIALIZED):
+                r.ok.payload.to_bytes()
+                break
+            rtt[k] = time.perf_counter() - t0
+            delay = start + (k + 1) * dt - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+    return rtt
+
+
+def latency(rtt: np.ndarray, deadline: float = DT) -> dict:
+    """Round-trip percentiles [us] and replies later than ``deadline`` [s]."""
+    us = rtt * 1e6
+    p50, p99, p999 = np.percentile(us, [50, 99, 99.9])
+    return {
+        "p50_us": float(p50),
+        "p99_us": float(p99),
+        "p99.9_us": float(p999),
+        "max_us": float(us.max()),
+        "missed": int(np.sum(rtt > deadline)),
+        "n": len(rtt),
+    }
+
+
+# -- the example and the figures ---------------------------------------------------------------------------
+
+
+@dataclass
+class Setup:
+    """A robot's table and its MuJoCo models, without and with the payload."""
+
+    spec: RobotSpec
+    table_path: Path
+    table: object
+    model: object
+    payload_model: object
+    ref: Reference
+
+
+def build(robot: str, work: Path, verify_samples: int = 100) -> Setup:
+    """Build the robot's exact table (drives from ``data/``, payload support) and its MuJoCo models."""
+    from client import open_table
+    from tablegen import build_table, load_urdf
+
+    spec = ROBOTS[robot]
+    urdf = shipped_urdf(spec.urdf)
+    model = load_urdf(urdf, drives=DATA / spec.drives, lock=spec.lock or None)
+    path = work / f"{robot}.csm"
+    build_table(
+        model, path, workers=1, verify_samples=verify_samples, payload_link="auto", verify_payloads=10
+    )
+    table = open_table(path)
+    names = [j.name for j in table.joints]
+    link = table.payload_link["link"]
+    plain = mujoco_model(mujoco_urdf(urdf, spec.lock), names, table.drives)
+    loaded = mujoco_model(mujoco_urdf(urdf, spec.lock, link, PAYLOAD), names, table.drives)
+    return Setup(spec, path, table, plain, loaded, Reference.of(spec))
+
+
+def pd_torque_gains(setup: Setup) -> tuple[np.ndarray, np.ndarray]:
+    """Torque-level PD gains: the acceleration gains scaled by J's diagonal at the reference's centre."""
+    kp, kd = gains(setup.table.dof)
+    inertia = np.diag(setup.table.inertia(setup.ref.center))
+    return kp * inertia, kd * inertia
+
+
+def figures(robot: str, seconds: float, echo_seconds: float, work: Path) -> dict:
+    """Every run of the bench; see the module's description."""
+    from bench.run import Proc, _port, _server
+    from client import Client, Payload, replay, use_compact_runtime, wire
+
+    use_compact_runtime()
+    t0 = time.perf_counter()
+    setup = build(robot, work)
+    build_s = time.perf_counter() - t0
+    steps = round(seconds / DT)
+    rec = work / "rec"
+    server, ep = _server(setup.table_path, rec)
+    runs: dict[str, LoopRun] = {}
+    payload = Payload(PAYLOAD["mass"], com=PAYLOAD["com"], inertia=PAYLOAD["inertia"])
+    sent = 0
+    try:
+        with (
+            CoulombFriction(setup.table.drives),
+            Client(setup.table.robot, ep, multicast_scouting=False, timeout=2) as c,
+        ):
+            c.torque(setup.ref.center, np.zeros(setup.table.dof), np.zeros(setup.table.dof))
+            sent += 1
+            runs["csm"] = run_loop(setup.model, setup.ref, steps, c.torque, name="csm", paced=True)
+            runs["mj_inverse"] = run_loop(
+                setup.model, setup.ref, steps, mj_inverse(setup.model), name="mj_inverse"
+            )
+            runs["pd"] = run_loop(
+                setup.model, setup.ref, steps, None, name="pd", pd_gains=pd_torque_gains(setup)
+            )
+            runs["payload: csm with the payload"] = run_loop(
+                setup.payload_model,
+                setup.ref,
+                steps,
+                lambda q, qd, qdd: c.torque(q, qd, qdd, payload=payload),
+                name="payload: csm with the payload",
+            )
+            runs["payload: csm without"] = run_loop(
+                setup.payload_model, setup.ref, steps, c.torque, name="payload: csm without"
+            )
+            runs["payload: mj_inverse"] = run_loop(
+                setup.payload_model,
+                setup.ref,
+                steps,
+                mj_inverse(setup.payload_model),
+                name="payload: mj_inverse",
+            )
+            sent += 3 * steps
+    finally:
+        server.stop()
+    report = replay([rec], setup.table)
+    n = setup.table.dof
+    z = np.zeros((1, n))
+    request = wire.encode_torque_request(z, z, z)
+    reply_len = len(wire.encode_torque_reply("sha256:" + "0" * 64, np.zeros(n)))
+    ep_e = f"tcp/127.0.0.1:{_port()}"
+    echo = Proc(["bench.echo", "--listen", ep_e, "--reply-bytes", str(reply_len)])
+    try:
+        echo_rtt = paced_echo(ep_e, request, round(echo_seconds / DT))
+    finally:
+        echo.stop()
+    ideal, plain = runs["mj_inverse"], runs["payload: mj_inverse"]
+    res = {
+        "robot": robot,
+        "seconds": seconds,
+        "build_s": build_s,
+        "tracking": {k: r.summary() for k, r in runs.items()},
+        "csm_vs_mj_inverse_rad": float(np.max(np.abs(runs["csm"].error - ideal.error))),
+        "payload_csm_vs_mj_inverse_rad": float(
+            np.max(np.abs(runs["payload: csm with the payload"].error - plain.error))
+        ),
+        "latency": {"csm": latency(runs["csm"].rtt), "echo": latency(echo_rtt)},
+        "late_ticks": runs["csm"].late_ticks,
+        "replay": {
+            "sent": sent,
+            "compared": report.compared,
+            "max_deviation": report.max_deviation,
+            "ok": report.ok(0.0),
+        },
+    }
+    res["_runs"] = runs
+    return res
+
+
+def report_text(res: dict) -> str:
+    """The figures as Markdown tables."""
+    lines = [
+        f"{res['robot']}, {res['seconds']:g} s simulated at 1 kHz (table built in {res['build_s']:.1f} s)",
+        "",
+        "| feed-forward | tracking error RMS [rad] | max [rad] |",
+        "|---|---|---|",
+    ]
+    for k, v in res["tracking"].items():
+        lines.append(f"| {k} | {v['rms_rad']:.3e} | {v['max_rad']:.3e} |")
+    lines += [
+        "",
+        "csm against mj_inverse, largest difference in tracking error: "
+        f"{res['csm_vs_mj_inverse_rad']:.1e} rad"
+        f" (with the payload: {res['payload_csm_vs_mj_inverse_rad']:.1e} rad)",
+        "",
+        "| paced at 1 kHz, wall time | p50 [us] | p99 [us] | p99.9 [us] | max [us] | replies > 1 ms |",
+        "|---|---|---|---|---|---|",
+    ]
+    for k, v in res["latency"].items():
+        label = "csm server, Python controller" if k == "csm" else "bare Zenoh echo, same pacing"
+        lines.append(
+            f"| {label} | {v['p50_us']:.0f} | {v['p99_us']:.0f} | {v['p99.9_us']:.0f} | {v['max_us']:.0f} | "
+            f"{v['missed']} of {v['n']} ({100 * v['missed'] / v['n']:.2f}%) |"
+        )
+    r = res["replay"]
+    lines += [
+        "",
+        f"late ticks of the paced csm run: {res['late_ticks']}",
+        f"replay: {r['compared']} of {r['sent']} queries compared, largest deviation {r['max_deviation']:g}, "
+        f"{'ok' if r['ok'] else 'FAILED'}",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.closed_loop", description=__doc__.splitlines()[0])
+    p.add_argument("--robot", choices=sorted(ROBOTS), default="ur5")
+    p.add_argument("--seconds", type=float, default=60.0, help="simulated time of each run [s] (60)")
+    p.add_argument("--echo-seconds", type=float, default=None, help="paced echo run [s] (as --seconds)")
+    p.add_argument("--out", type=Path, help="keep the table and the recording in this directory")
+    p.add_argument("--json", type=Path, help="write the figures as JSON")
+    args = p.parse_args(argv)
+    if not args.seconds > 0:
+        p.error(f"--seconds {args.seconds}: expected a duration > 0")
+    echo_seconds = args.seconds if args.echo_seconds is None else args.echo_seconds
+    with tempfile.TemporaryDirectory() as d:
+        work = args.out or Path(d)
+        work.mkdir(parents=True, exist_ok=True)
+        res = figures(args.robot, args.seconds, echo_seconds, work)
+    res.pop("_runs")
+    print(report_text(res))
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=2))
+    return 0 if res["replay"]["ok"] and res["csm_vs_mj_inverse_rad"] <= 1e-9 else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

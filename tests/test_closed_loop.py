@@ -1,0 +1,105 @@
+"""A controller's loop closed on MuJoCo, an engine that did not build the table, fed forward over Zenoh."""
+
+import numpy as np
+import pytest
+
+from bench.closed_loop import (
+    PAYLOAD,
+    ROBOTS,
+    CoulombFriction,
+    build,
+    mj_inverse,
+    mujoco_model,
+    mujoco_urdf,
+    run_loop,
+    shipped_urdf,
+)
+from client import Client, Drives, Payload, replay
+from tablegen import load_urdf
+
+STEPS = 2000  # 2 s simulated at 1 kHz
+
+
+@pytest.fixture(scope="module")
+def ur5(tmp_path_factory):
+    return build("ur5", tmp_path_factory.mktemp("closed_loop"), verify_samples=20)
+
+
+def test_computed_torque_from_a_csm_server_tracks_as_mujocos_own_inverse_dynamics(
+    ur5, tmp_path, server_factory
+):
+    rec = tmp_path / "rec"
+    server = server_factory([ur5.table_path], record=rec)
+    payload = Payload(PAYLOAD["mass"], com=PAYLOAD["com"], inertia=PAYLOAD["inertia"])
+    with CoulombFriction(ur5.table.drives):
+        with Client(ur5.table.robot, server.endpoint, multicast_scouting=False, timeout=5) as c:
+            csm = run_loop(ur5.model, ur5.ref, STEPS, c.torque, name="csm")
+            loaded = run_loop(
+                ur5.payload_model,
+                ur5.ref,
+                STEPS,
+                lambda q, qd, qdd: c.torque(q, qd, qdd, payload=payload),
+                name="csm, payload",
+            )
+        ideal = run_loop(ur5.model, ur5.ref, STEPS, mj_inverse(ur5.model), name="mj_inverse")
+        ideal_loaded = run_loop(
+            ur5.payload_model, ur5.ref, STEPS, mj_inverse(ur5.payload_model), name="mj_inverse, payload"
+        )
+        # The same table, without csm's payload option, on the robot that carries the payload.
+        unloaded = run_loop(ur5.payload_model, ur5.ref, STEPS, ur5.table.torque, name="csm, no payload")
+    assert server.stop() == 0
+    assert np.max(np.abs(csm.error - ideal.error)) <= 1e-9
+    assert np.max(np.abs(loaded.error - ideal_loaded.error)) <= 1e-9
+    assert csm.summary()["max_rad"] < 1e-3  # it tracks: what is left is the 1 ms Euler step's
+    assert unloaded.summary()["max_rad"] > 10 * csm.summary()["max_rad"]
+    report = replay([rec], ur5.table)
+    assert report.compared == 2 * STEPS, report.to_json()
+    assert report.max_deviation == 0.0 and report.ok(0.0), report.to_json()
+
+
+@pytest.mark.parametrize("lose", ["armature", "viscous", "coulomb"])
+def test_a_mujoco_model_without_the_tables_drives_does_not_track(ur5, lose):
+    # The positive control of the match above: the comparison sees each drive term the table holds.
+    d = ur5.table.drives
+    values = {k: getattr(d, k) for k in ("armature", "viscous", "coulomb_pos", "coulomb_neg")}
+    for k in [k for k in values if k.startswith(lose)]:
+        values[k] = np.zeros_like(values[k])
+    drives = Drives(**values)
+    names = [j.name for j in ur5.table.joints]
+    model = mujoco_model(mujoco_urdf(shipped_urdf(ROBOTS["ur5"].urdf), {}), names, drives)
+    with CoulombFriction(drives):
+        off = run_loop(model, ur5.ref, 500, ur5.table.torque, name="csm")
+        ideal = run_loop(model, ur5.ref, 500, mj_inverse(model), name="mj_inverse")
+    assert np.max(np.abs(off.error - ideal.error)) > 1e-5
+
+
+def test_mujoco_with_the_pandas_fingers_locked_is_the_model_tablegen_locks():
+    # MuJoCo against the reduced model a table of this robot is built from (and checked against, to 1e-9 of
+    # effort, by tablegen): rotor inertia, damping and friction from the URDF included.
+    spec = ROBOTS["panda"]
+    urdf = shipped_urdf(spec.urdf)
+    robot = load_urdf(urdf, lock=spec.lock)
+    names = [j.name for j in robot.joints]
+    assert names == [f"panda_joint{i}" for i in range(1, 8)]
+    assert np.all(robot.drives.viscous > 0)
+    model = mujoco_model(mujoco_urdf(urdf, spec.lock), names, robot.drives)
+    # one finger open and one closed is another robot: the lock is what MuJoCo and the table share
+    other_lock = {"panda_finger_joint1": 0.04, "panda_finger_joint2": 0.0}
+    other = mujoco_model(mujoco_urdf(urdf, other_lock), names, robot.drives)
+    inverse, moved = mj_inverse(model), mj_inverse(other)
+    rng = np.random.default_rng(4)
+    lo, hi = np.array([j.lower for j in robot.joints]), np.array([j.upper for j in robot.joints])
+    worst = off = 0.0
+    with CoulombFriction(robot.drives):
+        for _ in range(50):
+            q, qd, qdd = rng.uniform(lo, hi), rng.uniform(-1, 1, 7), rng.uniform(-5, 5, 7)
+            ref = robot.reference_torque(q, qd, qdd)
+            worst = max(worst, float(np.max(np.abs(inverse(q, qd, qdd) - ref))))
+            off = max(off, float(np.max(np.abs(moved(q, qd, qdd) - ref))))
+    assert worst < 1e-10, worst
+    assert off > 1e-3, off
+
+
+def test_a_lock_of_a_joint_the_urdf_lacks_is_refused():
+    with pytest.raises(LookupError, match=r"'nope', not a joint of ur5_robot\.urdf"):
+        mujoco_urdf(shipped_urdf("ur5_robot.urdf"), {"nope": 0.0})
