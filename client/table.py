@@ -389,8 +389,8 @@ class Table:
 
     @property
     def evaluator(self) -> str:
-        """``compiled`` (the C kernel) or ``numpy`` (the reference implementation)."""
-        return "compiled" if self._plan is not None else "numpy"
+        """``generated`` (the table's own C), ``compiled`` (the C interpreter) or ``numpy`` (reference)."""
+        return "numpy" if self._plan is None else getattr(self._plan, "kind", "compiled")
 
     def __repr__(self) -> str:
         return (
@@ -749,7 +749,8 @@ class Table:
         """
         qa, single = as_states("q", q, self.dof, self._names)
         t = self.variant(payload, None)
-        j = t._only("J")._inertia(qa)
+        generated = getattr(t._plan, "quantity", None)
+        j = generated("inertia", qa) if generated else t._only("J")._inertia(qa)
         if t._stage is not None:
             j = j + t._payload_part("J", qa)
         return j[0] if single else j
@@ -784,6 +785,11 @@ class Table:
             gravity: gravity vector in the base frame [m/s^2], or ``None`` for the table's.
         """
         t = self.variant(payload, gravity)
+        generated = getattr(t._plan, "quantity", None)
+        if generated is not None:
+            qa, single = as_states("q", q, self.dof, self._names)
+            g = generated("gravity", qa)
+            return g[0] if single else g
         if t._stage is None:
             return t._only("G").terms(q).G
         qa, single = as_states("q", q, self.dof, self._names)
@@ -812,7 +818,10 @@ class Table:
             raise InputError(f"q and qd shapes differ: {np.shape(q)}, {np.shape(qd)}")
         t = self.variant(payload, None)
         only_c = t._only("C")
-        if only_c._plan is not None:  # C's groups alone, in C: the rigid torque at qdd = 0 is h
+        generated = getattr(t._plan, "quantity", None)
+        if generated is not None:
+            h = generated("coriolis", qa, qda)
+        elif only_c._plan is not None:  # C's groups alone, in C: the rigid torque at qdd = 0 is h
             h = only_c._plan.torque(qa, qda, np.zeros_like(qa), True)
         else:
             c = only_c.terms(qa).C
@@ -1134,6 +1143,9 @@ def open_table(
     table = Table(path, meta, _groups(path, meta, arrays), compiled)
     if plan is not None and table._plan is not None:
         table = _with_plan(table, plan, compiled)
+    from ._generated import attach
+
+    attach(table)  # the table's own straight-line C where it pays (CSM_KERNEL), else the interpreter
     return table
 
 

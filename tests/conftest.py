@@ -16,6 +16,10 @@ DATA = ROOT / "data"
 TEST_DATA = Path(__file__).resolve().parent / "data"
 PUMA_URDF = DATA / "puma560.urdf"
 
+# Tables open with the interpreter in tests, servers included: the generated kernel compiles each new table
+# (seconds), and the suite opens hundreds. tests/test_codegen.py opts in, with its own cache directory.
+os.environ.setdefault("CSM_KERNEL", "interpreted")
+
 
 def free_port() -> int:
     with socket.socket() as s:

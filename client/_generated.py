@@ -1,0 +1,409 @@
+"""The generated kernel (``client/codegen.py``) compiled, cached per user, checked and loaded.
+
+A table's plan is generated as C, compiled once with the system's C compiler into a per-user cache keyed by
+the plan's digest, the compiler and its flags, and loaded from there on every later open. Nothing that comes
+with a table is ever loaded: a table is data, and the code is made here from its validated plan.
+
+The cache directory (``$XDG_CACHE_HOME/csm/kernels``, else ``~/.cache/csm/kernels``, or ``CSM_CACHE_DIR``)
+is created mode 0700 and must be a directory owned by this user with no access for others. Each library is
+stored with a record of its sha256; before loading, the library and its record must be regular files owned
+by this user, with no access for others, and the library's bytes must have the recorded sha256. The bytes so
+checked are the bytes loaded (from an anonymous memory file), so a file swapped after the check is never
+loaded. Anything else -- no compiler, a failed or timed-out compile, a full disk, a cache that fails a check
+-- gives the interpreter and one log line, never an error.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import json
+import logging
+import os
+import shutil
+import stat
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import codegen
+
+__all__ = ["FLAGS", "MAX_COEFFICIENTS", "GeneratedPlan", "attach", "cache_dir", "load", "mode"]
+
+log = logging.getLogger("csm.generated")
+
+#: The compiler's flags. -ffp-contract=off: no fused multiply-adds, so that the vector and scalar code give
+#: the same bits; no -march=native (the vector code is built for each ISA and chosen at load).
+FLAGS = (
+    "-O2",
+    "-ffp-contract=off",
+    "-fno-math-errno",
+    "-fPIC",
+    "-shared",
+    "-Wno-psabi",
+    "-Werror=implicit-function-declaration",
+)
+#: Tables with more coefficients than this stay with the interpreter unless ``CSM_KERNEL=generated``: the
+#: UR5's 1,800 compile in about 30 s here and run at a fraction of the interpreter's time; the xArm7's
+#: 101,661 make megabytes of code that compile for minutes and run slower than the interpreter.
+MAX_COEFFICIENTS = 20_000
+#: Seconds a compile may take before the interpreter serves instead.
+COMPILE_TIMEOUT = 600.0
+
+_P = ctypes.c_void_p
+_I64 = ctypes.c_int64
+_INT = ctypes.c_int
+
+
+class CacheError(OSError):
+    """The cache directory or one of its files fails a check."""
+
+
+def cache_dir() -> Path:
+    """Where this user's compiled kernels are kept."""
+    explicit = os.environ.get("CSM_CACHE_DIR")
+    if explicit:
+        return Path(explicit)
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    base = Path(xdg) if xdg and os.path.isabs(xdg) else Path.home() / ".cache"
+    return base / "csm" / "kernels"
+
+
+def _private_dir(path: Path) -> Path:
+    """The cache directory, created 0700; raises CacheError unless it is this user's, closed to others."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.mkdir(mode=0o700, exist_ok=True)
+        st = os.lstat(path)
+    except OSError as e:
+        raise CacheError(f"cache directory {path}: {e.strerror or e}") from e
+    if not stat.S_ISDIR(st.st_mode):
+        raise CacheError(f"cache directory {path} is not a directory (a symbolic link or a file)")
+    if st.st_uid != os.geteuid():
+        raise CacheError(
+            f"cache directory {path} is owned by uid {st.st_uid}, not this user ({os.geteuid()})"
+        )
+    if st.st_mode & 0o077:
+        raise CacheError(f"cache directory {path} has mode {stat.S_IMODE(st.st_mode):04o}, expected 0700")
+    return path
+
+
+def _private_file(path: Path) -> bytes:
+    """A cache file's bytes, read once; raises CacheError unless it is a regular file of this user's, 0600."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+    except OSError as e:
+        raise CacheError(f"{path}: {e.strerror or e}") from e
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise CacheError(f"{path} is not a regular file")
+        if st.st_uid != os.geteuid():
+            raise CacheError(f"{path} is owned by uid {st.st_uid}, not this user ({os.geteuid()})")
+        if st.st_mode & 0o077:
+            raise CacheError(f"{path} has mode {stat.S_IMODE(st.st_mode):04o}, expected 0600")
+        chunks = []
+        while chunk := os.read(fd, 1 << 20):
+            chunks.append(chunk)
+        return b"".join(chunks)
+    finally:
+        os.close(fd)
+
+
+@functools.cache
+def _compiler_identity(cc: str) -> str | None:
+    """The compiler's resolved path, size and modification time: part of every cache key."""
+    path = shutil.which(cc)
+    if path is None:
+        return None
+    real = os.path.realpath(path)
+    st = os.stat(real)
+    return f"{real}:{st.st_size}:{st.st_mtime_ns}"
+
+
+def _compiler() -> str:
+    return os.environ.get("CC") or "cc"
+
+
+def _load_bytes(data: bytes, fallback: Path) -> ctypes.CDLL:
+    """Load exactly these bytes as a shared library (from an anonymous memory file where there is one).
+
+    The memory file stays open while the process runs: the loader knows a library by its path, and a
+    descriptor number used again would give the library loaded before under the same /proc path.
+    """
+    if hasattr(os, "memfd_create"):
+        fd = os.memfd_create("csm-kernel", os.MFD_CLOEXEC)
+        os.write(fd, data)
+        try:
+            return ctypes.CDLL(f"/proc/self/fd/{fd}")
+        except OSError:
+            os.close(fd)
+            raise
+    return ctypes.CDLL(str(fallback))  # pragma: no cover - Linux has memfd_create
+
+
+# Kernels this process has loaded, by cache file: a table opened again uses the library checked before.
+_LOADED: dict[str, Loaded] = {}
+
+
+class Loaded:
+    """A compiled table kernel: ``lib``, ``digest``, ``seconds`` (to compile or load it), ``cached``."""
+
+    def __init__(self, lib: ctypes.CDLL, digest: str, seconds: float, cached: bool, path: Path):
+        self.lib, self.digest, self.seconds, self.cached, self.path = lib, digest, seconds, cached, path
+
+
+def _key(digest: str, cc: str, identity: str) -> str:
+    return hashlib.sha256(f"{digest}\n{cc}\n{identity}\n{' '.join(FLAGS)}\n".encode()).hexdigest()[:40]
+
+
+def load(plan) -> Loaded:
+    """The plan's compiled kernel, from the cache or compiled into it now.
+
+    Raises:
+        codegen.Unsupported: the plan has no straight-line form.
+        CacheError: the cache or a file in it fails a check.
+        OSError, subprocess.SubprocessError: no compiler, a failed compile, a full disk.
+    """
+    t0 = time.perf_counter()
+    digest = codegen.plan_digest(plan)
+    cc = _compiler()
+    identity = _compiler_identity(cc)
+    if identity is None:
+        raise FileNotFoundError(f"no C compiler {cc!r} on PATH")
+    root = _private_dir(cache_dir())
+    key = _key(digest, cc, identity)
+    lib_path, rec_path = root / f"{key}.so", root / f"{key}.json"
+    done = _LOADED.get(str(lib_path))
+    if done is not None:
+        return Loaded(done.lib, digest, time.perf_counter() - t0, True, lib_path)
+    if lib_path.exists() or rec_path.exists():
+        record = json.loads(_private_file(rec_path))
+        data = _private_file(lib_path)
+        got = hashlib.sha256(data).hexdigest()
+        if got != record.get("sha256") or record.get("digest") != digest:
+            raise CacheError(f"{lib_path}: sha256 {got} is not the recorded {record.get('sha256')}")
+        lib = _load_bytes(data, lib_path)
+        _check_digest(lib, digest, lib_path)
+        _LOADED[str(lib_path)] = out = Loaded(lib, digest, time.perf_counter() - t0, True, lib_path)
+        return out
+    source = codegen.generate(plan, "csm_gen", vector=True)
+    fd, src_tmp = tempfile.mkstemp(suffix=".c", dir=root)
+    out_tmp = src_tmp[:-2] + ".so"
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(source)
+        res = subprocess.run(
+            [cc, *FLAGS, "-o", out_tmp, src_tmp, "-lm"],
+            capture_output=True,
+            text=True,
+            timeout=COMPILE_TIMEOUT,
+        )
+        if res.returncode:
+            raise subprocess.SubprocessError(
+                f"{cc} exited with {res.returncode}: {(res.stderr or res.stdout).strip()[-500:]}"
+            )
+        os.chmod(out_tmp, 0o600)
+        with open(out_tmp, "rb") as f:
+            data = f.read()
+        seconds = time.perf_counter() - t0
+        record = {
+            "sha256": hashlib.sha256(data).hexdigest(),
+            "digest": digest,
+            "compiler": identity,
+            "flags": list(FLAGS),
+            "source_bytes": len(source),
+            "coefficients": codegen.estimate(plan),
+            "compile_seconds": round(seconds, 3),
+        }
+        rec_fd, rec_tmp = tempfile.mkstemp(suffix=".json", dir=root)
+        with os.fdopen(rec_fd, "w") as f:
+            json.dump(record, f)
+        os.replace(out_tmp, lib_path)
+        os.replace(rec_tmp, rec_path)  # the record last: a library without one is never loaded
+    finally:
+        for p in (src_tmp, out_tmp):
+            try:
+                os.unlink(p)
+            except FileNotFoundError:
+                pass
+    lib = _load_bytes(data, lib_path)
+    _check_digest(lib, digest, lib_path)
+    _LOADED[str(lib_path)] = out = Loaded(lib, digest, time.perf_counter() - t0, False, lib_path)
+    return out
+
+
+def _check_digest(lib: ctypes.CDLL, digest: str, path: Path) -> None:
+    f = lib.csm_gen_digest
+    f.restype = ctypes.c_char_p
+    if f().decode() != digest:
+        raise CacheError(f"{path} was generated from another plan")
+
+
+def _bind(lib: ctypes.CDLL) -> dict:
+    sig = {
+        "torque": [_I64, _I64, _P, _P, _P, _INT, _P, _P],
+        "packed": [_I64, _P, _P, _P],
+        "inertia": [_I64, _P, _P, _P],
+        "gravity": [_I64, _P, _P, _P],
+        "coriolis": [_I64, _P, _P, _P, _P],
+        "accel": [_I64, _P, _P, _P, _INT, _P, _P],
+    }
+    out = {}
+    for name, args in sig.items():
+        f = getattr(lib, f"csm_gen_{name}")
+        f.argtypes, f.restype = args, _INT
+        out[name] = f
+    return out
+
+
+def _f64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+class GeneratedPlan:
+    """A table's plan evaluated by its generated kernel; anything not generated goes to the interpreter's.
+
+    It has the interface of :class:`client._compiled.Plan` (``Table`` uses either), with the same results to
+    round-off and the same errors.
+    """
+
+    kind = "generated"
+
+    def __init__(self, base, loaded: Loaded):
+        self.base = base
+        self.loaded_kernel = loaded
+        self._fn = _bind(loaded.lib)
+        self._bad = np.zeros(2, dtype=np.int64)
+        self._bad_p = self._bad.ctypes.data
+
+    def __getattr__(self, name):  # the interpreter's plan for everything else (wire paths, payloads)
+        return getattr(self.base, name)
+
+    def _raise(self, rc: int, q: np.ndarray, what: str) -> None:
+        self.base._raise((rc, int(self._bad[0]), int(self._bad[1])), q, what)
+
+    def packed(self, q: np.ndarray) -> np.ndarray:
+        q = _f64(q)
+        out = np.empty((q.shape[0], self.base.width))
+        rc = self._fn["packed"](q.shape[0], q.ctypes.data, out.ctypes.data, self._bad_p)
+        if rc:
+            self._raise(rc, q, "a model term")
+        return out
+
+    def terms(self, q: np.ndarray):
+        from . import _compiled
+
+        packed = self.packed(q)
+        b, n = packed.shape[0], self.base.n
+        g, j, c = np.empty((b, n)), np.empty((b, n, n)), np.empty((b, n, n, n))
+        _compiled._kernel.expand(packed, g, j, c)
+        return g, j, c
+
+    def torque(self, q, qd, qdd, rigid: bool) -> np.ndarray:
+        q, qd, qdd = _f64(q), _f64(qd), _f64(qdd)
+        tau = np.empty(q.shape)
+        b = 1 if q.ndim == 1 else q.shape[0]
+        rc = self._fn["torque"](
+            b,
+            self.base.n,
+            q.ctypes.data,
+            qd.ctypes.data,
+            qdd.ctypes.data,
+            int(bool(rigid)),
+            tau.ctypes.data,
+            self._bad_p,
+        )
+        if rc:
+            self._raise(rc, q, "tau")
+        return tau
+
+    def torque_rows(self, states: np.ndarray, rigid: bool) -> np.ndarray:
+        states = _f64(states)
+        b, n = states.shape[0], self.base.n
+        tau = np.empty((b, n))
+        p = states.ctypes.data
+        rc = self._fn["torque"](
+            b, 3 * n, p, p + 8 * n, p + 16 * n, int(bool(rigid)), tau.ctypes.data, self._bad_p
+        )
+        if rc:
+            self._raise(rc, states[:, 0], "tau")
+        return tau
+
+    def accel(self, q, qd, tau, rigid: bool):
+        q, qd, tau = _f64(q), _f64(qd), _f64(tau)
+        qdd = np.empty(q.shape)
+        rc = self._fn["accel"](
+            q.shape[0],
+            q.ctypes.data,
+            qd.ctypes.data,
+            tau.ctypes.data,
+            int(bool(rigid)),
+            qdd.ctypes.data,
+            self._bad_p,
+        )
+        if rc in (1, 4):
+            self._raise(rc, q, "tau")
+        return (qdd, None) if rc == 0 else (None, (rc, int(self._bad[0]), int(self._bad[1])))
+
+    def quantity(self, name: str, q: np.ndarray, qd: np.ndarray | None = None) -> np.ndarray:
+        """J ``(B, n, n)``, G or h ``(B, n)`` at validated positions ``(B, n)`` (and velocities for h)."""
+        q = _f64(q)
+        b, n = q.shape[0], self.base.n
+        out = np.empty((b, n, n) if name == "inertia" else (b, n))
+        if name == "coriolis":
+            rc = self._fn[name](b, q.ctypes.data, _f64(qd).ctypes.data, out.ctypes.data, self._bad_p)
+        else:
+            rc = self._fn[name](b, q.ctypes.data, out.ctypes.data, self._bad_p)
+        if rc:
+            self._raise(rc, q, "a model term")
+        return out
+
+
+def mode() -> str:
+    """``CSM_KERNEL``: ``generated``, ``interpreted`` or ``numpy``; unset (or anything else): ``auto``."""
+    value = os.environ.get("CSM_KERNEL", "").strip().lower()
+    return value if value in ("generated", "interpreted", "numpy") else "auto"
+
+
+def attach(table) -> None:
+    """Serve ``table`` from its generated kernel where that pays; ``evaluator_reason`` says why or why not.
+
+    ``auto`` (the default): tables of at most :data:`MAX_COEFFICIENTS` coefficients; ``generated``: any table
+    in coefficient form. A table the interpreter does not serve (numpy) is left alone. Never raises for a
+    compiler or cache problem: the interpreter then serves, with one log line.
+    """
+    base = table._plan
+    if base is None:
+        return
+    how = mode()
+    if how == "interpreted":
+        table.evaluator_reason = "interpreter: CSM_KERNEL=interpreted"
+        return
+    count = codegen.estimate(base)
+    if how == "auto" and count > MAX_COEFFICIENTS:
+        table.evaluator_reason = (
+            f"interpreter: {count:,} coefficients, more than the generated kernel's bound of "
+            f"{MAX_COEFFICIENTS:,} (CSM_KERNEL=generated compiles it anyway)"
+        )
+        return
+    try:
+        loaded = load(base)
+    except codegen.Unsupported as e:
+        table.evaluator_reason = f"interpreter: no generated kernel for this table ({e})"
+        return
+    except (OSError, subprocess.SubprocessError, ValueError) as e:
+        table.evaluator_reason = f"interpreter: the generated kernel is unavailable ({e})"
+        log.warning("csm: %s: %s", table.path, table.evaluator_reason)
+        return
+    table._plan = GeneratedPlan(base, loaded)
+    how_long = f"{loaded.seconds * 1e3:.0f} ms" if loaded.seconds < 1 else f"{loaded.seconds:.1f} s"
+    table.evaluator_reason = (
+        f"generated kernel, {count:,} coefficients, "
+        + (f"loaded from the cache in {how_long}" if loaded.cached else f"compiled in {how_long}")
+        + " (one state from Python: the interpreter)"
+    )

@@ -1,0 +1,911 @@
+"""A table's own straight-line C: the kernel's arithmetic for one table, with its coefficients as constants.
+
+:func:`generate` takes a validated plan (:class:`client._compiled.Plan`, the arrays the interpreter in
+``csm_kernel.c`` evaluates) and writes C that computes the same quantities without interpreting anything:
+
+- each coefficient is a literal; each basis product is formed once, keyed by the axis weights it multiplies
+  ((joint, harmonic) for a harmonic axis), so that groups on the same joints share it;
+- one sine and cosine per joint, by one polynomial (:data:`SINCOS_LIMIT`); libm's only for a state with
+  a position beyond it;
+- per coefficient entry the interpreter's four interleaved sums, combined in its order, and the torque
+  summed in its order: the results differ from the interpreter's only by the sine and cosine's rounding;
+- the same domain, axis range and finiteness checks as the interpreter, with its return codes.
+
+With ``vector=True`` (the cache's build, GCC or Clang on x86-64) torque has a batch function across blocks
+of 8 states in GCC vector types, built for AVX-512, AVX2 and plain x86-64 and chosen at load
+(``target_clones``), and one state's sines and cosines are evaluated across joints the same way. Both use
+IEEE operations element by element and the code is compiled with ``-ffp-contract=off``, so that a state
+gives the same bits alone and in any batch. With ``vector=False`` the output is C99 with no dependency but
+libm (``python -m tablegen codegen``).
+
+Functions, with ``PFX`` the prefix; states are C-contiguous rows of ``n`` doubles; ``bad`` receives the
+failing state and the joint or axis (2 int64); the return code is the interpreter's: 0, 1 a position outside
+an axis whose policy is "error", 4 outside a joint's domain, 5 a result that is not finite, 6 a mass matrix
+that is not positive definite.
+
+- ``int PFX_torque(int64_t b, int64_t stride, q, qd, qdd, int rigid, double *tau, int64_t *bad)``: tau
+  ``(b, n)`` [N m or N]; state ``s`` reads ``q + s * stride`` (and the same for qd, qdd); ``rigid`` leaves
+  out the rotor inertia and friction.
+- ``int PFX_packed(int64_t b, q, double *out, int64_t *bad)``: ``[G, triu(J), triu(C_1) ...]``,
+  ``(b, width)``.
+- ``int PFX_inertia(b, q, double *out, bad)``: J ``(b, n, n)`` [kg m^2], rotor inertia included.
+- ``int PFX_gravity(b, q, out, bad)``: G ``(b, n)``; ``int PFX_coriolis(b, q, qd, out, bad)``: h ``(b, n)``.
+- ``void PFX_friction(b, qd, out)``: viscous and Coulomb friction ``(b, n)``.
+- ``int PFX_accel(b, q, qd, tau, int rigid, double *qdd, bad)``: forward dynamics by Cholesky on the
+  generated J; code 5 sets ``bad[1]`` to the stage that overflowed (0 G + h + friction, 1 tau - G - h -
+  friction, 2 qdd).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "GENERATOR_VERSION",
+    "SINCOS_LIMIT",
+    "Unsupported",
+    "estimate",
+    "generate",
+    "header",
+    "plan_digest",
+]
+
+#: Changes whenever the generated code would: part of every cache key.
+GENERATOR_VERSION = 1
+#: Positions [rad] up to this magnitude take the polynomial sine and cosine; a state with one beyond takes
+#: libm's (Cody-Waite reduction by pi/2 in three parts is exact to here).
+SINCOS_LIMIT = 1e6
+#: States per block of the vector batch function, as the interpreter's CSM_BLOCK.
+BLOCK = 8
+
+_HARMONIC, _POLYNOMIAL = 1, 2
+# The generator's own text: a cached kernel from any other version of it is never taken for this one's.
+_SELF = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()
+_ERROR, _EXTEND = 0, 2
+
+
+class Unsupported(ValueError):
+    """A plan the generator does not handle (multilinear groups, or no groups); the interpreter serves it."""
+
+
+def _lit(x: float) -> str:
+    """A C double literal that parses to exactly x."""
+    x = float(x)
+    if math.isinf(x):
+        return "HUGE_VAL" if x > 0 else "(-HUGE_VAL)"
+    r = repr(x)
+    if "e" not in r and "." not in r:
+        r += ".0"
+    return f"({r})" if r.startswith("-") else r
+
+
+def plan_digest(plan) -> str:
+    """sha256 of everything a plan's generated code depends on, and of the generator's version (hex)."""
+    h = hashlib.sha256(f"csm-codegen {GENERATOR_VERSION} {_SELF}\n".encode())
+    for a in (plan.axd, plan.axi, plan.domain, plan.drives):
+        h.update(np.ascontiguousarray(a).tobytes())
+    h.update(repr((plan.n, plan.width, plan.robot, plan.names)).encode())
+    for g, ids, factors, coef in plan.records:
+        h.update(repr((g.quantity, len(g.entries), list(ids))).encode())
+        for a in (np.asarray(g.entries, dtype=np.int64), factors, coef.vals, coef.colptr, coef.rowidx):
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def estimate(plan) -> int:
+    """The coefficients the generated code holds as literals: what its size and compile time go with."""
+    return int(sum(len(coef.vals) for *_, coef in plan.records))
+
+
+class _Model:
+    """The plan as the generator sees it: axis weights, basis products and entries, by key."""
+
+    def __init__(self, plan):
+        if len(plan.records) != len(plan._keep):
+            raise Unsupported("a multilinear group (a grid table) has no straight-line form")
+        self.n = n = int(plan.n)
+        self.tri = n * (n + 1) // 2
+        self.width = n + self.tri + n * self.tri
+        if int(plan.width) != self.width:
+            raise Unsupported("a plan of other than the robot's own terms")
+        self.axd = np.asarray(plan.axd, dtype=np.float64)
+        self.axi = np.asarray(plan.axi, dtype=np.int64)
+        self.domain = np.asarray(plan.domain, dtype=np.float64)
+        self.drives = np.asarray(plan.drives, dtype=np.float64)
+        self.maxp = max([int(p) for p in self.axi[:, 2]] or [1])
+        n_axes = len(self.axi)
+        # the interpreter's harmonic sources: an axis that copies an earlier one's weights (and skips its
+        # range check)
+        self.src = [-1] * n_axes
+        for a in range(n_axes):
+            if self.axi[a, 1] != _HARMONIC:
+                continue
+            for b in range(a):
+                if (
+                    self.axi[b, 0] == self.axi[a, 0]
+                    and self.axi[b, 1] == _HARMONIC
+                    and self.axd[b, 0] == self.axd[a, 0]
+                    and (self.axi[b, 2] >= self.axi[a, 2] or self.axi[b, 2] >= 3)
+                ):
+                    self.src[a] = b
+                    break
+        for a in range(n_axes):
+            rule, points = int(self.axi[a, 1]), int(self.axi[a, 2])
+            if rule not in (_HARMONIC, _POLYNOMIAL):
+                raise Unsupported(
+                    f"axis {a} has rule {rule}; only harmonic and polynomial axes are generated"
+                )
+            if rule == _HARMONIC and points % 2 == 0:
+                raise Unsupported(f"harmonic axis {a} has an even number of points ({points})")
+            if rule == _POLYNOMIAL and self.axi[a, 3]:
+                raise Unsupported(f"polynomial axis {a} is periodic")
+        self.trig: dict = {}  # trig base key -> (index, joint, lower, upper, clamp)
+        self.harm: dict = {}  # trig base index -> highest harmonic used
+        self.poly: dict = {}  # polynomial base key -> (index, joint, lower, upper, clamp, scale)
+        self.powers: dict = {}
+        # entries: slot -> list of (coefficient, product key) in the interpreter's order
+        self.slots: dict[int, list] = {}
+        offsets = {"G": 0, "J": n, "C": n + self.tri}
+        for g, ids, factors, coef in plan.records:
+            if g.quantity not in offsets:
+                raise Unsupported(
+                    f"a group of quantity {g.quantity!r}: only the robot's own terms are generated"
+                )
+            d = len(ids)
+            digits = np.asarray(factors)[:, 1:] - np.asarray(ids, dtype=np.int64) * self.maxp
+            row_keys = [
+                tuple(k for k in (self._weight(int(ids[c]), int(row[c])) for c in range(d)) if k is not None)
+                for row in digits
+            ]
+            vals, colptr, rowidx = coef.vals, coef.colptr, coef.rowidx
+            for i, e in enumerate(np.asarray(g.entries, dtype=np.int64)):
+                k0, k1 = int(colptr[i]), int(colptr[i + 1])
+                terms = [(float(vals[k]), row_keys[int(rowidx[k])]) for k in range(k0, k1)]
+                self.slots[offsets[g.quantity] + int(e)] = (
+                    terms  # a later group's entry wins, as in the kernel
+                )
+
+    def _weight(self, a: int, digit: int):
+        """The key of axis a's basis value `digit`, or None for the constant 1 (exact in any product)."""
+        if digit == 0:
+            return None
+        root = a
+        while self.src[root] >= 0:
+            root = self.src[root]
+        joint, rule, points, periodic, extrap = (int(v) for v in self.axi[root])
+        lower, upper = float(self.axd[root, 0]), float(self.axd[root, 1])
+        if rule == _HARMONIC:
+            key = ("P", joint) if periodic else ("H", joint, lower, upper, extrap != _EXTEND)
+            if key not in self.trig:
+                self.trig[key] = (len(self.trig), joint, lower, upper, not periodic and extrap != _EXTEND)
+            t = self.trig[key][0]
+            m = (digit + 1) // 2
+            self.harm[t] = max(self.harm.get(t, 0), m)
+            return ("c" if digit % 2 else "s", t, m)
+        key = ("T", joint, lower, upper, extrap != _EXTEND, points)
+        if key not in self.poly:
+            scale = (points - 1) / (upper - lower)
+            self.poly[key] = (len(self.poly), joint, lower, upper, extrap != _EXTEND, scale)
+        t = self.poly[key][0]
+        self.powers[t] = max(self.powers.get(t, 0), digit)
+        return ("p", t, digit)
+
+    def checks(self) -> list[tuple[int, int, float, float]]:
+        """The axes whose range the interpreter checks: (axis, joint, lower - slack, upper + slack)."""
+        out = []
+        for a in range(len(self.axi)):
+            joint, _, _, periodic, extrap = (int(v) for v in self.axi[a])
+            if self.src[a] >= 0 or periodic or extrap != _ERROR:
+                continue
+            lower, upper = float(self.axd[a, 0]), float(self.axd[a, 1])
+            span = upper - lower
+            slack = 1e-9 * (span if span > 1.0 else 1.0)
+            out.append((a, joint, lower - slack, upper + slack))
+        return out
+
+
+def _wname(key) -> str:
+    kind, t, m = key
+    if kind == "p":
+        return f"p{t}_{m}" if m > 1 else f"t{t}"
+    return f"{kind}{t}_{m}"
+
+
+class _Body:
+    """Straight-line statements for a set of slots, over the type macro T_ (double, or a vector of states)."""
+
+    def __init__(self, model: _Model, slots):
+        self.m = model
+        self.lines: list[str] = []
+        self.slots = {s: model.slots[s] for s in sorted(slots) if s in model.slots}
+        weights, prods = set(), {}
+        for terms in self.slots.values():
+            for _, key in terms:
+                for i in range(len(key)):
+                    weights.add(key[i])
+                    if i >= 1:
+                        prods.setdefault(key[: i + 1], None)
+        self.trig = sorted({k[1] for k in weights if k[0] in "cs"})
+        self.polys = sorted({k[1] for k in weights if k[0] == "p"})
+        self.weights = weights
+        self.prods = prods
+        self.joints = sorted({model.poly_by_index[t][1] for t in self.polys})  # trig1_ reads the others
+
+    def names(self) -> dict:
+        """Where :meth:`emit` leaves each slot's value."""
+        return {slot: f"E_[{slot}]" for slot in self.slots}
+
+    def emit(self, into: str | None = None) -> list[str]:
+        """The statements; the entries go to a local array, or to the array ``into`` points to."""
+        m, out = self.m, []
+        for t in self.trig:
+            top = max(k[2] for k in self.weights if k[0] in "cs" and k[1] == t)
+            out.append(f"const T_ c{t}_1 = c_{t}, s{t}_1 = s_{t};")
+            for h in range(2, top + 1):
+                out.append(
+                    f"const T_ c{t}_{h} = c{t}_{h - 1} * c_{t} - s{t}_{h - 1} * s_{t}, "
+                    f"s{t}_{h} = s{t}_{h - 1} * c_{t} + c{t}_{h - 1} * s_{t};"
+                )
+        for t in self.polys:
+            _, joint, lower, upper, clamp, scale = m.poly_by_index[t]
+            x = f"CLAMP_(q_{joint}, {_lit(lower)}, {_lit(upper)})" if clamp else f"q_{joint}"
+            out.append(f"const T_ t{t} = ({x} - {_lit(lower)}) * {_lit(scale)};")
+            top = max(k[2] for k in self.weights if k[0] == "p" and k[1] == t)
+            for h in range(2, top + 1):
+                prev = f"p{t}_{h - 1}" if h > 2 else f"t{t}"
+                out.append(f"const T_ p{t}_{h} = {prev} * t{t};")
+        names = {}
+        for key in sorted(self.prods, key=len):
+            head = key[:-1]
+            a = names[head] if len(head) > 1 else _wname(head[0])
+            # in a local array, not in names: the values stay in memory (L1) and the compiler's register
+            # allocation stays linear in the code's size
+            name = f"B_[{len(names)}]"
+            names[key] = name
+            out.append(f"{name} = {a} * {_wname(key[-1])};")
+        self.vars = {}
+        if into:
+            out.insert(0, f"T_ Bs_[{max(len(self.prods), 1)}], *B_ = Bs_, *E_ = {into};")
+        else:
+            out.insert(0, f"T_ Bs_[{max(len(self.prods), 1)}], Es_[{self.m.width}], *B_ = Bs_, *E_ = Es_;")
+        out.insert(1, "LAUNDER_(B_); LAUNDER_(E_);")
+        for slot, terms in self.slots.items():
+
+            def term(c, key):
+                if not key:
+                    return _lit(c)
+                return f"{_lit(c)} * {names[key] if len(key) > 1 else _wname(key[0])}"
+
+            cnt = len(terms)
+            full = 4 * (cnt // 4)
+            acc = [[term(*terms[k]) for k in range(j, full, 4)] for j in range(4)]
+            acc[0] += [term(*terms[k]) for k in range(full, cnt)]
+            chains = [" + ".join(a) for a in acc]
+            if cnt >= 4:
+                expr = f"(({chains[0]}) + ({chains[1]})) + (({chains[2]}) + ({chains[3]}))"
+            else:
+                expr = chains[0] if cnt else "0.0"
+            if all(not key for _, key in terms):  # a constant: a double, or a vector of it
+                expr = f"K_({expr})"
+            name = f"E_[{slot}]"
+            self.vars[slot] = name
+            out.append(f"{name} = {expr};")
+        return out
+
+
+def _slot_j(n: int, i: int, j: int) -> int:
+    """The packed slot of J_ij (i <= j)."""
+    return n + i * n - i * (i - 1) // 2 + (j - i)
+
+
+def _slot_c(n: int, i: int, k: int) -> int:
+    tri = n * (n + 1) // 2
+    return n + tri + i * tri + k
+
+
+def _pairs(n: int):
+    out = []
+    for i in range(n):
+        for j in range(i, n):
+            out.append((i, j))
+    return out
+
+
+def _velocity_sums(m: _Model, vars_: dict, lines: list[str], name: str = "h") -> None:
+    """h_i = sum over the pairs k of C_ik (qd_i qd_j, doubled off the diagonal), in the kernel's order."""
+    n = m.n
+    used = set()
+    sums = []
+    for i in range(n):
+        terms = []
+        for k in range(len(_pairs(n))):
+            slot = _slot_c(n, i, k)
+            if slot in vars_:
+                terms.append(f"{vars_[slot]} * w{k}")
+                used.add(k)
+        sums.append(" + ".join(terms) if terms else None)
+    for k, (a, b) in enumerate(_pairs(n)):
+        if k in used:
+            lines.append(f"const T_ w{k} = qd_{a} * qd_{b}" + (";" if a == b else " * 2.0;"))
+    for i in range(n):
+        if sums[i] is not None:
+            lines.append(f"const T_ {name}{i} = {sums[i]};")
+    return sums
+
+
+def _torque_lines(m: _Model, body: _Body, emit: bool = True) -> list[str]:
+    """tau_i in the kernel's order: G, then J qdd row by row, then the velocity sum; then drives.
+
+    With ``emit`` False the entries are already in ``E_`` (:meth:`_Body.names`).
+    """
+    n = m.n
+    lines = body.emit() if emit else []
+    v = body.vars if emit else body.names()
+    sums = _velocity_sums(m, v, lines)
+    acc: list[list[str]] = [[v[i]] if i in v else [] for i in range(n)]
+    for i, j in _pairs(n):
+        slot = _slot_j(n, i, j)
+        if slot not in v:
+            continue
+        acc[i].append(f"{v[slot]} * qdd_{j}")
+        if j != i:
+            acc[j].append(f"{v[slot]} * qdd_{i}")
+    arm, visc, cpos, cneg = (m.drives[k] for k in range(4))
+    for i in range(n):
+        if sums[i] is not None:
+            acc[i].append(f"h{i}")
+        x = " + ".join(acc[i]) if acc[i] else "ZERO_"
+        lines.append(f"T_ tau{i} = {x};")
+    rigid, soft = [], []
+    for i in range(n):
+        if arm[i] != 0.0:
+            rigid.append(f"tau{i} = tau{i} - {_lit(arm[i])} * qdd_{i};")
+        if visc[i] != 0.0 or cpos[i] != 0.0 or cneg[i] != 0.0:
+            coulomb = f"COUL_(qd_{i}, {_lit(cpos[i])}, {_lit(cneg[i])})"
+            soft.append(f"tau{i} = tau{i} + ({_lit(visc[i])} * qd_{i} + {coulomb});")
+    lines.append("if (rigid) {")
+    lines += ["    " + s for s in rigid]
+    lines.append("} else {")
+    lines += ["    " + s for s in soft]
+    lines.append("}")
+    return lines
+
+
+_TYPES_SCALAR = """\
+#define T_ double
+#define ZERO_ 0.0
+#define K_(x) (x)
+#define CLAMP_(x, lo, hi) ((x) < (lo) ? (lo) : ((x) > (hi) ? (hi) : (x)))
+#define COUL_(v, cp, cn) ((v) > 0 ? (cp) : ((v) < 0 ? (cn) : 0.0))
+"""
+
+_TYPES_VECTOR = """\
+#define T_ V8_
+#define ZERO_ ZV_
+#define K_(x) BC_(x)
+#define CLAMP_(x, lo, hi) vclamp_((x), (lo), (hi))
+#define COUL_(v, cp, cn) SEL_((v) > 0, BC_(cp), SEL_((v) < 0, BC_(cn), ZV_))
+"""
+
+_UNDEF = "#undef T_\n#undef ZERO_\n#undef K_\n#undef CLAMP_\n#undef COUL_\n"
+
+# The sine and cosine of x, |x| <= SINCOS_LIMIT, by one arithmetic for a double and for a vector (the same
+# bits): k = x 2/pi rounded to an integer (by the 1.5 * 2^52 shift), r = x - k pi/2 in three parts (Cephes'
+# DP1..DP3 doubled, so k * P1 and k * P2 are exact), Cephes' minimax polynomials on [-pi/4, pi/4], and the
+# quadrant from k's last two bits.
+_SINCOS = """\
+static inline void NAME_(T_ x, T_ *s, T_ *c) {
+    const double mg = 6755399441055744.0;
+    T_ k = (x * 0.63661977236758134308 + mg) - mg;
+    T_ r = ((x - k * 1.57079625129699707031) - k * 7.54978941586159635335e-8) -
+        k * 5.39030285815811905290e-15;
+    T_ h = k * 0.5;
+    M_ odd = h != ((h + mg) - mg);
+    T_ k2 = (k - ONE01_(odd)) * 0.5;
+    T_ h2 = k2 * 0.5;
+    M_ odd2 = h2 != ((h2 + mg) - mg);
+    T_ z = r * r;
+    T_ sr = r + r * z * (((((1.58962301576546568060e-10 * z + -2.50507477628578072866e-8) * z +
+        2.75573136213857245213e-6) * z + -1.98412698295895385996e-4) * z + 8.33333333332211858878e-3) * z +
+        -1.66666666666666307295e-1);
+    T_ cr = (1.0 - 0.5 * z) + z * z * (((((-1.13585365213876817300e-11 * z + 2.08757008419747316778e-9) * z +
+        -2.75573141792967388112e-7) * z + 2.48015872888517045348e-5) * z + -1.38888888888730564116e-3) * z +
+        4.16666666666665929218e-2);
+    T_ sv = SEL_(odd, cr, sr), cv = SEL_(odd, sr, cr);
+    *s = SEL_(odd2, -sv, sv);
+    *c = SEL_(odd ^ odd2, -cv, cv);
+}
+"""
+
+_VECTOR_PRELUDE = (
+    """\
+#if defined(__GNUC__) && defined(__x86_64__) && defined(__linux__)
+#define CSM_GEN_VECTOR 1
+typedef double V8_ __attribute__((vector_size(64)));
+typedef long long V8L_ __attribute__((vector_size(64)));
+static const V8_ ZV_ = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0};
+#define BC_(x) ((x) - ZV_)
+#define SEL_(m, a, b) ((V8_)((((V8L_)(a)) & (m)) | (((V8L_)(b)) & ~(m))))
+#define ONE01_(m) (-__builtin_convertvector((m), V8_))
+#define T_ V8_
+#define M_ V8L_
+#define NAME_ sincos8_
+static inline __attribute__((always_inline)) V8_ vclamp_(V8_ x, double lo, double hi) {
+    V8_ l = BC_(lo), h = BC_(hi);
+    x = SEL_(x < l, l, x);
+    return SEL_(x > h, h, x);
+}
+"""
+    + _SINCOS.replace("static inline void", "static inline __attribute__((always_inline)) void")
+    + """\
+#undef T_
+#undef M_
+#undef NAME_
+#undef ONE01_
+#endif
+"""
+)
+
+# The scratch arrays' pointers, hidden from the optimizer: it then cannot forward every stored value into a
+# register over the whole function, whose register allocation would grow with the square of its size
+# (58 s instead of seconds for the PUMA).
+_LAUNDER = """\
+#if defined(__GNUC__)
+#define LAUNDER_(p) __asm__("" : "+r"(p))
+#define NOINLINE_ __attribute__((noinline))
+#else
+#define LAUNDER_(p) (void)(p)
+#define NOINLINE_
+#endif
+"""
+
+_SCALAR_SINCOS = (
+    "#define T_ double\n#define M_ int\n#define NAME_ sincos1_\n#define SEL_(m, a, b) ((m) ? (a) : (b))\n"
+    "#define ONE01_(m) ((double)(m))\n"
+    + _SINCOS
+    + "#undef T_\n#undef M_\n#undef NAME_\n#undef SEL_\n#undef ONE01_\n"
+)
+
+
+def _ident(s: str) -> str:
+    s = re.sub(r"[^0-9A-Za-z_]", "_", s)
+    return s if s and not s[0].isdigit() else "t_" + s
+
+
+def header(plan, prefix: str) -> str:
+    """The standalone header of :func:`generate`'s C for ``prefix``."""
+    n = int(plan.n)
+    guard = prefix.upper() + "_H"
+    return f"""\
+/* {plan.robot}: csm table kernel, generated by `python -m tablegen codegen` (client/codegen.py).
+ * {n} joints: {", ".join(plan.names)}.
+ * States are rows of {n} doubles [rad or m, /s, /s^2]; torques [N m or N].
+ * Returns 0; 1 a position outside an axis whose policy is "error" (bad[0] the state, bad[1] the axis); 4 a
+ * position outside a joint's domain (bad[1] the joint); 5 a result that is not finite (bad[0] the state;
+ * accel: bad[1] the stage, 0 G + h + friction, 1 tau - G - h - friction, 2 qdd); 6 a mass matrix that is
+ * not positive definite. Thread-safe, no allocation, no global state. */
+#ifndef {guard}
+#define {guard}
+
+#include <stdint.h>
+
+#define {prefix.upper()}_DOF {n}
+#define {prefix.upper()}_WIDTH {n + n * (n + 1) // 2 * (n + 1)}
+
+/* tau (b, n); state s reads q, qd, qdd at s * stride (n for separate arrays).
+ * rigid: no rotor inertia or friction. */
+int {prefix}_torque(int64_t b, int64_t stride, const double *q, const double *qd, const double *qdd,
+    int rigid, double *tau, int64_t *bad);
+/* packed [G, triu(J), triu(C_1), ..., triu(C_n)], (b, WIDTH) */
+int {prefix}_packed(int64_t b, const double *q, double *out, int64_t *bad);
+/* J (b, n, n) [kg m^2], rotor inertia included */
+int {prefix}_inertia(int64_t b, const double *q, double *out, int64_t *bad);
+/* G (b, n) */
+int {prefix}_gravity(int64_t b, const double *q, double *out, int64_t *bad);
+/* h = [qd^T C_i qd]_i (b, n) */
+int {prefix}_coriolis(int64_t b, const double *q, const double *qd, double *out, int64_t *bad);
+/* viscous and Coulomb friction (b, n) */
+void {prefix}_friction(int64_t b, const double *qd, double *out);
+/* qdd (b, n) = J^-1 (tau - G - h [- friction]), J without rotor inertia when rigid */
+int {prefix}_accel(int64_t b, const double *q, const double *qd, const double *tau, int rigid, double *qdd,
+    int64_t *bad);
+/* the sha256 of the plan this was generated from (hex) */
+const char *{prefix}_digest(void);
+
+#endif
+"""
+
+
+def generate(plan, prefix: str = "csm_gen", *, vector: bool = False, include: str | None = None) -> str:
+    """C source for a table's plan.
+
+    Args:
+        plan: a validated :class:`client._compiled.Plan` of the robot's own terms, in coefficient form.
+        prefix: the functions' prefix (a C identifier).
+        vector: add the vector batch torque and the vector sines and cosines (GCC on x86-64 Linux).
+        include: a header to include instead of declaring the functions static-free in place.
+
+    Raises:
+        Unsupported: the plan has multilinear groups, or terms other than the robot's own.
+    """
+    if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", prefix):
+        raise ValueError(f"prefix {prefix!r} is not a C identifier")
+    m = _Model(plan)
+    m.trig_by_index = {v[0]: v for v in m.trig.values()}
+    m.poly_by_index = {v[0]: v for v in m.poly.values()}
+    n, tri, width = m.n, m.tri, m.width
+    digest = plan_digest(plan)
+    out = [
+        f"/* {plan.robot}: csm table kernel generated from plan sha256 {digest} (client/codegen.py). */",
+        "#include <math.h>",
+        "#include <stdint.h>",
+        "#include <string.h>",
+    ]
+    if include:
+        out.append(f'#include "{include}"')
+    out.append("")
+    out.append(f"#define NJ_ {n}")
+    dlo = ", ".join(_lit(x) for x in m.domain[:, 0])
+    dhi = ", ".join(_lit(x) for x in m.domain[:, 1])
+    out.append(f"static const double DLO_[NJ_] = {{{dlo}}};")
+    out.append(f"static const double DHI_[NJ_] = {{{dhi}}};")
+    arm = ", ".join(_lit(x) for x in m.drives[0])
+    out.append(f"static const double ARM_[NJ_] = {{{arm}}};")
+    out.append(_LAUNDER)
+    out.append(_SCALAR_SINCOS)
+    if vector:
+        out.append(_VECTOR_PRELUDE)
+    trig = [m.trig_by_index[t] for t in range(len(m.trig))]
+    nt = len(trig)
+    trig_joints = sorted({t[1] for t in trig})
+
+    # checks: the domain of every joint, then the range of every "error" axis, as the interpreter orders them
+    out.append("static int check_(const double *q, int64_t *axis) {")
+    out.append("    for (int j = 0; j < NJ_; j++)")
+    out.append("        if (!(q[j] >= DLO_[j] && q[j] <= DHI_[j])) { *axis = j; return 4; }")
+    for a, joint, lo, hi in m.checks():
+        out.append(
+            f"    if (q[{joint}] < {_lit(lo)} || q[{joint}] > {_lit(hi)}) {{ *axis = {a}; return 1; }}"
+        )
+    out.append("    return 0;")
+    out.append("}")
+    out.append(
+        "/* whether a position is beyond the polynomial sine's reach: then libm's, for the whole state */"
+    )
+    out.append("static int big_(const double *q) {")
+    cond = " || ".join(f"!(fabs(q[{j}]) <= {_lit(SINCOS_LIMIT)})" for j in trig_joints) or "0"
+    out.append(f"    (void)q;\n    return {cond};")
+    out.append("}")
+    # one state's sines and cosines
+    out.append("static void trig1_(const double *q, double *S, double *C) {")
+    if nt == 0:
+        out.append("    (void)q; (void)S; (void)C;")
+    else:
+        out.append("    if (big_(q)) { /* as the interpreter: the reduced angle, libm */")
+        for k, (_, joint, lower, upper, clamp) in enumerate(trig):
+            if clamp:
+                out.append(
+                    f"        {{ double x = q[{joint}]; if (x < {_lit(lower)}) x = {_lit(lower)}; "
+                    f"if (x > {_lit(upper)}) x = {_lit(upper)}; S[{k}] = sin(x); C[{k}] = cos(x); }}"
+                )
+            elif _is_periodic(m, k):
+                lo = _lit(lower)
+                out.append(
+                    f"        {{ double u = fmod(q[{joint}] - {lo}, 6.283185307179586476925286766559); "
+                    f"if (u < 0) u += 6.283185307179586476925286766559; double x = {lo} + u; "
+                    f"S[{k}] = sin(x); C[{k}] = cos(x); }}"
+                )
+            else:
+                out.append(f"        S[{k}] = sin(q[{joint}]); C[{k}] = cos(q[{joint}]);")
+        out.append("        return;")
+        out.append("    }")
+        xs = []
+        for _, joint, lower, upper, clamp in trig:
+            if clamp:
+                lo, hi = _lit(lower), _lit(upper)
+                xs.append(f"q[{joint}] < {lo} ? {lo} : (q[{joint}] > {hi} ? {hi} : q[{joint}])")
+            else:
+                xs.append(f"q[{joint}]")
+        if vector:
+            out.append("#ifdef CSM_GEN_VECTOR")
+            for c0 in range(0, nt, BLOCK):
+                chunk = xs[c0 : c0 + BLOCK]
+                out.append("    {")
+                lanes = ", ".join(f"({x})" for x in chunk) + ", 0.0" * (BLOCK - len(chunk))
+                out.append(f"        V8_ x = {{{lanes}}}, s, c;")
+                out.append("        sincos8_(x, &s, &c);")
+                for i in range(len(chunk)):
+                    out.append(f"        S[{c0 + i}] = s[{i}]; C[{c0 + i}] = c[{i}];")
+                out.append("    }")
+            out.append("#else")
+        for k, x in enumerate(xs):
+            out.append(f"    sincos1_({x}, &S[{k}], &C[{k}]);")
+        if vector:
+            out.append("#endif")
+    out.append("}")
+
+    def scalar_prologue(joints, vel: bool, acc: bool, trig_used) -> list[str]:
+        lines = [f"const double q_{j} = q[{j}];" for j in joints]
+        if vel:
+            lines += [f"const double qd_{j} = qd[{j}];" for j in range(n)]
+        if acc:
+            lines += [f"const double qdd_{j} = qdd[{j}];" for j in range(n)]
+        if trig_used:
+            lines.append(f"double S[{max(nt, 1)}], C[{max(nt, 1)}];")
+            lines.append("trig1_(q, S, C);")
+            lines += [f"const double s_{t} = S[{t}], c_{t} = C[{t}];" for t in trig_used]
+        return lines
+
+    def fn(signature: str, lines: list[str], attrs: str = "static") -> None:
+        lines = _used(lines)
+        out.append(f"{attrs} {signature} {{")
+        out.extend("    " + x for x in lines)
+        out.append("}")
+
+    all_slots = set(range(width))
+    # ---- every entry of one state, once in the code: for torque, packed and accel
+    out.append(_TYPES_SCALAR)
+    body = _Body(m, all_slots)
+    fn(
+        "NOINLINE_ void entries1_(const double *q, double *E)",
+        scalar_prologue(body.joints, False, False, body.trig) + body.emit("E"),
+    )
+    tl = _torque_lines(m, body, emit=False)
+    fn(
+        "void torque1_(const double *q, const double *qd, const double *qdd, int rigid, double *tau)",
+        [f"double E_[{width}];", "entries1_(q, E_);"]
+        + [f"const double qd_{j} = qd[{j}], qdd_{j} = qdd[{j}];" for j in range(n)]
+        + tl
+        + [f"tau[{i}] = tau{i};" for i in range(n)],
+    )
+    # ---- packed, inertia, gravity, coriolis: one state
+    fn(
+        "void packed1_(const double *q, double *out)",
+        [f"memset(out, 0, sizeof(double) * {width});", "entries1_(q, out);"],
+    )
+    body = _Body(m, range(n, n + tri))
+    lines = scalar_prologue(body.joints, False, False, body.trig) + body.emit()
+    for i in range(n):
+        for j in range(i, n):
+            v = body.vars.get(_slot_j(n, i, j), "0.0")
+            lines.append(f"out[{i * n + j}] = {v};" + (f" out[{j * n + i}] = {v};" if i != j else ""))
+    fn("void inertia1_(const double *q, double *out)", lines)
+    body = _Body(m, range(n))
+    lines = scalar_prologue(body.joints, False, False, body.trig) + body.emit()
+    lines += [f"out[{i}] = {body.vars.get(i, '0.0')};" for i in range(n)]
+    fn("void gravity1_(const double *q, double *out)", lines)
+    body = _Body(m, range(n + tri, width))
+    lines = scalar_prologue(body.joints, True, False, body.trig) + body.emit()
+    sums = _velocity_sums(m, body.vars, lines)
+    lines += [f"out[{i}] = {f'h{i}' if sums[i] is not None else '0.0'};" for i in range(n)]
+    fn("void coriolis1_(const double *q, const double *qd, double *out)", lines)
+    out.append(_UNDEF)
+
+    # ---- accel, one state: the packed terms, then the kernel's known torques, Cholesky and its solve
+    acc = [f"double pk[{width}];", "packed1_(q, pk);"]
+    visc, cpos, cneg = m.drives[1], m.drives[2], m.drives[3]
+    for k, (a, b) in enumerate(_pairs(n)):
+        acc.append(f"const double w{k} = qd[{a}] * qd[{b}]" + (";" if a == b else " * 2.0;"))
+    for i in range(n):
+        cs = [f"pk[{_slot_c(n, i, k)}] * w{k}" for k in range(tri) if _slot_c(n, i, k) in m.slots]
+        acc.append(f"double known{i} = pk[{i}] + ({' + '.join(cs) if cs else '0.0'});")
+        acc.append(
+            f"if (!rigid) known{i} += {_lit(visc[i])} * qd[{i}] + "
+            f"(qd[{i}] > 0 ? {_lit(cpos[i])} : (qd[{i}] < 0 ? {_lit(cneg[i])} : 0.0));"
+        )
+        acc.append(f"x[{i}] = tau[{i}] - known{i};")
+        acc.append(f"if (!isfinite(known{i}) || !isfinite(x[{i}])) return isfinite(known{i}) ? 51 : 50;")
+    # the lower triangle A[i][j] = J_ji (j <= i), minus the rotor inertia on the diagonal when rigid
+    for i in range(n):
+        for j in range(i + 1):
+            a = f"pk[{_slot_j(n, j, i)}]"
+            if i == j:
+                a = f"(rigid ? {a} - ARM_[{i}] : {a})"
+            subs = "".join(f" - l{i}_{k} * l{j}_{k}" for k in range(j))
+            acc.append(f"double a{i}_{j} = {a}{subs};")
+            if i == j:
+                acc.append(f"if (!(a{i}_{i} > 0.0) || !isfinite(a{i}_{i})) return 6;")
+                acc.append(f"const double l{i}_{i} = sqrt(a{i}_{i});")
+            else:
+                acc.append(f"const double l{i}_{j} = a{i}_{j} / l{j}_{j};")
+    for i in range(n):
+        subs = "".join(f" - l{i}_{k} * x[{k}]" for k in range(i))
+        acc.append(f"x[{i}] = (x[{i}]{subs}) / l{i}_{i};")
+    for i in reversed(range(n)):
+        subs = "".join(f" - l{k}_{i} * x[{k}]" for k in range(i + 1, n))
+        acc.append(f"x[{i}] = (x[{i}]{subs}) / l{i}_{i};")
+    acc.append("for (int i = 0; i < NJ_; i++) if (!isfinite(x[i])) return 52;")
+    acc.append("return 0;")
+    fn("int accel1_(const double *q, const double *qd, const double *tau, int rigid, double *x)", acc)
+
+    # ---- vector block torque
+    if vector:
+        body = _Body(m, all_slots)
+        out.append("#ifdef CSM_GEN_VECTOR")
+        out.append(_TYPES_VECTOR)
+        need_q = set(body.joints) | {m.trig_by_index[t][1] for t in body.trig}
+        lines = [f"V8_ qd_{j}, qdd_{j};" for j in range(n)] + [f"V8_ q_{j};" for j in sorted(need_q)]
+        lines.append(
+            "for (int l = 0; l < 8; l++) { /* lanes past m repeat the first state: finite, never stored */"
+        )
+        lines.append("    const int64_t r = (l < m ? l : 0) * stride;")
+        for j in range(n):
+            load = f"q_{j}[l] = q[r + {j}]; " if j in need_q else ""
+            lines.append(f"    {load}qd_{j}[l] = qd[r + {j}]; qdd_{j}[l] = qdd[r + {j}];")
+        lines.append("}")
+        for t in body.trig:
+            _, joint, lower, upper, clamp = m.trig_by_index[t]
+            x = f"vclamp_(q_{joint}, {_lit(lower)}, {_lit(upper)})" if clamp else f"q_{joint}"
+            lines.append(f"V8_ s_{t}, c_{t};")
+            lines.append(f"sincos8_({x}, &s_{t}, &c_{t});")
+        lines += _torque_lines(m, body)
+        lines.append("for (int l = 0; l < m; l++) {")
+        lines += [f"    tau[l * NJ_ + {i}] = tau{i}[l];" for i in range(n)]
+        lines.append("}")
+        sig = (
+            "(int64_t m, int64_t stride, const double *q, const double *qd, const double *qdd, int rigid, "
+            "double *tau)"
+        )
+        fn("void torque8_" + sig, lines, "static inline __attribute__((always_inline))")
+        out.append(_UNDEF)
+        # the block function for AVX-512 and for AVX2, one chosen when the library loads; neither: one state
+        # at a time
+        for isa in ("avx512f", "avx2"):
+            out.append(
+                f'__attribute__((target("{isa}"))) static void torque8_{isa}_{sig} '
+                "{ torque8_(m, stride, q, qd, qdd, rigid, tau); }"
+            )
+        out.append(f"typedef void (*torque8_fn_){sig};")
+        out.append("static torque8_fn_ torque8_best_;")
+        out.append("__attribute__((constructor)) static void torque8_pick_(void) {")
+        out.append("    __builtin_cpu_init();")
+        out.append('    if (__builtin_cpu_supports("avx512f")) torque8_best_ = torque8_avx512f_;')
+        out.append('    else if (__builtin_cpu_supports("avx2")) torque8_best_ = torque8_avx2_;')
+        out.append("}")
+        out.append("#endif")
+
+    # ---- entry points
+    entry = _ENTRY.replace("PFX", prefix).replace("WIDTH_", str(width)).replace("DIGEST_", digest)
+    for name, row in (("VISC_", m.drives[1]), ("CPOS_", m.drives[2]), ("CNEG_", m.drives[3])):
+        entry = entry.replace(name, "{" + ", ".join(_lit(x) for x in row) + "}")
+    out.append(entry)
+    return "\n".join(out) + "\n"
+
+
+_DECL = re.compile(r"^const double ((?:[a-z]+_\d+ = [^,;]+(?:, )?)+);$")
+
+
+def _used(lines: list[str]) -> list[str]:
+    """The lines without the `const double x_j = ...;` declarations of names no other line reads."""
+    text = "\n".join(x for x in lines if not _DECL.match(x))
+    words = set(re.findall(r"[A-Za-z_][A-Za-z0-9_]*", text))
+    out = []
+    for x in lines:
+        d = _DECL.match(x)
+        if not d:
+            out.append(x)
+            continue
+        keep = [p for p in d.group(1).split(", ") if p.split(" = ")[0] in words]
+        if keep:
+            out.append("const double " + ", ".join(keep) + ";")
+    return out
+
+
+def _is_periodic(m: _Model, k: int) -> bool:
+    return any(key[0] == "P" and v[0] == k for key, v in m.trig.items())
+
+
+_ENTRY = r"""
+/* Check a block of states (the interpreter's order: a block's positions before any of its results). */
+static int check_block_(int64_t s0, int64_t m, int64_t stride, const double *q, int64_t *bad) {
+    for (int64_t r = 0; r < m; r++) {
+        int rc = check_(q + (s0 + r) * stride, &bad[1]);
+        if (rc) { bad[0] = s0 + r; return rc; }
+    }
+    return 0;
+}
+
+static int finite_(const double *x, int64_t count) {
+    for (int64_t i = 0; i < count; i++) if (!isfinite(x[i])) return 0;
+    return 1;
+}
+
+int PFX_torque(int64_t b, int64_t stride, const double *q, const double *qd, const double *qdd, int rigid,
+               double *tau, int64_t *bad) {
+    for (int64_t s0 = 0; s0 < b; s0 += 8) {
+        int64_t m = b - s0 < 8 ? b - s0 : 8;
+        int rc = check_block_(s0, m, stride, q, bad);
+        if (rc) return rc;
+#ifdef CSM_GEN_VECTOR
+        int big = 0;
+        for (int64_t r = 0; r < m; r++) big |= big_(q + (s0 + r) * stride);
+        if (m > 1 && !big && torque8_best_) {
+            torque8_best_(m, stride, q + s0 * stride, qd + s0 * stride, qdd + s0 * stride, rigid,
+                          tau + s0 * NJ_);
+        } else
+#endif
+        for (int64_t r = 0; r < m; r++) {
+            int64_t o = (s0 + r) * stride;
+            torque1_(q + o, qd + o, qdd + o, rigid, tau + (s0 + r) * NJ_);
+        }
+        for (int64_t r = 0; r < m; r++)
+            if (!finite_(tau + (s0 + r) * NJ_, NJ_)) { bad[0] = s0 + r; bad[1] = 0; return 5; }
+    }
+    return 0;
+}
+
+int PFX_packed(int64_t b, const double *q, double *out, int64_t *bad) {
+    for (int64_t s0 = 0; s0 < b; s0 += 8) {
+        int64_t m = b - s0 < 8 ? b - s0 : 8;
+        int rc = check_block_(s0, m, NJ_, q, bad);
+        if (rc) return rc;
+        for (int64_t r = 0; r < m; r++) packed1_(q + (s0 + r) * NJ_, out + (s0 + r) * WIDTH_);
+        for (int64_t r = 0; r < m; r++)
+            if (!finite_(out + (s0 + r) * WIDTH_, WIDTH_)) { bad[0] = s0 + r; bad[1] = 0; return 5; }
+    }
+    return 0;
+}
+
+#define ONE_TERM_(NAME, CALL, SIZE)                                                                   \
+    int PFX_##NAME(int64_t b, const double *q, double *out, int64_t *bad) {                          \
+        for (int64_t s0 = 0; s0 < b; s0 += 8) {                                                      \
+            int64_t m = b - s0 < 8 ? b - s0 : 8;                                                     \
+            int rc = check_block_(s0, m, NJ_, q, bad);                                               \
+            if (rc) return rc;                                                                        \
+            for (int64_t r = 0; r < m; r++) CALL(q + (s0 + r) * NJ_, out + (s0 + r) * (SIZE));       \
+            for (int64_t r = 0; r < m; r++)                                                           \
+                if (!finite_(out + (s0 + r) * (SIZE), SIZE)) { bad[0] = s0 + r; bad[1] = 0; return 5; } \
+        }                                                                                             \
+        return 0;                                                                                     \
+    }
+ONE_TERM_(inertia, inertia1_, NJ_ * NJ_)
+ONE_TERM_(gravity, gravity1_, NJ_)
+
+int PFX_coriolis(int64_t b, const double *q, const double *qd, double *out, int64_t *bad) {
+    for (int64_t s0 = 0; s0 < b; s0 += 8) {
+        int64_t m = b - s0 < 8 ? b - s0 : 8;
+        int rc = check_block_(s0, m, NJ_, q, bad);
+        if (rc) return rc;
+        for (int64_t r = 0; r < m; r++)
+            coriolis1_(q + (s0 + r) * NJ_, qd + (s0 + r) * NJ_, out + (s0 + r) * NJ_);
+        for (int64_t r = 0; r < m; r++)
+            if (!finite_(out + (s0 + r) * NJ_, NJ_)) { bad[0] = s0 + r; bad[1] = 0; return 5; }
+    }
+    return 0;
+}
+
+void PFX_friction(int64_t b, const double *qd, double *out) {
+    static const double vis[NJ_] = VISC_, cp[NJ_] = CPOS_, cn[NJ_] = CNEG_;
+    for (int64_t s = 0; s < b; s++)
+        for (int j = 0; j < NJ_; j++) {
+            double v = qd[s * NJ_ + j];
+            out[s * NJ_ + j] = vis[j] * v + (v > 0 ? cp[j] : (v < 0 ? cn[j] : 0.0));
+        }
+}
+
+int PFX_accel(int64_t b, const double *q, const double *qd, const double *tau, int rigid, double *qdd,
+              int64_t *bad) {
+    for (int64_t s0 = 0; s0 < b; s0 += 8) {
+        int64_t m = b - s0 < 8 ? b - s0 : 8;
+        int rc = check_block_(s0, m, NJ_, q, bad);
+        if (rc) return rc;
+        for (int64_t r = 0; r < m; r++) {
+            int64_t o = (s0 + r) * NJ_;
+            rc = accel1_(q + o, qd + o, tau + o, rigid, qdd + o);
+            if (rc) {
+                bad[0] = s0 + r;
+                if (rc >= 50) { bad[1] = rc - 50; return 5; }
+                return rc;
+            }
+        }
+    }
+    return 0;
+}
+
+const char *PFX_digest(void) { return "DIGEST_"; }
+"""

@@ -1,0 +1,238 @@
+"""The generated kernel (client/codegen.py, client/_generated.py): the same answers as the interpreter and the
+numpy reference, the same bits in any batch, the same errors, and a cache that loads only what it made."""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from client import _generated, codegen
+from client.errors import RangeError, ResultError
+from client.table import open_table
+
+DATA = Path(__file__).resolve().parent / "data"
+SMALL = [DATA / "tiny.csm", DATA / "tiny3.csm"]
+
+
+@pytest.fixture(scope="session")
+def shared_cache(tmp_path_factory) -> Path:
+    """One cache for the tests that only read it: each table compiles once per session."""
+    return tmp_path_factory.mktemp("csm-cache") / "kernels"
+
+
+@pytest.fixture
+def generated(monkeypatch, shared_cache):
+    monkeypatch.setenv("CSM_KERNEL", "generated")
+    monkeypatch.setenv("CSM_CACHE_DIR", str(shared_cache))
+    return shared_cache
+
+
+def _states(t, b: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    lo = np.array([d[0] if d else -3.0 for d in t.domain])
+    hi = np.array([d[1] if d else 3.0 for d in t.domain])
+    q = rng.uniform(np.maximum(lo, -3.0), np.minimum(hi, 3.0), (b, t.dof))
+    return q, rng.normal(size=(b, t.dof)) * 2, rng.normal(size=(b, t.dof)) * 2
+
+
+def _three(path: Path, monkeypatch):
+    gen = open_table(path)
+    monkeypatch.setenv("CSM_KERNEL", "interpreted")
+    interp = open_table(path)
+    monkeypatch.setenv("CSM_KERNEL", "generated")
+    ref = open_table(path, compiled=False)
+    assert gen.evaluator == "generated", gen.evaluator_reason
+    assert interp.evaluator == "compiled" and ref.evaluator == "numpy"
+    return gen, interp, ref
+
+
+def _agree(gen, interp, ref, b: int = 29):
+    q, qd, qdd = _states(gen, b)
+    tau = ref.torque(q, qd, qdd)
+    tau_rigid = ref.torque(q, qd, qdd, rigid=True)
+    scale = max(np.abs(tau).max(), np.abs(tau_rigid).max())
+    cases = {
+        "torque": lambda t: t.torque(q, qd, qdd),
+        "rigid torque": lambda t: t.torque(q, qd, qdd, rigid=True),
+        "rows": lambda t: t.torque_rows(np.ascontiguousarray(np.stack([q, qd, qdd], axis=1))),
+        "inertia": lambda t: t.inertia(q),
+        "gravity": lambda t: t.gravity(q),
+        "coriolis": lambda t: t.coriolis(q, qd),
+        "friction": lambda t: t.friction(qd),
+        "G": lambda t: t.terms(q).G,
+        "J": lambda t: t.terms(q).J,
+        "C": lambda t: t.terms(q).C,
+        "accel": lambda t: t.accel(q, qd, tau),
+        "rigid accel": lambda t: t.accel(q, qd, tau_rigid, rigid=True),
+    }
+    for name, f in cases.items():
+        a, b_, c = f(gen), f(interp), f(ref)
+        bound = 1e-12 * (max(np.abs(c).max(), 1e-300) if "accel" in name else scale)
+        assert np.abs(a - b_).max() <= bound, name
+        assert np.abs(a - c).max() <= bound, name
+
+
+@pytest.mark.parametrize("path", SMALL, ids=lambda p: p.name)
+def test_generated_agrees_with_interpreter_and_numpy(path, generated, monkeypatch):
+    _agree(*_three(path, monkeypatch))
+
+
+def test_generated_agrees_puma(puma_table, generated, monkeypatch):
+    """The PUMA 560 (harmonic axes on 5 joints, 808 coefficients), every quantity."""
+    gen, interp, ref = _three(puma_table, monkeypatch)
+    _agree(gen, interp, ref, b=37)
+    # beyond the polynomial sine's reach, libm's, as the interpreter does
+    q, qd, qdd = _states(gen, 3)
+    q[1, 0] = 3e6 if gen.domain[0] is None else q[1, 0]
+    np.testing.assert_allclose(gen.torque(q, qd, qdd), ref.torque(q, qd, qdd), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("path", SMALL[:1], ids=lambda p: p.name)
+def test_generated_bits_do_not_depend_on_batch(path, generated, puma_table, monkeypatch):
+    for p in (path, puma_table):
+        t = open_table(p)
+        assert t.evaluator == "generated"
+        q, qd, qdd = _states(t, 37, seed=3)
+        for rigid in (False, True):
+            alone = np.array([t._plan.torque(q[s], qd[s], qdd[s], rigid) for s in range(37)])
+            for b in (2, 7, 8, 9, 16, 37):
+                batch = np.concatenate(
+                    [
+                        t._plan.torque(q[s : s + b], qd[s : s + b], qdd[s : s + b], rigid)
+                        for s in range(0, 37, b)
+                    ]
+                )
+                assert np.array_equal(batch, alone), (p.name, b, rigid)
+            rows = t.torque_rows(np.ascontiguousarray(np.stack([q, qd, qdd], axis=1)), rigid=rigid)
+            assert np.array_equal(rows, alone)
+
+
+def test_generated_errors_are_the_interpreters(generated, monkeypatch):
+    gen, interp, _ = _three(DATA / "tiny.csm", monkeypatch)
+    q, qd, qdd = _states(gen, 12)
+    bad = q.copy()
+    bad[9, 1] = 50.0  # outside joint 1's domain
+    msgs = []
+    for t in (gen, interp):
+        with pytest.raises(RangeError) as e:
+            t.torque(bad, qd, qdd)
+        msgs.append(str(e.value))
+        for f in (t.inertia, t.gravity):
+            with pytest.raises(RangeError, match="state 9"):
+                f(bad)
+    assert msgs[0] == msgs[1] and "state 9" in msgs[0]
+    huge = qd.copy()
+    huge[4] = 1e200  # qd^T C qd overflows
+    for t in (gen, interp):
+        with pytest.raises(ResultError, match="state 4"):
+            t.torque(q, huge, qdd)
+        with pytest.raises(ResultError, match="state 4"):
+            t.accel(q, huge, qdd)
+
+
+def _copy_cache(shared: Path, tmp_path: Path) -> Path:
+    own = tmp_path / "kernels"
+    own.mkdir(mode=0o700, parents=True)
+    for f in shared.iterdir():
+        shutil.copy2(f, own / f.name)
+    return own
+
+
+def test_cache_reopens_in_milliseconds_and_refuses_what_it_did_not_make(
+    generated, tmp_path, monkeypatch, caplog
+):
+    path = DATA / "tiny.csm"
+    first = open_table(path)  # compiled into the shared cache, if not yet
+    name = first._plan.loaded_kernel.path.stem
+    own = _copy_cache(generated, tmp_path)
+    monkeypatch.setenv("CSM_CACHE_DIR", str(own))
+    t = open_table(path)
+    assert t.evaluator == "generated" and "loaded from the cache" in t.evaluator_reason
+    assert t._plan.loaded_kernel.seconds < 0.5
+    assert "generated" in t.info()["evaluator"]["kind"]
+    lib = own / f"{name}.so"
+    # a library whose bytes are not the recorded ones, opened by a new process (this one keeps the library
+    # it checked)
+    lib.write_bytes(lib.read_bytes() + b"\0")
+    assert open_table(path).evaluator == "generated"
+    monkeypatch.setattr(_generated, "_LOADED", {})
+    with caplog.at_level(logging.WARNING, logger="csm.generated"):
+        t = open_table(path)
+    assert t.evaluator == "compiled" and "is not the recorded" in t.evaluator_reason
+    assert len([r for r in caplog.records if r.name == "csm.generated"]) == 1
+    # a library others may write
+    own = _copy_cache(generated, tmp_path / "b")
+    monkeypatch.setenv("CSM_CACHE_DIR", str(own))
+    lib = own / f"{name}.so"
+    lib.chmod(0o666)
+    t = open_table(path)
+    assert t.evaluator == "compiled" and "mode 0666, expected 0600" in t.evaluator_reason
+    # a record swapped for a symbolic link
+    own = _copy_cache(generated, tmp_path / "c")
+    monkeypatch.setenv("CSM_CACHE_DIR", str(own))
+    rec = own / f"{name}.json"
+    rec.rename(own / "elsewhere")
+    rec.symlink_to(own / "elsewhere")
+    t = open_table(path)
+    assert t.evaluator == "compiled" and "interpreter" in t.evaluator_reason
+    # a directory others can read
+    own = _copy_cache(generated, tmp_path / "d")
+    monkeypatch.setenv("CSM_CACHE_DIR", str(own))
+    own.chmod(0o755)
+    t = open_table(path)
+    assert t.evaluator == "compiled" and "mode 0755, expected 0700" in t.evaluator_reason
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="making a directory another user's takes root")
+def test_cache_of_another_user_is_never_loaded(generated, tmp_path, monkeypatch):
+    own = _copy_cache(generated, tmp_path)
+    os.chown(own, 12345, 12345)
+    monkeypatch.setenv("CSM_CACHE_DIR", str(own))
+    t = open_table(DATA / "tiny.csm")
+    assert t.evaluator == "compiled" and "owned by uid 12345" in t.evaluator_reason
+    os.chown(own, os.geteuid(), os.getegid())
+    for f in own.glob("*.so"):
+        os.chown(f, 12345, 12345)
+    t = open_table(DATA / "tiny.csm")
+    assert t.evaluator == "compiled" and "owned by uid 12345" in t.evaluator_reason
+
+
+def test_no_compiler_or_failed_compile_gives_the_interpreter(generated, tmp_path, monkeypatch, caplog):
+    monkeypatch.setenv("CSM_CACHE_DIR", str(tmp_path / "kernels"))
+    for cc, why in (("csm-no-such-compiler", "no C compiler"), ("false", "exited with 1")):
+        monkeypatch.setenv("CC", cc)
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="csm.generated"):
+            t = open_table(DATA / "tiny.csm")
+        assert t.evaluator == "compiled" and why in t.evaluator_reason, t.evaluator_reason
+        assert len([r for r in caplog.records if r.name == "csm.generated"]) == 1
+        np.testing.assert_array_equal(t.torque(*_states(t, 3)), t.torque(*_states(t, 3)))
+    assert not list((tmp_path / "kernels").glob("*.so"))  # nothing half-made is left to load
+
+
+def test_kernel_choice_and_size_bound(generated, monkeypatch):
+    monkeypatch.setenv("CSM_KERNEL", "interpreted")
+    t = open_table(DATA / "tiny.csm")
+    assert t.evaluator == "compiled" and "CSM_KERNEL=interpreted" in t.evaluator_reason
+    monkeypatch.setenv("CSM_KERNEL", "numpy")
+    assert open_table(DATA / "tiny.csm").evaluator == "numpy"
+    # the bound applies by default (the xArm7's 101,661 coefficients fall back); CSM_KERNEL=generated lifts it
+    monkeypatch.delenv("CSM_KERNEL")
+    monkeypatch.setattr(_generated, "MAX_COEFFICIENTS", 5)
+    t = open_table(DATA / "tiny.csm")
+    assert t.evaluator == "compiled" and "more than the generated kernel's bound of 5" in t.evaluator_reason
+    monkeypatch.setenv("CSM_KERNEL", "generated")
+    assert open_table(DATA / "tiny.csm").evaluator == "generated"
+
+
+def test_generator_refuses_grid_tables(tmp_path):
+    class Multilinear:
+        records, _keep = [], [1]
+
+    with pytest.raises(codegen.Unsupported, match="multilinear"):
+        codegen.generate(Multilinear())
