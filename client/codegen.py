@@ -49,6 +49,7 @@ __all__ = [
     "GENERATOR_VERSION",
     "SINCOS_LIMIT",
     "Unsupported",
+    "c_identifier",
     "estimate",
     "generate",
     "header",
@@ -472,7 +473,8 @@ _SCALAR_SINCOS = (
 )
 
 
-def _ident(s: str) -> str:
+def c_identifier(s: str) -> str:
+    """``s`` as a C identifier: other characters as ``_``, and not starting with a digit."""
     s = re.sub(r"[^0-9A-Za-z_]", "_", s)
     return s if s and not s[0].isdigit() else "t_" + s
 

@@ -200,6 +200,31 @@ def cmd_plan(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_codegen(args: argparse.Namespace) -> int:
+    import os
+
+    from client import codegen
+
+    os.environ["CSM_KERNEL"] = "interpreted"  # the table's plan is all this needs: nothing is compiled here
+    table = open_table(args.table)
+    if table._plan is None:
+        raise TablegenError(f"{args.table}: no plan to generate from ({table.evaluator_reason})")
+    prefix = args.prefix or "csm_" + codegen.c_identifier(table.robot).lower()
+    try:
+        source = codegen.generate(table._plan, prefix, include=f"{prefix}.h")
+    except (codegen.Unsupported, ValueError) as e:
+        raise TablegenError(f"{args.table}: {e}") from None
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{prefix}.h").write_text(codegen.header(table._plan, prefix))
+    (out / f"{prefix}.c").write_text(source)
+    print(
+        f"{out / (prefix + '.c')}: {_fmt_bytes(len(source))} of C99 for {table.robot} "
+        f"({codegen.estimate(table._plan):,} coefficients), {out / (prefix + '.h')}: its functions"
+    )
+    return 0
+
+
 def cmd_info(args: argparse.Namespace) -> int:
     table = open_table(args.table, verify_checksum=not args.no_checksum)
     m = table.meta
@@ -237,7 +262,7 @@ def cmd_info(args: argparse.Namespace) -> int:
             )
     else:
         print("  payload link: none (built without --payload-link)")
-    why = f" ({table.evaluator_reason})" if table.evaluator == "numpy" else ""
+    why = f" ({table.evaluator_reason})" if table.evaluator_reason else ""
     print(f"  evaluator: {table.evaluator}{why}")
     print(f"  gravity: {m['gravity']} m/s^2")
     src = m["source"]
@@ -446,6 +471,13 @@ def parser() -> argparse.ArgumentParser:
         "-o", "--output", help="table file to write (default: rewrite TABLE in place, atomically)"
     )
     pl.set_defaults(func=cmd_plan)
+    cg = sub.add_parser(
+        "codegen", help="write a table's kernel as standalone C99 (a .c and a .h, no dependency but libm)"
+    )
+    cg.add_argument("table", help="an exact table (coefficient form)")
+    cg.add_argument("-o", "--output", required=True, help="directory to write PREFIX.c and PREFIX.h into")
+    cg.add_argument("--prefix", help="the functions' prefix, a C identifier (default: csm_<robot>)")
+    cg.set_defaults(func=cmd_codegen)
     i = sub.add_parser("info", help="print a table's metadata")
     i.add_argument("table")
     i.add_argument("--json", action="store_true")

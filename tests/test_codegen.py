@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import os
 import shutil
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -236,3 +237,74 @@ def test_generator_refuses_grid_tables(tmp_path):
 
     with pytest.raises(codegen.Unsupported, match="multilinear"):
         codegen.generate(Multilinear())
+
+
+def test_tablegen_codegen_standalone_c99(generated, tmp_path, monkeypatch):
+    """`tablegen codegen` writes a .c and .h that compile as strict C99 and answer as the table does, to the
+    bit as the cached kernel (the same arithmetic, scalar here and vector there)."""
+    import ctypes
+
+    from tests.conftest import run_cli
+
+    out = tmp_path / "kernel"
+    res = run_cli("tablegen", "codegen", str(DATA / "tiny.csm"), "-o", str(out), "--prefix", "tiny_arm")
+    assert res.returncode == 0, res.stderr
+    c, h = out / "tiny_arm.c", out / "tiny_arm.h"
+    assert "#include" in h.read_text() and '#include "tiny_arm.h"' in c.read_text()
+    lib = tmp_path / "tiny_arm.so"
+    cc = subprocess.run(
+        [
+            "cc",
+            "-std=c99",
+            "-Wall",
+            "-Wextra",
+            "-Werror",
+            "-pedantic",
+            "-O2",
+            "-fPIC",
+            "-shared",
+            "-o",
+            str(lib),
+            str(c),
+            "-lm",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert cc.returncode == 0, cc.stderr
+    k = ctypes.CDLL(str(lib))
+    t = open_table(DATA / "tiny.csm")
+    assert t.evaluator == "generated"
+    q, qd, qdd = _states(t, 19, seed=5)
+    tau, bad = np.empty_like(q), np.zeros(2, dtype=np.int64)
+    for rigid in (0, 1):
+        rc = k.tiny_arm_torque(
+            ctypes.c_int64(19),
+            ctypes.c_int64(t.dof),
+            *(ctypes.c_void_p(a.ctypes.data) for a in (q, qd, qdd)),
+            ctypes.c_int(rigid),
+            ctypes.c_void_p(tau.ctypes.data),
+            ctypes.c_void_p(bad.ctypes.data),
+        )
+        assert rc == 0
+        assert np.array_equal(tau, t.torque(q, qd, qdd, rigid=bool(rigid)))
+    q[3, 1] = 50.0  # outside joint 1's domain: the interpreter's code and where
+    rc = k.tiny_arm_torque(
+        ctypes.c_int64(19),
+        ctypes.c_int64(t.dof),
+        *(ctypes.c_void_p(a.ctypes.data) for a in (q, qd, qdd)),
+        ctypes.c_int(0),
+        ctypes.c_void_p(tau.ctypes.data),
+        ctypes.c_void_p(bad.ctypes.data),
+    )
+    assert (rc, *bad) == (4, 3, 1)
+    bad_prefix = run_cli("tablegen", "codegen", str(DATA / "tiny.csm"), "-o", str(out), "--prefix", "1x")
+    assert bad_prefix.returncode != 0 and "'1x' is not a C identifier" in bad_prefix.stderr
+
+
+def test_tablegen_info_names_the_evaluator(generated):
+    from tests.conftest import run_cli
+
+    res = run_cli("tablegen", "info", str(DATA / "tiny.csm"), env={**os.environ})
+    assert res.returncode == 0, res.stderr
+    assert "evaluator: generated (generated kernel, 13 coefficients" in res.stdout
