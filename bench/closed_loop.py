@@ -12,7 +12,8 @@ the model that is simulated), or no ID at all (PD only). The table's drives are 
 ``dof_armature``, viscous friction ``dof_damping``, and the Coulomb friction as a passive force with
 csm's law (see :class:`CoulombFriction`).
 
-    python -m bench.closed_loop [--robot ur5|panda] [--seconds 60] [--echo-seconds 60] [--out DIR] [--json F]
+    python -m bench.closed_loop [--robot ur5|panda] [--seconds 60] [--echo-seconds 60] [--gravity GX GY GZ]
+        [--out DIR] [--mcap FILE] [--json FILE]
 
 prints the tracking error of each feed-forward over the same reference, the payload runs, the round trips
 of the csm run paced at 1 kHz in wall time beside a bare Zenoh echo paced the same way, and the replay of
@@ -27,7 +28,7 @@ import tempfile
 import time
 import xml.etree.ElementTree as ET
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 
@@ -288,7 +289,9 @@ class LoopRun:
         t: time of each tick [s], ``(K,)``.
         q_ref, q, tau: reference and measured positions [rad] and applied torque [N m], ``(K, n)``.
         rtt: wall time of each feed-forward call [s], ``(K,)``.
+        busy: wall time of each tick's work, the feed-forward call included [s], ``(K,)``.
         late_ticks: ticks whose work ended after the next tick was due (paced runs).
+        start_ns: wall time of the first tick, ns since the Unix epoch.
     """
 
     name: str
@@ -297,8 +300,9 @@ class LoopRun:
     q: np.ndarray
     tau: np.ndarray
     rtt: np.ndarray
+    busy: np.ndarray
     late_ticks: int = 0
-    extra: dict = field(default_factory=dict)
+    start_ns: int = 0
 
     @property
     def error(self) -> np.ndarray:
@@ -344,7 +348,8 @@ def run_loop(
 
     With a feed-forward, ``tau = feedforward(q, qd, qdd_ref + Kp e + Kd edot)`` (computed torque, gains from
     :func:`gains`); without one, ``tau = Kp e + Kd edot`` with the torque-level ``pd_gains``. ``paced`` runs
-    one tick per timestep of wall time, as a real controller does.
+    one tick per timestep of wall time, as a real controller does (a tick that overran makes the next one
+    start when it ends, counted in ``late_ticks``).
     """
     import mujoco
 
@@ -360,11 +365,11 @@ def run_loop(
         np.empty((steps, n)),
         np.empty((steps, n)),
     )
-    rtt = np.zeros(steps)
+    rtt, busy = np.zeros(steps), np.zeros(steps)
     late = 0
-    start = time.perf_counter()
+    start_ns, next_tick = time.time_ns(), time.perf_counter()
     for k in range(steps):
-        t = k * dt
+        t, t_tick = k * dt, time.perf_counter()
         q, qd = d.qpos.copy(), d.qvel.copy()
         q_ref, qd_ref, qdd_ref = ref(t)
         e, ed = q_ref - q, qd_ref - qd
@@ -377,13 +382,26 @@ def run_loop(
         d.qfrc_applied[:] = tau
         mujoco.mj_step(m, d)
         out_t[k], out_ref[k], out_q[k], out_tau[k] = t, q_ref, q, tau
+        busy[k] = time.perf_counter() - t_tick
         if paced:
-            delay = start + (k + 1) * dt - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            else:
-                late += 1
-    return LoopRun(name, out_t, out_ref, out_q, out_tau, rtt, late)
+            next_tick = _pace(next_tick, dt)
+            late += next_tick is None
+            next_tick = next_tick or time.perf_counter()
+    return LoopRun(name, out_t, out_ref, out_q, out_tau, rtt, busy, late, start_ns)
+
+
+def _pace(last: float, dt: float) -> float | None:
+    """Sleep until ``last + dt`` (perf_counter seconds) and return it; ``None`` if that time has passed.
+
+    A tick that overran is not made up with a burst of queries: the next one is due ``dt`` after it ends,
+    as a controller that skips a tick does.
+    """
+    due = last + dt
+    delay = due - time.perf_counter()
+    if delay <= 0:
+        return None
+    time.sleep(delay)
+    return due
 
 
 def paced_echo(endpoint: str, request: bytes, steps: int, dt: float = DT) -> np.ndarray:
@@ -399,16 +417,14 @@ def paced_echo(endpoint: str, request: bytes, steps: int, dt: float = DT) -> np.
             time.sleep(0.01)
         for _ in querier.get(payload=request, encoding=zenoh.Encoding.ZENOH_SERIALIZED):
             pass  # warm up
-        start = time.perf_counter()
+        next_tick = time.perf_counter()
         for k in range(steps):
             t0 = time.perf_counter()
             for r in querier.get(payload=request, encoding=zenoh.Encoding.ZENOH_SERIALIZED):
                 r.ok.payload.to_bytes()
                 break
             rtt[k] = time.perf_counter() - t0
-            delay = start + (k + 1) * dt - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
+            next_tick = _pace(next_tick, dt) or time.perf_counter()
     return rtt
 
 
@@ -424,6 +440,58 @@ def latency(rtt: np.ndarray, deadline: float = DT) -> dict:
         "missed": int(np.sum(rtt > deadline)),
         "n": len(rtt),
     }
+
+
+STEP_SCHEMA = {
+    "title": "csm.ClosedLoopStep",
+    "description": "One tick of a closed-loop run; arrays have one value per joint.",
+    "type": "object",
+    "properties": {
+        "t": {"type": "number", "description": "simulated time since the start [s]"},
+        "q_ref": {"type": "array", "items": {"type": "number"}, "description": "reference [rad]"},
+        "q": {"type": "array", "items": {"type": "number"}, "description": "MuJoCo's position [rad]"},
+        "e": {"type": "array", "items": {"type": "number"}, "description": "q_ref - q [rad]"},
+        "tau": {"type": "array", "items": {"type": "number"}, "description": "applied torque [N m]"},
+        "rtt_us": {"type": "number", "description": "the feed-forward call's wall time [us]"},
+    },
+}
+
+
+def write_runs(path: Path, robot: str, runs: dict[str, LoopRun]) -> list[str]:
+    """Write runs to MCAP for Foxglove, one JSON message a tick on ``/csm/<robot>/closed_loop/<key>``.
+
+    Tick k of a run is logged at its start time plus ``t[k]``, so a paced run lines up with the server's
+    recording of the same queries. ``data/ur5.closed_loop.foxglove.json`` plots q_ref, q, e and tau.
+
+    Returns:
+        The topics written.
+    """
+    from mcap.writer import CompressionType, Writer
+
+    topics = []
+    with open(path, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="", library="csm")
+        schema = w.register_schema(STEP_SCHEMA["title"], "jsonschema", json.dumps(STEP_SCHEMA).encode())
+        for key, r in runs.items():
+            topic = f"/csm/{robot}/closed_loop/{key}"
+            topics.append(topic)
+            channel = w.register_channel(topic, "json", schema)
+            for k, t in enumerate(r.t):
+                doc = {
+                    "t": float(t),
+                    "q_ref": r.q_ref[k].tolist(),
+                    "q": r.q[k].tolist(),
+                    "e": (r.q_ref[k] - r.q[k]).tolist(),
+                    "tau": r.tau[k].tolist(),
+                    "rtt_us": float(r.rtt[k] * 1e6),
+                }
+                stamp = r.start_ns + round(float(t) * 1e9)
+                w.add_message(
+                    channel, log_time=stamp, publish_time=stamp, data=json.dumps(doc).encode(), sequence=k
+                )
+        w.finish()
+    return topics
 
 
 # -- the example and the figures ---------------------------------------------------------------------------
@@ -468,8 +536,27 @@ def pd_torque_gains(setup: Setup) -> tuple[np.ndarray, np.ndarray]:
     return kp * inertia, kd * inertia
 
 
-def figures(robot: str, seconds: float, echo_seconds: float, work: Path) -> dict:
-    """Every run of the bench; see the module's description."""
+#: The runs of the figures: key (the MCAP topic's last part) -> label.
+RUNS = {
+    "csm": "csm server (computed torque, paced at 1 kHz)",
+    "mj_inverse": "mj_inverse (the ideal)",
+    "pd": "PD only",
+    "payload_csm": "payload welded: csm with its payload option",
+    "payload_csm_without": "payload welded: csm without it",
+    "payload_mj_inverse": "payload welded: mj_inverse (the ideal)",
+}
+
+
+def figures(robot: str, seconds: float, echo_seconds: float, work: Path, gravity=None) -> dict:
+    """Every run of the bench; see the module's description.
+
+    Args:
+        robot: a key of :data:`ROBOTS`.
+        seconds: simulated time of each run [s].
+        echo_seconds: the paced echo's duration [s].
+        work: where the table and the recording (``rec/``) go.
+        gravity: a gravity vector [m/s^2] in the base frame for MuJoCo and csm's queries, or ``None``.
+    """
     from bench.run import Proc, _port, _server
     from client import Client, Payload, replay, use_compact_runtime, wire
 
@@ -477,48 +564,45 @@ def figures(robot: str, seconds: float, echo_seconds: float, work: Path) -> dict
     t0 = time.perf_counter()
     setup = build(robot, work)
     build_s = time.perf_counter() - t0
+    if gravity is not None:
+        for m in (setup.model, setup.payload_model):
+            m.opt.gravity[:] = gravity
     steps = round(seconds / DT)
     rec = work / "rec"
     server, ep = _server(setup.table_path, rec)
     runs: dict[str, LoopRun] = {}
     payload = Payload(PAYLOAD["mass"], com=PAYLOAD["com"], inertia=PAYLOAD["inertia"])
+    n = setup.table.dof
     sent = 0
     try:
         with (
             CoulombFriction(setup.table.drives),
             Client(setup.table.robot, ep, multicast_scouting=False, timeout=2) as c,
         ):
-            c.torque(setup.ref.center, np.zeros(setup.table.dof), np.zeros(setup.table.dof))
+
+            def csm(q, qd, qdd):
+                return c.torque(q, qd, qdd, gravity=gravity)
+
+            def csm_payload(q, qd, qdd):
+                return c.torque(q, qd, qdd, payload=payload, gravity=gravity)
+
+            csm(setup.ref.center, np.zeros(n), np.zeros(n))  # the first query opens the path
             sent += 1
-            runs["csm"] = run_loop(setup.model, setup.ref, steps, c.torque, name="csm", paced=True)
-            runs["mj_inverse"] = run_loop(
-                setup.model, setup.ref, steps, mj_inverse(setup.model), name="mj_inverse"
-            )
-            runs["pd"] = run_loop(
-                setup.model, setup.ref, steps, None, name="pd", pd_gains=pd_torque_gains(setup)
-            )
-            runs["payload: csm with the payload"] = run_loop(
-                setup.payload_model,
-                setup.ref,
-                steps,
-                lambda q, qd, qdd: c.torque(q, qd, qdd, payload=payload),
-                name="payload: csm with the payload",
-            )
-            runs["payload: csm without"] = run_loop(
-                setup.payload_model, setup.ref, steps, c.torque, name="payload: csm without"
-            )
-            runs["payload: mj_inverse"] = run_loop(
-                setup.payload_model,
-                setup.ref,
-                steps,
-                mj_inverse(setup.payload_model),
-                name="payload: mj_inverse",
-            )
+            plain, loaded = setup.model, setup.payload_model
+            for key, model, ff, paced in (
+                ("csm", plain, csm, True),
+                ("mj_inverse", plain, mj_inverse(plain), False),
+                ("pd", plain, None, False),
+                ("payload_csm", loaded, csm_payload, False),
+                ("payload_csm_without", loaded, csm, False),
+                ("payload_mj_inverse", loaded, mj_inverse(loaded), False),
+            ):
+                pd = pd_torque_gains(setup) if ff is None else None
+                runs[key] = run_loop(model, setup.ref, steps, ff, name=RUNS[key], pd_gains=pd, paced=paced)
             sent += 3 * steps
     finally:
         server.stop()
     report = replay([rec], setup.table)
-    n = setup.table.dof
     z = np.zeros((1, n))
     request = wire.encode_torque_request(z, z, z)
     reply_len = len(wire.encode_torque_reply("sha256:" + "0" * 64, np.zeros(n)))
@@ -528,50 +612,54 @@ def figures(robot: str, seconds: float, echo_seconds: float, work: Path) -> dict
         echo_rtt = paced_echo(ep_e, request, round(echo_seconds / DT))
     finally:
         echo.stop()
-    ideal, plain = runs["mj_inverse"], runs["payload: mj_inverse"]
     res = {
         "robot": robot,
         "seconds": seconds,
+        "gravity": None if gravity is None else list(gravity),
         "build_s": build_s,
-        "tracking": {k: r.summary() for k, r in runs.items()},
-        "csm_vs_mj_inverse_rad": float(np.max(np.abs(runs["csm"].error - ideal.error))),
+        "tracking": {k: {"label": r.name, **r.summary()} for k, r in runs.items()},
+        "csm_vs_mj_inverse_rad": float(np.max(np.abs(runs["csm"].error - runs["mj_inverse"].error))),
         "payload_csm_vs_mj_inverse_rad": float(
-            np.max(np.abs(runs["payload: csm with the payload"].error - plain.error))
+            np.max(np.abs(runs["payload_csm"].error - runs["payload_mj_inverse"].error))
         ),
         "latency": {"csm": latency(runs["csm"].rtt), "echo": latency(echo_rtt)},
         "late_ticks": runs["csm"].late_ticks,
+        "tick_work_us": {
+            "p50": float(np.median(runs["csm"].busy - runs["csm"].rtt) * 1e6),
+            "p99": float(np.percentile(runs["csm"].busy - runs["csm"].rtt, 99) * 1e6),
+        },
         "replay": {
             "sent": sent,
             "compared": report.compared,
             "max_deviation": report.max_deviation,
-            "ok": report.ok(0.0),
+            "ok": report.ok(0.0) and report.compared == sent,
         },
     }
-    res["_runs"] = runs
-    return res
+    return res, runs
 
 
 def report_text(res: dict) -> str:
     """The figures as Markdown tables."""
+    g = "" if res["gravity"] is None else f", gravity {res['gravity']} m/s^2"
     lines = [
-        f"{res['robot']}, {res['seconds']:g} s simulated at 1 kHz (table built in {res['build_s']:.1f} s)",
+        f"{res['robot']}, {res['seconds']:g} s simulated at 1 kHz{g} (table built in {res['build_s']:.1f} s)",
         "",
         "| feed-forward | tracking error RMS [rad] | max [rad] |",
         "|---|---|---|",
     ]
-    for k, v in res["tracking"].items():
-        lines.append(f"| {k} | {v['rms_rad']:.3e} | {v['max_rad']:.3e} |")
+    for v in res["tracking"].values():
+        lines.append(f"| {v['label']} | {v['rms_rad']:.3g} | {v['max_rad']:.3g} |")
     lines += [
         "",
         "csm against mj_inverse, largest difference in tracking error: "
-        f"{res['csm_vs_mj_inverse_rad']:.1e} rad"
-        f" (with the payload: {res['payload_csm_vs_mj_inverse_rad']:.1e} rad)",
+        f"{res['csm_vs_mj_inverse_rad']:.1e} rad "
+        f"(with the payload: {res['payload_csm_vs_mj_inverse_rad']:.1e} rad)",
         "",
         "| paced at 1 kHz, wall time | p50 [us] | p99 [us] | p99.9 [us] | max [us] | replies > 1 ms |",
         "|---|---|---|---|---|---|",
     ]
     for k, v in res["latency"].items():
-        label = "csm server, Python controller" if k == "csm" else "bare Zenoh echo, same pacing"
+        label = "csm server, Python controller" if k == "csm" else "bare Zenoh echo, paced the same"
         lines.append(
             f"| {label} | {v['p50_us']:.0f} | {v['p99_us']:.0f} | {v['p99.9_us']:.0f} | {v['max_us']:.0f} | "
             f"{v['missed']} of {v['n']} ({100 * v['missed'] / v['n']:.2f}%) |"
@@ -579,9 +667,11 @@ def report_text(res: dict) -> str:
     r = res["replay"]
     lines += [
         "",
-        f"late ticks of the paced csm run: {res['late_ticks']}",
-        f"replay: {r['compared']} of {r['sent']} queries compared, largest deviation {r['max_deviation']:g}, "
-        f"{'ok' if r['ok'] else 'FAILED'}",
+        f"ticks of the paced csm run that overran their 1 ms: {res['late_ticks']}; the controller's own work "
+        f"per tick (MuJoCo's step, the reference, Python), p50 {res['tick_work_us']['p50']:.0f} us, "
+        f"p99 {res['tick_work_us']['p99']:.0f} us",
+        f"replay: {r['compared']} of {r['sent']} recorded queries compared, largest deviation "
+        f"{r['max_deviation']:g}: {'ok' if r['ok'] else 'FAILED'}",
     ]
     return "\n".join(lines)
 
@@ -591,17 +681,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robot", choices=sorted(ROBOTS), default="ur5")
     p.add_argument("--seconds", type=float, default=60.0, help="simulated time of each run [s] (60)")
     p.add_argument("--echo-seconds", type=float, default=None, help="paced echo run [s] (as --seconds)")
-    p.add_argument("--out", type=Path, help="keep the table and the recording in this directory")
+    p.add_argument(
+        "--gravity", type=float, nargs=3, metavar=("GX", "GY", "GZ"), help="tilted gravity [m/s^2]"
+    )
+    p.add_argument("--out", type=Path, help="keep the table and the recording (rec/) in this directory")
+    p.add_argument("--mcap", type=Path, help="write every run, tick by tick, to this MCAP file (Foxglove)")
     p.add_argument("--json", type=Path, help="write the figures as JSON")
     args = p.parse_args(argv)
     if not args.seconds > 0:
         p.error(f"--seconds {args.seconds}: expected a duration > 0")
     echo_seconds = args.seconds if args.echo_seconds is None else args.echo_seconds
+    if not echo_seconds > 0:
+        p.error(f"--echo-seconds {echo_seconds}: expected a duration > 0")
     with tempfile.TemporaryDirectory() as d:
         work = args.out or Path(d)
         work.mkdir(parents=True, exist_ok=True)
-        res = figures(args.robot, args.seconds, echo_seconds, work)
-    res.pop("_runs")
+        res, runs = figures(args.robot, args.seconds, echo_seconds, work, args.gravity)
+    if args.mcap:
+        write_runs(args.mcap, args.robot, runs)
     print(report_text(res))
     if args.json:
         args.json.write_text(json.dumps(res, indent=2))

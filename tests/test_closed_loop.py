@@ -103,3 +103,29 @@ def test_mujoco_with_the_pandas_fingers_locked_is_the_model_tablegen_locks():
 def test_a_lock_of_a_joint_the_urdf_lacks_is_refused():
     with pytest.raises(LookupError, match=r"'nope', not a joint of ur5_robot\.urdf"):
         mujoco_urdf(shipped_urdf("ur5_robot.urdf"), {"nope": 0.0})
+
+
+def test_the_runs_mcap_has_every_field_the_foxglove_layout_plots(ur5, tmp_path):
+    import json
+
+    from mcap.reader import make_reader
+
+    from bench.closed_loop import DATA, write_runs
+
+    with CoulombFriction(ur5.table.drives):
+        run = run_loop(ur5.model, ur5.ref, 50, ur5.table.torque, name="csm")
+    path = tmp_path / "loop.mcap"
+    assert write_runs(path, "ur5", {"csm": run}) == ["/csm/ur5/closed_loop/csm"]
+    with open(path, "rb") as f:
+        msgs = [(ch.topic, json.loads(m.data)) for _, ch, m in make_reader(f).iter_messages()]
+    assert len(msgs) == 50
+    topic, last = msgs[-1]
+    np.testing.assert_array_equal(last["q"], run.q[-1])
+    np.testing.assert_array_equal(last["e"], run.error[-1])
+    layout = json.loads((DATA / "ur5.closed_loop.foxglove.json").read_text())
+    for panel in layout["configById"].values():
+        for p in panel["paths"]:
+            t, _, rest = p["value"].partition(".")
+            name, _, index = rest.partition("[")
+            value = last[name]
+            assert t == topic and (not index or int(index.rstrip("]")) < len(value)), p["value"]
