@@ -28,6 +28,66 @@ TARGETS = {  # what csm / Pinocchio should be at most, by dof: (one state, batch
     6: (1.0, 0.5),
     7: (25.0, 10.0),
 }
+# what the generated kernel / Pinocchio's rnea should be at most, by robot, in thread CPU time (issue 21)
+GENERATED_TARGETS = {"puma560": (0.5, 0.1), "ur5": (0.8, 0.2)}
+
+
+def _ur5() -> Path | None:
+    try:
+        from importlib import metadata
+
+        dist = metadata.distribution("example-robot-data")
+        for f in dist.files:
+            if str(f).endswith("/ur5_robot.urdf"):
+                return Path(dist.locate_file(f))
+    except Exception:
+        return None
+    return None
+
+
+def generated_kernel(table: Path, cache: Path) -> dict:
+    """The table's generated kernel: compiled on a first open into ``cache`` (emptied first), then reopened.
+
+    Returns the library's path, the first open's and the reopen's seconds, and the interpreter's open for
+    comparison; or ``{"fallback": reason}`` for a table beyond the size bound.
+    """
+    from client import _generated, codegen
+    from client.table import open_table
+
+    os.environ["CSM_CACHE_DIR"] = str(cache)
+    os.environ["CSM_KERNEL"] = "interpreted"
+    t0 = time.perf_counter()
+    interp = open_table(table)
+    interp_s = time.perf_counter() - t0
+    os.environ.pop("CSM_KERNEL")
+    count = codegen.estimate(interp._plan)
+    if count > _generated.MAX_COEFFICIENTS:
+        return {"fallback": open_table(table).evaluator_reason, "coefficients": count}
+    if cache.exists():
+        for f in cache.iterdir():
+            f.unlink()
+    _generated._LOADED.clear()
+    t0 = time.perf_counter()
+    first = open_table(table)
+    first_s = time.perf_counter() - t0
+    if first.evaluator != "generated":
+        return {"fallback": first.evaluator_reason, "coefficients": count}
+    _generated._LOADED.clear()  # as a new process would
+    t0 = time.perf_counter()
+    again = open_table(table)
+    reopen_s = time.perf_counter() - t0
+    record = json.loads((cache / (again._plan.loaded_kernel.path.stem + ".json")).read_text())
+    return {
+        "path": str(again._plan.loaded_kernel.path),
+        "coefficients": count,
+        "source_bytes": record["source_bytes"],
+        "library_bytes": again._plan.loaded_kernel.path.stat().st_size,
+        "first_open_s": first_s,
+        "compile_s": first._plan.loaded_kernel.seconds,
+        "reopen_s": reopen_s,
+        "load_s": again._plan.loaded_kernel.seconds,
+        "interpreter_open_s": interp_s,
+    }
 
 
 def _prefix() -> Path:
@@ -121,10 +181,57 @@ def over_zenoh(work: Path, table: Path, seconds: float) -> dict:
     return res
 
 
+def _print_generated(results: dict, kernels: dict) -> None:
+    """The generated kernel's torque beside libcsm's and rnea's, timed in the same rounds."""
+    print()
+    print(
+        "| rigid torque, thread CPU time (wall) | libcsm | generated | rnea | generated / rnea "
+        "| libcsm / rnea | target |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for name, rows in results.items():
+        g = next((r for r in rows if "generated" in r), None) if isinstance(rows, list) else None
+        if g is None:
+            continue
+        target = GENERATED_TARGETS.get(name)
+        for what, key, k in (("one state", "one", 0), ("batch of 1000, per state", "batch", 1)):
+
+            def ns(c, g=g, key=key):
+                return f"{g[f'{c}_{key}_cpu_ns']:.0f} ns ({g[f'{c}_{key}_wall_ns']:.0f})"
+
+            ratio = g[f"gen_{key}_cpu_ns"] / g[f"pin_{key}_cpu_ns"]
+            wall = g[f"gen_{key}_wall_ns"] / g[f"pin_{key}_wall_ns"]
+            lib = g[f"csm_{key}_cpu_ns"] / g[f"pin_{key}_cpu_ns"]
+            bar = f"<= {target[k]:g}" if target else ""
+            print(
+                f"| {name}, {what} | {ns('csm')} | {ns('gen')} | {ns('pin')} | {ratio:.2f} ({wall:.2f}) | "
+                f"{lib:.2f} | {bar} |"
+            )
+        diff = f"largest difference from rnea {g['max_abs_diff']:.1e}, from libcsm {g['vs_libcsm']:.1e}"
+        print(f"|   | {diff} | | | | | |")
+    print()
+    print(
+        "| generated kernel | coefficients | C source | library | first open (compile) | reopen "
+        "| interpreter open |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for name, k in kernels.items():
+        if "fallback" in k:
+            print(f"| {name} | {k['coefficients']:,} | falls back: {k['fallback']} | | | | |")
+            continue
+        print(
+            f"| {name} | {k['coefficients']:,} | {k['source_bytes'] / 1e3:.0f} KB "
+            f"| {k['library_bytes'] / 1e3:.0f} KB | {k['first_open_s']:.1f} s | {k['reopen_s'] * 1e3:.0f} ms "
+            f"| {k['interpreter_open_s'] * 1e3:.0f} ms |"
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.native", description=__doc__.splitlines()[0])
     p.add_argument("--rounds", type=int, default=7, help="timing rounds; the median is reported")
     p.add_argument("--json", type=Path, help="write the results as JSON")
+    p.add_argument("--robots", nargs="*", help="only these robots (puma560, ur5, xarm7)")
+    p.add_argument("--no-payload", action="store_true", help="skip the payload bench")
     p.add_argument("--work", type=Path, help="keep the build and tables here")
     p.add_argument(
         "--zenoh",
@@ -149,21 +256,26 @@ def main(argv: list[str] | None = None) -> int:
     if res.returncode:
         sys.exit(res.stdout[-3000:] + res.stderr[-3000:])
     robots = {"puma560": PUMA}
+    ur5 = _ur5()
+    if ur5 is not None:
+        robots["ur5"] = ur5
     seven = _seven_dof()
     if seven is not None:
         robots["xarm7"] = seven
     results = {}
+    kernels = {}
     for name, urdf in robots.items():
+        if args.robots and name not in args.robots:
+            continue
         table = work / f"{name}.csm"
         if not table.exists():
             robot = load_urdf(urdf, allow_nonphysical=True, drives=None)  # timed rigid: no friction either
             build_table(robot, table, verify_samples=50, verify_payloads=0)
-        out = subprocess.run(
-            [str(build / "bench_native"), str(table), str(urdf), str(args.rounds)],
-            check=True,
-            capture_output=True,
-            text=True,
-        ).stdout
+        kernels[name] = kernel = generated_kernel(table, work / "kernels" / name)
+        command = [str(build / "bench_native"), str(table), str(urdf), str(args.rounds)]
+        if "path" in kernel:
+            command.append(kernel["path"])
+        out = subprocess.run(command, check=True, capture_output=True, text=True).stdout
         rows = [json.loads(line) for line in out.splitlines()]
         results[name] = rows
     head = "| robot | csm call | vs Pinocchio C++ | one state | ratio | batch of 1000, per state | ratio |"
@@ -186,7 +298,13 @@ def main(argv: list[str] | None = None) -> int:
         coefficients = next(r["coefficients"] for r in rows if "coefficients" in r)
         note = f"{coefficients:,} coefficients; largest difference from Pinocchio {worst:.1e}"
         print(f"|   | {note} | | | | | | |")
+    results["generated"] = kernels
+    _print_generated(results, kernels)
     loaded = work / "puma560_payload.csm"
+    if args.no_payload:
+        if args.json:
+            args.json.write_text(json.dumps(results, indent=1) + "\n")
+        return 0
     if not loaded.exists():
         robot = load_urdf(PUMA, allow_nonphysical=True)
         build_table(robot, loaded, verify_samples=50, payload_link="auto", verify_payloads=10)

@@ -18,7 +18,7 @@ target_include_directories(bench_native SYSTEM PRIVATE ${PIN_PREFIX}/include ${P
   ${PIN_PREFIX}/include/urdfdom_headers)
 target_link_directories(bench_native PRIVATE ${PIN_PREFIX}/lib)
 target_link_libraries(bench_native PRIVATE csm::csm pinocchio_parsers pinocchio_default urdfdom_model
-  boost_filesystem boost_serialization)
+  boost_filesystem boost_serialization ${CMAKE_DL_LIBS})
 set_target_properties(bench_native PROPERTIES BUILD_RPATH "${PIN_PREFIX}/lib")
 # libcsm with a payload and a gravity vector, beside the call without (no Pinocchio).
 add_executable(bench_payload payload.c)

@@ -1,11 +1,18 @@
 // libcsm and Pinocchio's C++ algorithms, side by side in one process, on the same states. csm evaluates the
 // rigid body (no rotor inertia, no friction), as rnea, crba and aba do.
-// Usage: bench_native TABLE URDF ROUNDS. Prints one JSON object per measure: ns per state for one state at a
-// time and for a batch of 1000, csm against its Pinocchio counterpart, and the largest disagreement.
+// Usage: bench_native TABLE URDF ROUNDS [GENERATED.so]. Prints one JSON object per measure: ns per state for
+// one state at a time and for a batch of 1000, csm against its Pinocchio counterpart, and the largest
+// disagreement. With a generated kernel (client/codegen.py, built by python -m bench.native), its torque is
+// timed too, in the same rounds: each round times libcsm, the generated kernel and Pinocchio in turn, in
+// wall-clock time and in the thread's own CPU time (which a loaded machine's other processes do not add to).
+#include <dlfcn.h>
+#include <time.h>
+
 #include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <functional>
 #include <random>
 #include <string>
 #include <vector>
@@ -30,6 +37,39 @@ static double best_ns(int rounds, int calls, F f) {  // the median round, ns per
     std::sort(r.begin(), r.end());
     return r[r.size() / 2];
 }
+
+static double thread_ns() {
+    timespec ts;
+    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
+    return ts.tv_sec * 1e9 + ts.tv_nsec;
+}
+
+struct Timed {
+    double wall, cpu;  // the median round, ns per call
+};
+
+// Each round times every candidate in turn (interleaved), so that a change in the machine's load falls on all.
+static std::vector<Timed> interleaved(int rounds, int calls, const std::vector<std::function<void(int)>> &fs) {
+    std::vector<std::vector<double>> wall(fs.size()), cpu(fs.size());
+    for (int k = 0; k < rounds; k++)
+        for (size_t c = 0; c < fs.size(); c++) {
+            auto t0 = Clock::now();
+            double c0 = thread_ns();
+            for (int i = 0; i < calls; i++) fs[c](i);
+            cpu[c].push_back((thread_ns() - c0) / calls);
+            wall[c].push_back(std::chrono::duration<double, std::nano>(Clock::now() - t0).count() / calls);
+        }
+    std::vector<Timed> out;
+    for (size_t c = 0; c < fs.size(); c++) {
+        std::sort(wall[c].begin(), wall[c].end());
+        std::sort(cpu[c].begin(), cpu[c].end());
+        out.push_back({wall[c][rounds / 2], cpu[c][rounds / 2]});
+    }
+    return out;
+}
+
+typedef int (*gen_torque_fn)(int64_t, int64_t, const double *, const double *, const double *, int, double *,
+                             int64_t *);
 
 int main(int argc, char **argv) {
     if (argc < 4) return 2;
@@ -89,6 +129,57 @@ int main(int argc, char **argv) {
         for (int s = 0; s < B; s++) sink = sink + pinocchio::rnea(model, data, qv(q, s), qv(qd, s), qv(qdd, s))[0];
     }) / B;
     row("torque vs rnea", c1, p1, cb, pb, worst);
+    if (argc > 4) {  // the generated kernel, interleaved with libcsm and rnea, wall and thread CPU time
+        void *h = dlopen(argv[4], RTLD_NOW | RTLD_LOCAL);
+        gen_torque_fn gen = h ? (gen_torque_fn)dlsym(h, "csm_gen_torque") : nullptr;
+        if (!gen) {
+            std::fprintf(stderr, "%s\n", dlerror());
+            return 1;
+        }
+        int64_t bad[2];
+        std::vector<double> gt(B * n);
+        double gworst = 0, lworst = 0;
+        gen(B, n, q.data(), qd.data(), qdd.data(), 1, gt.data(), bad);
+        for (int s = 0; s < B; s++) {
+            const Eigen::VectorXd &r = pinocchio::rnea(model, data, qv(q, s), qv(qd, s), qv(qdd, s));
+            for (int j = 0; j < n; j++) {
+                gworst = std::max(gworst, std::abs(r[j] - gt[s * n + j]));
+                lworst = std::max(lworst, std::abs(tau[s * n + j] - gt[s * n + j]));
+            }
+        }
+        auto one = interleaved(rounds, calls, {
+            [&](int i) {
+                int s = i % B;
+                csm_table_rigid_torque(t, 1, &q[s * n], &qd[s * n], &qdd[s * n], &out[0], err, sizeof err);
+                sink = sink + out[0];
+            },
+            [&](int i) {
+                int s = i % B;
+                gen(1, n, &q[s * n], &qd[s * n], &qdd[s * n], 1, &out[0], bad);
+                sink = sink + out[0];
+            },
+            [&](int i) {
+                int s = i % B;
+                sink = sink + pinocchio::rnea(model, data, qv(q, s), qv(qd, s), qv(qdd, s))[0];
+            },
+        });
+        auto batch = interleaved(rounds, 20, {
+            [&](int) { csm_table_rigid_torque(t, B, q.data(), qd.data(), qdd.data(), tau.data(), err, sizeof err); },
+            [&](int) { gen(B, n, q.data(), qd.data(), qdd.data(), 1, gt.data(), bad); },
+            [&](int) {
+                for (int s = 0; s < B; s++) sink = sink + pinocchio::rnea(model, data, qv(q, s), qv(qd, s), qv(qdd, s))[0];
+            },
+        });
+        std::printf("{\"generated\": \"torque vs rnea\", \"dof\": %d, \"max_abs_diff\": %.3g, "
+                    "\"vs_libcsm\": %.3g", n, gworst, lworst);
+        const char *names[3] = {"csm", "gen", "pin"};
+        for (int c = 0; c < 3; c++)
+            std::printf(", \"%s_one_wall_ns\": %.1f, \"%s_one_cpu_ns\": %.1f, \"%s_batch_wall_ns\": %.1f, "
+                        "\"%s_batch_cpu_ns\": %.1f",
+                        names[c], one[c].wall, names[c], one[c].cpu, names[c], batch[c].wall / B, names[c],
+                        batch[c].cpu / B);
+        std::printf("}\n");
+    }
     // the mass matrix
     double wj = 0;
     csm_table_inertia(t, B, q.data(), jm.data(), err, sizeof err);
