@@ -577,7 +577,8 @@ def figures(robot: str, seconds: float, echo_seconds: float, work: Path, gravity
     try:
         with (
             CoulombFriction(setup.table.drives),
-            Client(setup.table.robot, ep, multicast_scouting=False, timeout=2) as c,
+            # a generous timeout: on a loaded machine a stall of seconds would end the whole run
+            Client(setup.table.robot, ep, multicast_scouting=False, timeout=10) as c,
         ):
 
             def csm(q, qd, qdd):
@@ -586,8 +587,10 @@ def figures(robot: str, seconds: float, echo_seconds: float, work: Path, gravity
             def csm_payload(q, qd, qdd):
                 return c.torque(q, qd, qdd, payload=payload, gravity=gravity)
 
-            csm(setup.ref.center, np.zeros(n), np.zeros(n))  # the first query opens the path
-            sent += 1
+            # the first queries open the paths (a payload's first query prepares it on the server)
+            csm(setup.ref.center, np.zeros(n), np.zeros(n))
+            csm_payload(setup.ref.center, np.zeros(n), np.zeros(n))
+            sent += 2
             plain, loaded = setup.model, setup.payload_model
             for key, model, ff, paced in (
                 ("csm", plain, csm, True),
@@ -688,11 +691,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mcap", type=Path, help="write every run, tick by tick, to this MCAP file (Foxglove)")
     p.add_argument("--json", type=Path, help="write the figures as JSON")
     args = p.parse_args(argv)
-    if not args.seconds > 0:
-        p.error(f"--seconds {args.seconds}: expected a duration > 0")
+
+    def ticks(seconds: float) -> int:
+        return round(seconds / DT) if np.isfinite(seconds) else 0
+
+    if ticks(args.seconds) < 1:
+        p.error(f"--seconds {args.seconds}: expected a finite duration of at least one tick, {DT} s")
     echo_seconds = args.seconds if args.echo_seconds is None else args.echo_seconds
-    if not echo_seconds > 0:
-        p.error(f"--echo-seconds {echo_seconds}: expected a duration > 0")
+    if ticks(echo_seconds) < 1:
+        p.error(f"--echo-seconds {echo_seconds}: expected a finite duration of at least one tick, {DT} s")
     with tempfile.TemporaryDirectory() as d:
         work = args.out or Path(d)
         work.mkdir(parents=True, exist_ok=True)
