@@ -278,21 +278,20 @@ class GeneratedPlan:
         self.base = base
         self.loaded_kernel = loaded
         self._fn = _bind(loaded.lib)
-        self._bad = np.zeros(2, dtype=np.int64)
-        self._bad_p = self._bad.ctypes.data
 
     def __getattr__(self, name):  # the interpreter's plan for everything else (wire paths, payloads)
         return getattr(self.base, name)
 
-    def _raise(self, rc: int, q: np.ndarray, what: str) -> None:
-        self.base._raise((rc, int(self._bad[0]), int(self._bad[1])), q, what)
+    def _raise(self, rc: int, bad, q: np.ndarray, what: str) -> None:
+        self.base._raise((rc, int(bad[0]), int(bad[1])), q, what)
 
     def packed(self, q: np.ndarray) -> np.ndarray:
         q = _f64(q)
         out = np.empty((q.shape[0], self.base.width))
-        rc = self._fn["packed"](q.shape[0], q.ctypes.data, out.ctypes.data, self._bad_p)
+        bad = (_I64 * 2)()
+        rc = self._fn["packed"](q.shape[0], q.ctypes.data, out.ctypes.data, bad)
         if rc:
-            self._raise(rc, q, "a model term")
+            self._raise(rc, bad, q, "a model term")
         return out
 
     def terms(self, q: np.ndarray):
@@ -308,6 +307,7 @@ class GeneratedPlan:
         q, qd, qdd = _f64(q), _f64(qd), _f64(qdd)
         tau = np.empty(q.shape)
         b = 1 if q.ndim == 1 else q.shape[0]
+        bad = (_I64 * 2)()
         rc = self._fn["torque"](
             b,
             self.base.n,
@@ -316,10 +316,10 @@ class GeneratedPlan:
             qdd.ctypes.data,
             int(bool(rigid)),
             tau.ctypes.data,
-            self._bad_p,
+            bad,
         )
         if rc:
-            self._raise(rc, q, "tau")
+            self._raise(rc, bad, q, "tau")
         return tau
 
     def torque_rows(self, states: np.ndarray, rigid: bool) -> np.ndarray:
@@ -327,16 +327,16 @@ class GeneratedPlan:
         b, n = states.shape[0], self.base.n
         tau = np.empty((b, n))
         p = states.ctypes.data
-        rc = self._fn["torque"](
-            b, 3 * n, p, p + 8 * n, p + 16 * n, int(bool(rigid)), tau.ctypes.data, self._bad_p
-        )
+        bad = (_I64 * 2)()
+        rc = self._fn["torque"](b, 3 * n, p, p + 8 * n, p + 16 * n, int(bool(rigid)), tau.ctypes.data, bad)
         if rc:
-            self._raise(rc, states[:, 0], "tau")
+            self._raise(rc, bad, states[:, 0], "tau")
         return tau
 
     def accel(self, q, qd, tau, rigid: bool):
         q, qd, tau = _f64(q), _f64(qd), _f64(tau)
         qdd = np.empty(q.shape)
+        bad = (_I64 * 2)()
         rc = self._fn["accel"](
             q.shape[0],
             q.ctypes.data,
@@ -344,23 +344,24 @@ class GeneratedPlan:
             tau.ctypes.data,
             int(bool(rigid)),
             qdd.ctypes.data,
-            self._bad_p,
+            bad,
         )
         if rc in (1, 4):
-            self._raise(rc, q, "tau")
-        return (qdd, None) if rc == 0 else (None, (rc, int(self._bad[0]), int(self._bad[1])))
+            self._raise(rc, bad, q, "tau")
+        return (qdd, None) if rc == 0 else (None, (rc, int(bad[0]), int(bad[1])))
 
     def quantity(self, name: str, q: np.ndarray, qd: np.ndarray | None = None) -> np.ndarray:
         """J ``(B, n, n)``, G or h ``(B, n)`` at validated positions ``(B, n)`` (and velocities for h)."""
         q = _f64(q)
         b, n = q.shape[0], self.base.n
         out = np.empty((b, n, n) if name == "inertia" else (b, n))
+        bad = (_I64 * 2)()
         if name == "coriolis":
-            rc = self._fn[name](b, q.ctypes.data, _f64(qd).ctypes.data, out.ctypes.data, self._bad_p)
+            rc = self._fn[name](b, q.ctypes.data, _f64(qd).ctypes.data, out.ctypes.data, bad)
         else:
-            rc = self._fn[name](b, q.ctypes.data, out.ctypes.data, self._bad_p)
+            rc = self._fn[name](b, q.ctypes.data, out.ctypes.data, bad)
         if rc:
-            self._raise(rc, q, "a model term")
+            self._raise(rc, bad, q, "a model term")
         return out
 
 
@@ -396,7 +397,7 @@ def attach(table) -> None:
     except codegen.Unsupported as e:
         table.evaluator_reason = f"interpreter: no generated kernel for this table ({e})"
         return
-    except (OSError, subprocess.SubprocessError, ValueError) as e:
+    except Exception as e:  # whatever fails here, the interpreter serves
         table.evaluator_reason = f"interpreter: the generated kernel is unavailable ({e})"
         log.warning("csm: %s: %s", table.path, table.evaluator_reason)
         return

@@ -308,3 +308,32 @@ def test_tablegen_info_names_the_evaluator(generated):
     res = run_cli("tablegen", "info", str(DATA / "tiny.csm"), env={**os.environ})
     assert res.returncode == 0, res.stderr
     assert "evaluator: generated (generated kernel, 13 coefficients" in res.stdout
+
+
+def test_generated_errors_name_their_state_from_many_threads(generated):
+    """A server's query threads share one table: each refusal names its own call's state."""
+    import threading
+
+    t = open_table(DATA / "tiny.csm")
+    assert t.evaluator == "generated"
+    q, qd, qdd = _states(t, 16, seed=9)
+    wrong = []
+
+    def worker(k: int) -> None:
+        bad = q.copy()
+        bad[k, 1] = 50.0
+        for _ in range(200):
+            try:
+                t.torque(bad, qd, qdd)
+            except RangeError as e:
+                if f"(state {k})" not in str(e):
+                    wrong.append(str(e))
+            else:
+                wrong.append("answered")
+
+    threads = [threading.Thread(target=worker, args=(k,)) for k in (2, 5, 11, 15)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert not wrong, wrong[:3]
