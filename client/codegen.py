@@ -584,6 +584,10 @@ def generate(plan, prefix: str = "csm_gen", *, vector: bool = False, include: st
     out.append(f"    (void)q;\n    return {cond};")
     out.append("}")
     # one state's sines and cosines
+    if vector:  # one state's sines across joints in AVX-512 or AVX2 where the CPU has them (the same bits)
+        out.append("#ifdef CSM_GEN_VECTOR")
+        out.append('__attribute__((target_clones("avx512f", "avx2", "default")))')
+        out.append("#endif")
     out.append("static void trig1_(const double *q, double *S, double *C) {")
     if nt == 0:
         out.append("    (void)q; (void)S; (void)C;")
