@@ -337,3 +337,22 @@ def test_generated_errors_name_their_state_from_many_threads(generated):
     for th in threads:
         th.join()
     assert not wrong, wrong[:3]
+
+
+def test_payload_table_and_grid_table(generated, puma_payload_table, puma_robot, tmp_path, monkeypatch):
+    """A payload table's own terms are generated, its payload variants stay with the interpreter (and agree
+    with numpy); a grid table has no straight-line form and says so."""
+    from client.payload import Payload
+    from tablegen import build_table
+
+    gen, interp, ref = _three(puma_payload_table, monkeypatch)
+    _agree(gen, interp, ref, b=11)
+    q, qd, qdd = _states(gen, 11, seed=4)
+    load = Payload(mass=1.5, com=(0.0, 0.0, 0.05))
+    for t in (gen, interp):
+        np.testing.assert_allclose(
+            t.torque(q, qd, qdd, payload=load), ref.torque(q, qd, qdd, payload=load), rtol=0, atol=1e-9
+        )
+    build_table(puma_robot, tmp_path / "g.csm", mode="grid", points=3, tolerance=10.0, workers=1)
+    grid = open_table(tmp_path / "g.csm")
+    assert grid.evaluator == "compiled" and "multilinear" in grid.evaluator_reason
