@@ -85,8 +85,25 @@ def _addr(a: np.ndarray) -> int:
 # What the kernel's fixed-size buffers hold.
 _MAX_AXES = 32
 _MAX_POINTS = 64
+#: The most workspace one kernel call may take [bytes] (``CSM_MAX_WORK_BYTES``): ``csm_plan_parse`` refuses a
+#: plan that needs more, so none is compiled or stored (the packed terms grow as n^3: 127 joints at most).
+MAX_WORK_BYTES = 64 << 20
+_BLOCK = 8  # states evaluated together (CSM_BLOCK)
 # Coefficients this far below a group's largest are round-off of exact zeros, and are dropped.
 _ZERO = 1e-14
+
+
+def workspace_bytes(n: int, n_axes: int, maxp: int, max_corners: int, max_entries: int) -> int:
+    """The kernel's workspace for one call of a plan with payload and unit gravity terms [bytes].
+
+    As ``csm_work_bytes_loaded`` counts it, which is what ``csm_plan_parse`` bounds by :data:`MAX_WORK_BYTES`.
+    """
+    tri = n * (n + 1) // 2
+    width = n + tri + n * tri + 9 * n + 9
+    na, b = max(n_axes, 1), _BLOCK
+    words = 2 * b * max_corners + b * max_entries + 3 * b * na * maxp + b * na  # corners, sums, weights
+    words += b * width + tri + b * n + 2 * n * n  # packed terms, pairs, positions, J and its factor
+    return 8 * words
 
 
 def _basis_inverse(axis) -> np.ndarray:
@@ -200,6 +217,9 @@ class Plan:
         max_corners = 1
         # Multilinear groups on the same axes (G, J and C often are) go one after another and share corners.
         order = sorted(range(len(groups)), key=lambda i: [axes.index(a) for a in groups[i].axes])
+        # each given group's place in evaluation order, and its record's (for with_values)
+        self._slots = {i: k for k, i in enumerate(order)}
+        self._record_at: dict[int, int] = {}
         previous = None
         for g in (groups[i] for i in order):
             rules = {a.rule for a in g.axes}
@@ -233,6 +253,7 @@ class Plan:
                     coef.rowidx,
                 ]
                 single = False
+                self._record_at[len(self._keep)] = len(self.records)
                 self.records.append((g, ids, factors, coef))
             self._keep.append(arrays)
             gstart.append(len(gi))
@@ -250,6 +271,12 @@ class Plan:
         self.width = n + n * (n + 1) // 2 * (n + 1) if width is None else int(width)
         self.nnz = sum(len(k[0]) for k in self._keep if len(k) == 5)  # stored coefficients
         max_entries = max([len(g.entries) for g in groups] or [1])
+        need = workspace_bytes(n, len(axes), maxp, max_corners, max_entries)
+        if need > MAX_WORK_BYTES:
+            raise Unsupported(
+                f"{n} joints need a workspace of {need / 2**20:.1f} MiB per call; the compiled evaluator "
+                f"takes {MAX_WORK_BYTES >> 20} MiB at most (127 joints)"
+            )
         self.domain = np.ascontiguousarray(table._domain_bounds, dtype=np.float64)  # (n, 2), slack included
         header = np.array(
             [
@@ -292,6 +319,41 @@ class Plan:
         header.plan = out
         header.flags.writeable = False
         out.header, out.stage = header, stage
+        return out
+
+    def with_values(self, values: dict[int, np.ndarray]) -> Plan:
+        """This plan with some groups' values replaced, in the same layout; nothing is compiled again.
+
+        Args:
+            values: for the group at index ``i`` of the groups the plan was made of, its new coefficients
+                (float64, as many as its :class:`Coefficients` hold, in their order), or for a multilinear
+                group its new samples (float64, its samples' shape).
+
+        Returns:
+            A plan that shares everything else with this one (a loaded payload's stage too).
+        """
+        out = copy.copy(self)
+        out._keep, out.records = list(self._keep), list(self.records)
+        gptr = self.gptr.copy()
+        for i, v in values.items():
+            k = self._slots[i]
+            old = self._keep[k][0]
+            v = np.ascontiguousarray(v, dtype=np.float64)
+            if v.shape != old.shape or (old.dtype != np.float64 and len(self._keep[k]) == 5):
+                raise ValueError(f"group {i}: values of shape {v.shape}, expected {old.shape}")
+            out._keep[k] = [v, *self._keep[k][1:]]
+            gptr[k, 0] = _addr(v)
+            gptr[k, 5] = 0  # float64 now, whatever the samples were stored as
+            if k in self._record_at:
+                r = self._record_at[k]
+                g, ids, factors, coef = self.records[r]
+                out.records[r] = (g, ids, factors, coef._replace(vals=v))
+        out.gptr = gptr
+        header = np.array(self.header).view(_Header)
+        header[7] = _addr(gptr)
+        header.plan = out
+        header.flags.writeable = False
+        out.header = header
         return out
 
     def _raise(self, err, q: np.ndarray, what: str = "tau") -> None:

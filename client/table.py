@@ -23,6 +23,7 @@ import math
 import os
 import struct
 import tempfile
+import threading
 from collections import OrderedDict, defaultdict
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -343,6 +344,11 @@ class Table:
         self._robot: Table | None = None  # with a payload: the table it is added to
         self._merged: dict = {}  # plans of the own and kinematic terms, made for the first payload
         self._kin_plan = None
+        # G's unit terms in a form for each set of nonzero gravity components (_GravityForm), and, for a
+        # gravity variant, its form and the values that vector gives it
+        self._forms: dict = {}
+        self._gravity: tuple | None = None
+        self._cache_lock = threading.Lock()  # the caches are shared by a server's query threads
         groups = self.groups
         n = self.dof
         self.drives = Drives.from_json(meta["drives"]) if meta.get("drives") else Drives.zeros(n)
@@ -483,10 +489,11 @@ class Table:
     def variant(self, payload: Payload | None = None, gravity: npt.ArrayLike | None = None) -> Table:
         """This table with a payload and a gravity vector, exactly.
 
-        A gravity vector is combined into G's unit terms once per distinct vector; a payload adds its one
-        body's Newton-Euler torques per state, from the kinematic terms of the payload joint's frame. The
-        last few combinations are kept, so a controller that holds one payload and gravity pays for them
-        once.
+        G is linear in the gravity vector, so a new vector only weighs G's unit terms: their coefficients
+        are summed with its three components (:class:`_GravityForm`, a few microseconds), and nothing is
+        compiled, whatever the vector. A payload adds its one body's Newton-Euler torques per state, from
+        the kinematic terms of the payload joint's frame. The last few combinations are kept, so a
+        controller that holds one payload and gravity pays for them once.
 
         Args:
             payload: a rigid body fixed to the payload link (see :attr:`payload_link`), or ``None``.
@@ -531,28 +538,60 @@ class Table:
                     "parameters overflow float64; expected a payload of a physical size"
                 )
         key = (None if pi is None else pi.tobytes(), g_bytes)
-        variant = self._variants.get(key)
+        with self._cache_lock:
+            variant = self._variants.get(key)
+            if variant is not None:
+                self._variants.move_to_end(key)
         if variant is None:
             if pi is None:
-                with np.errstate(over="ignore", invalid="ignore"):
-                    combined = _combine(self.all_groups, g)
-                if not all(np.isfinite(grp.values).all() for grp in combined):
-                    raise InputError(
-                        f"gravity {g.tolist()} m/s^2: G overflows float64 with it; expected a gravity vector "
-                        "of a physical size"
-                    )
-                variant = Table(self.path, self.meta, combined, self._compiled, domain_of=self)
-                variant._base = self
+                variant = self._weighed(g)
             else:
                 robot = self if g is None else self.variant(None, g)
                 variant = self._loaded(robot, pi, self.gravity_vector if g is None else g)
-            self._variants[key] = variant
-            while len(self._variants) > _VARIANTS:
-                self._variants.popitem(last=False)
-        else:
-            self._variants.move_to_end(key)
+            with self._cache_lock:
+                self._variants[key] = variant
+                while len(self._variants) > _VARIANTS:
+                    self._variants.popitem(last=False)
         self._last_variant = (payload, g_bytes, variant)
         return variant
+
+    def _weighed(self, g: np.ndarray) -> Table:
+        """This table under gravity ``g`` [m/s^2]: G from its unit terms weighed by ``g``, J and C its own.
+
+        Compiles nothing: the plans are those of the form for ``g``'s nonzero components, with G's
+        coefficients replaced (:meth:`client._compiled.Plan.with_values`).
+        """
+        rows = tuple(bool(x != 0.0) for x in g)
+        form = self._forms.get(rows)
+        if form is None:  # at most 8 per table, one per set of nonzero components
+            form = _GravityForm(self, rows)
+            with self._cache_lock:
+                form = self._forms.setdefault(rows, form)
+        weights = g[list(form.active)]
+        with np.errstate(over="ignore", invalid="ignore"):
+            g_groups, values = form.weighed(weights)
+        if not all(np.isfinite(grp.values).all() for grp in g_groups) or not all(
+            np.isfinite(v).all() for v in values
+        ):
+            raise InputError(
+                f"gravity {g.tolist()} m/s^2: G overflows float64 with it; expected a gravity vector "
+                "of a physical size"
+            )
+        groups = form.own + g_groups
+        if form.plan is None:  # the numpy reference evaluates this table
+            out = Table(self.path, self.meta, groups, False, domain_of=self)
+            out.evaluator_reason = self.evaluator_reason
+            out._base = self
+            return out
+        out = copy.copy(self)
+        out._variants, out._last_variant = OrderedDict(), (None, None, out)
+        # J and C alone do not depend on gravity: those of this table serve
+        out._quantity_tables = {k: v for k, v in self._quantity_tables.items() if k != "G"}
+        out._merged, out._forms, out._base = {}, {}, self
+        out.groups, out.all_groups = groups, groups + self.kinematics
+        out._gravity = (form, values)
+        out._plan = form.plan.with_values(form.slots(values))
+        return out
 
     def _loaded(self, robot: Table, pi: np.ndarray, g: np.ndarray) -> Table:
         """``robot`` (this table, or its gravity variant) with a payload of parameters ``pi`` added."""
@@ -576,19 +615,17 @@ class Table:
         rows = tuple(bool(x != 0.0) for x in g)
         merged = self._merged.get(rows)
         if merged is None:
-            n, own = self.dof, self._plan.width
-            dropped = {6 * n + 3 * i + j for i in range(3) if not rows[i] for j in range(3)}
-            kept = []
-            for grp in kinematics:
-                keep = np.array([int(e) not in dropped for e in grp.entries])
-                if keep.all():
-                    kept.append(grp)
-                elif keep.any():
-                    values = np.ascontiguousarray(grp.values[..., keep])
-                    kept.append(replace(grp, entries=grp.entries[keep], values=values, coefficients=None))
-            merged = _compiled.Plan(
-                self, self.groups + _one_group(kept), own + kinematic_width(n), kin_offset=own
-            )
+            if self._gravity is not None:  # the form's merged plan, weighed: nothing compiled
+                form, values = self._gravity
+                merged = form.merged_plan(kinematics).with_values(form.slots(values))
+            else:
+                n, own = self.dof, self._plan.width
+                merged = _compiled.Plan(
+                    self,
+                    self.groups + _kinematic_rows(kinematics, rows, n),
+                    own + kinematic_width(n),
+                    kin_offset=own,
+                )
             self._merged[rows] = merged
         return merged
 
@@ -733,7 +770,18 @@ class Table:
         sub = self._quantity_tables.get(quantity)
         if sub is None:
             groups = tuple(g for g in self.groups if g.quantity == quantity)
-            sub = Table(self.path, self.meta, groups, self._compiled, domain_of=self)
+            if self._gravity is not None and quantity == "G":  # G's form, weighed: nothing compiled
+                form, values = self._gravity
+                sub = copy.copy(self)  # of the robot's terms alone: a payload's are added by the caller
+                sub._quantity_tables, sub._merged, sub._gravity = {}, {}, None
+                sub._stage = sub._robot = None
+                sub._variants, sub._last_variant = OrderedDict(), (None, None, sub)
+                sub.groups = sub.all_groups = groups
+                sub._plan = form.g_plan().with_values(dict(enumerate(values)))
+            elif self._gravity is not None:
+                sub = self._base._only(quantity)
+            else:
+                sub = Table(self.path, self.meta, groups, self._compiled, domain_of=self)
             self._quantity_tables[quantity] = sub
         return sub
 
@@ -1218,7 +1266,11 @@ def _with_plan(table: Table, plan: np.ndarray, compiled: bool | None) -> Table:
 
 
 def _coefficient_difference(a, b, points: list[int], e: int) -> float:
-    """Largest difference between two groups' sparse coefficients, relative to the largest coefficient."""
+    """Largest difference between two groups' sparse coefficients, relative to the largest coefficient.
+
+    Each (basis product, entry) is compared by the sum of its coefficients, which is what the kernel
+    evaluates: a coefficient given twice counts twice, never once.
+    """
 
     def keyed(c):
         rows = (
@@ -1230,8 +1282,8 @@ def _coefficient_difference(a, b, points: list[int], e: int) -> float:
     (ka, va), (kb, vb) = keyed(a), keyed(b)
     keys = np.union1d(ka, kb)
     da, db = np.zeros(len(keys)), np.zeros(len(keys))
-    da[np.searchsorted(keys, ka)] = va
-    db[np.searchsorted(keys, kb)] = vb
+    np.add.at(da, np.searchsorted(keys, ka), va)
+    np.add.at(db, np.searchsorted(keys, kb), vb)
     scale = max(float(np.abs(db).max(initial=0.0)), 1e-300)
     return float(np.abs(da - db).max(initial=0.0)) / scale
 
@@ -1352,44 +1404,189 @@ def _one_group(groups: list[TermGroup]) -> tuple[TermGroup, ...]:
     return (TermGroup(groups[0].quantity, entries[order], union, name, values),)
 
 
-def _combine(groups: tuple[TermGroup, ...], g: np.ndarray) -> tuple[TermGroup, ...]:
-    """The robot's terms with a gravity vector ``g`` combined in.
+def _kinematic_rows(
+    kinematics: tuple[TermGroup, ...], rows: tuple[bool, ...], n: int
+) -> tuple[TermGroup, ...]:
+    """The kinematic groups with only the orientation rows that gravity reaches, as one group if small.
 
-    Each group counts with its weight: the robot's J and C with 1, its unit gravity terms with ``g``. The
-    weighted samples of each entry are summed on the union of their axes (a term that does not depend on an
-    axis is constant along it), so the result has no more groups than a table has.
+    ``K_R^T g`` needs row ``i`` of ``K_R`` only if ``g[i] != 0`` (``rows[i]``): under the usual vertical
+    gravity, 3 of the 9.
     """
-    weighted = []
-    for grp in groups:
-        p, k = grp.factor
-        if grp.quantity == KINEMATICS or p is not None:
-            continue
-        w = (0.0 if grp.quantity == "G" else 1.0) if k is None else float(g[k])
-        if w != 0.0:
-            weighted.append((grp, w))
-    contributions = defaultdict(list)
-    for grp, w in weighted:
-        for col, e in enumerate(grp.entries):
-            contributions[(grp.quantity, int(e))].append((grp, col, w))
-    buckets = defaultdict(list)
-    for (quantity, e), parts in contributions.items():
-        axes = {a.joint: a for grp, _, _ in parts for a in grp.axes}
-        buckets[(quantity, tuple(axes[j] for j in sorted(axes)))].append((e, parts))
-    out = []
-    order = {q: i for i, q in enumerate(QUANTITIES)}
-    for (quantity, axes), items in sorted(buckets.items(), key=lambda kv: (order[kv[0][0]], len(kv[0][1]))):
-        joints = [a.joint for a in axes]
-        shape = tuple(a.points for a in axes)
-        values = np.zeros((*shape, len(items)))
-        for c, (_, parts) in enumerate(items):
-            for grp, col, w in parts:
-                own = [a.joint for a in grp.axes]
-                v = np.transpose(np.asarray(grp.values[..., col], dtype=np.float64), np.argsort(own))
-                values[..., c] += w * v.reshape([shape[i] if j in own else 1 for i, j in enumerate(joints)])
-        values.flags.writeable = False
-        name = f"{quantity}." + ("-".join(map(str, joints)) or "const")
-        out.append(TermGroup(quantity, np.array([e for e, _ in items], dtype=np.int64), axes, name, values))
-    return tuple(out)
+    dropped = {6 * n + 3 * i + j for i in range(3) if not rows[i] for j in range(3)}
+    kept = []
+    for grp in kinematics:
+        keep = np.array([int(e) not in dropped for e in grp.entries])
+        if keep.all():
+            kept.append(grp)
+        elif keep.any():
+            values = np.ascontiguousarray(grp.values[..., keep])
+            kept.append(replace(grp, entries=grp.entries[keep], values=values, coefficients=None))
+    return _one_group(kept)
+
+
+class _GravityForm:
+    """G under every gravity vector whose nonzero components are the same, compiled once.
+
+    G is linear in the gravity vector: ``G = sum_k g_k G_k`` over the table's unit terms ``G_k``, and so are
+    the samples and the coefficients of each entry, on the union of the axes of its unit terms (a term that
+    does not depend on an axis is constant along it). A form holds, for each group of entries on the same
+    union of axes, the samples and the coefficients of each unit term on one sparsity pattern; a vector's G
+    is then their weighted sum, one matrix-vector product per group, and its plans are this form's plans
+    with those coefficients in place (:meth:`client._compiled.Plan.with_values`). So a stream of new
+    gravity vectors costs no compile and no more memory than the variants kept.
+
+    Attributes:
+        active: the components of the gravity vector that are nonzero, in order.
+        own: the table's J and C groups, which every vector shares.
+        plan: the plan of ``own`` and G's groups (their coefficients those of the first unit term), or
+            ``None`` when the numpy reference evaluates the table.
+    """
+
+    def __init__(self, table: Table, rows: tuple[bool, ...]):
+        self.table = table
+        self.active = tuple(k for k in range(3) if rows[k])
+        units = [
+            grp
+            for grp in table.all_groups
+            if grp.quantity == "G" and grp.factor[0] is None and grp.factor[1] in self.active
+        ]
+        by_entry = defaultdict(list)
+        for grp in units:
+            for col, e in enumerate(grp.entries):
+                by_entry[int(e)].append((grp, col))
+        buckets = defaultdict(list)
+        for e, parts in by_entry.items():
+            axes = {a.joint: a for grp, _ in parts for a in grp.axes}
+            buckets[tuple(axes[j] for j in sorted(axes))].append(e)
+        m = len(self.active)
+        self._groups: list[TermGroup] = []
+        self._samples: list[np.ndarray] = []  # per group: samples (*points, entries, m) per unit term
+        for axes, entries in sorted(buckets.items(), key=lambda kv: (len(kv[0]), min(kv[1]))):
+            entries = sorted(entries)
+            joints = [a.joint for a in axes]
+            shape = tuple(a.points for a in axes)
+            samples = np.zeros((*shape, len(entries), m))
+            for c, e in enumerate(entries):
+                for grp, col in by_entry[e]:
+                    own = [a.joint for a in grp.axes]
+                    v = np.transpose(np.asarray(grp.values[..., col], dtype=np.float64), np.argsort(own))
+                    v = v.reshape([shape[i] if j in own else 1 for i, j in enumerate(joints)])
+                    samples[..., c, self.active.index(grp.factor[1])] += v
+            name = "G." + ("-".join(map(str, joints)) or "const")
+            entries = np.array(entries, dtype=np.int64)
+            self._groups.append(TermGroup("G", entries, axes, name, samples[..., 0]))
+            self._samples.append(samples)
+        self.own = tuple(grp for grp in table.groups if grp.quantity != "G")
+        self._coefficients: list | None = None  # per group: (structure, (nnz, m) per unit term) or None
+        self.plan = None
+        self._g_plan = self._merged = None
+        if table._plan is None:
+            return
+        try:
+            self._coefficients = [
+                self._coefficient_form(grp, s) for grp, s in zip(self._groups, self._samples, strict=True)
+            ]
+            # J and C with the coefficients the table already has: nothing of theirs is inverted again
+            known = {id(g): coef for g, _, _, coef in table._plan.records}
+            self.own = tuple(
+                replace(g, coefficients=known[id(g)]) if g.coefficients is None and id(g) in known else g
+                for g in self.own
+            )
+            self.plan = _compiled.Plan(table, self.own + self._template())
+        except (_compiled.Unsupported, np.linalg.LinAlgError):
+            self._coefficients = self.plan = None
+
+    @staticmethod
+    def _coefficient_form(grp: TermGroup, samples: np.ndarray):
+        """The coefficients of each unit term of a harmonic or polynomial group on one sparsity pattern."""
+        if any(a.rule == "linear" for a in grp.axes):
+            return None  # multilinear: the samples are what the kernel reads
+        shape, e, m = samples.shape[:-2], samples.shape[-2], samples.shape[-1]
+        keyed = []
+        for k in range(m):
+            c = _compiled.coefficients(replace(grp, values=samples[..., k]))
+            rows = (
+                np.ravel_multi_index(tuple(c.digits.T), shape) if shape else np.zeros(len(c.digits), np.int64)
+            )
+            col = np.repeat(np.arange(e), np.diff(c.colptr))
+            keyed.append((rows[c.rowidx].astype(np.int64) * e + col, c.vals))
+        keys = np.unique(np.concatenate([k for k, _ in keyed] or [np.zeros(0, np.int64)]))
+        row, col = keys // e, keys % e
+        order = np.lexsort((row, col))  # entry by entry, rows ascending within each, as the kernel reads
+        keys, row, col = keys[order], row[order], col[order]
+        parts = np.zeros((len(keys), m))
+        for k, (kk, vals) in enumerate(keyed):
+            parts[_positions(keys, kk), k] = vals
+        used = np.unique(row)
+        digits = (
+            np.stack(np.unravel_index(used, shape), axis=1) if shape else np.zeros((len(used), 0), np.int64)
+        )
+        colptr = np.zeros(e + 1, dtype=np.int32)
+        colptr[1:] = np.cumsum(np.bincount(col, minlength=e))
+        structure = _compiled.Coefficients(
+            parts[:, 0].copy(),
+            np.ascontiguousarray(digits, dtype=np.int32).reshape(len(used), len(shape)),
+            colptr,
+            np.ascontiguousarray(np.searchsorted(used, row), dtype=np.int32),
+        )
+        return structure, parts
+
+    def _template(self) -> tuple[TermGroup, ...]:
+        """G's groups with the coefficients of the first unit term, as the plans are compiled."""
+        return tuple(
+            grp if c is None else replace(grp, coefficients=c[0])
+            for grp, c in zip(self._groups, self._coefficients or [None] * len(self._groups), strict=True)
+        )
+
+    def weighed(self, weights: np.ndarray) -> tuple[tuple[TermGroup, ...], list[np.ndarray]]:
+        """G's groups under the gravity components ``weights`` (those of :attr:`active`) [m/s^2].
+
+        Returns:
+            The groups, and each one's values as its plans read them: coefficients, or multilinear samples.
+        """
+        groups, values = [], []
+        for i, (grp, samples) in enumerate(zip(self._groups, self._samples, strict=True)):
+            s = samples @ weights
+            s.flags.writeable = False
+            c = self._coefficients[i] if self._coefficients is not None else None
+            if c is None:
+                groups.append(replace(grp, values=s))
+                values.append(s)
+            else:
+                v = c[1] @ weights
+                groups.append(replace(grp, values=s, coefficients=c[0]._replace(vals=v)))
+                values.append(v)
+        return tuple(groups), values
+
+    def slots(self, values: list[np.ndarray]) -> dict[int, np.ndarray]:
+        """``values`` keyed by their groups' places in :attr:`plan` and :meth:`merged_plan` (after J, C)."""
+        return {len(self.own) + i: v for i, v in enumerate(values)}
+
+    def g_plan(self):
+        """The plan of G's groups alone (``Table.gravity``), compiled once."""
+        if self._g_plan is None:
+            self._g_plan = _compiled.Plan(self.table, self._template())
+        return self._g_plan
+
+    def merged_plan(self, kinematics: tuple[TermGroup, ...]):
+        """The plan of J, C, G and the kinematic terms this form's gravity reaches, compiled once."""
+        if self._merged is None:
+            n = self.table.dof
+            own = self.table._plan.width
+            rows = tuple(k in self.active for k in range(3))
+            self._merged = _compiled.Plan(
+                self.table,
+                self.own + self._template() + _kinematic_rows(kinematics, rows, n),
+                own + kinematic_width(n),
+                kin_offset=own,
+            )
+        return self._merged
+
+
+def _positions(keys: np.ndarray, wanted: np.ndarray) -> np.ndarray:
+    """Where each of ``wanted`` is in ``keys``, which hold each once (in any order)."""
+    order = np.argsort(keys, kind="stable")
+    return order[np.searchsorted(keys[order], wanted)]
 
 
 class PayloadEstimate(NamedTuple):

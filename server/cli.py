@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import faulthandler
+import json
 import logging
 import os
 import signal
@@ -21,11 +22,17 @@ from client.table import open_table
 
 from .errors import ConfigError, ServerError
 from .recorder import Recorder, RecorderConfig
-from .service import Limits, RobotService
+from .service import Inflight, Limits, RobotService
 
 __all__ = ["main", "serve"]
 
 log = logging.getLogger("csm.server")
+
+# Zenoh's own bound on a message it reassembles from a link [bytes], unless a configuration sets another.
+_ZENOH_MAX_MESSAGE = 1 << 30
+_MAX_MESSAGE_KEY = "transport/link/rx/max_message_size"
+# What a query message holds beside its payload (key, selector, encoding), at most, for that bound [bytes].
+_MESSAGE_HEADROOM = 64 * 1024
 
 
 def parser() -> argparse.ArgumentParser:
@@ -61,6 +68,13 @@ def parser() -> argparse.ArgumentParser:
         type=int,
         default=Limits.max_reply,
         help=f"reply bytes; larger queries are refused before evaluation ({Limits.max_reply})",
+    )
+    p.add_argument(
+        "--max-inflight-mb",
+        type=float,
+        default=Limits.max_inflight / 2**20,
+        help="what large queries in hand may hold together [MiB]: binary ones twice their payload, JSON ones "
+        f"five times; past it they are refused as busy ({Limits.max_inflight / 2**20:.0f})",
     )
     p.add_argument(
         "--record-queue-mb",
@@ -170,12 +184,19 @@ def serve(args: argparse.Namespace, stop: StopFlag) -> int:
         raise ConfigError(
             f"--max-batch {args.max_batch} and --max-payload {args.max_payload} must be positive"
         )
+    if not args.max_inflight_mb > 0 or args.max_inflight_mb == float("inf"):
+        raise ConfigError(f"--max-inflight-mb {args.max_inflight_mb} must be a positive number of MiB")
     try:
         conf = zenoh_config(
             args.config, args.mode, args.listen, args.connect, False if args.no_multicast_scouting else None
         )
     except ClientConfigError as e:
         raise ConfigError(str(e)) from e
+    # Zenoh holds every message it reassembles, from every link at once, before any callback can refuse it:
+    # bound each by the largest payload served, not Zenoh's 1 GiB (a larger query is dropped by Zenoh, and
+    # its sender times out), unless the configuration file chose a bound.
+    if json.loads(conf.get_json(_MAX_MESSAGE_KEY)) == _ZENOH_MAX_MESSAGE:
+        conf.insert_json5(_MAX_MESSAGE_KEY, str(args.max_payload + _MESSAGE_HEADROOM))
     recorder = None
     if args.record:
         recorder = Recorder(
@@ -199,7 +220,8 @@ def serve(args: argparse.Namespace, stop: StopFlag) -> int:
         raise ConfigError(f"cannot open Zenoh session: {e}") from e
     services = []
     try:
-        limits = Limits(args.max_batch, args.max_payload, args.max_reply)
+        limits = Limits(args.max_batch, args.max_payload, args.max_reply, int(args.max_inflight_mb * 2**20))
+        inflight = Inflight(limits.max_inflight)  # one bound for the whole process, whatever the robots
         for t in tables:
             services.append(
                 RobotService(
@@ -209,6 +231,7 @@ def serve(args: argparse.Namespace, stop: StopFlag) -> int:
                     limits,
                     lambda: {"uptime_s": round(time.time() - started, 3)},
                     provenance=args.info_provenance,
+                    inflight=inflight,
                 )
             )
             log.info(
@@ -228,7 +251,10 @@ def serve(args: argparse.Namespace, stop: StopFlag) -> int:
         if recorder:
             lost = recorder.close()
             for f in recorder.files:
-                log.info("recorded %s", f)
+                if f.exists():
+                    log.info("recorded %s", f)
+                else:  # finished whole, then moved or deleted by someone else: the recorder lost nothing
+                    log.warning("recorded %s, which is no longer there (moved or deleted since)", f)
     if lost:
         print(f"error: {lost} records were not recorded (see the log)", file=sys.stderr)
         return 3

@@ -23,7 +23,7 @@ from client.table import Table
 
 from .recorder import EncodedRecord, Recorder
 
-__all__ = ["QUANTITY_NAMES", "Limits", "RobotService", "key_prefix"]
+__all__ = ["QUANTITY_NAMES", "Inflight", "Limits", "RobotService", "key_prefix"]
 
 #: The named quantities served beside torque and terms, and the name of each reply's array.
 QUANTITY_NAMES = {"inertia": "J", "gravity": "G", "coriolis": "h", "friction": "friction", "accel": "qdd"}
@@ -37,10 +37,16 @@ _TEXT = zenoh.Encoding.TEXT_PLAIN
 BULK_BYTES = 64 * 1024
 # Large queries waiting for the bulk thread; past that, they are refused as busy.
 BULK_QUEUE = 8
-# Payload and gravity combinations whose one-state queries are answered in C.
+# Payload and gravity combinations whose one-state queries are answered in C. A combination is admitted on
+# its second query, so that a client sending a new one every time cannot push out a controller's.
 _OPTION_CACHE = 8
-_PRIORITY = zenoh.Priority.DATA
-_BULK_PRIORITY = zenoh.Priority.DATA_LOW
+# Combinations seen once, remembered for that second query.
+_OPTION_SEEN = 64
+# Bytes a large query holds in the server per byte of its payload while it is answered: Zenoh's copy and
+# the server's for binary; for JSON also the parsed numbers (tracemalloc: 3.6-3.8 times the payload in the
+# server's Python for JSON torque and terms queries of 1 to 22 MB, then Zenoh's copy).
+_HELD_BINARY = 2
+_HELD_JSON = 5
 
 
 def key_prefix(robot: str) -> str:
@@ -56,11 +62,47 @@ class Limits:
         max_batch: states per query.
         max_payload: query payload size [bytes].
         max_reply: reply size [bytes]; a terms reply takes ``n + n^2 + n^3`` values per state.
+        max_inflight: what the large queries in hand (waiting for the bulk thread or being answered) may hold
+            together [bytes], counted as their payloads times what answering one holds per payload byte (2
+            for binary, 5 for JSON); past it they are refused as busy. One query is always admitted when none
+            is in hand.
     """
 
     max_batch: int = wire.DEFAULT_MAX_BATCH
     max_payload: int = wire.DEFAULT_MAX_PAYLOAD
     max_reply: int = wire.DEFAULT_MAX_REPLY
+    max_inflight: int = 256 * 1024 * 1024
+
+
+class Inflight:
+    """The bytes held by the large queries in hand, against a bound; shared by a server's services.
+
+    Attributes:
+        limit: the bound [bytes].
+        held: bytes held now.
+        peak: the most held at once.
+        refused: queries refused because they would have passed the bound.
+    """
+
+    def __init__(self, limit: int):
+        self.limit = limit
+        self.held = self.peak = self.refused = 0
+        self._lock = threading.Lock()
+
+    def take(self, nbytes: int) -> bool:
+        """Hold ``nbytes`` if the bound allows it (or nothing is held); ``False`` if refused."""
+        with self._lock:
+            if self.held and self.held + nbytes > self.limit:
+                self.refused += 1
+                return False
+            self.held += nbytes
+            self.peak = max(self.peak, self.held)
+            return True
+
+    def give(self, nbytes: int) -> None:
+        """Release what :meth:`take` held."""
+        with self._lock:
+            self.held -= nbytes
 
 
 class _Served(NamedTuple):
@@ -77,6 +119,7 @@ class _Served(NamedTuple):
     state_len: int  # bytes of one binary state (count and q, qd, qdd)
     # the bytes that follow one state (payload, gravity) -> the one-state evaluator of that combination
     options: dict
+    seen: dict  # such bytes seen once (the keys; in order of arrival)
 
 
 class RobotService:
@@ -93,9 +136,13 @@ class RobotService:
         limits: Limits | None = None,
         extra_info=None,
         provenance: bool = False,
+        inflight: Inflight | None = None,
     ):
         self.recorder = recorder
         self.limits = limits or Limits()
+        #: The large queries in hand, against ``limits.max_inflight`` (shared by a server's services).
+        self.inflight = inflight or Inflight(self.limits.max_inflight)
+        self._options_lock = threading.Lock()
         self.prefix = key_prefix(table.robot)
         self.served = 0
         self.failed = 0
@@ -152,6 +199,7 @@ class RobotService:
             (json.dumps(constant, separators=(",", ":"))[:-1] + ',"request":').encode(),
             1 + 24 * table.dof,
             {},
+            {},
         )
 
     @property
@@ -159,8 +207,16 @@ class RobotService:
         """Live servers of this robot whose table differs from the one served here."""
         return [t for t in self._watch.servers.values() if t.checksum != self.table.checksum]
 
-    def _others_changed(self, watch: ServerWatch) -> None:
-        for t in list(watch.servers.values()):
+    def _others_changed(self, watch: ServerWatch, everyone: bool = False) -> None:
+        # Only the token that came, unless told to look at every one (after a swap): on Zenoh's thread, a
+        # flood of tokens that each cost a pass over all of them kept this server from its lease (5,000
+        # tokens cut it off its router)
+        change = watch.last_change
+        if everyone or change is None:
+            tokens = list(watch.servers.values())
+        else:
+            tokens = [change[1]] if change[0] == zenoh.SampleKind.PUT else []
+        for t in tokens:
             if t.checksum != self.table.checksum and (t.server, t.checksum) not in self._warned:
                 self._warned.add((t.server, t.checksum))
                 log.warning(
@@ -192,7 +248,7 @@ class RobotService:
             self._token.undeclare()
             self._token, self.token = self._session.liveliness().declare_token(token.key), token
             self._warned.clear()
-            self._others_changed(self._watch)
+            self._others_changed(self._watch, everyone=True)
         return old
 
     def close(self, timeout: float = 60.0) -> None:
@@ -213,26 +269,66 @@ class RobotService:
             item = self._bulk.get()
             if item is None:
                 return
-            st, kind, key, query, received = item
+            st, kind, key, query, received, held = item
             try:
                 with query:
                     record = self._answer(st, kind, key, query, received)
-                if record is not None:
+                del query  # Zenoh's copy of the payload goes with it
+                if record is not None:  # from here on, the recorder's byte bound counts what it holds
                     self.recorder.submit(record)
+                del record
             except Exception:  # the bulk thread must outlive any one query (_answer reports its own errors)
                 log.exception("bulk thread: finalizing a %s query failed", kind)
+            finally:
+                self.inflight.give(held)
 
     def _to_bulk(self, st: _Served, kind: str, key, query: zenoh.Query, received: int) -> bool:
-        """Hand a large query to the bulk thread; ``False`` if it is small, so the caller answers it."""
+        """Hand a large query to the bulk thread; ``False`` if it is small, so the caller answers it.
+
+        A large query that cannot fit the limits, or would pass the bound on what large queries in hand
+        hold, is refused here, before its payload is copied.
+        """
         payload = query.payload
         if payload is None or len(payload) <= BULK_BYTES:
             return False
-        try:
-            self._bulk.put_nowait((st, kind, key, query, received))
-        except queue.Full:
-            with query:
-                self._fail(query, kind, f"server busy: {BULK_QUEUE} large queries are waiting; retry later")
+        size = len(payload)
+        binary = query.encoding is not None and str(query.encoding).startswith(wire.SERIALIZED)
+        refusal = self._too_large(st, kind, size, binary)
+        held = size * (_HELD_BINARY if binary else _HELD_JSON)
+        if refusal is None and not self.inflight.take(held):
+            refusal = (
+                f"server busy: large queries in hand hold {self.inflight.held / 1e6:.0f} MB, and this one "
+                f"({held / 1e6:.0f} MB) would pass the bound of {self.inflight.limit / 1e6:.0f} MB "
+                "(--max-inflight-mb); retry later"
+            )
+        if refusal is None:
+            try:
+                self._bulk.put_nowait((st, kind, key, query, received, held))
+                return True
+            except queue.Full:
+                self.inflight.give(held)
+                refusal = f"server busy: {BULK_QUEUE} large queries are waiting; retry later"
+        with query:
+            self._fail(query, kind, refusal)
         return True
+
+    def _too_large(self, st: _Served, kind: str, size: int, binary: bool) -> str | None:
+        """Why a query of ``size`` bytes cannot be answered within the limits, told from its size alone."""
+        limits = self.limits
+        if size > limits.max_payload:
+            return f"payload is {size} bytes, more than the limit of {limits.max_payload}"
+        if binary and kind in wire.FIELDS:  # 8 bytes a value, a count of at most 10 bytes, options 106
+            per_state = 8 * len(wire.FIELDS[kind]) * st.table.dof
+            fit = min(
+                limits.max_batch, max(1, limits.max_reply // (8 * wire.reply_values(kind, st.table.dof)))
+            )
+            if size > 10 + 106 + per_state * fit:
+                return (
+                    f"payload of {size} bytes holds more than {fit} states of {per_state} bytes, the most a "
+                    f"{kind} query may have under the limits (--max-batch {limits.max_batch}, --max-reply "
+                    f"{limits.max_reply}); send at most {fit} states per query"
+                )
+        return None
 
     def info(self) -> dict:
         """Metadata and health served on ``info``."""
@@ -244,6 +340,12 @@ class RobotService:
                 "max_batch": self.limits.max_batch,
                 "max_payload": self.limits.max_payload,
                 "max_reply": self.limits.max_reply,
+                "max_inflight": self.inflight.limit,
+            },
+            "inflight": {
+                "held": self.inflight.held,
+                "peak": self.inflight.peak,
+                "refused": self.inflight.refused,
             },
             "evaluator": self.table.evaluator,
             "id": self.token.server,
@@ -456,6 +558,8 @@ class RobotService:
                     rigid=_flag(params, "rigid"),
                     max_reply=self.limits.max_reply,
                 )
+                if kind == "friction":
+                    _no_options(req, raw)
                 body, reply_doc = self._evaluate(st, kind, req)
                 if (
                     kind == "torque"
@@ -463,14 +567,11 @@ class RobotService:
                     and not req.rigid
                     and req.q.shape[0] == 1
                     and (req.payload is not None or req.gravity is not None)
-                    and len(st.options) < _OPTION_CACHE
                     and st.table.dof <= 42  # one count byte
-                ):  # the next query with these bytes after its state is answered in C
-                    variant = st.table.variant(req.payload, req.gravity)
-                    st.options[bytes(raw[st.state_len :])] = variant.wire_evaluator(st.reply_head)
-                # large replies go at a lower priority, so that Zenoh sends small ones past them
-                priority = _BULK_PRIORITY if len(body) > BULK_BYTES else _PRIORITY
-                query.reply(key, body, encoding=_JSON if req.json else _BINARY, priority=priority)
+                ):  # the next query with these bytes after its state may be answered in C
+                    self._admit(st, bytes(raw[st.state_len :]), req)
+                # a reply goes at its query's priority: Zenoh 1.10 ignores (and deprecates) one given here
+                query.reply(key, body, encoding=_JSON if req.json else _BINARY)
                 record = {
                     "request": _request_doc(req),
                     "reply": reply_doc,
@@ -489,6 +590,29 @@ class RobotService:
         if self.recorder is not None and record is not None:
             return self._stamp(st, record, kind, key, received, time.time_ns())
         return None
+
+    def _admit(self, st: _Served, tail: bytes, req: wire.Request) -> None:
+        """Answer one-state queries ending in ``tail`` (a payload, a gravity vector) in C from now on.
+
+        Only once ``tail`` comes a second time: a client that sends a new gravity vector on every query then
+        never fills the cache, and a controller that holds its own keeps its place in it. Past
+        :data:`_OPTION_CACHE` combinations, the oldest goes.
+        """
+        with self._options_lock:
+            if tail in st.options:
+                return
+            if not st.seen.pop(tail, False):
+                st.seen[tail] = True
+                while len(st.seen) > _OPTION_SEEN:
+                    del st.seen[next(iter(st.seen))]
+                return
+        fn = st.table.variant(req.payload, req.gravity).wire_evaluator(st.reply_head)
+        if fn is None:
+            return
+        with self._options_lock:
+            while len(st.options) >= _OPTION_CACHE:
+                st.options.pop(next(iter(st.options)), None)
+            st.options[tail] = fn
 
     def _fail(self, query: zenoh.Query, kind: str, message: str) -> None:
         self.failed += 1
@@ -548,6 +672,20 @@ def _quantity(table: Table, kind: str, arrays: list[np.ndarray], rigid: bool = F
     if kind == "accel":
         return table.accel(*arrays, rigid=rigid)
     return getattr(table, kind)(*arrays)
+
+
+def _no_options(req: wire.Request, raw: bytes) -> None:
+    """Refuse a friction query that carries a payload or a gravity vector: friction is the drives' alone."""
+    given = [w for w, v in (("a payload", req.payload), ("a gravity vector", req.gravity)) if v is not None]
+    if not given and not req.json:  # an all-zero payload (no payload) after qd is still something after qd
+        end = wire.decode_floats(memoryview(raw))[1]
+        if end != len(raw):
+            given = [f"{len(raw) - end} bytes after qd"]
+    if given:
+        raise InputError(
+            f"friction takes qd alone, got {' and '.join(given)}: friction is the drives' torque, which "
+            "neither a payload nor gravity changes; expected nothing after qd"
+        )
 
 
 def _request_doc(req: wire.Request) -> dict:
