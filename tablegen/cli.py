@@ -47,8 +47,8 @@ def _axes_text(axes: list[dict]) -> str:
 
 
 #: build options recorded in a table's header (dest -> flag), when they differ from their defaults. The others
-#: (``-o``, ``--workers``, ``--no-progress``) change where and how fast a table is made, not what it holds, and a
-#: recorded path or core count would make identical builds differ in their checksum.
+#: (``-o``, ``--workers``, ``--no-progress``) change where and how fast a table is made, not what it holds,
+#: and a recorded path or core count would make identical builds differ in their checksum.
 RECORDED_OPTIONS = {
     "name": "--name",
     "mode": "--mode",
