@@ -165,7 +165,13 @@ def mujoco_urdf(urdf: Path, lock: dict[str, float], payload_link: str | None = N
 
     Returns:
         The URDF text.
+
+    Raises:
+        LookupError: a lock names a joint the URDF lacks.
+        ValueError: a payload without the link to fix it to.
     """
+    if payload is not None and not payload_link:
+        raise ValueError("a payload needs the link it is fixed to (payload_link)")
     root = ET.fromstring(urdf.read_text())
     for link in root.iter("link"):
         for tag in ("visual", "collision"):
@@ -268,13 +274,14 @@ class CoulombFriction:
     def __enter__(self) -> CoulombFriction:
         import mujoco
 
+        self._previous = mujoco.get_mjcb_passive()
         mujoco.set_mjcb_passive(self)
         return self
 
     def __exit__(self, *exc) -> None:
         import mujoco
 
-        mujoco.set_mjcb_passive(None)
+        mujoco.set_mjcb_passive(self._previous)
 
 
 # -- the loop ----------------------------------------------------------------------------------------------

@@ -129,3 +129,16 @@ def test_the_runs_mcap_has_every_field_the_foxglove_layout_plots(ur5, tmp_path):
             name, _, index = rest.partition("[")
             value = last[name]
             assert t == topic and (not index or int(index.rstrip("]")) < len(value)), p["value"]
+
+
+def test_a_payload_without_its_link_is_refused_and_the_friction_callback_is_restored(ur5):
+    import mujoco
+
+    with pytest.raises(ValueError, match="a payload needs the link it is fixed to"):
+        mujoco_urdf(shipped_urdf("ur5_robot.urdf"), {}, None, PAYLOAD)
+    outer, inner = CoulombFriction(ur5.table.drives), CoulombFriction(ur5.table.drives)
+    with outer:
+        with inner:
+            assert mujoco.get_mjcb_passive() is inner
+        assert mujoco.get_mjcb_passive() is outer
+    assert mujoco.get_mjcb_passive() is None
