@@ -25,6 +25,7 @@ import shutil
 import stat
 import subprocess
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -161,6 +162,22 @@ def _key(digest: str, cc: str, identity: str) -> str:
     return hashlib.sha256(f"{digest}\n{cc}\n{identity}\n{' '.join(FLAGS)}\n".encode()).hexdigest()[:40]
 
 
+def is_cached(plan) -> bool:
+    """Whether the plan's kernel is in this user's cache (or loaded), so that :func:`load` takes milliseconds.
+
+    Raises:
+        OSError: no compiler, or the cache directory fails a check.
+    """
+    digest = codegen.plan_digest(plan)
+    cc = _compiler()
+    identity = _compiler_identity(cc)
+    if identity is None:
+        raise FileNotFoundError(f"no C compiler {cc!r} on PATH")
+    key = _key(digest, cc, identity)
+    root = _private_dir(cache_dir())
+    return str(root / f"{key}.so") in _LOADED or (root / f"{key}.json").exists()
+
+
 def load(plan) -> Loaded:
     """The plan's compiled kernel, from the cache or compiled into it now.
 
@@ -169,6 +186,17 @@ def load(plan) -> Loaded:
         CacheError: the cache or a file in it fails a check.
         OSError, subprocess.SubprocessError: no compiler, a failed compile, a full disk.
     """
+    with _COMPILING_LOCK:  # one compile per kernel in a process: tables of one plan wait for the first
+        lock = _COMPILING.setdefault(codegen.plan_digest(plan), threading.Lock())
+    with lock:
+        return _load(plan)
+
+
+_COMPILING_LOCK = threading.Lock()
+_COMPILING: dict[str, threading.Lock] = {}
+
+
+def _load(plan) -> Loaded:
     t0 = time.perf_counter()
     digest = codegen.plan_digest(plan)
     cc = _compiler()
@@ -393,6 +421,32 @@ def attach(table) -> None:
         )
         return
     try:
+        codegen.check_supported(base)
+        cached = is_cached(base)
+    except codegen.Unsupported as e:
+        table.evaluator_reason = f"interpreter: no generated kernel for this table ({e})"
+        return
+    except Exception as e:  # whatever fails here, the interpreter serves
+        table.evaluator_reason = f"interpreter: the generated kernel is unavailable ({e})"
+        log.warning("csm: %s: %s", table.path, table.evaluator_reason)
+        return
+    if how == "auto" and not cached:
+        # A first compile takes seconds to a minute: opening a table (a server's start, a one-shot command)
+        # must not wait for it. The interpreter serves until the kernel is in the cache, then the table
+        # switches; the two agree to round-off.
+        table.evaluator_reason = (
+            "interpreter, while the generated kernel compiles in the background (first open)"
+        )
+        threading.Thread(
+            target=_switch, args=(table, base, count), name="csm-kernel-compile", daemon=True
+        ).start()
+        return
+    _switch(table, base, count)
+
+
+def _switch(table, base, count: int) -> None:
+    """Load (or compile) ``base``'s kernel and serve ``table`` from it; on failure the interpreter stays."""
+    try:
         loaded = load(base)
     except codegen.Unsupported as e:
         table.evaluator_reason = f"interpreter: no generated kernel for this table ({e})"
@@ -400,6 +454,8 @@ def attach(table) -> None:
     except Exception as e:  # whatever fails here, the interpreter serves
         table.evaluator_reason = f"interpreter: the generated kernel is unavailable ({e})"
         log.warning("csm: %s: %s", table.path, table.evaluator_reason)
+        return
+    if table._plan is not base:  # the table was given another plan meanwhile: leave it
         return
     table._plan = GeneratedPlan(base, loaded)
     how_long = f"{loaded.seconds * 1e3:.0f} ms" if loaded.seconds < 1 else f"{loaded.seconds:.1f} s"

@@ -50,6 +50,7 @@ __all__ = [
     "SINCOS_LIMIT",
     "Unsupported",
     "c_identifier",
+    "check_supported",
     "estimate",
     "generate",
     "header",
@@ -101,6 +102,11 @@ def plan_digest(plan) -> str:
 def estimate(plan) -> int:
     """The coefficients the generated code holds as literals: what its size and compile time go with."""
     return int(sum(len(coef.vals) for *_, coef in plan.records))
+
+
+def check_supported(plan) -> None:
+    """Raise :class:`Unsupported` unless the plan has a straight-line form (cheap: no code is written)."""
+    _Model(plan)
 
 
 class _Model:

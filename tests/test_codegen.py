@@ -356,3 +356,25 @@ def test_payload_table_and_grid_table(generated, puma_payload_table, puma_robot,
     build_table(puma_robot, tmp_path / "g.csm", mode="grid", points=3, tolerance=10.0, workers=1)
     grid = open_table(tmp_path / "g.csm")
     assert grid.evaluator == "compiled" and "multilinear" in grid.evaluator_reason
+
+
+def test_a_first_open_does_not_wait_for_the_compile(monkeypatch, tmp_path):
+    """By default a table not yet in the cache opens at once on the interpreter, then switches when compiled."""
+    import time
+
+    monkeypatch.delenv("CSM_KERNEL")
+    monkeypatch.setenv("CSM_CACHE_DIR", str(tmp_path / "kernels"))
+    t0 = time.perf_counter()
+    t = open_table(DATA / "tiny3.csm")
+    opened = time.perf_counter() - t0
+    assert t.evaluator == "compiled" and "compiles in the background" in t.evaluator_reason
+    q, qd, qdd = _states(t, 5)
+    before = t.torque(q, qd, qdd)
+    deadline = time.monotonic() + 240
+    while t.evaluator != "generated" and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert t.evaluator == "generated", t.evaluator_reason
+    np.testing.assert_allclose(t.torque(q, qd, qdd), before, rtol=0, atol=1e-12 * np.abs(before).max())
+    assert opened < 2.0, opened
+    again = open_table(DATA / "tiny3.csm")  # now in the cache: served generated from the start
+    assert again.evaluator == "generated" and "loaded from the cache" in again.evaluator_reason
