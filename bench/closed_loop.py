@@ -298,7 +298,7 @@ class LoopRun:
         rtt: wall time of each feed-forward call [s], ``(K,)``.
         busy: wall time of each tick's work, the feed-forward call included [s], ``(K,)``.
         late_ticks: ticks whose work ended after the next tick was due (paced runs).
-        start_ns: wall time of the first tick, ns since the Unix epoch.
+        wall_ns: wall time of each tick's start, ns since the Unix epoch, ``(K,)``.
     """
 
     name: str
@@ -308,8 +308,8 @@ class LoopRun:
     tau: np.ndarray
     rtt: np.ndarray
     busy: np.ndarray
+    wall_ns: np.ndarray
     late_ticks: int = 0
-    start_ns: int = 0
 
     @property
     def error(self) -> np.ndarray:
@@ -372,11 +372,11 @@ def run_loop(
         np.empty((steps, n)),
         np.empty((steps, n)),
     )
-    rtt, busy = np.zeros(steps), np.zeros(steps)
+    rtt, busy, wall_ns = np.zeros(steps), np.zeros(steps), np.zeros(steps, dtype=np.int64)
     late = 0
-    start_ns, next_tick = time.time_ns(), time.perf_counter()
+    next_tick = time.perf_counter()
     for k in range(steps):
-        t, t_tick = k * dt, time.perf_counter()
+        t, t_tick, wall_ns[k] = k * dt, time.perf_counter(), time.time_ns()
         q, qd = d.qpos.copy(), d.qvel.copy()
         q_ref, qd_ref, qdd_ref = ref(t)
         e, ed = q_ref - q, qd_ref - qd
@@ -394,7 +394,7 @@ def run_loop(
             next_tick = _pace(next_tick, dt)
             late += next_tick is None
             next_tick = next_tick or time.perf_counter()
-    return LoopRun(name, out_t, out_ref, out_q, out_tau, rtt, busy, late, start_ns)
+    return LoopRun(name, out_t, out_ref, out_q, out_tau, rtt, busy, wall_ns, late)
 
 
 def _pace(last: float, dt: float) -> float | None:
@@ -467,8 +467,8 @@ STEP_SCHEMA = {
 def write_runs(path: Path, robot: str, runs: dict[str, LoopRun]) -> list[str]:
     """Write runs to MCAP for Foxglove, one JSON message a tick on ``/csm/<robot>/closed_loop/<key>``.
 
-    Tick k of a run is logged at its start time plus ``t[k]``, so a paced run lines up with the server's
-    recording of the same queries. ``data/ur5.closed_loop.foxglove.json`` plots q_ref, q, e and tau.
+    Each tick is logged at its wall time, so that a run lines up with the server's recording of its
+    queries. ``data/ur5.closed_loop.foxglove.json`` plots q_ref, q, e and tau.
 
     Returns:
         The topics written.
@@ -493,7 +493,7 @@ def write_runs(path: Path, robot: str, runs: dict[str, LoopRun]) -> list[str]:
                     "tau": r.tau[k].tolist(),
                     "rtt_us": float(r.rtt[k] * 1e6),
                 }
-                stamp = r.start_ns + round(float(t) * 1e9)
+                stamp = int(r.wall_ns[k])
                 w.add_message(
                     channel, log_time=stamp, publish_time=stamp, data=json.dumps(doc).encode(), sequence=k
                 )

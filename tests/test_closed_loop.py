@@ -117,8 +117,11 @@ def test_the_runs_mcap_has_every_field_the_foxglove_layout_plots(ur5, tmp_path):
     path = tmp_path / "loop.mcap"
     assert write_runs(path, "ur5", {"csm": run}) == ["/csm/ur5/closed_loop/csm"]
     with open(path, "rb") as f:
-        msgs = [(ch.topic, json.loads(m.data)) for _, ch, m in make_reader(f).iter_messages()]
+        read = [(ch.topic, m.log_time, json.loads(m.data)) for _, ch, m in make_reader(f).iter_messages()]
+    msgs = [(topic, doc) for topic, _, doc in read]
     assert len(msgs) == 50
+    # each tick at its wall time, as the server's records of its queries are
+    assert [stamp for _, stamp, _ in read] == run.wall_ns.tolist()
     topic, last = msgs[-1]
     np.testing.assert_array_equal(last["q"], run.q[-1])
     np.testing.assert_array_equal(last["e"], run.error[-1])
