@@ -30,6 +30,22 @@ __all__ = ["EncodedRecord", "Recorder", "RecorderConfig"]
 
 log = logging.getLogger("csm.server.recorder")
 
+#: Why records are lost, each with what it means and, where one does, the setting that would have kept them.
+LOSS_CAUSES = {
+    "queue_bytes": "would have passed the queue's byte bound ({queue_mb:g} MB of JSON, --record-queue-mb); "
+    "raise it, or record large batches on a server of their own",
+    "queue_records": "arrived while the queue held its {queue_size:,} records: the disk is slower than the "
+    "queries",
+    "write_failed": "were not written: recording stopped when a write failed ({error})",
+    "file_deleted": "were in recording files deleted while they were written",
+    "file_truncated": "were in recording files truncated or overwritten while they were written",
+    "directory_removed": "were in the files of the recording directory, which was removed",
+    "not_representable": "could not be made into records",
+    "after_close": "arrived after the recorder closed",
+}
+# How often a cause of loss that keeps happening is logged again [s].
+_LOG_EVERY = 10.0
+
 
 class EncodedRecord(NamedTuple):
     """A record already encoded as its JSON message.
@@ -127,7 +143,13 @@ class Recorder:
     :meth:`submit` never blocks: the query path hands over a dict and returns. If the disk fills or a
     write fails, recording stops with a logged error, :attr:`status` says so, and serving goes on. Every
     record that is not written (queue full, recording failed, or submitted after :meth:`close`) is counted
-    in :attr:`dropped`.
+    in :attr:`dropped`, and by its cause in :attr:`lost` (:data:`LOSS_CAUSES`).
+
+    The recorder checks its file and its directory once per flush interval: a file deleted while it is
+    written (no name left: ``rm``, or another file moved onto its name), truncated or overwritten in place,
+    or a directory removed with everything in it, loses the records written there. They are counted as lost
+    (no longer in :attr:`recorded`), logged, and recording goes on in a new file (in the directory made
+    again). Files finished earlier are the operator's to move or delete, unless the directory goes with them.
     """
 
     def __init__(self, config: RecorderConfig):
@@ -140,10 +162,23 @@ class Recorder:
             raise RecorderError(f"recording directory {str(config.directory)!r} is not writable")
         self._queue: queue.Queue = queue.Queue(config.queue_size)
         self._lock = threading.Lock()
+        #: Records written into files that still hold them.
         self.recorded = 0
+        #: Records lost, all causes.
         self.dropped = 0
+        #: Records lost, by cause (:data:`LOSS_CAUSES`).
+        self.lost = dict.fromkeys(LOSS_CAUSES, 0)
         #: Records submitted after :meth:`close` began (counted in :attr:`dropped` too).
         self.dropped_after_close = 0
+        self._logged: dict[str, tuple[float, int]] = {}  # cause -> (when it was last logged, its count then)
+        #: Files whose records were lost (deleted, truncated, or in a removed directory).
+        self.lost_files: list[Path] = []
+        self._dir_fd = self._open_directory()
+        self._dir_records = 0  # records written into files of this directory, as it is now
+        self._dir_files: list[Path] = []
+        self._file_records = 0  # records written into the open file
+        self._file_id: tuple[int, int] | None = None  # its (device, inode)
+        self._file_named = True  # whether its name is known (it may be moved while written)
         self._queued_bytes = 0
         self._closed = False
         self.error: str | None = None
@@ -154,9 +189,45 @@ class Recorder:
         self._schema = 0
         self._opened_at = 0.0
         self._seq = 0
+        self._seq_number = 0  # the messages' sequence numbers
+        self._writing = 0  # 1 while a record is being written
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="csm-recorder", daemon=True)
         self._thread.start()
+
+    def _open_directory(self) -> int:
+        """A descriptor of the recording directory: its link count says when it is removed."""
+        return os.open(self.config.directory, os.O_RDONLY | os.O_DIRECTORY)
+
+    def _lose(self, cause: str, count: int = 1, why: str = "") -> None:
+        """Count ``count`` records lost to ``cause``; logged at once the first time, then every 10 s.
+
+        Called with :attr:`_lock` held.
+        """
+        self.dropped += count
+        self.lost[cause] += count
+        now = time.monotonic()
+        when, before = self._logged.get(cause, (None, 0))
+        if why or when is None or now - when >= _LOG_EVERY:
+            self._logged[cause] = (now, self.lost[cause])
+            log.error(
+                "recorder: %d record%s lost (%d so far for this cause): %s%s",
+                self.lost[cause] - before,
+                "" if self.lost[cause] - before == 1 else "s",
+                self.lost[cause],
+                self._cause_text(cause),
+                f"; {why}" if why else "",
+            )
+
+    def _cause_text(self, cause: str) -> str:
+        c = self.config
+        return LOSS_CAUSES[cause].format(
+            queue_mb=c.queue_bytes / 1e6, queue_size=c.queue_size, error=self.error or "no error"
+        )
+
+    def loss_report(self) -> str:
+        """Every cause of loss so far, with its count and what would have kept the records, or ``""``."""
+        return "; ".join(f"{n} {self._cause_text(cause)}" for cause, n in self.lost.items() if n)
 
     def submit(self, record) -> None:
         """Queue one record; never blocks. Dropped (and counted) if the queue is full or recording failed.
@@ -168,19 +239,26 @@ class Recorder:
         """
         weight = _weight(record)
         with self._lock:  # one lock with close(): nothing is queued after the final drain
-            if self.error is not None or self._closed:
-                self.dropped += 1
-                if self._closed and self.dropped_after_close == 0:
-                    log.error("a record arrived after the recorder closed; it is counted as dropped")
-                self.dropped_after_close += self._closed
+            if self._closed:
+                self.dropped_after_close += 1
+                self._lose("after_close")
+                return
+            if self.error is not None:
+                self._lose("write_failed")
                 return
             if self._queued_bytes + weight > self.config.queue_bytes and self._queued_bytes:
-                self.dropped += 1
+                self._lose(
+                    "queue_bytes",
+                    why=""
+                    if self.lost["queue_bytes"]
+                    else f"a record of about {weight / 1e6:.3g} MB arrived while "
+                    f"{self._queued_bytes / 1e6:.3g} MB were queued",
+                )
                 return
             try:
                 self._queue.put_nowait((record, weight))
             except queue.Full:
-                self.dropped += 1
+                self._lose("queue_records")
                 return
             self._queued_bytes += weight
 
@@ -194,6 +272,7 @@ class Recorder:
             "files": len(self.files),
             "recorded": self.recorded,
             "dropped": self.dropped,
+            "lost": {k: v for k, v in self.lost.items() if v},
             "queued": self._queue.qsize(),
             "queued_bytes": self._queued_bytes,
             "error": self.error,
@@ -206,8 +285,8 @@ class Recorder:
         accepted before this call is written, unless writing fails.
 
         Returns:
-            Records lost over the recorder's life (:attr:`dropped`): queue overflow, a failed write, or
-            records still queued when writing failed. Each loss is logged.
+            Records lost over the recorder's life (:attr:`dropped`), each cause logged with its count
+            (:meth:`loss_report`).
         """
         with self._lock:
             self._closed = True
@@ -219,10 +298,18 @@ class Recorder:
         left = self._queue.qsize()  # only when writing failed
         if left:
             with self._lock:
-                self.dropped += left
-            log.error("recorder: %d queued records were not written: %s", left, self.error)
+                self._lose("write_failed", left, why=f"{left} were still queued")
+        try:
+            os.close(self._dir_fd)
+        except OSError:
+            pass
         if self.dropped:
-            log.error("recorder: %d records were lost (%d written)", self.dropped, self.recorded)
+            log.error(
+                "recorder: %d records were lost (%d written): %s",
+                self.dropped,
+                self.recorded,
+                self.loss_report(),
+            )
         return self.dropped
 
     # -- writer thread ---------------------------------------------------------------------------------
@@ -232,7 +319,15 @@ class Recorder:
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
         path = self.config.directory / f"csm_{stamp}_{os.getpid()}_{self._seq:04d}.mcap"
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-        self._file = open(path, "wb")
+        try:
+            self._file = open(path, "wb")
+        except FileNotFoundError:  # the directory was removed or moved away, and not seen going yet
+            self._check()
+            if not self.config.directory.is_dir():
+                self._remake_directory()
+            self._file = open(path, "wb")
+        st = os.fstat(self._file.fileno())
+        self._file_id, self._file_records, self._file_named = (st.st_dev, st.st_ino), 0, True
         self._writer = Writer(
             self._file, chunk_size=self.config.chunk_size, compression=comp[self.config.compression]
         )
@@ -242,6 +337,7 @@ class Recorder:
         self._bytes = 0
         self._opened_at = time.monotonic()
         self.files.append(path)
+        self._dir_files.append(path)
         log.info("recording to %s", path)
 
     def _finish(self) -> None:
@@ -281,9 +377,12 @@ class Recorder:
             log_time=log_time,
             data=data,
             publish_time=publish_time,
-            sequence=self.recorded & 0xFFFFFFFF,
+            sequence=self._seq_number & 0xFFFFFFFF,
         )
+        self._seq_number += 1
         self.recorded += 1
+        self._file_records += 1
+        self._dir_records += 1
         # Uncompressed size: chunks sit in the writer until flushed, so the file's own size lags behind.
         self._bytes += len(data) + 64
         if (
@@ -297,9 +396,96 @@ class Recorder:
             self._writer.flush()
             self._file.flush()
 
+    def _check(self) -> None:
+        """Count the records of a file deleted or truncated while it is written, or of a removed directory.
+
+        Recording then goes on in a new file (the next record opens it), in the directory made again.
+        """
+        if os.fstat(self._dir_fd).st_nlink == 0:
+            lost, files = self._dir_records, list(self._dir_files)
+            self._abandon()
+            why = (
+                f"{str(self.config.directory)!r} was removed with the {len(files)} file(s) recorded into it; "
+                "recording goes on in it, made again"
+            )
+            self._count_lost("directory_removed", lost, why)
+            self._drop_files(files)
+            self._remake_directory()
+            return
+        if self._file is None:
+            return
+        st = os.fstat(self._file.fileno())
+        path = self.files[-1]
+        if st.st_nlink == 0 or st.st_size < self._file.tell():
+            deleted = st.st_nlink == 0
+            lost = self._file_records
+            self._abandon()
+            self._dir_records -= lost
+            what = "deleted" if deleted else "truncated or overwritten"
+            why = f"{str(path)!r} was {what} while it was written; recording goes on in a new file"
+            self._count_lost("file_deleted" if deleted else "file_truncated", lost, why)
+            self._drop_files([path])
+            return
+        if self._file_named:
+            try:
+                at_path = os.stat(path)
+                moved = (at_path.st_dev, at_path.st_ino) != self._file_id
+            except FileNotFoundError:
+                moved = True
+            # moved: it still has a name, elsewhere; nothing is lost, and the file is named where it is now
+            if moved:
+                try:
+                    now = Path(os.readlink(f"/proc/self/fd/{self._file.fileno()}"))
+                except OSError:
+                    now, self._file_named = None, False  # no way to follow it: no more looking
+                log.warning(
+                    "recording file %r was moved%s while it was written; nothing is lost",
+                    str(path),
+                    f" to {str(now)!r}" if now else "",
+                )
+                if now is not None:
+                    self.files[-1] = self._dir_files[-1] = now
+
+    def _count_lost(self, cause: str, count: int, why: str) -> None:
+        """Records that were written, and are gone: no longer recorded, lost to ``cause``."""
+        if count:
+            with self._lock:
+                self.recorded -= count
+                self._lose(cause, count, why=why)
+        else:
+            log.warning("recorder: %s (no records were lost)", why)
+
+    def _remake_directory(self) -> None:
+        """Make the recording directory again (removed or moved away) and follow the new one."""
+        directory = self.config.directory
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+            fd = self._open_directory()
+        except OSError as e:
+            raise OSError(f"the recording directory {str(directory)!r} cannot be made again: {e}") from e
+        os.close(self._dir_fd)
+        self._dir_fd = fd
+        self._dir_records, self._dir_files = 0, []
+
+    def _abandon(self) -> None:
+        """Close the open file without finishing it: what it holds is lost anyway."""
+        if self._file is not None:
+            try:
+                self._file.close()
+            except OSError:
+                pass
+        self._writer = self._file = None
+        self._file_records, self._file_id = 0, None
+
+    def _drop_files(self, paths: list[Path]) -> None:
+        for p in paths:
+            if p in self.files:
+                self.files.remove(p)
+            self.lost_files.append(p)
+
     def _fail(self, e: BaseException) -> None:
         self.error = f"recording stopped: {e}"
-        log.error("%s; serving continues without recording", self.error)
+        log.error("%s; serving continues without recording, and every record from now on is lost", self.error)
         try:
             self._finish()
         except Exception:  # the disk is what failed; the file is as complete as it will get
@@ -325,11 +511,12 @@ class Recorder:
                 try:
                     item = item[0](*item[1])
                 except ValueError as e:  # one bad record is reported in its place, never stops recording
-                    log.error("record not representable: %s", e)
                     with self._lock:
-                        self.dropped += 1
+                        self._lose("not_representable", why=str(e))
                     continue
+            self._writing = 1  # lost if the write fails
             self._write(item)
+            self._writing = 0
 
     def _run(self) -> None:
         # Wake once per flush interval and write everything queued in one go: the query threads then
@@ -341,11 +528,14 @@ class Recorder:
                 continue
             try:
                 self._drain(None if stopping else self.config.flush_seconds)
+                self._flush()
+                self._check()
                 if stopping:
                     self._finish()
-                else:
-                    self._flush()
+                    self._check()  # the directory, removed since
             except Exception as e:
-                with self._lock:
-                    self.dropped += 1  # the record being written
+                if self._writing:
+                    with self._lock:
+                        self._lose("write_failed", why=f"the record being written; {e}")
+                self._writing = 0
                 self._fail(e)

@@ -193,3 +193,143 @@ def test_an_overloaded_recorder_still_hands_data_to_the_os_every_flush_interval(
     gaps = np.diff([sizes[0][0], *growth, sizes[-1][0]])
     assert len(growth) >= 10 and gaps.max() < 0.3, gaps.max()  # what kill -9 can lose stays bounded
     rec.close()
+
+
+# -- files and directories that go while they are written ---------------------------------------------------
+
+
+def _settle(rec, recorded: int, until=None, seconds: float = 10.0) -> None:
+    """Wait until the recorder has handled ``recorded`` records, and ``until()`` holds if given."""
+    import time
+
+    deadline = time.monotonic() + seconds
+    while rec.recorded + rec.dropped < recorded or rec.status["queued"] or (until and not until()):
+        assert time.monotonic() < deadline, rec.status
+        time.sleep(0.01)
+    time.sleep(5 * rec.config.flush_seconds)
+
+
+def _records_in(directory) -> int:
+    from client.replay import recording_files
+
+    return sum(len(list(iter_records(f))) for f in recording_files([directory]))
+
+
+def test_a_file_deleted_while_written_counts_its_records_as_lost_and_recording_goes_on(tmp_path, caplog):
+    rec = Recorder(RecorderConfig(tmp_path, flush_seconds=0.01))
+    for i in range(300):
+        rec.submit(record(i))
+    _settle(rec, 300)
+    (gone,) = rec.files
+    gone.unlink()
+    _settle(rec, 300, lambda: rec.dropped)
+    assert rec.recorded == 0 and rec.dropped == 300 and rec.lost["file_deleted"] == 300
+    for i in range(300, 350):
+        rec.submit(record(i))
+    assert rec.close() == 300
+    assert rec.recorded == 50 and rec.lost_files == [gone] and gone not in rec.files
+    assert _records_in(tmp_path) == 50  # recording went on in a new file
+    text = caplog.text
+    assert f"{str(gone)!r} was deleted while it was written" in text
+    assert "300 records were lost (50 written): 300 were in recording files deleted while" in text
+
+
+def test_a_file_replaced_at_its_name_or_truncated_counts_its_records_as_lost(tmp_path):
+    import os
+
+    for how in ("replaced", "truncated"):
+        d = tmp_path / how
+        rec = Recorder(RecorderConfig(d, flush_seconds=0.01))
+        for i in range(100):
+            rec.submit(record(i))
+        _settle(rec, 100)
+        (path,) = rec.files
+        if how == "replaced":  # mv other onto it: the recorder's file has no name left
+            (d / "other").write_bytes(b"not a recording")
+            os.replace(d / "other", path)
+        else:
+            os.truncate(path, 0)
+        _settle(rec, 100, lambda: rec.dropped)
+        cause = "file_deleted" if how == "replaced" else "file_truncated"
+        assert rec.lost[cause] == 100 and rec.recorded == 0, (how, rec.status)
+        rec.submit(record(100))
+        assert rec.close() == 100 and rec.recorded == 1 and rec.status["lost"] == {cause: 100}
+
+
+def test_a_file_moved_while_written_loses_nothing_and_is_followed(tmp_path, caplog):
+    rec = Recorder(RecorderConfig(tmp_path / "rec", flush_seconds=0.01))
+    for i in range(100):
+        rec.submit(record(i))
+    _settle(rec, 100)
+    (path,) = rec.files
+    moved = tmp_path / "moved.mcap"
+    path.rename(moved)
+    _settle(rec, 100, lambda: rec.files == [moved])
+    for i in range(100, 120):
+        rec.submit(record(i))
+    assert rec.close() == 0 and rec.recorded == 120 and rec.files == [moved]
+    assert list(iter_records(moved)) == [record(i) for i in range(120)]  # finished where it is now
+    assert "was moved to" in caplog.text
+
+
+def test_a_removed_directory_loses_every_file_in_it_and_is_made_again(tmp_path, caplog):
+    import shutil
+    import time
+
+    d = tmp_path / "rec"
+    rec = Recorder(RecorderConfig(d, flush_seconds=0.01, rotate_seconds=0.05))
+    for i in range(200):  # into several files, rotated every 50 ms
+        rec.submit(record(i))
+        if i % 50 == 0:
+            time.sleep(0.08)
+    _settle(rec, 200)
+    files = list(rec.files)
+    assert len(files) >= 3
+    shutil.rmtree(d)
+    _settle(rec, 200, lambda: rec.dropped)
+    assert d.is_dir() and rec.recorded == 0 and rec.lost["directory_removed"] == 200
+    for i in range(200, 230):
+        rec.submit(record(i))
+    assert rec.close() == 200
+    assert rec.recorded == 30 and _records_in(d) == 30 and not set(files) & set(rec.files)
+    assert f"{str(d)!r} was removed with the {len(files)} file(s) recorded into it" in caplog.text
+
+
+def test_a_directory_that_cannot_be_made_again_stops_recording_by_name(tmp_path):
+    import shutil
+
+    d = tmp_path / "rec"
+    rec = Recorder(RecorderConfig(d, flush_seconds=0.01))
+    rec.submit(record(0))
+    _settle(rec, 1)
+    shutil.rmtree(d)
+    d.write_text("a file where the directory was")
+    _settle(rec, 1, lambda: rec.error)
+    assert rec.status["recording"] is False and "cannot be made again" in rec.status["error"]
+    rec.submit(record(1))
+    assert rec.close() == 2 and rec.status["lost"] == {"directory_removed": 1, "write_failed": 1}
+
+
+# -- every loss names its cause ----------------------------------------------------------------------------
+
+
+def test_each_loss_names_its_cause_and_the_setting_that_would_have_kept_it(tmp_path, caplog):
+    big = {**record(0), "reply": {"tau": np.zeros(400_000)}}  # about 10 MB of JSON
+    rec = Recorder(RecorderConfig(tmp_path / "a", queue_bytes=15_000_000))
+    for _ in range(3):
+        rec.submit(dict(big))
+    assert rec.close() >= 1
+    assert rec.lost["queue_bytes"] == rec.dropped
+    assert "would have passed the queue's byte bound (15 MB of JSON, --record-queue-mb)" in caplog.text
+    assert "while 10.4 MB were queued" in caplog.text  # the first loss says what was queued then
+
+    caplog.clear()
+    rec = Recorder(RecorderConfig(tmp_path / "b", queue_size=5, flush_seconds=1.0))
+    for i in range(50):
+        rec.submit(record(i))
+    rec.close()
+    rec.submit(record(50))
+    assert rec.lost["queue_records"] > 0 and rec.lost["after_close"] == 1
+    assert "arrived while the queue held its 5 records" in caplog.text
+    assert "arrived after the recorder closed" in caplog.text
+    assert rec.status["lost"] == {"queue_records": rec.lost["queue_records"], "after_close": 1}

@@ -3,6 +3,7 @@
 import json
 import os
 import random
+import re
 import resource
 import signal
 import struct
@@ -152,6 +153,61 @@ def test_full_disk_stops_recording_and_serving_goes_on(tmp_path, puma_table):
     assert "records were not recorded" in "".join(server.stderr)
     report = replay([rec], open_table(puma_table))
     assert report.compared > 50 and report.max_deviation == 0.0
+
+
+@pytest.mark.parametrize("rotate", [None, "0.3"])
+def test_a_recording_directory_removed_while_serving_is_counted_and_made_again(
+    server_factory, puma_table, tmp_path, rotate
+):
+    """rm -rf of the recording directory: every record in it is counted as lost, logged, and the exit
+    status says so; recording goes on in the directory made again."""
+    import shutil
+
+    rec = tmp_path / "rec"
+    extra = ["--flush-ms", "20", *(["--rotate-s", rotate] if rotate else [])]
+    server = server_factory([puma_table], record=rec, extra=extra)
+    table = open_table(puma_table)
+    with Client("puma560", server.endpoint, multicast_scouting=False, timeout=10) as c:
+        for i in range(150):
+            q = np.full(6, 0.01 * i)
+            c.torque(q, q, q)
+            if rotate and i % 50 == 0:
+                time.sleep(0.35)  # a few files
+        time.sleep(0.5)
+        before = c.info()["recorder"]
+        assert before["recorded"] == 151 and before["dropped"] == 0, before  # the client's info query too
+        shutil.rmtree(rec)
+        time.sleep(0.5)
+        after = c.info()["recorder"]  # the query for `before` was recorded too
+        assert after["recorded"] == 0 and after["dropped"] == 152, after
+        assert after["lost"] == {"directory_removed": 152}, after
+        for i in range(40):
+            q = np.full(6, -0.01 * i)
+            np.testing.assert_array_equal(c.torque(q, q, q), table.torque(q, q, q))
+    assert server.stop() == 3
+    err = "".join(server.stderr)
+    assert "was removed with the" in err and "recording goes on in it, made again" in err
+    assert (
+        "152 records were lost (41 written)" in err and "were in the files of the recording directory" in err
+    )
+    files = recording_files([rec])  # only those of the directory made again are logged as recorded
+    assert files and re.findall(r"csm\.server: recorded (\S+)", err) == [str(f) for f in files], err
+    report = replay([rec], table)
+    assert report.compared == 40 and report.max_deviation == 0.0
+
+
+def test_a_lost_record_names_its_cause_and_the_setting_that_raises_the_bound(
+    server_factory, puma_table, tmp_path
+):
+    server = server_factory([puma_table], record=tmp_path / "rec", extra=["--record-queue-mb", "20"])
+    with Client("puma560", server.endpoint, multicast_scouting=False, timeout=30) as c:
+        for _ in range(6):  # each record is about 13 MB of JSON: two cannot be queued at once
+            c.terms(np.zeros((2000, 6)))
+        health = c.info()["recorder"]
+    assert server.stop() == 3
+    err = "".join(server.stderr)
+    assert "would have passed the queue's byte bound (20 MB of JSON, --record-queue-mb); raise it" in err
+    assert set(health["lost"]) == {"queue_bytes"}, health
 
 
 def test_kill_9_at_1khz_loses_at_most_the_last_100_ms(server_factory, puma_table, tmp_path):
