@@ -163,10 +163,10 @@ def _grid(axes, ref: np.ndarray) -> np.ndarray:
 def _provenance(command: str, points: int) -> dict:
     """The header's ``build`` entry: what made the table, and nothing that differs between identical builds.
 
-    The checksum covers the whole header, and it names the table: two builds of one URDF with the same flags and
-    Pinocchio must give the same bytes, or two colleagues' tables of one robot would be a conflict. So the build
-    time is recorded only when ``SOURCE_DATE_EPOCH`` fixes it (the reproducible-builds convention), and the
-    wall-clock duration, the host and the worker count are not recorded at all.
+    The checksum covers the whole header, and it names the table: two builds of one URDF with the same flags
+    and Pinocchio must give the same bytes, or two colleagues' tables of one robot would be a conflict. So the
+    build time is recorded only when ``SOURCE_DATE_EPOCH`` fixes it (the reproducible-builds convention), and
+    the wall-clock duration, the host and the worker count are not recorded at all.
     """
     out: dict = {"command": command, "points_sampled": points}
     epoch = os.environ.get("SOURCE_DATE_EPOCH")
@@ -217,9 +217,9 @@ def build_table(
         verify_samples: random states checked against Pinocchio before writing.
         seed: seed of the dependency probe and the verification states.
         progress: show a progress bar on stderr.
-        command: the command line, recorded in the header; it should name no path, host or machine-dependent
-            setting (the CLI records the URDF by its file name and leaves out ``-o`` and ``--workers``), since the
-            header is covered by the checksum.
+        command: the command line, recorded in the header; it should name no path, host or
+            machine-dependent setting (the CLI records the URDF by its file name and leaves out ``-o`` and
+            ``--workers``), since the header is covered by the checksum.
         payload_link: the link a payload can be fixed to at run time, or ``"auto"`` for the deepest link
             that moves with the last joint; ``None`` builds no payload support (the table stays as small as
             without it). Every table accepts a gravity vector.

@@ -359,7 +359,7 @@ def test_payload_table_and_grid_table(generated, puma_payload_table, puma_robot,
 
 
 def test_a_first_open_does_not_wait_for_the_compile(monkeypatch, tmp_path):
-    """By default a table not yet in the cache opens at once on the interpreter, then switches when compiled."""
+    """By default a table not in the cache opens at once on the interpreter, then switches when compiled."""
     import time
 
     monkeypatch.delenv("CSM_KERNEL")

@@ -320,7 +320,7 @@ def _build_in(directory, urdf, *extra, env=None):
 
 
 def test_two_builds_of_one_robot_give_the_same_bytes(tmp_path):
-    """Identical dynamics mean an identical file: no time, host, path or core count in what the checksum covers."""
+    """Identical dynamics, identical file: no time, host, path or core count in what the checksum covers."""
     import os
     import shutil
     import time
