@@ -66,11 +66,13 @@ print(json.dumps(dict(outcomes)), flush=True)
 """
 
 
+SERVER = (sys.executable, "-m", "server")
+
+
 def _serve(root: Path, table: Path, extra: list[str]) -> tuple[subprocess.Popen, str]:
     ep = f"tcp/127.0.0.1:{_port()}"
     p = subprocess.Popen(
-        [sys.executable, "-m", "server", str(table), "--listen", ep, "--no-multicast-scouting"]
-        + ["--log-level", "WARNING", *extra],
+        [*SERVER, str(table), "--listen", ep, "--no-multicast-scouting", "--log-level", "WARNING", *extra],
         cwd=root,
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
@@ -128,7 +130,8 @@ def _phase(root: Path, table: Path, extra: list[str], clients: int, seconds: flo
             server.kill()
             server.wait()
         server.stdout.close()
-    return {"clients": clients, "idle_rss_mb": base / 1e6, "peak_rss_mb": max(peak) / 1e6, "replies": outcomes}
+    peak_mb = max(peak) / 1e6
+    return {"clients": clients, "idle_rss_mb": base / 1e6, "peak_rss_mb": peak_mb, "replies": outcomes}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -154,17 +157,20 @@ def main(argv: list[str] | None = None) -> int:
         for name, extra in cases.items():
             if args.only and name != args.only:
                 continue
+            extra = extra + args.server_args.split()
             res["cases"][name] = [
-                _phase(args.server_root, table, extra + args.server_args.split(), int(n), args.seconds, args.mb)
+                _phase(args.server_root, table, extra, int(n), args.seconds, args.mb)
                 for n in args.clients.split(",")
             ]
             time.sleep(1.0)
-    print(f"| server | clients | peak RSS [MB] | idle [MB] | replies ({args.mb:g} MB binary torque queries) |")
+    what = f"{args.mb:g} MB binary torque queries"
+    print(f"| server | clients | peak RSS [MB] | idle [MB] | replies ({what}) |")
     print("|---|---|---|---|---|")
     for name, rows in res["cases"].items():
         for r in rows:
             replies = "; ".join(f"{v} {k}" for k, v in sorted(r["replies"].items(), key=lambda kv: -kv[1]))
-            print(f"| {name} | {r['clients']} | {r['peak_rss_mb']:.0f} | {r['idle_rss_mb']:.0f} | {replies} |")
+            rss = f"{r['peak_rss_mb']:.0f} | {r['idle_rss_mb']:.0f}"
+            print(f"| {name} | {r['clients']} | {rss} | {replies} |")
     if args.json:
         args.json.write_text(json.dumps(res, indent=2))
     return 0
