@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import sys
 
 import numpy as np
 
@@ -24,19 +26,46 @@ def _floats(values: list[str]) -> list[float]:
     return out
 
 
+def _seconds(text: str) -> float:
+    """An argparse type: a finite number of seconds > 0, at most a day."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not (math.isfinite(value) and 0 < value <= 86_400):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number of seconds > 0, at most 86400")
+    return value
+
+
+def _count(text: str) -> int:
+    """An argparse type: a whole number >= 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected 0 or more")
+    return value
+
+
 def _add_session_args(p: argparse.ArgumentParser, robot_required: bool = True) -> None:
     p.add_argument("-e", "--connect", action="append", help="endpoint to connect to, e.g. tcp/127.0.0.1:7447")
     p.add_argument("-l", "--listen", action="append", help="endpoint to listen on")
     p.add_argument(
-        "-m", "--mode", choices=("peer", "client"), default="peer", help="Zenoh session mode (peer)"
+        "-m",
+        "--mode",
+        choices=("peer", "client"),
+        help="Zenoh session mode (the --config file's, else peer)",
     )
     p.add_argument("-c", "--config", help="Zenoh json5 configuration file")
     p.add_argument("--no-multicast-scouting", action="store_true", help="disable multicast discovery")
     p.add_argument("--robot", required=robot_required, help="robot name, e.g. puma560")
-    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for a server and a reply (2)")
+    p.add_argument(
+        "--timeout", type=_seconds, default=2.0, help="seconds to wait for a server and a reply (2)"
+    )
     p.add_argument("--checksum", help="pin the table checksum; replies from another table are errors")
     p.add_argument(
-        "--retries", type=int, default=0, help="resend a query that got no reply this many times (0)"
+        "--retries", type=_count, default=0, help="resend a query that got no reply this many times (0)"
     )
 
 
@@ -164,7 +193,7 @@ def cmd_quantity(args: argparse.Namespace) -> int:
 
 def cmd_list(args: argparse.Namespace) -> int:
     from .config import use_compact_runtime
-    from .discovery import list_robots
+    from .discovery import list_robots, printable
 
     use_compact_runtime()
     robots = list_robots(
@@ -176,6 +205,15 @@ def cmd_list(args: argparse.Namespace) -> int:
         multicast_scouting=False if args.no_multicast_scouting else None,
         timeout=args.timeout,
     )
+    if robots.ignored:
+        # on stderr, so that --json stays the list; every key escaped, the first few only
+        shown = ", ".join(printable(k, 100) for k in robots.ignored[:3])
+        more = f" and {len(robots.ignored) - 3} more" if len(robots.ignored) > 3 else ""
+        print(
+            f"warning: ignored {len(robots.ignored)} key(s) under csm/live that are not well-formed csm "
+            f"tokens: {shown}{more}",
+            file=sys.stderr,
+        )
     if args.json:
         print(json.dumps([r.to_json() for r in robots], indent=2))
     elif not robots:
@@ -263,14 +301,46 @@ def read_series(path: str, kinds: tuple[str, ...], names: list[str], optional: t
     return out
 
 
+#: The most values a --png plot holds (float64): a longer run is plotted every k-th node.
+PLOT_VALUES = 1 << 24
+
+
+def _simulation_steps(args: argparse.Namespace) -> int:
+    """The step count of --duration and --dt, checked against --max-steps before anything is opened."""
+    dt, duration = args.dt, args.duration
+    if not (math.isfinite(dt) and dt > 0):
+        raise CsmError(f"--dt {dt!r}: expected a finite step > 0 [s]")
+    if not (math.isfinite(duration) and duration >= 0):
+        raise CsmError(f"--duration {duration!r}: expected a finite time >= 0 [s]")
+    ratio = duration / dt
+    steps = round(ratio) if math.isfinite(ratio) else None
+    if steps is None or steps > args.max_steps:
+        count = f"{steps:,}" if steps is not None else f"{ratio:g}"
+        raise CsmError(
+            f"--duration {duration:g} s at --dt {dt:g} s is {count} steps, over --max-steps "
+            f"{args.max_steps:,}: shorten the run, take a longer step, or raise --max-steps"
+        )
+    return steps
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
+    import signal
+    import threading
     import time
 
-    from .simulation import PDController, SimulationError, TorqueProfile, plot_trajectory, simulate
-    from .simulation import write_trajectory as write_mcap
+    from .simulation import (
+        PDController,
+        SimulationError,
+        TorqueProfile,
+        Trajectory,
+        TrajectoryWriter,
+        iter_simulation,
+        plot_trajectory,
+    )
 
     if bool(args.table) == bool(args.robot):
         raise CsmError("simulate needs exactly one of --table FILE (in process) or --robot NAME (a server)")
+    steps = _simulation_steps(args)
     if args.table:
         from .table import open_table
 
@@ -278,6 +348,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         context = None
     else:
         dyn = context = _client(args)
+    writer = meta = last = None
     try:
         names = dyn.joint_names
         n = len(names)
@@ -306,40 +377,72 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         else:
             controller = TorqueProfile.of([0.0], np.zeros((1, n)))
             how = "zero torque"
-        steps = round(args.duration / args.dt)
+        nodes = iter_simulation(
+            dyn, q0, qd0, controller, dt=args.dt, steps=steps, method=args.method, **options
+        )
+        single = np.ndim(q0) == 1
+        batch = 1 if single else len(q0)
+        checksum, robot = dyn.checksum, dyn.robot
+        meta = {
+            "robot": robot,
+            "table": checksum,
+            "method": args.method,
+            "dt_s": repr(args.dt),
+            "steps": str(steps),
+            "controller": how,
+            "rigid": str(args.rigid).lower(),
+            "evaluated": "in process" if args.table else "server",
+        }
         start_ns, started = time.time_ns(), time.perf_counter()
+        # Nothing grows with the run: nodes go to the MCAP file as they are made, and a plot keeps every
+        # k-th node, at most PLOT_VALUES values.
+        writer = (
+            TrajectoryWriter(args.mcap, robot, None if single else batch, start_ns) if args.mcap else None
+        )
+        every = max(1, math.ceil((steps + 1) * 4 * batch * n / PLOT_VALUES)) if args.png else 0
+        plotted: list = []
         error = None
+        # Ctrl-C stops the run at the end of a step, so that every topic of the file ends on the same node
+        interrupted: list[int] = []
+        previous = None
+        if threading.current_thread() is threading.main_thread():
+            if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+                previous = signal.signal(signal.SIGINT, lambda sig, frame: interrupted.append(sig))
         try:
-            traj = simulate(dyn, q0, qd0, controller, dt=args.dt, steps=steps, method=args.method, **options)
+            for node in nodes:
+                if writer is not None:
+                    writer.add(node)
+                last = node
+                if every and (node.k % every == 0 or node.k == steps):
+                    plotted.append(node)
+                if interrupted:
+                    raise KeyboardInterrupt
         except SimulationError as e:
-            traj, error = e.trajectory, str(e)
+            error = str(e)
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
         elapsed = time.perf_counter() - started
-        checksum = dyn.checksum
-        robot = dyn.robot
+        done = last.k if last is not None else 0
     finally:
+        if writer is not None:  # also on Ctrl-C: what ran is a complete file, with its settings
+            writer.finish({**meta, "steps_done": str(last.k if last is not None else 0)})
         if context is not None:
             context.close()
-    meta = {
-        "robot": robot,
-        "table": checksum,
-        "method": args.method,
-        "dt_s": repr(args.dt),
-        "steps": str(steps),
-        "controller": how,
-        "rigid": str(args.rigid).lower(),
-        "evaluated": "in process" if args.table else "server",
-    }
-    topics = write_mcap(args.mcap, traj, robot, meta, start_ns) if args.mcap else []
-    if args.png and len(traj.t):
+    topics = writer.topics if writer is not None else []
+    if args.png and plotted:
+        fields = ("q", "qd", "qdd", "tau")
+        traj = Trajectory(
+            np.array([x.t for x in plotted]), *(np.stack([getattr(x, f) for x in plotted]) for f in fields)
+        )
         plot_trajectory(args.png, traj, names, f"{robot}: {how}, {args.method}, dt={args.dt:g} s")
-    done = len(traj.t) - 1
     summary = {
         **meta,
-        "steps_done": max(done, 0),
-        "batch": 1 if traj.q.ndim == 2 else traj.q.shape[1],
-        "final_q": traj.q[-1].tolist() if len(traj.t) else None,
+        "steps_done": done,
+        "batch": batch,
+        "final_q": last.q.tolist() if last is not None else None,
         "wall_s": elapsed,
-        "steps_per_s": max(done, 0) / elapsed if elapsed > 0 else None,
+        "steps_per_s": done / elapsed if elapsed > 0 else None,
         "mcap": args.mcap,
         "topics": topics,
         "png": args.png,
@@ -348,13 +451,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
-        print(f"{robot}: {summary['steps_done']} of {steps} steps of {args.dt:g} s ({args.method}), {how}")
-        print(
-            f"  {summary['steps_done'] / elapsed:.0f} steps/s, evaluated {meta['evaluated']}, "
-            f"table {checksum}"
-        )
-        if len(traj.t):
-            _print_vec("final q", np.atleast_2d(traj.q[-1])[0], names, "rad or m")
+        print(f"{robot}: {done} of {steps} steps of {args.dt:g} s ({args.method}), {how}")
+        rate = f"{done / elapsed:.0f}" if elapsed > 0 else "-"
+        print(f"  {rate} steps/s, evaluated {meta['evaluated']}, table {checksum}")
+        if last is not None:
+            _print_vec("final q", np.atleast_2d(last.q)[0], names, "rad or m")
         for path in filter(None, (args.mcap, args.png)):
             print(f"  wrote {path}")
         if error:
@@ -559,6 +660,12 @@ def parser() -> argparse.ArgumentParser:
     _add_session_args(s, robot_required=False)
     s.add_argument("--duration", type=float, default=1.0, help="simulated time [s] (1)")
     s.add_argument("--dt", type=float, default=0.001, help="fixed step [s] (0.001)")
+    s.add_argument(
+        "--max-steps",
+        type=_count,
+        default=1_000_000,
+        help="refuse a run of more steps than this, --duration / --dt (1000000)",
+    )
     s.add_argument("--method", choices=("rk4", "euler"), default="rk4", help="integrator (rk4)")
     s.add_argument("--q0", nargs="+", help="initial joint positions [rad or m] (default 0)")
     s.add_argument("--qd0", nargs="+", help="initial joint velocities [rad/s or m/s] (default 0)")

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import functools
 import json
+import logging
+import threading
 import time
 from collections.abc import Sequence
 
@@ -14,8 +16,17 @@ import zenoh
 from . import wire
 from ._compiled import pack_state, reply_tau
 from ._states import as_batch, as_states, stacked_states
+from ._validate import ROBOT_NAME
 from .config import zenoh_config
-from .discovery import LIVE_PREFIX, ServerToken, ServerWatch
+from .discovery import (
+    LIVE_PREFIX,
+    ServerToken,
+    ServerWatch,
+    allow_discovery_time,
+    check_seconds,
+    describe_tables,
+    printable,
+)
 from .drives import Drives
 from .errors import (
     AmbiguousTableError,
@@ -29,6 +40,8 @@ from .payload import Payload, as_gravity
 from .table import Terms
 
 __all__ = ["Client"]
+
+log = logging.getLogger("csm.client")
 
 _BINARY = zenoh.Encoding.ZENOH_SERIALIZED
 _F8_FROM = functools.partial(np.frombuffer, dtype=np.dtype("<f8"))  # a writable array over a bytearray
@@ -68,7 +81,7 @@ class Client:
     Args:
         robot: robot name the server serves.
         connect: endpoint(s) to connect to, e.g. ``tcp/127.0.0.1:7447``.
-        mode: Zenoh session mode, ``peer`` (default) or ``client``.
+        mode: Zenoh session mode, ``peer`` or ``client`` (default: the configuration file's, else ``peer``).
         config: Zenoh json5 configuration file.
         listen: endpoint(s) to listen on.
         multicast_scouting: enable or disable multicast discovery (``None``: Zenoh's default).
@@ -90,7 +103,7 @@ class Client:
         robot: str,
         connect: str | Sequence[str] | None = None,
         *,
-        mode: str = "peer",
+        mode: str | None = None,
         config: str | None = None,
         listen: str | Sequence[str] | None = None,
         multicast_scouting: bool | None = None,
@@ -99,12 +112,16 @@ class Client:
         retries: int = 0,
         session: zenoh.Session | None = None,
     ):
-        if timeout <= 0:
-            raise InputError(f"timeout {timeout} s must be positive")
+        self.timeout = check_seconds(timeout)
+        if not isinstance(robot, str) or not ROBOT_NAME.fullmatch(robot):
+            # a wildcard here would reach every robot's servers
+            raise InputError(
+                f"robot {printable(robot)!r} is not a robot name: expected 1 to 128 of A-Z a-z 0-9 _ . -, "
+                "not starting with . or -"
+            )
         self.robot = robot
-        self.timeout = float(timeout)
-        if retries < 0:
-            raise InputError(f"retries {retries} must be 0 or more")
+        if isinstance(retries, bool) or not isinstance(retries, (int, np.integer)) or retries < 0:
+            raise InputError(f"retries {retries!r}: expected a whole number, 0 or more")
         self.retries = int(retries)
         self.retried = 0
         self.pinned = checksum
@@ -112,6 +129,7 @@ class Client:
         if session is None:
             conf = zenoh_config(config, mode, _as_list(listen), _as_list(connect), multicast_scouting)
             try:
+                allow_discovery_time(conf, self.timeout)
                 session = zenoh.open(conf)
             except zenoh.ZError as e:
                 raise ServiceError(
@@ -172,25 +190,45 @@ class Client:
 
     def _seed_servers(self) -> None:
         # The subscriber's history arrives in its own time; one liveliness query makes the start certain.
+        # Its replies go to the watch on Zenoh's Python thread for the query (see list_robots), which ends
+        # with it.
+        done = threading.Event()
+        errors: list[str] = []
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                self._watch.update(reply.ok)
+            else:
+                errors.append(reply.err.payload.to_bytes().decode("utf-8", "replace"))
+
+        key = f"{LIVE_PREFIX}/{self.robot}/**"
         try:
-            for reply in self.session.liveliness().get(
-                f"{LIVE_PREFIX}/{self.robot}/**", timeout=self.timeout
-            ):
-                if reply.ok is not None:
-                    self._watch.update(reply.ok)
-        except zenoh.ZError:
-            pass
+            self.session.liveliness().get(
+                key, zenoh.handlers.Callback(on_reply, done.set), timeout=self.timeout
+            )
+        except zenoh.ZError as e:
+            errors.append(str(e))
+        if not done.wait(self.timeout + 10) or errors:
+            # The watch goes on following the tokens; every reply is still checked against one table.
+            log.warning(
+                "robot %r: the query for the servers' tokens (%s) did not complete within %g s (%s); "
+                "%d server token(s) so far, the rest are taken as they arrive",
+                self.robot,
+                key,
+                self.timeout,
+                printable(errors[0]) if errors else "no answer",
+                len(self._watch.servers),
+            )
 
     def _servers_changed(self, watch: ServerWatch) -> None:
-        self._tables_differ = len(watch.tables) > 1
+        self._tables_differ = watch.table_count > 1
 
     def _refuse_ambiguity(self) -> None:
-        tables = self._watch.tables
-        if len(tables) > 1 and self.pinned is None:
-            listed = "; ".join(
-                f"{c} (server {', '.join(f'{t.server[:8]} on {t.host}' for t in ts)})"
-                for c, ts in tables.items()
-            )
+        if self.pinned is not None:
+            return
+        tables = self._watch.tables  # not cheap with many tokens: only when the client is about to refuse
+        if len(tables) > 1:
+            listed = describe_tables(tables)
             raise AmbiguousTableError(
                 f"robot {self.robot!r} is served with {len(tables)} tables: {listed}. Answers could come "
                 "from either; pin one with checksum=... (--checksum), or stop the server of the other"

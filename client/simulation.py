@@ -11,12 +11,16 @@ The integrators take a fixed step ``dt`` [s] and the state ``x = (q, qd)``:
 dynamics are anything with ``accel`` (a :class:`~client.table.Table` in process, a
 :class:`~client.client.Client` against a server). Every initial state of a batch is integrated at once:
 one ``accel`` call (one query) per stage for the whole batch.
+
+:func:`simulate` returns the whole trajectory, held in memory (``(K + 1) B n`` values of each of q, qd, qdd
+and tau, bounded by ``max_history_mb``); :func:`iter_simulation` hands over one node at a time and keeps
+none, for runs of any length, and :class:`TrajectoryWriter` writes them to MCAP as they come.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -27,11 +31,15 @@ import numpy.typing as npt
 from .errors import CsmError, InputError
 
 __all__ = [
+    "MAX_HISTORY_MB",
     "METHODS",
+    "Node",
     "PDController",
     "SimulationError",
     "TorqueProfile",
     "Trajectory",
+    "TrajectoryWriter",
+    "iter_simulation",
     "plot_trajectory",
     "simulate",
     "write_trajectory",
@@ -39,6 +47,8 @@ __all__ = [
 
 #: The integrators :func:`simulate` offers.
 METHODS = ("euler", "rk4")
+#: The default bound on the trajectory :func:`simulate` holds in memory [MB of float64 values].
+MAX_HISTORY_MB = 1024.0
 
 #: ``u(t, q, qd) -> tau``: t [s]; q, qd and tau of shape ``(B, n)``.
 Controller = Callable[[float, np.ndarray, np.ndarray], np.ndarray]
@@ -48,10 +58,11 @@ class SimulationError(CsmError):
     """The dynamics refused a state during a simulation (outside the table's range, no acceleration).
 
     Attributes:
-        trajectory: the :class:`Trajectory` up to the last state that was accepted.
+        trajectory: the :class:`Trajectory` up to the last state that was accepted; ``None`` from
+            :func:`iter_simulation`, which keeps none (the nodes it yielded are the trajectory).
     """
 
-    def __init__(self, message: str, trajectory: Trajectory):
+    def __init__(self, message: str, trajectory: Trajectory | None):
         super().__init__(message)
         self.trajectory = trajectory
 
@@ -70,6 +81,28 @@ class Trajectory(NamedTuple):
     """
 
     t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    tau: np.ndarray
+
+
+class Node(NamedTuple):
+    """One node of a trajectory, as :func:`iter_simulation` yields it.
+
+    Arrays are ``(n,)`` for one initial state and ``(B, n)`` for a batch.
+
+    Attributes:
+        k: the step, 0 to K.
+        t: time [s], ``t0 + k dt``.
+        q: joint positions [rad or m].
+        qd: joint velocities [rad/s or m/s].
+        qdd: joint accelerations [rad/s^2 or m/s^2], from the dynamics at ``(q, qd, tau)``.
+        tau: the controller's joint torques [N m or N].
+    """
+
+    k: int
+    t: float
     q: np.ndarray
     qd: np.ndarray
     qdd: np.ndarray
@@ -181,7 +214,7 @@ class PDController:
         return tau
 
 
-def simulate(
+def iter_simulation(
     dynamics,
     q0: npt.ArrayLike,
     qd0: npt.ArrayLike | None,
@@ -192,32 +225,29 @@ def simulate(
     method: str = "rk4",
     t0: float = 0.0,
     **accel_options,
-) -> Trajectory:
-    """Integrate forward dynamics from an initial state, or a batch of them.
+) -> Iterator[Node]:
+    """Integrate forward dynamics node by node, keeping nothing: for runs of any length.
 
-    Args:
-        dynamics: anything with ``accel(q, qd, tau, **accel_options)`` taking batches ``(B, n)``.
-        q0: initial joint positions [rad or m], ``(n,)`` or ``(B, n)``.
-        qd0: initial joint velocities [rad/s or m/s], the shape of ``q0``; ``None`` for zero.
-        controller: ``u(t, q, qd) -> tau`` for a batch, e.g. :class:`TorqueProfile` or :class:`PDController`.
-        dt: step [s], > 0.
-        steps: number of steps K, >= 0.
-        method: ``rk4`` or ``euler`` (semi-implicit); see the module's description.
-        t0: time of the initial state [s]: the controller is evaluated at ``t0 + k dt``.
-        **accel_options: passed to every ``accel`` call: ``rigid``, ``payload``, ``gravity``.
+    Takes the arguments of :func:`simulate`, and checks them when called, before any step.
 
-    Returns:
-        The :class:`Trajectory`, K + 1 nodes.
+    Yields:
+        The K + 1 nodes (:class:`Node`), from the initial state (``k = 0``) on; no later step changes the
+        arrays of one yielded.
 
     Raises:
-        InputError: a bad step, step count, method or initial state.
-        SimulationError: the dynamics refused a state; it carries the trajectory up to there.
+        InputError: a bad step, step count, method or initial state (when called).
+        SimulationError: the dynamics refused a state (while iterating); its ``trajectory`` is ``None``.
     """
+    q, qd, single, f = _prepare(dynamics, q0, qd0, controller, dt, steps, method, accel_options)
+    return _nodes(q, qd, single, f, float(dt), int(steps), method, float(t0))
+
+
+def _prepare(dynamics, q0, qd0, controller, dt, steps, method, accel_options):
     if method not in METHODS:
         raise InputError(f"method {method!r}, expected one of {list(METHODS)}")
-    if not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
+    if not (isinstance(dt, (int, float)) and not isinstance(dt, bool) and np.isfinite(dt) and dt > 0):
         raise InputError(f"dt={dt!r}, expected a finite step > 0 [s]")
-    if not (isinstance(steps, (int, np.integer)) and steps >= 0):
+    if isinstance(steps, bool) or not (isinstance(steps, (int, np.integer)) and steps >= 0):
         raise InputError(f"steps={steps!r}, expected an integer >= 0")
     q = np.array(q0, dtype=np.float64, ndmin=1)
     single = q.ndim == 1
@@ -235,25 +265,19 @@ def simulate(
         tau = np.asarray(controller(t, q, qd), dtype=np.float64)
         return np.asarray(dynamics.accel(q, qd, tau, **options), dtype=np.float64).reshape(q.shape), tau
 
-    nodes: dict[str, list[np.ndarray]] = {"q": [], "qd": [], "qdd": [], "tau": []}
+    return q, qd, single, f
 
-    def result() -> Trajectory:
-        k = len(nodes["qdd"])
-        arrays = {name: np.stack(v[:k]) if k else np.empty((0, *q.shape)) for name, v in nodes.items()}
-        if single:
-            arrays = {name: a[:, 0] for name, a in arrays.items()}
-        return Trajectory(t0 + np.arange(k) * dt, **arrays)
 
+def _nodes(q, qd, single: bool, f, dt: float, steps: int, method: str, t0: float) -> Iterator[Node]:
     half = 0.5 * dt
     k = 0
     try:
         while True:
             t = t0 + k * dt
             a1, tau = f(t, q, qd)  # the node's own acceleration and torque, and RK4's first stage
-            for name, v in (("q", q), ("qd", qd), ("qdd", a1), ("tau", tau)):
-                nodes[name].append(v)
+            yield Node(k, t, *((a[0] for a in (q, qd, a1, tau)) if single else (q, qd, a1, tau)))
             if k == steps:
-                break
+                return
             if method == "euler":
                 qd = qd + dt * a1
                 q = q + dt * qd
@@ -269,8 +293,69 @@ def simulate(
             k += 1
     except CsmError as e:
         raise SimulationError(
-            f"simulation stopped at t={t0 + k * dt:.6g} s (step {k} of {steps}): {e}", result()
+            f"simulation stopped at t={t0 + k * dt:.6g} s (step {k} of {steps}): {e}", None
         ) from e
+
+
+def simulate(
+    dynamics,
+    q0: npt.ArrayLike,
+    qd0: npt.ArrayLike | None,
+    controller: Controller,
+    *,
+    dt: float,
+    steps: int,
+    method: str = "rk4",
+    t0: float = 0.0,
+    max_history_mb: float = MAX_HISTORY_MB,
+    **accel_options,
+) -> Trajectory:
+    """Integrate forward dynamics from an initial state, or a batch of them.
+
+    Args:
+        dynamics: anything with ``accel(q, qd, tau, **accel_options)`` taking batches ``(B, n)``.
+        q0: initial joint positions [rad or m], ``(n,)`` or ``(B, n)``.
+        qd0: initial joint velocities [rad/s or m/s], the shape of ``q0``; ``None`` for zero.
+        controller: ``u(t, q, qd) -> tau`` for a batch, e.g. :class:`TorqueProfile` or :class:`PDController`.
+        dt: step [s], > 0.
+        steps: number of steps K, >= 0.
+        method: ``rk4`` or ``euler`` (semi-implicit); see the module's description.
+        t0: time of the initial state [s]: the controller is evaluated at ``t0 + k dt``.
+        max_history_mb: the most the trajectory may hold [MB]: ``32 (K + 1) B n`` bytes. A longer run is
+            refused before it starts; :func:`iter_simulation` runs it without holding it.
+        **accel_options: passed to every ``accel`` call: ``rigid``, ``payload``, ``gravity``.
+
+    Returns:
+        The :class:`Trajectory`, K + 1 nodes.
+
+    Raises:
+        InputError: a bad step, step count, method or initial state, or a trajectory over
+            ``max_history_mb``.
+        SimulationError: the dynamics refused a state; it carries the trajectory up to there.
+    """
+    q, qd, single, f = _prepare(dynamics, q0, qd0, controller, dt, steps, method, accel_options)
+    per_node = 4 * q.size * 8
+    need = (int(steps) + 1) * per_node / 1e6
+    if not need <= max_history_mb:
+        raise InputError(
+            f"steps={steps} of {q.shape[0]} state(s) of {q.shape[1]} joints: the trajectory would hold "
+            f"{need:.6g} MB, over max_history_mb={max_history_mb:g}; raise it, or run iter_simulation, "
+            "which keeps no history"
+        )
+    history = np.empty((4, int(steps) + 1, *q.shape))
+    done = 0
+
+    def result() -> Trajectory:
+        arrays = history[:, :done, 0] if single else history[:, :done]
+        return Trajectory(t0 + np.arange(done) * dt, *arrays.copy())
+
+    try:
+        for node in _nodes(q, qd, False, f, float(dt), int(steps), method, float(t0)):
+            for i, v in enumerate(node[2:]):
+                history[i, node.k] = v
+            done = node.k + 1
+    except SimulationError as e:
+        raise SimulationError(str(e), result()) from e.__cause__
     return result()
 
 
@@ -298,13 +383,99 @@ def _members(traj: Trajectory) -> list[Trajectory]:
     return [Trajectory(traj.t, *(a[:, b] for a in traj[1:])) for b in range(traj.q.shape[1])]
 
 
+class TrajectoryWriter:
+    """Writes a trajectory to MCAP node by node, as a simulation makes them: one JSON message a node.
+
+    One initial state goes to ``/csm/<robot>/simulation``; a batch to ``/csm/<robot>/simulation/<b>``, one
+    topic per initial state. Message paths such as ``/csm/puma560/simulation.q[1]`` plot one joint in
+    Foxglove. What it holds in memory is bounded by the MCAP chunk, however long the run. Use it as a
+    context manager, or call :meth:`finish`: the file is complete (summary, footer) once it is finished,
+    also when the run stopped on an error.
+
+    Args:
+        path: the MCAP file to write.
+        robot: robot name, for the topic.
+        batch: the number of initial states of a batch, or ``None`` for one initial state (``(n,)`` arrays).
+        start_ns: log time of the first node, ns since the Unix epoch; node k is at ``start_ns + t[k]``.
+
+    Attributes:
+        topics: the topics written.
+        written: how many nodes were written.
+    """
+
+    def __init__(self, path: str | Path, robot: str, batch: int | None = None, start_ns: int = 0):
+        from mcap.writer import CompressionType, Writer
+
+        self._path = str(path)
+        try:
+            self._file = open(path, "wb")
+        except OSError as e:
+            raise CsmError(f"cannot write {self._path!r}: {e.strerror or e}") from None
+        self._writer = Writer(self._file, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library="csm")
+        schema = self._writer.register_schema(
+            STEP_SCHEMA_NAME, "jsonschema", json.dumps(STEP_SCHEMA).encode()
+        )
+        base = f"/csm/{robot}/simulation"
+        self.topics = [base] if batch is None else [f"{base}/{b}" for b in range(batch)]
+        self._channels = [self._writer.register_channel(t, "json", schema) for t in self.topics]
+        self._batch = batch
+        self._start_ns = int(start_ns)
+        self.written = 0
+        self._done = False
+
+    def add(self, node: Node) -> None:
+        """Write one node (arrays ``(n,)`` for one initial state, ``(B, n)`` for a batch)."""
+        stamp = self._start_ns + round(float(node.t) * 1e9)
+        rows = [node[2:]] if self._batch is None else list(zip(*node[2:], strict=True))
+        for channel, (q, qd, qdd, tau) in zip(self._channels, rows, strict=True):
+            doc = {
+                "t": float(node.t),
+                "step": int(node.k),
+                "q": q.tolist(),
+                "qd": qd.tolist(),
+                "qdd": qdd.tolist(),
+                "tau": tau.tolist(),
+            }
+            try:
+                self._writer.add_message(
+                    channel,
+                    log_time=stamp,
+                    publish_time=stamp,
+                    data=json.dumps(doc, allow_nan=False).encode(),
+                    sequence=int(node.k),
+                )
+            except OSError as e:  # a full disk, say: the file is cut, but what was written is readable
+                raise CsmError(f"cannot write {self._path!r} at step {node.k}: {e.strerror or e}") from None
+        self.written += 1
+
+    def finish(self, metadata: dict[str, str] | None = None) -> None:
+        """Store ``metadata`` in the file's ``csm.simulation`` record, and complete the file (once)."""
+        if self._done:
+            return
+        self._done = True
+        try:
+            try:
+                if metadata:
+                    meta = {str(k): str(v) for k, v in metadata.items()}
+                    self._writer.add_metadata("csm.simulation", meta)
+                self._writer.finish()
+            finally:
+                self._file.close()
+        except OSError as e:
+            raise CsmError(f"cannot finish {self._path!r}: {e.strerror or e}") from None
+
+    def __enter__(self) -> TrajectoryWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.finish()
+
+
 def write_trajectory(
     path: str | Path, traj: Trajectory, robot: str, metadata: dict[str, str] | None = None, start_ns: int = 0
 ) -> list[str]:
-    """Write a trajectory to MCAP, one JSON message a node, for Foxglove's Plot panel.
-
-    One initial state goes to ``/csm/<robot>/simulation``; a batch to ``/csm/<robot>/simulation/<b>``, one
-    topic per initial state. Message paths such as ``/csm/puma560/simulation.q[1]`` plot one joint.
+    """Write a whole trajectory to MCAP with a :class:`TrajectoryWriter`: one JSON message a node.
 
     Args:
         path: the MCAP file to write.
@@ -316,36 +487,14 @@ def write_trajectory(
     Returns:
         The topics written.
     """
-    from mcap.writer import CompressionType, Writer
-
-    topics = []
-    with open(path, "wb") as f:
-        w = Writer(f, compression=CompressionType.ZSTD)
-        w.start(profile="", library="csm")
-        schema = w.register_schema(STEP_SCHEMA_NAME, "jsonschema", json.dumps(STEP_SCHEMA).encode())
-        members = _members(traj)
-        for b, m in enumerate(members):
-            topic = f"/csm/{robot}/simulation" + (f"/{b}" if len(members) > 1 or traj.q.ndim == 3 else "")
-            topics.append(topic)
-            channel = w.register_channel(topic, "json", schema)
-            for k, t in enumerate(m.t):
-                doc = {
-                    "t": float(t),
-                    "step": k,
-                    **{name: getattr(m, name)[k].tolist() for name in Trajectory._fields[1:]},
-                }
-                stamp = start_ns + round(float(t) * 1e9)
-                w.add_message(
-                    channel,
-                    log_time=stamp,
-                    publish_time=stamp,
-                    data=json.dumps(doc, allow_nan=False).encode(),
-                    sequence=k,
-                )
-        if metadata:
-            w.add_metadata("csm.simulation", {str(k): str(v) for k, v in metadata.items()})
-        w.finish()
-    return topics
+    batch = None if traj.q.ndim == 2 else traj.q.shape[1]
+    w = TrajectoryWriter(path, robot, batch, start_ns)
+    try:
+        for k, t in enumerate(traj.t):
+            w.add(Node(k, float(t), traj.q[k], traj.qd[k], traj.qdd[k], traj.tau[k]))
+    finally:
+        w.finish(metadata)
+    return w.topics
 
 
 def plot_trajectory(path: str | Path, traj: Trajectory, joint_names: Sequence[str], title: str = "") -> None:

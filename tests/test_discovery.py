@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import time
@@ -9,9 +10,9 @@ import time
 import numpy as np
 import pytest
 
-from client import AmbiguousTableError, Client, list_robots, open_table
+from client import AmbiguousTableError, Client, ServiceError, list_robots, open_table
 
-from .conftest import PUMA_URDF, RouterProcess, ServerProcess, run_cli
+from .conftest import PUMA_URDF, TEST_DATA, RouterProcess, ServerProcess, run_cli
 
 
 @pytest.fixture(scope="module")
@@ -182,8 +183,6 @@ def test_a_batch_spread_over_two_servers_comes_back_whole_and_in_order(router, p
 
 
 def test_a_csm_server_in_router_mode_routes_for_the_others(puma_table):
-    from .conftest import TEST_DATA
-
     hub = ServerProcess([TEST_DATA / "tiny.csm"], extra=["--mode", "router"]).wait_ready()
     other = ServerProcess([puma_table], extra=["--mode", "client", "--connect", hub.endpoint]).wait_ready()
     try:
@@ -213,3 +212,147 @@ def test_a_client_never_closed_does_not_hold_the_interpreter_at_exit(server_fact
     )
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert r.returncode == 0 and "leaving" in r.stdout, r.stderr
+
+
+# -- hostile tokens --------------------------------------------------------------------------------------
+
+TINY_DIGEST = "918a7fc6cfe09a3baa580c9a472764a1420fff32773b26f4a099ef1e7bc3a5a4"  # tests/data/tiny.csm
+
+
+@contextlib.contextmanager
+def tokens_declared(endpoint: str, keys):
+    """A Zenoh client session of the router's that declares a liveliness token for each key, for real."""
+    import zenoh
+
+    from client import zenoh_config
+
+    with zenoh.open(zenoh_config(mode="client", connect=[endpoint], multicast_scouting=False)) as s:
+        held = [s.liveliness().declare_token(k) for k in keys]
+        try:
+            yield s
+        finally:
+            for t in held:
+                t.undeclare()
+
+
+def tiny_behind(router) -> ServerProcess:
+    return behind(router, [TEST_DATA / "tiny.csm"])[0]
+
+
+def list_cli(router, *extra: str):
+    return run_cli(
+        "client", "list", "-e", router.endpoint, "-m", "client", "--no-multicast-scouting", *extra, timeout=60
+    )
+
+
+def test_malformed_tokens_are_ignored_and_counted(router):
+    """Keys under csm/live that no server writes: each one used to break every new client and client list
+    with a ValueError (a dof of "²" passes str.isdigit(); 5,000 digits are past int()'s limit)."""
+    malformed = [
+        f"csm/live/tiny/²/{TINY_DIGEST}/1f2e3d/host-1",
+        f"csm/live/tiny/{'9' * 5000}/{TINY_DIGEST}/1f2e3d/host-1",
+        f"csm/live/tiny/0/{TINY_DIGEST}/1f2e3d/host-1",
+        f"csm/live/tiny/1025/{TINY_DIGEST}/1f2e3d/host-1",
+        f"csm/live/tiny/2/{TINY_DIGEST.upper()}/1f2e3d/host-1",
+        f"csm/live/tiny/2/{TINY_DIGEST[:-1]}/1f2e3d/host-1",
+        f"csm/live/tiny/2/{TINY_DIGEST}/not-hex/host-1",
+        f"csm/live/tiny/2/{TINY_DIGEST}/{'a' * 33}/host-1",
+        f"csm/live/tiny/2/{TINY_DIGEST}/1f2e3d/host 1",
+        f"csm/live/tiny/2/{TINY_DIGEST}/1f2e3d/host-1/more",
+        f"csm/live/-tiny/2/{TINY_DIGEST}/1f2e3d/host-1",
+    ]
+    server = tiny_behind(router)
+    table = open_table(TEST_DATA / "tiny.csm")
+    try:
+        with tokens_declared(router.endpoint, malformed):
+            listed = list_robots(router.endpoint, mode="client", multicast_scouting=False, timeout=10)
+            assert [(r.robot, list(r.tables)) for r in listed] == [("tiny", [table.checksum])]
+            assert listed.tokens == 1 and sorted(listed.ignored) == sorted(malformed)
+            r = list_cli(router, "--json", "--timeout", "10")
+            assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+            assert [d["robot"] for d in json.loads(r.stdout)] == ["tiny"]
+            assert f"warning: ignored {len(malformed)} key(s)" in r.stderr
+            with Client("tiny", router.endpoint, mode="client", multicast_scouting=False, timeout=5) as c:
+                assert wait_until(
+                    lambda: c._watch.ignored == len(malformed) - 1
+                )  # -tiny is another robot's key
+                assert list(c.tables) == [table.checksum]
+                np.testing.assert_array_equal(
+                    c.torque([0.1, 0.2], [0, 0], [0, 0]), table.torque([0.1, 0.2], [0, 0], [0, 0])
+                )
+    finally:
+        server.stop()
+
+
+def test_token_fields_reach_no_listing_or_log_raw(router):
+    """A host with U+202E (which reverses the text after it) and a terminal escape, and a server id with
+    U+202E: they used to be printed as they were, by client list, in the client's errors and in the servers'
+    warnings. Such a token is not what a server writes; it is ignored, and its key shown escaped."""
+    other = "e" * 64
+    hostile = [
+        f"csm/live/tiny/2/{other}/1f2e3d/evil\u202e\x1b[2J-1",
+        f"csm/live/tiny/2/{other}/1f\u202e2e/host-1",
+    ]
+    server = tiny_behind(router)
+    table = open_table(TEST_DATA / "tiny.csm")
+    try:
+        with tokens_declared(router.endpoint, hostile):
+            for fmt in ((), ("--json",)):
+                r = list_cli(router, *fmt, "--timeout", "10")
+                assert r.returncode == 0, r.stderr  # no conflict: neither token counts
+                out = r.stdout + r.stderr
+                assert "\u202e" not in out and "\x1b" not in out, out
+                assert "warning: ignored 2 key(s)" in r.stderr and "evil\\u202e\\x1b[2J-1" in r.stderr
+            with Client("tiny", router.endpoint, mode="client", multicast_scouting=False, timeout=5) as c:
+                assert wait_until(lambda: c._watch.ignored == 2) and list(c.tables) == [table.checksum]
+                c.torque([0.1, 0.2], [0, 0], [0, 0])  # not refused as ambiguous
+            # the server ignored them too, and said so escaped
+            assert wait_until(lambda: any("ignoring token" in line for line in server.stderr))
+    finally:
+        server.stop()
+    log = "".join(server.stderr)
+    assert "\u202e" not in log and "\x1b" not in log and "another table" not in log, log
+
+
+def test_thousands_of_tokens_neither_blind_nor_stall_discovery(router):
+    """2,000 tokens of made-up servers of the real table. A fresh Zenoh session takes them in slowly (Zenoh
+    1.10 matches each new key against its siblings). A listing cut short by the query's timeout used to be
+    printed as if it were whole, with exit 0 (without the real server, or empty); it now fails, and one given
+    time lists every server. A Client used to spend time quadratic in the tokens on Zenoh's thread."""
+    n = 2000
+    fakes = [f"csm/live/tiny/2/{TINY_DIGEST}/{i + 1:x}/fake-{i}" for i in range(n)]
+    server = tiny_behind(router)
+    table = open_table(TEST_DATA / "tiny.csm")
+    try:
+        with tokens_declared(router.endpoint, fakes):
+
+            def every_server() -> bool:
+                try:
+                    listed = list_robots(router.endpoint, mode="client", multicast_scouting=False, timeout=30)
+                except ServiceError:
+                    return False
+                return sum(len(s) for robot in listed for s in robot.tables.values()) == n + 1
+
+            assert wait_until(every_server, 60)  # the router has them all
+            r = list_cli(router, "--json", "--timeout", "0.05")
+            assert r.returncode == 2 and "is incomplete: Zenoh answered 'Timeout'" in r.stderr, (
+                r.stdout,
+                r.stderr,
+            )
+            assert "Raise the timeout" in r.stderr and r.stdout == ""
+            r = list_cli(router, "--json", "--timeout", "30")
+            assert r.returncode == 0, r.stderr
+            ((listed_table,),) = [d["tables"] for d in json.loads(r.stdout)]
+            ids = {s["id"] for s in listed_table["servers"]}
+            assert listed_table["checksum"] == table.checksum and len(ids) == n + 1
+            t0 = time.monotonic()
+            with Client("tiny", router.endpoint, mode="client", multicast_scouting=False, timeout=10) as c:
+                built = time.monotonic() - t0
+                assert wait_until(lambda: sum(len(s) for s in c.tables.values()) == n + 1)
+                assert c.info()["server"]["id"] in ids
+                np.testing.assert_array_equal(
+                    c.torque([0.1, 0.2], [0, 0], [0, 0]), table.torque([0.1, 0.2], [0, 0], [0, 0])
+                )
+            assert built < 10, built
+    finally:
+        server.stop()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
@@ -306,3 +307,155 @@ def test_the_foxglove_layout_plots_fields_that_records_have(puma_table, tmp_path
             if index:
                 value = value[int(index.rstrip("]"))]
         assert isinstance(value, float), path
+
+
+def test_simulate_cli_names_bad_steps_and_refuses_runaway_runs(capsys):
+    """--dt nan, --dt 0 and --duration inf used to end in tracebacks, and --duration 1e12 ran until memory
+    ran out (12.7 MB/s). In process through the command line's main(), then once as a process."""
+    from client.cli import main
+
+    tiny = str(TEST_DATA / "tiny.csm")
+    cases = [
+        (("--dt", "nan"), "--dt nan: expected a finite step > 0 [s]"),
+        (("--dt", "0"), "--dt 0.0: expected a finite step > 0 [s]"),
+        (("--dt", "-0.001"), "--dt -0.001: expected a finite step > 0 [s]"),
+        (("--duration", "inf"), "--duration inf: expected a finite time >= 0 [s]"),
+        (("--duration", "nan"), "--duration nan: expected a finite time >= 0 [s]"),
+        (("--duration", "-1"), "--duration -1.0: expected a finite time >= 0 [s]"),
+        (("--duration", "1e12"), "is 1,000,000,000,000,000 steps, over --max-steps 1,000,000"),
+        (("--duration", "1e300", "--dt", "1e-300"), "is inf steps, over --max-steps 1,000,000"),
+        (("--duration", "2", "--max-steps", "1999"), "is 2,000 steps, over --max-steps 1,999"),
+    ]
+    for args, message in cases:
+        assert main(["simulate", "--table", tiny, *args]) == 2, args
+        assert message in capsys.readouterr().err, args
+    for args, message in (
+        (("--max-steps", "-1"), "argument --max-steps: '-1': expected 0 or more"),
+        (("--timeout", "nan"), "argument --timeout: 'nan': expected a finite number of seconds > 0"),
+        (("--timeout", "0"), "argument --timeout: '0': expected a finite number of seconds > 0"),
+    ):
+        with pytest.raises(SystemExit) as e:
+            main(["simulate", "--table", tiny, *args])
+        assert e.value.code == 2 and message in capsys.readouterr().err, args
+    # the bound is the step count: 2,000 steps with --max-steps 2000 run
+    assert (
+        main(
+            [
+                "simulate",
+                "--table",
+                tiny,
+                "--q0",
+                "0",
+                "0.1",
+                "--duration",
+                "0.2",
+                "--dt",
+                "0.0001",
+                "--max-steps",
+                "2000",
+                "--json",
+            ]
+        )
+        == 0
+    )
+    assert json.loads(capsys.readouterr().out)["steps_done"] == 2000
+    r = run_cli("client", "simulate", "--table", tiny, "--duration", "1e12", timeout=60)
+    assert r.returncode == 2 and r.stderr.startswith("error: --duration 1e+12 s at --dt 0.001 s is 1,000,000")
+
+
+def test_simulate_keeps_a_long_run_out_of_memory():
+    """simulate holds its trajectory, and refuses one over its bound before it starts; iter_simulation holds
+    none, so a run of 10^12 steps starts at once and costs only the nodes taken."""
+    import itertools
+
+    from client.simulation import iter_simulation
+
+    t = open_table(TEST_DATA / "tiny.csm")
+    hold = PDController.of([0.0], [[0.2, 0.1]], kp=100.0, kd=20.0, gravity=t.gravity)
+    with pytest.raises(
+        InputError, match=r"steps=1000000000000 of 1 state\(s\) of 2 joints.*over max_history_mb=1024"
+    ):
+        simulate(t, [0.2, 0.1], None, hold, dt=0.001, steps=10**12)
+    with pytest.raises(InputError, match=r"over max_history_mb=0\.01"):
+        simulate(t, np.tile([0.2, 0.1], (10, 1)), None, hold, dt=0.001, steps=100, max_history_mb=0.01)
+    with pytest.raises(InputError, match=r"dt=nan"):
+        iter_simulation(t, [0.2, 0.1], None, hold, dt=float("nan"), steps=10)  # checked when called
+    nodes = list(itertools.islice(iter_simulation(t, [0.2, 0.1], None, hold, dt=0.001, steps=10**12), 300))
+    whole = simulate(t, [0.2, 0.1], None, hold, dt=0.001, steps=299)
+    assert [n.k for n in nodes] == list(range(300))
+    np.testing.assert_array_equal(np.stack([n.q for n in nodes]), whole.q)  # the same bits either way
+    np.testing.assert_array_equal(np.stack([n.tau for n in nodes]), whole.tau)
+
+
+def test_a_long_simulation_streams_to_mcap_in_bounded_memory_and_ctrl_c_finishes_the_file(tmp_path):
+    """A batch of 8 held by PD control, 15 minutes of simulated time: the MCAP file fills as the run goes, the
+    process's memory stays flat (it used to keep every node), and Ctrl-C leaves a complete file."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from .conftest import ROOT, default_signals
+
+    init = tmp_path / "init.csv"
+    init.write_text("q_shoulder,q_slide\n" + "".join(f"{0.1 + 0.01 * b},0.1\n" for b in range(8)))
+    hold = tmp_path / "hold.csv"
+    hold.write_text("t,q_shoulder,q_slide\n0,0.2,0.1\n")
+    out = tmp_path / "long.mcap"
+    cmd = [
+        sys.executable,
+        "-m",
+        "client",
+        "simulate",
+        "--table",
+        TEST_DATA / "tiny.csm",
+        "--duration",
+        "900",
+        "--dt",
+        "0.001",
+        "--method",
+        "euler",
+        "--initial",
+        init,
+        "--track-csv",
+        hold,
+        "--gravity-compensation",
+        "--mcap",
+        out,
+    ]
+    proc = subprocess.Popen(
+        list(map(str, cmd)),
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=default_signals,
+    )
+
+    def rss_kb() -> int:
+        status = Path(f"/proc/{proc.pid}/status").read_text()
+        return int(status.split("VmRSS:")[1].split()[0])
+
+    try:
+        deadline = time.monotonic() + 60
+        while not (out.exists() and out.stat().st_size > 200_000):  # compressed chunks, as the run makes them
+            assert proc.poll() is None and time.monotonic() < deadline, (
+                proc.stderr.read() if proc.poll() else out
+            )
+            time.sleep(0.1)
+        size, before = out.stat().st_size, rss_kb()
+        time.sleep(5)
+        grown = rss_kb() - before
+        assert out.stat().st_size > size and grown < 3000, (grown, size)  # it kept 8 x 4 x 2 floats a step
+    finally:
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        counts = {c.topic: summary.statistics.channel_message_counts[i] for i, c in summary.channels.items()}
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}["csm.simulation"]
+    done = int(meta["steps_done"])
+    assert list(counts) == [f"/csm/tiny/simulation/{b}" for b in range(8)] and done > 1000
+    assert set(counts.values()) == {done + 1} and meta["steps"] == "900000"
