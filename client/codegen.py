@@ -58,7 +58,7 @@ __all__ = [
 ]
 
 #: Changes whenever the generated code would: part of every cache key.
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 #: Positions [rad] up to this magnitude take the polynomial sine and cosine; a state with one beyond takes
 #: libm's (Cody-Waite reduction by pi/2 in three parts is exact to here).
 SINCOS_LIMIT = 1e6
@@ -392,7 +392,7 @@ _TYPES_SCALAR = """\
 """
 
 _TYPES_VECTOR = """\
-#define T_ V8_
+#define T_ VT_
 #define ZERO_ ZV_
 #define K_(x) BC_(x)
 #define CLAMP_(x, lo, hi) vclamp_((x), (lo), (hi))
@@ -429,33 +429,42 @@ static inline void NAME_(T_ x, T_ *s, T_ *c) {
 }
 """
 
+_VECTOR_TYPES = """\
+typedef double V{L}_ __attribute__((vector_size({B})));
+typedef long long V{L}L_ __attribute__((vector_size({B})));
+static const V{L}_ ZV{L}_ = {{{Z}}};
+#define BC{L}_(x) ((x) - ZV{L}_)
+#define SEL{L}_(m, a, b) ((V{L}_)((((V{L}L_)(a)) & (m)) | (((V{L}L_)(b)) & ~(m))))
+#define SEL_(m, a, b) SEL{L}_(m, a, b)
+#define ONE01_(m) (-__builtin_convertvector((m), V{L}_))
+#define T_ V{L}_
+#define M_ V{L}L_
+#define NAME_ sincos{L}_
+static inline __attribute__((always_inline)) V{L}_ vclamp{L}_(V{L}_ x, double lo, double hi) {{
+    V{L}_ l = BC{L}_(lo), h = BC{L}_(hi);
+    x = SEL{L}_(x < l, l, x);
+    return SEL{L}_(x > h, h, x);
+}}
+"""
+
 _VECTOR_PRELUDE = (
-    """\
-#if defined(__GNUC__) && defined(__x86_64__) && defined(__linux__)
-#define CSM_GEN_VECTOR 1
-typedef double V8_ __attribute__((vector_size(64)));
-typedef long long V8L_ __attribute__((vector_size(64)));
-static const V8_ ZV_ = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0};
-#define BC_(x) ((x) - ZV_)
-#define SEL_(m, a, b) ((V8_)((((V8L_)(a)) & (m)) | (((V8L_)(b)) & ~(m))))
-#define ONE01_(m) (-__builtin_convertvector((m), V8_))
-#define T_ V8_
-#define M_ V8L_
-#define NAME_ sincos8_
-static inline __attribute__((always_inline)) V8_ vclamp_(V8_ x, double lo, double hi) {
-    V8_ l = BC_(lo), h = BC_(hi);
-    x = SEL_(x < l, l, x);
-    return SEL_(x > h, h, x);
-}
-"""
-    + _SINCOS.replace("static inline void", "static inline __attribute__((always_inline)) void")
-    + """\
-#undef T_
-#undef M_
-#undef NAME_
-#undef ONE01_
-#endif
-"""
+    "#if defined(__GNUC__) && defined(__x86_64__) && defined(__linux__)\n#define CSM_GEN_VECTOR 1\n"
+    + "".join(
+        _VECTOR_TYPES.format(L=lanes, B=8 * lanes, Z=", ".join(["0.0"] * lanes))
+        + _SINCOS.replace("static inline void", "static inline __attribute__((always_inline)) void")
+        + "#undef T_\n#undef M_\n#undef NAME_\n#undef ONE01_\n#undef SEL_\n"
+        for lanes in (8, 4)
+    )
+    + "#endif\n"
+)
+
+# The generic names the vector torque body is written in, for vectors of L states.
+_VECTOR_NAMES = (
+    "#define VT_ V{L}_\n#define VL_ {L}\n#define ZV_ ZV{L}_\n#define BC_(x) BC{L}_(x)\n"
+    "#define SEL_(m, a, b) SEL{L}_(m, a, b)\n#define vclamp_ vclamp{L}_\n#define sincosv_ sincos{L}_"
+)
+_VECTOR_UNDEF = (
+    "#undef VT_\n#undef VL_\n#undef ZV_\n#undef BC_\n#undef SEL_\n#undef vclamp_\n#undef sincosv_\n"
 )
 
 # The scratch arrays' pointers, hidden from the optimizer: it then cannot forward every stored value into a
@@ -735,15 +744,15 @@ def generate(plan, prefix: str = "csm_gen", *, vector: bool = False, include: st
     acc.append("return 0;")
     fn("int accel1_(const double *q, const double *qd, const double *tau, int rigid, double *x)", acc)
 
-    # ---- vector block torque
+    # ---- vector block torque: one body, built for AVX-512 in vectors of 8 states and for AVX2 in vectors
+    # of 4 (a vector of 8 in AVX2 is lowered in halves, at twice the compile time); one chosen when the
+    # library loads; neither: one state at a time
     if vector:
         body = _Body(m, all_slots)
-        out.append("#ifdef CSM_GEN_VECTOR")
-        out.append(_TYPES_VECTOR)
         need_q = set(body.joints) | {m.trig_by_index[t][1] for t in body.trig}
-        lines = [f"V8_ qd_{j}, qdd_{j};" for j in range(n)] + [f"V8_ q_{j};" for j in sorted(need_q)]
+        lines = [f"VT_ qd_{j}, qdd_{j};" for j in range(n)] + [f"VT_ q_{j};" for j in sorted(need_q)]
         lines.append(
-            "for (int l = 0; l < 8; l++) { /* lanes past m repeat the first state: finite, never stored */"
+            "for (int l = 0; l < VL_; l++) { /* lanes past m repeat the first state: finite, never stored */"
         )
         lines.append("    const int64_t r = (l < m ? l : 0) * stride;")
         for j in range(n):
@@ -753,8 +762,8 @@ def generate(plan, prefix: str = "csm_gen", *, vector: bool = False, include: st
         for t in body.trig:
             _, joint, lower, upper, clamp = m.trig_by_index[t]
             x = f"vclamp_(q_{joint}, {_lit(lower)}, {_lit(upper)})" if clamp else f"q_{joint}"
-            lines.append(f"V8_ s_{t}, c_{t};")
-            lines.append(f"sincos8_({x}, &s_{t}, &c_{t});")
+            lines.append(f"VT_ s_{t}, c_{t};")
+            lines.append(f"sincosv_({x}, &s_{t}, &c_{t});")
         lines += _torque_lines(m, body)
         lines.append("for (int l = 0; l < m; l++) {")
         lines += [f"    tau[l * NJ_ + {i}] = tau{i}[l];" for i in range(n)]
@@ -763,15 +772,23 @@ def generate(plan, prefix: str = "csm_gen", *, vector: bool = False, include: st
             "(int64_t m, int64_t stride, const double *q, const double *qd, const double *qdd, int rigid, "
             "double *tau)"
         )
-        fn("void torque8_" + sig, lines, "static inline __attribute__((always_inline))")
-        out.append(_UNDEF)
-        # the block function for AVX-512 and for AVX2, one chosen when the library loads; neither: one state
-        # at a time
-        for isa in ("avx512f", "avx2"):
-            out.append(
-                f'__attribute__((target("{isa}"))) static void torque8_{isa}_{sig} '
-                "{ torque8_(m, stride, q, qd, qdd, rigid, tau); }"
-            )
+        lines = _used(lines)
+        out.append("#ifdef CSM_GEN_VECTOR")
+        for lanes, isa in ((8, "avx512f"), (4, "avx2")):
+            out.append(_VECTOR_NAMES.format(L=lanes))
+            out.append(_TYPES_VECTOR)
+            out.append(f'__attribute__((target("{isa}"))) static void torque{lanes}_{isa}_{sig} {{')
+            out.extend("    " + x for x in lines)
+            out.append("}")
+            out.append(_UNDEF + _VECTOR_UNDEF)
+        out.append(
+            f"static void torque8_avx2_{sig} {{\n"
+            "    torque4_avx2_(m < 4 ? m : 4, stride, q, qd, qdd, rigid, tau);\n"
+            "    if (m > 4)\n"
+            "        torque4_avx2_(m - 4, stride, q + 4 * stride, qd + 4 * stride, qdd + 4 * stride, rigid,\n"
+            "                      tau + 4 * NJ_);\n"
+            "}"
+        )
         out.append(f"typedef void (*torque8_fn_){sig};")
         out.append("static torque8_fn_ torque8_best_;")
         out.append("__attribute__((constructor)) static void torque8_pick_(void) {")

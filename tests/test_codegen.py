@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from client import _generated, codegen
-from client.errors import RangeError, ResultError
+from client.errors import CsmError, RangeError, ResultError
 from client.table import open_table
 
 DATA = Path(__file__).resolve().parent / "data"
@@ -378,3 +378,92 @@ def test_a_first_open_does_not_wait_for_the_compile(monkeypatch, tmp_path):
     assert opened < 2.0, opened
     again = open_table(DATA / "tiny3.csm")  # now in the cache: served generated from the start
     assert again.evaluator == "generated" and "loaded from the cache" in again.evaluator_reason
+
+
+def _outcome(fn):
+    """A result, or the error's type and message: the generated kernel must give the interpreter's."""
+    try:
+        return np.asarray(fn())
+    except CsmError as e:
+        return (type(e).__name__, str(e))
+
+
+def _same(a, b, scale: float) -> bool:
+    if isinstance(a, tuple) or isinstance(b, tuple):
+        return a == b
+    if a.shape != b.shape or not (np.isfinite(a).all() and np.isfinite(b).all()):
+        return False
+    with np.errstate(over="ignore", invalid="ignore"):
+        return bool(np.all(np.abs(a - b) <= 1e-12 * max(scale, np.abs(b).max(initial=0.0), 1e-300)))
+
+
+def _evaluations(t, q, qd, qdd) -> list:
+    return [
+        _outcome(lambda: t.torque(q, qd, qdd)),
+        _outcome(lambda: t.torque(q[0], qd[0], qdd[0])),
+        _outcome(lambda: t.torque(q, qd, qdd, rigid=True)),
+        _outcome(lambda: t.torque_rows(np.ascontiguousarray(np.stack([q, qd, qdd], axis=1)))),
+        _outcome(lambda: t.inertia(q)),
+        _outcome(lambda: t.gravity(q)),
+        _outcome(lambda: t.coriolis(q, qd)),
+        _outcome(lambda: t.terms(q[:3]).C),
+        _outcome(lambda: t.accel(q, qd, qdd)),
+    ]
+
+
+FUZZ_MUTANTS = int(os.environ.get("CSM_CODEGEN_FUZZ_MUTANTS", "240"))
+
+
+def test_plan_mutants_that_open_evaluate_alike_in_both_kernels(tmp_path, monkeypatch):
+    """Mutants of a tiny table's stored plan, re-signed (the plan's sha256 and the table's checksum), as an
+    attacker can make them: each one that opens gives the interpreter's values, or its error, from its own
+    generated kernel (each one compiled)."""
+    import random
+
+    from tablegen import build_table, load_urdf
+
+    from .test_fuzz import resign, table_with_plan
+
+    monkeypatch.setenv("CSM_CACHE_DIR", str(tmp_path / "kernels"))
+    src = tmp_path / "tiny.csm"  # the format that stores its plan
+    build_table(load_urdf(DATA / "tiny.urdf"), src, workers=1, verify_samples=10)
+    monkeypatch.setenv("CSM_KERNEL", "interpreted")
+    raw, plan0 = src.read_bytes(), bytes(open_table(src).compiled_plan())
+    rng = random.Random(2101)
+    nrng = np.random.default_rng(2101)
+    words = [np.nan, np.inf, -np.inf, 1e300, -1e300, 0.0, -0.0, 1.0, -1.0, 0.5, 3.0, 1e-310, 7.0, 1e6, 1e20]
+    path = tmp_path / "mutant.csm"
+    opened = generated = 0
+    for i in range(FUZZ_MUTANTS):
+        monkeypatch.setenv("CSM_KERNEL", "interpreted")
+        plan = bytearray(plan0)
+        for _ in range(rng.choice([1, 1, 2])):
+            at = 48 + rng.randrange((len(plan) - 48) // 8) * 8
+            if rng.random() < 0.6:
+                plan[at : at + 8] = np.float64(rng.choice(words)).tobytes()
+            elif rng.random() < 0.5:
+                plan[at : at + 8] = np.int64(rng.choice([-1, 0, 1, 2, 3, 5, 6, 2**31])).tobytes()
+            else:
+                plan[rng.randrange(48, len(plan))] ^= 1 << rng.randrange(8)
+        table_with_plan(raw, path, resign(plan))
+        try:
+            interp = open_table(path)
+        except CsmError:
+            continue
+        monkeypatch.setenv("CSM_KERNEL", "generated")
+        gen = open_table(path)
+        opened += 1
+        if gen.evaluator != "generated":
+            assert "no generated kernel" in gen.evaluator_reason, gen.evaluator_reason
+            continue
+        generated += 1
+        q, qd, qdd = _states(interp, 9, seed=i)
+        q[4] = q[4] + nrng.choice(
+            [0.0, 1e-9, 2 * np.pi, 1e7]
+        )  # near the axes' ends, and beyond the polynomial
+        ref = _evaluations(interp, q, qd, qdd)
+        scale = max([float(np.abs(r).max(initial=0.0)) for r in ref[:3] if not isinstance(r, tuple)] or [0.0])
+        for k, (a, b) in enumerate(zip(_evaluations(gen, q, qd, qdd), ref, strict=True)):
+            assert _same(a, b, scale), f"mutant {i}, evaluation {k}: generated {a} vs interpreter {b}"
+    print(f"\n{FUZZ_MUTANTS} plan mutants: {opened} opened, {generated} with a generated kernel")
+    assert generated >= 5
