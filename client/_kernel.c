@@ -751,8 +751,24 @@ out:
     return res;
 }
 
+/* work_bytes(n, n_axes, maxp, max_corners, max_entries) -> the bytes of the workspace one call of a plan with
+ * payload and unit gravity terms needs (csm_work_bytes_loaded), which csm_plan_parse bounds by MAX_WORK_BYTES. */
+static PyObject *py_work_bytes(PyObject *self, PyObject *args) {
+    (void)self;
+    long long n, n_axes, maxp, max_corners, max_entries;
+    if (!PyArg_ParseTuple(args, "LLLLL", &n, &n_axes, &maxp, &max_corners, &max_entries)) return NULL;
+    if (n < 1 || n_axes < 0 || n_axes > MAX_AXES || maxp < 1 || max_corners < 1 || max_entries < 1) {
+        PyErr_SetString(PyExc_ValueError, "work_bytes: n, maxp, max_corners, max_entries >= 1, 0 <= n_axes <= 32");
+        return NULL;
+    }
+    int64_t axi[5 * MAX_AXES] = {0};
+    for (long long a = 0; a < n_axes; a++) axi[5 * a + 2] = maxp;
+    return PyLong_FromSize_t(csm_work_bytes_loaded(n, n_axes, axi, max_corners, max_entries));
+}
+
 static PyMethodDef methods[] = {
     {"plan_layout", (PyCFunction)py_plan_layout, METH_O, "plan_layout(blob)"},
+    {"work_bytes", (PyCFunction)py_work_bytes, METH_VARARGS, "work_bytes(n, n_axes, maxp, max_corners, max_entries)"},
     {"expand", (PyCFunction)(void (*)(void))py_expand, METH_FASTCALL, "expand(packed, G, J, C)"},
     {"terms_reply", (PyCFunction)(void (*)(void))py_terms_reply, METH_FASTCALL, "terms_reply(plan, head, q)"},
     {"json_array", (PyCFunction)py_json_array, METH_O, "json_array(buffer)"},
@@ -774,4 +790,11 @@ static PyMethodDef methods[] = {
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_kernel", "Compiled csm table evaluation.", -1,
                                     methods, NULL, NULL, NULL, NULL};
 
-PyMODINIT_FUNC PyInit__kernel(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__kernel(void) {
+    PyObject *m = PyModule_Create(&module);
+    if (m && PyModule_AddObject(m, "MAX_WORK_BYTES", PyLong_FromSize_t(CSM_MAX_WORK_BYTES)) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

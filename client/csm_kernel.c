@@ -151,7 +151,9 @@ typedef struct {
     int64_t block; /* states per block: 1, or BLOCK */
 } scratch_t;
 
-#if defined(__GNUC__) && !defined(__clang__) && __GNUC__ >= 12 && defined(__x86_64__) && defined(__linux__)
+/* CSM_NO_TARGET_CLONES: none, for ThreadSanitizer, whose runtime is not up when the loader runs the resolver */
+#if defined(__GNUC__) && !defined(__clang__) && __GNUC__ >= 12 && defined(__x86_64__) && defined(__linux__) && \
+    !defined(CSM_NO_TARGET_CLONES)
 #if defined(__has_attribute) && __has_attribute(target_clones)
 /* one build for any x86-64, with a version for AVX2 and FMA picked at load time where the CPU has them */
 #define WIDE __attribute__((target_clones("arch=x86-64-v3", "default")))
@@ -412,6 +414,16 @@ static size_t work_bytes(int64_t n, int64_t n_axes, const int64_t *axi, int64_t 
     int64_t words = 2 * BLOCK * max_corners + BLOCK * max_entries + 3 * BLOCK * na * maxp + BLOCK * na +
                     BLOCK * width + tri + BLOCK * n + 2 * n * n;
     return sizeof(double) * (size_t)words;
+}
+
+double *csm_work_packed(void *work, int64_t n_axes, const int64_t *axi, int64_t max_corners, int64_t max_entries) {
+    /* scratch_init's layout up to the packed block */
+    int64_t points[MAX_AXES];
+    if (n_axes > MAX_AXES) return NULL;
+    for (int64_t a = 0; a < n_axes; a++) points[a] = axi[a * 5 + 2];
+    int64_t maxp = max_points(n_axes, points), na = n_axes > 0 ? n_axes : 1;
+    int64_t words = 2 * BLOCK * max_corners + BLOCK * max_entries + 3 * BLOCK * na * maxp + BLOCK * na;
+    return (double *)((char *)work + sizeof(double) * (size_t)words);
 }
 
 size_t csm_work_bytes(int64_t n, int64_t n_axes, const int64_t *axi, int64_t max_corners, int64_t max_entries) {

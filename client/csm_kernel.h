@@ -35,6 +35,13 @@ int csm_torque(int64_t b, int64_t n, int64_t stride, const double *q, const doub
 /* Workspace one *_ws call needs [bytes], for a table's n, axes and largest group sizes (0 if n_axes > MAX_AXES).
  * A caller that holds one per thread evaluates with no allocation and no lock. */
 size_t csm_work_bytes(int64_t n, int64_t n_axes, const int64_t *axi, int64_t max_corners, int64_t max_entries);
+/* The most workspace one call may need [bytes]: csm_plan_parse refuses a plan that needs more (the packed terms of
+ * a block of states grow as n^3: 127 joints fit, 128 do not), and the Python evaluator leaves such a table to
+ * numpy. Real robots need kilobytes: the PUMA 560 43 KiB, a UR5 58 KiB. */
+#define CSM_MAX_WORK_BYTES ((size_t)64 << 20)
+/* Where a workspace (csm_work_bytes or csm_work_bytes_loaded long) keeps the packed terms of a block of states:
+ * csm_packed_ws never uses that block itself, so its output may be there (CSM_BLOCK rows of its width). */
+double *csm_work_packed(void *work, int64_t n_axes, const int64_t *axi, int64_t max_corners, int64_t max_entries);
 
 /* csm_packed and csm_torque in the caller's workspace (8-byte aligned, csm_work_bytes long): they never
  * allocate, and never return 2. */

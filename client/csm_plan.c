@@ -150,6 +150,16 @@ int csm_plan_parse(const void *blob, size_t len, csm_plan *out, char *err, size_
     for (int k = 1; k < 3; k++)
         if (i64_at(b, 88 + 8 * k) != 0) return fail(err, err_len, "reserved header field %d is not 0", k);
     if (n < 1 || n > CSM_MAX_JOINTS) return fail(err, err_len, "n = %lld joints, expected 1 to %d", (long long)n, CSM_MAX_JOINTS);
+    {
+        /* before anything is sized by n: a block of packed terms alone must fit the kernel's workspace cap */
+        int64_t tri = n * (n + 1) / 2, width = n + tri + n * tri + 9 * n + 9;
+        if ((size_t)width > CSM_MAX_WORK_BYTES / sizeof(double) / CSM_BLOCK)
+            return fail(err, err_len,
+                        "n = %lld joints: a block of %d states of their packed terms takes %.0f MiB, expected at most "
+                        "the kernel's workspace of %zu MiB per call (127 joints)",
+                        (long long)n, CSM_BLOCK, (double)width * sizeof(double) * CSM_BLOCK / (1 << 20),
+                        CSM_MAX_WORK_BYTES >> 20);
+    }
     if (n_axes < 0 || n_axes > MAX_AXES)
         return fail(err, err_len, "%lld axes, expected 0 to %d", (long long)n_axes, MAX_AXES);
     if (n_groups < 0 || n_groups > CSM_MAX_GROUPS)
@@ -372,6 +382,16 @@ int csm_plan_parse(const void *blob, size_t len, csm_plan *out, char *err, size_
         for (int64_t k = 0; k < gr->nnz; k++)
             if (gr->rowidx[k] < 0 || gr->rowidx[k] >= gr->nrows)
                 GBAD("group %lld rowidx[%lld] is %d, expected 0 to %lld", (long long)g, (long long)k, gr->rowidx[k], (long long)(gr->nrows - 1));
+        /* The kernel adds every coefficient of an entry: a row given twice would be summed, where a reader that
+         * keys coefficients by (row, entry) sees one of them. One coefficient per row, in increasing rows. */
+        for (int64_t i = 0; i < gr->e; i++)
+            for (int32_t k = gr->colptr[i] + 1; k < gr->colptr[i + 1]; k++)
+                if (gr->rowidx[k] <= gr->rowidx[k - 1])
+                    GBAD("group %lld entry %lld (%s entry %lld) %s row %d at rowidx[%d] after row %d, expected "
+                         "increasing rows, each at most once",
+                         (long long)g, (long long)i, QUANTITY[gr->quantity], (long long)gr->entries[i],
+                         gr->rowidx[k] == gr->rowidx[k - 1] ? "repeats" : "has", gr->rowidx[k], k,
+                         gr->rowidx[k - 1]);
         int64_t bad;
         if (!finite_all(gr->vals, gr->nnz, CSM_MAX_VALUE, &bad))
             GBAD("group %lld coefficient %lld is %g, expected a finite number of magnitude at most %g", (long long)g,
@@ -381,6 +401,14 @@ int csm_plan_parse(const void *blob, size_t len, csm_plan *out, char *err, size_
     }
     free(used);
     if (c.at != c.size) BAD("%lld bytes after the last group, expected none", (long long)(c.size - c.at));
+    {
+        size_t need = csm_work_bytes_loaded(n, n_axes, out->axi, out->max_rows, out->max_entries);
+        if (need > CSM_MAX_WORK_BYTES)
+            BAD("a call would need a workspace of %.1f MiB (its largest group has %lld rows, %lld entries), expected "
+                "at most %zu MiB",
+                (double)need / (1 << 20), (long long)out->max_rows, (long long)out->max_entries,
+                CSM_MAX_WORK_BYTES >> 20);
+    }
 done:
     if (rc) csm_plan_release(out);
     return rc;

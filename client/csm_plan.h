@@ -26,8 +26,12 @@
  *          i64 entries[E]          strictly increasing, below the quantity's packed size
  *          i32 factors[nrows][d+1] [shared, axes[c] * maxp + digit ...], rows strictly increasing
  *          i32 colptr[E + 1]       0 = colptr[0] <= ... <= colptr[E] = nnz
- *          i32 rowidx[nnz]         below nrows
+ *          i32 rowidx[nnz]         below nrows; within each entry strictly increasing (the kernel adds an entry's
+ *                                  coefficients, so a row given twice would count twice)
  *          f64 vals[nnz]           finite, |v| <= CSM_MAX_VALUE
+ *
+ * A plan whose evaluation needs a workspace of more than CSM_MAX_WORK_BYTES per call (csm_kernel.h: the packed
+ * terms of 128 joints and more, or groups of very many rows) is refused.
  */
 #ifndef CSM_PLAN_H
 #define CSM_PLAN_H

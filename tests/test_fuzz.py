@@ -21,7 +21,7 @@ import struct
 import numpy as np
 import pytest
 
-from client import CsmError, InputError, Payload, TableError, open_table, wire
+from client import CsmError, InputError, Payload, TableError, _compiled, open_table, wire, write_table
 from tablegen import build_table, load_urdf
 
 from .conftest import TEST_DATA, run_cli
@@ -308,3 +308,166 @@ def test_a_table_the_kernel_cannot_take_falls_back_to_numpy(tmp_path):
     np.testing.assert_array_equal(t.torque(q, q, q), ref.torque(q, q, q))
     with pytest.raises(CsmError):
         t.torque([0.3, 5.0], q, q)
+
+
+# -- the stored plan, crafted section by section and re-signed (its sha256 and the table's checksum) --------
+
+
+def _pad8(b: bytes) -> bytes:
+    return b + b"\0" * (-len(b) % 8)
+
+
+def plan_groups(plan: bytes) -> list[dict]:
+    """Each group of a stored plan, walked from the layout ``client/csm_plan.h`` documents: its header
+    fields and the offsets of its sections [bytes]."""
+    n, n_axes, n_groups, names, _maxp, flags = struct.unpack_from("<6q", plan, 48)
+    at = 112 + names + 8 * (8 * n + 7 * n_axes) + (160 if flags else 0)
+    groups = []
+    for _ in range(n_groups):
+        quantity, e, d, nrows, nnz = struct.unpack_from("<5q", plan, at)
+        g = {"header": at, "quantity": quantity, "e": e, "d": d, "nrows": nrows, "nnz": nnz}
+        at += 64 + 8 * d
+        g["entries"], at = at, at + 8 * e
+        at += len(_pad8(bytes(4 * nrows * (d + 1))))
+        g["colptr"], at = at, at + len(_pad8(bytes(4 * (e + 1))))
+        g["rowidx"], at = at, at + len(_pad8(bytes(4 * nnz)))
+        g["vals"], at = at, at + 8 * nnz
+        g["end"] = at
+        g["entry_ids"] = np.frombuffer(plan, "<i8", e, g["entries"])
+        g["colptr_values"] = np.frombuffer(plan, "<i4", e + 1, g["colptr"])
+        groups.append(g)
+    assert at == len(plan)
+    return groups
+
+
+def resign(plan: bytes | bytearray) -> bytes:
+    out = bytearray(plan)
+    struct.pack_into("<Q", out, 8, len(out))
+    out[16:48] = hashlib.sha256(bytes(out[48:])).digest()
+    return bytes(out)
+
+
+def with_duplicate(plan: bytes, k: int, i: int, value: float) -> bytes:
+    """Group ``k``'s entry ``i`` with a second coefficient of ``value`` on the row of its first, before it."""
+    g = plan_groups(plan)[k]
+    colptr = g["colptr_values"].copy()
+    rowidx = np.frombuffer(plan, "<i4", g["nnz"], g["rowidx"])
+    vals = np.frombuffer(plan, "<f8", g["nnz"], g["vals"])
+    at = int(colptr[i])
+    colptr[i + 1 :] += 1
+    out = bytearray(plan[: g["colptr"]])
+    struct.pack_into("<q", out, g["header"] + 32, g["nnz"] + 1)
+    out += _pad8(colptr.tobytes()) + _pad8(np.insert(rowidx, at, rowidx[at]).tobytes())
+    out += np.insert(vals, at, value).tobytes() + plan[g["end"] :]
+    return resign(out)
+
+
+def table_with_plan(raw: bytes, path, plan: bytes) -> None:
+    """The table file ``raw`` with its plan replaced, written with a fresh checksum, as an attacker can."""
+    index, meta, data = split(raw)
+    codes = {"F64": "<f8", "F32": "<f4", "U8": "u1"}
+    tensors = {
+        name: np.frombuffer(data[v["data_offsets"][0] : v["data_offsets"][1]], codes[v["dtype"]]).reshape(
+            v["shape"]
+        )
+        for name, v in index.items()
+    }
+    tensors["plan"] = np.frombuffer(plan, np.uint8)
+    write_table(path, {k: v for k, v in meta.items() if k != "checksum"}, tensors)
+
+
+QN = np.array([0.0, np.pi / 4, np.pi, 0.0, np.pi / 4, 0.0])  # the toolbox's nominal pose of the PUMA
+
+
+def test_a_duplicated_coefficient_is_refused_though_both_checksums_are_re_signed(puma_table, tmp_path):
+    """One column of the PUMA's stored plan gets a second coefficient on a row it already has. It used to
+    open, and serve joint 2's gravity torque at QN as 738.75 N m (754.17 in libcsm), where the samples give
+    31.64: the kernel adds both coefficients, the comparison with the samples kept one."""
+    raw = puma_table.read_bytes()
+    plan = bytes(open_table(puma_table).compiled_plan())
+    groups = plan_groups(plan)
+    k, i = next(
+        (k, i)
+        for k, g in enumerate(groups)
+        for i, e in enumerate(g["entry_ids"])
+        if g["quantity"] == 0 and e == 1 and g["colptr_values"][i + 1] > g["colptr_values"][i]
+    )  # G of joint 2
+    path = tmp_path / "crafted.csm"
+    table_with_plan(raw, path, with_duplicate(plan, k, i, 707.0))
+    with pytest.raises(
+        TableError,
+        match=rf"table plan: group {k} entry {i} \(G entry 1\) repeats row \d+ at rowidx\[\d+\] after row "
+        r"\d+, expected increasing rows, each at most once",
+    ):
+        open_table(path)
+    # the same duplicate anywhere else, in every quantity's first group that has a coefficient to repeat
+    for quantity in sorted({g["quantity"] for g in groups}):
+        k, i = next(
+            (k, i)
+            for k, g in enumerate(groups)
+            if g["quantity"] == quantity
+            for i in range(g["e"])
+            if g["colptr_values"][i + 1] > g["colptr_values"][i]
+        )
+        table_with_plan(raw, path, with_duplicate(plan, k, i, 1e-9))
+        with pytest.raises(TableError, match="repeats row"):
+            open_table(path)
+    # positive control: the same walk, rewrite and re-signing of the untouched plan opens, with the samples' G
+    table_with_plan(raw, path, resign(plan))
+    assert abs(open_table(path).gravity(QN)[1] - 31.6399) < 1e-3
+
+
+def test_the_plan_comparison_counts_a_coefficient_given_twice(puma_table):
+    """Python compares a stored plan with its samples by what the kernel evaluates: every coefficient of an
+    entry summed. Keyed by (row, entry) with the last one kept, a duplicate before the original compared
+    equal."""
+    from client import _compiled
+    from client.table import _coefficient_difference
+
+    t = open_table(puma_table)
+    g, _, _, coef = next(r for r in t._plan.records if r[0].quantity == "G" and len(r[3].vals))
+    points, e = [a.points for a in g.axes], len(g.entries)
+    assert _coefficient_difference(coef, coef, points, e) == 0.0
+    at = int(coef.colptr[0])
+    dup = _compiled.Coefficients(
+        np.insert(coef.vals, at, 5.0),
+        coef.digits,
+        np.concatenate([coef.colptr[:1], coef.colptr[1:] + 1]).astype(np.int32),
+        np.insert(coef.rowidx, at, coef.rowidx[at]).astype(np.int32),
+    )
+    scale = float(np.abs(coef.vals).max())
+    assert _coefficient_difference(dup, coef, points, e) == pytest.approx(5.0 / scale)
+    assert _coefficient_difference(coef, dup, points, e) > 0
+
+
+def wide_plan(n: int) -> bytes:
+    """A plan of n joints, no axes and no groups: 20 KB for 300 joints, which once made libcsm's open allocate
+    and zero 6.8 GB of workspaces."""
+    names = b"".join(s.encode() + b"\0" for s in ["wide", *(f"j{j}" for j in range(n))])
+    names = _pad8(names)
+    limits = np.tile([-1.0, 1.0], (2 * n, 1)).tobytes()
+    body = struct.pack("<8q", n, 0, 0, len(names), 1, 0, 0, 0) + names + limits + bytes(32 * n)
+    return resign(b"CSMPLAN1" + bytes(40) + body)
+
+
+@pytest.mark.skipif(not _compiled.available(), reason="needs the compiled extension")
+def test_a_plan_needing_more_than_the_workspace_cap_is_refused():
+    def decode(plan: bytes):
+        blob = np.empty(len(plan) // 8 + 1, dtype=np.uint64).view(np.uint8)[: len(plan)]
+        blob[:] = np.frombuffer(plan, np.uint8)
+        return _compiled.decode_plan(blob)
+
+    assert len(decode(wide_plan(127))["joints"]) == 127
+    for n in (128, 300, 1024):
+        with pytest.raises(
+            ValueError,
+            match=rf"n = {n} joints: a block of 8 states of their packed terms takes \d+ MiB, expected at "
+            r"most the kernel's workspace of 64 MiB per call \(127 joints\)",
+        ):
+            decode(wide_plan(n))
+    # Python sizes the workspace as the kernel does, so that it never compiles (or stores) a plan C refuses
+    from client import _kernel
+
+    assert _compiled.MAX_WORK_BYTES == _kernel.MAX_WORK_BYTES
+    for case in [(1, 0, 1, 1, 1), (6, 9, 5, 132, 42), (34, 0, 1, 1, 595), (127, 32, 64, 10**6, 10**5)]:
+        assert _compiled.workspace_bytes(*case) == _kernel.work_bytes(*case), case
