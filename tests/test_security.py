@@ -8,66 +8,35 @@ import sys
 import numpy as np
 import pytest
 
-from client import Client, QueryTimeoutError, open_table
+from client import Client, QueryTimeoutError, ServiceError, open_table
 
 from .certs import Authority
 from .conftest import ROOT, default_signals, free_port
 
 
+def readme_server_config() -> str:
+    """The server configuration of the README's Secure deployment section, as written there (json5)."""
+    text = (ROOT / "README.md").read_text()
+    section = text[text.index("## Secure deployment") :]
+    return section[
+        section.index("```json5\n") + len("```json5\n") : section.index("\n```", section.index("```json5"))
+    ]
+
+
 def server_config(tmp_path, ca, key, cert, endpoint) -> str:
-    conf = {
-        "mode": "peer",
-        "listen": {"endpoints": [endpoint]},
-        "scouting": {"multicast": {"enabled": False}},
-        "transport": {
-            "link": {
-                "tls": {
-                    "root_ca_certificate": str(ca),
-                    "listen_private_key": str(key),
-                    "listen_certificate": str(cert),
-                    "enable_mtls": True,
-                    "verify_name_on_connect": False,
-                }
-            }
-        },
-        "access_control": {
-            "enabled": True,
-            "default_permission": "deny",
-            "rules": [
-                {
-                    "id": "torque and info",
-                    "permission": "allow",
-                    "flows": ["ingress", "egress"],
-                    "messages": ["query", "reply", "declare_queryable"],
-                    "key_exprs": ["csm/*/torque", "csm/*/info"],
-                },
-                {
-                    "id": "everything",
-                    "permission": "allow",
-                    "flows": ["ingress", "egress"],
-                    "messages": ["query", "reply", "declare_queryable"],
-                    "key_exprs": ["csm/**"],
-                },
-                {
-                    "id": "discovery",
-                    "permission": "allow",
-                    "flows": ["ingress", "egress"],
-                    "messages": ["liveliness_token", "liveliness_query", "declare_liveliness_subscriber"],
-                    "key_exprs": ["csm/live/**"],
-                },
-            ],
-            "subjects": [
-                {"id": "controllers", "cert_common_names": ["controller-1"]},
-                {"id": "auditors", "cert_common_names": ["auditor-1"]},
-            ],
-            "policies": [
-                {"rules": ["torque and info", "discovery"], "subjects": ["controllers"]},
-                {"rules": ["everything", "discovery"], "subjects": ["auditors"]},
-            ],
-        },
-    }
+    """The README's server configuration with this test's certificates and endpoint: what the test checks is
+    the policy users copy."""
+    conf = readme_server_config()
+    for placeholder, value in (
+        ('"ca.pem"', ca),
+        ('"server.key.pem"', key),
+        ('"server.cert.pem"', cert),
+        ('"tls/0.0.0.0:7447"', endpoint),
+    ):
+        assert conf.count(placeholder) == 1, placeholder
+        conf = conf.replace(placeholder, json.dumps(str(value)))
     path = tmp_path / "server.json5"
-    path.write_text(json.dumps(conf))
+    path.write_text(conf)
     return str(path)
 
 
@@ -76,7 +45,7 @@ def client_config(tmp_path, name, ca, key=None, cert=None) -> str:
     if key:
         tls.update(connect_private_key=str(key), connect_certificate=str(cert), enable_mtls=True)
     conf = {
-        "mode": "peer",
+        "mode": "client",  # as the README says: a peer would also take what other peers send it directly
         "scouting": {"multicast": {"enabled": False}},
         "transport": {"link": {"tls": tls}},
     }
@@ -141,16 +110,110 @@ def test_clients_without_a_valid_certificate_cannot_query(secure_server, tmp_pat
         "puma560", endpoint, config=client_config(tmp_path, "ok", ca.path, key, cert), timeout=5
     ) as c:
         assert c.torque(np.zeros(6), np.zeros(6), np.zeros(6)).shape == (6,)
-    with pytest.raises(QueryTimeoutError):  # no client certificate: the TLS handshake is refused
+    # In client mode a refused TLS handshake ends the session at open: "cannot open Zenoh session"
+    refused = r"cannot open Zenoh session|no csm server"
+    with pytest.raises(ServiceError, match=refused):  # no client certificate: the handshake is refused
         Client("puma560", endpoint, config=client_config(tmp_path, "anonymous", ca.path), timeout=1.5).close()
     rogue = Authority(tmp_path, "rogue-ca")
     key, cert = rogue.issue("controller-1")  # the right name, from the wrong authority
-    with pytest.raises(QueryTimeoutError):
+    with pytest.raises(ServiceError, match=refused):
         Client(
             "puma560", endpoint, config=client_config(tmp_path, "rogue", ca.path, key, cert), timeout=1.5
         ).close()
     key, cert = ca.issue("stranger")  # a valid certificate whose name no policy lists
-    with pytest.raises(QueryTimeoutError):
+    with pytest.raises(QueryTimeoutError):  # it connects, and sees no server
         Client(
             "puma560", endpoint, config=client_config(tmp_path, "stranger", ca.path, key, cert), timeout=1.5
         ).close()
+
+
+def test_only_servers_declare_tokens_and_queryables(secure_server, tmp_path, puma_table):
+    """A controller or an auditor posing as a server: a token of another table (which would make every
+    unpinned client refuse to query) and a queryable answering torques with the table's checksum and made-up
+    values. Under the README's policy neither reaches another client; the same from a server's certificate
+    does (the positive control)."""
+    import time
+
+    import zenoh
+
+    from client import list_robots, wire
+    from client.config import zenoh_config
+
+    ca, endpoint = secure_server
+    table = open_table(puma_table)
+    conf = {
+        name: client_config(tmp_path, name, ca.path, *ca.issue(name))
+        for name in ("controller-1", "auditor-1", "csm-server")
+    }
+    fake = {}  # poser -> its made-up torque, and the queries it got
+    digest = {"controller-1": "c" * 64, "auditor-1": "a" * 64, "csm-server": "e" * 64}
+
+    def pose(name: str, session):
+        tau = np.full(6, float(len(fake) + 7))
+        asked = []
+
+        def answer(query):
+            asked.append(1)
+            with query:
+                query.reply(
+                    "csm/puma560/torque", wire.encode_string(table.checksum) + wire.encode_floats(tau)
+                )
+
+        fake[name] = (tau, asked)
+        return (
+            session.liveliness().declare_token(
+                f"csm/live/puma560/6/{digest[name]}/abcdef{len(fake)}/poser-1"
+            ),
+            session.declare_queryable("csm/puma560/torque", answer, complete=True),
+        )
+
+    def open_as(name: str, mode: str | None = None):
+        return zenoh.open(zenoh_config(conf[name], mode, None, [endpoint], False))
+
+    def tables_seen(session) -> set[str]:
+        (robot,) = list_robots(session=session, timeout=3)
+        return set(robot.tables)
+
+    q = np.full(6, 0.3)
+    state = wire.encode_floats(np.concatenate([q, q, q]))
+    # the posers as peers, which listen and gossip: the most a client session can do
+    with (
+        open_as("controller-1", "peer") as rogue,
+        open_as("auditor-1", "peer") as auditor,
+        open_as("controller-1") as victim,
+    ):
+        held = [*pose("controller-1", rogue), *pose("auditor-1", auditor)]
+        with open_as("csm-server", "peer") as server:
+            held += pose("csm-server", server)
+            want = {table.checksum, "sha256:" + digest["csm-server"]}
+            deadline = time.monotonic() + 10
+            while tables_seen(victim) != want and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert tables_seen(victim) == want  # the server's token is there; the posers' are not
+            # every queryable on the key answers: the real server and the other server, never a poser
+            answers = []
+            for reply in victim.get(
+                "csm/puma560/torque",
+                payload=state,
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=3,
+            ):
+                assert reply.ok is not None, reply.err.payload.to_string()
+                body = memoryview(reply.ok.payload.to_bytes())
+                checksum, pos = wire.decode_string(body)
+                answers.append((checksum, wire.decode_floats(body, pos)[0].tolist()))
+            expected = [
+                (table.checksum, table.torque(q, q, q).tolist()),
+                (table.checksum, fake["csm-server"][0].tolist()),
+            ]
+            assert sorted(answers) == sorted(expected)
+            assert not fake["controller-1"][1] and not fake["auditor-1"][1]
+        # once the other server has gone, an unpinned controller is not blocked by the posers' tokens
+        with Client("puma560", endpoint, config=conf["controller-1"], timeout=5) as c:
+            assert c.tables.keys() == {table.checksum}
+            for _ in range(20):
+                np.testing.assert_array_equal(c.torque(q, q, q), table.torque(q, q, q))
+        assert not fake["controller-1"][1] and not fake["auditor-1"][1]
+        for h in held:
+            h.undeclare()
