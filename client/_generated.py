@@ -220,13 +220,15 @@ def _load(plan) -> Loaded:
         _LOADED[str(lib_path)] = out = Loaded(lib, digest, time.perf_counter() - t0, True, lib_path)
         return out
     source = codegen.generate(plan, "csm_gen", vector=True)
-    fd, src_tmp = tempfile.mkstemp(suffix=".c", dir=root)
-    out_tmp = src_tmp[:-2] + ".so"
+    fd, out_tmp = tempfile.mkstemp(suffix=".so", dir=root)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(source)
+        # From standard input: a source file's (random) name would be in the library's symbols, and two
+        # processes compiling one plan at once could leave one's library beside the other's record, which
+        # no later open would load. The same source and compiler give the same bytes.
         res = subprocess.run(
-            [cc, *FLAGS, "-o", out_tmp, src_tmp, "-lm"],
+            [cc, *FLAGS, "-o", out_tmp, "-x", "c", "-", "-x", "none", "-lm"],
+            input=source,
             capture_output=True,
             text=True,
             timeout=COMPILE_TIMEOUT,
@@ -254,11 +256,10 @@ def _load(plan) -> Loaded:
         os.replace(out_tmp, lib_path)
         os.replace(rec_tmp, rec_path)  # the record last: a library without one is never loaded
     finally:
-        for p in (src_tmp, out_tmp):
-            try:
-                os.unlink(p)
-            except FileNotFoundError:
-                pass
+        try:
+            os.unlink(out_tmp)
+        except FileNotFoundError:
+            pass
     lib = _load_bytes(data, lib_path)
     _check_digest(lib, digest, lib_path)
     _LOADED[str(lib_path)] = out = Loaded(lib, digest, time.perf_counter() - t0, False, lib_path)
@@ -385,11 +386,12 @@ class GeneratedPlan:
         out = np.empty((b, n, n) if name == "inertia" else (b, n))
         bad = (_I64 * 2)()
         if name == "coriolis":
-            rc = self._fn[name](b, q.ctypes.data, _f64(qd).ctypes.data, out.ctypes.data, bad)
+            qd = _f64(qd)  # held while C reads it: a copy made in the call's arguments is freed before it
+            rc = self._fn[name](b, q.ctypes.data, qd.ctypes.data, out.ctypes.data, bad)
         else:
             rc = self._fn[name](b, q.ctypes.data, out.ctypes.data, bad)
-        if rc:
-            self._raise(rc, bad, q, "a model term")
+        if rc:  # the interpreter's h is its rigid torque at qdd = 0: its overflow is named as tau's
+            self._raise(rc, bad, q, "tau" if name == "coriolis" else "a model term")
         return out
 
 

@@ -398,11 +398,12 @@ def _same(a, b, scale: float) -> bool:
 
 
 def _evaluations(t, q, qd, qdd) -> list:
+    rows = np.isfinite(q).all() and np.isfinite(qd).all() and np.isfinite(qdd).all()  # its input: validated
     return [
         _outcome(lambda: t.torque(q, qd, qdd)),
-        _outcome(lambda: t.torque(q[0], qd[0], qdd[0])),
+        _outcome(lambda: t.torque(q[0], qd[0], qdd[0]) if len(q) else t.torque(q, qd, qdd)),
         _outcome(lambda: t.torque(q, qd, qdd, rigid=True)),
-        _outcome(lambda: t.torque_rows(np.ascontiguousarray(np.stack([q, qd, qdd], axis=1)))),
+        _outcome(lambda: t.torque_rows(np.ascontiguousarray(np.stack([q, qd, qdd], axis=1))) if rows else 0),
         _outcome(lambda: t.inertia(q)),
         _outcome(lambda: t.gravity(q)),
         _outcome(lambda: t.coriolis(q, qd)),
@@ -467,3 +468,86 @@ def test_plan_mutants_that_open_evaluate_alike_in_both_kernels(tmp_path, monkeyp
             assert _same(a, b, scale), f"mutant {i}, evaluation {k}: generated {a} vs interpreter {b}"
     print(f"\n{FUZZ_MUTANTS} plan mutants: {opened} opened, {generated} with a generated kernel")
     assert generated >= 5
+
+
+def test_two_compiles_of_one_plan_make_the_same_library(generated, tmp_path, monkeypatch):
+    """Two processes that compile one plan into one cache at once each replace the library, then the record:
+    one's library can stay beside the other's record. Both compiles give the same bytes, so that cache still
+    loads (a source file's random name in the symbols made every later open fall back, with a log line)."""
+    caches = []
+    for k in range(2):
+        monkeypatch.setenv("CSM_CACHE_DIR", str(tmp_path / f"k{k}"))
+        monkeypatch.setattr(_generated, "_LOADED", {})
+        t = open_table(DATA / "tiny3.csm")
+        assert t.evaluator == "generated" and "compiled in" in t.evaluator_reason
+        caches.append(t._plan.loaded_kernel.path)
+    assert caches[0].read_bytes() == caches[1].read_bytes()
+    mixed = tmp_path / "mixed"
+    mixed.mkdir(mode=0o700)
+    shutil.copy2(caches[0], mixed / caches[0].name)  # the first compile's library
+    shutil.copy2(caches[1].with_suffix(".json"), mixed / caches[1].with_suffix(".json").name)  # the second's
+    monkeypatch.setenv("CSM_CACHE_DIR", str(mixed))
+    monkeypatch.setattr(_generated, "_LOADED", {})
+    t = open_table(DATA / "tiny3.csm")
+    assert t.evaluator == "generated" and "loaded from the cache" in t.evaluator_reason, t.evaluator_reason
+
+
+def _threads_disagree(gen, states, want, scale: float) -> list[int]:
+    """Four threads on one table, each a batch and one state of its own: the threads whose answers differ."""
+    import threading
+
+    q, qd, qdd = states
+    wrong = []
+
+    def worker(seed: int) -> None:
+        for _ in range(50):
+            if not np.array_equal(gen.torque(q, qd, qdd), want_bits):
+                wrong.append(seed)
+            if not _same(gen.torque(q[seed], qd[seed], qdd[seed]), want[seed], scale):
+                wrong.append(seed)
+
+    want_bits = gen.torque(q, qd, qdd)
+    threads = [threading.Thread(target=worker, args=(s,)) for s in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    return wrong
+
+
+def test_hostile_inputs_give_the_interpreters_answers(generated, puma_table, monkeypatch):
+    """NaN, infinite and huge positions (beyond the polynomial sine's reach, and beyond float64's pi
+    reduction), velocities that overflow, empty batches, misaligned, strided and Fortran-ordered arrays, and
+    many threads at once: the generated kernel gives the interpreter's values or its error."""
+    for path in (DATA / "tiny.csm", DATA / "tiny3.csm", puma_table):
+        monkeypatch.setenv("CSM_KERNEL", "interpreted")
+        interp = open_table(path)
+        monkeypatch.setenv("CSM_KERNEL", "generated")
+        gen = open_table(path)
+        assert gen.evaluator == "generated", gen.evaluator_reason
+        q, qd, qdd = _states(interp, 24, seed=5)
+        scale = float(np.abs(interp.torque(q, qd, qdd)).max())
+        cases = []
+        for value in (np.nan, np.inf, -np.inf, 1e6, 1e6 + 0.5, 2e7, -3e15, 1e300, 5e-324):
+            bad = q.copy()
+            bad[13, gen.dof - 1] = value
+            cases.append((bad, qd, qdd))
+        cases.append((q, np.where(np.arange(24)[:, None] == 6, 1e160, qd), qdd))  # qd^T C qd overflows
+        cases.append((q, qd, np.full_like(qdd, np.nan)))
+        cases.append((q[:0], qd[:0], qdd[:0]))  # an empty batch
+        raw = np.zeros(q.size * 8 + 1, np.uint8)
+        misaligned = np.frombuffer(raw.data, np.float64, q.size, offset=1).reshape(q.shape)
+        misaligned[...] = q
+        assert misaligned.ctypes.data % 8
+        cases.append((misaligned, qd, qdd))
+        cases.append((np.repeat(q, 2, axis=1)[:, ::2], np.asfortranarray(qd), qdd[::-1]))
+        for k, (a, b, c) in enumerate(cases):
+            for got, want in zip(_evaluations(gen, a, b, c), _evaluations(interp, a, b, c), strict=True):
+                if a.shape[0] == 0 and not isinstance(want, tuple):
+                    assert not isinstance(got, tuple) and got.shape == want.shape, (path.name, k)
+                    continue
+                assert _same(got, want, scale), (
+                    f"{path.name}, case {k}: generated {got} vs interpreter {want}"
+                )
+        wrong = _threads_disagree(gen, (q, qd, qdd), interp.torque(q, qd, qdd), scale)
+        assert not wrong, wrong[:5]
