@@ -1546,7 +1546,8 @@ class _GravityForm:
         """
         groups, values = [], []
         for i, (grp, samples) in enumerate(zip(self._groups, self._samples, strict=True)):
-            s = samples @ weights
+            # as a matrix: a product over the sample axes would loop over them one by one
+            s = (samples.reshape(-1, samples.shape[-1]) @ weights).reshape(samples.shape[:-1])
             s.flags.writeable = False
             c = self._coefficients[i] if self._coefficients is not None else None
             if c is None:
