@@ -207,10 +207,10 @@ def cmd_list(args: argparse.Namespace) -> int:
     )
     if robots.ignored:
         # on stderr, so that --json stays the list; every key escaped, the first few only
-        shown = ", ".join(printable(k, 100) for k in robots.ignored[:3])
-        more = f" and {len(robots.ignored) - 3} more" if len(robots.ignored) > 3 else ""
+        shown = ", ".join(printable(k, 100) for k in robots.ignored_keys[:3])
+        more = f" and {robots.ignored - 3} more" if robots.ignored > 3 else ""
         print(
-            f"warning: ignored {len(robots.ignored)} key(s) under csm/live that are not well-formed csm "
+            f"warning: ignored {robots.ignored} key(s) under csm/live that are not well-formed csm "
             f"tokens: {shown}{more}",
             file=sys.stderr,
         )

@@ -59,6 +59,11 @@ def _from_table(body: bytes, checksum_wire: bytes, checksum: str) -> bool:
     return False
 
 
+def _error_text(reply) -> str:
+    """An error reply's text, fit to show: any bytes, with control and formatting characters escaped."""
+    return printable(reply.err.payload.to_bytes().decode("utf-8", "replace"), 4000)
+
+
 def _replier(reply) -> str | None:
     try:
         rid = reply.replier_id
@@ -303,7 +308,7 @@ class Client:
                             continue
                         self.last_server = _replier(reply)
                         return body
-                    message = reply.err.payload.to_string()
+                    message = _error_text(reply)
                     if message.startswith("csm "):  # the server's answer: never retried
                         raise RemoteError(message)
                     break  # Zenoh's own error (a router whose route timed out): as no reply, retried
@@ -412,7 +417,7 @@ class Client:
                 for reply in self._torque_querier.get(payload=message, encoding=_BINARY):
                     ok = reply.ok
                     if ok is None:
-                        text = reply.err.payload.to_string()
+                        text = _error_text(reply)
                         if text.startswith("csm "):
                             raise RemoteError(text)
                         break  # Zenoh's own error, as no reply: the general path retries
@@ -466,7 +471,7 @@ class Client:
                 if reply.ok is not None:
                     body = reply.ok.payload.to_bytes()
                 else:
-                    text = reply.err.payload.to_string()
+                    text = _error_text(reply)
                     if text.startswith("csm "):
                         raise RemoteError(text)
                 break

@@ -198,14 +198,21 @@ class RobotListings(list):
 
     Attributes:
         tokens: how many well-formed tokens were read.
-        ignored: the keys under ``csm/live`` that are not well-formed tokens, as received (pass them through
-            :func:`printable` to show them).
+        ignored: how many keys under ``csm/live`` are not well-formed tokens.
+        ignored_keys: the first 100 of them, as received (pass them through :func:`printable` to show them).
     """
 
-    def __init__(self, listings: Sequence[RobotListing] = (), tokens: int = 0, ignored: Sequence[str] = ()):
+    def __init__(
+        self,
+        listings: Sequence[RobotListing] = (),
+        tokens: int = 0,
+        ignored: int = 0,
+        ignored_keys: Sequence[str] = (),
+    ):
         super().__init__(listings)
         self.tokens = tokens
-        self.ignored = list(ignored)
+        self.ignored = ignored
+        self.ignored_keys = list(ignored_keys)
 
 
 def allow_discovery_time(conf: zenoh.Config, seconds: float) -> None:
@@ -291,15 +298,24 @@ def list_robots(
                     break
                 time.sleep(0.01)
         key = f"{LIVE_PREFIX}/{robot}/**" if robot else f"{LIVE_PREFIX}/**"
-        keys: list[str] = []
+        tokens: list[ServerToken] = []
+        ignored: list[str] = []  # the first 100 keys; past them, a count
+        counts = {"ignored": 0}
         errors: list[str] = []
         done = threading.Event()
 
         def on_reply(reply: zenoh.Reply) -> None:
-            if reply.ok is not None:
-                keys.append(str(reply.ok.key_expr))
-            else:
+            if reply.ok is None:
                 errors.append(reply.err.payload.to_bytes().decode("utf-8", "replace"))
+                return
+            k = str(reply.ok.key_expr)
+            t = ServerToken.parse(k)
+            if t is not None and (not robot or t.robot == robot):
+                tokens.append(t)
+                return
+            counts["ignored"] += 1
+            if len(ignored) < 100:
+                ignored.append(k)
 
         started = time.monotonic()
         try:
@@ -313,25 +329,19 @@ def list_robots(
         if errors or not finished:
             why = f"Zenoh answered {printable(errors[0])!r}" if errors else "Zenoh never finished the query"
             raise ServiceError(
-                f"the listing of {key} is incomplete: {why} after {len(keys)} token(s) in {took:.2f} s, so "
+                f"the listing of {key} is incomplete: {why} after {len(tokens) + counts['ignored']} token(s) "
+                f"in {took:.2f} s, so "
                 f"servers may be missing. Raise the timeout (now {timeout:g} s, --timeout); a session takes "
                 "in thousands of tokens slowly (Zenoh 1.10: about 5 s for 5,000 under one robot)"
             )
-        tokens, ignored = [], []
-        for k in keys:
-            t = ServerToken.parse(k)
-            if t is None or (robot and t.robot != robot):
-                ignored.append(k)
-            else:
-                tokens.append(t)
         if ignored:  # the caller has them (RobotListings.ignored), and says so as it sees fit
             log.info(
                 "ignored %d key(s) under %s that are not well-formed csm tokens, such as %s",
-                len(ignored),
+                counts["ignored"],
                 key,
                 printable(ignored[0]),
             )
-        return RobotListings(_listings(tokens), len(tokens), ignored)
+        return RobotListings(_listings(tokens), len(tokens), counts["ignored"], ignored)
     finally:
         if own:
             session.close()
@@ -467,8 +477,12 @@ class ServerWatch:
 
     @property
     def tables(self) -> dict[str, tuple[ServerToken, ...]]:
-        """Checksum -> the live servers serving that table."""
-        listed = _listings(list(self.servers.values()))
+        """Checksum -> the live servers serving that table.
+
+        From every token: a server id under two tables (a token that copies a real server's id) is listed
+        under both, so it counts as two tables, as :attr:`table_count` does.
+        """
+        listed = _listings(list(self._tokens.values()))
         return listed[0].tables if listed else {}
 
     def wait_for_server(self, timeout: float) -> bool:

@@ -198,7 +198,10 @@ class PDController:
         _, qd_ref = _columns(t, qd_ref, "reference velocities", n)
         gains = []
         for name, g in (("kp", kp), ("kd", kd)):
-            g = np.broadcast_to(np.asarray(g, dtype=np.float64), (n,)).copy()
+            g = np.asarray(g, dtype=np.float64)
+            if g.size not in (1, n) or g.ndim > 1:
+                raise InputError(f"{name}={g.tolist()}: expected one gain, or one per joint ({n})")
+            g = np.broadcast_to(g.reshape(-1), (n,)).copy()
             if not np.isfinite(g).all() or np.any(g < 0):
                 raise InputError(f"{name}={g.tolist()}: expected finite gains >= 0, one or one per joint")
             gains.append(g)
@@ -259,6 +262,9 @@ def _prepare(dynamics, q0, qd0, controller, dt, steps, method, accel_options):
         )
     if not (np.isfinite(q).all() and np.isfinite(qd).all()):
         raise InputError("the initial state is not finite")
+    dof = getattr(dynamics, "dof", None)  # a Table's or a Client's
+    if isinstance(dof, int) and q.shape[1] != dof:
+        raise InputError(f"q0 has {q.shape[1]} values a state, expected {dof}, one per joint")
     options = {k: v for k, v in accel_options.items() if v is not None}
 
     def f(t: float, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

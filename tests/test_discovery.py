@@ -267,7 +267,8 @@ def test_malformed_tokens_are_ignored_and_counted(router):
         with tokens_declared(router.endpoint, malformed):
             listed = list_robots(router.endpoint, mode="client", multicast_scouting=False, timeout=10)
             assert [(r.robot, list(r.tables)) for r in listed] == [("tiny", [table.checksum])]
-            assert listed.tokens == 1 and sorted(listed.ignored) == sorted(malformed)
+            assert listed.tokens == 1 and listed.ignored == len(malformed)
+            assert sorted(listed.ignored_keys) == sorted(malformed)
             r = list_cli(router, "--json", "--timeout", "10")
             assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
             assert [d["robot"] for d in json.loads(r.stdout)] == ["tiny"]
@@ -356,3 +357,76 @@ def test_thousands_of_tokens_neither_blind_nor_stall_discovery(router):
             assert built < 10, built
     finally:
         server.stop()
+
+
+def test_a_token_that_copies_a_real_servers_id_with_another_table_is_a_conflict(router):
+    """A token with the real server's id and another table's checksum. The watch kept one token per server
+    id, so the two tables looked like one: the conflict went unnoticed, or (once tables were counted by
+    token) an unpinned client failed with an AttributeError instead of naming it."""
+    server = tiny_behind(router)
+    table = open_table(TEST_DATA / "tiny.csm")
+    try:
+        with Client("tiny", router.endpoint, mode="client", multicast_scouting=False, timeout=5) as c:
+            ((real,),) = c.tables.values()
+        with tokens_declared(router.endpoint, [f"csm/live/tiny/2/{'e' * 64}/{real.server}/fake-1"]):
+            with pytest.raises(AmbiguousTableError, match=r"served with 2 tables") as e:
+                with Client("tiny", router.endpoint, mode="client", multicast_scouting=False, timeout=5) as c:
+                    assert wait_until(lambda: len(c.tables) == 2)
+                    c.torque([0.1, 0.2], [0, 0], [0, 0])
+            assert str(e.value).count(real.server[:8]) == 2  # the one id, under both tables
+            pinned = Client(
+                "tiny",
+                router.endpoint,
+                mode="client",
+                multicast_scouting=False,
+                timeout=5,
+                checksum=table.checksum,
+            )
+            with pinned as c:  # pinned, the real table's answers are taken
+                np.testing.assert_array_equal(
+                    c.torque([0.1, 0.2], [0, 0], [0, 0]), table.torque([0.1, 0.2], [0, 0], [0, 0])
+                )
+    finally:
+        server.stop()
+
+
+def test_a_rogue_servers_error_text_is_shown_escaped():
+    """Error replies are a peer's text as much as tokens are: one with a terminal escape, U+202E, a newline
+    and bytes that are not UTF-8 used to reach the client's RemoteError and the command line as they were
+    (or fail to decode)."""
+    import zenoh
+
+    from client import RemoteError, zenoh_config
+
+    from .conftest import free_port
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    meta = {"dof": 2, "joints": [{"name": "a"}, {"name": "b"}], "checksum": "sha256:" + "a" * 64}
+    hostile = b"csm torque refused: \x1b[2J\xe2\x80\xae\nevil \xff"
+
+    def answer(kind):
+        def handle(query):
+            with query:
+                if kind == "info":
+                    query.reply(f"csm/rogue/{kind}", json.dumps(meta).encode())
+                else:
+                    query.reply_err(hostile)
+
+        return handle
+
+    with zenoh.open(zenoh_config(mode="peer", listen=[ep], multicast_scouting=False)) as rogue:
+        qs = [rogue.declare_queryable(f"csm/rogue/{k}", answer(k)) for k in ("torque", "info")]
+        with Client("rogue", ep, multicast_scouting=False, timeout=5) as c:
+            with pytest.raises(RemoteError) as e:
+                c.torque([0, 0], [0, 0], [0, 0])
+            with pytest.raises(RemoteError) as general:
+                c.torque(np.zeros((2, 2)), np.zeros((2, 2)), np.zeros((2, 2)))  # the general path
+        for text in (str(e.value), str(general.value)):
+            assert text == "csm torque refused: \\x1b[2J\\u202e\\x0aevil \ufffd", text
+        r = run_cli(
+            "client", "torque", "-e", ep, "--no-multicast-scouting", "--robot", "rogue", "--q", "0", "0"
+        )
+        assert r.returncode == 2 and "\\x1b[2J\\u202e\\x0aevil" in r.stderr, r.stderr
+        assert "\x1b" not in r.stderr and "\u202e" not in r.stderr
+        for q in qs:
+            q.undeclare()

@@ -309,12 +309,15 @@ def test_the_foxglove_layout_plots_fields_that_records_have(puma_table, tmp_path
         assert isinstance(value, float), path
 
 
-def test_simulate_cli_names_bad_steps_and_refuses_runaway_runs(capsys):
+def test_simulate_cli_names_bad_steps_and_refuses_runaway_runs(capsys, tmp_path):
     """--dt nan, --dt 0 and --duration inf used to end in tracebacks, and --duration 1e12 ran until memory
     ran out (12.7 MB/s). In process through the command line's main(), then once as a process."""
     from client.cli import main
 
     tiny = str(TEST_DATA / "tiny.csm")
+    hold = tmp_path / "hold.csv"
+    hold.write_text("t,q_shoulder,q_slide\n0,0.2,0.1\n")
+    hold = str(hold)
     cases = [
         (("--dt", "nan"), "--dt nan: expected a finite step > 0 [s]"),
         (("--dt", "0"), "--dt 0.0: expected a finite step > 0 [s]"),
@@ -325,6 +328,12 @@ def test_simulate_cli_names_bad_steps_and_refuses_runaway_runs(capsys):
         (("--duration", "1e12"), "is 1,000,000,000,000,000 steps, over --max-steps 1,000,000"),
         (("--duration", "1e300", "--dt", "1e-300"), "is inf steps, over --max-steps 1,000,000"),
         (("--duration", "2", "--max-steps", "1999"), "is 2,000 steps, over --max-steps 1,999"),
+        # found by trying odd values: these were ValueError tracebacks too
+        (("--q0", "1", "2", "3"), "q0 has 3 values a state, expected 2, one per joint"),
+        (
+            ("--kp", "1", "2", "3", "--track-csv", hold),
+            "kp=[1.0, 2.0, 3.0]: expected one gain, or one per joint (2)",
+        ),
     ]
     for args, message in cases:
         assert main(["simulate", "--table", tiny, *args]) == 2, args
