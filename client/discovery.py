@@ -350,15 +350,17 @@ def list_robots(
 class ServerWatch:
     """The servers of one robot, followed through their liveliness tokens as they come and go.
 
-    Each token costs the same small, constant work however many there are, on Zenoh's thread; at most
-    :data:`MAX_TOKENS` are followed.
+    Each token costs the same small, constant work however many there are, on Zenoh's thread. At most
+    ``max_tokens`` (:data:`MAX_TOKENS`) are followed, and past them a token of a table not seen yet, up to
+    ``max_tokens`` tables more: so a flood of tokens of one table never hides another table's server, and
+    memory stays bounded.
 
     Attributes:
         robot: the robot watched.
         seen: whether any server was ever seen (servers that predate discovery declare no token).
         lost: ``(when, token)`` of the last server that went away (monotonic [s]), or ``None``.
         ignored: how many tokens were ignored: keys that are not well-formed csm tokens, and well-formed
-            ones past :data:`MAX_TOKENS`.
+            ones past ``max_tokens``.
         last_change: ``(kind, token)`` of the change (``zenoh.SampleKind.PUT`` when a token came, ``DELETE``
             when it went): inside an ``on_change`` callback the one it is called for (callbacks that need
             only what changed should look at it alone), elsewhere the latest.
@@ -370,8 +372,11 @@ class ServerWatch:
         robot: str,
         on_change: Callable[[ServerWatch], None] | None = None,
         exclude: str | None = None,
+        max_tokens: int = MAX_TOKENS,
     ):
         self.robot = robot
+        self._max = int(max_tokens)
+        self._dropped = False  # whether a live token went unfollowed for the bound
         self._tokens: dict[
             str, ServerToken
         ] = {}  # by key: a server replaces its token when its table changes
@@ -397,7 +402,7 @@ class ServerWatch:
             h = hash(key)
             if h in self._ignored_keys:
                 return
-            if len(self._ignored_keys) < MAX_TOKENS:
+            if len(self._ignored_keys) < self._max:
                 self._ignored_keys.add(h)
             self.ignored += 1
             first = self.ignored == 1
@@ -425,7 +430,10 @@ class ServerWatch:
                 self.seen = True
                 if key in self._tokens:
                     return  # the key names every field: the same token, from the history and a query
-                if len(self._tokens) >= MAX_TOKENS:
+                # past the bound, only a table not seen yet: a conflict is never hidden
+                if len(self._tokens) >= self._max and (
+                    t.checksum in self._tables or len(self._tables) >= self._max
+                ):
                     full = True
                 else:
                     full = False
@@ -447,7 +455,8 @@ class ServerWatch:
                 change = self._last_change = (sample.kind, t)
                 self._changed.notify_all()
         if full:
-            self._ignore(key, f"{MAX_TOKENS} tokens are followed already")
+            self._dropped = True
+            self._ignore(key, f"{self._max} tokens are followed already, none of a new table")
         elif self._on_change is not None:
             self._reporting.change = change
             try:
@@ -467,8 +476,12 @@ class ServerWatch:
 
     @property
     def alive(self) -> bool:
-        """Whether any server is alive now (cheap: for every query's path)."""
-        return bool(self._tokens)
+        """Whether any server is alive now (cheap: for every query's path).
+
+        Once a token went unfollowed for the bound, the tokens followed may all go while a server whose
+        token was not followed lives on: then always ``True``, and queries find out.
+        """
+        return bool(self._tokens) or self._dropped
 
     @property
     def table_count(self) -> int:

@@ -231,8 +231,9 @@ def tokens_declared(endpoint: str, keys):
         try:
             yield s
         finally:
-            for t in held:
-                t.undeclare()
+            if not s.is_closed():
+                for t in held:
+                    t.undeclare()
 
 
 def tiny_behind(router) -> ServerProcess:
@@ -430,3 +431,38 @@ def test_a_rogue_servers_error_text_is_shown_escaped():
         assert "\x1b" not in r.stderr and "\u202e" not in r.stderr
         for q in qs:
             q.undeclare()
+
+
+def test_a_flood_past_the_watch_bound_never_hides_another_table(router):
+    """A watch follows at most max_tokens tokens (10,000 by default; 40 here, with real tokens). A flood of
+    one table's tokens must not hide a server of another table that comes after it (the conflict would go
+    unseen, and answers could mix), nor make a live server whose token came past the bound look gone once
+    the flood is withdrawn."""
+    import zenoh
+
+    from client import ServerWatch, zenoh_config
+
+    fakes = [f"csm/live/tiny/2/{TINY_DIGEST}/{i + 1:x}/fake-{i}" for i in range(60)]
+    with zenoh.open(zenoh_config(mode="client", connect=[router.endpoint], multicast_scouting=False)) as s:
+        with tokens_declared(router.endpoint, fakes) as flood:
+            watch = ServerWatch(s, "tiny", max_tokens=40)
+            try:
+                assert wait_until(lambda: watch.ignored == 20) and watch.table_count == 1
+                server = tiny_behind(router)  # its token comes past the bound: not followed
+                try:
+                    assert wait_until(lambda: watch.ignored == 21)
+                    other = flood.liveliness().declare_token(f"csm/live/tiny/2/{'e' * 64}/abc/other-1")
+                    assert wait_until(lambda: watch.table_count == 2)  # another table: followed all the same
+                    assert set(watch.tables) == {f"sha256:{TINY_DIGEST}", "sha256:" + "e" * 64}
+                    other.undeclare()
+                    assert wait_until(lambda: watch.table_count == 1)
+                    flood.close()  # the flood withdrawn: the watch follows no token now, yet a server lives
+                    assert wait_until(lambda: not watch.servers) and watch.alive
+                    with Client(
+                        "tiny", router.endpoint, mode="client", multicast_scouting=False, timeout=5
+                    ) as c:
+                        c.torque([0.1, 0.2], [0, 0], [0, 0])
+                finally:
+                    server.stop()
+            finally:
+                watch.close()
