@@ -7,6 +7,7 @@ exactly, and are linear in these parameters, which is what identification uses.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,10 +15,17 @@ import numpy.typing as npt
 
 from .errors import InputError
 
-__all__ = ["Payload", "as_gravity", "inertial_parameters"]
+__all__ = ["MAX_COM", "MAX_INERTIA", "MAX_MASS", "Payload", "as_gravity", "inertial_parameters"]
 
 # Relative slack of the physical-consistency checks: round-off, not a real violation.
 _SLACK = 1e-12
+#: Bounds of a payload's values, libcsm's too (``CSM_PAYLOAD_MAX_*`` in ``csm.h``): beyond them no payload is
+#: physical, and its arithmetic would overflow (an inertia of 1e308 made the eigenvalue solver fail).
+MAX_MASS = 1e6  # kg
+MAX_COM = 1e3  # m, each coordinate of the centre of mass
+MAX_INERTIA = 1e9  # kg m^2, each of Ixx .. Izz
+_INERTIA_NAMES = ("Ixx", "Ixy", "Ixz", "Iyy", "Iyz", "Izz")
+_VALUE_NAMES = ("mass", "com[0]", "com[1]", "com[2]", *(f"inertia {n}" for n in _INERTIA_NAMES))
 
 
 @dataclass(frozen=True, eq=False)
@@ -25,15 +33,16 @@ class Payload:
     """A rigid body fixed to the table's payload link.
 
     Attributes:
-        mass: mass [kg], >= 0.
-        com: centre of mass [m], in the payload link's frame, shape ``(3,)``.
+        mass: mass [kg], from 0 to :data:`MAX_MASS` (1e6).
+        com: centre of mass [m], in the payload link's frame, shape ``(3,)``; each coordinate within
+            :data:`MAX_COM` (1e3).
         inertia: inertia about the centre of mass [kg m^2], in the payload link's frame, as
-            ``(Ixx, Ixy, Ixz, Iyy, Iyz, Izz)``; positive semi-definite, with principal moments that satisfy
-            the triangle inequality.
+            ``(Ixx, Ixy, Ixz, Iyy, Iyz, Izz)``, each within :data:`MAX_INERTIA` (1e9); positive
+            semi-definite, with principal moments that satisfy the triangle inequality.
 
     Raises:
-        InputError: a value is not finite, or the body is not physical; the message says which condition
-            failed.
+        InputError: a value is not finite or out of bounds, or the body is not physical; the message names
+            the value or the condition that failed, as libcsm's ``csm_table_prepare`` does.
     """
 
     mass: float
@@ -50,12 +59,25 @@ class Payload:
                 f"payload needs a mass, a centre of mass of 3 and an inertia of 6 (Ixx, Ixy, Ixz, Iyy, Iyz, "
                 f"Izz): {e}"
             ) from None
-        if not (np.isfinite(m) and np.isfinite(c).all() and np.isfinite(i).all()):
-            raise InputError(
-                f"payload mass {m}, com {c.tolist()}, inertia {i.tolist()}: expected finite numbers"
-            )
+        cs, ins = c.tolist(), i.tolist()
+        for name, x in zip(_VALUE_NAMES, [m, *cs, *ins], strict=True):
+            if not math.isfinite(x):
+                raise InputError(f"payload {name} is {x:g}, expected a finite number")
         if m < 0:
-            raise InputError(f"payload mass {m} kg < 0")
+            raise InputError(f"payload mass {m:g} kg < 0")
+        if m > MAX_MASS:
+            raise InputError(f"payload mass {m:g} kg, expected at most {MAX_MASS:g} kg")
+        for k, x in enumerate(cs):
+            if abs(x) > MAX_COM:
+                raise InputError(
+                    f"payload com[{k}] is {x:g} m, expected a magnitude of at most {MAX_COM:g} m"
+                )
+        for name, x in zip(_INERTIA_NAMES, ins, strict=True):
+            if abs(x) > MAX_INERTIA:
+                raise InputError(
+                    f"payload inertia {name} is {x:g} kg m^2, expected a magnitude of at most "
+                    f"{MAX_INERTIA:g} kg m^2"
+                )
         check_rotational(self.matrix_of(i))
         c.flags.writeable = False
         i.flags.writeable = False
@@ -100,7 +122,7 @@ class Payload:
 
 def check_rotational(i: np.ndarray) -> None:
     """Raise :class:`InputError` unless ``i`` (3x3, about the centre of mass) is a rigid body's inertia."""
-    ev = np.linalg.eigvalsh((i + i.T) / 2)
+    ev = np.linalg.eigvalsh(i / 2 + i.T / 2)  # halves first: i + i.T overflows near float64's limit
     tol = _SLACK * max(1.0, float(np.abs(ev).max()))
     if ev[0] < -tol:
         raise InputError(f"payload inertia has eigenvalue {ev[0]:.6g} < 0; expected positive semi-definite")

@@ -102,11 +102,18 @@ def test_a_named_payload_link_and_its_frame(tmp_path, puma_robot):
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        ((-1.0,), r"payload mass -1.0 kg < 0"),
+        ((-1.0,), r"payload mass -1 kg < 0"),
         ((1.0, [0, 0, 0], [-1, 0, 0, 1, 0, 1]), r"eigenvalue -1 < 0; expected positive semi-definite"),
         ((1.0, [0, 0, 0], [0.1, 0, 0, 0.1, 0, 0.5]), r"break the triangle inequality"),
-        ((np.nan,), r"expected finite numbers"),
+        ((np.nan,), r"payload mass is nan, expected a finite number"),
         ((1.0, [0, 0]), r"centre of mass of 3"),
+        # an inertia of 1e308 made the eigenvalue solver fail (LinAlgError), and the server with it
+        (
+            (1.0, [0, 0, 0], [1e308, 0, 0, 1e308, 0, 1e308]),
+            r"payload inertia Ixx is 1e\+308 kg m\^2, expected a",
+        ),
+        ((2e6,), r"payload mass 2e\+06 kg, expected at most 1e\+06 kg"),
+        ((1.0, [0, 0, 2e3]), r"payload com\[2\] is 2000 m, expected a magnitude of at most 1000 m"),
     ],
 )
 def test_non_physical_payloads_are_refused_naming_the_condition(args, message):
@@ -193,7 +200,7 @@ def test_the_command_line_takes_a_payload_and_gravity(server_factory, puma_paylo
     )
     np.testing.assert_array_equal(json.loads(r.stdout)["tau"], want)
     r = run_cli("client", "torque", *args, "--q", "0", "0", "0", "0", "0", "0", "--payload-mass", "-2")
-    assert r.returncode == 2 and "payload mass -2.0 kg < 0" in r.stderr
+    assert r.returncode == 2 and "payload mass -2 kg < 0" in r.stderr
 
 
 def test_verify_payloads_from_the_command_line(puma_payload):
@@ -382,8 +389,58 @@ def test_a_gravity_vector_or_payload_that_overflows_is_refused_not_dropped(puma_
     # G combined with this vector overflows: it used to be dropped as round-off, leaving torques without G
     with pytest.raises(InputError, match=r"gravity \[1e\+308, 0.0, 0.0\] m/s\^2: G overflows float64"):
         t.torque(q, q, q, gravity=np.array([1e308, 0.0, 0.0]))
-    with pytest.raises(InputError, match=r"payload mass 1e\+200 kg.*overflow float64"):
-        t.torque(q, q, q, payload=Payload(1e200, [1e100, 0.0, 0.0]))
+    with pytest.raises(InputError, match=r"payload mass 1e\+200 kg, expected at most 1e\+06 kg"):
+        t.torque(q, q, q, payload=Payload(1e200, [1e100, 0.0, 0.0]))  # out of bounds before it could overflow
     huge = t.torque(q, q, q, gravity=np.array([1e200, 0.0, 0.0]))  # large but representable: served
     assert np.isfinite(huge).all() and np.abs(huge).max() > 1e190
     np.testing.assert_allclose(t.torque(q, q, q), t.torque(q, q, q, gravity=t.gravity_vector), atol=1e-12)
+
+
+def test_python_gives_the_payload_verdicts_libcsm_is_held_to():
+    """``tests/data/payloads.expected`` is what Python's Payload says of each payload there; libcsm's ctest
+    (``client/native/tests/test_table.c``) requires the same verdict from ``csm_table_prepare``, word for
+    word."""
+    lines = (TEST_DATA / "payloads.expected").read_text().splitlines()
+    cases = list(zip(lines[::2], lines[1::2], strict=True))
+    assert len(cases) >= 16
+    for values, said in cases:
+        word, *hexes = values.split()
+        v = [float.fromhex(x) for x in hexes]
+        assert word == "payload" and len(v) == 10
+        try:
+            Payload.from_vector(v)
+            got = "ok"
+        except InputError as e:
+            got = str(e)
+        assert got == said, (v, got, said)
+    assert sum(said == "ok" for _, said in cases) >= 4 and any("1e+308" in said for _, said in cases)
+
+
+def test_a_payload_out_of_bounds_is_named_on_every_kind(server_factory, puma_payload):
+    """An inertia of 1e308 used to make the server answer ``internal server error: LinAlgError: Eigenvalues
+    did not converge`` on all 7 kinds."""
+    from .conftest import raw_get
+
+    server = server_factory([puma_payload])
+    huge = np.array([1.0, 0, 0, 0, 1e308, 0, 0, 1e308, 0, 1e308])
+    fine = np.array([1.0, 0, 0, 0.05, 0.01, 0, 0, 0.01, 0, 0.005])
+    for kind, fields in wire.FIELDS.items():
+        states = wire.encode_floats(np.full((1, len(fields), 6), 0.1))
+        ok, body, _ = raw_get(
+            server, f"csm/puma560/{kind}", states + wire.encode_floats(huge), "zenoh/serialized"
+        )
+        assert not ok and b"internal server error" not in body, (kind, body)
+        assert (
+            b"payload inertia Ixx is 1e+308 kg m^2, expected a magnitude of at most 1e+09 kg m^2" in body
+        ), (
+            kind,
+            body,
+        )
+    doc = {"q": [0.1] * 6, "qd": [0.1] * 6, "qdd": [0.1] * 6, "payload": Payload(1.0).to_json()}
+    doc["payload"]["inertia"] = [1e308, 0, 0, 1e308, 0, 1e308]
+    ok, body, _ = raw_get(server, "csm/puma560/torque", json.dumps(doc))
+    assert not ok and b"payload inertia Ixx is 1e+308" in body, body
+    # positive control: a physical payload on the same query is answered
+    states = wire.encode_floats(np.full((1, 3, 6), 0.1))
+    ok, body, _ = raw_get(server, "csm/puma560/torque", states + wire.encode_floats(fine), "zenoh/serialized")
+    assert ok, body

@@ -6,7 +6,10 @@
 - ``tiny3.csm``: the same robot's exact table in format version 3, with its compiled plan (kept when it
   exists);
 - ``tiny3.expected``: evaluation cases of every kind and what the Python ``Table`` gives for them, bit for
-  bit, which libcsm's own tests (``client/native/tests``) compare with.
+  bit, which libcsm's own tests (``client/native/tests``) compare with;
+- ``payloads.expected``: payloads at and beyond their bounds, and what Python's ``Payload`` says of each
+  (``ok``, or its message), which libcsm's ``csm_table_prepare`` must say word for word
+  (``python tests/data/make_golden.py payloads`` writes it alone).
 
 ``tiny.csm`` stays a format version 2 table, the recordings' table, and so proves that version 2 still opens.
 
@@ -49,7 +52,49 @@ def native_cases() -> None:
     (HERE / "tiny3.expected").write_text("".join(text))
 
 
+#: (m, cx, cy, cz, Ixx, Ixy, Ixz, Iyy, Iyz, Izz): inside, at and past each bound, and bodies that are not
+#: physical. Inertias that fail a physical check are diagonal, so that their eigenvalues are exact in both
+#: solvers.
+PAYLOADS = [
+    (2.5, 0.0, 0.01, 0.08, 0.004, 0.0, 0.0, 0.004, 0.0, 0.002),
+    (1.0, 0.0, 0.0, 0.0, 1e308, 0.0, 0.0, 1e308, 0.0, 1e308),  # once a LinAlgError on the server
+    (1.0, 0.0, 0.0, 0.0, 1e300, 0.0, 0.0, 1e300, 0.0, 1e300),
+    (1e6, 1e3, -1e3, 1e3, 1e9, 0.0, 0.0, 1e9, 0.0, 1e9),  # every bound, met
+    (2e6, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.1, 0.0, 0.1),
+    (1.0, 0.0, -1500.0, 0.0, 0.1, 0.0, 0.0, 0.1, 0.0, 0.1),
+    (1.0, 0.0, 0.0, 0.0, 1e9, 0.0, 0.0, 1e9, -2e9, 1e9),
+    (float("nan"), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+    (1.0, 0.0, 0.0, float("inf"), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+    (1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float("-inf")),
+    (-2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0),
+    (1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 1.0, 0.0, 1.0),
+    (1.0, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.1, 0.0, 0.5),
+    (1e-300, 1e-300, 0.0, 0.0, 1e-300, 0.0, 0.0, 1e-300, 0.0, 1e-300),
+    (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+    (5e-324, -0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+]
+
+
+def payload_cases() -> str:
+    """``payloads.expected``: each payload's 10 values as hexadecimal floats, then ``ok`` or Python's
+    message."""
+    from client import InputError, Payload
+
+    text = []
+    for v in PAYLOADS:
+        try:
+            Payload.from_vector(v)
+            said = "ok"
+        except InputError as e:
+            said = str(e)
+        text.append("payload " + " ".join(float(x).hex() for x in v) + "\n" + said + "\n")
+    return "".join(text)
+
+
 def main() -> None:
+    (HERE / "payloads.expected").write_text(payload_cases())
+    if sys.argv[1:] == ["payloads"]:
+        return
     native_cases()
     robot = load_urdf(HERE / "tiny.urdf")
     if not (HERE / "tiny.csm").exists():
