@@ -45,6 +45,10 @@ LOSS_CAUSES = {
 }
 # How often a cause of loss that keeps happening is logged again [s].
 _LOG_EVERY = 10.0
+# What every MCAP file starts with.
+_MAGIC = b"\x89MCAP0\r\n"
+# Times the recording directory is made again, and a file opened in it, before recording stops.
+_REMAKE_ATTEMPTS = 5
 
 
 class EncodedRecord(NamedTuple):
@@ -319,13 +323,16 @@ class Recorder:
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
         path = self.config.directory / f"csm_{stamp}_{os.getpid()}_{self._seq:04d}.mcap"
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-        try:
-            self._file = open(path, "wb")
-        except FileNotFoundError:  # the directory was removed or moved away, and not seen going yet
-            self._check()
-            if not self.config.directory.is_dir():
-                self._remake_directory()
-            self._file = open(path, "wb")
+        for attempt in range(_REMAKE_ATTEMPTS):
+            try:
+                self._file = open(path, "w+b")  # read too: its first bytes say if it was overwritten
+                break
+            except FileNotFoundError:  # the directory was removed or moved away, and not seen going yet
+                if attempt == _REMAKE_ATTEMPTS - 1:
+                    raise
+                self._check()
+                if not self.config.directory.is_dir():
+                    self._remake_directory()
         st = os.fstat(self._file.fileno())
         self._file_id, self._file_records, self._file_named = (st.st_dev, st.st_ino), 0, True
         self._writer = Writer(
@@ -416,7 +423,12 @@ class Recorder:
             return
         st = os.fstat(self._file.fileno())
         path = self.files[-1]
-        if st.st_nlink == 0 or st.st_size < self._file.tell():
+        # truncated: shorter than what was written, or, written again since, no longer starting as MCAP does
+        if (
+            st.st_nlink == 0
+            or st.st_size < self._file.tell()
+            or os.pread(self._file.fileno(), 8, 0) != _MAGIC
+        ):
             deleted = st.st_nlink == 0
             lost = self._file_records
             self._abandon()
@@ -458,11 +470,19 @@ class Recorder:
     def _remake_directory(self) -> None:
         """Make the recording directory again (removed or moved away) and follow the new one."""
         directory = self.config.directory
-        try:
-            directory.mkdir(parents=True, exist_ok=True)
-            fd = self._open_directory()
-        except OSError as e:
-            raise OSError(f"the recording directory {str(directory)!r} cannot be made again: {e}") from e
+        for attempt in range(_REMAKE_ATTEMPTS):
+            try:
+                directory.mkdir(parents=True, exist_ok=True)
+                fd = self._open_directory()
+                break
+            except FileNotFoundError:  # removed again as soon as it was made: try again
+                if attempt == _REMAKE_ATTEMPTS - 1:
+                    raise OSError(
+                        f"the recording directory {str(directory)!r} cannot be made again: it was removed "
+                        f"each of {_REMAKE_ATTEMPTS} times it was made"
+                    ) from None
+            except OSError as e:
+                raise OSError(f"the recording directory {str(directory)!r} cannot be made again: {e}") from e
         os.close(self._dir_fd)
         self._dir_fd = fd
         self._dir_records, self._dir_files = 0, []
