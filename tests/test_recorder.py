@@ -237,7 +237,7 @@ def test_a_file_deleted_while_written_counts_its_records_as_lost_and_recording_g
 def test_a_file_replaced_at_its_name_or_truncated_counts_its_records_as_lost(tmp_path):
     import os
 
-    for how in ("replaced", "truncated"):
+    for how in ("replaced", "truncated", "overwritten"):
         d = tmp_path / how
         rec = Recorder(RecorderConfig(d, flush_seconds=0.01))
         for i in range(100):
@@ -247,8 +247,10 @@ def test_a_file_replaced_at_its_name_or_truncated_counts_its_records_as_lost(tmp
         if how == "replaced":  # mv other onto it: the recorder's file has no name left
             (d / "other").write_bytes(b"not a recording")
             os.replace(d / "other", path)
-        else:
+        elif how == "truncated":
             os.truncate(path, 0)
+        else:  # cp onto it: truncated, then longer than what was written
+            path.write_bytes(b"x" * (path.stat().st_size + 4096))
         _settle(rec, 100, lambda: rec.dropped)
         cause = "file_deleted" if how == "replaced" else "file_truncated"
         assert rec.lost[cause] == 100 and rec.recorded == 0, (how, rec.status)
