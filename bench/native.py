@@ -67,9 +67,11 @@ def generated_kernel(table: Path, cache: Path) -> dict:
         for f in cache.iterdir():
             f.unlink()
     _generated._LOADED.clear()
+    os.environ["CSM_KERNEL"] = "generated"  # compile before the open returns (unset: in the background)
     t0 = time.perf_counter()
     first = open_table(table)
     first_s = time.perf_counter() - t0
+    os.environ.pop("CSM_KERNEL")
     if first.evaluator != "generated":
         return {"fallback": first.evaluator_reason, "coefficients": count}
     _generated._LOADED.clear()  # as a new process would
