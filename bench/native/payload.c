@@ -32,7 +32,7 @@ int main(int argc, char **argv) {
     const double payload[10] = {3.0, 0.01, 0.02, 0.05, 0.01, 0.0, 0.0, 0.01, 0.0, 0.005}; /* bench.payload's */
     const double wall[3] = {0.0, 9.81, 0.0};
     const char *names[4] = {"no payload", "payload, held", "gravity vector", "payload and gravity vector, held"};
-    csm_payload held[4];
+    csm_payload *held[4];
     for (int c = 0; c < 4; c++)
         if (csm_table_prepare(t, (c & 1) ? payload : NULL, (c & 2) ? wall : NULL, &held[c], err, sizeof err)) {
             fprintf(stderr, "%s\n", err);
@@ -45,7 +45,7 @@ int main(int argc, char **argv) {
             double t0 = now();
             for (int k = 0; k < ONE; k++) {
                 const double *s = q + (size_t)n * (size_t)(k % B);
-                if (csm_table_payload_torque(t, 1, s, s, s, &held[c], 0, tau, err, sizeof err)) {
+                if (csm_table_payload_torque(t, 1, s, s, s, held[c], 0, tau, err, sizeof err)) {
                     fprintf(stderr, "%s\n", err);
                     return 2;
                 }
@@ -53,12 +53,13 @@ int main(int argc, char **argv) {
             double dt = (now() - t0) / ONE;
             if (dt < one[c]) one[c] = dt;
             t0 = now();
-            for (int k = 0; k < BATCHES; k++) csm_table_payload_torque(t, B, q, q, q, &held[c], 0, tau, err, sizeof err);
+            for (int k = 0; k < BATCHES; k++) csm_table_payload_torque(t, B, q, q, q, held[c], 0, tau, err, sizeof err);
             dt = (now() - t0) / BATCHES / B;
             if (dt < batch[c]) batch[c] = dt;
         }
     for (int c = 0; c < 4; c++)
         printf("{\"case\": \"%s\", \"one_ns\": %.1f, \"batch_ns\": %.1f}\n", names[c], one[c] * 1e9, batch[c] * 1e9);
+    for (int c = 0; c < 4; c++) csm_payload_release(held[c]);
     free(q);
     free(tau);
     csm_table_close(t);

@@ -103,6 +103,7 @@ if(CSM_BUILD_TESTS)
     add_test(NAME client_decoder COMMAND ${CMAKE_COMMAND} -E env CARGO_TARGET_DIR=${CSM_CARGO_DIR}
              ${CARGO} test --release --locked --manifest-path ${CMAKE_CURRENT_SOURCE_DIR}/rust/Cargo.toml)
   endif()
-  add_test(NAME table COMMAND test_table ${CSM_TEST_DATA}/tiny3.csm ${CSM_TEST_DATA}/tiny3.expected)
+  add_test(NAME table COMMAND test_table ${CSM_TEST_DATA}/tiny3.csm ${CSM_TEST_DATA}/tiny3.expected
+           ${CSM_TEST_DATA}/payloads.expected)
   add_test(NAME hpp COMMAND test_hpp ${CSM_TEST_DATA}/tiny3.csm ${CSM_TEST_DATA}/tiny3.expected)
 endif()

@@ -7,7 +7,11 @@
  *
  * Every call that can fail returns 0 (CSM_OK) or an error code, and writes a message naming the bad value and
  * what was expected into err (err_len bytes, NUL-terminated; err may be NULL). Calls on one csm_table are
- * safe from any number of threads at once; evaluation allocates nothing and takes no lock.
+ * safe from any number of threads at once and take no lock; evaluation allocates nothing once each concurrent
+ * caller has made its first call (see csm_table_open_readers).
+ *
+ * Outputs of the csm_table_* calls must not share memory with their inputs or with each other: tau may not be
+ * qdd, nor J overlap C. Such a call is refused with CSM_EINVAL naming the two arrays, and writes nothing.
  */
 #ifndef CSM_H
 #define CSM_H
@@ -43,11 +47,21 @@ const char *csm_strerror(int code);
 typedef struct csm_table csm_table;
 
 /* Open a table file (format version 3, exact mode) read-only: it is read once into private memory and its
- * compiled plan validated (sha256, then every structural invariant). NULL on error, with the message in err. */
+ * compiled plan validated (sha256, then every structural invariant, and a workspace of at most 64 MiB per call:
+ * 127 joints at most). NULL on error, with the message in err. It allocates the file and the plan's index, no
+ * workspace. */
 csm_table *csm_table_open(const char *path, char *err, size_t err_len);
-/* As csm_table_open, with workspaces for `readers` concurrent callers (csm_table_open: twice the CPUs, at
- * least 4). A caller beyond them allocates a workspace for its call. */
+/* As csm_table_open, with a pool of workspaces for `readers` concurrent callers (csm_table_open: twice the CPUs,
+ * at least 4; 1 to 4096). Each is allocated by the first call that needs it and kept until close
+ * (csm_table_workspace_bytes each): a controller that must not allocate in its loop makes one call first, from
+ * each thread that calls concurrently. A caller beyond the pool allocates a workspace for its call. */
 csm_table *csm_table_open_readers(const char *path, int readers, char *err, size_t err_len);
+/* Close a table and free it. Calls in flight on other threads are waited for: the table is freed once they have
+ * returned, and a call that starts while close waits is refused (CSM_EINVAL, "being closed"). A call that starts
+ * after csm_table_close returned uses freed memory, which is undefined, as for any freed pointer; calls refuse
+ * with CSM_EINVAL a handle whose memory no longer says it is an open table (freed and not yet reused, or never a
+ * table), and closing one twice is then a no-op, but neither can be relied on. Prepared payloads stay valid
+ * handles, refused by every other table. */
 void csm_table_close(csm_table *t);
 
 int csm_table_dof(const csm_table *t);
@@ -64,6 +78,8 @@ size_t csm_table_coefficients(const csm_table *t);
 int csm_table_readers(const csm_table *t);
 /* Calls that allocated a workspace because the pool was busy, since open. */
 size_t csm_table_pool_misses(const csm_table *t);
+/* The bytes of one workspace (what each concurrent caller's first call allocates). */
+size_t csm_table_workspace_bytes(const csm_table *t);
 
 /* tau = G + J qdd + [qd^T C_i qd]_i + friction(qd), J with the rotor inertia: B states. */
 int csm_table_torque(const csm_table *t, size_t batch, const double *q, const double *qd, const double *qdd,
@@ -72,21 +88,28 @@ int csm_table_torque(const csm_table *t, size_t batch, const double *q, const do
 int csm_table_rigid_torque(const csm_table *t, size_t batch, const double *q, const double *qd,
                            const double *qdd, double *tau, char *err, size_t err_len);
 /* A payload and a gravity vector, checked and moved into the payload joint's frame once (csm_table_prepare), for
- * any number of csm_table_payload_torque calls: a controller prepares again only when they change. */
-typedef struct {
-    const csm_table *table; /* the table it was prepared for */
-    int payload, gravity;   /* whether it holds a payload, and a gravity vector other than the table's */
-    double stage[18], g[3];
-} csm_payload;
+ * any number of csm_table_payload_torque calls: a controller prepares again only when they change. Opaque: made by
+ * csm_table_prepare for one open table, freed by csm_payload_release. */
+typedef struct csm_payload csm_payload;
 
-/* Prepare a payload and a gravity vector for table t. payload: NULL for none, or 10 values, m [kg], cx, cy, cz [m],
- * Ixx, Ixy, Ixz, Iyy, Iyz, Izz [kg m^2] in the payload link's frame, the inertia about the centre of mass (the
- * wire's order): any physical body, or CSM_EINVAL naming the condition that failed. gravity: NULL for the table's,
- * or 3 values [m/s^2] in the base frame. A payload needs a table built with --payload-link, a gravity vector one
- * with a gravity basis (exact tables do). */
-int csm_table_prepare(const csm_table *t, const double *payload, const double *gravity, csm_payload *out, char *err,
-                      size_t err_len);
-/* csm_table_torque (rigid: csm_table_rigid_torque) with a prepared payload and gravity vector for every state. */
+/* The bounds of a payload's values, as Python's Payload has them: beyond them no payload is physical. */
+#define CSM_PAYLOAD_MAX_MASS 1e6    /* [kg] */
+#define CSM_PAYLOAD_MAX_COM 1e3     /* each coordinate of the centre of mass [m] */
+#define CSM_PAYLOAD_MAX_INERTIA 1e9 /* each of Ixx .. Izz [kg m^2] */
+
+/* Prepare a payload and a gravity vector for table t, into *out (NULL on error). payload: NULL for none, or 10
+ * values, m [kg], cx, cy, cz [m], Ixx, Ixy, Ixz, Iyy, Iyz, Izz [kg m^2] in the payload link's frame, the inertia
+ * about the centre of mass (the wire's order): any physical body within the bounds above, or CSM_EINVAL naming the
+ * value or condition that failed, as Python's Payload words it. gravity: NULL for the table's, or 3 finite values
+ * [m/s^2] in the base frame. A payload needs a table built with --payload-link, a gravity vector one with a gravity
+ * basis (exact tables do). Thread-safe; the payload is read-only afterwards, so threads may share it. */
+int csm_table_prepare(const csm_table *t, const double *payload, const double *gravity, csm_payload **out,
+                      char *err, size_t err_len);
+/* Free a prepared payload (NULL: nothing). Once no call uses it; before or after its table is closed. */
+void csm_payload_release(csm_payload *payload);
+/* csm_table_torque (rigid: csm_table_rigid_torque) with a prepared payload and gravity vector for every state.
+ * CSM_EINVAL for a payload prepared for another table, or for a table since closed (even one reopened at the same
+ * address), and for one that is not a prepared payload, where its memory shows it (released, or never one). */
 int csm_table_payload_torque(const csm_table *t, size_t batch, const double *q, const double *qd, const double *qdd,
                              const csm_payload *payload, int rigid, double *tau, char *err, size_t err_len);
 /* G (B n), J (B n n) and C (B n n n); any of them may be NULL. */

@@ -174,7 +174,21 @@ protected:
     }
 };
 
-/// A table file, evaluated in process. Safe to share between threads.
+/// A payload and gravity vector prepared by Table::prepare (csm_payload, released when the last owner goes): valid
+/// with the table that prepared it; movable, not copyable.
+class Payload {
+public:
+    explicit Payload(csm_payload *p) : p_(p) {}
+    const csm_payload *get() const noexcept { return p_.get(); }
+
+private:
+    struct Release {
+        void operator()(csm_payload *p) const { csm_payload_release(p); }
+    };
+    std::unique_ptr<csm_payload, Release> p_;
+};
+
+/// A table file, evaluated in process. Safe to share between threads. Outputs must not overlap inputs (csm.h).
 class Table : public Solver<Table> {
 public:
     /// Open and validate a table file (format version 3); readers: concurrent callers (0: the default pool).
@@ -201,20 +215,21 @@ public:
     /// The C handle, for calls this wrapper does not have.
     const csm_table *get() const { return t_.get(); }
 
-    /// A payload and a gravity vector, checked once for any number of torque() calls. payload: nullptr, or 10
-    /// values, m [kg], cx, cy, cz [m], Ixx, Ixy, Ixz, Iyy, Iyz, Izz [kg m^2] in the payload link's frame (the
-    /// inertia about the centre of mass); gravity: nullptr for the table's, or 3 values [m/s^2] in the base frame.
-    csm_payload prepare(const double *payload, const double *gravity = nullptr) const {
+    /// A payload and a gravity vector, checked once for any number of torque() calls on this table. payload:
+    /// nullptr, or 10 values, m [kg], cx, cy, cz [m], Ixx, Ixy, Ixz, Iyy, Iyz, Izz [kg m^2] in the payload link's
+    /// frame (the inertia about the centre of mass); gravity: nullptr for the table's, or 3 values [m/s^2] in the
+    /// base frame.
+    Payload prepare(const double *payload, const double *gravity = nullptr) const {
         char err[512];
-        csm_payload p;
+        csm_payload *p = nullptr;
         detail::check(csm_table_prepare(t_.get(), payload, gravity, &p, err, sizeof err), err);
-        return p;
+        return Payload(p);
     }
-    /// torque() with a prepared payload and gravity vector for every state of the batch.
-    void torque(view q, view qd, view qdd, out_view tau, const csm_payload &payload, bool rigid = false) const {
+    /// torque() with a payload prepared by this table's prepare() for every state of the batch.
+    void torque(view q, view qd, view qdd, out_view tau, const Payload &payload, bool rigid = false) const {
         char err[512];
         std::size_t b = batch(q, {qd, qdd}, tau, 1);
-        detail::check(csm_table_payload_torque(t_.get(), b, q.data, qd.data, qdd.data, &payload, rigid ? 1 : 0,
+        detail::check(csm_table_payload_torque(t_.get(), b, q.data, qd.data, qdd.data, payload.get(), rigid ? 1 : 0,
                                                tau.data, err, sizeof err),
                       err);
     }

@@ -1,5 +1,6 @@
 /* libcsm, in process: open a table file, validate its compiled plan, and evaluate it with the shared kernel
- * (client/csm_kernel.c). Evaluation takes a workspace from a pool made at open: no allocation, no lock. */
+ * (client/csm_kernel.c). Evaluation takes a workspace from the table's pool, each allocated by the first call that
+ * leases it and kept until close: after that no allocation, and no lock. */
 #include <math.h>
 #include <stdarg.h>
 #include <stdatomic.h>
@@ -7,6 +8,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <time.h>
 #include <unistd.h>
 
 #include "csm.h"
@@ -27,7 +29,16 @@ typedef struct {
  * vector (not the robot's G); LOADED: J, C, the kinematic terms and G per unit gravity vector. */
 enum { ALL = 0, ONLY_G, ONLY_J, ONLY_C, WITH_PAYLOAD, WITH_GRAVITY, LOADED, SUBPLANS };
 
+/* What the first word of an open table and of a prepared payload hold: a handle that is neither (closed, released,
+ * or not one at all) is refused where the memory still says so. */
+#define TABLE_MAGIC 0x454c4241544d5343ull   /* "CSMTABLE" */
+#define PAYLOAD_MAGIC 0x44414f4c594150ull  /* "PAYLOAD" */
+
 struct csm_table {
+    atomic_uint_least64_t magic; /* TABLE_MAGIC while open */
+    uint64_t serial;             /* unique to this open: what a prepared payload is matched against */
+    atomic_int active;           /* calls in flight, which csm_table_close waits for */
+    atomic_int closing;          /* set by csm_table_close: a call that starts now is refused */
     void *file; /* the whole file, 8-byte aligned */
     size_t file_len;
     csm_plan plan;
@@ -35,16 +46,28 @@ struct csm_table {
     int64_t n, tri, width, max_corners, max_entries;
     size_t coefficients, scratch_bytes;
     int kinematic, unit_gravity; /* whether the plan holds the kinematic terms, and G per unit gravity vector */
-    /* workspaces: kernel scratch, then per-state buffers (see work_extra) */
+    /* workspaces: kernel scratch, then a block of zero accelerations (coriolis) */
     int readers;
     size_t work_bytes;
-    char *pool;
+    char **slots;      /* readers workspaces, NULL until a call first leases the slot; slot k is touched only by
+                        * the holder of busy[k] */
     atomic_flag *busy;
     atomic_size_t misses;
 };
 
+/* A payload and gravity vector prepared for one open table (csm_table_prepare). */
+struct csm_payload {
+    uint64_t magic;  /* PAYLOAD_MAGIC until released */
+    uint64_t serial; /* the table's */
+    int payload, gravity; /* whether it holds a payload, and a gravity vector other than the table's */
+    double stage[18], g[3];
+};
+
+static atomic_uint_least64_t serials = 1;
+
 static const char *NAMES[] = {"CSM_OK", "CSM_EINVAL", "CSM_ERANGE", "CSM_ERESULT", "CSM_ESINGULAR", "CSM_EFORMAT",
-                              "CSM_EIO", "CSM_ENOMEM", "CSM_ETIMEOUT", "CSM_ESERVER", "CSM_ECHECKSUM", "CSM_ECONNECT"};
+                              "CSM_EIO", "CSM_ENOMEM", "CSM_ETIMEOUT", "CSM_ESERVER", "CSM_ECHECKSUM", "CSM_ECONNECT",
+                              "CSM_EAMBIGUOUS"};
 
 const char *csm_strerror(int code) {
     if (code < 0 || code >= (int)(sizeof NAMES / sizeof *NAMES)) return "CSM_EUNKNOWN";
@@ -115,17 +138,31 @@ static int subplan_build(subplan *s, const csm_plan *p, int which) {
     return 0;
 }
 
-/* Per-call buffers beyond the kernel's scratch [doubles]: a packed block (terms), zero accelerations (coriolis). */
-static size_t work_extra(int64_t n, int64_t width) { return (size_t)(CSM_BLOCK * width + CSM_BLOCK * n); }
+/* Per-call buffers beyond the kernel's scratch [doubles]: a block of zero accelerations (coriolis). The packed
+ * terms of a block (terms, inertia, gravity) go in the kernel's own packed block (csm_work_packed). */
+static size_t work_extra(int64_t n) { return (size_t)(CSM_BLOCK * n); }
 
-void csm_table_close(csm_table *t) {
-    if (!t) return;
+static void table_free(csm_table *t) {
     for (int k = 0; k < SUBPLANS; k++) subplan_free(&t->sub[k]);
     csm_plan_release(&t->plan);
     free(t->file);
-    free(t->pool);
+    if (t->slots)
+        for (int k = 0; k < t->readers; k++) free(t->slots[k]);
+    free(t->slots);
     free((void *)t->busy);
     free(t);
+}
+
+void csm_table_close(csm_table *t) {
+    if (!t || atomic_load_explicit(&t->magic, memory_order_relaxed) != TABLE_MAGIC) return;
+    /* Calls in flight finish first; one that starts from here on is refused (see begin). */
+    atomic_store(&t->closing, 1);
+    while (atomic_load(&t->active) > 0) {
+        struct timespec pause = {0, 100000};
+        nanosleep(&pause, NULL);
+    }
+    atomic_store_explicit(&t->magic, 0, memory_order_relaxed);
+    table_free(t);
 }
 
 static int read_file(const char *path, void **out, size_t *len, char *err, size_t err_len) {
@@ -177,6 +214,10 @@ csm_table *csm_table_open_readers(const char *path, int readers, char *err, size
         fail(CSM_ENOMEM, err, err_len, "out of memory");
         return NULL;
     }
+    atomic_init(&t->magic, 0);
+    atomic_init(&t->active, 0);
+    atomic_init(&t->closing, 0);
+    atomic_init(&t->misses, 0);
     if (read_file(path, &t->file, &t->file_len, err, err_len)) goto fail;
     const uint8_t *b = (const uint8_t *)t->file;
     uint64_t header = 0;
@@ -232,40 +273,47 @@ csm_table *csm_table_open_readers(const char *path, int readers, char *err, size
             fail(CSM_ENOMEM, err, err_len, "out of memory");
             goto fail;
         }
+    /* csm_plan_parse bounds this by CSM_MAX_WORK_BYTES; nothing is allocated for it until a call needs it */
     t->scratch_bytes = (t->kinematic || t->unit_gravity ? csm_work_bytes_loaded : csm_work_bytes)(
         n, t->plan.n_axes, t->plan.axi, t->max_corners, t->max_entries);
-    t->work_bytes = t->scratch_bytes + sizeof(double) * work_extra(n, t->width);
+    t->work_bytes = t->scratch_bytes + sizeof(double) * work_extra(n);
     t->work_bytes = (t->work_bytes + 63) & ~(size_t)63;
     t->readers = readers;
-    t->pool = (char *)aligned_alloc(64, t->work_bytes * (size_t)readers);
+    t->slots = (char **)calloc((size_t)readers, sizeof(char *));
     t->busy = (atomic_flag *)calloc((size_t)readers, sizeof(atomic_flag));
-    if (!t->pool || !t->busy) {
-        fail(CSM_ENOMEM, err, err_len, "out of memory for %d workspaces of %zu bytes", readers, t->work_bytes);
+    if (!t->slots || !t->busy) {
+        fail(CSM_ENOMEM, err, err_len, "out of memory for a pool of %d workspaces", readers);
         goto fail;
     }
-    memset(t->pool, 0, t->work_bytes * (size_t)readers); /* touch every page now, not in the first call */
     for (int k = 0; k < readers; k++) atomic_flag_clear(&t->busy[k]);
-    atomic_init(&t->misses, 0);
+    t->serial = atomic_fetch_add(&serials, 1);
+    atomic_store(&t->magic, TABLE_MAGIC);
     return t;
 fail:
-    csm_table_close(t);
+    table_free(t);
     return NULL;
 }
 
-int csm_table_dof(const csm_table *t) { return t ? (int)t->n : 0; }
-const char *csm_table_robot(const csm_table *t) { return t ? t->plan.robot : NULL; }
+/* Whether t is an open table, as far as its memory tells: NULL, a closed table (until its memory is reused) and a
+ * pointer to anything else are not. */
+static int is_open(const csm_table *t) {
+    return t && atomic_load_explicit(&((csm_table *)t)->magic, memory_order_relaxed) == TABLE_MAGIC;
+}
+
+int csm_table_dof(const csm_table *t) { return is_open(t) ? (int)t->n : 0; }
+const char *csm_table_robot(const csm_table *t) { return is_open(t) ? t->plan.robot : NULL; }
 const char *csm_table_joint_name(const csm_table *t, int i) {
-    return t && i >= 0 && i < t->n ? t->plan.joints[i] : NULL;
+    return is_open(t) && i >= 0 && i < t->n ? t->plan.joints[i] : NULL;
 }
 int csm_table_range(const csm_table *t, int i, double *lower, double *upper) {
-    if (!t || i < 0 || i >= t->n) return CSM_EINVAL;
+    if (!is_open(t) || i < 0 || i >= t->n) return CSM_EINVAL;
     if (lower) *lower = t->plan.bounds[2 * i];
     if (upper) *upper = t->plan.bounds[2 * i + 1];
     return CSM_OK;
 }
 int csm_table_drive(const csm_table *t, int i, double *armature, double *viscous, double *coulomb_pos,
                     double *coulomb_neg) {
-    if (!t || i < 0 || i >= t->n) return CSM_EINVAL;
+    if (!is_open(t) || i < 0 || i >= t->n) return CSM_EINVAL;
     const double *d = t->plan.drives;
     if (armature) *armature = d[i];
     if (viscous) *viscous = d[t->n + i];
@@ -273,9 +321,10 @@ int csm_table_drive(const csm_table *t, int i, double *armature, double *viscous
     if (coulomb_neg) *coulomb_neg = d[3 * t->n + i];
     return CSM_OK;
 }
-size_t csm_table_coefficients(const csm_table *t) { return t ? t->coefficients : 0; }
-int csm_table_readers(const csm_table *t) { return t ? t->readers : 0; }
-size_t csm_table_pool_misses(const csm_table *t) { return t ? atomic_load(&((csm_table *)t)->misses) : 0; }
+size_t csm_table_coefficients(const csm_table *t) { return is_open(t) ? t->coefficients : 0; }
+int csm_table_readers(const csm_table *t) { return is_open(t) ? t->readers : 0; }
+size_t csm_table_pool_misses(const csm_table *t) { return is_open(t) ? atomic_load(&((csm_table *)t)->misses) : 0; }
+size_t csm_table_workspace_bytes(const csm_table *t) { return is_open(t) ? t->work_bytes : 0; }
 
 /* ---- evaluation ------------------------------------------------------------------------------------------ */
 
@@ -288,8 +337,15 @@ static int acquire(const csm_table *tc, lease *l) {
     csm_table *t = (csm_table *)tc;
     for (int k = 0; k < t->readers; k++)
         if (!atomic_flag_test_and_set_explicit(&t->busy[k], memory_order_acquire)) {
+            if (!t->slots[k]) { /* the slot's first lease: its workspace, kept until close */
+                t->slots[k] = (char *)aligned_alloc(64, t->work_bytes);
+                if (!t->slots[k]) {
+                    atomic_flag_clear_explicit(&t->busy[k], memory_order_release);
+                    return -1;
+                }
+            }
             l->slot = k;
-            l->mem = t->pool + (size_t)k * t->work_bytes;
+            l->mem = t->slots[k];
             return 0;
         }
     atomic_fetch_add(&t->misses, 1);
@@ -298,22 +354,43 @@ static int acquire(const csm_table *tc, lease *l) {
     return l->mem ? 0 : -1;
 }
 
-static void release(const csm_table *tc, lease *l) {
-    csm_table *t = (csm_table *)tc;
-    if (l->slot >= 0)
-        atomic_flag_clear_explicit(&t->busy[l->slot], memory_order_release);
-    else
-        free(l->mem);
-}
-
 /* Where a lease's buffers start beyond the kernel's scratch. */
 static double *extra(const csm_table *t, const lease *l) {
     return (double *)(l->mem + t->scratch_bytes);
 }
 
+/* A call's hold on its table, taken before it reads anything of it: refused for a handle that is not an open table,
+ * and for a table being closed, whose csm_table_close waits for the calls that hold it. */
+static int enter(const csm_table *tc, char *err, size_t err_len) {
+    csm_table *t = (csm_table *)tc;
+    if (!t) return fail(CSM_EINVAL, err, err_len, "table is NULL");
+    if (!is_open(t))
+        return fail(CSM_EINVAL, err, err_len, "table %p is not an open table (closed, or not from csm_table_open)",
+                    (const void *)t);
+    atomic_fetch_add(&t->active, 1);
+    if (atomic_load(&t->closing)) {
+        atomic_fetch_sub(&t->active, 1);
+        return fail(CSM_EINVAL, err, err_len, "table is being closed by another thread");
+    }
+    return CSM_OK;
+}
+
+static void leave(const csm_table *t) { atomic_fetch_sub(&((csm_table *)t)->active, 1); }
+
+/* The end of a call that began (begin returned CSM_OK): its workspace back, its hold on the table released. */
+static void finish(const csm_table *tc, lease *l) {
+    csm_table *t = (csm_table *)tc;
+    if (l->mem) {
+        if (l->slot >= 0)
+            atomic_flag_clear_explicit(&t->busy[l->slot], memory_order_release);
+        else
+            free(l->mem);
+    }
+    leave(t);
+}
+
 static int check_args(const csm_table *t, size_t batch, const double *const *in, const char *const *names, int k,
                       char *err, size_t err_len) {
-    if (!t) return fail(CSM_EINVAL, err, err_len, "table is NULL");
     if (batch > (size_t)INT64_MAX / (size_t)(t->n * t->n * t->n + 1))
         return fail(CSM_EINVAL, err, err_len, "batch of %zu states is too large", batch);
     for (int a = 0; a < k; a++) {
@@ -329,17 +406,59 @@ static int check_args(const csm_table *t, size_t batch, const double *const *in,
     return CSM_OK;
 }
 
-/* A call's common start: its inputs checked, its output not NULL, and a workspace leased. Returns CSM_OK with
- * l->mem set; CSM_OK with l->mem NULL for an empty batch, which has nothing to do; or an error code. */
-static int begin(const csm_table *t, size_t batch, const double *const *in, const char *const *names, int k,
-                 const void *out, lease *l, char *err, size_t err_len) {
-    l->mem = NULL;
-    int rc = check_args(t, batch, in, names, k, err, err_len);
-    if (rc) return rc;
-    if (!out) return fail(CSM_EINVAL, err, err_len, "the output is NULL");
-    if (batch == 0) return CSM_OK;
-    if (acquire(t, l)) return fail(CSM_ENOMEM, err, err_len, "out of memory for a workspace");
+/* An output of a call: where, doubles per state (a power of n), and its name for messages. */
+typedef struct {
+    const void *p;
+    int power;
+    const char *name;
+} output;
+
+/* The bytes of batch states of n^power doubles, saturated: arrays that large cannot exist. */
+static size_t span(const csm_table *t, size_t batch, int power) {
+    size_t per = sizeof(double) * (size_t)(power == 1 ? t->n : power == 2 ? t->n * t->n : t->n * t->n * t->n);
+    return batch > SIZE_MAX / per ? SIZE_MAX : batch * per;
+}
+
+static int overlap(const void *a, size_t la, const void *b, size_t lb) {
+    if (!a || !b || !la || !lb) return 0;
+    uintptr_t ua = (uintptr_t)a, ub = (uintptr_t)b;
+    return ua <= ub ? ub - ua < la : ua - ub < lb;
+}
+
+/* Outputs are written while inputs are still read (tau of joint i before qdd of joint j > i, say), so an output that
+ * shares memory with an input or another output would give wrong values: refused, as csm.h says. */
+static int check_disjoint(const csm_table *t, size_t batch, const double *const *in, const char *const *names, int k,
+                          const output *out, int m, char *err, size_t err_len) {
+    for (int o = 0; o < m; o++) {
+        size_t lo = span(t, batch, out[o].power);
+        for (int a = 0; a < k; a++)
+            if (overlap(out[o].p, lo, in[a], span(t, batch, 1)))
+                return fail(CSM_EINVAL, err, err_len,
+                            "%s overlaps %s: an output must not share memory with an input or another output",
+                            out[o].name, names[a]);
+        for (int b = 0; b < o; b++)
+            if (overlap(out[o].p, lo, out[b].p, span(t, batch, out[b].power)))
+                return fail(CSM_EINVAL, err, err_len,
+                            "%s overlaps %s: an output must not share memory with an input or another output",
+                            out[o].name, out[b].name);
+    }
     return CSM_OK;
+}
+
+/* A call's common start: a hold on the table, its inputs checked, its outputs (the first one at least, when
+ * `required`) not NULL and disjoint from the inputs and each other, and a workspace leased when `work`. Returns
+ * CSM_OK, after which the call ends with finish(); l->mem is NULL for an empty batch, which has nothing to do. */
+static int begin(const csm_table *t, size_t batch, const double *const *in, const char *const *names, int k,
+                 const output *out, int m, int required, int work, lease *l, char *err, size_t err_len) {
+    l->mem = NULL;
+    int rc = enter(t, err, err_len);
+    if (rc) return rc;
+    rc = check_args(t, batch, in, names, k, err, err_len);
+    if (!rc && required && !out[0].p) rc = fail(CSM_EINVAL, err, err_len, "the output is NULL");
+    if (!rc) rc = check_disjoint(t, batch, in, names, k, out, m, err, err_len);
+    if (!rc && work && batch > 0 && acquire(t, l)) rc = fail(CSM_ENOMEM, err, err_len, "out of memory for a workspace");
+    if (rc) leave(t);
+    return rc;
 }
 
 /* The kernel's error as the Python Table words it. */
@@ -364,6 +483,22 @@ static int kernel_error(const csm_table *t, int rc, size_t batch, int64_t state,
                     (long long)state, what);
     if (rc == 6) return fail(CSM_ESINGULAR, err, err_len, "state %lld: the mass matrix is not positive definite", (long long)state);
     return fail(CSM_ENOMEM, err, err_len, "kernel failed with code %d", rc);
+}
+
+/* Whether a prepared payload is one for this open table; else the error. */
+static int check_payload(const csm_table *t, const csm_payload *pl, char *err, size_t err_len) {
+    if (!pl) return fail(CSM_EINVAL, err, err_len, "payload is NULL, expected one from csm_table_prepare");
+    if (pl->magic != PAYLOAD_MAGIC)
+        return fail(CSM_EINVAL, err, err_len,
+                    "payload %p is not a prepared payload (released, or not from csm_table_prepare)", (const void *)pl);
+    if (pl->serial != t->serial)
+        return fail(CSM_EINVAL, err, err_len,
+                    "payload was prepared for another table, or for one since closed; prepare it for this one "
+                    "(csm_table_prepare)");
+    /* prepare refused these for this table; checked again because evaluation would read past the packed terms */
+    if ((pl->payload && !t->kinematic) || (pl->gravity && !t->unit_gravity))
+        return fail(CSM_EINVAL, err, err_len, "payload needs terms this table's plan does not have");
+    return CSM_OK;
 }
 
 /* Torques of one subplan; with a prepared payload or gravity vector (pl, or NULL), of the subplan they need. */
@@ -393,27 +528,30 @@ static int packed_of(const csm_table *t, int which, size_t batch, const double *
 }
 
 static int torque_call(const csm_table *t, int which, size_t batch, const double *q, const double *qd,
-                       const double *qdd, int rigid, const csm_payload *pl, double *tau, const char *what, char *err,
-                       size_t err_len) {
+                       const double *qdd, int rigid, const csm_payload *pl, int with_payload, double *tau,
+                       const char *what, char *err, size_t err_len) {
     const double *in[3] = {q, qd, qdd};
     static const char *names[3] = {"q", "qd", "qdd"};
+    output out[1] = {{tau, 1, "tau"}};
     lease l;
-    int rc = begin(t, batch, in, names, 3, tau, &l, err, err_len);
-    if (rc || !l.mem) return rc;
+    int rc = begin(t, batch, in, names, 3, out, 1, 1, 1, &l, err, err_len);
+    if (rc) return rc;
+    if (with_payload) rc = check_payload(t, pl, err, err_len);
     int64_t bs = 0, ba = 0;
-    rc = torque_of(t, which, batch, q, qd, qdd, rigid, pl, tau, l.mem, &bs, &ba);
-    release(t, &l);
-    return rc ? kernel_error(t, rc, batch, bs, ba, q, what, err, err_len) : CSM_OK;
+    int krc = rc || !l.mem ? 0 : torque_of(t, which, batch, q, qd, qdd, rigid, pl, tau, l.mem, &bs, &ba);
+    if (krc) rc = kernel_error(t, krc, batch, bs, ba, q, what, err, err_len);
+    finish(t, &l);
+    return rc;
 }
 
 int csm_table_torque(const csm_table *t, size_t batch, const double *q, const double *qd, const double *qdd,
                      double *tau, char *err, size_t err_len) {
-    return torque_call(t, ALL, batch, q, qd, qdd, 0, NULL, tau, "tau", err, err_len);
+    return torque_call(t, ALL, batch, q, qd, qdd, 0, NULL, 0, tau, "tau", err, err_len);
 }
 
 int csm_table_rigid_torque(const csm_table *t, size_t batch, const double *q, const double *qd,
                            const double *qdd, double *tau, char *err, size_t err_len) {
-    return torque_call(t, ALL, batch, q, qd, qdd, 1, NULL, tau, "tau", err, err_len);
+    return torque_call(t, ALL, batch, q, qd, qdd, 1, NULL, 0, tau, "tau", err, err_len);
 }
 
 /* ---- payloads and gravity vectors ---------------------------------------------------------------------- */
@@ -444,15 +582,33 @@ static void eigenvalues3(const double *a, double *ev) {
             }
 }
 
-/* The kernel's 18 payload values from a payload in the link's frame (m, c (3), Ixx, Ixy, Ixz, Iyy, Iyz, Izz) and a
- * gravity vector, as client/payload.py's inertial_parameters; or an error naming the condition that failed. */
-static int payload_stage(const csm_table *t, const double *pl, const double *g, double *stage, char *err,
-                         size_t err_len) {
+/* Whether a payload in the link's frame (m, c (3), Ixx, Ixy, Ixz, Iyy, Iyz, Izz) is a physical body within the bounds,
+ * as client/payload.py's Payload checks it; or an error naming the value or condition that failed. */
+static int payload_check(const double *pl, char *err, size_t err_len) {
+    /* client/payload.py's checks, in its order and its words: tests/data/payloads.expected holds both to them */
+    static const char *names[10] = {"mass",        "com[0]",      "com[1]",      "com[2]",      "inertia Ixx",
+                                    "inertia Ixy", "inertia Ixz", "inertia Iyy", "inertia Iyz", "inertia Izz"};
     for (int i = 0; i < 10; i++)
-        if (!isfinite(pl[i]))
-            return fail(CSM_EINVAL, err, err_len, "payload value %d is %g, expected finite numbers", i, pl[i]);
+        if (!isfinite(pl[i])) {
+            if (isnan(pl[i])) /* "nan" whatever its sign bit, as Python prints it */
+                return fail(CSM_EINVAL, err, err_len, "payload %s is nan, expected a finite number", names[i]);
+            return fail(CSM_EINVAL, err, err_len, "payload %s is %g, expected a finite number", names[i], pl[i]);
+        }
     double m = pl[0];
     if (m < 0) return fail(CSM_EINVAL, err, err_len, "payload mass %g kg < 0", m);
+    /* beyond these bounds no payload is physical, and its arithmetic overflows */
+    if (m > CSM_PAYLOAD_MAX_MASS)
+        return fail(CSM_EINVAL, err, err_len, "payload mass %g kg, expected at most %g kg", m, CSM_PAYLOAD_MAX_MASS);
+    for (int i = 0; i < 3; i++)
+        if (fabs(pl[1 + i]) > CSM_PAYLOAD_MAX_COM)
+            return fail(CSM_EINVAL, err, err_len, "payload com[%d] is %g m, expected a magnitude of at most %g m", i,
+                        pl[1 + i], CSM_PAYLOAD_MAX_COM);
+    static const char *inertia[6] = {"Ixx", "Ixy", "Ixz", "Iyy", "Iyz", "Izz"};
+    for (int i = 0; i < 6; i++)
+        if (fabs(pl[4 + i]) > CSM_PAYLOAD_MAX_INERTIA)
+            return fail(CSM_EINVAL, err, err_len,
+                        "payload inertia %s is %g kg m^2, expected a magnitude of at most %g kg m^2", inertia[i],
+                        pl[4 + i], CSM_PAYLOAD_MAX_INERTIA);
     double ic[9] = {pl[4], pl[5], pl[6], pl[5], pl[7], pl[8], pl[6], pl[8], pl[9]}, ev[3];
     eigenvalues3(ic, ev);
     double tol = 1e-12 * fmax(1.0, fmax(fabs(ev[0]), fabs(ev[2])));
@@ -464,6 +620,14 @@ static int payload_stage(const csm_table *t, const double *pl, const double *g, 
                     "payload principal moments %.6g, %.6g, %.6g break the triangle inequality (%.6g + %.6g < %.6g); no "
                     "rigid body has them",
                     ev[0], ev[1], ev[2], ev[0], ev[1], ev[2]);
+    return CSM_OK;
+}
+
+/* The kernel's 18 payload values from a checked payload and a gravity vector, as client/payload.py's
+ * inertial_parameters. */
+static int payload_stage(const csm_table *t, const double *pl, const double *g, double *stage, char *err,
+                         size_t err_len) {
+    double m = pl[0], ic[9] = {pl[4], pl[5], pl[6], pl[5], pl[7], pl[8], pl[6], pl[8], pl[9]};
     const double *sec = t->plan.payload, *rot = sec + 5, *tr = sec + 14;
     double c[3], ir[9], io[9];
     for (int i = 0; i < 3; i++) c[i] = rot[3 * i] * pl[1] + rot[3 * i + 1] * pl[2] + rot[3 * i + 2] * pl[3] + tr[i];
@@ -492,64 +656,80 @@ static int payload_stage(const csm_table *t, const double *pl, const double *g, 
     return CSM_OK;
 }
 
-int csm_table_prepare(const csm_table *t, const double *payload, const double *gravity, csm_payload *out, char *err,
-                      size_t err_len) {
-    if (!t || !out) return fail(CSM_EINVAL, err, err_len, "table or output is NULL");
-    memset(out, 0, sizeof *out);
-    if (payload && !t->kinematic)
-        return fail(CSM_EINVAL, err, err_len,
-                    "table of '%s' has no payload terms in its plan; rebuild it with tablegen build --payload-link",
-                    t->plan.robot);
-    if (gravity && !t->unit_gravity)
-        return fail(CSM_EINVAL, err, err_len,
-                    "table of '%s' has no gravity basis in its plan; rebuild it to give a gravity vector",
-                    t->plan.robot);
-    if (gravity)
-        for (int i = 0; i < 3; i++)
-            if (!isfinite(gravity[i]))
-                return fail(CSM_EINVAL, err, err_len, "gravity [%g, %g, %g] must be 3 finite numbers [m/s^2]",
-                            gravity[0], gravity[1], gravity[2]);
-    if (payload) {
-        int rc = payload_stage(t, payload, gravity, out->stage, err, err_len);
-        if (rc) return rc;
+int csm_table_prepare(const csm_table *t, const double *payload, const double *gravity, csm_payload **out,
+                      char *err, size_t err_len) {
+    if (!out) return fail(CSM_EINVAL, err, err_len, "the output is NULL, expected where to put the prepared payload");
+    *out = NULL;
+    int rc = enter(t, err, err_len);
+    if (rc) return rc;
+    csm_payload p = {PAYLOAD_MAGIC, t->serial, payload != NULL, gravity != NULL, {0}, {0}};
+    /* the payload itself first, as Python's Payload is checked before any table sees it */
+    if (payload && (rc = payload_check(payload, err, err_len)) != CSM_OK) {
+        leave(t);
+        return rc;
     }
-    out->table = t;
-    out->payload = payload != NULL;
-    out->gravity = gravity != NULL;
-    if (gravity) memcpy(out->g, gravity, sizeof out->g);
+    if (payload && !t->kinematic)
+        rc = fail(CSM_EINVAL, err, err_len,
+                  "table of '%s' has no payload terms in its plan; rebuild it with tablegen build --payload-link",
+                  t->plan.robot);
+    else if (gravity && !t->unit_gravity)
+        rc = fail(CSM_EINVAL, err, err_len,
+                  "table of '%s' has no gravity basis in its plan; rebuild it to give a gravity vector", t->plan.robot);
+    else if (gravity && !(isfinite(gravity[0]) && isfinite(gravity[1]) && isfinite(gravity[2])))
+        rc = fail(CSM_EINVAL, err, err_len, "gravity [%g, %g, %g] must be 3 finite numbers [m/s^2]", gravity[0],
+                  gravity[1], gravity[2]);
+    else if (payload)
+        rc = payload_stage(t, payload, gravity, p.stage, err, err_len);
+    leave(t);
+    if (rc) return rc;
+    if (gravity) memcpy(p.g, gravity, sizeof p.g);
+    csm_payload *held = (csm_payload *)malloc(sizeof *held);
+    if (!held) return fail(CSM_ENOMEM, err, err_len, "out of memory for a prepared payload");
+    *held = p;
+    *out = held;
     return CSM_OK;
+}
+
+void csm_payload_release(csm_payload *p) {
+    if (!p || p->magic != PAYLOAD_MAGIC) return; /* NULL, or released already (while its memory says so) */
+    p->magic = 0;
+    free(p);
 }
 
 int csm_table_payload_torque(const csm_table *t, size_t batch, const double *q, const double *qd, const double *qdd,
                              const csm_payload *pl, int rigid, double *tau, char *err, size_t err_len) {
-    if (!t || !pl || pl->table != t)
-        return fail(CSM_EINVAL, err, err_len, "payload is NULL or was prepared for another table (csm_table_prepare)");
-    return torque_call(t, ALL, batch, q, qd, qdd, rigid, pl, tau, "tau", err, err_len);
+    return torque_call(t, ALL, batch, q, qd, qdd, rigid, pl, 1, tau, "tau", err, err_len);
 }
 
-/* Packed coefficients of one subplan, block by block into the lease, each block handed to emit. */
+/* Packed coefficients of one subplan, block by block into the workspace's packed block, each block handed to emit. */
 typedef void (*emit_fn)(const csm_table *t, const double *packed, size_t state, void *ctx);
 
-static int packed_call(const csm_table *t, int which, size_t batch, const double *q, emit_fn emit, void *ctx,
-                       char *err, size_t err_len) {
+static int packed_call(const csm_table *t, int which, size_t batch, const double *q, const output *out, int m,
+                       int required, emit_fn emit, void *ctx, char *err, size_t err_len) {
     const double *in[1] = {q};
     static const char *names[1] = {"q"};
     lease l;
-    int rc = begin(t, batch, in, names, 1, ctx, &l, err, err_len);
-    if (rc || !l.mem) return rc;
-    double *pk = extra(t, &l);
+    int rc = begin(t, batch, in, names, 1, out, m, required, 1, &l, err, err_len);
+    if (rc) return rc;
+    if (!l.mem) {
+        finish(t, &l);
+        return CSM_OK;
+    }
+    const csm_plan *p = &t->plan;
+    double *pk = csm_work_packed(l.mem, p->n_axes, p->axi, t->max_corners, t->max_entries);
     int64_t bs = 0, ba = 0;
     for (size_t s0 = 0; s0 < batch && rc == 0; s0 += CSM_BLOCK) {
-        size_t m = batch - s0 < CSM_BLOCK ? batch - s0 : CSM_BLOCK;
-        rc = packed_of(t, which, m, q + s0 * (size_t)t->n, pk, l.mem, &bs, &ba);
+        size_t k = batch - s0 < CSM_BLOCK ? batch - s0 : CSM_BLOCK;
+        rc = packed_of(t, which, k, q + s0 * (size_t)t->n, pk, l.mem, &bs, &ba);
         if (rc) {
             bs += (int64_t)s0;
             break;
         }
-        for (size_t r = 0; r < m; r++) emit(t, pk + r * (size_t)t->width, s0 + r, ctx);
+        for (size_t r = 0; r < k; r++) emit(t, pk + r * (size_t)t->width, s0 + r, ctx);
     }
-    release(t, &l);
-    return rc ? kernel_error(t, rc, batch, bs, ba, q, "a model term", err, err_len) : CSM_OK;
+    if (rc) rc = kernel_error(t, rc, batch, bs, ba, q, "a model term", err, err_len);
+    finish(t, &l);
+    return rc;
 }
 
 typedef struct {
@@ -574,28 +754,34 @@ static void emit_terms(const csm_table *t, const double *pk, size_t s, void *ctx
 int csm_table_terms(const csm_table *t, size_t batch, const double *q, double *g, double *j, double *c,
                     char *err, size_t err_len) {
     terms_out o = {g, j, c};
-    return packed_call(t, ALL, batch, q, emit_terms, &o, err, err_len);
+    output out[3] = {{g, 1, "G"}, {j, 2, "J"}, {c, 3, "C"}};
+    return packed_call(t, ALL, batch, q, out, 3, 0, emit_terms, &o, err, err_len);
 }
 
 int csm_table_inertia(const csm_table *t, size_t batch, const double *q, double *j, char *err, size_t err_len) {
-    if (!j) return fail(CSM_EINVAL, err, err_len, "the output is NULL");
     terms_out o = {NULL, j, NULL};
-    return packed_call(t, ONLY_J, batch, q, emit_terms, &o, err, err_len);
+    output out[1] = {{j, 2, "J"}};
+    return packed_call(t, ONLY_J, batch, q, out, 1, 1, emit_terms, &o, err, err_len);
 }
 
 int csm_table_gravity(const csm_table *t, size_t batch, const double *q, double *g, char *err, size_t err_len) {
-    if (!g) return fail(CSM_EINVAL, err, err_len, "the output is NULL");
     terms_out o = {g, NULL, NULL};
-    return packed_call(t, ONLY_G, batch, q, emit_terms, &o, err, err_len);
+    output out[1] = {{g, 1, "G"}};
+    return packed_call(t, ONLY_G, batch, q, out, 1, 1, emit_terms, &o, err, err_len);
 }
 
 int csm_table_coriolis(const csm_table *t, size_t batch, const double *q, const double *qd, double *h,
                        char *err, size_t err_len) {
     const double *in[2] = {q, qd};
     static const char *names[2] = {"q", "qd"};
+    output out[1] = {{h, 1, "h"}};
     lease l;
-    int rc = begin(t, batch, in, names, 2, h, &l, err, err_len);
-    if (rc || !l.mem) return rc;
+    int rc = begin(t, batch, in, names, 2, out, 1, 1, 1, &l, err, err_len);
+    if (rc) return rc;
+    if (!l.mem) {
+        finish(t, &l);
+        return CSM_OK;
+    }
     /* C's groups alone, rigid, at qdd = 0: h, block by block with a block of zero accelerations */
     double *zero = extra(t, &l);
     memset(zero, 0, sizeof(double) * (size_t)(CSM_BLOCK * t->n));
@@ -606,16 +792,18 @@ int csm_table_coriolis(const csm_table *t, size_t batch, const double *q, const 
                        h + s0 * (size_t)t->n, l.mem, &bs, &ba);
         if (rc) bs += (int64_t)s0;
     }
-    release(t, &l);
-    return rc ? kernel_error(t, rc, batch, bs, ba, q, "tau", err, err_len) : CSM_OK;
+    if (rc) rc = kernel_error(t, rc, batch, bs, ba, q, "tau", err, err_len);
+    finish(t, &l);
+    return rc;
 }
 
 int csm_table_friction(const csm_table *t, size_t batch, const double *qd, double *f, char *err, size_t err_len) {
     const double *in[1] = {qd};
     static const char *names[1] = {"qd"};
-    int rc = check_args(t, batch, in, names, 1, err, err_len);
+    output out[1] = {{f, 1, "friction"}};
+    lease l;
+    int rc = begin(t, batch, in, names, 1, out, 1, 1, 0, &l, err, err_len);
     if (rc) return rc;
-    if (!f) return fail(CSM_EINVAL, err, err_len, "the output is NULL");
     const double *d = t->plan.drives;
     int64_t n = t->n;
     for (size_t s = 0; s < batch; s++)
@@ -623,6 +811,7 @@ int csm_table_friction(const csm_table *t, size_t batch, const double *qd, doubl
             double v = qd[s * (size_t)n + (size_t)i];
             f[s * (size_t)n + (size_t)i] = d[n + i] * v + (v > 0 ? d[2 * n + i] : (v < 0 ? d[3 * n + i] : 0.0));
         }
+    finish(t, &l);
     return CSM_OK;
 }
 
@@ -630,20 +819,27 @@ static int accel_call(const csm_table *t, size_t batch, const double *q, const d
                       int rigid, double *qdd, char *err, size_t err_len) {
     const double *in[3] = {q, qd, tau};
     static const char *names[3] = {"q", "qd", "tau"};
+    output out[1] = {{qdd, 1, "qdd"}};
     lease l;
-    int rc = begin(t, batch, in, names, 3, qdd, &l, err, err_len);
-    if (rc || !l.mem) return rc;
+    int rc = begin(t, batch, in, names, 3, out, 1, 1, 1, &l, err, err_len);
+    if (rc) return rc;
+    if (!l.mem) {
+        finish(t, &l);
+        return CSM_OK;
+    }
     const csm_plan *p = &t->plan;
     const subplan *s = &t->sub[ALL];
     int64_t bs = 0, ba = 0;
     rc = csm_accel_ws((int64_t)batch, t->n, q, qd, tau, p->domain, p->n_axes, p->axd, p->axi, s->n_groups, s->gi,
                       s->gstart, s->groups, t->max_corners, t->max_entries, p->drives, rigid, qdd, &bs, &ba, l.mem);
-    release(t, &l);
     if (rc == 5) {
         static const char *what[3] = {"G + h + friction", "tau - G - h - friction", "qdd"};
-        return kernel_error(t, rc, batch, bs, 0, q, what[ba >= 0 && ba < 3 ? ba : 0], err, err_len);
+        rc = kernel_error(t, rc, batch, bs, 0, q, what[ba >= 0 && ba < 3 ? ba : 0], err, err_len);
+    } else if (rc) {
+        rc = kernel_error(t, rc, batch, bs, ba, q, "qdd", err, err_len);
     }
-    return rc ? kernel_error(t, rc, batch, bs, ba, q, "qdd", err, err_len) : CSM_OK;
+    finish(t, &l);
+    return rc;
 }
 
 int csm_table_accel(const csm_table *t, size_t batch, const double *q, const double *qd, const double *tau,

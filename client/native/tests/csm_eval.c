@@ -24,9 +24,10 @@ int main(int argc, char **argv) {
                 fprintf(stderr, "bad payload_torque case\n");
                 return 2;
             }
-            csm_payload pl;
+            csm_payload *pl = NULL;
             int rc = csm_table_prepare(t, isnan(opt[0]) ? NULL : opt, isnan(opt[10]) ? NULL : opt + 10, &pl, err, sizeof err);
-            if (!rc) rc = csm_table_payload_torque(t, b, st, st + b * n, st + 2 * b * n, &pl, opt[13] != 0.0, tau, err, sizeof err);
+            if (!rc) rc = csm_table_payload_torque(t, b, st, st + b * n, st + 2 * b * n, pl, opt[13] != 0.0, tau, err, sizeof err);
+            csm_payload_release(pl);
             if (rc) {
                 printf("error %s %s\n", csm_strerror(rc), err);
             } else {
