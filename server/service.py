@@ -270,16 +270,18 @@ class RobotService:
             if item is None:
                 return
             st, kind, key, query, received, held = item
+            item = record = None
             try:
                 with query:
                     record = self._answer(st, kind, key, query, received)
-                del query  # Zenoh's copy of the payload goes with it
+                query = None  # Zenoh's copy of the payload goes with the last reference to the query
                 if record is not None:  # from here on, the recorder's byte bound counts what it holds
                     self.recorder.submit(record)
-                del record
             except Exception:  # the bulk thread must outlive any one query (_answer reports its own errors)
                 log.exception("bulk thread: finalizing a %s query failed", kind)
             finally:
+                # nothing of the query is held while the thread waits for the next one
+                query = record = None
                 self.inflight.give(held)
 
     def _to_bulk(self, st: _Served, kind: str, key, query: zenoh.Query, received: int) -> bool:
