@@ -143,10 +143,20 @@ def test_the_client_sees_servers_go_and_come_back_without_querying(router, puma_
         b.stop()
 
 
-def test_a_batch_spread_over_two_servers_comes_back_whole_and_in_order(router, puma_table, tmp_path):
+def torque_records(directory) -> list[tuple[int, str]]:
+    """(batch, key word) of each torque record a server has written to ``directory`` so far."""
     from client import iter_records
     from client.replay import recording_files
 
+    if not directory.exists():
+        return []
+    out = []
+    for f in recording_files([directory]):
+        out += [(r["batch"], r["key"].split("/")[2]) for r in iter_records(f) if r["kind"] == "torque"]
+    return out
+
+
+def test_a_batch_spread_over_two_servers_comes_back_whole_and_in_order(router, puma_table, tmp_path):
     servers = [
         ServerProcess(
             [puma_table],
@@ -166,18 +176,15 @@ def test_a_batch_spread_over_two_servers_comes_back_whole_and_in_order(router, p
                 c.torque(q[:5], qd[:5], qdd[:5], spread=True, rigid=True),
                 table.torque(q[:5], qd[:5], qdd[:5], rigid=True),
             )
-            # one server gone: its share is sent again the usual way
-            time.sleep(0.3)  # past the recorder's flush interval: what it answered is on disk
+            # one server gone: its share is sent again the usual way. First wait until what it answered is on
+            # disk: the recorder flushes every 50 ms, but on a loaded machine its thread may run later.
+            assert wait_until(lambda: len(torque_records(tmp_path / "rec0")) >= 2, timeout=30)
             servers[0].stop(signal.SIGKILL)
             np.testing.assert_array_equal(c.torque(q, qd, qdd, spread=True), table.torque(q, qd, qdd))
     finally:
         for s in servers:
             s.stop()
-    shares = {}
-    for i in range(2):
-        for r in (r for f in recording_files([tmp_path / f"rec{i}"]) for r in iter_records(f)):
-            if r["kind"] == "torque":
-                shares.setdefault(i, []).append((r["batch"], r["key"].split("/")[2]))
+    shares = {i: torque_records(tmp_path / f"rec{i}") for i in range(2)}
     assert sorted(b for b, _ in shares[0] + shares[1])[:2] == [2, 3]  # the five rigid states, in two shares
     assert (1500, "server") in shares[0] + shares[1] and (1501, "server") in shares[0] + shares[1]
 
