@@ -8,6 +8,7 @@ exactly, and are linear in these parameters, which is what identification uses.
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,9 +52,16 @@ class Payload:
 
     def __init__(self, mass: float, com: npt.ArrayLike = (0.0, 0.0, 0.0), inertia: npt.ArrayLike = (0,) * 6):
         try:
+            part = "mass"
             m = float(mass)
+            part = "com"
             c = np.array(com, dtype=np.float64).reshape(3)
+            part = "inertia"
             i = np.array(inertia, dtype=np.float64).reshape(6)
+        except OverflowError:  # an integer past float64, as a JSON query may hold one
+            raise InputError(
+                f"payload {part} holds an integer too large for float64; expected finite numbers"
+            ) from None
         except (TypeError, ValueError) as e:
             raise InputError(
                 f"payload needs a mass, a centre of mass of 3 and an inertia of 6 (Ixx, Ixy, Ixz, Iyy, Iyz, "
@@ -103,6 +111,13 @@ class Payload:
             values = v if isinstance(v, list) else [v]
             if any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in values):
                 raise InputError(f"payload {k} is {str(v)[:60]}, expected numbers")
+            for j, x in enumerate(values):
+                if isinstance(x, int) and not -sys.float_info.max <= x <= sys.float_info.max:
+                    where = f"{k}[{j}]" if isinstance(v, list) else k
+                    raise InputError(
+                        f"payload {where} is an integer of {len(str(abs(x)))} digits, expected a number in "
+                        "float64 range"
+                    )
         return cls(doc["mass"], doc.get("com", (0.0, 0.0, 0.0)), doc.get("inertia", (0.0,) * 6))
 
     @classmethod

@@ -114,6 +114,8 @@ def test_a_named_payload_link_and_its_frame(tmp_path, puma_robot):
         ),
         ((2e6,), r"payload mass 2e\+06 kg, expected at most 1e\+06 kg"),
         ((1.0, [0, 0, 2e3]), r"payload com\[2\] is 2000 m, expected a magnitude of at most 1000 m"),
+        ((10**400,), r"payload mass holds an integer too large for float64"),  # was an OverflowError
+        ((1.0, [0, 0, 0], [0, 0, 0, 0, 0, -(10**400)]), r"payload inertia holds an integer too large"),
     ],
 )
 def test_non_physical_payloads_are_refused_naming_the_condition(args, message):
@@ -440,6 +442,9 @@ def test_a_payload_out_of_bounds_is_named_on_every_kind(server_factory, puma_pay
     doc["payload"]["inertia"] = [1e308, 0, 0, 1e308, 0, 1e308]
     ok, body, _ = raw_get(server, "csm/puma560/torque", json.dumps(doc))
     assert not ok and b"payload inertia Ixx is 1e+308" in body, body
+    doc["payload"] = {"mass": 10**400}  # an integer past float64 was an OverflowError
+    ok, body, _ = raw_get(server, "csm/puma560/torque", json.dumps(doc))
+    assert not ok and b"payload mass is an integer of 401 digits, expected a number in float64 range" in body
     # positive control: a physical payload on the same query is answered
     states = wire.encode_floats(np.full((1, 3, 6), 0.1))
     ok, body, _ = raw_get(server, "csm/puma560/torque", states + wire.encode_floats(fine), "zenoh/serialized")
