@@ -57,11 +57,11 @@ csm_table *csm_table_open(const char *path, char *err, size_t err_len);
  * each thread that calls concurrently. A caller beyond the pool allocates a workspace for its call. */
 csm_table *csm_table_open_readers(const char *path, int readers, char *err, size_t err_len);
 /* Close a table and free it. Calls in flight on other threads are waited for: the table is freed once they have
- * returned, and a call that starts while close waits is refused (CSM_EINVAL, "being closed"). A call that starts
- * after csm_table_close returned uses freed memory, which is undefined, as for any freed pointer; calls refuse
- * with CSM_EINVAL a handle whose memory no longer says it is an open table (freed and not yet reused, or never a
- * table), and closing one twice is then a no-op, but neither can be relied on. Prepared payloads stay valid
- * handles, refused by every other table. */
+ * returned, and a call that starts while close waits is refused (CSM_EINVAL, "being closed"), as is a second
+ * csm_table_close meanwhile, which returns at once. A call that starts after csm_table_close returned uses freed
+ * memory, which is undefined, as for any freed pointer; calls refuse with CSM_EINVAL a handle whose memory no
+ * longer says it is an open table (freed and not yet reused, or never a table), and closing one twice is then a
+ * no-op, but neither can be relied on. Prepared payloads stay valid handles, refused by every other table. */
 void csm_table_close(csm_table *t);
 
 int csm_table_dof(const csm_table *t);

@@ -155,8 +155,9 @@ static void table_free(csm_table *t) {
 
 void csm_table_close(csm_table *t) {
     if (!t || atomic_load_explicit(&t->magic, memory_order_relaxed) != TABLE_MAGIC) return;
-    /* Calls in flight finish first; one that starts from here on is refused (see begin). */
-    atomic_store(&t->closing, 1);
+    /* Calls in flight finish first; one that starts from here on is refused (see enter). Of two threads closing
+     * one table at once, the second returns here and the first frees it. */
+    if (atomic_exchange(&t->closing, 1)) return;
     while (atomic_load(&t->active) > 0) {
         struct timespec pause = {0, 100000};
         nanosleep(&pause, NULL);
