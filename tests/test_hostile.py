@@ -96,7 +96,7 @@ def test_a_gravity_flood_costs_the_server_little_and_leaves_others_the_fast_path
                     if i % 10 == 0:
                         assert _ask(querier, mine)[0]
                 used = sum(psutil.Process().cpu_times()[:2]) - sum(before[:2])
-                # each new vector used to compile a plan: 3.5 s of CPU for these 150 queries, against 0.3 s now
+                # each new vector used to compile a plan: 3.5 s of CPU for these 150 queries, 0.3 s now
                 assert used < 1.2, used
                 assert list(service._state.options) == [mine[service._state.state_len :]]
         finally:

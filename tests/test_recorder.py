@@ -251,7 +251,7 @@ def test_a_file_replaced_at_its_name_or_truncated_counts_its_records_as_lost(tmp
             os.truncate(path, 0)
         else:  # cp onto it: truncated, then longer than what was written
             path.write_bytes(b"x" * (path.stat().st_size + 4096))
-        _settle(rec, 100, lambda: rec.dropped)
+        _settle(rec, 100, lambda rec=rec: rec.dropped)
         cause = "file_deleted" if how == "replaced" else "file_truncated"
         assert rec.lost[cause] == 100 and rec.recorded == 0, (how, rec.status)
         rec.submit(record(100))
