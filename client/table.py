@@ -1460,22 +1460,28 @@ class _GravityForm:
             buckets[tuple(axes[j] for j in sorted(axes))].append(e)
         m = len(self.active)
         self._groups: list[TermGroup] = []
-        self._samples: list[np.ndarray] = []  # per group: samples (*points, entries, m) per unit term
+        # per group: samples (*points, entries, m) per unit term; or, for a multilinear group (a grid, whose
+        # unit terms can be most of a table), None, and it is summed from the unit terms for each vector
+        self._samples: list[np.ndarray | None] = []
+        self._recipes: list[list] = []  # per group: (entry column, component, unit term, its column, how)
         for axes, entries in sorted(buckets.items(), key=lambda kv: (len(kv[0]), min(kv[1]))):
             entries = sorted(entries)
             joints = [a.joint for a in axes]
             shape = tuple(a.points for a in axes)
-            samples = np.zeros((*shape, len(entries), m))
+            recipe = []
             for c, e in enumerate(entries):
                 for grp, col in by_entry[e]:
                     own = [a.joint for a in grp.axes]
-                    v = np.transpose(np.asarray(grp.values[..., col], dtype=np.float64), np.argsort(own))
-                    v = v.reshape([shape[i] if j in own else 1 for i, j in enumerate(joints)])
-                    samples[..., c, self.active.index(grp.factor[1])] += v
+                    how = (np.argsort(own), [shape[i] if j in own else 1 for i, j in enumerate(joints)])
+                    recipe.append((c, self.active.index(grp.factor[1]), grp, col, how))
+            grid = any(a.rule == "linear" for a in axes)
+            samples = None if grid else self._sum(recipe, (*shape, len(entries)), np.eye(m))
             name = "G." + ("-".join(map(str, joints)) or "const")
             entries = np.array(entries, dtype=np.int64)
-            self._groups.append(TermGroup("G", entries, axes, name, samples[..., 0]))
+            template = np.zeros((*shape, len(entries))) if grid else samples[..., 0]  # never evaluated
+            self._groups.append(TermGroup("G", entries, axes, name, template))
             self._samples.append(samples)
+            self._recipes.append(recipe)
         self.own = tuple(grp for grp in table.groups if grp.quantity != "G")
         self._coefficients: list | None = None  # per group: (structure, (nnz, m) per unit term) or None
         self.plan = None
@@ -1497,9 +1503,25 @@ class _GravityForm:
             self._coefficients = self.plan = None
 
     @staticmethod
-    def _coefficient_form(grp: TermGroup, samples: np.ndarray):
+    def _sum(recipe: list, shape: tuple[int, ...], weights: np.ndarray) -> np.ndarray:
+        """The unit terms of one group summed with ``weights`` ``(m,)``, or ``(m, k)`` for ``k`` sums at once.
+
+        Returns:
+            Samples of ``shape`` (then ``k`` if ``weights`` has two axes).
+        """
+        out = np.zeros((*shape, *weights.shape[1:]))
+        for c, k, grp, col, (order, to) in recipe:
+            v = np.transpose(np.asarray(grp.values[..., col], dtype=np.float64), order).reshape(to)
+            if weights.ndim == 1:
+                out[..., c] += weights[k] * v
+            else:
+                out[..., c, :] += v[..., None] * weights[k]
+        return out
+
+    @staticmethod
+    def _coefficient_form(grp: TermGroup, samples: np.ndarray | None):
         """The coefficients of each unit term of a harmonic or polynomial group on one sparsity pattern."""
-        if any(a.rule == "linear" for a in grp.axes):
+        if samples is None:
             return None  # multilinear: the samples are what the kernel reads
         shape, e, m = samples.shape[:-2], samples.shape[-2], samples.shape[-1]
         keyed = []
@@ -1546,8 +1568,10 @@ class _GravityForm:
         """
         groups, values = [], []
         for i, (grp, samples) in enumerate(zip(self._groups, self._samples, strict=True)):
-            # as a matrix: a product over the sample axes would loop over them one by one
-            s = (samples.reshape(-1, samples.shape[-1]) @ weights).reshape(samples.shape[:-1])
+            if samples is None:  # a grid: summed from the unit terms themselves
+                s = self._sum(self._recipes[i], grp.values.shape, weights)
+            else:  # as a matrix: a product over the sample axes would loop over them one by one
+                s = (samples.reshape(-1, samples.shape[-1]) @ weights).reshape(samples.shape[:-1])
             s.flags.writeable = False
             c = self._coefficients[i] if self._coefficients is not None else None
             if c is None:
