@@ -269,11 +269,12 @@ class Recorder:
     @property
     def status(self) -> dict:
         """Health of the recorder, as served in ``info``."""
+        files = list(self.files)  # the recorder thread may drop lost files meanwhile
         return {
             "recording": self.error is None,
             "directory": str(self.config.directory),
-            "file": str(self.files[-1]) if self.files else None,
-            "files": len(self.files),
+            "file": str(files[-1]) if files else None,
+            "files": len(files),
             "recorded": self.recorded,
             "dropped": self.dropped,
             "lost": {k: v for k, v in self.lost.items() if v},
