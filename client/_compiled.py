@@ -274,8 +274,9 @@ class Plan:
         need = workspace_bytes(n, len(axes), maxp, max_corners, max_entries)
         if need > MAX_WORK_BYTES:
             raise Unsupported(
-                f"{n} joints need a workspace of {need / 2**20:.1f} MiB per call; the compiled evaluator "
-                f"takes {MAX_WORK_BYTES >> 20} MiB at most (127 joints)"
+                f"{n} joints and groups of up to {max_entries} entries and {max_corners} rows need a "
+                f"workspace of {need / 2**20:.1f} MiB per call; the compiled evaluator takes "
+                f"{MAX_WORK_BYTES >> 20} MiB at most"
             )
         self.domain = np.ascontiguousarray(table._domain_bounds, dtype=np.float64)  # (n, 2), slack included
         header = np.array(

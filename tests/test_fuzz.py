@@ -471,3 +471,40 @@ def test_a_plan_needing_more_than_the_workspace_cap_is_refused():
     assert _compiled.MAX_WORK_BYTES == _kernel.MAX_WORK_BYTES
     for case in [(1, 0, 1, 1, 1), (6, 9, 5, 132, 42), (34, 0, 1, 1, 595), (127, 32, 64, 10**6, 10**5)]:
         assert _compiled.workspace_bytes(*case) == _kernel.work_bytes(*case), case
+
+
+@pytest.mark.skipif(not _compiled.available(), reason="needs the compiled extension")
+def test_a_table_too_wide_for_the_kernel_is_left_to_numpy_and_stores_no_plan(tmp_path):
+    """Python sizes the kernel's workspace as C does: a table it would need more than 64 MiB for gets no
+    compiled plan (one tablegen would store and every reader refuse), and numpy evaluates it."""
+    from client import Table
+
+    from .test_trust import prismatic_chain
+
+    (tmp_path / "rail.urdf").write_text(prismatic_chain(3))
+    build_table(load_urdf(tmp_path / "rail.urdf"), tmp_path / "rail.csm", workers=1, verify_samples=5)
+    template = open_table(tmp_path / "rail.csm").meta
+
+    def rail(n: int) -> Table:  # constant G and J, as a chain of prismatic joints along one axis has
+        meta = {k: copy.deepcopy(v) for k, v in template.items() if k != "checksum"}
+        meta.update(
+            dof=n,
+            joints=[dict(template["joints"][0], name=f"s{i}") for i in range(n)],
+            drives=[dict(template["drives"][0], joint=f"s{i}") for i in range(n)],
+        )
+        tri = n * (n + 1) // 2
+        meta["terms"] = [
+            {"axes": [], "entries": list(range(n)), "quantity": "G", "tensor": "G.const"},
+            {"axes": [], "entries": list(range(tri)), "quantity": "J", "tensor": "J.const"},
+        ]
+        j = np.where(np.concatenate([np.arange(n - i) == 0 for i in range(n)]), 1.0, 0.1)
+        return Table.from_arrays(meta, {"G.const": np.ones(n), "J.const": j})
+
+    fits, wide = rail(120), rail(128)
+    assert fits.evaluator != "numpy" and len(_compiled.decode_plan(fits.compiled_plan())["joints"]) == 120
+    assert wide.evaluator == "numpy" and wide.compiled_plan() is None
+    assert "need a workspace of 65.9 MiB per call; the compiled evaluator takes 64 MiB at most" in (
+        wide.evaluator_reason
+    )
+    q = np.full(128, 0.1)
+    np.testing.assert_allclose(wide.torque(q, q, q, rigid=True)[:2], wide.terms(q).J[:2] @ q + 1.0)
