@@ -1,6 +1,8 @@
 /* libcsm, in process: open a table file, validate its compiled plan, and evaluate it with the shared kernel
  * (client/csm_kernel.c). Evaluation takes a workspace from the table's pool, each allocated by the first call that
  * leases it and kept until close: after that no allocation, and no lock. */
+#include <errno.h>
+#include <fcntl.h>
 #include <math.h>
 #include <stdarg.h>
 #include <stdatomic.h>
@@ -8,6 +10,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/stat.h>
 #include <time.h>
 #include <unistd.h>
 
@@ -167,31 +170,35 @@ void csm_table_close(csm_table *t) {
 }
 
 static int read_file(const char *path, void **out, size_t *len, char *err, size_t err_len) {
-    FILE *f = fopen(path, "rb");
-    if (!f) return fail(CSM_EIO, err, err_len, "%s: cannot open table file", path);
-    if (fseek(f, 0, SEEK_END) != 0) {
-        fclose(f);
-        return fail(CSM_EIO, err, err_len, "%s: cannot seek", path);
+    /* non-blocking, so that a FIFO is refused rather than waited on; a directory or a device has no size to read */
+    int fd = open(path, O_RDONLY | O_CLOEXEC | O_NONBLOCK);
+    if (fd < 0) return fail(CSM_EIO, err, err_len, "%s: cannot open table file: %s", path, strerror(errno));
+    struct stat st;
+    if (fstat(fd, &st) != 0 || !S_ISREG(st.st_mode)) {
+        close(fd);
+        return fail(CSM_EIO, err, err_len, "%s: not a regular file, expected a table file", path);
     }
-    long size = ftell(f);
-    if (size < 0 || fseek(f, 0, SEEK_SET) != 0) {
-        fclose(f);
-        return fail(CSM_EIO, err, err_len, "%s: cannot read its size", path);
-    }
+    size_t size = (size_t)st.st_size;
     /* 8-byte aligned: the plan's sections are read in place */
-    void *buf = malloc((size_t)size + 8);
+    void *buf = size < SIZE_MAX - 8 ? malloc(size + 8) : NULL;
     if (!buf) {
-        fclose(f);
-        return fail(CSM_ENOMEM, err, err_len, "%s: %ld bytes: out of memory", path, size);
+        close(fd);
+        return fail(CSM_ENOMEM, err, err_len, "%s: %zu bytes: out of memory", path, size);
     }
-    size_t got = fread(buf, 1, (size_t)size, f);
-    fclose(f);
-    if (got != (size_t)size) {
+    size_t got = 0;
+    while (got < size) {
+        ssize_t r = read(fd, (char *)buf + got, size - got);
+        if (r < 0 && errno == EINTR) continue;
+        if (r <= 0) break;
+        got += (size_t)r;
+    }
+    close(fd);
+    if (got != size) {
         free(buf);
-        return fail(CSM_EIO, err, err_len, "%s: read %zu of %ld bytes", path, got, size);
+        return fail(CSM_EIO, err, err_len, "%s: read %zu of %zu bytes", path, got, size);
     }
     *out = buf;
-    *len = (size_t)size;
+    *len = size;
     return 0;
 }
 

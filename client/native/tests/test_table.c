@@ -3,6 +3,8 @@
 #include <pthread.h>
 #include <sched.h>
 #include <stdatomic.h>
+#include <sys/stat.h>
+#include <unistd.h>
 #include <stdint.h>
 #include <time.h>
 
@@ -447,6 +449,28 @@ static void hostile_sizes(const char *path) {
     free(raw);
 }
 
+/* Paths that are not table files: a directory made open malloc LONG_MAX + 8 bytes (ftell of a directory), and a
+ * FIFO would block open for as long as no one writes to it. */
+static void hostile_paths(const char *path) {
+    char err[512], fifo[64];
+    strcpy(fifo, "/tmp/csm_test_fifo_XXXXXX");
+    int fd = mkstemp(fifo);
+    close(fd);
+    remove(fifo);
+    CHECK(mkfifo(fifo, 0600) == 0, "mkfifo");
+    const char *dir = "/tmp", *dev = "/dev/null";
+    const char *paths[3] = {dir, dev, fifo};
+    for (int i = 0; i < 3; i++) {
+        csm_table *t = csm_table_open(paths[i], err, sizeof err);
+        CHECK(!t && strstr(err, "not a regular file"), "%s: %s", paths[i], t ? "opened" : err);
+        csm_table_close(t);
+    }
+    remove(fifo);
+    csm_table *good = csm_table_open(path, err, sizeof err); /* positive control: a regular file opens */
+    CHECK(good, "%s: %s", path, err);
+    csm_table_close(good);
+}
+
 /* Issue: tau aliasing qdd was off by up to 165 N m, aliasing qd by 343 N m. Every output that overlaps an input or
  * another output is refused, and nothing is written. */
 static void aliasing(const csm_table *t) {
@@ -652,6 +676,7 @@ int main(int argc, char **argv) {
     close_while_evaluating(argv[1]);
     duplicate_coefficient(argv[1]);
     hostile_sizes(argv[1]);
+    hostile_paths(argv[1]);
     if (argc == 4) payload_verdicts(t, argv[3]);
     csm_table_close(t);
     for (int ci = 0; ci < n_cases; ci++)
@@ -664,7 +689,7 @@ int main(int argc, char **argv) {
         return 1;
     }
     printf("libcsm: %d golden cases bit for bit, no allocation, concurrent readers, errors, aliasing, payload handles, "
-           "close while evaluating, crafted plans, hostile sizes: ok\n",
+           "close while evaluating, crafted plans, hostile sizes and paths: ok\n",
            n_cases);
     return 0;
 }
