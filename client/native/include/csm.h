@@ -48,8 +48,8 @@ typedef struct csm_table csm_table;
 
 /* Open a table file (format version 3, exact mode) read-only: it is read once into private memory and its
  * compiled plan validated (sha256, then every structural invariant, and a workspace of at most 64 MiB per call:
- * 127 joints at most). NULL on error, with the message in err. It allocates the file and the plan's index, no
- * workspace. */
+ * 127 joints at most, fewer with very large groups). NULL on error, with the message in err. It allocates the file
+ * and the plan's index, no workspace. */
 csm_table *csm_table_open(const char *path, char *err, size_t err_len);
 /* As csm_table_open, with a pool of workspaces for `readers` concurrent callers (csm_table_open: twice the CPUs,
  * at least 4; 1 to 4096). Each is allocated by the first call that needs it and kept until close
