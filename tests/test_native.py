@@ -471,7 +471,7 @@ def test_client_refuses_crafted_replies_without_reserving_their_counts(native, t
     def reply(query):
         with query:
             if str(query.key_expr).endswith("/info"):
-                query.reply(query.key_expr, json.dumps({"dof": 2, "checksum": "c"}))
+                query.reply(query.key_expr, json.dumps({"dof": 2, "checksum": "sha256:" + "c" * 64}))
             else:
                 query.reply(query.key_expr, next(answers))
 
@@ -486,3 +486,476 @@ def test_client_refuses_crafted_replies_without_reserving_their_counts(native, t
     for g in got:
         assert isinstance(g, str) and g.startswith("error CSM_ESERVER"), g
     assert "only 0 bytes follow" in got[0] and "expected 2" in got[3] and "unexpected bytes" in got[4]
+
+
+# ---- the native client: which table answers, and faulty servers --------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def rigid_puma(tmp_path_factory):
+    """The PUMA under its own name, built without its drive file: another table for the same robot."""
+    from tablegen import build_table, load_urdf
+    from tests.conftest import PUMA_URDF
+
+    out = tmp_path_factory.mktemp("other") / "puma560_rigid.csm"
+    build_table(load_urdf(PUMA_URDF, drives=None, allow_nonphysical=True), out, workers=1, verify_samples=10)
+    return out
+
+
+class NativeSession:
+    """``client_check`` kept open: one case at a time, each answer read before the next is sent."""
+
+    def __init__(self, native, robot, endpoint, checksum="", timeout=5.0):
+        if not (native / "client_check").exists():
+            pytest.skip("libcsm was built without its Zenoh client (no cargo)")
+        args = [str(native / "client_check"), robot, endpoint, checksum, str(timeout)]
+        self.proc = subprocess.Popen(
+            args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE
+        )
+        self._buf = b""
+        self.head = self._line()
+
+    def _line(self, timeout: float = 60.0) -> str:
+        import select
+        import time
+
+        deadline = time.monotonic() + timeout
+        fd = self.proc.stdout.fileno()
+        while b"\n" not in self._buf:
+            ready, _, _ = select.select([fd], [], [], max(0.0, deadline - time.monotonic()))
+            assert ready, "client_check gave no answer"
+            chunk = os.read(fd, 1 << 16)
+            if not chunk:
+                return ""
+            self._buf += chunk
+        line, self._buf = self._buf.split(b"\n", 1)
+        return line.decode()
+
+    def call(self, kind: str, inputs: list[np.ndarray]):
+        """One case: its outputs, or the error line."""
+        self.proc.stdin.write(case_text(kind, inputs).encode())
+        self.proc.stdin.flush()
+        lines = [self._line()]
+        if lines[0] == "ok":
+            lines += [self._line() for _ in KINDS[kind][1]]
+        return parse_outputs("\n".join(lines), kind, len(inputs[0]), int(self.head.split()[1]))
+
+    def checksum(self) -> str:
+        self.proc.stdin.write(b"checksum 0\n")
+        self.proc.stdin.flush()
+        line = self._line()
+        assert line.startswith("checksum "), line
+        return line.split()[1]
+
+    def close(self) -> str:
+        """Stop it; its stderr."""
+        self.proc.stdin.close()
+        try:
+            self.proc.wait(30)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait()
+        err = self.proc.stderr.read().decode()
+        self.proc.stdout.close()
+        self.proc.stderr.close()
+        return err
+
+
+def behind_router(router, *tables):
+    from tests.conftest import ServerProcess
+
+    return [
+        ServerProcess([t], extra=["--mode", "client", "--connect", router.endpoint]).wait_ready()
+        for t in tables
+    ]
+
+
+def test_client_refuses_two_tables_unless_pinned_and_takes_only_the_pinned_ones(
+    native, puma_table, rigid_puma
+):
+    """Two servers of puma560 with different tables behind one router: the unpinned native client refuses
+    (CSM_EAMBIGUOUS) naming both, and a client pinned to either gets that table's bits on every call,
+    whichever server answers first."""
+    from tests.conftest import RouterProcess
+
+    ours, theirs = open_table(puma_table), open_table(rigid_puma)
+    assert ours.checksum != theirs.checksum
+    router = RouterProcess()
+    servers = behind_router(router, puma_table, rigid_puma)
+    try:
+        rc, _, _, err = ask(native, "puma560", router.endpoint, [])
+        assert rc == 2 and err.startswith('CSM_EAMBIGUOUS: robot "puma560" is served with 2 tables'), err
+        assert ours.checksum in err and theirs.checksum in err and "pin one" in err
+        rng = np.random.default_rng(11)
+        calls = mixed = 0
+        for table in (ours, theirs, ours):  # a second open of the first: a fresh race for the info query
+            cases = [
+                (k, random_inputs(table, k, 1, rng))
+                for k in ("torque", "gravity", "terms")
+                for _ in range(10)
+            ]
+            rc, head, answers, err = ask(native, "puma560", router.endpoint, cases, checksum=table.checksum)
+            assert rc == 0, err
+            assert head == f"connected 6 {table.checksum}"
+            for (kind, inputs), got in zip(cases, answers, strict=True):
+                assert not isinstance(got, str), f"{kind}: {got}"
+                calls += 1
+                want = python_outputs(table, kind, inputs)
+                mixed += any(
+                    g.tobytes() != np.ascontiguousarray(w).tobytes() for g, w in zip(got, want, strict=True)
+                )
+        assert (mixed, calls) == (0, 90)
+        # the other server stops: its token goes, and the unpinned client opens and answers from the one left
+        servers[1].stop()
+        for _ in range(100):
+            rc, head, answers, err = ask(
+                native, "puma560", router.endpoint, [("torque", [np.zeros((1, 6))] * 3)]
+            )
+            if rc == 0:
+                break
+        assert rc == 0 and head == f"connected 6 {ours.checksum}", err
+    finally:
+        for s in servers:
+            s.stop()
+        router.stop()
+
+
+def test_client_never_takes_a_reloaded_table_as_the_one_it_reports(
+    native, server_factory, puma_table, rigid_puma, tmp_path
+):
+    """A SIGHUP onto another table: the unpinned native client refuses the first reply from it
+    (CSM_ECHECKSUM, naming both), then reports the new table and takes its replies; a pinned one refuses
+    every reply from it."""
+    import signal
+    import time
+
+    served = tmp_path / "puma560.csm"
+    served.write_bytes(puma_table.read_bytes())
+    old, new = open_table(puma_table), open_table(rigid_puma)
+    server = server_factory([served])
+    follower = NativeSession(native, "puma560", server.endpoint)
+    pinned = NativeSession(native, "puma560", server.endpoint, checksum=old.checksum)
+    try:
+        assert follower.head == pinned.head == f"connected 6 {old.checksum}"
+        rng = np.random.default_rng(3)
+        q, qd, qdd = rng.uniform(-1, 1, (3, 1, 6))
+        for c in (follower, pinned):
+            assert c.call("torque", [q, qd, qdd])[0].tobytes() == old.torque(q, qd, qdd).tobytes()
+        served.write_bytes(rigid_puma.read_bytes())
+        server.proc.send_signal(signal.SIGHUP)
+        deadline = time.monotonic() + 20
+        while f"-> {new.checksum}" not in "".join(server.stderr):
+            assert time.monotonic() < deadline, "".join(server.stderr)
+            time.sleep(0.05)
+        got = follower.call("torque", [q, qd, qdd])
+        assert isinstance(got, str) and got.startswith("error CSM_ECHECKSUM"), got
+        assert f"answered from table {new.checksum}, not {old.checksum}" in got
+        assert follower.checksum() == new.checksum
+        for _ in range(5):
+            got = follower.call("torque", [q, qd, qdd])
+            assert not isinstance(got, str), got
+            assert got[0].tobytes() == new.torque(q, qd, qdd).tobytes()
+        for _ in range(3):
+            got = pinned.call("gravity", [q])
+            assert isinstance(got, str) and got.startswith("error CSM_ECHECKSUM"), got
+            assert f"answered from table {new.checksum}, expected the pinned {old.checksum}" in got
+        assert pinned.checksum() == old.checksum
+    finally:
+        follower.close()
+        pinned.close()
+
+
+class FakeServer:
+    """A bare Zenoh peer answering ``csm/<robot>/**`` with ``answer(kind, query)`` (on Zenoh's thread)."""
+
+    def __init__(self, robot, answer):
+        import json
+
+        import zenoh
+
+        from tests.conftest import free_port
+
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        conf = zenoh.Config.from_json5(
+            json.dumps(
+                {
+                    "mode": "peer",
+                    "listen": {"endpoints": [self.endpoint]},
+                    "scouting": {"multicast": {"enabled": False}},
+                }
+            )
+        )
+        self.session = zenoh.open(conf)
+        self.queryable = self.session.declare_queryable(
+            f"csm/{robot}/**", lambda query: answer(str(query.key_expr).rsplit("/", 1)[1], query)
+        )
+
+    def close(self):
+        self.queryable.undeclare()
+        self.session.close()
+
+
+FAKE_CHECKSUM = "sha256:" + "ab" * 32
+
+
+def answer_info(kind, query) -> bool:
+    """Answer an info query as a 2-joint server would; whether it was one."""
+    import json
+
+    if kind != "info":
+        return False
+    with query:
+        query.reply(query.key_expr, json.dumps({"dof": 2, "checksum": FAKE_CHECKSUM}))
+    return True
+
+
+def test_client_refuses_nan_and_infinity_from_a_faulty_server(native):
+    """A server answering NaN, infinity or -infinity, in tau or in a terms reply's drives: CSM_ESERVER naming
+    the value, and the output untouched; a finite reply then goes through."""
+    from client import wire
+
+    head = wire.encode_string(FAKE_CHECKSUM)
+    replies = iter(
+        [wire.encode_floats(np.array(v)) for v in ([1.0, np.nan], [np.inf, 0.0], [0.0, -np.inf], [1.5, -2.5])]
+        + [
+            wire.encode_floats(np.zeros(2))
+            + wire.encode_floats(np.zeros(4))
+            + wire.encode_floats(np.zeros(8))
+            + wire.encode_floats(np.array([0.0] * 7 + [np.inf]))
+        ]
+    )
+
+    def answer(kind, query):
+        if not answer_info(kind, query):
+            with query:
+                query.reply(query.key_expr, head + next(replies))
+
+    fake = FakeServer("faulty", answer)
+    try:
+        z = np.zeros((1, 2))
+        cases = [("torque", [z, z, z])] * 4 + [("terms", [z])]
+        rc, _, got, err = ask(native, "faulty", fake.endpoint, cases)
+    finally:
+        fake.close()
+    assert rc == 0, err
+    for g, where, value in zip(
+        got, ("tau[0][1]", "tau[0][0]", "tau[0][1]"), ("NaN", "inf", "-inf"), strict=False
+    ):
+        assert isinstance(g, str) and g.startswith("error CSM_ESERVER torque reply from csm/faulty"), g
+        assert f"non-finite value: {where} is {value}" in g
+    assert got[3][0].tolist() == [[1.5, -2.5]]
+    assert isinstance(got[4], str) and "non-finite value: drives[7] is inf" in got[4], got[4]
+
+
+def test_client_reports_a_silent_or_slow_server_as_a_timeout(native):
+    """A server that never answers, and one that answers after twice the timeout: CSM_ETIMEOUT, not
+    CSM_ESERVER; the late reply is never taken for the next query's."""
+    import threading
+    import time
+
+    from client import wire
+
+    held = []  # queries never answered: held, so that Zenoh does not finalize them
+    gravity = iter([(1.0, [7.0, 7.0]), (0.0, [1.0, 2.0])])  # (delay [s], values)
+
+    def answer(kind, query):
+        if answer_info(kind, query):
+            return
+        if kind == "torque":
+            held.append(query)
+            return
+        delay, values = next(gravity)
+
+        def later():
+            time.sleep(delay)
+            with query:
+                query.reply(
+                    query.key_expr, wire.encode_string(FAKE_CHECKSUM) + wire.encode_floats(np.array(values))
+                )
+
+        threading.Thread(target=later, daemon=True).start()
+
+    fake = FakeServer("slow", answer)
+    try:
+        z = np.zeros((1, 2))
+        session = NativeSession(native, "slow", fake.endpoint, timeout=0.5)
+        assert session.head == f"connected 2 {FAKE_CHECKSUM}", session.close()
+        t0 = time.monotonic()
+        silent = session.call("torque", [z, z, z])
+        waited = time.monotonic() - t0
+        slow = session.call("gravity", [z])
+        time.sleep(1.0)  # the slow reply arrives, late
+        fast = session.call("gravity", [z])
+        session.close()
+    finally:
+        fake.close()
+        held.clear()
+    assert silent == "error CSM_ETIMEOUT no reply for csm/slow/torque within 0.5 s (Zenoh: Timeout)", silent
+    assert 0.45 < waited < 3.0, waited
+    assert slow.startswith("error CSM_ETIMEOUT no reply for csm/slow/gravity within 0.5 s"), slow
+    assert fast[0].tolist() == [[1.0, 2.0]]
+
+
+def test_client_ignores_malformed_tokens_and_names_a_rogue_table(native, puma_table):
+    """Tokens with garbage fields are ignored; one well-formed token of another table with no server behind
+    it makes the unpinned client refuse (it cannot tell), naming it, while a pinned client works; a thousand
+    of them keep the pinned client usable. (Beyond that the router itself slows: a fresh session behind it
+    saw its routes after 0.13 s with 500 tokens, 1.0 s with 2,000 and 9.1 s with 5,000, whatever the
+    client.)"""
+    import time
+
+    import zenoh
+
+    from tests.conftest import RouterProcess, zenoh_peer_config
+
+    table = open_table(puma_table)
+    digest = "cd" * 32
+    router = RouterProcess()
+    (server,) = behind_router(router, puma_table)
+    conf = zenoh_peer_config(router.endpoint)
+    conf.insert_json5("mode", '"client"')
+    rogue = zenoh.open(conf)
+    tokens = []
+    try:
+        for key in (
+            f"csm/live/puma560/\u00b2/{digest}/0123abcd/rogue-1",  # a digit to Python's isdigit()
+            f"csm/live/puma560/{'9' * 5000}/{digest}/0123abcd/rogue-1",
+            f"csm/live/puma560/6/{digest.upper()}/0123abcd/rogue-1",
+            f"csm/live/puma560/6/{digest}/not-a-zid/rogue-1",
+            f"csm/live/puma560/6/{digest}/0123abcd/rogue\u202e-1",
+            f"csm/live/puma560/6/{digest}/0123abcd/rogue\n-1",
+            f"csm/live/puma560/6/{digest}/0123abcd/rogue-1/extra",
+            f"csm/live/puma560/6/{digest}/0123abcd",
+        ):
+            tokens.append(rogue.liveliness().declare_token(key))
+        time.sleep(0.3)
+        q = np.full((1, 6), 0.3)
+        rc, _, answers, err = ask(native, "puma560", router.endpoint, [("torque", [q, q, q])])
+        assert rc == 0, err
+        assert answers[0][0].tobytes() == table.torque(q, q, q).tobytes()
+        tokens.append(rogue.liveliness().declare_token(f"csm/live/puma560/6/{digest}/0123abcd/rogue-1"))
+        time.sleep(0.3)
+        rc, _, _, err = ask(native, "puma560", router.endpoint, [])
+        assert rc == 2 and "CSM_EAMBIGUOUS" in err and "served with 2 tables" in err, err
+        assert f"sha256:{digest} (server 0123abcd on rogue-1)" in err
+        for i in range(1000):
+            tokens.append(rogue.liveliness().declare_token(f"csm/live/puma560/6/{digest}/{i:x}/rogue-{i}"))
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        rc, _, answers, err = ask(
+            native, "puma560", router.endpoint, [("torque", [q, q, q])], checksum=table.checksum
+        )
+        took = time.monotonic() - t0
+        assert rc == 0, err
+        assert answers[0][0].tobytes() == table.torque(q, q, q).tobytes()
+        print(f"pinned client with 1,009 rogue tokens: opened and answered in {took:.2f} s")
+        assert took < 10, took
+        rc, _, _, err = ask(native, "puma560", router.endpoint, [])
+        assert rc == 2 and "998 more)" in err and len(err) < 1000, err
+    finally:
+        for t in tokens:
+            t.undeclare()
+        rogue.close()
+        server.stop()
+        router.stop()
+
+
+def test_pinned_client_passes_over_a_rogue_queryable_without_a_token(native, puma_table):
+    """A queryable that answers puma560's queries from another table and declares no token: the pinned
+    client takes only its own table's replies (asking every server when the nearest is the rogue); the
+    unpinned one never takes a reply from a table other than the one it reports."""
+    import zenoh
+
+    from client import wire
+    from tests.conftest import RouterProcess, zenoh_peer_config
+
+    table = open_table(puma_table)
+    other = "sha256:" + "ef" * 32
+    asked = []
+
+    def answer(query):
+        asked.append(1)
+        with query:
+            if str(query.key_expr).endswith("/info"):
+                query.reply(query.key_expr, json.dumps({"dof": 6, "checksum": other}))
+            else:
+                query.reply(query.key_expr, wire.encode_string(other) + wire.encode_floats(np.full(6, 1e3)))
+
+    import json
+
+    router = RouterProcess()
+    conf = zenoh_peer_config(router.endpoint)
+    conf.insert_json5("mode", '"client"')
+    rogue = zenoh.open(conf)
+    queryable = rogue.declare_queryable("csm/puma560/**", answer, complete=True)
+    (server,) = behind_router(router, puma_table)
+    try:
+        rng = np.random.default_rng(8)
+        cases = [("torque", random_inputs(table, "torque", 1, rng)) for _ in range(20)]
+        rc, _, answers, err = ask(native, "puma560", router.endpoint, cases, checksum=table.checksum)
+        assert rc == 0, err
+        for (_, inputs), got in zip(cases, answers, strict=True):
+            assert not isinstance(got, str), got
+            assert got[0].tobytes() == table.torque(*inputs).tobytes()
+        # unpinned: each reply taken is from the table the client reports at that moment, or refused
+        session = NativeSession(native, "puma560", router.endpoint)
+        values = {table.checksum: None, other: np.full(6, 1e3)}
+        refused = 0
+        for kind, inputs in cases:
+            if not session.head.startswith("connected"):
+                break
+            got = session.call(kind, inputs)
+            if isinstance(got, str):
+                assert got.startswith("error CSM_ECHECKSUM"), got
+                refused += 1
+                continue
+            reported = session.checksum()
+            want = values[reported] if values[reported] is not None else table.torque(*inputs)
+            assert got[0].tobytes() == np.asarray(want).reshape(1, 6).tobytes(), reported
+        session.close()
+        print(f"unpinned beside the rogue: {refused} of {len(cases)} replies refused as another table's")
+        print(f"rogue queryable asked {len(asked)} times")
+    finally:
+        queryable.undeclare()
+        rogue.close()
+        server.stop()
+        router.stop()
+
+
+def test_client_refuses_a_timeout_or_checksum_it_cannot_use(native, served):
+    """A timeout of 1e30 s used to abort the process (Rust's Duration panics across the C ABI); NaN, 0 and
+    negative ones, and a pinned checksum that is not sha256:<64 hex>, are CSM_EINVAL too, naming the value."""
+    if not (native / "client_check").exists():
+        pytest.skip("libcsm was built without its Zenoh client (no cargo)")
+    table = open_table(DATA / "tiny3.csm")
+    for checksum, timeout, want in (
+        ("", "1e30", "CSM_EINVAL: timeout 1000000000000000000000000000000 s, expected a positive number"),
+        ("", "nan", "CSM_EINVAL: timeout NaN s"),
+        ("", "0", "CSM_EINVAL: timeout 0 s"),
+        ("", "-1", "CSM_EINVAL: timeout -1 s"),
+        (
+            "d0bf87",
+            "1",
+            'CSM_EINVAL: checksum "d0bf87", expected sha256: and 64 lowercase hexadecimal digits',
+        ),
+        (table.checksum.upper(), "1", "CSM_EINVAL: checksum"),
+        (table.checksum + "\u202e", "1", "CSM_EINVAL: checksum"),
+    ):
+        res = subprocess.run(
+            [str(native / "client_check"), "tiny", served.endpoint, checksum, timeout],
+            input="",
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert res.returncode == 2 and res.stderr.startswith(want), (timeout, res.returncode, res.stderr)
+    assert "\u202e" not in res.stderr and "\\u{202e}" in res.stderr
+    res = subprocess.run(
+        [str(native / "client_check"), "tiny", served.endpoint, table.checksum, "86400"],
+        input="checksum 0\n",
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert res.returncode == 0 and res.stdout.splitlines()[1] == f"checksum {table.checksum}", res.stderr

@@ -35,8 +35,9 @@ enum {
     CSM_ENOMEM = 7,    /* out of memory */
     CSM_ETIMEOUT = 8,  /* no reply within the timeout (client) */
     CSM_ESERVER = 9,   /* the server refused the query, or its reply is malformed (client) */
-    CSM_ECHECKSUM = 10, /* a reply from a table other than the pinned one (client) */
+    CSM_ECHECKSUM = 10, /* a reply from a table other than the one csm_client_checksum names (client) */
     CSM_ECONNECT = 11, /* the Zenoh session cannot be opened, or the configuration is invalid (client) */
+    CSM_EAMBIGUOUS = 12, /* the robot is served with more than one table and the client pinned none (client) */
 };
 
 /* The name of an error code, e.g. "CSM_ERANGE". */
@@ -133,24 +134,48 @@ int csm_table_rigid_accel(const csm_table *t, size_t batch, const double *q, con
 
 /* ---- Over Zenoh: the csm service --------------------------------------------------------------------------- */
 /* In libcsm_client (CMake: csm::client; pkg-config: add -lcsm_client). One csm_client is used by one thread at a
- * time; open one per thread for concurrent queries. Outputs are written only after the whole reply is checked. */
+ * time; open one per thread for concurrent queries.
+ *
+ * Every reply is checked whole before any output is written: each count against the bytes that follow and what
+ * was asked, every value finite (a NaN or infinity is CSM_ESERVER, naming it), and its table's checksum against
+ * csm_client_checksum(). A reply from another table is never CSM_OK.
+ *
+ * Which table: the client follows the servers' liveliness tokens (csm/live/<robot>/<dof>/<checksum hex>/<server
+ * id>/<host>-<pid>), as Python's Client does. While live servers serve the robot with more than one table, an
+ * unpinned client refuses every query, and its open, with CSM_EAMBIGUOUS naming the tables and their servers; a
+ * pinned client asks every server and takes the reply of its own table. When the only table changes (a SIGHUP
+ * reload, or a restart onto another file), an unpinned client refuses the first reply from the new table with
+ * CSM_ECHECKSUM naming both, and from then on reports and takes the new one (if its dof is the same); a pinned
+ * client refuses every reply from another table.
+ *
+ * Errors of the calls: CSM_EINVAL (bad arguments), CSM_ETIMEOUT (no server reachable, or no reply within the
+ * timeout: a silent or slow server, or a router's "Timeout"), CSM_ESERVER (the server refused the query, with its
+ * message; or a malformed or non-finite reply), CSM_ECHECKSUM, CSM_EAMBIGUOUS, CSM_ENOMEM (no memory for the
+ * query). */
 
 typedef struct csm_client csm_client;
 
 /* Connect to the csm service for `robot`. endpoint: e.g. "tcp/10.0.0.2:7447", or NULL to rely on the
  * configuration; zenoh_config_or_null: a Zenoh JSON5 configuration file (TLS, access control, mode), or NULL
- * for a client-mode session with multicast scouting off; timeout_s: per query [s]. It asks the server for its
- * table's dof and checksum before returning. NULL on error. */
+ * for a client-mode session with multicast scouting off; mode: "client" or "peer" (NULL: client, or the
+ * configuration's); checksum: the table every reply must come from, "sha256:<64 lowercase hex>" (NULL: any);
+ * timeout_s: per query [s], and how long to wait for a server at open. It waits for a server, reads the
+ * servers' tokens, and asks for the table's dof and checksum before returning. Returns CSM_OK with *out set, or
+ * the error code (CSM_EINVAL, CSM_ECONNECT, CSM_ETIMEOUT, CSM_ESERVER, CSM_ECHECKSUM: the server's table is not
+ * the pinned one, CSM_EAMBIGUOUS) with *out NULL and the message in err. */
+int csm_client_connect(const char *robot, const char *endpoint, const char *zenoh_config_or_null, const char *mode,
+                       const char *checksum, double timeout_s, csm_client **out, char *err, size_t err_len);
+/* csm_client_connect without the mode or a pinned checksum: NULL on error, with the message in err. */
 csm_client *csm_client_open(const char *robot, const char *endpoint, const char *zenoh_config_or_null,
                             double timeout_s, char *err, size_t err_len);
-/* As csm_client_open, with the Zenoh mode ("client" or "peer", NULL: client) and a table checksum
- * ("sha256:<hex>", NULL: any) that every reply must carry. */
+/* csm_client_connect, returning the client, or NULL on error (csm_client_connect also gives the code). */
 csm_client *csm_client_open_ex(const char *robot, const char *endpoint, const char *zenoh_config_or_null,
                                const char *mode, const char *checksum, double timeout_s, char *err,
                                size_t err_len);
 void csm_client_close(csm_client *c);
 int csm_client_dof(const csm_client *c);
-/* The served table's checksum, "sha256:<hex>". */
+/* The table of the replies the client takes, "sha256:<hex>". The pointer is valid until csm_client_close; an
+ * unpinned client's string changes in place when it follows a new table (see above). */
 const char *csm_client_checksum(const csm_client *c);
 
 int csm_client_torque(csm_client *c, size_t batch, const double *q, const double *qd, const double *qdd,

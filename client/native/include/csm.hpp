@@ -265,23 +265,27 @@ private:
     std::unique_ptr<csm_table, Close> t_;
 };
 
-/// The csm service over Zenoh (link csm::client). One Client is used by one thread at a time.
+/// The csm service over Zenoh (link csm::client). One Client is used by one thread at a time. Every reply is
+/// checked whole, its values finite and its table the one checksum() names (see csm.h).
 class Client : public Solver<Client> {
 public:
     /// Connect to the service of `robot`; endpoint: e.g. "tcp/10.0.0.2:7447" (empty: the configuration's);
     /// zenoh_config: a Zenoh JSON5 file (empty: client mode, no multicast scouting); mode: "client" or "peer"
     /// (empty: client, or the configuration's); checksum: the table every reply must come from (empty: any).
+    /// Throws csm::Error with csm_client_connect's code: CSM_EAMBIGUOUS when the robot is served with several
+    /// tables and no checksum is given, CSM_ETIMEOUT when no server answers, CSM_ECHECKSUM, CSM_ECONNECT, ...
     explicit Client(const std::string &robot, const std::string &endpoint = "", const std::string &zenoh_config = "",
                     double timeout_s = 1.0, const std::string &mode = "", const std::string &checksum = "") {
         char err[512];
         auto opt = [](const std::string &s) { return s.empty() ? nullptr : s.c_str(); };
-        csm_client *c = csm_client_open_ex(robot.c_str(), opt(endpoint), opt(zenoh_config), opt(mode), opt(checksum),
-                                           timeout_s, err, sizeof err);
-        if (!c) throw Error(CSM_ECONNECT, err);
+        csm_client *c = nullptr;
+        int rc = csm_client_connect(robot.c_str(), opt(endpoint), opt(zenoh_config), opt(mode), opt(checksum),
+                                    timeout_s, &c, err, sizeof err);
+        detail::check(rc, err);
         c_.reset(c);
     }
     std::size_t dof() const { return static_cast<std::size_t>(csm_client_dof(c_.get())); }
-    /// The served table's checksum, "sha256:<hex>".
+    /// The table of the replies taken, "sha256:<hex>" (an unpinned client follows a reload: see csm.h).
     std::string checksum() const { return csm_client_checksum(c_.get()); }
     csm_client *get() const { return c_.get(); }
 

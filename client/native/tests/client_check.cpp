@@ -1,8 +1,10 @@
-// client_check ROBOT ENDPOINT [CHECKSUM]: the native client against a running server (ENDPOINT
-// "config:FILE" connects with a Zenoh configuration file instead). Reads cases from stdin
-// (see cases.h), queries each over Zenoh, and prints "ok" and the outputs as hexadecimal floats, or
-// "error <code name> <message>". Exit 2 when the client cannot connect (the message on stderr).
+// client_check ROBOT ENDPOINT [CHECKSUM [TIMEOUT_S]]: the native client against a running server (ENDPOINT
+// "config:FILE" connects with a Zenoh configuration file instead; an empty CHECKSUM pins none; TIMEOUT_S
+// defaults to 5). Reads cases from stdin (see cases.h), queries each over Zenoh, and prints "ok" and the
+// outputs as hexadecimal floats, or "error <code name> <message>"; the case "checksum 0" prints
+// "checksum <csm_client_checksum>". Exit 2 when the client cannot connect ("<code name>: <message>" on stderr).
 #include <cstdio>
+#include <cstdlib>
 #include <cstring>
 #include <string>
 #include <vector>
@@ -29,22 +31,30 @@ static int run_client(csm_client *c, const kind_t *k, std::size_t b, double **in
 
 int main(int argc, char **argv) {
     if (argc < 3) {
-        std::fprintf(stderr, "usage: client_check ROBOT ENDPOINT [CHECKSUM] < cases\n");
+        std::fprintf(stderr, "usage: client_check ROBOT ENDPOINT [CHECKSUM [TIMEOUT_S]] < cases\n");
         return 2;
     }
     char err[512];
     bool config = std::strncmp(argv[2], "config:", 7) == 0;
-    csm_client *c = csm_client_open_ex(argv[1], config ? nullptr : argv[2], config ? argv[2] + 7 : nullptr, nullptr,
-                                       argc > 3 && argv[3][0] ? argv[3] : nullptr, 5.0, err, sizeof err);
-    if (!c) {
-        std::fprintf(stderr, "%s\n", err);
+    double timeout = argc > 4 ? std::atof(argv[4]) : 5.0;
+    csm_client *c = nullptr;
+    int rc = csm_client_connect(argv[1], config ? nullptr : argv[2], config ? argv[2] + 7 : nullptr, nullptr,
+                                argc > 3 && argv[3][0] ? argv[3] : nullptr, timeout, &c, err, sizeof err);
+    if (rc != CSM_OK) {
+        std::fprintf(stderr, "%s: %s\n", csm_strerror(rc), err);
         return 2;
     }
     int n = csm_client_dof(c);
     std::printf("connected %d %s\n", n, csm_client_checksum(c));
+    std::fflush(stdout);
     char name[64];
     std::size_t b;
     while (std::fscanf(stdin, "%63s %zu", name, &b) == 2) {
+        if (std::strcmp(name, "checksum") == 0) {
+            std::printf("checksum %s\n", csm_client_checksum(c));
+            std::fflush(stdout);
+            continue;
+        }
         const kind_t *k = find_kind(name);
         if (!k) return 2;
         std::vector<std::vector<double>> in(3), out(3);

@@ -3,48 +3,240 @@
 //! Queries and replies are the documented wire format (the README's "Wire format"): a query is a float64
 //! sequence (LEB128 count, then little-endian doubles), a reply `(checksum: string, values: float64
 //! sequence...)`. Replies are untrusted: every length is checked against the bytes that are there and
-//! against what the query asked for before anything is read, and values go straight into the caller's
-//! buffers.
+//! against what the query asked for before anything is read, every value must be finite, and values go
+//! straight into the caller's buffers only once the whole reply has passed.
+//!
+//! Which table answers: each server declares a liveliness token `csm/live/<robot>/<dof>/<checksum hex>/<server
+//! zid>/<host>-<pid>` (Python's `client.discovery`), and the client follows them as Python's `Client` does.
+//! When live servers serve the robot with more than one table, an unpinned client refuses every query
+//! (`CSM_EAMBIGUOUS`) and a pinned one asks every server and takes its table's reply. Every reply's checksum
+//! is compared with the one `csm_client_checksum` reports, so an answer from another table is never `CSM_OK`.
 
-use std::ffi::{c_char, c_int, CStr, CString};
-use std::time::Duration;
+use std::collections::{BTreeMap, HashMap};
+use std::ffi::{c_char, c_int, CStr};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
 
 use zenoh::bytes::{Encoding, ZBytes};
-use zenoh::query::Querier;
+use zenoh::pubsub::Subscriber;
+use zenoh::query::{ConsolidationMode, Querier, QueryTarget};
+use zenoh::sample::{Sample, SampleKind};
 use zenoh::{Config, Session, Wait};
 
 pub const CSM_OK: c_int = 0;
 pub const CSM_EINVAL: c_int = 1;
+pub const CSM_ENOMEM: c_int = 7;
 pub const CSM_ETIMEOUT: c_int = 8;
 pub const CSM_ESERVER: c_int = 9;
 pub const CSM_ECHECKSUM: c_int = 10;
 pub const CSM_ECONNECT: c_int = 11;
+pub const CSM_EAMBIGUOUS: c_int = 12;
 
-/// What each kind of query carries per state (fields of n) and what its reply holds per state (powers of n).
-const KINDS: [(&str, usize, &[u32]); 7] = [
-    ("torque", 3, &[1]),
-    ("terms", 1, &[1, 2, 3]),
-    ("inertia", 1, &[2]),
-    ("gravity", 1, &[1]),
-    ("coriolis", 2, &[1]),
-    ("friction", 1, &[1]),
-    ("accel", 3, &[1]),
+/// What each kind of query carries per state (fields of n), and what its reply holds per state: each
+/// array's name and power of n.
+const KINDS: [(&str, usize, &[(&str, u32)]); 7] = [
+    ("torque", 3, &[("tau", 1)]),
+    ("terms", 1, &[("G", 1), ("J", 2), ("C", 3)]),
+    ("inertia", 1, &[("J", 2)]),
+    ("gravity", 1, &[("G", 1)]),
+    ("coriolis", 2, &[("h", 1)]),
+    ("friction", 1, &[("f", 1)]),
+    ("accel", 3, &[("qdd", 1)]),
 ];
+/// The queriers' index of the info query, after the seven kinds.
+const INFO: usize = KINDS.len();
+
+/// Key prefix of the servers' liveliness tokens.
+const LIVE_PREFIX: &str = "csm/live";
+/// Tokens followed per robot, at most: beyond them a flood of rogue tokens is counted, not stored.
+const MAX_TOKENS: usize = 10_000;
+/// The largest query sent, in bytes (the server's default limit is 64 MiB).
+const MAX_QUERY: usize = 1 << 31;
+/// `sha256:` and 64 hexadecimal digits.
+const CHECKSUM_LEN: usize = 71;
 
 struct Error(c_int, String);
 
 type Result<T> = std::result::Result<T, Error>;
+
+/// One server serving one table of the robot, as its liveliness token says.
+#[derive(Clone, Debug, PartialEq)]
+struct Token {
+    dof: usize,
+    checksum: String,
+    server: String,
+    host: String,
+}
+
+fn is_digest(s: &str) -> bool {
+    s.len() == 64 && s.bytes().all(|b| matches!(b, b'0'..=b'9' | b'a'..=b'f'))
+}
+
+/// Whether `s` is a table checksum as servers send it: `sha256:` and 64 lowercase hexadecimal digits.
+fn is_checksum(s: &str) -> bool {
+    s.len() == CHECKSUM_LEN && s.strip_prefix("sha256:").is_some_and(is_digest)
+}
+
+/// The token of `key` for `robot`, or None for anything that is not a well-formed csm token: a dof that is not
+/// 1 to 1024 in ASCII digits, a digest that is not 64 lowercase hex digits, a server id that is not a Zenoh id
+/// (1 to 32 hex digits), a host that is not 1 to 255 of `A-Z a-z 0-9 _ . -` (what servers write).
+fn parse_token(key: &str, robot: &str) -> Option<Token> {
+    let mut parts = key.split('/');
+    let mut next = || parts.next();
+    let (a, b, r) = (next()?, next()?, next()?);
+    let (dof, digest, server, host) = (next()?, next()?, next()?, next()?);
+    if next().is_some() || format!("{a}/{b}") != LIVE_PREFIX || r != robot {
+        return None;
+    }
+    if dof.is_empty() || dof.len() > 4 || !dof.bytes().all(|c| c.is_ascii_digit()) {
+        return None;
+    }
+    let dof: usize = dof.parse().ok().filter(|d| (1..=1024).contains(d))?;
+    let hex = |s: &str| s.bytes().all(|c| c.is_ascii_hexdigit());
+    let safe = |s: &str| s.bytes().all(|c| c.is_ascii_alphanumeric() || b"_.-".contains(&c));
+    if !is_digest(digest)
+        || server.is_empty()
+        || server.len() > 32
+        || !hex(server)
+        || host.is_empty()
+        || host.len() > 255
+        || !safe(host)
+    {
+        return None;
+    }
+    Some(Token {
+        dof,
+        checksum: format!("sha256:{digest}"),
+        server: server.to_owned(),
+        host: host.to_owned(),
+    })
+}
+
+/// The live servers of one robot, from their tokens.
+#[derive(Default)]
+struct Watch {
+    tokens: HashMap<String, Token>,
+    /// checksum -> how many live tokens name it
+    tables: BTreeMap<String, usize>,
+    /// whether any token was ever seen (servers that predate discovery declare none)
+    seen: bool,
+    /// the last token to go, and when, once none is left
+    lost: Option<(Instant, Token)>,
+    /// well-formed tokens not followed, past MAX_TOKENS
+    ignored: usize,
+    /// while the start's liveliness query runs: keys undeclared meanwhile, which its older answers must not
+    /// bring back
+    gone_while_seeding: Option<std::collections::HashSet<String>>,
+}
+
+impl Watch {
+    fn put(&mut self, key: &str, t: Token) {
+        if self.tokens.contains_key(key) {
+            return; // the key names every field: the same token
+        }
+        if self.tokens.len() >= MAX_TOKENS {
+            self.ignored += 1;
+            return;
+        }
+        *self.tables.entry(t.checksum.clone()).or_default() += 1;
+        self.tokens.insert(key.to_owned(), t);
+        self.seen = true;
+    }
+
+    fn delete(&mut self, key: &str) {
+        if let Some(gone) = self.gone_while_seeding.as_mut() {
+            if gone.len() < MAX_TOKENS {
+                gone.insert(key.to_owned());
+            }
+        }
+        if let Some(t) = self.tokens.remove(key) {
+            if let Some(n) = self.tables.get_mut(&t.checksum) {
+                *n -= 1;
+                if *n == 0 {
+                    self.tables.remove(&t.checksum);
+                }
+            }
+            if self.tokens.is_empty() {
+                self.lost = Some((Instant::now(), t));
+            }
+        }
+    }
+
+    /// The tables and their servers, for a message: at most 4 tables of 3 servers each are named.
+    fn listing(&self) -> String {
+        let mut by_table: BTreeMap<&str, Vec<&Token>> = BTreeMap::new();
+        for t in self.tokens.values() {
+            by_table.entry(&t.checksum).or_default().push(t);
+        }
+        let mut parts = Vec::new();
+        for (checksum, mut servers) in by_table.into_iter().take(4) {
+            servers.sort_by(|a, b| (&a.server, &a.host).cmp(&(&b.server, &b.host)));
+            let mut names: Vec<String> = servers
+                .iter()
+                .take(3)
+                .map(|t| format!("{} on {}", &t.server[..t.server.len().min(8)], t.host))
+                .collect();
+            if servers.len() > 3 {
+                names.push(format!("{} more", servers.len() - 3));
+            }
+            parts.push(format!("{checksum} (server {})", names.join(", ")));
+        }
+        if self.tables.len() > 4 {
+            parts.push(format!("{} more tables", self.tables.len() - 4));
+        }
+        parts.join("; ")
+    }
+}
+
+/// The watch, shared with the liveliness subscriber's callback (on Zenoh's threads).
+struct Shared {
+    robot: String,
+    watch: Mutex<Watch>,
+    changed: Condvar,
+}
+
+impl Shared {
+    fn lock(&self) -> MutexGuard<'_, Watch> {
+        self.watch.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// One token event; `seed`: an answer of the start's liveliness query, not an event.
+    fn update(&self, key: &str, kind: SampleKind, seed: bool) {
+        let Some(t) = parse_token(key, &self.robot) else {
+            return;
+        };
+        let mut w = self.lock();
+        match kind {
+            SampleKind::Put if seed && w.gone_while_seeding.as_ref().is_some_and(|g| g.contains(key)) => {}
+            SampleKind::Put => w.put(key, t),
+            SampleKind::Delete => w.delete(key),
+        }
+        drop(w);
+        self.changed.notify_all();
+    }
+}
+
+/// How a query goes out: to the nearest server, or to every server (pinned, with several tables live).
+#[derive(Clone, Copy, PartialEq)]
+enum Route {
+    One,
+    All,
+}
 
 /// One session to the csm service of one robot.
 pub struct CsmClient {
     session: Session,
     robot: String,
     timeout: f64,
+    /// the seven kinds, then info: to the nearest server, and to every server
     queriers: Vec<Querier<'static>>,
-    info: Querier<'static>,
+    all: Vec<Querier<'static>>,
+    shared: Arc<Shared>,
+    watch: Option<Subscriber<()>>,
     pinned: Option<String>,
     dof: usize,
-    checksum: CString,
+    /// the table of the replies taken, NUL-terminated; csm_client_checksum points here, so it never moves
+    checksum: [u8; CHECKSUM_LEN + 1],
 }
 
 /// Append a float64 sequence: LEB128 count, then the values little-endian (zenoh-ext's layout).
@@ -93,27 +285,46 @@ fn get_count(buf: &[u8], pos: &mut usize, item: usize, what: &str) -> Result<usi
     ))
 }
 
-/// Decode a reply `(checksum, seq_1, ...)` into `outs`, each of exactly its length; returns the checksum.
-/// The whole reply is checked before any output is written.
-fn decode_reply(
-    buf: &[u8],
-    outs: &mut [&mut [f64]],
-    accept: &dyn Fn(&str) -> Result<()>,
-) -> Result<String> {
+/// The checksum a binary reply starts with, and where its arrays begin.
+fn reply_checksum(buf: &[u8]) -> Result<(&str, usize)> {
     let mut pos = 0;
     let len = get_count(buf, &mut pos, 1, "the checksum")?;
     let checksum = std::str::from_utf8(&buf[pos..pos + len])
-        .map_err(|_| Error(CSM_ESERVER, "reply checksum is not UTF-8".into()))?
-        .to_owned();
-    pos += len;
-    let mut starts = Vec::with_capacity(outs.len());
-    for (k, out) in outs.iter().enumerate() {
-        let what = format!("array {k}");
+        .map_err(|_| Error(CSM_ESERVER, "reply checksum is not UTF-8".into()))?;
+    Ok((checksum, pos + len))
+}
+
+/// Whether a reply body of query `kind` (binary, or JSON for info) says it comes from table `checksum`.
+fn from_table(kind: usize, body: &[u8], checksum: &str) -> bool {
+    if kind == INFO {
+        return serde_json::from_slice::<serde_json::Value>(body)
+            .ok()
+            .and_then(|doc| doc.get("checksum")?.as_str().map(|c| c == checksum))
+            .unwrap_or(false);
+    }
+    reply_checksum(body).is_ok_and(|(c, _)| c == checksum)
+}
+
+/// One array a reply must hold: its name, values per state (to name a bad one), length, and where it goes
+/// (None: checked, not kept).
+struct Part<'a> {
+    name: &'static str,
+    per_state: usize,
+    len: usize,
+    out: Option<&'a mut [f64]>,
+}
+
+/// Where each part's values start in a reply whose arrays begin at `pos`, after checking every count
+/// against what is expected and the bytes that are there.
+fn layout(buf: &[u8], mut pos: usize, parts: &[Part]) -> Result<Vec<usize>> {
+    let mut starts = Vec::with_capacity(parts.len());
+    for (k, part) in parts.iter().enumerate() {
+        let what = format!("array {k} ({})", part.name);
         let n = get_count(buf, &mut pos, 8, &what)?;
-        if n != out.len() {
+        if n != part.len {
             return Err(Error(
                 CSM_ESERVER,
-                format!("reply {what} has {n} values, expected {}", out.len()),
+                format!("reply {what} has {n} values, expected {}", part.len),
             ));
         }
         starts.push(pos);
@@ -128,14 +339,65 @@ fn decode_reply(
             ),
         ));
     }
-    accept(&checksum)?;
-    for (out, start) in outs.iter_mut().zip(starts) {
-        for (i, v) in out.iter_mut().enumerate() {
-            let at = start + 8 * i;
-            *v = f64::from_le_bytes(buf[at..at + 8].try_into().unwrap());
+    Ok(starts)
+}
+
+fn value_at(buf: &[u8], at: usize) -> f64 {
+    let mut b = [0u8; 8];
+    b.copy_from_slice(&buf[at..at + 8]);
+    f64::from_le_bytes(b)
+}
+
+/// Refuse a reply holding a value that is not finite (a faulty server's NaN or infinity), naming it.
+fn check_finite(buf: &[u8], starts: &[usize], parts: &[Part], kind: &str, robot: &str) -> Result<()> {
+    for (part, &start) in parts.iter().zip(starts) {
+        let Some(i) = (0..part.len).find(|i| !value_at(buf, start + 8 * i).is_finite()) else {
+            continue;
+        };
+        let at = if part.per_state == 0 {
+            format!("{}[{i}]", part.name)
+        } else {
+            format!("{}[{}][{}]", part.name, i / part.per_state, i % part.per_state)
+        };
+        return Err(Error(
+            CSM_ESERVER,
+            format!(
+                "{kind} reply from csm/{robot} has a non-finite value: {at} is {}, expected a finite number",
+                value_at(buf, start + 8 * i)
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Write each part that has somewhere to go (once the whole reply has passed).
+fn write_values(buf: &[u8], starts: &[usize], parts: &mut [Part]) {
+    for (part, &start) in parts.iter_mut().zip(starts) {
+        if let Some(out) = part.out.as_deref_mut() {
+            for (i, v) in out.iter_mut().enumerate() {
+                *v = value_at(buf, start + 8 * i);
+            }
         }
     }
-    Ok(checksum)
+}
+
+/// A message from the network, fit to show: control and bidirectional-formatting characters escaped, and at
+/// most `max` characters.
+fn printable(s: &str, max: usize) -> String {
+    let mut out = String::new();
+    for (i, c) in s.chars().enumerate() {
+        if i == max {
+            out.push_str("...");
+            break;
+        }
+        let bidi = matches!(c, '\u{061c}' | '\u{200e}' | '\u{200f}' | '\u{202a}'..='\u{202e}' | '\u{2066}'..='\u{2069}');
+        if c.is_control() || bidi {
+            out.push_str(&format!("\\u{{{:04x}}}", c as u32));
+        } else {
+            out.push(c);
+        }
+    }
+    out
 }
 
 fn cstr<'a>(p: *const c_char, what: &str) -> Result<Option<&'a str>> {
@@ -167,6 +429,10 @@ fn zerr(code: c_int, what: &str) -> impl Fn(zenoh::Error) -> Error + '_ {
     move |e| Error(code, format!("{what}: {e}"))
 }
 
+fn kind_name(kind: usize) -> &'static str {
+    KINDS.get(kind).map_or("info", |k| k.0)
+}
+
 impl CsmClient {
     fn open(
         robot: &str,
@@ -175,11 +441,11 @@ impl CsmClient {
         mode: Option<&str>,
         pinned: Option<&str>,
         timeout: f64,
-    ) -> Result<Self> {
-        if !(timeout > 0.0 && timeout.is_finite()) {
+    ) -> Result<Box<Self>> {
+        if !(timeout > 0.0 && timeout.is_finite() && timeout <= 86_400.0) {
             return Err(Error(
                 CSM_EINVAL,
-                format!("timeout {timeout} s, expected a positive number"),
+                format!("timeout {timeout} s, expected a positive number of seconds, at most a day"),
             ));
         }
         let valid = |c: char| c.is_ascii_alphanumeric() || "_.-".contains(c);
@@ -191,6 +457,15 @@ impl CsmClient {
             return Err(Error(
                 CSM_EINVAL,
                 format!("robot name {robot:?} is not one key-expression chunk: 1 to 128 of A-Z a-z 0-9 _ . -"),
+            ));
+        }
+        if let Some(p) = pinned.filter(|p| !is_checksum(p)) {
+            return Err(Error(
+                CSM_EINVAL,
+                format!(
+                    "checksum {:?}, expected sha256: and 64 lowercase hexadecimal digits",
+                    printable(p, 80)
+                ),
             ));
         }
         let mut conf = match config {
@@ -219,7 +494,7 @@ impl CsmClient {
                 .map_err(zerr(CSM_ECONNECT, "Zenoh mode"))?;
         }
         if let Some(e) = endpoint {
-            let list = serde_json::to_string(&[e]).unwrap();
+            let list = serde_json::to_string(&[e]).unwrap_or_default();
             conf.insert_json5("connect/endpoints", &list)
                 .map_err(zerr(CSM_ECONNECT, &format!("endpoint {e:?}")))?;
         }
@@ -227,114 +502,97 @@ impl CsmClient {
             .wait()
             .map_err(zerr(CSM_ECONNECT, "cannot open Zenoh session"))?;
         let t = Duration::from_secs_f64(timeout);
-        let declare = |kind: &str| {
-            session
+        let declare = |kind: &str, all: bool| {
+            let mut q = session
                 .declare_querier(format!("csm/{robot}/{kind}"))
-                .timeout(t)
-                .wait()
+                .timeout(t);
+            if all {
+                // every server's reply, not the latest one
+                q = q
+                    .target(QueryTarget::All)
+                    .consolidation(ConsolidationMode::None);
+            }
+            q.wait()
                 .map_err(zerr(CSM_ECONNECT, "cannot declare querier"))
         };
-        let mut queriers = Vec::new();
-        for (kind, _, _) in KINDS {
-            queriers.push(declare(kind)?);
+        let (mut queriers, mut all) = (Vec::new(), Vec::new());
+        for kind in KINDS.iter().map(|k| k.0).chain(["info"]) {
+            queriers.push(declare(kind, false)?);
+            all.push(declare(kind, true)?);
         }
-        let info = declare("info")?;
-        let mut c = CsmClient {
+        let shared = Arc::new(Shared {
+            robot: robot.to_owned(),
+            watch: Mutex::new(Watch::default()),
+            changed: Condvar::new(),
+        });
+        let tokens = format!("{LIVE_PREFIX}/{robot}/**");
+        let on_token = shared.clone();
+        let watch = session
+            .liveliness()
+            .declare_subscriber(tokens.as_str())
+            .history(true)
+            .callback(move |s: Sample| on_token.update(s.key_expr().as_str(), s.kind(), false))
+            .wait()
+            .map_err(zerr(CSM_ECONNECT, "cannot follow the servers' tokens"))?;
+        let mut c = Box::new(CsmClient {
             session,
             robot: robot.to_owned(),
             timeout,
             queriers,
-            info,
+            all,
+            shared,
+            watch: Some(watch),
             pinned: pinned.map(str::to_owned),
             dof: 0,
-            checksum: CString::default(),
-        };
-        c.await_server(&c.info, "info")?;
+            checksum: [0; CHECKSUM_LEN + 1],
+        });
+        c.await_server(INFO)?;
+        // The subscriber's history arrives in its own time; one liveliness query makes the start certain.
+        c.shared.lock().gone_while_seeding = Some(Default::default());
+        if let Ok(replies) = c.session.liveliness().get(tokens.as_str()).timeout(t).wait() {
+            while let Ok(reply) = replies.recv() {
+                if let Ok(sample) = reply.result() {
+                    c.shared.update(sample.key_expr().as_str(), SampleKind::Put, true);
+                }
+            }
+        }
+        c.shared.lock().gone_while_seeding = None;
         let doc = c.info_json()?;
         let dof = doc["dof"].as_u64().filter(|&d| (1..=1024).contains(&d));
-        let checksum = doc["checksum"].as_str();
+        let checksum = doc["checksum"].as_str().filter(|s| is_checksum(s));
         let (Some(dof), Some(checksum)) = (dof, checksum) else {
             return Err(Error(
                 CSM_ESERVER,
-                format!("malformed info reply from csm/{robot}: no dof or checksum"),
+                format!("malformed info reply from csm/{robot}: no dof of 1 to 1024, or no checksum sha256:<64 hex>"),
             ));
         };
+        if let Some(p) = &c.pinned {
+            if p != checksum {
+                return Err(Error(
+                    CSM_ECHECKSUM,
+                    format!("csm/{robot} answered from table {checksum}, expected the pinned {p}"),
+                ));
+            }
+        }
         c.dof = dof as usize;
-        c.checksum = CString::new(checksum)
-            .map_err(|_| Error(CSM_ESERVER, "checksum holds a NUL".into()))?;
-        c.check(checksum)?;
+        c.set_checksum(checksum);
         Ok(c)
     }
 
-    fn check(&self, got: &str) -> Result<()> {
-        match &self.pinned {
-            Some(p) if p != got => Err(Error(
-                CSM_ECHECKSUM,
-                format!(
-                    "csm/{} answered from table {got}, expected the pinned {p}",
-                    self.robot
-                ),
-            )),
-            _ => Ok(()),
-        }
+    fn checksum(&self) -> &str {
+        std::str::from_utf8(&self.checksum[..CHECKSUM_LEN]).unwrap_or("")
     }
 
-    /// One query, one reply's bytes (the first reply; an error reply is the server's message).
-    fn ask(
-        &self,
-        querier: &Querier<'static>,
-        kind: &str,
-        payload: Option<Vec<u8>>,
-        rigid: bool,
-    ) -> Result<Vec<u8>> {
-        let mut get = querier.get();
-        if let Some(p) = payload {
-            get = get
-                .payload(ZBytes::from(p))
-                .encoding(Encoding::ZENOH_SERIALIZED);
-        }
-        if rigid {
-            get = get.parameters("rigid=true");
-        }
-        let replies = get.wait().map_err(zerr(CSM_ESERVER, "query failed"))?;
-        match replies.recv() {
-            Ok(reply) => match reply.result() {
-                Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
-                Err(e) => Err(Error(
-                    CSM_ESERVER,
-                    e.payload()
-                        .try_to_string()
-                        .map(|s| s.into_owned())
-                        .unwrap_or_else(|_| "error reply".into()),
-                )),
-            },
-            Err(_) => {
-                let why = if querier
-                    .matching_status()
-                    .wait()
-                    .map(|m| m.matching())
-                    .unwrap_or(true)
-                {
-                    "no reply"
-                } else {
-                    "no csm server reachable"
-                };
-                Err(Error(
-                    CSM_ETIMEOUT,
-                    format!(
-                        "{why} for csm/{}/{kind} within {} s",
-                        self.robot, self.timeout
-                    ),
-                ))
-            }
-        }
+    fn set_checksum(&mut self, checksum: &str) {
+        self.checksum[..CHECKSUM_LEN].copy_from_slice(checksum.as_bytes());
+        self.checksum[CHECKSUM_LEN] = 0;
     }
 
-    /// Wait up to the timeout for a queryable on `kind`'s key: a session's routes take a moment to form.
-    fn await_server(&self, querier: &Querier<'static>, kind: &str) -> Result<()> {
-        let deadline = std::time::Instant::now() + Duration::from_secs_f64(self.timeout);
+    /// Wait up to the timeout for a queryable on the key of query `kind`: a session's routes take a moment.
+    fn await_server(&self, kind: usize) -> Result<()> {
+        let deadline = Instant::now() + Duration::from_secs_f64(self.timeout);
         loop {
-            let matching = querier
+            let matching = self.queriers[kind]
                 .matching_status()
                 .wait()
                 .map(|m| m.matching())
@@ -342,12 +600,14 @@ impl CsmClient {
             if matching {
                 return Ok(());
             }
-            if std::time::Instant::now() >= deadline {
+            if Instant::now() >= deadline {
                 return Err(Error(
                     CSM_ETIMEOUT,
                     format!(
-                        "no csm server for csm/{}/{kind} reachable within {} s",
-                        self.robot, self.timeout
+                        "no csm server for csm/{}/{} reachable within {} s",
+                        self.robot,
+                        kind_name(kind),
+                        self.timeout
                     ),
                 ));
             }
@@ -355,14 +615,226 @@ impl CsmClient {
         }
     }
 
+    /// How to send a query, from the servers' tokens: refused when the robot is served with several tables
+    /// and nothing is pinned; to every server when something is. When every server that declared a token has
+    /// gone, wait up to the timeout for one, or say which left.
+    fn route(&self, kind: usize) -> Result<Route> {
+        let mut w = self.shared.lock();
+        if w.seen && w.tokens.is_empty() {
+            let t = Duration::from_secs_f64(self.timeout);
+            w = self
+                .shared
+                .changed
+                .wait_timeout_while(w, t, |w| w.tokens.is_empty())
+                .unwrap_or_else(|e| e.into_inner())
+                .0;
+            if w.tokens.is_empty() {
+                let who = w.lost.as_ref().map_or(String::new(), |(when, t)| {
+                    format!(
+                        "; the last, {} on {}, went away {:.2} s ago",
+                        &t.server[..t.server.len().min(8)],
+                        t.host,
+                        when.elapsed().as_secs_f64()
+                    )
+                });
+                return Err(Error(
+                    CSM_ETIMEOUT,
+                    format!(
+                        "no csm server for csm/{}/{} within {} s{who}",
+                        self.robot,
+                        kind_name(kind),
+                        self.timeout
+                    ),
+                ));
+            }
+        }
+        if w.tables.len() < 2 {
+            return Ok(Route::One);
+        }
+        if self.pinned.is_some() {
+            return Ok(Route::All);
+        }
+        Err(Error(
+            CSM_EAMBIGUOUS,
+            format!(
+                "robot {:?} is served with {} tables: {}. Answers could come from either; pin one (the checksum \
+                 of csm_client_open_ex), or stop the server of the other",
+                self.robot,
+                w.tables.len(),
+                w.listing()
+            ),
+        ))
+    }
+
+    fn no_reply(&self, kind: usize, zenoh_says: Option<String>) -> Error {
+        let reachable = self.queriers[kind]
+            .matching_status()
+            .wait()
+            .map(|m| m.matching())
+            .unwrap_or(true);
+        let why = if reachable {
+            "no reply"
+        } else {
+            "no csm server reachable"
+        };
+        let said = zenoh_says.map_or(String::new(), |s| format!(" (Zenoh: {})", printable(&s, 200)));
+        Error(
+            CSM_ETIMEOUT,
+            format!(
+                "{why} for csm/{}/{} within {} s{said}",
+                self.robot,
+                kind_name(kind),
+                self.timeout
+            ),
+        )
+    }
+
+    /// Send one query on `querier`; its replies come back through the channel.
+    fn send(
+        &self,
+        querier: &Querier<'static>,
+        payload: &Option<ZBytes>,
+        rigid: bool,
+    ) -> Result<zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>> {
+        let mut get = querier.get();
+        if let Some(p) = payload {
+            get = get.payload(p.clone()).encoding(Encoding::ZENOH_SERIALIZED);
+        }
+        if rigid {
+            get = get.parameters("rigid=true");
+        }
+        get.wait().map_err(zerr(CSM_ESERVER, "query failed"))
+    }
+
+    /// The text of an error reply, and whether a csm server sent it (its messages start with "csm "); any
+    /// other is Zenoh's own, such as the `Timeout` of a query that got no reply in time.
+    fn error_text(e: &zenoh::query::ReplyError) -> (String, bool) {
+        let text = e
+            .payload()
+            .try_to_string()
+            .map(|s| s.into_owned())
+            .unwrap_or_else(|_| "an error reply that is not UTF-8".into());
+        let from_server = text.starts_with("csm ");
+        (text, from_server)
+    }
+
+    /// One query to the nearest server: its reply's bytes.
+    fn ask_one(&self, kind: usize, payload: &Option<ZBytes>, rigid: bool) -> Result<Vec<u8>> {
+        let replies = self.send(&self.queriers[kind], payload, rigid)?;
+        match replies.recv() {
+            Ok(reply) => match reply.result() {
+                Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
+                Err(e) => match Self::error_text(e) {
+                    (text, true) => Err(Error(CSM_ESERVER, printable(&text, 2000))),
+                    (text, false) => Err(self.no_reply(kind, Some(text))),
+                },
+            },
+            Err(_) => Err(self.no_reply(kind, None)),
+        }
+    }
+
+    /// One query to every server: the first reply from the pinned table. Failing that, a csm server's error
+    /// (the pinned table's server may have refused the query), or another table's reply, for the caller to
+    /// name the mismatch.
+    fn ask_all(&self, kind: usize, payload: &Option<ZBytes>, rigid: bool) -> Result<Vec<u8>> {
+        let pinned = self.pinned.as_deref().unwrap_or("");
+        let replies = self.send(&self.all[kind], payload, rigid)?;
+        let (mut other, mut refused, mut zenoh_says) = (None, None, None);
+        while let Ok(reply) = replies.recv() {
+            match reply.result() {
+                Ok(sample) => {
+                    let body = sample.payload().to_bytes();
+                    if from_table(kind, &body, pinned) {
+                        return Ok(body.into_owned());
+                    }
+                    if other.is_none() {
+                        other = Some(body.into_owned());
+                    }
+                }
+                Err(e) => match Self::error_text(e) {
+                    (text, true) => {
+                        refused.get_or_insert(text);
+                    }
+                    (text, false) => {
+                        zenoh_says = Some(text);
+                        break; // the query timed out: nothing follows
+                    }
+                },
+            }
+        }
+        if let Some(text) = refused {
+            return Err(Error(CSM_ESERVER, printable(&text, 2000)));
+        }
+        other.ok_or_else(|| self.no_reply(kind, zenoh_says))
+    }
+
+    /// The reply to query `kind` that the client takes (not yet checked beyond its table, when pinned).
+    fn exchange(&self, kind: usize, payload: Option<ZBytes>, rigid: bool) -> Result<Vec<u8>> {
+        if self.route(kind)? == Route::All {
+            return self.ask_all(kind, &payload, rigid);
+        }
+        let body = self.ask_one(kind, &payload, rigid)?;
+        match &self.pinned {
+            // Another table answered, and the tokens did not say so yet (a server without a token, or one
+            // whose token is on its way): ask every server before naming the mismatch.
+            Some(p) if !from_table(kind, &body, p) => match self.ask_all(kind, &payload, rigid) {
+                Err(Error(CSM_ETIMEOUT, _)) => Ok(body),
+                got => got,
+            },
+            _ => Ok(body),
+        }
+    }
+
     fn info_json(&self) -> Result<serde_json::Value> {
-        let raw = self.ask(&self.info, "info", None, false)?;
+        let raw = self.exchange(INFO, None, false)?;
         serde_json::from_slice(&raw).map_err(|e| {
             Error(
                 CSM_ESERVER,
                 format!("malformed info reply from csm/{}: {e}", self.robot),
             )
         })
+    }
+
+    /// A reply's table against the one this client reports. A pinned client refuses any other. An unpinned
+    /// one refuses the first reply from a new table too (a reload, or another server), and from then on
+    /// reports the new table, if that reply passed every other check (`fault` says why it did not).
+    fn check_table(&mut self, kind: &str, got: &str, fault: Option<&str>) -> Result<()> {
+        if got == self.checksum() {
+            return Ok(());
+        }
+        let robot = self.robot.clone();
+        if !is_checksum(got) {
+            // not a table's name at all: a malformed reply, named by its first fault
+            let msg = fault.map(str::to_owned).unwrap_or_else(|| {
+                format!(
+                    "{kind} reply from csm/{robot} names table {:?}, expected sha256: and 64 hexadecimal digits",
+                    printable(got, 80)
+                )
+            });
+            return Err(Error(CSM_ESERVER, msg));
+        }
+        let old = self.checksum().to_owned();
+        if let Some(p) = &self.pinned {
+            return Err(Error(
+                CSM_ECHECKSUM,
+                format!("csm/{robot}/{kind} answered from table {got}, expected the pinned {p}"),
+            ));
+        }
+        if let Some(fault) = fault {
+            return Err(Error(
+                CSM_ECHECKSUM,
+                format!("csm/{robot}/{kind} answered from table {got}, not {old}, and its reply is refused: {fault}"),
+            ));
+        }
+        self.set_checksum(got);
+        Err(Error(
+            CSM_ECHECKSUM,
+            format!(
+                "csm/{robot}/{kind} answered from table {got}, not {old} (a reload, or another server): this \
+                 reply is refused, and csm_client_checksum() names the new table from now on; pin a checksum \
+                 to refuse every other table"
+            ),
+        ))
     }
 
     /// Query `kind` for `batch` states whose fields are `inputs`, and decode the reply into `outs`.
@@ -374,17 +846,24 @@ impl CsmClient {
         outs: &mut [*mut f64],
         rigid: bool,
     ) -> Result<()> {
-        let (name, fields, powers) = KINDS[kind];
+        let (name, fields, arrays) = KINDS[kind];
         let n = self.dof;
         if batch == 0 {
             return Ok(());
         }
-        if batch > 10_000_000 {
+        let bytes = batch
+            .checked_mul(n * fields * 8)
+            .filter(|&b| b < MAX_QUERY);
+        let Some(bytes) = bytes else {
             return Err(Error(
                 CSM_EINVAL,
-                format!("batch of {batch} states, expected at most 10,000,000"),
+                format!(
+                    "batch of {batch} states, expected at most {} ({} GiB of query)",
+                    MAX_QUERY / (n * fields * 8) - 1,
+                    MAX_QUERY >> 30
+                ),
             ));
-        }
+        };
         let mut ins = Vec::with_capacity(fields);
         for (k, &p) in inputs.iter().enumerate() {
             if p.is_null() {
@@ -405,39 +884,53 @@ impl CsmClient {
                 ));
             }
         }
-        let mut query = Vec::with_capacity(10 + 8 * batch * n * fields);
+        let mut query = Vec::new();
+        query.try_reserve_exact(10 + bytes).map_err(|_| {
+            Error(
+                CSM_ENOMEM,
+                format!("no memory for a query of {bytes} bytes"),
+            )
+        })?;
         // state after state, each its fields in order
         let values = (0..batch).flat_map(|s| {
             ins.iter()
                 .flat_map(move |x| x[s * n..(s + 1) * n].iter().copied())
         });
         put_floats(&mut query, ExactIter(values, batch * n * fields));
-        let raw = self.ask(&self.queriers[kind], name, Some(query), rigid)?;
-        // outputs the caller does not want (NULL), and a terms reply's drives, are decoded into scratch
-        let mut lens: Vec<usize> = (0..outs.len()).map(|k| batch * n.pow(powers[k])).collect();
+        drop(ins); // the inputs are read whole before any output is made, so they may share memory
+        let raw = self.exchange(kind, Some(ZBytes::from(query)), rigid)?;
+        // outputs the caller does not want (NULL), and a terms reply's drives, are checked, not kept
+        let mut parts: Vec<Part> = Vec::with_capacity(arrays.len() + 1);
+        for (k, &(array, power)) in arrays.iter().enumerate() {
+            let per_state = n.pow(power);
+            let len = batch * per_state;
+            let out = (!outs[k].is_null()).then(|| unsafe { std::slice::from_raw_parts_mut(outs[k], len) });
+            parts.push(Part {
+                name: array,
+                per_state,
+                len,
+                out,
+            });
+        }
         if name == "terms" {
-            lens.push(4 * n);
+            parts.push(Part {
+                name: "drives",
+                per_state: 0,
+                len: 4 * n,
+                out: None,
+            });
         }
-        let mut own: Vec<Vec<f64>> = lens
-            .iter()
-            .enumerate()
-            .map(|(k, &len)| {
-                if k >= outs.len() || outs[k].is_null() {
-                    vec![0.0; len]
-                } else {
-                    Vec::new()
-                }
-            })
-            .collect();
-        let mut slices: Vec<&mut [f64]> = Vec::with_capacity(lens.len());
-        for (k, buf) in own.iter_mut().enumerate() {
-            if buf.is_empty() && lens[k] > 0 {
-                slices.push(unsafe { std::slice::from_raw_parts_mut(outs[k], lens[k]) });
-            } else {
-                slices.push(buf.as_mut_slice());
-            }
-        }
-        decode_reply(&raw, &mut slices, &|got| self.check(got)).map(|_| ())
+        let (checksum, pos) = reply_checksum(&raw)?;
+        let checked = layout(&raw, pos, &parts).and_then(|starts| {
+            check_finite(&raw, &starts, &parts, name, &self.robot)?;
+            Ok(starts)
+        });
+        // the table first: another table's reply is named as such, however it is malformed
+        let fault = checked.as_ref().err().map(|e| e.1.as_str());
+        self.check_table(name, checksum, fault)?;
+        let starts = checked?;
+        write_values(&raw, &starts, &mut parts);
+        Ok(())
     }
 }
 
@@ -465,19 +958,23 @@ fn finish(r: Result<()>, err: *mut c_char, err_len: usize) -> c_int {
 }
 
 /// # Safety
-/// Strings are NUL-terminated or NULL; err holds err_len bytes or is NULL.
+/// Strings are NUL-terminated or NULL; out is a valid pointer; err holds err_len bytes or is NULL.
 #[no_mangle]
-pub unsafe extern "C" fn csm_client_open_ex(
+pub unsafe extern "C" fn csm_client_connect(
     robot: *const c_char,
     endpoint: *const c_char,
     zenoh_config_or_null: *const c_char,
     mode: *const c_char,
     checksum: *const c_char,
     timeout_s: f64,
+    out: *mut *mut CsmClient,
     err: *mut c_char,
     err_len: usize,
-) -> *mut CsmClient {
+) -> c_int {
     let opened = (|| {
+        if out.is_null() {
+            return Err(Error(CSM_EINVAL, "out is NULL".into()));
+        }
         let robot =
             cstr(robot, "robot")?.ok_or_else(|| Error(CSM_EINVAL, "robot is NULL".into()))?;
         CsmClient::open(
@@ -490,16 +987,50 @@ pub unsafe extern "C" fn csm_client_open_ex(
         )
     })();
     match opened {
-        Ok(c) => Box::into_raw(Box::new(c)),
-        Err(Error(_, msg)) => {
+        Ok(c) => {
+            *out = Box::into_raw(c);
+            CSM_OK
+        }
+        Err(Error(code, msg)) => {
+            if !out.is_null() {
+                *out = std::ptr::null_mut();
+            }
             write_err(err, err_len, &msg);
-            std::ptr::null_mut()
+            code
         }
     }
 }
 
 /// # Safety
-/// As [`csm_client_open_ex`].
+/// As [`csm_client_connect`].
+#[no_mangle]
+pub unsafe extern "C" fn csm_client_open_ex(
+    robot: *const c_char,
+    endpoint: *const c_char,
+    zenoh_config_or_null: *const c_char,
+    mode: *const c_char,
+    checksum: *const c_char,
+    timeout_s: f64,
+    err: *mut c_char,
+    err_len: usize,
+) -> *mut CsmClient {
+    let mut c = std::ptr::null_mut();
+    csm_client_connect(
+        robot,
+        endpoint,
+        zenoh_config_or_null,
+        mode,
+        checksum,
+        timeout_s,
+        &mut c,
+        err,
+        err_len,
+    );
+    c
+}
+
+/// # Safety
+/// As [`csm_client_connect`].
 #[no_mangle]
 pub unsafe extern "C" fn csm_client_open(
     robot: *const c_char,
@@ -530,13 +1061,16 @@ pub unsafe extern "C" fn csm_client_close(c: *mut CsmClient) {
         let CsmClient {
             session,
             queriers,
-            info,
+            all,
+            watch,
             ..
         } = *c;
-        for q in queriers {
+        if let Some(w) = watch {
+            let _ = w.undeclare().wait();
+        }
+        for q in queriers.into_iter().chain(all) {
             let _ = q.undeclare().wait();
         }
-        let _ = info.undeclare().wait();
         let _ = session.close().wait();
     }
 }
@@ -552,9 +1086,11 @@ pub unsafe extern "C" fn csm_client_dof(c: *const CsmClient) -> c_int {
 /// c is NULL or an open client; the string lives as long as it.
 #[no_mangle]
 pub unsafe extern "C" fn csm_client_checksum(c: *const CsmClient) -> *const c_char {
-    c.as_ref().map_or(std::ptr::null(), |c| c.checksum.as_ptr())
+    c.as_ref()
+        .map_or(std::ptr::null(), |c| c.checksum.as_ptr() as *const c_char)
 }
 
+#[allow(clippy::too_many_arguments)]
 unsafe fn run(
     c: *mut CsmClient,
     kind: usize,
@@ -602,6 +1138,21 @@ entry!(csm_client_rigid_accel, 6, true, [q, qd, tau], [qdd]);
 mod tests {
     use super::*;
 
+    /// decode a reply as `call` does, with a known table "sha256:c…" (no session needed)
+    fn decode(raw: &[u8], out: &mut [f64]) -> Result<String> {
+        let (checksum, pos) = reply_checksum(raw)?;
+        let mut parts = [Part {
+            name: "tau",
+            per_state: 2,
+            len: out.len(),
+            out: Some(out),
+        }];
+        let starts = layout(raw, pos, &parts)?;
+        check_finite(raw, &starts, &parts, "torque", "evil")?;
+        write_values(raw, &starts, &mut parts);
+        Ok(checksum.to_owned())
+    }
+
     #[test]
     fn floats_are_zenoh_ext_layout() {
         // the README's example: a 2-joint torque query, q = (1, 2), qd = 0, qdd = (0.5, 0), as
@@ -630,20 +1181,110 @@ mod tests {
             &[
                 0x00, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0x01,
             ][..],
+            &[0x02, 0xff, 0xfe, 0x00][..], // a checksum that is not UTF-8
+            &[][..],
         ] {
-            assert!(decode_reply(raw, &mut [&mut out[..]], &|_| Ok(())).is_err());
+            assert!(decode(raw, &mut out).is_err());
         }
         let mut good = vec![0x01, b'c', 0x02];
         good.extend_from_slice(&1.5f64.to_le_bytes());
         good.extend_from_slice(&(-2.0f64).to_le_bytes());
-        assert_eq!(
-            decode_reply(&good, &mut [&mut out[..]], &|_| Ok(()))
-                .ok()
-                .as_deref(),
-            Some("c")
-        );
+        assert_eq!(decode(&good, &mut out).ok().as_deref(), Some("c"));
         assert_eq!(out, [1.5, -2.0]);
         good.push(0);
-        assert!(decode_reply(&good, &mut [&mut out[..]], &|_| Ok(())).is_err());
+        assert!(decode(&good, &mut out).is_err());
+    }
+
+    #[test]
+    fn non_finite_values_are_refused_by_position_and_nothing_is_written() {
+        for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+            let mut raw = vec![0x01, b'c', 0x04];
+            for v in [1.0, 2.0, 3.0, bad] {
+                raw.extend_from_slice(&v.to_le_bytes());
+            }
+            let mut out = [7.0; 4];
+            let Err(Error(code, msg)) = decode(&raw, &mut out) else {
+                panic!("{bad} accepted")
+            };
+            assert_eq!(code, CSM_ESERVER);
+            assert!(msg.contains("non-finite value: tau[1][1] is"), "{msg}");
+            assert_eq!(out, [7.0; 4]);
+        }
+    }
+
+    #[test]
+    fn tokens_are_parsed_strictly() {
+        let digest = "ab".repeat(32);
+        let good = format!("csm/live/puma560/6/{digest}/1f2e3d/host-12");
+        let t = parse_token(&good, "puma560").expect("a server's token");
+        assert_eq!((t.dof, t.server.as_str(), t.host.as_str()), (6, "1f2e3d", "host-12"));
+        assert_eq!(t.checksum, format!("sha256:{digest}"));
+        assert!(is_checksum(&t.checksum));
+        for bad in [
+            format!("csm/live/puma560/²/{digest}/1f2e3d/host-12"), // a digit, to Python's isdigit()
+            format!("csm/live/puma560/{}/{digest}/1f2e3d/host-12", "9".repeat(5000)),
+            format!("csm/live/puma560/0/{digest}/1f2e3d/host-12"),
+            format!("csm/live/puma560/2000/{digest}/1f2e3d/host-12"),
+            format!("csm/live/puma560/6/{}/1f2e3d/host-12", "AB".repeat(32)),
+            format!("csm/live/puma560/6/{}/1f2e3d/host-12", "ab".repeat(31)),
+            format!("csm/live/puma560/6/{digest}//host-12"),
+            format!("csm/live/puma560/6/{digest}/not-hex/host-12"),
+            format!("csm/live/puma560/6/{digest}/{}/host-12", "a".repeat(33)),
+            format!("csm/live/puma560/6/{digest}/1f2e3d/h\u{202e}st-12"),
+            format!("csm/live/puma560/6/{digest}/1f2e3d/h\nst"),
+            format!("csm/live/puma560/6/{digest}/1f2e3d/"),
+            format!("csm/live/puma560/6/{digest}/1f2e3d/host-12/more"),
+            format!("csm/live/puma560/6/{digest}/1f2e3d"),
+            format!("csm/live/ur5/6/{digest}/1f2e3d/host-12"),
+            format!("csm/dead/puma560/6/{digest}/1f2e3d/host-12"),
+        ] {
+            assert!(parse_token(&bad, "puma560").is_none(), "{bad:.200}");
+        }
+    }
+
+    #[test]
+    fn the_watch_counts_tables_and_stops_at_its_bound() {
+        let mut w = Watch::default();
+        let key = |i: usize, d: &str| format!("csm/live/r/6/{}/{i:x}/h-{i}", d.repeat(64));
+        for (i, d) in [(1, "a"), (2, "a"), (3, "b")] {
+            w.put(&key(i, d), parse_token(&key(i, d), "r").unwrap());
+        }
+        w.put(&key(1, "a"), parse_token(&key(1, "a"), "r").unwrap()); // declared again: no change
+        assert_eq!(w.tables.values().copied().collect::<Vec<_>>(), [2, 1]);
+        assert!(w.listing().contains("(server 1 on h-1, 2 on h-2)"), "{}", w.listing());
+        w.delete(&key(3, "b"));
+        w.delete(&key(3, "b"));
+        assert_eq!(w.tables.len(), 1);
+        w.delete(&key(1, "a"));
+        w.delete(&key(2, "a"));
+        assert!(w.tokens.is_empty() && w.tables.is_empty() && w.lost.is_some() && w.seen);
+        for i in 0..MAX_TOKENS + 5 {
+            w.put(&key(i, "c"), parse_token(&key(i, "c"), "r").unwrap());
+        }
+        assert_eq!((w.tokens.len(), w.ignored), (MAX_TOKENS, 5));
+    }
+
+    #[test]
+    fn a_token_gone_during_the_start_is_not_brought_back_by_its_older_answer() {
+        let shared = Shared {
+            robot: "r".into(),
+            watch: Mutex::new(Watch::default()),
+            changed: Condvar::new(),
+        };
+        let key = format!("csm/live/r/6/{}/1/h-1", "a".repeat(64));
+        shared.update(&key, SampleKind::Put, false);
+        shared.lock().gone_while_seeding = Some(Default::default());
+        shared.update(&key, SampleKind::Delete, false);
+        shared.update(&key, SampleKind::Put, true); // the liveliness query's answer, from before the delete
+        assert!(shared.lock().tokens.is_empty());
+        shared.update(&key, SampleKind::Put, false); // declared again: an event, taken
+        shared.lock().gone_while_seeding = None;
+        assert_eq!(shared.lock().tokens.len(), 1);
+    }
+
+    #[test]
+    fn messages_from_the_network_are_escaped() {
+        assert_eq!(printable("csm a\u{202e}b\n\u{1b}[2J", 100), "csm a\\u{202e}b\\u{000a}\\u{001b}[2J");
+        assert_eq!(printable(&"x".repeat(50), 10), format!("{}...", "x".repeat(10)));
     }
 }
