@@ -400,6 +400,8 @@ def test_a_duplicated_coefficient_is_refused_though_both_checksums_are_re_signed
         r"\d+, expected increasing rows, each at most once",
     ):
         open_table(path)
+    r = run_cli("server", path, "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting")
+    assert r.returncode == 2 and "refusing to serve" in r.stderr and "repeats row" in r.stderr, r.stderr
     # the same duplicate anywhere else, in every quantity's first group that has a coefficient to repeat
     for quantity in sorted({g["quantity"] for g in groups}):
         k, i = next(
