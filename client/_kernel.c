@@ -757,8 +757,10 @@ static PyObject *py_work_bytes(PyObject *self, PyObject *args) {
     (void)self;
     long long n, n_axes, maxp, max_corners, max_entries;
     if (!PyArg_ParseTuple(args, "LLLLL", &n, &n_axes, &maxp, &max_corners, &max_entries)) return NULL;
-    if (n < 1 || n_axes < 0 || n_axes > MAX_AXES || maxp < 1 || max_corners < 1 || max_entries < 1) {
-        PyErr_SetString(PyExc_ValueError, "work_bytes: n, maxp, max_corners, max_entries >= 1, 0 <= n_axes <= 32");
+    if (n < 1 || n > CSM_MAX_JOINTS || n_axes < 0 || n_axes > MAX_AXES || maxp < 1 || maxp > CSM_MAX_POINTS ||
+        max_corners < 1 || max_corners > INT32_MAX || max_entries < 1 || max_entries > INT32_MAX) {
+        PyErr_SetString(PyExc_ValueError, "work_bytes: n 1 to 1024, n_axes 0 to 32, maxp 1 to 64, max_corners and "
+                                          "max_entries 1 to 2^31 - 1");
         return NULL;
     }
     int64_t axi[5 * MAX_AXES] = {0};
