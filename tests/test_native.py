@@ -465,6 +465,7 @@ def test_client_refuses_crafted_replies_without_reserving_their_counts(native, t
         bytes([0x01, 0x63, 0xFF, 0xFF, 0xFF, 0xFF, 0x0F]),  # 2^32 - 1 doubles, none there
         bytes([0x01, 0x63, 0x01]) + b"\0" * 8,  # one double where two are due
         bytes([0x01, 0x63, 0x02]) + b"\0" * 17,  # two doubles and a byte too many
+        bytes([0x01, 0x63, 0x02]) + b"\0" * (1 << 24),  # 16 MiB for 16 bytes: refused by its size, uncopied
     ]
     answers = iter(crafted)
 
@@ -486,6 +487,7 @@ def test_client_refuses_crafted_replies_without_reserving_their_counts(native, t
     for g in got:
         assert isinstance(g, str) and g.startswith("error CSM_ESERVER"), g
     assert "only 0 bytes follow" in got[0] and "expected 2" in got[3] and "unexpected bytes" in got[4]
+    assert "is 16777219 bytes, more than the 98 an answer to this query can take" in got[5], got[5]
 
 
 # ---- the native client: which table answers, and faulty servers --------------------------------------------

@@ -32,9 +32,11 @@ pub const CSM_ECHECKSUM: c_int = 10;
 pub const CSM_ECONNECT: c_int = 11;
 pub const CSM_EAMBIGUOUS: c_int = 12;
 
-/// What each kind of query carries per state (fields of n), and what its reply holds per state: each
+/// A kind of query: its name, the fields of n it carries per state, and its reply's arrays per state, each
 /// array's name and power of n.
-const KINDS: [(&str, usize, &[(&str, u32)]); 7] = [
+type Kind = (&'static str, usize, &'static [(&'static str, u32)]);
+/// Every kind of query but info.
+const KINDS: [Kind; 7] = [
     ("torque", 3, &[("tau", 1)]),
     ("terms", 1, &[("G", 1), ("J", 2), ("C", 3)]),
     ("inertia", 1, &[("J", 2)]),
@@ -52,6 +54,8 @@ const LIVE_PREFIX: &str = "csm/live";
 const MAX_TOKENS: usize = 10_000;
 /// The largest query sent, in bytes (the server's default limit is 64 MiB).
 const MAX_QUERY: usize = 1 << 31;
+/// The largest info reply taken (a table's header as JSON: the PUMA's is 12 KB).
+const MAX_INFO: usize = 16 << 20;
 /// `sha256:` and 64 hexadecimal digits.
 const CHECKSUM_LEN: usize = 71;
 
@@ -93,7 +97,10 @@ fn parse_token(key: &str, robot: &str) -> Option<Token> {
     }
     let dof: usize = dof.parse().ok().filter(|d| (1..=1024).contains(d))?;
     let hex = |s: &str| s.bytes().all(|c| c.is_ascii_hexdigit());
-    let safe = |s: &str| s.bytes().all(|c| c.is_ascii_alphanumeric() || b"_.-".contains(&c));
+    let safe = |s: &str| {
+        s.bytes()
+            .all(|c| c.is_ascii_alphanumeric() || b"_.-".contains(&c))
+    };
     if !is_digest(digest)
         || server.is_empty()
         || server.len() > 32
@@ -207,13 +214,26 @@ impl Shared {
         };
         let mut w = self.lock();
         match kind {
-            SampleKind::Put if seed && w.gone_while_seeding.as_ref().is_some_and(|g| g.contains(key)) => {}
+            SampleKind::Put
+                if seed
+                    && w.gone_while_seeding
+                        .as_ref()
+                        .is_some_and(|g| g.contains(key)) => {}
             SampleKind::Put => w.put(key, t),
             SampleKind::Delete => w.delete(key),
         }
         drop(w);
         self.changed.notify_all();
     }
+}
+
+/// One query: its kind (an index of KINDS, or INFO), its payload and rigid parameter, and the most bytes an
+/// answer to it can have.
+struct Ask {
+    kind: usize,
+    payload: Option<ZBytes>,
+    rigid: bool,
+    max_len: usize,
 }
 
 /// How a query goes out: to the nearest server, or to every server (pinned, with several tables live).
@@ -349,15 +369,20 @@ fn value_at(buf: &[u8], at: usize) -> f64 {
 }
 
 /// Refuse a reply holding a value that is not finite (a faulty server's NaN or infinity), naming it.
-fn check_finite(buf: &[u8], starts: &[usize], parts: &[Part], kind: &str, robot: &str) -> Result<()> {
+fn check_finite(
+    buf: &[u8],
+    starts: &[usize],
+    parts: &[Part],
+    kind: &str,
+    robot: &str,
+) -> Result<()> {
     for (part, &start) in parts.iter().zip(starts) {
         let Some(i) = (0..part.len).find(|i| !value_at(buf, start + 8 * i).is_finite()) else {
             continue;
         };
-        let at = if part.per_state == 0 {
-            format!("{}[{i}]", part.name)
-        } else {
-            format!("{}[{}][{}]", part.name, i / part.per_state, i % part.per_state)
+        let at = match i.checked_div(part.per_state) {
+            None => format!("{}[{i}]", part.name), // not per state (a terms reply's drives)
+            Some(s) => format!("{}[{s}][{}]", part.name, i % part.per_state),
         };
         return Err(Error(
             CSM_ESERVER,
@@ -445,7 +470,9 @@ impl CsmClient {
         if !(timeout > 0.0 && timeout.is_finite() && timeout <= 86_400.0) {
             return Err(Error(
                 CSM_EINVAL,
-                format!("timeout {timeout} s, expected a positive number of seconds, at most a day"),
+                format!(
+                    "timeout {timeout} s, expected a positive number of seconds, at most a day"
+                ),
             ));
         }
         let valid = |c: char| c.is_ascii_alphanumeric() || "_.-".contains(c);
@@ -549,10 +576,17 @@ impl CsmClient {
         c.await_server(INFO)?;
         // The subscriber's history arrives in its own time; one liveliness query makes the start certain.
         c.shared.lock().gone_while_seeding = Some(Default::default());
-        if let Ok(replies) = c.session.liveliness().get(tokens.as_str()).timeout(t).wait() {
+        if let Ok(replies) = c
+            .session
+            .liveliness()
+            .get(tokens.as_str())
+            .timeout(t)
+            .wait()
+        {
             while let Ok(reply) = replies.recv() {
                 if let Ok(sample) = reply.result() {
-                    c.shared.update(sample.key_expr().as_str(), SampleKind::Put, true);
+                    c.shared
+                        .update(sample.key_expr().as_str(), SampleKind::Put, true);
                 }
             }
         }
@@ -677,7 +711,9 @@ impl CsmClient {
         } else {
             "no csm server reachable"
         };
-        let said = zenoh_says.map_or(String::new(), |s| format!(" (Zenoh: {})", printable(&s, 200)));
+        let said = zenoh_says.map_or(String::new(), |s| {
+            format!(" (Zenoh: {})", printable(&s, 200))
+        });
         Error(
             CSM_ETIMEOUT,
             format!(
@@ -693,14 +729,13 @@ impl CsmClient {
     fn send(
         &self,
         querier: &Querier<'static>,
-        payload: &Option<ZBytes>,
-        rigid: bool,
+        ask: &Ask,
     ) -> Result<zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>> {
         let mut get = querier.get();
-        if let Some(p) = payload {
+        if let Some(p) = &ask.payload {
             get = get.payload(p.clone()).encoding(Encoding::ZENOH_SERIALIZED);
         }
-        if rigid {
+        if ask.rigid {
             get = get.parameters("rigid=true");
         }
         get.wait().map_err(zerr(CSM_ESERVER, "query failed"))
@@ -718,39 +753,56 @@ impl CsmClient {
         (text, from_server)
     }
 
+    /// A reply's bytes, unless it is larger than any answer to the query can be (refused before any copy).
+    fn body(&self, ask: &Ask, sample: &Sample) -> Result<Vec<u8>> {
+        let len = sample.payload().len();
+        if len > ask.max_len {
+            return Err(Error(
+                CSM_ESERVER,
+                format!(
+                    "{} reply from csm/{} is {len} bytes, more than the {} an answer to this query can take",
+                    kind_name(ask.kind),
+                    self.robot,
+                    ask.max_len
+                ),
+            ));
+        }
+        Ok(sample.payload().to_bytes().into_owned())
+    }
+
     /// One query to the nearest server: its reply's bytes.
-    fn ask_one(&self, kind: usize, payload: &Option<ZBytes>, rigid: bool) -> Result<Vec<u8>> {
-        let replies = self.send(&self.queriers[kind], payload, rigid)?;
+    fn ask_one(&self, ask: &Ask) -> Result<Vec<u8>> {
+        let replies = self.send(&self.queriers[ask.kind], ask)?;
         match replies.recv() {
             Ok(reply) => match reply.result() {
-                Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
+                Ok(sample) => self.body(ask, sample),
                 Err(e) => match Self::error_text(e) {
                     (text, true) => Err(Error(CSM_ESERVER, printable(&text, 2000))),
-                    (text, false) => Err(self.no_reply(kind, Some(text))),
+                    (text, false) => Err(self.no_reply(ask.kind, Some(text))),
                 },
             },
-            Err(_) => Err(self.no_reply(kind, None)),
+            Err(_) => Err(self.no_reply(ask.kind, None)),
         }
     }
 
     /// One query to every server: the first reply from the pinned table. Failing that, a csm server's error
     /// (the pinned table's server may have refused the query), or another table's reply, for the caller to
     /// name the mismatch.
-    fn ask_all(&self, kind: usize, payload: &Option<ZBytes>, rigid: bool) -> Result<Vec<u8>> {
+    fn ask_all(&self, ask: &Ask) -> Result<Vec<u8>> {
         let pinned = self.pinned.as_deref().unwrap_or("");
-        let replies = self.send(&self.all[kind], payload, rigid)?;
+        let replies = self.send(&self.all[ask.kind], ask)?;
         let (mut other, mut refused, mut zenoh_says) = (None, None, None);
         while let Ok(reply) = replies.recv() {
             match reply.result() {
-                Ok(sample) => {
-                    let body = sample.payload().to_bytes();
-                    if from_table(kind, &body, pinned) {
-                        return Ok(body.into_owned());
+                Ok(sample) => match self.body(ask, sample) {
+                    Ok(body) if from_table(ask.kind, &body, pinned) => return Ok(body),
+                    Ok(body) => {
+                        other.get_or_insert(Ok(body));
                     }
-                    if other.is_none() {
-                        other = Some(body.into_owned());
+                    Err(e) => {
+                        other.get_or_insert(Err(e));
                     }
-                }
+                },
                 Err(e) => match Self::error_text(e) {
                     (text, true) => {
                         refused.get_or_insert(text);
@@ -765,19 +817,19 @@ impl CsmClient {
         if let Some(text) = refused {
             return Err(Error(CSM_ESERVER, printable(&text, 2000)));
         }
-        other.ok_or_else(|| self.no_reply(kind, zenoh_says))
+        other.unwrap_or_else(|| Err(self.no_reply(ask.kind, zenoh_says)))
     }
 
-    /// The reply to query `kind` that the client takes (not yet checked beyond its table, when pinned).
-    fn exchange(&self, kind: usize, payload: Option<ZBytes>, rigid: bool) -> Result<Vec<u8>> {
-        if self.route(kind)? == Route::All {
-            return self.ask_all(kind, &payload, rigid);
+    /// The reply to a query that the client takes (not yet checked beyond its table, when pinned).
+    fn exchange(&self, ask: Ask) -> Result<Vec<u8>> {
+        if self.route(ask.kind)? == Route::All {
+            return self.ask_all(&ask);
         }
-        let body = self.ask_one(kind, &payload, rigid)?;
+        let body = self.ask_one(&ask)?;
         match &self.pinned {
             // Another table answered, and the tokens did not say so yet (a server without a token, or one
             // whose token is on its way): ask every server before naming the mismatch.
-            Some(p) if !from_table(kind, &body, p) => match self.ask_all(kind, &payload, rigid) {
+            Some(p) if !from_table(ask.kind, &body, p) => match self.ask_all(&ask) {
                 Err(Error(CSM_ETIMEOUT, _)) => Ok(body),
                 got => got,
             },
@@ -786,7 +838,12 @@ impl CsmClient {
     }
 
     fn info_json(&self) -> Result<serde_json::Value> {
-        let raw = self.exchange(INFO, None, false)?;
+        let raw = self.exchange(Ask {
+            kind: INFO,
+            payload: None,
+            rigid: false,
+            max_len: MAX_INFO,
+        })?;
         serde_json::from_slice(&raw).map_err(|e| {
             Error(
                 CSM_ESERVER,
@@ -851,9 +908,7 @@ impl CsmClient {
         if batch == 0 {
             return Ok(());
         }
-        let bytes = batch
-            .checked_mul(n * fields * 8)
-            .filter(|&b| b < MAX_QUERY);
+        let bytes = batch.checked_mul(n * fields * 8).filter(|&b| b < MAX_QUERY);
         let Some(bytes) = bytes else {
             return Err(Error(
                 CSM_EINVAL,
@@ -898,13 +953,13 @@ impl CsmClient {
         });
         put_floats(&mut query, ExactIter(values, batch * n * fields));
         drop(ins); // the inputs are read whole before any output is made, so they may share memory
-        let raw = self.exchange(kind, Some(ZBytes::from(query)), rigid)?;
-        // outputs the caller does not want (NULL), and a terms reply's drives, are checked, not kept
+                   // outputs the caller does not want (NULL), and a terms reply's drives, are checked, not kept
         let mut parts: Vec<Part> = Vec::with_capacity(arrays.len() + 1);
         for (k, &(array, power)) in arrays.iter().enumerate() {
             let per_state = n.pow(power);
             let len = batch * per_state;
-            let out = (!outs[k].is_null()).then(|| unsafe { std::slice::from_raw_parts_mut(outs[k], len) });
+            let out = (!outs[k].is_null())
+                .then(|| unsafe { std::slice::from_raw_parts_mut(outs[k], len) });
             parts.push(Part {
                 name: array,
                 per_state,
@@ -920,6 +975,14 @@ impl CsmClient {
                 out: None,
             });
         }
+        // the checksum (a one-byte count and 71 bytes), then each array: a count of at most 10 bytes, the values
+        let max_len = 1 + CHECKSUM_LEN + parts.iter().map(|p| 10 + 8 * p.len).sum::<usize>();
+        let raw = self.exchange(Ask {
+            kind,
+            payload: Some(ZBytes::from(query)),
+            rigid,
+            max_len,
+        })?;
         let (checksum, pos) = reply_checksum(&raw)?;
         let checked = layout(&raw, pos, &parts).and_then(|starts| {
             check_finite(&raw, &starts, &parts, name, &self.robot)?;
@@ -1217,12 +1280,18 @@ mod tests {
         let digest = "ab".repeat(32);
         let good = format!("csm/live/puma560/6/{digest}/1f2e3d/host-12");
         let t = parse_token(&good, "puma560").expect("a server's token");
-        assert_eq!((t.dof, t.server.as_str(), t.host.as_str()), (6, "1f2e3d", "host-12"));
+        assert_eq!(
+            (t.dof, t.server.as_str(), t.host.as_str()),
+            (6, "1f2e3d", "host-12")
+        );
         assert_eq!(t.checksum, format!("sha256:{digest}"));
         assert!(is_checksum(&t.checksum));
         for bad in [
             format!("csm/live/puma560/²/{digest}/1f2e3d/host-12"), // a digit, to Python's isdigit()
-            format!("csm/live/puma560/{}/{digest}/1f2e3d/host-12", "9".repeat(5000)),
+            format!(
+                "csm/live/puma560/{}/{digest}/1f2e3d/host-12",
+                "9".repeat(5000)
+            ),
             format!("csm/live/puma560/0/{digest}/1f2e3d/host-12"),
             format!("csm/live/puma560/2000/{digest}/1f2e3d/host-12"),
             format!("csm/live/puma560/6/{}/1f2e3d/host-12", "AB".repeat(32)),
@@ -1251,7 +1320,11 @@ mod tests {
         }
         w.put(&key(1, "a"), parse_token(&key(1, "a"), "r").unwrap()); // declared again: no change
         assert_eq!(w.tables.values().copied().collect::<Vec<_>>(), [2, 1]);
-        assert!(w.listing().contains("(server 1 on h-1, 2 on h-2)"), "{}", w.listing());
+        assert!(
+            w.listing().contains("(server 1 on h-1, 2 on h-2)"),
+            "{}",
+            w.listing()
+        );
         w.delete(&key(3, "b"));
         w.delete(&key(3, "b"));
         assert_eq!(w.tables.len(), 1);
@@ -1284,7 +1357,13 @@ mod tests {
 
     #[test]
     fn messages_from_the_network_are_escaped() {
-        assert_eq!(printable("csm a\u{202e}b\n\u{1b}[2J", 100), "csm a\\u{202e}b\\u{000a}\\u{001b}[2J");
-        assert_eq!(printable(&"x".repeat(50), 10), format!("{}...", "x".repeat(10)));
+        assert_eq!(
+            printable("csm a\u{202e}b\n\u{1b}[2J", 100),
+            "csm a\\u{202e}b\\u{000a}\\u{001b}[2J"
+        );
+        assert_eq!(
+            printable(&"x".repeat(50), 10),
+            format!("{}...", "x".repeat(10))
+        );
     }
 }
