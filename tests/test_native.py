@@ -794,6 +794,7 @@ def test_client_reports_a_silent_or_slow_server_as_a_timeout(native):
         fake.close()
         held.clear()
     assert silent == "error CSM_ETIMEOUT no reply for csm/slow/torque within 0.5 s (Zenoh: Timeout)", silent
+    print(f"silent server: CSM_ETIMEOUT after {waited:.3f} s (timeout 0.5 s)")
     assert 0.45 < waited < 3.0, waited
     assert slow.startswith("error CSM_ETIMEOUT no reply for csm/slow/gravity within 0.5 s"), slow
     assert fast[0].tolist() == [[1.0, 2.0]]
