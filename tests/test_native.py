@@ -962,3 +962,78 @@ def test_client_refuses_a_timeout_or_checksum_it_cannot_use(native, served):
         timeout=60,
     )
     assert res.returncode == 0 and res.stdout.splitlines()[1] == f"checksum {table.checksum}", res.stderr
+
+
+def _reference_torque(body: bytes, checksum: str, n: int):
+    """What a reply to a one-state torque query must be for the client to take it: its values, or None."""
+    from client import wire
+
+    try:
+        got, pos = wire.decode_string(memoryview(body), 0)
+        values, end = wire.decode_floats(memoryview(body), pos)
+    except Exception:  # any malformed reply: the client must refuse it
+        return None
+    if got != checksum or end != len(body) or values.size != n or not np.isfinite(values).all():
+        return None
+    return values
+
+
+def test_client_takes_a_mutated_reply_only_when_it_is_valid(native):
+    """2,000 mutants of a valid torque reply (flipped, cut, grown and spliced bytes, counts, NaN, another
+    table's checksum) from a server that picks the mutant by the query's q[0]: the pinned client takes a reply
+    exactly when a reference decoder finds it valid, with its exact values, and refuses every other one by
+    name; it never crashes, within an address space of 1 GB."""
+    from client import wire
+
+    rng = np.random.default_rng(20)
+    good = wire.encode_string(FAKE_CHECKSUM) + wire.encode_floats(np.array([1.25, -3.5]))
+    other = wire.encode_string("sha256:" + "12" * 32) + wire.encode_floats(np.array([1.25, -3.5]))
+    mutants = []
+    for i in range(2000):
+        b = bytearray(good if i % 10 else other)
+        for _ in range(int(rng.integers(0, 4))):
+            op = int(rng.integers(0, 6))
+            if op == 0 and b:  # flip a byte
+                b[int(rng.integers(0, len(b)))] ^= 1 << int(rng.integers(0, 8))
+            elif op == 1:  # cut
+                del b[int(rng.integers(0, len(b) + 1)) :]
+            elif op == 2:  # grow
+                b += rng.bytes(int(rng.integers(1, 20)))
+            elif op == 3:  # a count of anything, where the values' count is
+                b[len(b) - 17 : len(b) - 16] = wire._leb128(int(rng.choice([0, 1, 3, 2**28, 2**62])))
+            elif op == 4 and len(b) >= 8:  # a NaN or infinity among the values
+                at = len(b) - 8 * int(rng.integers(1, 3))
+                b[at : at + 8] = np.array([rng.choice([np.nan, np.inf, -np.inf])]).tobytes()
+            elif op == 5:  # splice in bytes
+                at = int(rng.integers(0, len(b) + 1))
+                b[at:at] = rng.bytes(int(rng.integers(1, 5)))
+        mutants.append(bytes(b))
+
+    def answer(kind, query):
+        if answer_info(kind, query):
+            return
+        q0 = np.frombuffer(query.payload.to_bytes()[1:9], "<f8")[0]
+        with query:
+            query.reply(query.key_expr, mutants[int(q0)])
+
+    fake = FakeServer("fuzzed", answer)
+    try:
+        cases = [
+            ("torque", [np.array([[float(i), 0.0]]), np.zeros((1, 2)), np.zeros((1, 2))]) for i in range(2000)
+        ]
+        rc, _, got, err = ask(native, "fuzzed", fake.endpoint, cases, checksum=FAKE_CHECKSUM, memory=1 << 30)
+    finally:
+        fake.close()
+    assert rc == 0, err
+    taken = refused = 0
+    for body, g in zip(mutants, got, strict=True):
+        want = _reference_torque(body, FAKE_CHECKSUM, 2)
+        if want is None:
+            assert isinstance(g, str) and g.split()[1] in ("CSM_ESERVER", "CSM_ECHECKSUM"), (body.hex(), g)
+            refused += 1
+        else:
+            assert not isinstance(g, str), (body.hex(), g)
+            assert g[0].tobytes() == want.reshape(1, 2).tobytes()
+            taken += 1
+    print(f"mutated replies: {taken} taken (valid), {refused} refused")
+    assert taken > 100 and refused > 1000
