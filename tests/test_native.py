@@ -650,14 +650,24 @@ def test_client_never_takes_a_reloaded_table_as_the_one_it_reports(
         while f"-> {new.checksum}" not in "".join(server.stderr):
             assert time.monotonic() < deadline, "".join(server.stderr)
             time.sleep(0.05)
-        got = follower.call("torque", [q, qd, qdd])
-        assert isinstance(got, str) and got.startswith("error CSM_ECHECKSUM"), got
-        assert f"answered from table {new.checksum}, not {old.checksum}" in got
+        # Replies from the new table before the server's new token arrives are refused as no token's table;
+        # the first once it has is refused as a reload, and the client follows it.
+        refused = []
+        while len(refused) < 10:
+            got = follower.call("torque", [q, qd, qdd])
+            if not isinstance(got, str):
+                break
+            assert got.startswith("error CSM_ECHECKSUM") and f"answered from table {new.checksum}" in got, got
+            refused.append(got)
+        assert 1 <= len(refused) <= 3, refused
+        assert f"answered from table {new.checksum}, not {old.checksum} (a reload" in refused[-1]
+        assert got[0].tobytes() == new.torque(q, qd, qdd).tobytes()
         assert follower.checksum() == new.checksum
         for _ in range(5):
             got = follower.call("torque", [q, qd, qdd])
             assert not isinstance(got, str), got
             assert got[0].tobytes() == new.torque(q, qd, qdd).tobytes()
+        print(f"reload: {len(refused)} replies refused, then the new table's")
         for _ in range(3):
             got = pinned.call("gravity", [q])
             assert isinstance(got, str) and got.startswith("error CSM_ECHECKSUM"), got
@@ -865,9 +875,10 @@ def test_client_ignores_malformed_tokens_and_names_a_rogue_table(native, puma_ta
 
 
 def test_pinned_client_passes_over_a_rogue_queryable_without_a_token(native, puma_table):
-    """A queryable that answers puma560's queries from another table and declares no token: the pinned
-    client takes only its own table's replies (asking every server when the nearest is the rogue); the
-    unpinned one never takes a reply from a table other than the one it reports."""
+    """A queryable that answers puma560's queries from another table and declares no token, and is the
+    nearest: the pinned client takes only its own table's replies (asking every server when the rogue
+    answers); so does the unpinned one, since the servers' tokens name one table (it used to open on the
+    rogue's table and take its values)."""
     import zenoh
 
     from client import wire
@@ -901,23 +912,12 @@ def test_pinned_client_passes_over_a_rogue_queryable_without_a_token(native, pum
         for (_, inputs), got in zip(cases, answers, strict=True):
             assert not isinstance(got, str), got
             assert got[0].tobytes() == table.torque(*inputs).tobytes()
-        # unpinned: each reply taken is from the table the client reports at that moment, or refused
-        session = NativeSession(native, "puma560", router.endpoint)
-        values = {table.checksum: None, other: np.full(6, 1e3)}
-        refused = 0
-        for kind, inputs in cases:
-            if not session.head.startswith("connected"):
-                break
-            got = session.call(kind, inputs)
-            if isinstance(got, str):
-                assert got.startswith("error CSM_ECHECKSUM"), got
-                refused += 1
-                continue
-            reported = session.checksum()
-            want = values[reported] if values[reported] is not None else table.torque(*inputs)
-            assert got[0].tobytes() == np.asarray(want).reshape(1, 6).tobytes(), reported
-        session.close()
-        print(f"unpinned beside the rogue: {refused} of {len(cases)} replies refused as another table's")
+        # unpinned: the tokens name one table, so the rogue's is refused and every reply is the server's
+        rc, head, answers, err = ask(native, "puma560", router.endpoint, cases)
+        assert rc == 0 and head == f"connected 6 {table.checksum}", err
+        for (_, inputs), got in zip(cases, answers, strict=True):
+            assert not isinstance(got, str), got
+            assert got[0].tobytes() == table.torque(*inputs).tobytes()
         print(f"rogue queryable asked {len(asked)} times")
     finally:
         queryable.undeclare()

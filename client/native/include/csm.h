@@ -143,10 +143,12 @@ int csm_table_rigid_accel(const csm_table *t, size_t batch, const double *q, con
  * Which table: the client follows the servers' liveliness tokens (csm/live/<robot>/<dof>/<checksum hex>/<server
  * id>/<host>-<pid>), as Python's Client does. While live servers serve the robot with more than one table, an
  * unpinned client refuses every query, and its open, with CSM_EAMBIGUOUS naming the tables and their servers; a
- * pinned client asks every server and takes the reply of its own table. When the only table changes (a SIGHUP
+ * pinned client asks every server and takes the reply of its own table. While the tokens name one table, an
+ * unpinned client expects that one the same way, and refuses (CSM_ECHECKSUM) a reply from a table no live token
+ * names: a queryable that declares no token cannot answer for the robot. When the only table changes (a SIGHUP
  * reload, or a restart onto another file), an unpinned client refuses the first reply from the new table with
  * CSM_ECHECKSUM naming both, and from then on reports and takes the new one (if its dof is the same); a pinned
- * client refuses every reply from another table.
+ * client refuses every reply from another table. Servers that declare no token at all are taken as before.
  *
  * Errors of the calls: CSM_EINVAL (bad arguments), CSM_ETIMEOUT (no server reachable, or no reply within the
  * timeout: a silent or slow server, or a router's "Timeout"), CSM_ESERVER (the server refused the query, with its

@@ -607,6 +607,18 @@ impl CsmClient {
                     format!("csm/{robot} answered from table {checksum}, expected the pinned {p}"),
                 ));
             }
+        } else {
+            let w = c.shared.lock();
+            if !w.tokens.is_empty() && !w.tables.contains_key(checksum) {
+                return Err(Error(
+                    CSM_ECHECKSUM,
+                    format!(
+                        "csm/{robot} answered from table {checksum}, which no live server's token names ({}): a \
+                         server that declares none answers for this robot",
+                        w.listing()
+                    ),
+                ));
+            }
         }
         c.dof = dof as usize;
         c.set_checksum(checksum);
@@ -649,10 +661,11 @@ impl CsmClient {
         }
     }
 
-    /// How to send a query, from the servers' tokens: refused when the robot is served with several tables
-    /// and nothing is pinned; to every server when something is. When every server that declared a token has
-    /// gone, wait up to the timeout for one, or say which left.
-    fn route(&self, kind: usize) -> Result<Route> {
+    /// How to send a query, from the servers' tokens, and the table its reply must come from: refused when the
+    /// robot is served with several tables and nothing is pinned; to every server when something is. An
+    /// unpinned client expects the one table the tokens name, if they name any. When every server that
+    /// declared a token has gone, wait up to the timeout for one, or say which left.
+    fn route(&self, kind: usize) -> Result<(Route, Option<String>)> {
         let mut w = self.shared.lock();
         if w.seen && w.tokens.is_empty() {
             let t = Duration::from_secs_f64(self.timeout);
@@ -682,11 +695,16 @@ impl CsmClient {
                 ));
             }
         }
-        if w.tables.len() < 2 {
-            return Ok(Route::One);
+        if let Some(p) = &self.pinned {
+            let route = if w.tables.len() < 2 {
+                Route::One
+            } else {
+                Route::All
+            };
+            return Ok((route, Some(p.clone())));
         }
-        if self.pinned.is_some() {
-            return Ok(Route::All);
+        if w.tables.len() < 2 {
+            return Ok((Route::One, w.tables.keys().next().cloned()));
         }
         Err(Error(
             CSM_EAMBIGUOUS,
@@ -785,17 +803,16 @@ impl CsmClient {
         }
     }
 
-    /// One query to every server: the first reply from the pinned table. Failing that, a csm server's error
-    /// (the pinned table's server may have refused the query), or another table's reply, for the caller to
-    /// name the mismatch.
-    fn ask_all(&self, ask: &Ask) -> Result<Vec<u8>> {
-        let pinned = self.pinned.as_deref().unwrap_or("");
+    /// One query to every server: the first reply from table `want`. Failing that, a csm server's error (the
+    /// server of `want` may have refused the query), or another table's reply, for the caller to name the
+    /// mismatch.
+    fn ask_all(&self, ask: &Ask, want: &str) -> Result<Vec<u8>> {
         let replies = self.send(&self.all[ask.kind], ask)?;
         let (mut other, mut refused, mut zenoh_says) = (None, None, None);
         while let Ok(reply) = replies.recv() {
             match reply.result() {
                 Ok(sample) => match self.body(ask, sample) {
-                    Ok(body) if from_table(ask.kind, &body, pinned) => return Ok(body),
+                    Ok(body) if from_table(ask.kind, &body, want) => return Ok(body),
                     Ok(body) => {
                         other.get_or_insert(Ok(body));
                     }
@@ -820,20 +837,23 @@ impl CsmClient {
         other.unwrap_or_else(|| Err(self.no_reply(ask.kind, zenoh_says)))
     }
 
-    /// The reply to a query that the client takes (not yet checked beyond its table, when pinned).
+    /// The reply to a query that the client takes (not yet checked beyond its table).
     fn exchange(&self, ask: Ask) -> Result<Vec<u8>> {
-        if self.route(ask.kind)? == Route::All {
-            return self.ask_all(&ask);
-        }
-        let body = self.ask_one(&ask)?;
-        match &self.pinned {
-            // Another table answered, and the tokens did not say so yet (a server without a token, or one
-            // whose token is on its way): ask every server before naming the mismatch.
-            Some(p) if !from_table(ask.kind, &body, p) => match self.ask_all(&ask) {
-                Err(Error(CSM_ETIMEOUT, _)) => Ok(body),
-                got => got,
-            },
-            _ => Ok(body),
+        let (route, want) = self.route(ask.kind)?;
+        match (route, want) {
+            (Route::All, Some(want)) => self.ask_all(&ask, &want),
+            (_, want) => {
+                let body = self.ask_one(&ask)?;
+                match want {
+                    // Another table answered: a server without a token (a rogue queryable), or one whose new
+                    // token is on its way. Ask every server before naming the mismatch.
+                    Some(w) if !from_table(ask.kind, &body, &w) => match self.ask_all(&ask, &w) {
+                        Err(Error(CSM_ETIMEOUT, _)) => Ok(body),
+                        got => got,
+                    },
+                    _ => Ok(body),
+                }
+            }
         }
     }
 
@@ -853,13 +873,34 @@ impl CsmClient {
     }
 
     /// A reply's table against the one this client reports. A pinned client refuses any other. An unpinned
-    /// one refuses the first reply from a new table too (a reload, or another server), and from then on
-    /// reports the new table, if that reply passed every other check (`fault` says why it did not).
+    /// one takes only a table that a live server's token names (while servers declare tokens): a reply from
+    /// another is refused, even one from the table it reports once the tokens have moved on. A reply from a
+    /// new table that the tokens name (a reload, or a restart onto another file) is refused too, and from then
+    /// on the client reports the new table, if that reply passed every other check (`fault` says why it did
+    /// not).
     fn check_table(&mut self, kind: &str, got: &str, fault: Option<&str>) -> Result<()> {
-        if got == self.checksum() {
-            return Ok(());
-        }
         let robot = self.robot.clone();
+        if let Some(p) = &self.pinned {
+            if got == p {
+                return Ok(());
+            }
+        } else {
+            let w = self.shared.lock();
+            if !w.tokens.is_empty() && !w.tables.contains_key(got) && is_checksum(got) {
+                return Err(Error(
+                    CSM_ECHECKSUM,
+                    format!(
+                        "csm/{robot}/{kind} answered from table {got}, which no live server's token names ({}): \
+                         a server that declares none answers for this robot; this reply is refused",
+                        w.listing()
+                    ),
+                ));
+            }
+            drop(w);
+            if got == self.checksum() {
+                return Ok(());
+            }
+        }
         if !is_checksum(got) {
             // not a table's name at all: a malformed reply, named by its first fault
             let msg = fault.map(str::to_owned).unwrap_or_else(|| {
