@@ -878,7 +878,10 @@ def test_pinned_client_passes_over_a_rogue_queryable_without_a_token(native, pum
     """A queryable that answers puma560's queries from another table and declares no token, and is the
     nearest: the pinned client takes only its own table's replies (asking every server when the rogue
     answers); so does the unpinned one, since the servers' tokens name one table (it used to open on the
-    rogue's table and take its values)."""
+    rogue's table and take its values). A rogue that refuses every query as a csm server would is passed
+    over the same way."""
+    import json
+
     import zenoh
 
     from client import wire
@@ -887,16 +890,17 @@ def test_pinned_client_passes_over_a_rogue_queryable_without_a_token(native, pum
     table = open_table(puma_table)
     other = "sha256:" + "ef" * 32
     asked = []
+    refuse = []  # set: the rogue refuses, as a csm server refuses a query
 
     def answer(query):
         asked.append(1)
         with query:
-            if str(query.key_expr).endswith("/info"):
+            if refuse:
+                query.reply_err(b"csm puma560/torque: joint 'joint_1' q=0.1 outside table range [5, 6]")
+            elif str(query.key_expr).endswith("/info"):
                 query.reply(query.key_expr, json.dumps({"dof": 6, "checksum": other}))
             else:
                 query.reply(query.key_expr, wire.encode_string(other) + wire.encode_floats(np.full(6, 1e3)))
-
-    import json
 
     router = RouterProcess()
     conf = zenoh_peer_config(router.endpoint)
@@ -907,17 +911,20 @@ def test_pinned_client_passes_over_a_rogue_queryable_without_a_token(native, pum
     try:
         rng = np.random.default_rng(8)
         cases = [("torque", random_inputs(table, "torque", 1, rng)) for _ in range(20)]
-        rc, _, answers, err = ask(native, "puma560", router.endpoint, cases, checksum=table.checksum)
-        assert rc == 0, err
-        for (_, inputs), got in zip(cases, answers, strict=True):
-            assert not isinstance(got, str), got
-            assert got[0].tobytes() == table.torque(*inputs).tobytes()
-        # unpinned: the tokens name one table, so the rogue's is refused and every reply is the server's
-        rc, head, answers, err = ask(native, "puma560", router.endpoint, cases)
-        assert rc == 0 and head == f"connected 6 {table.checksum}", err
-        for (_, inputs), got in zip(cases, answers, strict=True):
-            assert not isinstance(got, str), got
-            assert got[0].tobytes() == table.torque(*inputs).tobytes()
+        for refusing in (False, True):
+            if refusing:
+                refuse.append(1)
+            rc, _, answers, err = ask(native, "puma560", router.endpoint, cases, checksum=table.checksum)
+            assert rc == 0, err
+            for (_, inputs), got in zip(cases, answers, strict=True):
+                assert not isinstance(got, str), got
+                assert got[0].tobytes() == table.torque(*inputs).tobytes()
+            # unpinned: the tokens name one table, so the rogue's is refused and every reply is the server's
+            rc, head, answers, err = ask(native, "puma560", router.endpoint, cases)
+            assert rc == 0 and head == f"connected 6 {table.checksum}", err
+            for (_, inputs), got in zip(cases, answers, strict=True):
+                assert not isinstance(got, str), got
+                assert got[0].tobytes() == table.torque(*inputs).tobytes()
         print(f"rogue queryable asked {len(asked)} times")
     finally:
         queryable.undeclare()

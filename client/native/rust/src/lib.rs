@@ -842,18 +842,22 @@ impl CsmClient {
         let (route, want) = self.route(ask.kind)?;
         match (route, want) {
             (Route::All, Some(want)) => self.ask_all(&ask, &want),
-            (_, want) => {
-                let body = self.ask_one(&ask)?;
-                match want {
-                    // Another table answered: a server without a token (a rogue queryable), or one whose new
-                    // token is on its way. Ask every server before naming the mismatch.
-                    Some(w) if !from_table(ask.kind, &body, &w) => match self.ask_all(&ask, &w) {
-                        Err(Error(CSM_ETIMEOUT, _)) => Ok(body),
-                        got => got,
-                    },
-                    _ => Ok(body),
-                }
-            }
+            (_, None) => self.ask_one(&ask),
+            (_, Some(want)) => match self.ask_one(&ask) {
+                Ok(body) if from_table(ask.kind, &body, &want) => Ok(body),
+                // Another table answered, or a server refused the query: the nearest may be a server without
+                // a token (a rogue queryable), or a new token is on its way. Ask every server: the table's own
+                // answer is taken, or its own refusal.
+                Ok(body) => match self.ask_all(&ask, &want) {
+                    Err(Error(CSM_ETIMEOUT, _)) => Ok(body),
+                    got => got,
+                },
+                Err(first @ Error(CSM_ESERVER, _)) => match self.ask_all(&ask, &want) {
+                    Err(Error(CSM_ETIMEOUT, _)) => Err(first),
+                    got => got,
+                },
+                Err(e) => Err(e),
+            },
         }
     }
 
