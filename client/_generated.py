@@ -28,6 +28,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -162,20 +163,36 @@ def _key(digest: str, cc: str, identity: str) -> str:
     return hashlib.sha256(f"{digest}\n{cc}\n{identity}\n{' '.join(FLAGS)}\n".encode()).hexdigest()[:40]
 
 
+class _Entry(NamedTuple):
+    """Where a plan's kernel lives in the cache, and what its key is made of."""
+
+    digest: str
+    cc: str
+    identity: str
+    lib: Path
+    record: Path
+
+
+def _entry(plan) -> _Entry:
+    """The plan's cache entry; raises OSError for no compiler or a cache directory that fails a check."""
+    digest = codegen.plan_digest(plan)
+    cc = _compiler()
+    identity = _compiler_identity(cc)
+    if identity is None:
+        raise FileNotFoundError(f"no C compiler {cc!r} on PATH")
+    root = _private_dir(cache_dir())
+    key = _key(digest, cc, identity)
+    return _Entry(digest, cc, identity, root / f"{key}.so", root / f"{key}.json")
+
+
 def is_cached(plan) -> bool:
     """Whether the plan's kernel is in this user's cache (or loaded), so that :func:`load` takes milliseconds.
 
     Raises:
         OSError: no compiler, or the cache directory fails a check.
     """
-    digest = codegen.plan_digest(plan)
-    cc = _compiler()
-    identity = _compiler_identity(cc)
-    if identity is None:
-        raise FileNotFoundError(f"no C compiler {cc!r} on PATH")
-    key = _key(digest, cc, identity)
-    root = _private_dir(cache_dir())
-    return str(root / f"{key}.so") in _LOADED or (root / f"{key}.json").exists()
+    e = _entry(plan)
+    return str(e.lib) in _LOADED or e.record.exists()
 
 
 def load(plan) -> Loaded:
@@ -198,14 +215,8 @@ _COMPILING: dict[str, threading.Lock] = {}
 
 def _load(plan) -> Loaded:
     t0 = time.perf_counter()
-    digest = codegen.plan_digest(plan)
-    cc = _compiler()
-    identity = _compiler_identity(cc)
-    if identity is None:
-        raise FileNotFoundError(f"no C compiler {cc!r} on PATH")
-    root = _private_dir(cache_dir())
-    key = _key(digest, cc, identity)
-    lib_path, rec_path = root / f"{key}.so", root / f"{key}.json"
+    digest, cc, identity, lib_path, rec_path = _entry(plan)
+    root = lib_path.parent
     done = _LOADED.get(str(lib_path))
     if done is not None:
         return Loaded(done.lib, digest, time.perf_counter() - t0, True, lib_path)
@@ -425,12 +436,8 @@ def attach(table) -> None:
     try:
         codegen.check_supported(base)
         cached = is_cached(base)
-    except codegen.Unsupported as e:
-        table.evaluator_reason = f"interpreter: no generated kernel for this table ({e})"
-        return
     except Exception as e:  # whatever fails here, the interpreter serves
-        table.evaluator_reason = f"interpreter: the generated kernel is unavailable ({e})"
-        log.warning("csm: %s: %s", table.path, table.evaluator_reason)
+        _fall_back(table, e)
         return
     if how == "auto" and not cached:
         # A first compile takes seconds to a minute: opening a table (a server's start, a one-shot command)
@@ -446,16 +453,21 @@ def attach(table) -> None:
     _switch(table, base, count)
 
 
+def _fall_back(table, e: Exception) -> None:
+    """The interpreter serves ``table``, and ``evaluator_reason`` says why; a failure is logged."""
+    if isinstance(e, codegen.Unsupported):
+        table.evaluator_reason = f"interpreter: no generated kernel for this table ({e})"
+        return
+    table.evaluator_reason = f"interpreter: the generated kernel is unavailable ({e})"
+    log.warning("csm: %s: %s", table.path, table.evaluator_reason)
+
+
 def _switch(table, base, count: int) -> None:
     """Load (or compile) ``base``'s kernel and serve ``table`` from it; on failure the interpreter stays."""
     try:
         loaded = load(base)
-    except codegen.Unsupported as e:
-        table.evaluator_reason = f"interpreter: no generated kernel for this table ({e})"
-        return
     except Exception as e:  # whatever fails here, the interpreter serves
-        table.evaluator_reason = f"interpreter: the generated kernel is unavailable ({e})"
-        log.warning("csm: %s: %s", table.path, table.evaluator_reason)
+        _fall_back(table, e)
         return
     if table._plan is not base:  # the table was given another plan meanwhile: leave it
         return
