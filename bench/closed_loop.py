@@ -1,7 +1,7 @@
 """A controller's loop closed on MuJoCo at 1 kHz, fed forward by a csm server: `python -m bench.closed_loop`.
 
 The robot is a URDF from ``example-robot-data`` (UR5, or Panda with its fingers locked) loaded twice: by
-``tablegen`` into a csm table, served by ``python -m server`` with ``--record``, and by MuJoCo, which did
+``tablegen`` into a csm table, served by ``csm-server`` with ``--record``, and by MuJoCo, which did
 not build the table and simulates the robot. Every 1 ms of simulated time the controller reads MuJoCo's
 state and applies the computed torque
 
@@ -414,8 +414,7 @@ def _pace(last: float, dt: float) -> float | None:
 def paced_echo(endpoint: str, request: bytes, steps: int, dt: float = DT) -> np.ndarray:
     """Round trips [s] of ``steps`` queries to ``bench.echo``, one per ``dt`` of wall time."""
     import zenoh
-
-    from client.config import zenoh_config
+    from csm.client.config import zenoh_config
 
     rtt = np.empty(steps)
     conf = zenoh_config(mode="peer", connect=[endpoint], multicast_scouting=False)
@@ -518,8 +517,8 @@ class Setup:
 
 def build(robot: str, work: Path, verify_samples: int = 100) -> Setup:
     """Build the robot's exact table (drives from ``data/``, payload support) and its MuJoCo models."""
-    from client import open_table
-    from tablegen import build_table, load_urdf
+    from csm.client import open_table
+    from csm.tablegen import build_table, load_urdf
 
     spec = ROBOTS[robot]
     urdf = shipped_urdf(spec.urdf)
@@ -564,8 +563,9 @@ def figures(robot: str, seconds: float, echo_seconds: float, work: Path, gravity
         work: where the table and the recording (``rec/``) go.
         gravity: a gravity vector [m/s^2] in the base frame for MuJoCo and csm's queries, or ``None``.
     """
+    from csm.client import Client, Payload, replay, use_compact_runtime, wire
+
     from bench.run import Proc, _port, _server
-    from client import Client, Payload, replay, use_compact_runtime, wire
 
     use_compact_runtime()
     t0 = time.perf_counter()

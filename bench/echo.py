@@ -9,9 +9,8 @@ import argparse
 import signal
 
 import zenoh
-
-from client.config import zenoh_config
-from server.cli import StopFlag
+from csm.client.config import zenoh_config
+from csm.server.cli import StopFlag
 
 
 def main(argv: list[str] | None = None) -> int:

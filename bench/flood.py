@@ -29,7 +29,7 @@ from .run import PUMA, ROOT, _client, _port
 ATTACKER = """
 import sys, time
 import numpy as np
-from client import Client, Payload, use_compact_runtime
+from csm.client import Client, Payload, use_compact_runtime
 use_compact_runtime()
 endpoint, rate = sys.argv[1], float(sys.argv[2])
 rng = np.random.default_rng(0)
@@ -59,7 +59,7 @@ with Client("puma560", endpoint, multicast_scouting=False, timeout=30) as c:
 """
 
 CASES = ("idle", "gravity", "payload")
-SERVER = (sys.executable, "-m", "server")
+SERVER = (sys.executable, "-m", "csm.server")
 
 
 def _pct(a: list[float]) -> dict:
@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--server-root", type=Path, default=ROOT, help="the checkout the server runs from")
     p.add_argument("--json", type=Path, help="write the results as JSON")
     args = p.parse_args(argv)
-    from tablegen import build_table, load_urdf
+    from csm.tablegen import build_table, load_urdf
 
     lat: dict[str, list[float]] = {k: [] for k in CASES}
     cpu: dict[str, list[float]] = {k: [] for k in CASES}

@@ -30,7 +30,7 @@ CLIENT = """
 import collections, json, sys, threading, time
 import numpy as np
 import zenoh
-from client import wire, zenoh_config
+from csm.client import wire, zenoh_config
 endpoint, threads, seconds, mb = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])
 per_state = 18
 states = int(mb * 1e6 / 8 / per_state)
@@ -66,7 +66,7 @@ print(json.dumps(dict(outcomes)), flush=True)
 """
 
 
-SERVER = (sys.executable, "-m", "server")
+SERVER = (sys.executable, "-m", "csm.server")
 
 
 def _serve(root: Path, table: Path, extra: list[str]) -> tuple[subprocess.Popen, str]:
@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", choices=("limits", "answered"), help="measure one server setup only")
     p.add_argument("--json", type=Path, help="write the results as JSON")
     args = p.parse_args(argv)
-    from tablegen import build_table, load_urdf
+    from csm.tablegen import build_table, load_urdf
 
     cases = {
         "limits": [],

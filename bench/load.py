@@ -25,7 +25,7 @@ from .run import PUMA, ROOT, Proc, _client, _port
 BULK = """
 import sys, time
 import numpy as np
-from client import Client
+from csm.client import Client
 endpoint, seconds, states = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
 sent = 0
 with Client("puma560", endpoint, multicast_scouting=False, timeout=60) as c:
@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-record", action="store_true", help="serve without recording, for comparison")
     p.add_argument("--json", type=Path, help="write the results as JSON")
     args = p.parse_args(argv)
-    from tablegen import build_table, load_urdf
+    from csm.tablegen import build_table, load_urdf
 
     max_reply = int(args.max_reply_mb * 1024 * 1024)
     values = 6 + 36 + 216  # a PUMA terms reply per state
@@ -128,8 +128,8 @@ def main(argv: list[str] | None = None) -> int:
             server.stop()
         inside, recorded_terms = [], 0
         if not args.no_record:
-            from client import iter_records
-            from client.replay import recording_files
+            from csm.client import iter_records
+            from csm.client.replay import recording_files
 
             for f in recording_files([Path(d) / "rec"]):
                 for r in iter_records(f):

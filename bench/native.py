@@ -51,8 +51,8 @@ def generated_kernel(table: Path, cache: Path) -> dict:
     Returns the library's path, the first open's and the reopen's seconds, and the interpreter's open for
     comparison; or ``{"fallback": reason}`` for a table beyond the size bound.
     """
-    from client import _generated, codegen
-    from client.table import open_table
+    from csm.client import _generated, codegen
+    from csm.client.table import open_table
 
     os.environ["CSM_CACHE_DIR"] = str(cache)
     os.environ["CSM_KERNEL"] = "interpreted"
@@ -116,8 +116,8 @@ def over_zenoh(work: Path, table: Path, seconds: float) -> dict:
     """Round trips at 1 kHz, one PUMA state: the native client to the csm server and to a native echo with
     the same reply size, and the Python client to the csm server, in one run."""
     import numpy as np
+    from csm.client import Client
 
-    from client import Client
     from tests.native import build
 
     native = work / "client-build"
@@ -243,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
         help="also round trips over Zenoh for this long each (builds the native client)",
     )
     args = p.parse_args(argv)
-    from tablegen import build_table, load_urdf
+    from csm.tablegen import build_table, load_urdf
 
     work = args.work or Path(tempfile.mkdtemp(prefix="csm-native-bench-"))
     work.mkdir(parents=True, exist_ok=True)

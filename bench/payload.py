@@ -39,9 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--count", type=int, default=2000, help="round trips of each case")
     p.add_argument("--json", type=Path, help="write the results as JSON")
     args = p.parse_args(argv)
-    from client import Payload, open_table
-    from tablegen import build_table, load_urdf
-    from tablegen.verify import with_payload
+    from csm.client import Payload, open_table
+    from csm.tablegen import build_table, load_urdf
+    from csm.tablegen.verify import with_payload
 
     robot = load_urdf(PUMA, allow_nonphysical=True)
     payload = Payload(3.0, [0.01, 0.02, 0.05], [0.01, 0.0, 0.0, 0.01, 0.0, 0.005])

@@ -16,7 +16,7 @@ from .run import PUMA, _server, best_of
 
 
 def _over_zenoh(path: Path, q, qd, qdd, tau) -> dict:
-    from client import Client
+    from csm.client import Client
 
     proc, ep = _server(path)
     res = {}
@@ -54,10 +54,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, help="write the results as JSON")
     args = p.parse_args(argv)
     import pinocchio as pin
-
-    from client import open_table
-    from tablegen import build_table, load_urdf
-    from tablegen.verify import random_states
+    from csm.client import open_table
+    from csm.tablegen import build_table, load_urdf
+    from csm.tablegen.verify import random_states
 
     robot = load_urdf(PUMA, allow_nonphysical=True)
     d = tempfile.TemporaryDirectory()

@@ -99,14 +99,13 @@ def _pct(lat: list[float]) -> dict:
 
 def _session(endpoint: str):
     import zenoh
-
-    from client.config import zenoh_config
+    from csm.client.config import zenoh_config
 
     return zenoh.open(zenoh_config(mode="peer", connect=[endpoint], multicast_scouting=False))
 
 
 def _client(endpoint: str):
-    from client import Client
+    from csm.client import Client
 
     return Client("puma560", endpoint, multicast_scouting=False, timeout=5)
 
@@ -163,7 +162,7 @@ def _interleaved(sides: dict, count: int, blocks: int = 20) -> tuple[dict, dict]
 
 def round_trip(table: Path, count: int) -> dict:
     """One-state round trips and throughput against the echo, batches, and four concurrent clients."""
-    from client import wire
+    from csm.client import wire
 
     ep_e = f"tcp/127.0.0.1:{_port()}"
     server, ep_s = _server(table)
@@ -238,8 +237,8 @@ def recording(table: Path, count: int, rate_hz: float, seconds: float, pairs: in
     Each of ``pairs`` pairs of fresh servers, one recording and one not, takes alternating blocks of queries;
     two server processes differ by a few percent on their own, so the overhead is the median over pairs.
     """
-    from client import open_table as ot
-    from client import replay
+    from csm.client import open_table as ot
+    from csm.client import replay
 
     ratios, lat = [], {"off": [], "on": []}
     with tempfile.TemporaryDirectory() as d:
@@ -308,8 +307,7 @@ def in_process(tables: dict[str, tuple[Path, Path, bool]], reps: int) -> dict:
 
 def _in_process_one(name: str, path: Path, urdf: Path, reference: bool, reps: int) -> dict:
     import pinocchio as pin
-
-    from client import open_table
+    from csm.client import open_table
 
     model = pin.buildModelFromUrdf(str(urdf))
     data = model.createData()
@@ -476,14 +474,14 @@ def main(argv: list[str] | None = None) -> int:
     global ZENOH_RUNTIME
     ZENOH_RUNTIME = args.zenoh_runtime
     if args.zenoh_runtime == "compact":
-        from client import use_compact_runtime
+        from csm.client import use_compact_runtime
 
         use_compact_runtime()  # this process and, inherited, the echo
     elif os.environ.get("ZENOH_RUNTIME"):
         p.error("--zenoh-runtime zenoh needs ZENOH_RUNTIME unset")
     if args.quick:
         args.count, args.seconds = min(args.count, 300), min(args.seconds, 1.0)
-    from tablegen import build_table, load_urdf
+    from csm.tablegen import build_table, load_urdf
 
     res: dict = {
         "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]},

@@ -45,8 +45,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=500, help="steps per run (500)")
     p.add_argument("--json", type=Path, help="write the results as JSON")
     args = p.parse_args(argv)
-    from client import PDController, open_table, simulate
-    from tablegen import build_table, load_urdf
+    from csm.client import PDController, open_table, simulate
+    from csm.tablegen import build_table, load_urdf
 
     robot = load_urdf(PUMA, allow_nonphysical=True)
     with tempfile.TemporaryDirectory() as d:

@@ -21,9 +21,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.spread", description=__doc__.splitlines()[0])
     p.add_argument("--states", type=int, nargs="+", default=[1000, 10000, 50000])
     args = p.parse_args(argv)
-    from client import Client, open_table
-    from tablegen import build_table, load_urdf
-    from tablegen.verify import random_states
+    from csm.client import Client, open_table
+    from csm.tablegen import build_table, load_urdf
+    from csm.tablegen.verify import random_states
 
     d = tempfile.TemporaryDirectory()
     path = Path(d.name) / "puma560.csm"

@@ -20,9 +20,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from client import open_table
-from tablegen import build_table, load_urdf, verify_table
-from tablegen.cost import count_operations
+from csm.client import open_table
+from csm.tablegen import build_table, load_urdf, verify_table
+from csm.tablegen.cost import count_operations
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED_ROWS = [

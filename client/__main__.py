@@ -1,4 +1,4 @@
-"""``python -m client``."""
+"""``csm``."""
 
 import sys
 

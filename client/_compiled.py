@@ -475,7 +475,7 @@ class Plan:
 _PLAN_MAGIC = b"CSMPLAN1"
 #: A stored group's quantity code: the robot's G, J and C; the kinematic terms; G per unit gravity x, y, z.
 QUANTITY_CODES = ("G", "J", "C", "K", "G/x", "G/y", "G/z")
-#: Values of a plan's payload section (``client/csm_plan.h``).
+#: Values of a plan's payload section (``client/kernel/csm_plan.h``).
 PAYLOAD_VALUES = 20
 
 
@@ -491,7 +491,7 @@ def _padded(a: np.ndarray) -> bytes:
 
 
 def encode_plan(plan: Plan, payload: np.ndarray | None = None) -> bytes:
-    """A table's compiled plan as the bytes of its ``plan`` tensor (layout: ``client/csm_plan.h``).
+    """A table's compiled plan as the bytes of its ``plan`` tensor (layout: ``client/kernel/csm_plan.h``).
 
     Args:
         plan: the plan of a table's own terms, and of its kinematic and unit gravity terms when it has them,

@@ -9,8 +9,8 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "csm_kernel.h"
-#include "csm_plan.h"
+#include "kernel/csm_kernel.h"
+#include "kernel/csm_plan.h"
 
 /* ---- Python entry points ------------------------------------------------------------------------------
  * plan: int64 buffer [n, n_axes, axd, axi, n_groups, gi, gstart, groups, domain, max_corners, max_entries,

@@ -1,4 +1,4 @@
-"""Command line: ``python -m client torque|terms|inertia|...|simulate|identify|replay``."""
+"""Command line: ``csm torque|terms|inertia|...|simulate|identify|replay``."""
 
 from __future__ import annotations
 
@@ -477,7 +477,7 @@ def read_measurement_log(path: str, n: int, topics: list[str] | None = None) -> 
     """Read measured states and torques from an MCAP file of JSON messages.
 
     Every message (on ``topics``, default all) with ``q``, ``qd``, ``qdd`` and ``tau`` as flat arrays of n
-    numbers is one sample, e.g. what ``python -m client simulate --mcap`` writes, or a robot's own log in
+    numbers is one sample, e.g. what ``csm simulate --mcap`` writes, or a robot's own log in
     that shape.
 
     Raises:
@@ -592,9 +592,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def parser() -> argparse.ArgumentParser:
     """The argument parser."""
-    p = argparse.ArgumentParser(
-        prog="python -m client", description="Query csm servers and replay recordings."
-    )
+    p = argparse.ArgumentParser(prog="csm", description="Query csm servers and replay recordings.")
     sub = p.add_subparsers(dest="command", required=True)
     t = sub.add_parser("torque", help="inverse dynamics tau(q, qd, qdd)")
     _add_session_args(t)

@@ -1040,7 +1040,7 @@ class Table:
     def compiled_plan(self) -> np.ndarray | None:
         """The robot's own terms in the kernel's coefficient form, as a table file stores them.
 
-        This is the ``plan`` tensor of format version 3 and later, laid out as ``client/csm_plan.h`` says:
+        This is the ``plan`` tensor of format version 3 and later, laid out as ``kernel/csm_plan.h`` says:
         the robot's own terms, and, for native payloads and gravity vectors, the kinematic terms of the
         payload joint's frame and G per unit gravity vector, with the payload section.
 
@@ -1064,7 +1064,7 @@ class Table:
         return self.groups + _one_group(list(self.kinematics)) + unit_g
 
     def _payload_section(self) -> np.ndarray | None:
-        """A stored plan's payload section (``client/csm_plan.h``), or ``None`` without payload support."""
+        """A stored plan's payload section (``kernel/csm_plan.h``), or ``None`` without payload support."""
         if not self.kinematics:
             return None
         link = self.payload_link

@@ -1,4 +1,4 @@
-"""``python -m server``."""
+"""``csm-server``."""
 
 import sys
 

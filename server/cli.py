@@ -1,4 +1,4 @@
-"""Command line: ``python -m server TABLE [TABLE ...] [--listen ...] [--record DIR]``."""
+"""Command line: ``csm-server TABLE [TABLE ...] [--listen ...] [--record DIR]``."""
 
 from __future__ import annotations
 
@@ -13,12 +13,11 @@ import time
 from pathlib import Path
 
 import zenoh
-
-from client import wire
-from client.config import use_compact_runtime, zenoh_config
-from client.errors import ConfigError as ClientConfigError
-from client.errors import TableError
-from client.table import open_table
+from csm.client import wire
+from csm.client.config import use_compact_runtime, zenoh_config
+from csm.client.errors import ConfigError as ClientConfigError
+from csm.client.errors import TableError
+from csm.client.table import open_table
 
 from .errors import ConfigError, ServerError
 from .recorder import Recorder, RecorderConfig
@@ -37,7 +36,7 @@ _MESSAGE_HEADROOM = 64 * 1024
 
 def parser() -> argparse.ArgumentParser:
     """The argument parser."""
-    p = argparse.ArgumentParser(prog="python -m server", description="Serve csm tables over Zenoh.")
+    p = argparse.ArgumentParser(prog="csm-server", description="Serve csm tables over Zenoh.")
     p.add_argument("tables", nargs="+", help="table files; each is served under its robot's name")
     p.add_argument("-l", "--listen", action="append", help="endpoint to listen on, e.g. tcp/127.0.0.1:7447")
     p.add_argument("-e", "--connect", action="append", help="endpoint to connect to (a router or peer)")

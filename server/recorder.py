@@ -13,9 +13,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
-from mcap.writer import CompressionType, Writer
-
-from client.recording import (
+from csm.client.recording import (
     MESSAGE_ENCODING,
     SCHEMA_BYTES,
     SCHEMA_ENCODING,
@@ -23,6 +21,7 @@ from client.recording import (
     json_array,
     topic,
 )
+from mcap.writer import CompressionType, Writer
 
 from .errors import RecorderError
 

@@ -14,12 +14,11 @@ from typing import NamedTuple
 
 import numpy as np
 import zenoh
-
-from client import wire
-from client.discovery import ServerToken, ServerWatch, server_token
-from client.errors import CsmError, InputError
-from client.recording import RECORD_VERSION, flatten, torque_record
-from client.table import Table
+from csm.client import wire
+from csm.client.discovery import ServerToken, ServerWatch, server_token
+from csm.client.errors import CsmError, InputError
+from csm.client.recording import RECORD_VERSION, flatten, torque_record
+from csm.client.table import Table
 
 from .recorder import EncodedRecord, Recorder
 

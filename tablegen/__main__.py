@@ -1,4 +1,4 @@
-"""``python -m tablegen``."""
+"""``csm-tablegen``."""
 
 import sys
 

@@ -12,8 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
-
-from client.table import FORMAT, FORMAT_VERSION, PLAN_TENSOR, Table, write_table
+from csm.client.table import FORMAT, FORMAT_VERSION, PLAN_TENSOR, Table, write_table
 
 from .errors import BuildError, VerificationError
 from .grid import MODES, GroupPlan, detect_dependencies, plan_groups

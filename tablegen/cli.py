@@ -1,4 +1,4 @@
-"""Command line: ``python -m tablegen build|verify|report|plan|info``."""
+"""Command line: ``csm-tablegen build|verify|report|plan|info``."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import shlex
 import sys
 from pathlib import Path
 
-from client.cli import run
-from client.errors import CsmError
-from client.table import open_table
+from csm.client.cli import run
+from csm.client.errors import CsmError
+from csm.client.table import open_table
 
 from .errors import TablegenError
 
@@ -77,10 +77,10 @@ def recorded_command(args: argparse.Namespace) -> str:
         args: the parsed ``build`` arguments.
 
     Returns:
-        A command such as ``python -m tablegen build puma560.urdf --payload-link``.
+        A command such as ``csm-tablegen build puma560.urdf --payload-link``.
     """
     defaults = parser().parse_args(["build", "robot.urdf", "-o", "table.csm"])
-    words = ["python", "-m", "tablegen", "build", Path(args.urdf).name]
+    words = ["csm-tablegen", "build", Path(args.urdf).name]
     for dest, flag in RECORDED_OPTIONS.items():
         value = getattr(args, dest)
         if value == getattr(defaults, dest):
@@ -179,8 +179,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
 def cmd_plan(args: argparse.Namespace) -> int:
     import numpy as np
-
-    from client.table import PLAN_TENSOR, write_table
+    from csm.client.table import PLAN_TENSOR, write_table
 
     table = open_table(args.table)
     plan = table.compiled_plan()
@@ -203,7 +202,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
 def cmd_codegen(args: argparse.Namespace) -> int:
     import os
 
-    from client import codegen
+    from csm.client import codegen
 
     os.environ["CSM_KERNEL"] = "interpreted"  # the table's plan is all this needs: nothing is compiled here
     table = open_table(args.table)
@@ -365,9 +364,7 @@ def parser() -> argparse.ArgumentParser:
     from .build import DEFAULT_POINTS
     from .verify import DEFAULT_QDD_MAX
 
-    p = argparse.ArgumentParser(
-        prog="python -m tablegen", description="Build, verify and inspect csm tables."
-    )
+    p = argparse.ArgumentParser(prog="csm-tablegen", description="Build, verify and inspect csm tables.")
     sub = p.add_subparsers(dest="command", required=True)
     b = sub.add_parser("build", help="sample a URDF into a table file")
     b.add_argument("urdf", help="robot description (URDF)")

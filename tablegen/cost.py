@@ -29,8 +29,7 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-
-from client.table import Table
+from csm.client.table import Table
 
 __all__ = ["OperationCount", "count_operations"]
 
@@ -109,7 +108,7 @@ def _assembly(table: Table) -> tuple[int, int]:
 
 
 def _count_compiled(table: Table, include_assembly: bool) -> OperationCount:
-    from client._compiled import _sparse_coefficients
+    from csm.client._compiled import _sparse_coefficients
 
     mults = adds = sines = 0
     for a in _distinct_axes(table):

@@ -7,9 +7,8 @@ from collections import defaultdict
 from dataclasses import dataclass
 
 import numpy as np
-
-from client.interpolation import EXTRAPOLATION, Axis
-from client.table import QUANTITIES, Joint, packed_size
+from csm.client.interpolation import EXTRAPOLATION, Axis
+from csm.client.table import QUANTITIES, Joint, packed_size
 
 from .errors import BuildError
 from .sampler import Sampler

@@ -11,9 +11,8 @@ from xml.etree import ElementTree
 import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
-
-from client.drives import Drives
-from client.table import Joint, check_robot_name
+from csm.client.drives import Drives
+from csm.client.table import Joint, check_robot_name
 
 from .drives import JOINT_KEYS, drive_file_for, read_drive_file
 from .errors import ModelError

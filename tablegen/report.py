@@ -5,8 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-
-from client.table import QUANTITIES, Table, packed_size
+from csm.client.table import QUANTITIES, Table, packed_size
 
 from .model import RobotModel
 from .verify import DEFAULT_QDD_MAX, declared_tolerance, torque_errors

@@ -10,8 +10,7 @@ from multiprocessing import get_context
 
 import numpy as np
 import pinocchio as pin
-
-from client.table import packed_size
+from csm.client.table import packed_size
 
 from .errors import BuildError
 from .model import RobotModel

@@ -6,9 +6,8 @@ from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
-
-from client.payload import Payload
-from client.table import Table
+from csm.client.payload import Payload
+from csm.client.table import Table
 
 from .errors import VerificationError
 from .model import RobotModel

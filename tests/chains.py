@@ -77,7 +77,7 @@ def chains(draw, min_joints: int = 2, max_joints: int = 7):
 
 def chain_table(tmp_path_factory, chain: str, **build):
     """Build the table of a random chain's URDF: ``(robot, table path)``; ``build`` goes to build_table."""
-    from tablegen import build_table, load_urdf
+    from csm.tablegen import build_table, load_urdf
 
     d = tmp_path_factory.mktemp("chain")
     (d / "c.urdf").write_text(chain)

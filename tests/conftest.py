@@ -34,9 +34,12 @@ def exact_bound(table):
     return 1e-9 * np.array([max(1.0, j.effort) for j in table.joints])
 
 
+_PACKAGES = ("client", "server", "tablegen")
+
+
 def run_cli(module: str, *args: str, timeout: float = 120, **kw) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", module, *map(str, args)],
+        [sys.executable, "-m", f"csm.{module}" if module in _PACKAGES else module, *map(str, args)],
         capture_output=True,
         text=True,
         timeout=timeout,
@@ -58,7 +61,7 @@ def default_signals(then=None) -> None:
 
 
 class ServerProcess:
-    """A `python -m server` subprocess on a loopback endpoint, with multicast scouting off."""
+    """A `csm-server` subprocess on a loopback endpoint, with multicast scouting off."""
 
     def __init__(
         self,
@@ -159,7 +162,7 @@ def server_factory():
 
 @pytest.fixture(scope="session")
 def puma_table(tmp_path_factory) -> Path:
-    from tablegen import build_table, load_urdf
+    from csm.tablegen import build_table, load_urdf
 
     out = tmp_path_factory.mktemp("tables") / "puma560.csm"
     build_table(load_urdf(PUMA_URDF, allow_nonphysical=True), out, workers=1)
@@ -168,7 +171,7 @@ def puma_table(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def puma_payload_table(tmp_path_factory) -> Path:
-    from tablegen import build_table, load_urdf
+    from csm.tablegen import build_table, load_urdf
 
     out = tmp_path_factory.mktemp("tables") / "puma560_payload.csm"
     build_table(load_urdf(PUMA_URDF, allow_nonphysical=True), out, workers=1, payload_link="auto")
@@ -177,7 +180,7 @@ def puma_payload_table(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def puma_robot():
-    from tablegen import load_urdf
+    from csm.tablegen import load_urdf
 
     return load_urdf(PUMA_URDF, allow_nonphysical=True)
 
@@ -187,8 +190,7 @@ def sample_robot():
     import hashlib
 
     import pinocchio as pin
-
-    from tablegen import RobotModel
+    from csm.tablegen import RobotModel
 
     m = pin.buildSampleModelManipulator()
     return RobotModel.from_pinocchio(
@@ -200,7 +202,7 @@ def sample_robot():
 
 
 def zenoh_peer_config(connect: str):
-    from client import zenoh_config
+    from csm.client import zenoh_config
 
     return zenoh_config(mode="peer", connect=[connect], multicast_scouting=False)
 

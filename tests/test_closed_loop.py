@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from csm.client import Client, Drives, Payload, replay
+from csm.tablegen import load_urdf
 
 from bench.closed_loop import (
     PAYLOAD,
@@ -14,8 +16,6 @@ from bench.closed_loop import (
     run_loop,
     shipped_urdf,
 )
-from client import Client, Drives, Payload, replay
-from tablegen import load_urdf
 
 STEPS = 2000  # 2 s simulated at 1 kHz
 

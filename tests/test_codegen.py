@@ -11,10 +11,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from client import _generated, codegen
-from client.errors import CsmError, RangeError, ResultError
-from client.table import open_table
+from csm.client import _generated, codegen
+from csm.client.errors import CsmError, RangeError, ResultError
+from csm.client.table import open_table
 
 DATA = Path(__file__).resolve().parent / "data"
 SMALL = [DATA / "tiny.csm", DATA / "tiny3.csm"]
@@ -342,8 +341,8 @@ def test_generated_errors_name_their_state_from_many_threads(generated):
 def test_payload_table_and_grid_table(generated, puma_payload_table, puma_robot, tmp_path, monkeypatch):
     """A payload table's own terms are generated, its payload variants stay with the interpreter (and agree
     with numpy); a grid table has no straight-line form and says so."""
-    from client.payload import Payload
-    from tablegen import build_table
+    from csm.client.payload import Payload
+    from csm.tablegen import build_table
 
     gen, interp, ref = _three(puma_payload_table, monkeypatch)
     _agree(gen, interp, ref, b=11)
@@ -421,7 +420,7 @@ def test_plan_mutants_that_open_evaluate_alike_in_both_kernels(tmp_path, monkeyp
     generated kernel (each one compiled)."""
     import random
 
-    from tablegen import build_table, load_urdf
+    from csm.tablegen import build_table, load_urdf
 
     from .test_fuzz import resign, table_with_plan
 

@@ -2,11 +2,10 @@
 
 import numpy as np
 import pytest
+from csm.client import RangeError, open_table
+from csm.client._compiled import available
+from csm.tablegen import build_table, load_urdf
 from hypothesis import HealthCheck, given, settings
-
-from client import RangeError, open_table
-from client._compiled import available
-from tablegen import build_table, load_urdf
 
 from .chains import chains
 from .conftest import TEST_DATA
@@ -80,7 +79,7 @@ def test_float32_grid_table(puma_robot, tmp_path):
 
 
 def test_float32_is_for_grid_tables_only(puma_robot, tmp_path):
-    from tablegen import BuildError
+    from csm.tablegen import BuildError
 
     with pytest.raises(BuildError, match="float32 is for grid tables; exact tables are float64"):
         build_table(puma_robot, tmp_path / "x.csm", workers=1, dtype="float32")
@@ -121,7 +120,7 @@ def test_random_chains(urdf, tmp_path_factory):
 
 
 def test_bad_states_take_the_validating_path(puma_table):
-    from client import InputError
+    from csm.client import InputError
 
     fast = open_table(puma_table)
     with pytest.raises(InputError, match=r"qd\[0, 2\] \(joint 'joint_3'\) is nan"):
@@ -144,7 +143,7 @@ def test_wire_rows_match_separate_arrays(puma_table):
 
 
 def test_torque_straight_from_the_wire(puma_table, tmp_path):
-    from client import wire
+    from csm.client import wire
 
     fast, ref = pair(puma_table)
     q, qd, qdd = states(fast, 5, 7)
@@ -169,7 +168,7 @@ def test_torque_straight_from_the_wire(puma_table, tmp_path):
 
 
 def test_one_state_reply_unpacking():
-    from client._compiled import reply_tau
+    from csm.client._compiled import reply_tau
 
     head, tau = b"\x07sha256:\x06", np.arange(6.0)
     got = reply_tau(head + tau.tobytes(), head, 6)
@@ -180,8 +179,8 @@ def test_one_state_reply_unpacking():
 
 
 def test_one_state_packing_matches_the_codec():
-    from client import wire
-    from client._compiled import pack_state
+    from csm.client import wire
+    from csm.client._compiled import pack_state
 
     q, qd, qdd = np.arange(6.0), np.linspace(-1, 1, 6), np.full(6, 0.5)
     assert pack_state(6, q, qd, qdd) == wire.encode_torque_request(q[None], qd[None], qdd[None])
@@ -190,7 +189,7 @@ def test_one_state_packing_matches_the_codec():
 
 
 def test_terms_replies_written_in_c_match_the_reference_bit_for_bit(puma_table):
-    from client import wire
+    from csm.client import wire
 
     fast, ref = pair(puma_table)
     head = wire.encode_string(fast.checksum)
@@ -217,7 +216,7 @@ def test_terms_replies_refuse_out_of_domain_states():
 def test_json_arrays_are_exact_and_refuse_what_json_cannot_hold():
     import json
 
-    from client._compiled import json_array
+    from csm.client._compiled import json_array
 
     rng = np.random.default_rng(0)
     a = rng.normal(size=(4, 3, 5)) * 10.0 ** rng.integers(-300, 300, size=(4, 3, 5))

@@ -9,8 +9,7 @@ import time
 
 import numpy as np
 import pytest
-
-from client import AmbiguousTableError, Client, ServiceError, list_robots, open_table
+from csm.client import AmbiguousTableError, Client, ServiceError, list_robots, open_table
 
 from .conftest import PUMA_URDF, TEST_DATA, RouterProcess, ServerProcess, run_cli
 
@@ -18,7 +17,7 @@ from .conftest import PUMA_URDF, TEST_DATA, RouterProcess, ServerProcess, run_cl
 @pytest.fixture(scope="module")
 def rigid_puma(tmp_path_factory):
     """The PUMA under its own name, built without its drive file: another table for the same robot."""
-    from tablegen import build_table, load_urdf
+    from csm.tablegen import build_table, load_urdf
 
     out = tmp_path_factory.mktemp("other") / "puma560_rigid.csm"
     build_table(load_urdf(PUMA_URDF, drives=None, allow_nonphysical=True), out, workers=1, verify_samples=10)
@@ -145,8 +144,8 @@ def test_the_client_sees_servers_go_and_come_back_without_querying(router, puma_
 
 def torque_records(directory) -> list[tuple[int, str]]:
     """(batch, key word) of each torque record a server has written to ``directory`` so far."""
-    from client import iter_records
-    from client.replay import recording_files
+    from csm.client import iter_records
+    from csm.client.replay import recording_files
 
     if not directory.exists():
         return []
@@ -230,8 +229,7 @@ TINY_DIGEST = "918a7fc6cfe09a3baa580c9a472764a1420fff32773b26f4a099ef1e7bc3a5a4"
 def tokens_declared(endpoint: str, keys):
     """A Zenoh client session of the router's that declares a liveliness token for each key, for real."""
     import zenoh
-
-    from client import zenoh_config
+    from csm.client import zenoh_config
 
     with zenoh.open(zenoh_config(mode="client", connect=[endpoint], multicast_scouting=False)) as s:
         held = [s.liveliness().declare_token(k) for k in keys]
@@ -403,8 +401,7 @@ def test_a_rogue_servers_error_text_is_shown_escaped():
     and bytes that are not UTF-8 used to reach the client's RemoteError and the command line as they were
     (or fail to decode)."""
     import zenoh
-
-    from client import RemoteError, zenoh_config
+    from csm.client import RemoteError, zenoh_config
 
     from .conftest import free_port
 
@@ -446,8 +443,7 @@ def test_a_flood_past_the_watch_bound_never_hides_another_table(router):
     unseen, and answers could mix), nor make a live server whose token came past the bound look gone once
     the flood is withdrawn."""
     import zenoh
-
-    from client import ServerWatch, zenoh_config
+    from csm.client import ServerWatch, zenoh_config
 
     fakes = [f"csm/live/tiny/2/{TINY_DIGEST}/{i + 1:x}/fake-{i}" for i in range(60)]
     with zenoh.open(zenoh_config(mode="client", connect=[router.endpoint], multicast_scouting=False)) as s:

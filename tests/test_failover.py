@@ -5,8 +5,7 @@ import threading
 import time
 
 import numpy as np
-
-from client import Client, QueryTimeoutError, open_table
+from csm.client import Client, QueryTimeoutError, open_table
 
 from .conftest import RouterProcess, ServerProcess
 

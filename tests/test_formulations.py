@@ -93,10 +93,11 @@ def test_the_bench_writes_the_json_and_the_plot(tmp_path):
 def test_the_yang_tzeng_design_leaves_a_table_of_a_few_numbers(tmp_path):
     """Every axis through one point, every centre of mass there, isotropic inertias: tablegen finds G and most
     of C constant (zero) and drops their axes; what is left costs a fraction of the PUMA's table."""
+    from csm.client import open_table
+    from csm.tablegen import build_table, load_urdf
+
     from bench.formulations.csm import table_torque
     from bench.formulations.scalar import Counted, count, value
-    from client import open_table
-    from tablegen import build_table, load_urdf
 
     root = dh.__file__.rsplit("/bench/", 1)[0]
     robot = load_urdf(f"{root}/data/yang_tzeng.urdf", drives=None)

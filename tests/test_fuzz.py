@@ -20,9 +20,8 @@ import struct
 
 import numpy as np
 import pytest
-
-from client import CsmError, InputError, Payload, TableError, _compiled, open_table, wire, write_table
-from tablegen import build_table, load_urdf
+from csm.client import CsmError, InputError, Payload, TableError, _compiled, open_table, wire, write_table
+from csm.tablegen import build_table, load_urdf
 
 from .conftest import TEST_DATA, run_cli
 
@@ -318,7 +317,7 @@ def _pad8(b: bytes) -> bytes:
 
 
 def plan_groups(plan: bytes) -> list[dict]:
-    """Each group of a stored plan, walked from the layout ``client/csm_plan.h`` documents: its header
+    """Each group of a stored plan, walked from the layout ``client/kernel/csm_plan.h`` documents: its header
     fields and the offsets of its sections [bytes]."""
     n, n_axes, n_groups, names, _maxp, flags = struct.unpack_from("<6q", plan, 48)
     at = 112 + names + 8 * (8 * n + 7 * n_axes) + (160 if flags else 0)
@@ -423,8 +422,8 @@ def test_the_plan_comparison_counts_a_coefficient_given_twice(puma_table):
     """Python compares a stored plan with its samples by what the kernel evaluates: every coefficient of an
     entry summed. Keyed by (row, entry) with the last one kept, a duplicate before the original compared
     equal."""
-    from client import _compiled
-    from client.table import _coefficient_difference
+    from csm.client import _compiled
+    from csm.client.table import _coefficient_difference
 
     t = open_table(puma_table)
     g, _, _, coef = next(r for r in t._plan.records if r[0].quantity == "G" and len(r[3].vals))
@@ -468,7 +467,7 @@ def test_a_plan_needing_more_than_the_workspace_cap_is_refused():
         ):
             decode(wide_plan(n))
     # Python sizes the workspace as the kernel does, so that it never compiles (or stores) a plan C refuses
-    from client import _kernel
+    from csm.client import _kernel
 
     assert _compiled.MAX_WORK_BYTES == _kernel.MAX_WORK_BYTES
     for case in [(1, 0, 1, 1, 1), (6, 9, 5, 132, 42), (34, 0, 1, 1, 595), (127, 32, 64, 10**6, 10**5)]:
@@ -479,7 +478,7 @@ def test_a_plan_needing_more_than_the_workspace_cap_is_refused():
 def test_a_table_too_wide_for_the_kernel_is_left_to_numpy_and_stores_no_plan(tmp_path):
     """Python sizes the kernel's workspace as C does: a table it would need more than 64 MiB for gets no
     compiled plan (one tablegen would store and every reader refuse), and numpy evaluates it."""
-    from client import Table
+    from csm.client import Table
 
     from .test_trust import prismatic_chain
 

@@ -4,9 +4,8 @@ import json
 
 import numpy as np
 import pytest
-
-from client import iter_records, open_table, replay
-from tablegen import load_urdf
+from csm.client import iter_records, open_table, replay
+from csm.tablegen import load_urdf
 
 from .conftest import TEST_DATA
 

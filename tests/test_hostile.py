@@ -8,15 +8,14 @@ import numpy as np
 import psutil
 import pytest
 import zenoh
-
-from client import Client, Payload, open_table, wire
-from server import RobotService
+from csm.client import Client, Payload, open_table, wire
+from csm.server import RobotService
 
 from .conftest import free_port, raw_get
 
 
 def _session(endpoint: str, listen: bool = False) -> zenoh.Session:
-    from client import zenoh_config
+    from csm.client import zenoh_config
 
     if listen:
         return zenoh.open(zenoh_config(mode="peer", listen=[endpoint], multicast_scouting=False))

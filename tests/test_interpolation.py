@@ -5,11 +5,10 @@ import math
 
 import numpy as np
 import pytest
+from csm.client import Axis, RangeError
+from csm.client.interpolation import evaluate_group
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from client import Axis, RangeError
-from client.interpolation import evaluate_group
 
 finite = st.floats(-20, 20, allow_nan=False)
 

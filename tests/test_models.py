@@ -5,9 +5,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from client import open_table
-from tablegen import ModelError, build_table, load_urdf, verify_table
+from csm.client import open_table
+from csm.tablegen import ModelError, build_table, load_urdf, verify_table
 
 from .conftest import PUMA_URDF, exact_bound, run_cli
 
@@ -162,7 +161,7 @@ def test_locked_joints(tmp_path):
 
 
 def test_extrapolation_policies_of_prismatic_axes(tmp_path):
-    from client import RangeError
+    from csm.client import RangeError
 
     from .conftest import TEST_DATA
 

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from csm.client import TableChecksumError, TableFormatError, open_table, write_table
 from hypothesis import HealthCheck, given, settings
 
-from client import TableChecksumError, TableFormatError, open_table, write_table
 from tests.chains import chain_table, chains
 from tests.conftest import run_cli
 from tests.native import (
@@ -121,7 +121,7 @@ def payload_torques(native, path, cases):
 @settings(max_examples=3, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(chain=chains(min_joints=2, max_joints=5))
 def test_payloads_and_gravity_vectors_match_python(native, puma_payload_table, tmp_path_factory, chain):
-    from tablegen.verify import random_gravity, random_payload, random_states
+    from csm.tablegen.verify import random_gravity, random_payload, random_states
 
     _, chain_path = chain_table(tmp_path_factory, chain, payload_link="auto", verify_payloads=2)
     for path in (puma_payload_table, chain_path):
@@ -147,7 +147,7 @@ def test_payloads_and_gravity_vectors_match_python(native, puma_payload_table, t
 
 
 def test_native_payload_errors_name_the_condition(native, puma_payload_table, puma_table):
-    from client import Payload
+    from csm.client import Payload
 
     q = np.zeros((1, 6))
     cases = [
@@ -246,7 +246,7 @@ def test_crafted_plans_are_refused_alike_by_python_and_libcsm(native, tmp_path):
             continue
         out = tmp_path / f"crafted{trial}.csm"
         _with_plan(path, out, bytes(blob))
-        from client import _compiled
+        from csm.client import _compiled
 
         try:
             _compiled.decode_plan(np.frombuffer(bytes(blob), dtype=np.uint8).copy())
@@ -496,7 +496,8 @@ def test_client_refuses_crafted_replies_without_reserving_their_counts(native, t
 @pytest.fixture(scope="module")
 def rigid_puma(tmp_path_factory):
     """The PUMA under its own name, built without its drive file: another table for the same robot."""
-    from tablegen import build_table, load_urdf
+    from csm.tablegen import build_table, load_urdf
+
     from tests.conftest import PUMA_URDF
 
     out = tmp_path_factory.mktemp("other") / "puma560_rigid.csm"
@@ -725,7 +726,7 @@ def answer_info(kind, query) -> bool:
 def test_client_refuses_nan_and_infinity_from_a_faulty_server(native):
     """A server answering NaN, infinity or -infinity, in tau or in a terms reply's drives: CSM_ESERVER naming
     the value, and the output untouched; a finite reply then goes through."""
-    from client import wire
+    from csm.client import wire
 
     head = wire.encode_string(FAKE_CHECKSUM)
     replies = iter(
@@ -766,7 +767,7 @@ def test_client_reports_a_silent_or_slow_server_as_a_timeout(native):
     import threading
     import time
 
-    from client import wire
+    from csm.client import wire
 
     held = []  # queries never answered: held, so that Zenoh does not finalize them
     gravity = iter([(1.0, [7.0, 7.0]), (0.0, [1.0, 2.0])])  # (delay [s], values)
@@ -883,8 +884,8 @@ def test_pinned_client_passes_over_a_rogue_queryable_without_a_token(native, pum
     import json
 
     import zenoh
+    from csm.client import wire
 
-    from client import wire
     from tests.conftest import RouterProcess, zenoh_peer_config
 
     table = open_table(puma_table)
@@ -973,7 +974,7 @@ def test_client_refuses_a_timeout_or_checksum_it_cannot_use(native, served):
 
 def _reference_torque(body: bytes, checksum: str, n: int):
     """What a reply to a one-state torque query must be for the client to take it: its values, or None."""
-    from client import wire
+    from csm.client import wire
 
     try:
         got, pos = wire.decode_string(memoryview(body), 0)
@@ -990,7 +991,7 @@ def test_client_takes_a_mutated_reply_only_when_it_is_valid(native):
     table's checksum) from a server that picks the mutant by the query's q[0]: the pinned client takes a reply
     exactly when a reference decoder finds it valid, with its exact values, and refuses every other one by
     name; it never crashes, within an address space of 1 GB."""
-    from client import wire
+    from csm.client import wire
 
     rng = np.random.default_rng(20)
     good = wire.encode_string(FAKE_CHECKSUM) + wire.encode_floats(np.array([1.25, -3.5]))

@@ -19,8 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from client import open_table
+from csm.client import open_table
 
 from .conftest import ROOT, RouterProcess, ServerProcess
 
@@ -35,7 +34,7 @@ CONTROLLER = """
 import json, sys, threading, time
 from concurrent.futures import ThreadPoolExecutor
 import numpy as np
-from client import Client, ChecksumMismatchError, CsmError
+from csm.client import Client, ChecksumMismatchError, CsmError
 endpoint, config, checksum, seconds, out = sys.argv[1:6]
 rows = []
 lock = threading.Lock()

@@ -7,12 +7,11 @@ import json
 import numpy as np
 import pinocchio as pin
 import pytest
+from csm.client import Client, InputError, Payload, iter_records, open_table, replay, wire
+from csm.client.replay import recording_files
+from csm.tablegen import build_table, load_urdf
+from csm.tablegen.verify import random_gravity, random_payload, random_states, verify_payloads, with_payload
 from hypothesis import HealthCheck, given, settings
-
-from client import Client, InputError, Payload, iter_records, open_table, replay, wire
-from client.replay import recording_files
-from tablegen import build_table, load_urdf
-from tablegen.verify import random_gravity, random_payload, random_states, verify_payloads, with_payload
 
 from .chains import chain_table, chains
 from .conftest import PUMA_URDF, TEST_DATA, exact_bound, run_cli
@@ -301,8 +300,8 @@ def test_a_gravity_array_updated_in_place_is_read_anew(server_factory, puma_payl
 
 
 def test_identify_from_a_simulation_log(puma_payload, tmp_path):
-    from client import PDController, simulate
-    from client.simulation import write_trajectory
+    from csm.client import PDController, simulate
+    from csm.client.simulation import write_trajectory
 
     t = open_table(puma_payload)
     held = Payload(1.7, [0.01, 0.0, 0.06], [0.003, 0, 0, 0.003, 0, 0.0015])

@@ -5,11 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 import pytest
+from csm.client import InputError, Payload, open_table
+from csm.tablegen import build_table, load_urdf
+from csm.tablegen.verify import random_states, with_payload
 from hypothesis import HealthCheck, given, settings
-
-from client import InputError, Payload, open_table
-from tablegen import build_table, load_urdf
-from tablegen.verify import random_states, with_payload
 
 from .chains import chain_table, chains
 from .conftest import TEST_DATA
@@ -123,7 +122,7 @@ def test_a_singular_mass_matrix_has_no_acceleration(tmp_path):
 def test_each_quantity_over_the_wire_recorded_and_replayed(server_factory, puma_table, tmp_path):
     import json
 
-    from client import Client, RemoteError, replay
+    from csm.client import Client, RemoteError, replay
 
     from .conftest import raw_get, run_cli
 
@@ -166,8 +165,8 @@ def test_each_quantity_over_the_wire_recorded_and_replayed(server_factory, puma_
     assert r.returncode == 0, r.stderr
     np.testing.assert_array_equal(json.loads(r.stdout)["qdd"], t.accel(q[0], qd[0], tau[0]))
     assert server.stop() == 0
-    from client import iter_records
-    from client.replay import recording_files
+    from csm.client import iter_records
+    from csm.client.replay import recording_files
 
     records = [r for f in recording_files([rec]) for r in iter_records(f)]
     one = [r for r in records if r["kind"] == "accel" and r["batch"] == 1 and r["error"] is None]

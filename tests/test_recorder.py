@@ -7,14 +7,13 @@ import textwrap
 
 import numpy as np
 import pytest
+from csm.client import iter_records
+from csm.client._compiled import torque_record
+from csm.client.recording import SCHEMA
+from csm.server import Recorder, RecorderConfig
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
-
-from client import iter_records
-from client._compiled import torque_record
-from client.recording import SCHEMA
-from server import Recorder, RecorderConfig
 
 from .conftest import ROOT
 
@@ -69,7 +68,7 @@ def test_full_disk_stops_recording_but_keeps_what_was_written(tmp_path):
         import json, resource, signal, sys, time
         sys.path.insert(0, {str(ROOT)!r})
         from tests.test_recorder import record
-        from server import Recorder, RecorderConfig
+        from csm.server import Recorder, RecorderConfig
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000))
         rec = Recorder(RecorderConfig(__import__("pathlib").Path({str(tmp_path)!r}), flush_seconds=0.01))
@@ -154,7 +153,7 @@ def test_every_record_is_valid_json_whatever_its_values(tmp_path_factory, values
 
 @pytest.mark.parametrize("compiled", [True, False])
 def test_large_records_are_formatted_exactly(monkeypatch, compiled):
-    from server import recorder
+    from csm.server import recorder
 
     if not compiled:
         monkeypatch.setattr(recorder, "json_array", None)  # the pure-Python pieces
@@ -210,7 +209,7 @@ def _settle(rec, recorded: int, until=None, seconds: float = 10.0) -> None:
 
 
 def _records_in(directory) -> int:
-    from client.replay import recording_files
+    from csm.client.replay import recording_files
 
     return sum(len(list(iter_records(f))) for f in recording_files([directory]))
 

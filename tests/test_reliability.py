@@ -16,9 +16,8 @@ import numpy as np
 import psutil
 import pytest
 import zenoh
-
-from client import Client, open_table, replay
-from client.replay import recording_files
+from csm.client import Client, open_table, replay
+from csm.client.replay import recording_files
 
 from .conftest import ROOT, TEST_DATA, ServerProcess, default_signals, zenoh_peer_config
 
@@ -119,7 +118,7 @@ def test_flood_of_malformed_queries(server_factory, puma_table):
                 )
             )
         ).ok.payload.to_bytes()
-    from client import wire
+    from csm.client import wire
 
     _, (tau,) = wire.decode_reply("torque", body)
     np.testing.assert_array_equal(tau, table.torque(good, good, good))
@@ -292,7 +291,7 @@ def test_every_way_of_stopping_ends_the_process(puma_table, tmp_path):
 LOAD_CLIENT = """
 import json, os, sys, time
 import numpy as np
-from client import Client, use_compact_runtime
+from csm.client import Client, use_compact_runtime
 if os.environ.get("CSM_LOAD_CLIENT_RUNTIME", "compact") == "compact":
     use_compact_runtime()  # as the README advises for controllers
 endpoint, seconds = sys.argv[1], float(sys.argv[2])

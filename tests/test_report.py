@@ -3,9 +3,9 @@
 import json
 import struct
 
-from client import open_table
-from tablegen.cost import count_operations
-from tablegen.report import dependency_map
+from csm.client import open_table
+from csm.tablegen.cost import count_operations
+from csm.tablegen.report import dependency_map
 
 from .conftest import PUMA_URDF, TEST_DATA, run_cli
 

@@ -7,8 +7,7 @@ import sys
 
 import numpy as np
 import pytest
-
-from client import Client, QueryTimeoutError, ServiceError, open_table
+from csm.client import Client, QueryTimeoutError, ServiceError, open_table
 
 from .certs import Authority
 from .conftest import ROOT, default_signals, free_port
@@ -61,7 +60,7 @@ def secure_server(tmp_path, puma_table):
     endpoint = f"tls/127.0.0.1:{free_port()}"
     conf = server_config(tmp_path, ca.path, key, cert, endpoint)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "server", str(puma_table), "--config", conf],
+        [sys.executable, "-m", "csm.server", str(puma_table), "--config", conf],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -135,9 +134,8 @@ def test_only_servers_declare_tokens_and_queryables(secure_server, tmp_path, pum
     import time
 
     import zenoh
-
-    from client import list_robots, wire
-    from client.config import zenoh_config
+    from csm.client import list_robots, wire
+    from csm.client.config import zenoh_config
 
     ca, endpoint = secure_server
     table = open_table(puma_table)

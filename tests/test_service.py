@@ -9,9 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from mcap.reader import make_reader
-
-from client import (
+from csm.client import (
     ChecksumMismatchError,
     Client,
     InputError,
@@ -21,7 +19,8 @@ from client import (
     open_table,
     replay,
 )
-from client.replay import recording_files
+from csm.client.replay import recording_files
+from mcap.reader import make_reader
 
 from .conftest import PUMA_URDF, raw_get, run_cli
 
@@ -134,7 +133,7 @@ def test_replay_against_a_live_server(server_factory, puma_table, tmp_path):
 
 
 def test_replay_fails_past_its_tolerance(server_factory, puma_table, tmp_path):
-    from tablegen import build_table, load_urdf
+    from csm.tablegen import build_table, load_urdf
 
     rec = tmp_path / "rec"
     server = server_factory([puma_table], record=rec)
@@ -201,7 +200,7 @@ def test_server_refuses_a_corrupt_table(tmp_path, puma_table):
 
 
 def test_several_tables_in_one_server(server_factory, puma_table, sample_robot, tmp_path):
-    from tablegen import build_table
+    from csm.tablegen import build_table
 
     build_table(sample_robot, tmp_path / "s.csm", workers=1, verify_samples=20)
     server = server_factory([puma_table, tmp_path / "s.csm"])
@@ -276,7 +275,7 @@ def test_rigid_torque_and_drive_parameters_over_the_wire(server_factory, puma_ta
 
 
 def wire_single(q, qd, qdd):
-    from client import wire
+    from csm.client import wire
 
     return wire.encode_torque_request(q[None], qd[None], qdd[None])
 
@@ -317,7 +316,7 @@ def test_server_runs_zenoh_on_one_worker_unless_asked(
 
 
 def test_an_explicit_zenoh_runtime_wins(monkeypatch):
-    from client import COMPACT_RUNTIME, use_compact_runtime
+    from csm.client import COMPACT_RUNTIME, use_compact_runtime
 
     monkeypatch.setenv("ZENOH_RUNTIME", "(app: (worker_threads: 2))")
     assert use_compact_runtime() is False

@@ -8,11 +8,10 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 import pytest
+from csm.client import Client, InputError, open_table
+from csm.client.simulation import PDController, SimulationError, TorqueProfile, simulate
 from hypothesis import HealthCheck, given, settings
 from mcap.reader import make_reader
-
-from client import Client, InputError, open_table
-from client.simulation import PDController, SimulationError, TorqueProfile, simulate
 
 from .chains import chain_table, chains
 from .conftest import DATA, TEST_DATA, run_cli
@@ -312,7 +311,7 @@ def test_the_foxglove_layout_plots_fields_that_records_have(puma_table, tmp_path
 def test_simulate_cli_names_bad_steps_and_refuses_runaway_runs(capsys, tmp_path):
     """--dt nan, --dt 0 and --duration inf used to end in tracebacks, and --duration 1e12 ran until memory
     ran out (12.7 MB/s). In process through the command line's main(), then once as a process."""
-    from client.cli import main
+    from csm.client.cli import main
 
     tiny = str(TEST_DATA / "tiny.csm")
     hold = tmp_path / "hold.csv"
@@ -377,7 +376,7 @@ def test_simulate_keeps_a_long_run_out_of_memory():
     none, so a run of 10^12 steps starts at once and costs only the nodes taken."""
     import itertools
 
-    from client.simulation import iter_simulation
+    from csm.client.simulation import iter_simulation
 
     t = open_table(TEST_DATA / "tiny.csm")
     hold = PDController.of([0.0], [[0.2, 0.1]], kp=100.0, kd=20.0, gravity=t.gravity)

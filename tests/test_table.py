@@ -5,9 +5,8 @@ import struct
 
 import numpy as np
 import pytest
-
-from client import TableChecksumError, TableFormatError, TableVersionError, open_table, write_table
-from client.table import FORMAT_VERSION
+from csm.client import TableChecksumError, TableFormatError, TableVersionError, open_table, write_table
+from csm.client.table import FORMAT_VERSION
 
 
 def header_of(path):
@@ -193,7 +192,7 @@ def test_single_and_batch_evaluation_agree(puma_table):
 
 
 def test_bad_states_are_refused_with_specifics(puma_table):
-    from client import InputError
+    from csm.client import InputError
 
     table = open_table(puma_table)
     with pytest.raises(InputError, match=r"q has shape \(5,\), expected \(6,\) or \(B, 6\)"):

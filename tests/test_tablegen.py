@@ -5,10 +5,8 @@ import json
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
-
-from client import open_table
-from tablegen import (
+from csm.client import open_table
+from csm.tablegen import (
     BuildError,
     ModelError,
     Sampler,
@@ -18,6 +16,7 @@ from tablegen import (
     load_urdf,
     verify_table,
 )
+from hypothesis import HealthCheck, given, settings
 
 from .chains import chain_urdf, chains
 from .conftest import PUMA_URDF, exact_bound, run_cli
@@ -121,7 +120,7 @@ def test_grid_mode_error_shrinks_with_points(puma_robot, tmp_path):
 
 
 def test_grid_table_refuses_positions_outside_its_range(puma_robot, tmp_path):
-    from client import RangeError
+    from csm.client import RangeError
 
     build_table(puma_robot, tmp_path / "g.csm", mode="grid", points=3, tolerance=1.0, workers=1)
     table = open_table(tmp_path / "g.csm")
@@ -214,7 +213,7 @@ def test_cli_build_info_verify(tmp_path):
     assert info.returncode == 0, info.stderr
     assert "robot: puma560" in info.stdout and "(verified)" in info.stdout
     assert "J   6 entries  joint_2[harmonic 5 periodic]" in info.stdout
-    assert "python -m tablegen build" in info.stdout
+    assert "csm-tablegen build" in info.stdout
     meta = json.loads(run_cli("tablegen", "info", out, "--json").stdout)
     assert meta["robot"] == "puma560" and meta["source"]["urdf_sha256"] and meta["source"]["pin_version"]
     v = run_cli("tablegen", "verify", out, "--urdf", PUMA_URDF, "--samples", "500", "--json")
@@ -308,7 +307,17 @@ def _build_in(directory, urdf, *extra, env=None):
 
     directory.mkdir(parents=True, exist_ok=True)
     res = subprocess.run(
-        [sys.executable, "-m", "tablegen", "build", str(urdf), "-o", "sub/t.csm", "--no-progress", *extra],
+        [
+            sys.executable,
+            "-m",
+            "csm.tablegen",
+            "build",
+            str(urdf),
+            "-o",
+            "sub/t.csm",
+            "--no-progress",
+            *extra,
+        ],
         capture_output=True,
         text=True,
         timeout=120,
@@ -343,7 +352,7 @@ def test_two_builds_of_one_robot_give_the_same_bytes(tmp_path):
     assert first == second
     meta = open_table(tmp_path / "a" / "sub" / "t.csm").meta
     assert "time" not in meta["build"] and "workers" not in meta["build"]
-    assert meta["build"]["command"] == "python -m tablegen build tiny.urdf"
+    assert meta["build"]["command"] == "csm-tablegen build tiny.urdf"
     assert str(tmp_path) not in first.decode("latin-1")
 
 
@@ -357,7 +366,7 @@ def test_source_date_epoch_is_the_recorded_build_time(tmp_path):
     first = _build_in(tmp_path / "a", urdf, "--seed", "3", "--lock", "slide=0.1", env=env)
     meta = open_table(tmp_path / "a" / "sub" / "t.csm").meta
     assert meta["build"]["time"] == "2023-11-14T22:13:20+00:00"
-    assert meta["build"]["command"] == "python -m tablegen build tiny.urdf --seed 3 --lock slide=0.1"
+    assert meta["build"]["command"] == "csm-tablegen build tiny.urdf --seed 3 --lock slide=0.1"
     assert _build_in(tmp_path / "b", urdf, "--seed", "3", "--lock", "slide=0.1", env=env) == first
     bad = run_cli(
         "tablegen", "build", urdf, "-o", tmp_path / "c.csm", env={**env, "SOURCE_DATE_EPOCH": "soon"}
@@ -366,7 +375,7 @@ def test_source_date_epoch_is_the_recorded_build_time(tmp_path):
 
 
 def test_every_build_option_is_recorded_or_deliberately_left_out():
-    from tablegen.cli import RECORDED_OPTIONS, UNRECORDED_OPTIONS, parser
+    from csm.tablegen.cli import RECORDED_OPTIONS, UNRECORDED_OPTIONS, parser
 
     args = parser().parse_args(["build", "robot.urdf", "-o", "t.csm"])
     dests = set(vars(args)) - {"func", "command"}

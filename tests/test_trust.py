@@ -12,10 +12,9 @@ import time
 import numpy as np
 import pytest
 import zenoh
-
-from client import Client, RangeError, RemoteError, iter_records, open_table, replay
-from client.replay import recording_files
-from tablegen import build_table, load_urdf
+from csm.client import Client, RangeError, RemoteError, iter_records, open_table, replay
+from csm.client.replay import recording_files
+from csm.tablegen import build_table, load_urdf
 
 from .chains import chain_urdf
 from .conftest import PUMA_URDF, TEST_DATA, ServerProcess, raw_get, run_cli
@@ -363,11 +362,10 @@ def test_replay_never_passes_vacuously(tmp_path):
 
 
 def test_replay_reads_past_a_damaged_chunk_and_counts_a_nan(tmp_path):
+    from csm.client.recording import MESSAGE_ENCODING, SCHEMA_BYTES, SCHEMA_ENCODING, SCHEMA_NAME, topic
     from mcap.records import Chunk
     from mcap.stream_reader import StreamReader
     from mcap.writer import CompressionType, Writer
-
-    from client.recording import MESSAGE_ENCODING, SCHEMA_BYTES, SCHEMA_ENCODING, SCHEMA_NAME, topic
 
     golden = [r for r in iter_records(TEST_DATA / "small.mcap") if r["kind"] == "torque" and not r["error"]]
     path = tmp_path / "d.mcap"
@@ -481,8 +479,8 @@ def test_a_singular_mass_matrix_is_reported_at_build_time(tmp_path):
 
 
 def test_the_client_refuses_malformed_replies_from_a_rogue_server():
-    from client import ServiceError, wire
-    from client.config import zenoh_config
+    from csm.client import ServiceError, wire
+    from csm.client.config import zenoh_config
 
     from .conftest import free_port
 

@@ -4,12 +4,11 @@ import json
 
 import numpy as np
 import pytest
+from csm.client import InputError, wire
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from zenoh import ZBytes
 from zenoh.ext import z_deserialize, z_serialize
-
-from client import InputError, wire
 
 
 @settings(max_examples=50, deadline=None)

@@ -1,4 +1,4 @@
-# libcsm: csm tables in process (C, C++17), on the same kernel as the Python extension (../csm_kernel.c).
+# libcsm: csm tables in process (C, C++17), on the same kernel as the Python extension (../kernel/).
 #   cmake -S client/native -B build && cmake --build build && ctest --test-dir build
 #   cmake --install build --prefix P
 cmake_minimum_required(VERSION 3.16)
@@ -13,7 +13,7 @@ if(NOT CMAKE_BUILD_TYPE)
 endif()
 include(GNUInstallDirs)
 
-set(CSM_KERNEL_DIR ${CMAKE_CURRENT_SOURCE_DIR}/..)
+set(CSM_KERNEL_DIR ${CMAKE_CURRENT_SOURCE_DIR}/../kernel)
 option(CSM_BUILD_TESTS "Build the tests" ON)
 option(CSM_BUILD_EXAMPLES "Build the examples" ON)
 

@@ -26,8 +26,9 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1]))
 
-from client import Client, iter_records, open_table  # noqa: E402
-from tablegen import build_table, load_urdf  # noqa: E402
+from csm.client import Client, iter_records, open_table  # noqa: E402
+from csm.tablegen import build_table, load_urdf  # noqa: E402
+
 from tests.conftest import ServerProcess  # noqa: E402
 
 
@@ -78,7 +79,7 @@ PAYLOADS = [
 def payload_cases() -> str:
     """``payloads.expected``: each payload's 10 values as hexadecimal floats, then ``ok`` or Python's
     message."""
-    from client import InputError, Payload
+    from csm.client import InputError, Payload
 
     text = []
     for v in PAYLOADS:

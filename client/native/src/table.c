@@ -1,5 +1,5 @@
 /* libcsm, in process: open a table file, validate its compiled plan, and evaluate it with the shared kernel
- * (client/csm_kernel.c). Evaluation takes a workspace from the table's pool, each allocated by the first call that
+ * (client/kernel/csm_kernel.c). Evaluation takes a workspace from the table's pool, each allocated by the first call that
  * leases it and kept until close: after that no allocation, and no lock. */
 #include <errno.h>
 #include <fcntl.h>
