@@ -14,8 +14,8 @@ from .conftest import ROOT, default_signals, free_port
 
 
 def readme_server_config() -> str:
-    """The server configuration of the README's Secure deployment section, as written there (json5)."""
-    text = (ROOT / "README.md").read_text()
+    """The server configuration of docs/deployment.md's Secure deployment, as written there (json5)."""
+    text = (ROOT / "docs" / "deployment.md").read_text()
     section = text[text.index("## Secure deployment") :]
     return section[
         section.index("```json5\n") + len("```json5\n") : section.index("\n```", section.index("```json5"))
@@ -23,7 +23,7 @@ def readme_server_config() -> str:
 
 
 def server_config(tmp_path, ca, key, cert, endpoint) -> str:
-    """The README's server configuration with this test's certificates and endpoint: what the test checks is
+    """The documented server configuration with this test's certificates and endpoint: what the test checks is
     the policy users copy."""
     conf = readme_server_config()
     for placeholder, value in (
@@ -44,7 +44,7 @@ def client_config(tmp_path, name, ca, key=None, cert=None) -> str:
     if key:
         tls.update(connect_private_key=str(key), connect_certificate=str(cert), enable_mtls=True)
     conf = {
-        "mode": "client",  # as the README says: a peer would also take what other peers send it directly
+        "mode": "client",  # as the docs say: a peer would also take what other peers send it directly
         "scouting": {"multicast": {"enabled": False}},
         "transport": {"link": {"tls": tls}},
     }
@@ -129,7 +129,7 @@ def test_clients_without_a_valid_certificate_cannot_query(secure_server, tmp_pat
 def test_only_servers_declare_tokens_and_queryables(secure_server, tmp_path, puma_table):
     """A controller or an auditor posing as a server: a token of another table (which would make every
     unpinned client refuse to query) and a queryable answering torques with the table's checksum and made-up
-    values. Under the README's policy neither reaches another client; the same from a server's certificate
+    values. Under the documented policy neither reaches another client; the same from a server's certificate
     does (the positive control)."""
     import time
 
