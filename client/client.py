@@ -5,6 +5,8 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import os
+import queue
 import threading
 import time
 from collections.abc import Sequence
@@ -37,7 +39,7 @@ from .errors import (
     ServiceError,
 )
 from .payload import Payload, as_gravity
-from .table import Terms
+from .table import Table, Terms, open_table
 
 __all__ = ["Client"]
 
@@ -96,6 +98,12 @@ class Client:
             each retry the client waits, up to ``timeout``, for a server to be reachable again, so a
             failover behind a router costs one timeout at most. Error replies are never retried.
         session: an open Zenoh session to use instead of opening one (it is not closed by :meth:`close`).
+        deadline: the longest a one-state :meth:`torque` waits for the server [s], e.g. ``0.8e-3`` for a
+            1 kHz controller. A reply that is later, or missing, is answered from ``local`` in process: the
+            same table, so the same bits. :attr:`stats` counts which answered, :attr:`last_answer` says it
+            for the last call. Needs ``local``; at most ``timeout``.
+        local: the table the deadline falls back to: a path, or an open :class:`Table`. It must be the
+            server's table (the same checksum), else :class:`ChecksumMismatchError` naming both.
 
     Raises:
         QueryTimeoutError: no server for ``robot`` answered within ``timeout``.
@@ -116,8 +124,20 @@ class Client:
         checksum: str | None = None,
         retries: int = 0,
         session: zenoh.Session | None = None,
+        deadline: float | None = None,
+        local: str | os.PathLike | Table | None = None,
     ):
         self.timeout = check_seconds(timeout)
+        self._local = self._local_table(deadline, local)
+        self._deadline = None if deadline is None else float(deadline)
+        if self._deadline is not None and self._deadline > self.timeout:
+            raise InputError(
+                f"deadline {self._deadline:g} s is longer than the timeout {self.timeout:g} s: expected at "
+                "most the timeout (a deadline is the wait before the local table answers)"
+            )
+        #: Who answered the last one-state torque call with a deadline: ``"server"`` or ``"local"``.
+        self.last_answer: str | None = None
+        self._answers = {"server": 0, "local": 0, "late": 0, "missing": 0}
         if not isinstance(robot, str) or not ROBOT_NAME.fullmatch(robot):
             # a wildcard here would reach every robot's servers
             raise InputError(
@@ -174,6 +194,12 @@ class Client:
             self.close()  # a client that is refused leaves no session behind
             raise
         self._set_checksum(self.checksum)
+        if self._local is not None:
+            try:
+                self._check_local()
+            except (ChecksumMismatchError, InputError):
+                self.close()
+                raise
         self._one_state = wire.encode_floats(np.zeros(3 * self.dof))[: -24 * self.dof]  # the count, 3 n
         self._last_options: tuple = (None, None, b"")
 
@@ -405,6 +431,8 @@ class Client:
             if tau is not None:
                 return tau
         message = pack_state(self.dof, q, qd, qdd)  # one finite state, packed in C
+        if message is not None and self._local is not None and not self._tables_differ:
+            return self._torque_in_time(message, options, rigid, payload, gravity)
         if message is not None and options:  # a payload or gravity vector, for the server's cached C path
             message += options
         if message is not None and not self._tables_differ:
@@ -440,6 +468,107 @@ class Client:
         body = self._get("torque", message + options, _BINARY, "rigid=true" if rigid else None)
         tau = self._torque_reply(body, states)
         return tau if single else tau.reshape(-1, self.dof)
+
+    @staticmethod
+    def _local_table(deadline, local) -> Table | None:
+        """The table ``deadline`` falls back to, opened (checksum verified) from a path; ``None`` if none."""
+        if deadline is None and local is None:
+            return None
+        if deadline is None or local is None:
+            given, missing = ("deadline", "local") if local is None else ("local", "deadline")
+            raise InputError(
+                f"{given} given without {missing}: a deadline falls back to a local copy of the server's "
+                "table, so the two go together (deadline=0.8e-3, local=TABLE_PATH)"
+            )
+        check_seconds(deadline, "deadline")
+        if isinstance(local, Table):
+            return local
+        if isinstance(local, (str, os.PathLike)):
+            return open_table(local)
+        raise InputError(f"local must be a table path or a Table, got {type(local).__name__}")
+
+    def _check_local(self) -> None:
+        """Refuse a local table that is not the server's: its answers would not be the server's."""
+        t = self._local
+        if t.checksum != self.checksum:
+            raise ChecksumMismatchError(
+                f"local table {t.path} is {t.checksum}, but the server of {self.robot!r} serves "
+                f"{self.checksum}: a deadline answers from the same table as the server, or not at all"
+            )
+        self._local_fns: dict[bytes, tuple] = {}
+
+    @property
+    def stats(self) -> dict[str, int]:
+        """Which answered the one-state torque calls of a client with a deadline: ``server``, ``local``.
+
+        ``late`` and ``missing`` split the local answers: no reply within the deadline, or the query ended
+        (or could not be sent) without one before it.
+        """
+        return dict(self._answers)
+
+    def _local_for(self, options: bytes, payload, gravity) -> tuple:
+        """The local table's evaluator for queries that end in ``options``: ``(table, wire function)``."""
+        got = self._local_fns.get(options)
+        if got is None:
+            t = self._local.variant(payload, gravity) if options else self._local
+            got = (t, t.wire_evaluator(b""))
+            if len(self._local_fns) >= 64:  # a controller holds one payload and gravity at a time
+                self._local_fns.pop(next(iter(self._local_fns)))
+            self._local_fns[options] = got
+        return got
+
+    def _answer_locally(self, state: bytes, options: bytes, rigid: bool, payload, gravity) -> np.ndarray:
+        """The torque of one packed state from the local table, as the server computes it (the same calls)."""
+        t, fn = self._local_for(options, payload, gravity)
+        if not rigid and fn is not None:
+            tau = fn(state)  # the server's one-state path, in C
+            if tau is not None:
+                return _F8_FROM(bytearray(tau))
+        states, _ = wire.decode_floats(memoryview(state))
+        return t.torque_rows(states.reshape(1, 3, self.dof), rigid=rigid)[0]  # or says why it cannot
+
+    def _torque_in_time(self, state: bytes, options: bytes, rigid: bool, payload, gravity) -> np.ndarray:
+        """One state's torque from the server if it answers within the deadline, else from the local table."""
+        if self.checksum != self._local.checksum:  # the server's table changed: local answers would differ
+            self.last_answer = "server"
+            self._answers["server"] += 1
+            message = state + options
+            return self._torque_reply(
+                self._get("torque", message, _BINARY, "rigid=true" if rigid else None), 1
+            )
+        t0 = time.perf_counter()
+        box: queue.SimpleQueue = queue.SimpleQueue()
+        why = "missing"
+        try:
+            # Replies come on Zenoh's thread: a reply after the deadline goes to a queue no one reads.
+            self._torque_querier.get(
+                zenoh.handlers.Callback(box.put, functools.partial(box.put, None), indirect=False),
+                payload=state + options,
+                encoding=_BINARY,
+                parameters="rigid=true" if rigid else None,
+            )
+            reply = box.get(timeout=max(0.0, t0 + self._deadline - time.perf_counter()))
+        except queue.Empty:
+            why, reply = "late", None
+        except zenoh.ZError:
+            reply = None
+        if reply is not None:
+            ok = reply.ok
+            if ok is not None:
+                body = ok.payload.to_bytes()
+                tau = reply_tau(body, self._reply_head, self.dof)
+                tau = _F8_FROM(tau) if tau is not None else self._torque_reply(body, 1)
+                self.last_answer = "server"
+                self._answers["server"] += 1
+                return tau
+            text = _error_text(reply)
+            if text.startswith("csm "):  # the server's refusal: the local table would refuse it too
+                raise RemoteError(text)
+        tau = self._answer_locally(state, options, rigid, payload, gravity)
+        self.last_answer = "local"
+        self._answers["local"] += 1
+        self._answers[why] += 1
+        return tau
 
     def _spread_torque(self, q, qd, qdd, rigid: bool, options: bytes) -> np.ndarray | None:
         """A batch in one share per live server of the known table, sent at once; ``None`` if it cannot be."""
