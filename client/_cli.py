@@ -6,6 +6,25 @@ import argparse
 import os
 import sys
 
+#: The distribution whose metadata holds the version every command line reports.
+DISTRIBUTION = "csm"
+
+
+def version() -> str:
+    """The installed csm's version, from its package metadata (``unknown`` when it is not installed)."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as installed
+
+    try:
+        return installed(DISTRIBUTION)
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "unknown (not installed)"
+
+
+def add_version(p: argparse.ArgumentParser) -> None:
+    """Give ``p`` a ``--version`` that prints the program's name and csm's version, then exits 0."""
+    p.add_argument("--version", action="version", version=f"%(prog)s {version()}")
+
 
 def run(p: argparse.ArgumentParser, argv: list[str] | None, errors: tuple[type[BaseException], ...]) -> int:
     """Parse ``argv`` and run the chosen sub-command (``args.func``).

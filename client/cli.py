@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 
-from ._cli import run
+from ._cli import add_version, run
 from .errors import CsmError
 
 __all__ = ["main", "run"]
@@ -63,7 +63,11 @@ def _add_session_args(p: argparse.ArgumentParser, robot_required: bool = True) -
     p.add_argument(
         "--timeout", type=_seconds, default=2.0, help="seconds to wait for a server and a reply (2)"
     )
-    p.add_argument("--checksum", help="pin the table checksum; replies from another table are errors")
+    p.add_argument(
+        "--checksum",
+        help="pin the table: its full sha256:<64 hex> (a prefix is refused); replies from another table "
+        "are errors (list: only that table)",
+    )
     p.add_argument(
         "--retries", type=_count, default=0, help="resend a query that got no reply this many times (0)"
     )
@@ -191,10 +195,16 @@ def cmd_quantity(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_list(args: argparse.Namespace) -> int:
-    from .config import use_compact_runtime
-    from .discovery import list_robots, printable
+#: ``csm list``'s exit status when it found no server within --timeout.
+LIST_NOTHING_FOUND = 3
 
+
+def cmd_list(args: argparse.Namespace) -> int:
+    """List the servers' tokens: 0, 1 for a robot served with several tables, 3 when none was found."""
+    from .config import use_compact_runtime
+    from .discovery import RobotListing, check_checksum, list_robots, printable
+
+    pinned = None if args.checksum is None else check_checksum(args.checksum)
     use_compact_runtime()
     robots = list_robots(
         args.connect,
@@ -214,10 +224,20 @@ def cmd_list(args: argparse.Namespace) -> int:
             f"tokens: {shown}{more}",
             file=sys.stderr,
         )
+    if pinned is not None:  # that table's servers alone: a client pinned to it takes no other's answers
+        robots = [
+            RobotListing(r.robot, max(s.dof for s in r.tables[pinned]), {pinned: r.tables[pinned]})
+            for r in robots
+            if pinned in r.tables
+        ]
     if args.json:
         print(json.dumps([r.to_json() for r in robots], indent=2))
-    elif not robots:
-        print("no csm server found" + (f" for robot {args.robot!r}" if args.robot else ""))
+    if not robots:
+        what = (f" for robot {args.robot!r}" if args.robot else "") + (
+            f" with table {pinned}" if pinned else ""
+        )
+        print(f"no csm server found{what} within {args.timeout:g} s (--timeout)", file=sys.stderr)
+        return LIST_NOTHING_FOUND
     for r in robots if not args.json else ():
         for checksum, servers in r.tables.items():
             hosts = ", ".join(f"{s.host} ({s.server[:8]})" for s in servers)
@@ -593,6 +613,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def parser() -> argparse.ArgumentParser:
     """The argument parser."""
     p = argparse.ArgumentParser(prog="csm", description="Query csm servers and replay recordings.")
+    add_version(p)
     sub = p.add_subparsers(dest="command", required=True)
     t = sub.add_parser("torque", help="inverse dynamics tau(q, qd, qdd)")
     _add_session_args(t)
@@ -631,7 +652,13 @@ def parser() -> argparse.ArgumentParser:
         if command != "friction":
             _add_payload_args(x)
         x.set_defaults(func=cmd_quantity)
-    ls = sub.add_parser("list", help="every robot served on the network, its tables and servers")
+    ls = sub.add_parser(
+        "list",
+        help="every robot served on the network, its tables and servers",
+        description="Every robot served on the network, its tables and servers, from the servers' tokens. "
+        "It waits up to --timeout for a first server, as a query does. Exit status: 0; 1 when a robot is "
+        f"served with more than one table; 2 on an error; {LIST_NOTHING_FOUND} when no server was found.",
+    )
     _add_session_args(ls, robot_required=False)
     ls.add_argument("--json", action="store_true")
     ls.set_defaults(func=cmd_list)

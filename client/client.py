@@ -25,6 +25,7 @@ from .discovery import (
     ServerToken,
     ServerWatch,
     allow_discovery_time,
+    check_checksum,
     check_seconds,
     describe_tables,
     printable,
@@ -93,7 +94,8 @@ class Client:
         listen: endpoint(s) to listen on.
         multicast_scouting: enable or disable multicast discovery (``None``: Zenoh's default).
         timeout: per-query timeout, and how long to wait for a server at start [s].
-        checksum: pin the table; a reply from any other table raises :class:`ChecksumMismatchError`.
+        checksum: pin the table, by its full ``sha256:<64 hex>`` (a prefix raises :class:`InputError`); a
+            reply from any other table raises :class:`ChecksumMismatchError`.
         retries: how many times a query that got no reply is sent again (queries are idempotent). Before
             each retry the client waits, up to ``timeout``, for a server to be reachable again, so a
             failover behind a router costs one timeout at most. Error replies are never retried.
@@ -149,7 +151,7 @@ class Client:
             raise InputError(f"retries {retries!r}: expected a whole number, 0 or more")
         self.retries = int(retries)
         self.retried = 0
-        self.pinned = checksum
+        self.pinned = None if checksum is None else check_checksum(checksum)
         self._own_session = session is None
         if session is None:
             conf = zenoh_config(config, mode, _as_list(listen), _as_list(connect), multicast_scouting)

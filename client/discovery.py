@@ -40,6 +40,7 @@ __all__ = [
     "ServerToken",
     "ServerWatch",
     "allow_discovery_time",
+    "check_checksum",
     "describe_tables",
     "list_robots",
     "printable",
@@ -240,6 +241,29 @@ def check_seconds(value: object, what: str = "timeout") -> float:
     return float(value)
 
 
+def check_checksum(value: object) -> str:
+    """``value`` if it is a table checksum as servers send it, ``sha256:`` and 64 lowercase hex digits.
+
+    A checksum pins a table: a prefix (``dbaf33bb``, as some listings shorten it) would pin nothing, since
+    no reply's checksum is ever equal to it, so it is refused at once rather than matched. The native
+    client refuses the same (``CSM_EINVAL``).
+
+    Raises:
+        InputError: ``value`` is not a full checksum.
+    """
+    if isinstance(value, str) and value.startswith("sha256:") and _DIGEST.fullmatch(value[7:]):
+        return value
+    raise InputError(
+        f"checksum {printable(value, 80)!r} is not a table checksum: expected the full sha256: and 64 "
+        "lowercase hexadecimal digits, as csm list and csm-tablegen info print it (a prefix is not accepted)"
+    )
+
+
+#: How long a listing goes on once it has found a server, for as long as tokens keep arriving [s]: the
+#: tokens of servers reached through other peers come by the subscriber's history, a few ms after the first.
+SETTLE = 0.3
+
+
 def list_robots(
     connect: str | Sequence[str] | None = None,
     *,
@@ -253,6 +277,12 @@ def list_robots(
 ) -> RobotListings:
     """Every robot served on the network, with its tables and servers, from the servers' tokens.
 
+    The tokens are followed as a :class:`Client` follows them (a liveliness subscriber with history), and
+    asked for once (a liveliness query, which says when the servers reached have answered): in peer mode
+    behind a router, the query alone sees only the router's own tokens. Until a first server is found the
+    listing waits up to ``timeout``, as a query waits for a server (with multicast scouting, peers are found
+    over time); after it, it goes on while tokens keep arriving, :data:`SETTLE` seconds from the last one.
+
     Args:
         connect: endpoint(s) to connect to, e.g. a router's ``tcp/10.0.0.1:7447``.
         robot: only this robot (default: all).
@@ -260,7 +290,8 @@ def list_robots(
         config: a Zenoh json5 configuration file.
         listen: endpoint(s) to listen on.
         multicast_scouting: multicast discovery on or off (default: Zenoh's, or the configuration file's).
-        timeout: how long to collect tokens [s]. In peer mode with scouting, also the time to find peers.
+        timeout: how long to wait for a first server, and for the query for tokens to complete [s]. An
+            empty listing took this long.
         session: an open session to use instead of opening one. Its ``routing/interests/timeout`` should be
             longer than ``timeout`` (see :func:`allow_discovery_time`).
 
@@ -280,6 +311,8 @@ def list_robots(
             f"robot {printable(robot)!r} is not a robot name: expected 1 to 128 of A-Z a-z 0-9 _ . -, "
             "not starting with . or -"
         )
+    started = time.monotonic()
+    deadline = started + timeout
     own = session is None
     if own:
         as_list = [connect] if isinstance(connect, str) else connect
@@ -290,59 +323,100 @@ def list_robots(
             session = zenoh.open(conf)
         except zenoh.ZError as e:
             raise ServiceError(f"cannot open Zenoh session ({connect or 'default endpoints'}): {e}") from e
+    key = f"{LIVE_PREFIX}/{robot}/**" if robot else f"{LIVE_PREFIX}/**"
+    tokens: dict[str, ServerToken] = {}  # by key: the subscriber and the query both bring most tokens
+    ignored: set[str] = set()
+    first_ignored: list[str] = []  # the first 100 keys, in the order received
+    errors: list[str] = []
+    lock = threading.Lock()
+    arrived = threading.Condition(lock)
+    last = [0.0]  # when the last new key came (monotonic [s])
+
+    def take(k: str, put: bool) -> None:
+        t = ServerToken.parse(k)
+        with lock:
+            if t is not None and (not robot or t.robot == robot):
+                if not put:
+                    tokens.pop(k, None)
+                    return
+                if k in tokens:
+                    return
+                tokens[k] = t
+            elif not put or k in ignored:
+                return
+            else:
+                ignored.add(k)
+                if len(first_ignored) < 100:
+                    first_ignored.append(k)
+            last[0] = time.monotonic()
+            arrived.notify_all()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        take(str(sample.key_expr), sample.kind != zenoh.SampleKind.DELETE)
+
+    def on_reply(reply: zenoh.Reply) -> None:
+        if reply.ok is None:
+            errors.append(reply.err.payload.to_bytes().decode("utf-8", "replace"))
+        else:
+            take(str(reply.ok.key_expr), True)
+
+    sub = None
     try:
-        if own and connect:  # wait for the link, so that the query reaches the network
-            deadline = time.monotonic() + timeout
+        # Indirect callbacks: on Python threads of Zenoh's. On Zenoh's own thread instead, 5,000 tokens took
+        # four times as long with the compact runtime (22-24 s, not 5-6 s).
+        try:
+            sub = session.liveliness().declare_subscriber(
+                key, zenoh.handlers.Callback(on_sample), history=True
+            )
+        except zenoh.ZError as e:
+            raise ServiceError(f"cannot follow the tokens under {key}: {e}") from e
+        if own:  # wait for a link, so that the query reaches the network (peers are found over time)
             while not (list(session.info.routers_zid()) or list(session.info.peers_zid())):
                 if time.monotonic() > deadline:
                     break
                 time.sleep(0.01)
-        key = f"{LIVE_PREFIX}/{robot}/**" if robot else f"{LIVE_PREFIX}/**"
-        tokens: list[ServerToken] = []
-        ignored: list[str] = []  # the first 100 keys; past them, a count
-        counts = {"ignored": 0}
-        errors: list[str] = []
         done = threading.Event()
-
-        def on_reply(reply: zenoh.Reply) -> None:
-            if reply.ok is None:
-                errors.append(reply.err.payload.to_bytes().decode("utf-8", "replace"))
-                return
-            k = str(reply.ok.key_expr)
-            t = ServerToken.parse(k)
-            if t is not None and (not robot or t.robot == robot):
-                tokens.append(t)
-                return
-            counts["ignored"] += 1
-            if len(ignored) < 100:
-                ignored.append(k)
-
-        started = time.monotonic()
+        asked = time.monotonic()
         try:
-            # Indirect: on a Python thread of Zenoh's, which ends with the query. On Zenoh's own thread
-            # instead, 5,000 tokens took four times as long with the compact runtime (22-24 s, not 5-6 s).
             session.liveliness().get(key, zenoh.handlers.Callback(on_reply, done.set), timeout=timeout)
         except zenoh.ZError as e:
             raise ServiceError(f"the query for tokens under {key} failed: {e}") from e
         finished = done.wait(timeout + 10)
-        took = time.monotonic() - started
         if errors or not finished:
+            took = time.monotonic() - asked
             why = f"Zenoh answered {printable(errors[0])!r}" if errors else "Zenoh never finished the query"
             raise ServiceError(
-                f"the listing of {key} is incomplete: {why} after {len(tokens) + counts['ignored']} token(s) "
+                f"the listing of {key} is incomplete: {why} after {len(tokens) + len(ignored)} token(s) "
                 f"in {took:.2f} s, so "
                 f"servers may be missing. Raise the timeout (now {timeout:g} s, --timeout); a session takes "
                 "in thousands of tokens slowly (Zenoh 1.10: about 5 s for 5,000 under one robot)"
             )
-        if ignored:  # the caller has them (RobotListings.ignored), and says so as it sees fit
+        with lock:
+            while True:
+                now = time.monotonic()
+                if tokens:  # found: on while tokens keep coming
+                    left = last[0] + SETTLE - now
+                else:  # none yet: up to the timeout, as a query waits for a server
+                    left = deadline - now
+                if left <= 0:
+                    break
+                arrived.wait(left)
+            found, count = list(tokens.values()), len(ignored)
+            keys = list(first_ignored)
+        if keys:  # the caller has them (RobotListings.ignored), and says so as it sees fit
             log.info(
                 "ignored %d key(s) under %s that are not well-formed csm tokens, such as %s",
-                counts["ignored"],
+                count,
                 key,
-                printable(ignored[0]),
+                printable(keys[0]),
             )
-        return RobotListings(_listings(tokens), len(tokens), counts["ignored"], ignored)
+        return RobotListings(_listings(found), len(found), count, keys)
     finally:
+        if sub is not None:
+            try:
+                sub.undeclare()
+            except zenoh.ZError:
+                pass
         if own:
             session.close()
 

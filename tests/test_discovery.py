@@ -469,3 +469,163 @@ def test_a_flood_past_the_watch_bound_never_hides_another_table(router):
                     server.stop()
             finally:
                 watch.close()
+
+
+def test_a_short_or_malformed_checksum_is_refused_at_once(server_factory, puma_table):
+    """``--checksum dbaf33bb`` (a prefix, as a listing might shorten it) used to be accepted and then never
+    matched any reply: every query failed as a mismatch. A pin is the full ``sha256:<64 hex>``; anything
+    else is refused before a session is opened, by the Client and the command line alike."""
+    from csm.client import InputError
+
+    server = server_factory([puma_table])
+    full = open_table(puma_table).checksum
+    digest = full.removeprefix("sha256:")
+    for bad in (digest[:8], f"sha256:{digest[:8]}", digest, f"sha256:{digest.upper()}", f"sha256:{digest}0"):
+        t0 = time.monotonic()
+        with pytest.raises(InputError, match=r"not a table checksum: expected the full sha256:") as e:
+            Client("puma560", server.endpoint, multicast_scouting=False, timeout=5, checksum=bad)
+        assert time.monotonic() - t0 < 0.5 and repr(bad) in str(e.value)
+    args = ("-e", server.endpoint, "--no-multicast-scouting", "--robot", "puma560", "--timeout", "5")
+    r = run_cli("client", "torque", *args, "--q", *["0"] * 6, "--checksum", digest[:8])
+    assert r.returncode == 2 and "error: checksum" in r.stderr and "full sha256:" in r.stderr, r.stderr
+    r = run_cli("client", "list", *args, "--checksum", digest[:8])
+    assert r.returncode == 2 and "error: checksum" in r.stderr, (r.stdout, r.stderr)
+    with Client("puma560", server.endpoint, multicast_scouting=False, timeout=5, checksum=full) as c:
+        assert c.checksum == full
+    r = run_cli("client", "torque", *args, "--q", *["0"] * 6, "--checksum", full)
+    assert r.returncode == 0 and full in r.stdout, r.stderr
+
+
+def listed_servers(listing) -> dict[str, int]:
+    """Robot -> how many servers a listing (``list_robots``'s, or ``csm list --json``'s) shows for it."""
+    if listing and isinstance(listing[0], dict):
+        return {d["robot"]: sum(len(t["servers"]) for t in d["tables"]) for d in listing}
+    return {r.robot: sum(len(s) for s in r.tables.values()) for r in listing}
+
+
+def test_list_sees_every_server_a_query_sees_behind_a_csm_router_in_every_mode(puma_table):
+    """A csm server in router mode, a second server in peer mode and a third in client mode connected to it.
+    ``csm list --connect ROUTER`` in the default peer mode used to show only the router's own table, or
+    nothing, even with --timeout 6 (a one-shot liveliness query from a peer behind a router sees only the
+    router's tokens), while ``csm torque`` through the same router found the peer's table."""
+    hub = ServerProcess([TEST_DATA / "tiny.csm"], extra=["--mode", "router"]).wait_ready()
+    peer = ServerProcess([puma_table], extra=["--mode", "peer", "--connect", hub.endpoint]).wait_ready()
+    third = ServerProcess([TEST_DATA / "tiny.csm"], extra=["--mode", "client", "--connect", hub.endpoint])
+    third.wait_ready()
+    expected = {"puma560": 1, "tiny": 2}
+    try:
+        assert wait_until(
+            lambda: (
+                listed_servers(list_robots(hub.endpoint, mode="client", multicast_scouting=False)) == expected
+            )
+        )
+        for mode in ("peer", "client", "peer", "peer", "peer", "peer"):
+            listed = list_robots(hub.endpoint, mode=mode, multicast_scouting=False, timeout=2)
+            assert listed_servers(listed) == expected, mode
+        for mode in ((), ("-m", "client"), ("-m", "peer")):
+            r = run_cli("client", "list", "-e", hub.endpoint, "--no-multicast-scouting", *mode, "--json")
+            assert r.returncode == 0, r.stderr
+            assert listed_servers(json.loads(r.stdout)) == expected, (mode, r.stdout)
+        args = ("-e", hub.endpoint, "--no-multicast-scouting", "--robot", "puma560", "--q", *["0.1"] * 6)
+        r = run_cli("client", "torque", *args)  # through the router, as the issue's user did
+        assert r.returncode == 0 and open_table(puma_table).checksum in r.stdout, r.stderr
+    finally:
+        for s in (third, peer, hub):
+            s.stop()
+
+
+def test_list_with_nothing_found_waits_its_timeout_and_fails(router):
+    """Nothing served: ``csm list`` printed "no csm server found" and exited 0 in 0.33 s, whatever
+    --timeout said. It now waits the timeout for a first server, as a query does, and exits 3."""
+    for extra, timeout in (((), 1.5), (("--json",), 1.0), (("--robot", "tiny"), 1.0)):
+        t0 = time.monotonic()
+        r = list_cli(router, *extra, "--timeout", str(timeout))
+        took = time.monotonic() - t0
+        assert r.returncode == 3 and "no csm server found" in r.stderr, (r.stdout, r.stderr)
+        assert took >= timeout, took
+        assert r.stdout == ("[]\n" if extra == ("--json",) else "")
+    t0 = time.monotonic()
+    assert list_robots(router.endpoint, mode="peer", multicast_scouting=False, timeout=1.0) == []
+    assert time.monotonic() - t0 >= 1.0
+    # one server found: no waiting for the rest of the timeout
+    server = tiny_behind(router)
+    try:
+        t0 = time.monotonic()
+        assert listed_servers(
+            list_robots(router.endpoint, mode="client", multicast_scouting=False, timeout=20)
+        )
+        assert time.monotonic() - t0 < 5
+    finally:
+        server.stop()
+
+
+def _listening(port: int, proc, timeout: float = 30) -> None:
+    """Wait until ``proc`` listens on ``port``; it must not have ended before (given up, without a server)."""
+    import socket
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, f"{proc.args[3]} ended before any server came: {proc.communicate()}"
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise AssertionError(f"nothing listens on port {port}")
+
+
+def test_list_without_connect_waits_for_a_server_as_a_query_does(puma_table):
+    """Without --connect, ``csm list`` asked the network once, at once, and said "no csm server found" while
+    ``csm torque`` started beside it waited for a server and found one. Here neither connects anywhere:
+    each listens, and the server, started after them, connects to both."""
+    import subprocess
+    import sys
+
+    from .conftest import ROOT, free_port
+
+    ports = [free_port(), free_port()]
+    common = ["--no-multicast-scouting", "--timeout", "30"]
+    commands = [
+        ["list", "--listen", f"tcp/127.0.0.1:{ports[0]}", *common, "--json"],
+        # --retries: a server that connects after the client declares its queryables one by one, and the
+        # client's first query (info) can come between the torque key's and the info key's
+        [
+            "torque",
+            "--listen",
+            f"tcp/127.0.0.1:{ports[1]}",
+            *common,
+            "--retries",
+            "3",
+            "--robot",
+            "puma560",
+            "--q",
+            *["0.1"] * 6,
+        ],
+    ]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "csm.client", *c], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE
+        )
+        for c in commands
+    ]
+    server = None
+    try:
+        for port, proc in zip(ports, procs, strict=True):
+            _listening(port, proc)
+        time.sleep(0.5)  # both wait on an open session now
+        connects = [x for p in ports for x in ("--connect", f"tcp/127.0.0.1:{p}")]
+        server = ServerProcess([puma_table], extra=connects).wait_ready()
+        ready = time.monotonic()
+        outs = [p.communicate(timeout=60) for p in procs]
+        took = time.monotonic() - ready
+        (listed, _), (torque, _) = outs
+        assert [p.returncode for p in procs] == [0, 0], outs
+        assert listed_servers(json.loads(listed)) == {"puma560": 1}
+        assert open_table(puma_table).checksum.encode() in torque
+        assert took < 15, took  # found, not timed out
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+        if server is not None:
+            server.stop()
