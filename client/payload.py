@@ -10,13 +10,23 @@ from __future__ import annotations
 import math
 import sys
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 
 from .errors import InputError
 
-__all__ = ["MAX_COM", "MAX_INERTIA", "MAX_MASS", "Payload", "as_gravity", "inertial_parameters"]
+__all__ = [
+    "MAX_COM",
+    "MAX_INERTIA",
+    "MAX_MASS",
+    "Payload",
+    "PayloadEstimate",
+    "as_gravity",
+    "identify",
+    "inertial_parameters",
+]
 
 # Relative slack of the physical-consistency checks: round-off, not a real violation.
 _SLACK = 1e-12
@@ -179,3 +189,67 @@ def as_gravity(gravity: npt.ArrayLike) -> np.ndarray:
     if g.shape != (3,) or not np.isfinite(g).all():
         raise InputError(f"gravity {np.asarray(gravity).tolist()} must be 3 finite numbers [m/s^2]")
     return g
+
+
+class PayloadEstimate(NamedTuple):
+    """A payload identified from measured torques.
+
+    Attributes:
+        payload: the payload, in the payload link's frame, or ``None`` when the estimate is not a physical
+            body (see ``problem``).
+        parameters: the 10 inertial parameters in the frame of the joint that carries the link,
+            ``[m, m cx, m cy, m cz, Ixx, Ixy, Iyy, Ixz, Iyz, Izz]`` (inertia about the joint frame's origin).
+        residual_rms: root mean square of the torques the estimate leaves unexplained [N m or N].
+        rank: rank of the regressor; 10 when the states excite every parameter.
+        condition: condition number of the regressor (large: poor excitation).
+        problem: why the estimate is not a physical body, or ``""``.
+    """
+
+    payload: Payload | None
+    parameters: np.ndarray
+    residual_rms: float
+    rank: int
+    condition: float
+    problem: str
+
+
+def identify(
+    regressor: np.ndarray, residual: np.ndarray, rotation: np.ndarray, translation: np.ndarray
+) -> PayloadEstimate:
+    """The payload whose torques explain ``residual`` best, by least squares: ``residual = Y pi``.
+
+    Args:
+        regressor: ``Y``, the payload's torques per unit inertial parameter, shape ``(B, n, 10)`` [N m or N
+            per unit parameter].
+        residual: measured torques minus the robot's own, shape ``(B, n)`` [N m or N].
+        rotation: the payload link's orientation in the frame of the joint that carries it, ``(3, 3)``.
+        translation: the payload link's origin in that joint's frame [m], ``(3,)``.
+
+    Returns:
+        :class:`PayloadEstimate`, with the payload in the link's frame.
+    """
+    y = np.asarray(regressor, dtype=np.float64).reshape(-1, 10)
+    r = np.asarray(residual, dtype=np.float64).ravel()
+    pi, _, rank, sv = np.linalg.lstsq(y, r, rcond=None)
+    rms = float(np.sqrt(np.mean((y @ pi - r) ** 2)))
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+    return _estimate(pi, rotation, translation, rms, int(rank), cond)
+
+
+def _estimate(pi, rotation, translation, rms: float, rank: int, cond: float) -> PayloadEstimate:
+    m = float(pi[0])
+    problem = ""
+    payload = None
+    if m <= 0:
+        problem = f"mass {m:.6g} kg <= 0"
+    else:
+        c = pi[1:4] / m
+        i_o = np.array([[pi[4], pi[5], pi[7]], [pi[5], pi[6], pi[8]], [pi[7], pi[8], pi[9]]])
+        i_c = i_o - m * (float(c @ c) * np.eye(3) - np.outer(c, c))
+        com = rotation.T @ (c - translation)
+        i_link = rotation.T @ i_c @ rotation
+        try:
+            payload = Payload(m, com, i_link[[0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]])
+        except InputError as e:
+            problem = str(e)
+    return PayloadEstimate(payload, pi, rms, rank, cond, problem)

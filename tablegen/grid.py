@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from csm.client.interpolation import EXTRAPOLATION, Axis
-from csm.client.table import QUANTITIES, Joint, packed_size
+from csm.client.tablefile import QUANTITIES, Joint, packed_size
 
 from .errors import BuildError
 from .sampler import Sampler

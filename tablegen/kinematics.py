@@ -13,7 +13,7 @@ from collections import defaultdict
 
 import numpy as np
 import pinocchio as pin
-from csm.client.table import KINEMATICS, Joint, packed_size
+from csm.client.tablefile import KINEMATICS, Joint, packed_size
 
 from .errors import BuildError
 from .grid import GroupPlan, axis_for, probe

@@ -12,7 +12,7 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 from csm.client.drives import Drives
-from csm.client.table import Joint, check_robot_name
+from csm.client.tablefile import Joint, check_robot_name
 
 from .drives import JOINT_KEYS, drive_file_for, read_drive_file
 from .errors import ModelError

@@ -10,7 +10,7 @@ from multiprocessing import get_context
 
 import numpy as np
 import pinocchio as pin
-from csm.client.table import packed_size
+from csm.client.tablefile import packed_size
 
 from .errors import BuildError
 from .model import RobotModel

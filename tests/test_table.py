@@ -6,7 +6,7 @@ import struct
 import numpy as np
 import pytest
 from csm.client import TableChecksumError, TableFormatError, TableVersionError, open_table, write_table
-from csm.client.table import FORMAT_VERSION
+from csm.client.tablefile import FORMAT_VERSION
 
 
 def header_of(path):
