@@ -103,6 +103,7 @@ def workspace_bytes(n: int, n_axes: int, maxp: int, max_corners: int, max_entrie
     na, b = max(n_axes, 1), _BLOCK
     words = 2 * b * max_corners + b * max_entries + 3 * b * na * maxp + b * na  # corners, sums, weights
     words += b * width + tri + b * n + 2 * n * n  # packed terms, pairs, positions, J and its factor
+    words += 3 * max_corners + 2 * na * maxp  # lagrangian groups: rows, weight derivatives
     return 8 * words
 
 
@@ -186,9 +187,20 @@ class Plan:
     def __init__(self, table, groups=None, width: int | None = None, kin_offset: int = 0):
         """Compile a table's own groups, or ``groups`` indexing a packed vector of ``width``.
 
-        Kinematic groups' entries start at ``kin_offset`` of it.
+        Kinematic groups' entries start at ``kin_offset`` of it. A table of the lagrangian representation
+        (``table.representation``) has no C groups: its J groups are marked for the kernel, which forms the
+        velocity terms from them (``client/_lagrange.py``).
         """
         groups = table.groups if groups is None else tuple(groups)
+        #: Whether the plan is of the lagrangian representation (C from J's coefficients).
+        self.lagrangian = getattr(table, "representation", "stored") == "lagrangian"
+        if self.lagrangian:
+            if table.dof < 2:
+                raise Unsupported(
+                    "a one-joint table of the lagrangian representation; the kernel needs 2 joints"
+                )
+            if any(g.quantity == "C" for g in groups):
+                raise Unsupported("a table of the lagrangian representation holds C groups")
         axes = []
         for g in groups:
             for a in g.axes:
@@ -259,6 +271,12 @@ class Plan:
             gstart.append(len(gi))
             gi += [offsets[g.quantity], len(g.entries), len(ids), *ids, nrows]
             same = linear and previous == g.axes
+            if self.lagrangian and g.quantity == "J":
+                if linear:
+                    raise Unsupported(
+                        "a multilinear J group: the lagrangian representation needs coefficient groups"
+                    )
+                same = True  # on a coefficient group: lagrangian, its derivatives too
             gptr.append([_addr(a) for a in arrays] + [0] * (5 - len(arrays)) + [int(single), int(same)])
             previous = g.axes if linear else None
             # The same scratch holds a multilinear group's corners or a coefficient group's basis products.
@@ -477,6 +495,8 @@ _PLAN_MAGIC = b"CSMPLAN1"
 QUANTITY_CODES = ("G", "J", "C", "K", "G/x", "G/y", "G/z")
 #: Values of a plan's payload section (``client/kernel/csm_plan.h``).
 PAYLOAD_VALUES = 20
+#: A plan's flags (``client/kernel/csm_plan.h``): a payload section; the lagrangian representation.
+PLAN_PAYLOAD, PLAN_LAGRANGIAN = 1, 2
 
 
 def quantity_code(group) -> int:
@@ -506,10 +526,9 @@ def encode_plan(plan: Plan, payload: np.ndarray | None = None) -> bytes:
     names = b"".join(name.encode() + b"\0" for name in [plan.robot, *plan.names])
     names += b"\0" * (-len(names) % 8)
     maxp = max([a.points for a in plan.axes] or [1])
+    flags = (PLAN_PAYLOAD if payload is not None else 0) | (PLAN_LAGRANGIAN if plan.lagrangian else 0)
     body = [
-        struct.pack(
-            "<8q", plan.n, len(plan.axes), len(plan.records), len(names), maxp, int(payload is not None), 0, 0
-        ),
+        struct.pack("<8q", plan.n, len(plan.axes), len(plan.records), len(names), maxp, flags, 0, 0),
         names,
         _padded(plan.domain),
         _padded(np.array([[d[0], d[1]] if d else [-np.inf, np.inf] for d in plan.bounds], dtype=np.float64)),
@@ -542,9 +561,10 @@ def decode_plan(blob: np.ndarray) -> dict:
         blob: the tensor's bytes, uint8, 8-byte aligned.
 
     Returns:
-        ``{"robot", "joints", "domain", "bounds", "drives", "axd", "axi", "payload", "groups"}``, the arrays
-        viewing ``blob`` (``payload`` ``None`` without a payload section); each group ``(quantity code name,
-        entries, axis ids, Coefficients)``, the name one of :data:`QUANTITY_CODES`.
+        ``{"robot", "joints", "domain", "bounds", "drives", "axd", "axi", "payload", "lagrangian",
+        "groups"}``, the arrays viewing ``blob`` (``payload`` ``None`` without a payload section;
+        ``lagrangian`` whether the plan is of the lagrangian representation); each group ``(quantity code
+        name, entries, axis ids, Coefficients)``, the name one of :data:`QUANTITY_CODES`.
 
     Raises:
         ValueError: the plan is malformed; the message names the field.
@@ -567,6 +587,7 @@ def decode_plan(blob: np.ndarray) -> dict:
         "axd": view(oaxd, 2 * n_axes, "<f8", (n_axes, 2)),
         "axi": view(oaxi, 5 * n_axes, "<i8", (n_axes, 5)),
         "payload": view(opl, PAYLOAD_VALUES, "<f8") if opl >= 0 else None,
+        "lagrangian": bool(struct.unpack_from("<q", blob, 88)[0] & PLAN_LAGRANGIAN),
         "groups": [],
     }
     quantities = QUANTITY_CODES

@@ -16,8 +16,7 @@ for the polynomial basis [1, t, t^2, ...] in the node coordinate t = (x - lower)
 d t^m / dx = m t^(m-1) (N - 1) / span. So d_k P_r is a product of the same factors but one, and a pass
 over J's coefficients gives M, Mdot qd (with D_r = sum_k qd_k d_k P_r) and the gradient (with
 S_r = sum_e c_{e,r} w_e, w_e = qd_i qd_j, doubled off the diagonal; then g_k = sum_r S_r d_k P_r) at once.
-The C kernel
-(``client/kernel/csm_kernel.c``) does the same arithmetic.
+The C kernel (``client/kernel/csm_kernel.c``) does the same arithmetic.
 
 Positions are in rad (revolute) or m (prismatic); velocities in rad/s or m/s; torques in N m or N.
 """

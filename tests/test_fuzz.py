@@ -320,7 +320,7 @@ def plan_groups(plan: bytes) -> list[dict]:
     """Each group of a stored plan, walked from the layout ``client/kernel/csm_plan.h`` documents: its header
     fields and the offsets of its sections [bytes]."""
     n, n_axes, n_groups, names, _maxp, flags = struct.unpack_from("<6q", plan, 48)
-    at = 112 + names + 8 * (8 * n + 7 * n_axes) + (160 if flags else 0)
+    at = 112 + names + 8 * (8 * n + 7 * n_axes) + (160 if flags & 1 else 0)  # bit 0: a payload section
     groups = []
     for _ in range(n_groups):
         quantity, e, d, nrows, nnz = struct.unpack_from("<5q", plan, at)

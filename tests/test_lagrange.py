@@ -78,3 +78,144 @@ def test_cost_counts_the_torque_of_each_representation():
     assert stored.coefficients == 15 and lag.coefficients == 6
     assert stored.flops == (3 + 8) + (4 + 18) + (2 + 4) + 4 * 3 + 2 * 2 * 3
     assert lag.flops == (30 + 24) + (2 + 4) + 8 * 3
+
+
+# -- the kernel's lagrangian groups (client/kernel/csm_kernel.c), against the stored representation ----------
+
+
+def _plans(table, extra=(), width=None, kin_offset=0):
+    """The compiled plans of a table's terms as stored (G, J, C) and lagrangian (G, J: C from J)."""
+    from dataclasses import replace
+
+    from csm.client import _compiled
+
+    known = {id(g): coef for g, _, _, coef in table._plan.records}
+    own = [replace(g, coefficients=known[id(g)]) if id(g) in known else g for g in table.groups]
+    stored = _compiled.Plan(table, own + list(extra), width, kin_offset)
+    table.representation = "lagrangian"
+    try:
+        lag = _compiled.Plan(table, [g for g in own if g.quantity != "C"] + list(extra), width, kin_offset)
+    finally:
+        del table.representation
+    return stored, lag
+
+
+def _kernel_states(table, count, seed=3):
+    rng = np.random.default_rng(seed)
+    n = table.dof
+    lo = np.array([d[0] if d else -np.pi for d in table.domain])
+    hi = np.array([d[1] if d else np.pi for d in table.domain])
+    return rng.uniform(lo, hi, (count, n)), rng.uniform(-3, 3, (count, n)), rng.uniform(-10, 10, (count, n))
+
+
+def _close(a, b, scale):
+    assert np.max(np.abs(a - b)) <= 1e-12 * max(1.0, scale), np.max(np.abs(a - b))
+
+
+@pytest.fixture(scope="module")
+def chain4(tmp_path_factory):
+    urdf = chain_urdf(
+        11, 4, ["prismatic", "revolute", "prismatic", "continuous"], [False, True, False, False]
+    )
+    return chain_table(tmp_path_factory, urdf)[1]
+
+
+@pytest.mark.parametrize("which", ["puma", "chain"])
+def test_the_kernel_evaluates_every_quantity_of_the_lagrangian_representation(which, puma_table, chain4):
+    from csm.client import _compiled
+
+    if not _compiled.available():
+        pytest.skip("the compiled evaluator is not built")
+    table = open_table(puma_table if which == "puma" else chain4)
+    stored, lag = _plans(table)
+    assert lag.lagrangian and not stored.lagrangian
+    assert lag.nnz < stored.nnz
+    q, qd, qdd = _kernel_states(table, 19)  # two full blocks of 8 and a partial one
+    for rigid in (False, True):
+        want = stored.torque(q, qd, qdd, rigid)
+        got = lag.torque(q, qd, qdd, rigid)
+        _close(got, want, float(np.abs(want).max()))
+        # one state alone gives the bits it has in a batch
+        one = np.stack([lag.torque(q[s], qd[s], qdd[s], rigid) for s in range(len(q))])
+        assert np.array_equal(one, got)
+        rows = np.ascontiguousarray(np.stack([q, qd, qdd], axis=1))
+        assert np.array_equal(lag.torque_rows(rows, rigid), got)
+    g0, j0, c0 = stored.terms(q)
+    g1, j1, c1 = lag.terms(q)
+    assert np.array_equal(g0, g1) and np.array_equal(j0, j1)  # the same rows and sums as stored
+    _close(c1, c0, float(np.abs(c0).max()))
+    tau = stored.torque(q, qd, qdd, False)
+    for rigid in (False, True):
+        want, err = stored.accel(q, qd, stored.torque(q, qd, qdd, rigid), rigid)
+        got, err2 = lag.accel(q, qd, stored.torque(q, qd, qdd, rigid), rigid)
+        assert err is None and err2 is None
+        assert np.max(np.abs(got - want)) < 1e-8 * max(1.0, float(np.abs(want).max()))
+    del tau
+
+
+def test_the_kernel_adds_a_payload_to_the_lagrangian_torque(puma_payload_table):
+    from csm.client import _compiled
+    from csm.client._rigid import kinematic_width
+    from csm.client.payload import Payload
+
+    if not _compiled.available():
+        pytest.skip("the compiled evaluator is not built")
+    table = open_table(puma_payload_table)
+    n = table.dof
+    own = n + n * (n + 1) // 2 * (n + 1)
+    loaded = table.variant(payload=Payload(1.7, [0.01, -0.02, 0.05], [0.02, 0.001, 0.0, 0.02, 0.0, 0.015]))
+    stage = loaded._plan.stage
+    stored, lag = _plans(table, table.kinematics, own + kinematic_width(n), own)
+    stored, lag = stored.loaded(stage), lag.loaded(stage)
+    q, qd, qdd = _kernel_states(table, 11)
+    for rigid in (False, True):
+        want = loaded.torque(q, qd, qdd, rigid=rigid)
+        _close(stored.torque(q, qd, qdd, rigid), want, float(np.abs(want).max()))
+        _close(lag.torque(q, qd, qdd, rigid), want, float(np.abs(want).max()))
+
+
+def _decode(plan: bytes):
+    from csm.client import _compiled
+
+    blob = np.empty(len(plan) // 8 + 1, dtype=np.uint64).view(np.uint8)[: len(plan)]
+    blob[:] = np.frombuffer(plan, np.uint8)
+    return _compiled.decode_plan(blob)
+
+
+def _flagged(plan: bytes, flags: int) -> bytes:
+    import struct
+
+    from tests.test_fuzz import resign
+
+    out = bytearray(plan)
+    struct.pack_into("<q", out, 88, flags)
+    return resign(out)
+
+
+def test_the_plan_validator_checks_the_lagrangian_flag(puma_table):
+    from csm.client import _compiled
+
+    if not _compiled.available():
+        pytest.skip("the compiled evaluator is not built")
+    table = open_table(puma_table)
+    stored, lag = _plans(table)
+    plan = _compiled.encode_plan(lag)
+    assert _decode(plan)["lagrangian"] and not _decode(_compiled.encode_plan(stored))["lagrangian"]
+    # the flag on a plan that stores C: C would be summed twice over
+    with pytest.raises(
+        ValueError, match=r"group \d+ holds C, expected none in the lagrangian representation"
+    ):
+        _decode(_flagged(_compiled.encode_plan(stored), 2))
+    with pytest.raises(ValueError, match=r"flags 4, expected 0 to 3"):
+        _decode(_flagged(plan, 4))
+    # without it, the plan's velocity terms would be missing: it decodes, as a stored plan without C
+    assert not _decode(_flagged(plan, 0))["lagrangian"]
+
+
+def test_a_one_joint_lagrangian_plan_is_refused():
+    from tests.test_fuzz import wide_plan
+
+    with pytest.raises(
+        ValueError, match=r"n = 1 joint with the lagrangian representation, expected at least 2"
+    ):
+        _decode(_flagged(wide_plan(1), 2))

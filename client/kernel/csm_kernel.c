@@ -149,6 +149,11 @@ typedef struct {
     int64_t maxp;  /* largest point count of any axis */
     int64_t n_axes;
     int64_t block; /* states per block: 1, or BLOCK */
+    /* lagrangian groups (below), one state at a time: each row's basis product P, its derivative along qd D
+     * and its weight S in qd^T M qd, [3][max_corners]; the axis weights' derivatives dw and dw * qd of the
+     * joint, [2][n_axes][maxp]; the weights qd_i qd_j of qd^T M qd (doubled off the diagonal), [tri] (the
+     * pairs of the caller, which fills them only after eval_block) */
+    double *lrows, *ldw, *lud, *lpairs;
 } scratch_t;
 
 /* CSM_NO_TARGET_CLONES: none, for ThreadSanitizer, whose runtime is not up when the loader runs the resolver */
@@ -211,12 +216,198 @@ static void corners(const int64_t *h, int64_t d, const int64_t *points, const in
     *count_out = count;
 }
 
+/* ---- the lagrangian representation ----------------------------------------------------------------------
+ * A plan of this representation (CSM_PLAN_LAGRANGIAN) stores no C groups: the velocity terms come from J's own
+ * coefficients, c = Mdot qd - 1/2 grad_q(qd^T M qd), and C_i, when asked for, are the Christoffel symbols
+ * C_ijk = 1/2 (d_k M_ij + d_j M_ik - d_i M_jk). A J group marked lagrangian (groups + 7 g: same = 1 on a
+ * coefficient group) evaluates, besides its entries:
+ *   - with velocities (torques, accel), into the C slot of the packed row: Mdot (tri, at n + tri) and the
+ *     gradient g = grad_q(qd^T M qd) (n, at n + 2 tri), from one pass over its coefficients (m_e += c P_r,
+ *     mdot_e += c D_r, S_r += c w_e), D_r = sum_k qd_k d_k P_r carried forward along each row's factors and
+ *     g_k = sum_r S_r d_k P_r backward over the rows' shared prefixes (reverse mode on the prefix tree);
+ *   - without (terms), d_k M_e into C slot k * tri + e, which lagrangian_christoffel then turns into C_i.
+ * client/_lagrange.py is the reference. The derivative of an axis's basis is in the same basis: d cos(mx) =
+ * -m sin(mx), d sin(mx) = m cos(mx); d t^m / dx = m t^(m-1) (N - 1) / span in the node coordinate t. */
+
+/* The derivatives of a group's axis weights for one state (w: its weights, [n_axes][maxp]), and the same times
+ * the velocity of each axis's joint (qds NULL: not needed). */
+static void lagrangian_weights(const int64_t *h, int64_t d, const double *axd, const int64_t *axi, int64_t maxp,
+                               const double *w, const double *qds, double *dw, double *ud) {
+    for (int64_t c = 0; c < d; c++) {
+        int64_t a = h[3 + c], np = axi[5 * a + 2];
+        const double *wa = w + a * maxp;
+        double *da = dw + a * maxp, *ua = ud + a * maxp;
+        da[0] = 0.0;
+        if (axi[5 * a + 1] == RULE_HARMONIC) {
+            for (int64_t k = 1; 2 * k < np; k++) {
+                da[2 * k - 1] = -(double)k * wa[2 * k];
+                da[2 * k] = (double)k * wa[2 * k - 1];
+            }
+        } else {
+            double scale = (double)(np - 1) / (axd[2 * a + 1] - axd[2 * a]);
+            for (int64_t k = 1; k < np; k++) da[k] = (double)k * wa[k - 1] * scale;
+        }
+        if (qds) {
+            double v = qds[axi[5 * a]];
+            for (int64_t k = 0; k < np; k++) ua[k] = da[k] * v;
+        }
+    }
+}
+
+/* One lagrangian J group for state s: its entries into row (offset + entries), and with velocities qds Mdot and
+ * g into row + n + tri, else d_k M_e into row + n + tri + k * tri. */
+static void lagrangian_group(const int64_t *h, const uint64_t *gp, int64_t n, const double *axd, const int64_t *axi,
+                             const double *wt, const double *qds, double *row, scratch_t *sc, int64_t max_corners) {
+    int64_t offset = h[0], e = h[1], d = h[2], nrows = h[3 + d], maxp = sc->maxp, tri = n * (n + 1) / 2;
+    const double *v = (const double *)gp[0];
+    const int64_t *ent = (const int64_t *)gp[1];
+    const int32_t *factors = (const int32_t *)gp[2], *colptr = (const int32_t *)gp[3], *rowidx = (const int32_t *)gp[4];
+    double *pr = sc->lrows, *dr = pr + max_corners, *sr = dr + max_corners, *dw = sc->ldw, *ud = sc->lud;
+    int64_t joint[MAX_AXES];
+    for (int64_t c = 0; c < d; c++) joint[c] = axi[5 * h[3 + c]];
+    lagrangian_weights(h, d, axd, axi, maxp, wt, qds, dw, ud);
+    /* each row's product, as eval_block forms it (the same bits), and with velocities its derivative along qd */
+    double p[MAX_AXES + 1], dp[MAX_AXES + 1];
+    p[0] = 1.0;
+    dp[0] = 0.0;
+    for (int64_t r = 0; r < nrows; r++) {
+        const int32_t *f = factors + r * (d + 1);
+        if (qds)
+            for (int64_t c = f[0]; c < d; c++) {
+                double w = wt[f[1 + c]];
+                p[c + 1] = p[c] * w;
+                dp[c + 1] = dp[c] * w + p[c] * ud[f[1 + c]];
+            }
+        else
+            for (int64_t c = f[0]; c < d; c++) p[c + 1] = p[c] * wt[f[1 + c]];
+        pr[r] = p[d];
+        dr[r] = dp[d];
+        sr[r] = 0.0;
+    }
+    double *slot = row + n + tri;
+    if (qds) {
+        double *mdot = slot, *g = slot + tri;
+        for (int64_t i = 0; i < e; i++) {
+            /* the same four interleaved sums as the stored representation's entries */
+            double a0 = 0.0, a1 = 0.0, a2 = 0.0, a3 = 0.0, b0 = 0.0, b1 = 0.0, b2 = 0.0, b3 = 0.0;
+            double we = sc->lpairs[ent[i]];
+            int32_t k = colptr[i], k1 = colptr[i + 1];
+            for (; k + 4 <= k1; k += 4) {
+                int32_t r0 = rowidx[k], r1 = rowidx[k + 1], r2 = rowidx[k + 2], r3 = rowidx[k + 3];
+                double c0 = v[k], c1 = v[k + 1], c2 = v[k + 2], c3 = v[k + 3];
+                a0 += c0 * pr[r0];
+                a1 += c1 * pr[r1];
+                a2 += c2 * pr[r2];
+                a3 += c3 * pr[r3];
+                b0 += c0 * dr[r0];
+                b1 += c1 * dr[r1];
+                b2 += c2 * dr[r2];
+                b3 += c3 * dr[r3];
+                sr[r0] += c0 * we;
+                sr[r1] += c1 * we;
+                sr[r2] += c2 * we;
+                sr[r3] += c3 * we;
+            }
+            for (; k < k1; k++) {
+                int32_t r = rowidx[k];
+                a0 += v[k] * pr[r];
+                b0 += v[k] * dr[r];
+                sr[r] += v[k] * we;
+            }
+            row[offset + ent[i]] = (a0 + a1) + (a2 + a3);
+            mdot[ent[i]] = (b0 + b1) + (b2 + b3);
+        }
+        /* g_k = sum_r S_r d_k P_r, backward over the rows: adj[c] is the weight of the open node at depth c of
+         * the prefix tree (the sum over its finished rows of S_r times their factors below it); a node closes
+         * when the row before no longer shares it, and gives its joint adj * (its prefix) * dw */
+        double adj[MAX_AXES + 1];
+        for (int64_t c = 0; c <= d; c++) adj[c] = 0.0;
+        p[0] = 1.0;
+        for (int64_t r = nrows - 1; r >= 0; r--) {
+            const int32_t *f = factors + r * (d + 1);
+            int64_t from = r == nrows - 1 ? 0 : factors[(r + 1) * (d + 1)];
+            for (int64_t c = from; c < d; c++) p[c + 1] = p[c] * wt[f[1 + c]];
+            adj[d] += sr[r];
+            int64_t stop = r ? f[0] : 0;
+            for (int64_t c = d; c > stop; c--) {
+                int32_t a = f[c];
+                g[joint[c - 1]] += adj[c] * p[c - 1] * dw[a];
+                adj[c - 1] += adj[c] * wt[a];
+                adj[c] = 0.0;
+            }
+        }
+        return;
+    }
+    for (int64_t i = 0; i < e; i++) {
+        double a0 = 0.0, a1 = 0.0, a2 = 0.0, a3 = 0.0;
+        int32_t k = colptr[i], k1 = colptr[i + 1];
+        for (; k + 4 <= k1; k += 4) {
+            a0 += v[k] * pr[rowidx[k]];
+            a1 += v[k + 1] * pr[rowidx[k + 1]];
+            a2 += v[k + 2] * pr[rowidx[k + 2]];
+            a3 += v[k + 3] * pr[rowidx[k + 3]];
+        }
+        for (; k < k1; k++) a0 += v[k] * pr[rowidx[k]];
+        row[offset + ent[i]] = (a0 + a1) + (a2 + a3);
+        /* d_k M_e: each coefficient times its row's product with one factor replaced by its derivative */
+        for (k = colptr[i]; k < k1; k++) {
+            const int32_t *f = factors + (int64_t)rowidx[k] * (d + 1);
+            double pre[MAX_AXES + 1], suf = v[k];
+            pre[0] = 1.0;
+            for (int64_t c = 0; c < d; c++) pre[c + 1] = pre[c] * wt[f[1 + c]];
+            for (int64_t c = d - 1; c >= 0; c--) {
+                slot[joint[c] * tri + ent[i]] += suf * pre[c] * dw[f[1 + c]];
+                suf *= wt[f[1 + c]];
+            }
+        }
+    }
+}
+
+/* The C slot of a packed row (n tri values, d_k M_e at k * tri + e) into C_i, in place: C_i[j][k] at
+ * i * tri + e(j, k). C_i[jk], C_j[ik] and C_k[ij] need only d_i M_jk, d_j M_ik and d_k M_ij, which sit where
+ * they go, so each unordered triple i <= j <= k is turned at once. */
+static void lagrangian_christoffel(int64_t n, double *slot) {
+    int64_t tri = n * (n + 1) / 2;
+#define PK(a, b) ((a) * n - (a) * ((a) - 1) / 2 + (b) - (a)) /* e(a, b) for a <= b */
+    for (int64_t i = 0; i < n; i++)
+        for (int64_t j = i; j < n; j++)
+            for (int64_t k = j; k < n; k++) {
+                double *xi = slot + i * tri + PK(j, k), *xj = slot + j * tri + PK(i, k), *xk = slot + k * tri + PK(i, j);
+                double di = *xi, dj = *xj, dk = *xk;
+                *xi = 0.5 * (dk + dj - di);
+                *xj = 0.5 * (dk + di - dj);
+                *xk = 0.5 * (dj + di - dk);
+            }
+#undef PK
+}
+
+/* ts += Mdot qd - 1/2 g from a packed row whose C slot a lagrangian plan filled with Mdot and g. */
+static void lagrangian_velocity(int64_t n, const double *pr, const double *qds, double *ts) {
+    int64_t tri = n * (n + 1) / 2, p = 0;
+    const double *mdot = pr + n + tri, *g = mdot + tri;
+    for (int64_t i = 0; i < n; i++)
+        for (int64_t j = i; j < n; j++, p++) {
+            ts[i] += mdot[p] * qds[j];
+            if (j != i) ts[j] += mdot[p] * qds[i];
+        }
+    for (int64_t i = 0; i < n; i++) ts[i] -= 0.5 * g[i];
+}
+
+/* Whether any group is a lagrangian J group. */
+static int lagrangian_plan(int64_t n_groups, const uint64_t *groups) {
+    for (int64_t g = 0; g < n_groups; g++)
+        if (groups[7 * g + 2] && groups[7 * g + 6]) return 1;
+    return 0;
+}
+
 /* Packed coefficients of states q[0..m) (m <= BLOCK) into out[m][width].
  * gi + gstart[g]: ints [offset, E, d, axis_0, ..., axis_{d-1}, nrows] of group g.
  * groups + 7 g: [values, entries, factors, colptr, rowidx, single, same]: pointers (factors, colptr and rowidx
  * int32, entries int64), then two flags. Multilinear groups (factors = 0) sum the sample values at their
  * corners; single is 1 when those values are float32 (stored so, to halve the memory a lookup reads), and same
- * is 1 when the group before is multilinear on the same axes, whose corners it reuses. The others hold sparse
+ * is 1 when the group before is multilinear on the same axes, whose corners it reuses. On a coefficient group,
+ * same = 1 marks a lagrangian J group (see lagrangian_group): with qd given, it also leaves Mdot and
+ * grad(qd^T M qd) in the C slot; without, d_k M, which become C_i (Christoffel) once every group is done. The others hold sparse
  * coefficients by entry (CSC): entry i has coefficients values[colptr[i] .. colptr[i + 1]) of the basis
  * products rowidx[...]; basis product r is the product of the axis weights at factors[r * (d + 1) + 1 ...],
  * and factors[r * (d + 1)] counts the leading factors it shares with row r - 1. */
@@ -225,8 +416,9 @@ WIDE static int eval_block(int64_t m, int64_t n, const double *q, const double *
                       int64_t n_groups, const int64_t *gi, const int64_t *gstart, const uint64_t *groups,
                       const int64_t *points, int64_t max_corners,
                       int64_t max_entries, double *out, int64_t width, scratch_t *sc, int64_t *bad_state,
-                      int64_t *bad_axis) {
+                      int64_t *bad_axis, const double *qd, int64_t qstride) {
     int64_t maxp = sc->maxp, ws = n_axes * maxp, src[MAX_AXES];
+    int lagrangian = 0; /* whether a lagrangian group left d_k M in the C slot (no velocities given) */
     harmonic_sources(axd, axi, n_axes, src);
     for (int64_t s = 0; s < m; s++) {
         /* every joint within its validity domain (bounds with slack; +-inf where unbounded) */
@@ -269,6 +461,19 @@ WIDE static int eval_block(int64_t m, int64_t n, const double *q, const double *
         const double *v = (const double *)gp[0];
         const int64_t *ent = (const int64_t *)gp[1];
         const int32_t *factors = (const int32_t *)gp[2];
+        if (factors && gp[6]) { /* a lagrangian J group, one state at a time */
+            for (int64_t s = 0; s < m; s++) {
+                const double *qds = qd ? qd + s * qstride : NULL;
+                if (qds) {
+                    int64_t p = 0;
+                    for (int64_t i = 0; i < n; i++)
+                        for (int64_t j = i; j < n; j++, p++) sc->lpairs[p] = qds[i] * qds[j] * (i == j ? 1.0 : 2.0);
+                }
+                lagrangian_group(h, gp, n, axd, axi, sc->ww + s * ws, qds, out + s * width, sc, max_corners);
+            }
+            lagrangian |= !qd;
+            continue;
+        }
         if (factors) {
             /* coefficient form, sparse: first each row's basis product (the product of its d axis weights, at
              * the flat scratch indices factors[r * d ...]) for every state of the block, bp[r * BLOCK + s];
@@ -363,6 +568,10 @@ WIDE static int eval_block(int64_t m, int64_t n, const double *q, const double *
         for (int64_t s = 0; s < m; s++)
             for (int64_t i = 0; i < e; i++) out[s * width + offset + ent[i]] = sc->sum[s * max_entries + i];
     }
+    if (lagrangian) {
+        int64_t tri = n * (n + 1) / 2;
+        for (int64_t s = 0; s < m; s++) lagrangian_christoffel(n, out + s * width + n + tri);
+    }
     return 0;
 }
 
@@ -402,6 +611,13 @@ static void scratch_init(scratch_t *sc, void *work, int64_t b, int64_t n, int64_
     *pairs = (double *)p;
     p += sizeof(double) * (size_t)tri;
     *qb = (double *)p; /* BLOCK n, then the 2 n^2 of a mass matrix and its factor (accel) */
+    p += sizeof(double) * (size_t)(BLOCK * n + 2 * n * n);
+    sc->lrows = (double *)p; /* then the lagrangian groups' scratch */
+    p += sizeof(double) * (size_t)(3 * max_corners);
+    sc->ldw = (double *)p;
+    p += sizeof(double) * (size_t)(na * maxp);
+    sc->lud = (double *)p;
+    sc->lpairs = *pairs; /* eval_block is done with it before the velocity terms take it */
 }
 
 static size_t work_bytes(int64_t n, int64_t n_axes, const int64_t *axi, int64_t max_corners, int64_t max_entries,
@@ -413,6 +629,7 @@ static size_t work_bytes(int64_t n, int64_t n_axes, const int64_t *axi, int64_t 
     int64_t tri = n * (n + 1) / 2, width = n + tri + n * tri + extra;
     int64_t words = 2 * BLOCK * max_corners + BLOCK * max_entries + 3 * BLOCK * na * maxp + BLOCK * na +
                     BLOCK * width + tri + BLOCK * n + 2 * n * n;
+    words += 3 * max_corners + 2 * na * maxp; /* lagrangian groups */
     return sizeof(double) * (size_t)words;
 }
 
@@ -449,7 +666,7 @@ int csm_packed_ws(int64_t b, int64_t n, const double *q, const double *domain, i
     for (int64_t s0 = 0; s0 < b && rc == 0; s0 += BLOCK) {
         int64_t m = b - s0 < BLOCK ? b - s0 : BLOCK;
         rc = eval_block(m, n, q + s0 * n, domain, n_axes, axd, axi, n_groups, gi, gstart, groups, points,
-                        max_corners, max_entries, out + s0 * width, width, &sc, bad_state, bad_axis);
+                        max_corners, max_entries, out + s0 * width, width, &sc, bad_state, bad_axis, NULL, 0);
         if (rc) {
             *bad_state += s0;
             break;
@@ -498,7 +715,7 @@ static int torque_impl(int64_t b, int64_t n, int64_t stride, const double *q, co
     scratch_t sc;
     double *pk, *pairs, *qb;
     scratch_init(&sc, work, b, n, n_axes, points, max_corners, max_entries, width - own, &pk, &pairs, &qb);
-    int rc = 0;
+    int rc = 0, lagrangian = lagrangian_plan(n_groups, groups);
     const double *arm = drives, *visc = drives + n, *cpos = drives + 2 * n, *cneg = drives + 3 * n;
     for (int64_t s0 = 0; s0 < b && rc == 0; s0 += BLOCK) {
         int64_t m = b - s0 < BLOCK ? b - s0 : BLOCK;
@@ -508,7 +725,8 @@ static int torque_impl(int64_t b, int64_t n, int64_t stride, const double *q, co
             qblock = qb;
         }
         rc = eval_block(m, n, qblock, domain, n_axes, axd, axi, n_groups, gi, gstart, groups, points,
-                        max_corners, max_entries, pk, width, &sc, bad_state, bad_axis);
+                        max_corners, max_entries, pk, width, &sc, bad_state, bad_axis,
+                        lagrangian ? qd + s0 * stride : NULL, stride);
         if (rc) {
             *bad_state += s0;
             break;
@@ -533,6 +751,10 @@ static int torque_impl(int64_t b, int64_t n, int64_t stride, const double *q, co
                     ts[i] += jp[p] * qdds[j];
                     if (j != i) ts[j] += jp[p] * qdds[i];
                 }
+            if (lagrangian) {
+                lagrangian_velocity(n, pr, qds, ts);
+                continue;
+            }
             const double *cp = pr + n + tri;
             for (int64_t i = 0; i < n; i++) {
                 double acc = 0.0;
@@ -621,10 +843,12 @@ int csm_accel_ws(int64_t b, int64_t n, const double *q, const double *qd, const 
     scratch_init(&sc, work, b, n, n_axes, points, max_corners, max_entries, 0, &pk, &pairs, &qb);
     double *jm = qb + BLOCK * n, *chol = jm + n * n;
     const double *arm = drives, *visc = drives + n, *cpos = drives + 2 * n, *cneg = drives + 3 * n;
+    int lagrangian = lagrangian_plan(n_groups, groups);
     for (int64_t s0 = 0; s0 < b; s0 += BLOCK) {
         int64_t m = b - s0 < BLOCK ? b - s0 : BLOCK;
         int rc = eval_block(m, n, q + s0 * n, domain, n_axes, axd, axi, n_groups, gi, gstart, groups, points,
-                            max_corners, max_entries, pk, width, &sc, bad_state, bad_axis);
+                            max_corners, max_entries, pk, width, &sc, bad_state, bad_axis,
+                            lagrangian ? qd + s0 * n : NULL, n);
         if (rc) {
             *bad_state += s0;
             return rc;
@@ -637,10 +861,17 @@ int csm_accel_ws(int64_t b, int64_t n, const double *q, const double *qd, const 
             for (int64_t i = 0; i < n; i++)
                 for (int64_t j = i; j < n; j++, p++) pairs[p] = qds[i] * qds[j] * (i == j ? 1.0 : 2.0);
             const double *cp = pr + n + tri;
+            if (lagrangian) { /* h, into the solve's output until known */
+                for (int64_t i = 0; i < n; i++) out[i] = 0.0;
+                lagrangian_velocity(n, pr, qds, out);
+            }
             for (int64_t i = 0; i < n; i++) {
                 double acc = 0.0, v = qds[i];
                 const double *ci = cp + i * tri;
-                for (int64_t k = 0; k < tri; k++) acc += ci[k] * pairs[k];
+                if (lagrangian)
+                    acc = out[i];
+                else
+                    for (int64_t k = 0; k < tri; k++) acc += ci[k] * pairs[k];
                 double known = pr[i] + acc; /* G + h */
                 if (!rigid) known += visc[i] * v + (v > 0 ? cpos[i] : (v < 0 ? cneg[i] : 0.0));
                 out[i] = taus[i] - known;

@@ -18,7 +18,10 @@
 /* States evaluated together: a caller that evaluates a batch block by block uses blocks of this size. */
 #define CSM_BLOCK 8
 
-/* Packed coefficients [G, triu(J), triu(C_1..C_n)] of B states at q (B, n): out (B, width). */
+/* Packed coefficients [G, triu(J), triu(C_1..C_n)] of B states at q (B, n): out (B, width). Groups of the
+ * lagrangian representation (no C groups; J groups marked, csm_kernel.c) give C_i as the Christoffel symbols of
+ * J, 1/2 (d_k J_ij + d_j J_ik - d_i J_jk); the torque and accel calls take the velocity terms straight from J's
+ * coefficients, c = Jdot qd - 1/2 grad_q(qd^T J qd), and need no C_i. */
 int csm_packed(int64_t b, int64_t n, const double *q, const double *domain, int64_t n_axes, const double *axd,
                const int64_t *axi, int64_t n_groups, const int64_t *gi, const int64_t *gstart,
                const uint64_t *groups, int64_t max_corners, int64_t max_entries, double *out,

@@ -145,11 +145,16 @@ int csm_plan_parse(const void *blob, size_t len, csm_plan *out, char *err, size_
     int64_t n = i64_at(b, 48), n_axes = i64_at(b, 56), n_groups = i64_at(b, 64), names_bytes = i64_at(b, 72);
     int64_t maxp = i64_at(b, 80);
     int64_t flags = i64_at(b, 88);
-    if (flags != 0 && flags != CSM_PLAN_PAYLOAD)
-        return fail(err, err_len, "flags %lld, expected 0 or %d (a payload section)", (long long)flags, CSM_PLAN_PAYLOAD);
+    if (flags & ~(int64_t)(CSM_PLAN_PAYLOAD | CSM_PLAN_LAGRANGIAN))
+        return fail(err, err_len, "flags %lld, expected 0 to 3 (%d: a payload section, %d: the lagrangian representation)",
+                    (long long)flags, CSM_PLAN_PAYLOAD, CSM_PLAN_LAGRANGIAN);
+    int64_t lagrangian = (flags & CSM_PLAN_LAGRANGIAN) != 0;
     for (int k = 1; k < 3; k++)
         if (i64_at(b, 88 + 8 * k) != 0) return fail(err, err_len, "reserved header field %d is not 0", k);
     if (n < 1 || n > CSM_MAX_JOINTS) return fail(err, err_len, "n = %lld joints, expected 1 to %d", (long long)n, CSM_MAX_JOINTS);
+    /* the kernel keeps Mdot and grad(qd^T M qd) of a lagrangian plan in the C slot: tri + n of its n tri values */
+    if (lagrangian && n < 2)
+        return fail(err, err_len, "n = %lld joint with the lagrangian representation, expected at least 2", (long long)n);
     {
         /* before anything is sized by n: a block of packed terms alone must fit the kernel's workspace cap */
         int64_t tri = n * (n + 1) / 2, width = n + tri + n * tri + 9 * n + 9;
@@ -202,7 +207,7 @@ int csm_plan_parse(const void *blob, size_t len, csm_plan *out, char *err, size_
     out->off_drives = take(&c, 4 * n, 8);
     out->off_axd = take(&c, 2 * n_axes, 8);
     out->off_axi = take(&c, 5 * n_axes, 8);
-    out->off_payload = flags ? take(&c, CSM_PAYLOAD_VALUES, 8) : 0;
+    out->off_payload = flags & CSM_PLAN_PAYLOAD ? take(&c, CSM_PAYLOAD_VALUES, 8) : 0;
     if (out->off_domain < 0 || out->off_bounds < 0 || out->off_drives < 0 || out->off_axd < 0 || out->off_axi < 0 ||
         out->off_payload < 0) {
         csm_plan_release(out);
@@ -213,7 +218,8 @@ int csm_plan_parse(const void *blob, size_t len, csm_plan *out, char *err, size_
     out->drives = (const double *)(b + out->off_drives);
     out->axd = (const double *)(b + out->off_axd);
     out->axi = (const int64_t *)(b + out->off_axi);
-    out->payload = flags ? (const double *)(b + out->off_payload) : NULL;
+    out->payload = flags & CSM_PLAN_PAYLOAD ? (const double *)(b + out->off_payload) : NULL;
+    out->lagrangian = lagrangian;
     int rc = 0;
 #define BAD(...)                                        \
     do {                                                \
@@ -313,6 +319,8 @@ int csm_plan_parse(const void *blob, size_t len, csm_plan *out, char *err, size_
         if (gr->quantity < 0 || gr->quantity >= CSM_QUANTITIES)
             GBAD("group %lld quantity %lld, expected 0 (G), 1 (J), 2 (C), 3 (K) or 4 to 6 (G per unit gravity)",
                  (long long)g, (long long)gr->quantity);
+        if (gr->quantity == 2 && lagrangian)
+            GBAD("group %lld holds C, expected none in the lagrangian representation (C comes from J)", (long long)g);
         if (gr->quantity == CSM_KINEMATICS && !out->payload)
             GBAD("group %lld holds kinematic terms, expected none without a payload section", (long long)g);
         int64_t size = sizes[gr->quantity];

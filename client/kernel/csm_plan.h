@@ -9,7 +9,9 @@
  *   0    magic "CSMPLAN1"
  *   8    u64 size: bytes of the whole plan, a multiple of 8
  *   16   sha256 of bytes [48, size)
- *   48   i64 n (joints), n_axes, n_groups, names_bytes, maxp, flags (0, or 1: a payload section), 0, 0
+ *   48   i64 n (joints), n_axes, n_groups, names_bytes, maxp, flags, 0, 0
+ *        flags: bit 0 (CSM_PLAN_PAYLOAD) a payload section; bit 1 (CSM_PLAN_LAGRANGIAN) the lagrangian
+ *        representation: no C groups (C is formed from J's coefficients, below), and n >= 2
  *   112  names: the robot, then each joint, each NUL-terminated; zero-padded to names_bytes
  *        f64 domain[n][2]   each joint's valid positions, range slack included (-inf/inf: unbounded)
  *        f64 bounds[n][2]   the same without slack, for messages
@@ -30,6 +32,14 @@
  *                                  coefficients, so a row given twice would count twice)
  *          f64 vals[nnz]           finite, |v| <= CSM_MAX_VALUE
  *
+ * The lagrangian representation (format version 5 and later; "representation": "lagrangian" in the table's
+ * header). The velocity terms come from the mass matrix: c(q, qd) = Mdot qd - 1/2 grad_q(qd^T M qd), and C_i,
+ * when asked for, are the Christoffel symbols C_ijk = 1/2 (d_k M_ij + d_j M_ik - d_i M_jk). J's groups are
+ * stored as in the stored representation; every axis's basis has its derivative in the same basis
+ * (harmonic: d cos(mx) = -m sin(mx), d sin(mx) = m cos(mx); polynomial: d t^m / dx = m t^(m-1) (N - 1) / span),
+ * so d_k M_e is a sum over the same coefficients. The kernel's lagrangian groups (csm_kernel.c) evaluate it.
+ * G and the kinematic and unit gravity terms are as in the stored representation.
+ *
  * A plan whose evaluation needs a workspace of more than CSM_MAX_WORK_BYTES per call (csm_kernel.h: the packed
  * terms of 128 joints and more, or groups of very many rows) is refused.
  */
@@ -46,6 +56,7 @@
 #define CSM_MAX_POINTS 64
 #define CSM_MAX_VALUE 1e100
 #define CSM_PLAN_PAYLOAD 1
+#define CSM_PLAN_LAGRANGIAN 2
 #define CSM_PAYLOAD_VALUES 20
 #define CSM_QUANTITIES 7
 #define CSM_KINEMATICS 3
@@ -62,6 +73,7 @@ typedef struct {
 typedef struct {
     int64_t n, n_axes, n_groups, maxp, size;
     int64_t max_rows, max_entries; /* largest nrows and E of any group (at least 1) */
+    int64_t lagrangian;            /* 1: the lagrangian representation (CSM_PLAN_LAGRANGIAN), C from J */
     const char *robot;
     const char **joints; /* n names */
     const double *domain, *bounds, *drives, *axd;
