@@ -14,6 +14,7 @@ from pathlib import Path
 
 import zenoh
 from csm.client import wire
+from csm.client._cli import add_version
 from csm.client.config import use_compact_runtime, zenoh_config
 from csm.client.errors import ConfigError as ClientConfigError
 from csm.client.errors import TableError
@@ -37,6 +38,7 @@ _MESSAGE_HEADROOM = 64 * 1024
 def parser() -> argparse.ArgumentParser:
     """The argument parser."""
     p = argparse.ArgumentParser(prog="csm-server", description="Serve csm tables over Zenoh.")
+    add_version(p)
     p.add_argument("tables", nargs="+", help="table files; each is served under its robot's name")
     p.add_argument("-l", "--listen", action="append", help="endpoint to listen on, e.g. tcp/127.0.0.1:7447")
     p.add_argument("-e", "--connect", action="append", help="endpoint to connect to (a router or peer)")

@@ -8,6 +8,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from csm.client._cli import add_version
 from csm.client.cli import run
 from csm.client.errors import CsmError
 from csm.client.table import open_table
@@ -365,6 +366,7 @@ def parser() -> argparse.ArgumentParser:
     from .verify import DEFAULT_QDD_MAX
 
     p = argparse.ArgumentParser(prog="csm-tablegen", description="Build, verify and inspect csm tables.")
+    add_version(p)
     sub = p.add_subparsers(dest="command", required=True)
     b = sub.add_parser("build", help="sample a URDF into a table file")
     b.add_argument("urdf", help="robot description (URDF)")
@@ -485,4 +487,18 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status."""
+    try:
+        import pinocchio  # noqa: F401  (every sub-command samples or checks with it)
+    except ModuleNotFoundError as e:
+        if e.name != "pinocchio":
+            raise
+        bare = argparse.ArgumentParser(prog="csm-tablegen", add_help=False)
+        add_version(bare)
+        bare.parse_known_args(argv)  # --version exits here
+        print(
+            "error: csm-tablegen needs Pinocchio, which csm installs with its tablegen extra: "
+            "pip install 'csm[tablegen]'",
+            file=sys.stderr,
+        )
+        return 2
     return run(parser(), argv, (TablegenError, CsmError))
