@@ -16,7 +16,7 @@ from typing import Any
 
 from .errors import TableFormatError
 
-__all__ = ["ROBOT_NAME", "check_robot_name", "loads_strict", "validate_header"]
+__all__ = ["REPRESENTATIONS", "ROBOT_NAME", "check_robot_name", "loads_strict", "validate_header"]
 
 #: A robot name is one Zenoh key-expression chunk of safe characters: no wildcards (``*``, ``$*``), no
 #: ``/``, ``?`` or ``#``, not empty.
@@ -27,6 +27,9 @@ _RULES = ("linear", "harmonic", "polynomial")
 _EXTRAPOLATION = ("error", "clamp", "extend")
 _DTYPES = ("F64", "F32")
 _DRIVE_FIELDS = ("armature", "viscous", "coulomb_pos", "coulomb_neg")
+#: How a table holds its velocity terms: "stored" (C_i sampled, every version), or "lagrangian" (format
+#: version 5 and later: C from J's coefficients, c = Jdot qd - 1/2 grad(qd^T J qd); no C terms).
+REPRESENTATIONS = ("stored", "lagrangian")
 # Larger grids than these are not built by tablegen, and would not fit the memory a table may take.
 MAX_POINTS = 1 << 16
 MAX_JOINTS = 1024
@@ -184,6 +187,14 @@ def validate_header(where: str, meta: Any, index: Any, data_size: int) -> None:
     elif drives is not None and drives != []:
         f.fail("drives", drives, "a list of one object per joint, or null")
 
+    representation = f.str_(meta.get("representation", "stored"), "representation", REPRESENTATIONS)
+    lagrangian = representation == "lagrangian"
+    if lagrangian:
+        if not isinstance(meta.get("version"), int) or meta["version"] < 5:
+            f.fail("representation", representation, "stored before format version 5")
+        if n < 2:  # the kernel keeps Jdot and the gradient in the C slot (csm_plan.h)
+            f.fail("representation", representation, f"stored for {n} joint (lagrangian needs 2 or more)")
+
     if "gravity" in meta:
         for i, g in enumerate(f.list_(meta["gravity"], "gravity", 3)):
             f.real(g, f"gravity[{i}]")
@@ -255,6 +266,8 @@ def validate_header(where: str, meta: Any, index: Any, data_size: int) -> None:
             payload is None or not isinstance(meta.get("version"), int) or meta["version"] < 4
         ):
             f.fail(f"{p}.quantity", quantity, "K only in a table of version 4 or later with a payload link")
+        if lagrangian and quantity == "C":
+            f.fail(f"{p}.quantity", quantity, "G, J or K in the lagrangian representation (C comes from J)")
         size = _packed_size(quantity, n)
         factor = f.get(g, "factor", p, {})
         if not isinstance(factor, dict) or set(factor) - {"payload", "gravity"}:
@@ -321,6 +334,8 @@ def validate_header(where: str, meta: Any, index: Any, data_size: int) -> None:
                 f.fail(f"{pa}.points", points, "an odd count on a periodic harmonic axis")
             if rule == "polynomial" and periodic:
                 f.fail(f"{pa}.periodic", periodic, "false for a polynomial axis")
+            if lagrangian and quantity == "J" and rule == "linear":
+                f.fail(f"{pa}.rule", rule, "harmonic or polynomial for J in the lagrangian representation")
             # terms of one quantity combine on one grid per joint: every axis of it on a joint is the same
             same = {k: a.get(k) for k in ("rule", "points", "lower", "upper", "periodic")}
             same["extrapolate"] = a.get("extrapolate", "error")

@@ -270,20 +270,29 @@ static void lagrangian_group(const int64_t *h, const uint64_t *gp, int64_t n, co
     double p[MAX_AXES + 1], dp[MAX_AXES + 1];
     p[0] = 1.0;
     dp[0] = 0.0;
-    for (int64_t r = 0; r < nrows; r++) {
-        const int32_t *f = factors + r * (d + 1);
-        if (qds)
-            for (int64_t c = f[0]; c < d; c++) {
+    if (d == 0)
+        for (int64_t r = 0; r < nrows; r++) pr[r] = 1.0, dr[r] = sr[r] = 0.0;
+    else if (qds)
+        for (int64_t r = 0; r < nrows; r++) {
+            /* the inner prefixes kept, the last factor in registers: most rows differ from the one before
+             * in their last factor alone */
+            const int32_t *f = factors + r * (d + 1);
+            for (int64_t c = f[0]; c < d - 1; c++) {
                 double w = wt[f[1 + c]];
                 p[c + 1] = p[c] * w;
                 dp[c + 1] = dp[c] * w + p[c] * ud[f[1 + c]];
             }
-        else
-            for (int64_t c = f[0]; c < d; c++) p[c + 1] = p[c] * wt[f[1 + c]];
-        pr[r] = p[d];
-        dr[r] = dp[d];
-        sr[r] = 0.0;
-    }
+            double w = wt[f[d]];
+            pr[r] = p[d - 1] * w;
+            dr[r] = dp[d - 1] * w + p[d - 1] * ud[f[d]];
+            sr[r] = 0.0;
+        }
+    else
+        for (int64_t r = 0; r < nrows; r++) {
+            const int32_t *f = factors + r * (d + 1);
+            for (int64_t c = f[0]; c < d - 1; c++) p[c + 1] = p[c] * wt[f[1 + c]];
+            pr[r] = p[d - 1] * wt[f[d]];
+        }
     double *slot = row + n + tri;
     if (qds) {
         double *mdot = slot, *g = slot + tri;
@@ -320,22 +329,35 @@ static void lagrangian_group(const int64_t *h, const uint64_t *gp, int64_t n, co
         /* g_k = sum_r S_r d_k P_r, backward over the rows: adj[c] is the weight of the open node at depth c of
          * the prefix tree (the sum over its finished rows of S_r times their factors below it); a node closes
          * when the row before no longer shares it, and gives its joint adj * (its prefix) * dw */
-        double adj[MAX_AXES + 1];
+        if (d == 0) return;
+        /* the leaf and its parent's weight in registers (gl: the last axis's share of g; al: adj[d - 1]), the
+         * inner nodes' shares by depth (gd), added to g at the end */
+        double adj[MAX_AXES + 1], gd[MAX_AXES], gl = 0.0, al = 0.0;
         for (int64_t c = 0; c <= d; c++) adj[c] = 0.0;
+        for (int64_t c = 0; c < d; c++) gd[c] = 0.0;
         p[0] = 1.0;
         for (int64_t r = nrows - 1; r >= 0; r--) {
             const int32_t *f = factors + r * (d + 1);
             int64_t from = r == nrows - 1 ? 0 : factors[(r + 1) * (d + 1)];
-            for (int64_t c = from; c < d; c++) p[c + 1] = p[c] * wt[f[1 + c]];
-            adj[d] += sr[r];
+            for (int64_t c = from; c < d - 1; c++) p[c + 1] = p[c] * wt[f[1 + c]];
+            double sv = sr[r];
+            int32_t a = f[d];
+            gl += sv * p[d - 1] * dw[a];
+            al += sv * wt[a];
             int64_t stop = r ? f[0] : 0;
-            for (int64_t c = d; c > stop; c--) {
-                int32_t a = f[c];
-                g[joint[c - 1]] += adj[c] * p[c - 1] * dw[a];
-                adj[c - 1] += adj[c] * wt[a];
-                adj[c] = 0.0;
+            if (stop < d - 1) { /* the leaf's parent closes, and maybe nodes above it */
+                adj[d - 1] = al;
+                al = 0.0;
+                for (int64_t c = d - 1; c > stop; c--) {
+                    int32_t b = f[c];
+                    gd[c - 1] += adj[c] * p[c - 1] * dw[b];
+                    adj[c - 1] += adj[c] * wt[b];
+                    adj[c] = 0.0;
+                }
             }
         }
+        gd[d - 1] += gl;
+        for (int64_t c = 0; c < d; c++) g[joint[c]] += gd[c];
         return;
     }
     for (int64_t i = 0; i < e; i++) {
