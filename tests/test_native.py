@@ -194,6 +194,25 @@ def test_errors_are_the_python_messages(native, tmp_path):
         assert got == f"error CSM_ERANGE {e.value}"
 
 
+def test_a_table_file_that_cannot_be_read_is_csm_eio_naming_the_path(native, tmp_path):
+    """A missing file, a directory or a FIFO is CSM_EIO, naming the path and why; bad bytes CSM_EFORMAT."""
+    fifo = tmp_path / "fifo.csm"
+    os.mkfifo(fifo)
+    short = tmp_path / "short.csm"
+    short.write_bytes(b"csm")
+    cases = {
+        tmp_path / "missing.csm": "CSM_EIO: {}: cannot open table file: No such file or directory",
+        tmp_path: "CSM_EIO: {}: not a regular file, expected a table file",
+        fifo: "CSM_EIO: {}: not a regular file, expected a table file",
+        short: "CSM_EFORMAT: {}: 3 bytes, too short for a table header",
+    }
+    for path, want in cases.items():
+        res = subprocess.run(
+            [str(native / "csm_eval"), str(path)], input="", capture_output=True, text=True, timeout=10
+        )
+        assert (res.returncode, res.stderr.strip()) == (2, want.format(path))
+
+
 def test_a_table_without_plan_is_refused_with_the_way_to_add_one(native, tmp_path):
     res = subprocess.run(
         [str(native / "csm_eval"), str(DATA / "tiny.csm")], input="", capture_output=True, text=True
@@ -286,7 +305,16 @@ def test_crafted_plans_are_refused_alike_by_python_and_libcsm(native, tmp_path):
     assert refused > 80, (refused, accepted)
 
 
+def _elf(path: Path) -> tuple[str, bool]:
+    """A shared library's SONAME, and whether it still has its static symbol table (not stripped)."""
+    dynamic = subprocess.run(["readelf", "-d", str(path)], capture_output=True, text=True, check=True).stdout
+    sections = subprocess.run(["readelf", "-S", str(path)], capture_output=True, text=True, check=True).stdout
+    soname = next((line.split("[")[1].rstrip("]") for line in dynamic.splitlines() if "(SONAME)" in line), "")
+    return soname, ".symtab" in sections
+
+
 def test_installed_package_builds_c_and_cpp_programs(native, tmp_path, request):
+    """Installed to a prefix, programs built on it through CMake or pkg-config run without LD_LIBRARY_PATH."""
     prefix = tmp_path / "prefix"
     subprocess.run(
         ["cmake", "--install", str(native), "--prefix", str(prefix)], check=True, capture_output=True
@@ -295,6 +323,24 @@ def test_installed_package_builds_c_and_cpp_programs(native, tmp_path, request):
     for f in ("include/csm.h", "include/csm.hpp"):
         assert (prefix / f).exists()
     assert (lib / "cmake" / "csm" / "csmConfig.cmake").exists() and (lib / "pkgconfig" / "csm.pc").exists()
+    # versioned libraries with a SONAME (a program records libcsm.so.0.3, not an unversioned name), stripped
+    # in Release; the Zenoh client was 17 MB with no SONAME
+    cache = (native / "CMakeCache.txt").read_text()
+    version = next(v.split("=")[1] for v in cache.splitlines() if v.startswith("CMAKE_PROJECT_VERSION:"))
+    release = "CMAKE_BUILD_TYPE:STRING=Release" in cache
+    libraries = ["libcsm"] + (["libcsm_client"] if (native / "client_check").exists() else [])
+    for name in libraries:
+        major, minor, _ = version.split(".")
+        soversion = f"{major}.{minor}" if major == "0" else major
+        real = lib / f"{name}.so.{version}"
+        assert real.is_file() and not real.is_symlink(), sorted(p.name for p in lib.iterdir())
+        assert os.readlink(lib / f"{name}.so.{soversion}") == real.name
+        assert (lib / f"{name}.so").resolve() == real.resolve()
+        soname, symtab = _elf(real)
+        assert soname == f"{name}.so.{soversion}", (name, soname)
+        if release:
+            assert not symtab, f"{real.name} ({real.stat().st_size} bytes) is not stripped"
+    env = {k: v for k, v in os.environ.items() if k != "LD_LIBRARY_PATH"}
     # CMake: find_package(csm)
     build_dir = tmp_path / "examples"
     subprocess.run(
@@ -303,7 +349,6 @@ def test_installed_package_builds_c_and_cpp_programs(native, tmp_path, request):
         capture_output=True,
     )
     subprocess.run(["cmake", "--build", str(build_dir)], check=True, capture_output=True)
-    env = {**os.environ, "LD_LIBRARY_PATH": str(lib)}
     res = subprocess.run(
         [str(build_dir / "table_eval"), str(DATA / "tiny3.csm"), "0.3", "0.1"],
         capture_output=True,
@@ -316,29 +361,31 @@ def test_installed_package_builds_c_and_cpp_programs(native, tmp_path, request):
     res = subprocess.run(
         [str(build_dir / "table_loop"), str(DATA / "tiny3.csm"), "0.05"], capture_output=True, env=env
     )
-    assert res.returncode == 0 and b"ticks at 1 kHz" in res.stdout
-    # pkg-config, by hand
+    assert res.returncode == 0 and b"ticks at 1 kHz" in res.stdout, res.stderr
+    # pkg-config, by hand: its flags carry the run path
     flags = subprocess.run(
         ["pkg-config", "--cflags", "--libs", "csm"],
         capture_output=True,
         text=True,
-        env={**os.environ, "PKG_CONFIG_PATH": str(lib / "pkgconfig")},
+        env={**env, "PKG_CONFIG_PATH": str(lib / "pkgconfig")},
         check=True,
     ).stdout.split()
     exe = tmp_path / "table_eval_pc"
     subprocess.run(["cc", str(SOURCE / "examples" / "table_eval.c"), "-o", str(exe), *flags], check=True)
     res = subprocess.run([str(exe), str(DATA / "tiny3.csm")], capture_output=True, text=True, env=env)
-    assert res.returncode == 0 and "tiny, 2 joints" in res.stdout
-    # the Zenoh client, when it was built: the C++ loop against a real server
+    assert res.returncode == 0 and "tiny, 2 joints" in res.stdout, res.stderr
+    # the Zenoh client, when it was built: the C++ loop against a real server, built both ways
     if (build_dir / "client_loop").exists():
+        client_pc = tmp_path / "client_loop_pc"
+        source = SOURCE / "examples" / "client_loop.cpp"
+        cmd = ["c++", "-std=c++17", str(source), "-o", str(client_pc), *flags, "-lcsm_client"]
+        subprocess.run(cmd, check=True)
         served = request.getfixturevalue("served")
-        res = subprocess.run(
-            [str(build_dir / "client_loop"), "tiny", served.endpoint, "0.2"],
-            capture_output=True,
-            text=True,
-            env=env,
-        )
-        assert res.returncode == 0 and "queries at 1 kHz from table sha256:" in res.stdout, res.stderr
+        for exe in (build_dir / "client_loop", client_pc):
+            res = subprocess.run(
+                [str(exe), "tiny", served.endpoint, "0.2"], capture_output=True, text=True, env=env
+            )
+            assert res.returncode == 0 and "queries at 1 kHz from table sha256:" in res.stdout, res.stderr
 
 
 # ---- the native Zenoh client ------------------------------------------------------------------------------
@@ -1045,3 +1092,119 @@ def test_client_takes_a_mutated_reply_only_when_it_is_valid(native):
             taken += 1
     print(f"mutated replies: {taken} taken (valid), {refused} refused")
     assert taken > 100 and refused > 1000
+
+
+# ---- the native client's deadline: a local libcsm table answers what the server does not in time ----------
+
+
+def _deadline_libs(native):
+    """libcsm (global: its symbols are the process's) and libcsm_client, with the calls' signatures."""
+    import ctypes as C
+
+    csm = C.CDLL(str(native / "libcsm.so"), mode=C.RTLD_GLOBAL)
+    cargo = Path(os.environ.get("CSM_CARGO_DIR", native / "cargo")) / "release" / "libcsm_client.so"
+    if not cargo.exists():
+        pytest.skip("libcsm was built without its Zenoh client (no cargo)")
+    cl = C.CDLL(str(cargo))
+    P, D = C.c_void_p, C.POINTER(C.c_double)
+    csm.csm_table_open.restype = P
+    csm.csm_table_open.argtypes = [C.c_char_p, C.c_char_p, C.c_size_t]
+    csm.csm_table_checksum.restype = C.c_char_p
+    csm.csm_table_checksum.argtypes = [P]
+    csm.csm_table_dof.argtypes = [P]
+    csm.csm_table_close.argtypes = [P]
+    cl.csm_client_connect.argtypes = [
+        C.c_char_p,
+        C.c_char_p,
+        P,
+        P,
+        P,
+        C.c_double,
+        C.POINTER(P),
+        C.c_char_p,
+        C.c_size_t,
+    ]
+    cl.csm_client_set_local.argtypes = [P, C.c_double, P, C.c_char_p, C.c_int, P, P, C.c_char_p, C.c_size_t]
+    cl.csm_client_torque.argtypes = [P, C.c_size_t, D, D, D, D, C.c_char_p, C.c_size_t]
+    cl.csm_client_answers.argtypes = [P, C.POINTER(C.c_ulonglong)]
+    cl.csm_client_last_local.argtypes = [P]
+    cl.csm_client_close.argtypes = [P]
+    return csm, cl
+
+
+def test_native_deadline_answers_from_libcsm_through_a_stalled_server(native, puma_table):
+    import ctypes as C
+    import signal
+    import time
+
+    from tests.conftest import ServerProcess
+
+    csm, cl = _deadline_libs(native)
+    err = C.create_string_buffer(512)
+    table = open_table(puma_table)
+    t = csm.csm_table_open(str(puma_table).encode(), err, 512)
+    other = csm.csm_table_open(str(DATA / "tiny3.csm").encode(), err, 512)
+    assert t and other, err.value
+    assert csm.csm_table_checksum(t).decode() == table.checksum  # the header's, as servers name the table
+    server = ServerProcess([puma_table]).wait_ready()
+    c = C.c_void_p()
+    try:
+        rc = cl.csm_client_connect(
+            b"puma560", server.endpoint.encode(), None, None, None, 2.0, C.byref(c), err, 512
+        )
+        assert rc == 0, err.value
+
+        def set_local(deadline, tab, torque=csm.csm_table_torque):
+            fn = C.cast(torque, C.c_void_p)
+            rigid = C.cast(csm.csm_table_rigid_torque, C.c_void_p)
+            checksum = csm.csm_table_checksum(tab) if tab else None
+            dof = csm.csm_table_dof(tab) if tab else 0
+            return cl.csm_client_set_local(c, deadline, tab, checksum, dof, fn, rigid, err, 512)
+
+        # refused: another table (naming both), a deadline beyond the timeout, no table, no call
+        assert set_local(1e-3, other) == 10  # CSM_ECHECKSUM
+        message = err.value.decode()
+        assert table.checksum in message and open_table(DATA / "tiny3.csm").checksum in message, message
+        assert set_local(3.0, t) == 1 and "at most the client's timeout, 2 s" in err.value.decode()
+        assert set_local(1e-3, None) == 1 and "the table is NULL" in err.value.decode()
+        assert set_local(float("nan"), t) == 1
+        assert set_local(0.8e-3, t, torque=None) == 1 and "the torque calls are NULL" in err.value.decode()
+        assert set_local(0.8e-3, t) == 0, err.value
+
+        n, ticks = 6, 3000  # 1 s served, 1 s stalled (SIGSTOP), 1 s after SIGCONT
+        center = np.array([0.0, 0.8, -2.5, 0.0, 0.8, 0.0])
+        taus, local = np.empty((ticks, n)), np.empty(ticks, dtype=int)
+        states = []
+        D = C.POINTER(C.c_double)
+        due = time.perf_counter()
+        for k in range(ticks):
+            if k == 1000:
+                os.kill(server.proc.pid, signal.SIGSTOP)
+            elif k == 2000:
+                os.kill(server.proc.pid, signal.SIGCONT)
+            ph = 2 * np.pi * 0.5 * k * 1e-3 + np.arange(n)
+            q, qd, qdd = center + 0.4 * np.sin(ph), 0.4 * np.pi * np.cos(ph), np.full(n, 0.3)
+            tau = np.empty(n)
+            rc = cl.csm_client_torque(c, 1, *(a.ctypes.data_as(D) for a in (q, qd, qdd, tau)), err, 512)
+            assert rc == 0, (k, err.value)
+            taus[k], local[k] = tau, cl.csm_client_last_local(c)
+            states.append((q, qd, qdd))
+            due += 1e-3
+            if (delay := due - time.perf_counter()) > 0:
+                time.sleep(delay)
+        counts = (C.c_ulonglong * 4)()
+        assert cl.csm_client_answers(c, counts) == 0
+        server_n, local_n, late, missing = list(counts)
+    finally:
+        if c:
+            cl.csm_client_close(c)
+        csm.csm_table_close(t)
+        csm.csm_table_close(other)
+        server.kill()
+    assert server_n + local_n == ticks and local_n == late + missing
+    assert np.all(local[1001:2000] == 1), (local[1001:2000] != 1).sum()  # the stall: libcsm answered
+    # before and after it the server answered most ticks (a loaded 2-core machine misses 0.8 ms now and then)
+    assert (local[:1000] == 0).mean() > 0.25 and (local[-500:] == 0).mean() > 0.25
+    # the same bits whoever answered: the server's table and libcsm's are one table
+    q, qd, qdd = (np.array(a) for a in zip(*states, strict=True))
+    np.testing.assert_array_equal(taus.view(np.uint64), table.torque(q, qd, qdd).view(np.uint64))

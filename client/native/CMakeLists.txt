@@ -14,6 +14,15 @@ endif()
 include(GNUInstallDirs)
 
 set(CSM_KERNEL_DIR ${CMAKE_CURRENT_SOURCE_DIR}/../kernel)
+# The ABI's version in the SONAMEs (libcsm.so.0.3, libcsm_client.so.0.3): while the major version is 0, a minor
+# release may change the C ABI, as csmConfigVersion's SameMinorVersion says.
+if(PROJECT_VERSION_MAJOR EQUAL 0)
+  set(CSM_SOVERSION ${PROJECT_VERSION_MAJOR}.${PROJECT_VERSION_MINOR})
+else()
+  set(CSM_SOVERSION ${PROJECT_VERSION_MAJOR})
+endif()
+# Release builds install stripped libraries (the symbols a program links against stay, in the dynamic table).
+set(CSM_STRIP $<OR:$<CONFIG:Release>,$<CONFIG:MinSizeRel>>)
 option(CSM_BUILD_TESTS "Build the tests" ON)
 option(CSM_BUILD_EXAMPLES "Build the examples" ON)
 
@@ -27,8 +36,9 @@ target_include_directories(csm
   PRIVATE ${CSM_KERNEL_DIR})
 target_compile_options(csm PRIVATE ${CSM_KERNEL_FLAGS} -Wall -Wextra)
 target_link_libraries(csm PRIVATE m)
-set_target_properties(csm PROPERTIES VERSION ${PROJECT_VERSION} SOVERSION ${PROJECT_VERSION_MAJOR}
+set_target_properties(csm PROPERTIES VERSION ${PROJECT_VERSION} SOVERSION ${CSM_SOVERSION}
   C_VISIBILITY_PRESET default)
+target_link_options(csm PRIVATE $<${CSM_STRIP}:-s>)
 
 install(TARGETS csm EXPORT csmTargets
   LIBRARY DESTINATION ${CMAKE_INSTALL_LIBDIR} ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR}
@@ -57,21 +67,35 @@ if(CSM_WITH_CLIENT)
     message(FATAL_ERROR "CSM_WITH_CLIENT needs cargo")
   endif()
   set(CSM_CARGO_DIR ${CMAKE_CURRENT_BINARY_DIR}/cargo CACHE PATH "cargo's target directory for the client")
-  set(CSM_CLIENT_SO ${CSM_CARGO_DIR}/release/libcsm_client.so)
+  file(STRINGS ${CMAKE_CURRENT_SOURCE_DIR}/rust/Cargo.toml _cargo_version REGEX "^version = " LIMIT_COUNT 1)
+  if(NOT _cargo_version STREQUAL "version = \"${PROJECT_VERSION}\"")
+    message(FATAL_ERROR "rust/Cargo.toml has ${_cargo_version}, expected ${PROJECT_VERSION} (the SONAME's version)")
+  endif()
+  # cargo's library (its SONAME from rust/build.rs), copied beside libcsm as libcsm.so is: the versioned file,
+  # stripped in Release (17 MB to 13), and the SONAME's and the linker's names as links to it.
+  set(CSM_CLIENT_SONAME libcsm_client.so.${CSM_SOVERSION})
+  set(CSM_CLIENT_SO ${CMAKE_CURRENT_BINARY_DIR}/libcsm_client.so.${PROJECT_VERSION})
   file(GLOB CSM_CLIENT_SOURCES ${CMAKE_CURRENT_SOURCE_DIR}/rust/src/*.rs)
   add_custom_command(OUTPUT ${CSM_CLIENT_SO}
     COMMAND ${CMAKE_COMMAND} -E env CARGO_TARGET_DIR=${CSM_CARGO_DIR}
             ${CARGO} build --release --locked --manifest-path ${CMAKE_CURRENT_SOURCE_DIR}/rust/Cargo.toml
-    DEPENDS ${CSM_CLIENT_SOURCES} ${CMAKE_CURRENT_SOURCE_DIR}/rust/Cargo.toml ${CMAKE_CURRENT_SOURCE_DIR}/rust/Cargo.lock
-    COMMENT "cargo build: the csm Zenoh client" USES_TERMINAL)
+    COMMAND ${CMAKE_COMMAND} -E copy ${CSM_CARGO_DIR}/release/libcsm_client.so ${CSM_CLIENT_SO}
+    COMMAND "$<IF:$<AND:${CSM_STRIP},$<BOOL:${CMAKE_STRIP}>>,${CMAKE_STRIP};--strip-unneeded;${CSM_CLIENT_SO},${CMAKE_COMMAND};-E;true>"
+    COMMAND ${CMAKE_COMMAND} -E create_symlink libcsm_client.so.${PROJECT_VERSION} ${CSM_CLIENT_SONAME}
+    COMMAND ${CMAKE_COMMAND} -E create_symlink ${CSM_CLIENT_SONAME} libcsm_client.so
+    WORKING_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR}
+    DEPENDS ${CSM_CLIENT_SOURCES} ${CMAKE_CURRENT_SOURCE_DIR}/rust/build.rs ${CMAKE_CURRENT_SOURCE_DIR}/rust/Cargo.toml
+            ${CMAKE_CURRENT_SOURCE_DIR}/rust/Cargo.lock
+    COMMENT "cargo build: the csm Zenoh client" USES_TERMINAL COMMAND_EXPAND_LISTS VERBATIM)
   add_custom_target(csm_client_build ALL DEPENDS ${CSM_CLIENT_SO})
   add_library(csm_client SHARED IMPORTED GLOBAL)
-  set_target_properties(csm_client PROPERTIES IMPORTED_LOCATION ${CSM_CLIENT_SO} IMPORTED_NO_SONAME ON)
+  set_target_properties(csm_client PROPERTIES IMPORTED_LOCATION ${CSM_CLIENT_SO} IMPORTED_SONAME ${CSM_CLIENT_SONAME})
   add_dependencies(csm_client csm_client_build)
   add_library(csm_client_iface INTERFACE)
   target_link_libraries(csm_client_iface INTERFACE csm csm_client)
   add_library(csm::client ALIAS csm_client_iface)
-  install(FILES ${CSM_CLIENT_SO} DESTINATION ${CMAKE_INSTALL_LIBDIR})
+  install(FILES ${CSM_CLIENT_SO} ${CMAKE_CURRENT_BINARY_DIR}/${CSM_CLIENT_SONAME}
+    ${CMAKE_CURRENT_BINARY_DIR}/libcsm_client.so DESTINATION ${CMAKE_INSTALL_LIBDIR})
 endif()
 
 if(CSM_BUILD_EXAMPLES)

@@ -57,6 +57,11 @@ csm_table *csm_table_open(const char *path, char *err, size_t err_len);
  * (csm_table_workspace_bytes each): a controller that must not allocate in its loop makes one call first, from
  * each thread that calls concurrently. A caller beyond the pool allocates a workspace for its call. */
 csm_table *csm_table_open_readers(const char *path, int readers, char *err, size_t err_len);
+/* csm_table_open_readers (readers 0: csm_table_open's pool), returning the error code: CSM_OK with *out set, or
+ * CSM_EIO (the file cannot be read: missing, unreadable, not a regular file; the message names the path and the
+ * system's reason), CSM_EFORMAT (not a valid table), CSM_EINVAL or CSM_ENOMEM, with *out NULL and the message in
+ * err. */
+int csm_table_load(const char *path, int readers, csm_table **out, char *err, size_t err_len);
 /* Close a table and free it. Calls in flight on other threads are waited for: the table is freed once they have
  * returned, and a call that starts while close waits is refused (CSM_EINVAL, "being closed"), as is a second
  * csm_table_close meanwhile, which returns at once. A call that starts after csm_table_close returned uses freed
@@ -72,6 +77,9 @@ const char *csm_table_joint_name(const csm_table *t, int i);
 /* Joint i's valid positions [rad or m]; -inf/inf where unbounded (a periodic revolute joint). */
 int csm_table_range(const csm_table *t, int i, double *lower, double *upper);
 /* Drive parameters of joint i: rotor inertia [kg m^2], viscous [N m s/rad], Coulomb for qd > 0 and qd < 0 [N m]. */
+/* The table's checksum, "sha256:<64 hex>", as its header states it (what servers name the table by; libcsm checks
+ * the plan's own sha256, not this one), or NULL if the header states none. Valid until csm_table_close. */
+const char *csm_table_checksum(const csm_table *t);
 int csm_table_drive(const csm_table *t, int i, double *armature, double *viscous, double *coulomb_pos,
                     double *coulomb_neg);
 /* Stored coefficients the table evaluates; workspaces in its pool. */
@@ -201,4 +209,38 @@ int csm_client_rigid_accel(csm_client *c, size_t batch, const double *q, const d
 }
 #endif
 
+
+/* ---- A deadline: a controller never goes without an answer ---------------------------------------------------
+ * With a deadline set, csm_client_torque and csm_client_rigid_torque wait at most deadline_s [s] for the server's
+ * reply; a reply that is later, or missing (the query ended without one, or could not be sent), is answered from
+ * the local table t in process, with csm_table_torque or csm_table_rigid_torque: the server's table, so the same
+ * bits. A csm server's refusal (CSM_ESERVER, e.g. a position out of range) is returned as it is, and a reply that
+ * came in time is checked as always. t must be the table the client takes replies from (csm_client_checksum): any
+ * other is refused with CSM_ECHECKSUM naming both; and if the servers' table changes later (a reload), the client
+ * stops answering from t and waits for the server as without a deadline. While several tables are live (a pinned
+ * client asking every server), queries wait as without one. t is the caller's: it must stay open while the client
+ * may use it. deadline_s: > 0 and at most the client's timeout; 0 with t NULL turns the deadline off. Outputs may
+ * not share memory with inputs for a local answer (csm_table_torque refuses that, CSM_EINVAL). Defined below, in
+ * this header: a program that calls it links libcsm and libcsm_client (CMake: csm::client). */
+static inline int csm_client_set_deadline(csm_client *c, double deadline_s, const csm_table *t, char *err,
+                                          size_t err_len);
+/* Which answered the torque calls since the deadline was set: counts[0] the server, counts[1] the local table, of
+ * which counts[2] because no reply came within the deadline and counts[3] because the query ended without one.
+ * Returns CSM_EINVAL for a NULL argument. */
+int csm_client_answers(const csm_client *c, unsigned long long counts[4]);
+/* 1 if the last torque call was answered from the local table, 0 if by the server, -1 before any or for NULL. */
+int csm_client_last_local(const csm_client *c);
+
+/* What csm_client_set_deadline hands to the client library, which does not link libcsm: the table, its checksum
+ * and dof, and the two evaluation calls (the client is libcsm_client, a Rust library; the table is libcsm's). */
+typedef int (*csm_torque_fn)(const csm_table *t, size_t batch, const double *q, const double *qd, const double *qdd,
+                             double *tau, char *err, size_t err_len);
+int csm_client_set_local(csm_client *c, double deadline_s, const csm_table *t, const char *checksum, int dof,
+                         csm_torque_fn torque, csm_torque_fn rigid_torque, char *err, size_t err_len);
+
+static inline int csm_client_set_deadline(csm_client *c, double deadline_s, const csm_table *t, char *err,
+                                          size_t err_len) {
+    return csm_client_set_local(c, deadline_s, t, t ? csm_table_checksum(t) : NULL, t ? csm_table_dof(t) : 0,
+                                csm_table_torque, csm_table_rigid_torque, err, err_len);
+}
 #endif

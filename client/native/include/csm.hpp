@@ -192,11 +192,13 @@ private:
 class Table : public Solver<Table> {
 public:
     /// Open and validate a table file (format version 3); readers: concurrent callers (0: the default pool).
+    /// Throws csm::Error with csm_table_load's code: CSM_EIO for a file that cannot be read, CSM_EFORMAT for one
+    /// that is not a valid table.
     explicit Table(const std::string &path, int readers = 0) {
         char err[512];
-        csm_table *t = readers > 0 ? csm_table_open_readers(path.c_str(), readers, err, sizeof err)
-                                   : csm_table_open(path.c_str(), err, sizeof err);
-        if (!t) throw Error(CSM_EFORMAT, err);
+        csm_table *t = nullptr;
+        int rc = csm_table_load(path.c_str(), readers > 0 ? readers : 0, &t, err, sizeof err);
+        if (rc != CSM_OK) throw Error(rc, err);
         t_.reset(t);
     }
     std::size_t dof() const { return static_cast<std::size_t>(csm_table_dof(t_.get())); }
@@ -288,6 +290,25 @@ public:
     /// The table of the replies taken, "sha256:<hex>" (an unpinned client follows a reload: see csm.h).
     std::string checksum() const { return csm_client_checksum(c_.get()); }
     csm_client *get() const { return c_.get(); }
+    /// Answer torque calls whose reply is not back within deadline_s [s] from `local` in process, the same table
+    /// as the server's (csm_client_set_deadline: CSM_ECHECKSUM for another). `local` must outlive the client's
+    /// use of it. deadline_s 0 turns it off.
+    void set_deadline(double deadline_s, const Table *local) {
+        char err[512];
+        detail::check(csm_client_set_deadline(c_.get(), deadline_s, local ? local->get() : nullptr, err, sizeof err),
+                      err);
+    }
+    /// Which answered the torque calls since set_deadline (csm_client_answers).
+    struct Answers {
+        unsigned long long server, local, late, missing;
+    };
+    Answers answers() const {
+        unsigned long long n[4] = {0, 0, 0, 0};
+        csm_client_answers(c_.get(), n);
+        return {n[0], n[1], n[2], n[3]};
+    }
+    /// Whether the last torque call was answered from the local table.
+    bool last_local() const { return csm_client_last_local(c_.get()) == 1; }
 
     int c_torque(std::size_t b, const double *q, const double *qd, const double *qdd, double *tau, char *e, std::size_t l) const {
         return csm_client_torque(c_.get(), b, q, qd, qdd, tau, e, l);

@@ -44,6 +44,7 @@ struct csm_table {
     atomic_int closing;          /* set by csm_table_close: a call that starts now is refused */
     void *file; /* the whole file, 8-byte aligned */
     size_t file_len;
+    char checksum[72]; /* the header's "sha256:<64 hex>", or empty (csm_table_checksum) */
     csm_plan plan;
     subplan sub[SUBPLANS];
     int64_t n, tri, width, max_corners, max_entries;
@@ -67,6 +68,29 @@ struct csm_payload {
 };
 
 static atomic_uint_least64_t serials = 1;
+
+/* The table's checksum as its header states it: the metadata's "checksum" key, which appears in the header as
+ * the escaped text \"checksum\": \"sha256:<64 hex>\" (the metadata is a JSON string within the header's JSON,
+ * so a value that merely contains those words is escaped twice and cannot match). Exactly one match, or empty. */
+static void header_checksum(const char *h, size_t len, char out[72]) {
+    static const char key[] = "\\\"checksum\\\": \\\"sha256:";
+    const size_t klen = sizeof key - 1;
+    int found = 0;
+    out[0] = 0;
+    for (size_t i = 0; i + klen + 66 <= len; i++) {
+        if (memcmp(h + i, key, klen) != 0) continue;
+        const char *d = h + i + klen;
+        int hex = 1;
+        for (int k = 0; k < 64; k++) hex &= (d[k] >= '0' && d[k] <= '9') || (d[k] >= 'a' && d[k] <= 'f');
+        if (!hex || d[64] != '\\' || d[65] != '"' || found++) {
+            out[0] = 0;
+            return;
+        }
+        memcpy(out, "sha256:", 7);
+        memcpy(out + 7, d, 64);
+        out[71] = 0;
+    }
+}
 
 static const char *NAMES[] = {"CSM_OK", "CSM_EINVAL", "CSM_ERANGE", "CSM_ERESULT", "CSM_ESINGULAR", "CSM_EFORMAT",
                               "CSM_EIO", "CSM_ENOMEM", "CSM_ETIMEOUT", "CSM_ESERVER", "CSM_ECHECKSUM", "CSM_ECONNECT",
@@ -254,14 +278,14 @@ csm_table *csm_table_open_readers(const char *path, int readers, char *err, size
     uint64_t plan_len;
     memcpy(&plan_len, b + start + 8, 8);
     if (plan_len > t->file_len - start) {
-        fail(CSM_EFORMAT, err, err_len, "%s: table plan of %llu bytes runs past the end of the file", path,
+        *code = fail(CSM_EFORMAT, err, err_len, "%s: table plan of %llu bytes runs past the end of the file", path,
              (unsigned long long)plan_len);
         goto fail;
     }
     char perr[400];
     int rc = csm_plan_parse(b + start, (size_t)plan_len, &t->plan, perr, sizeof perr);
     if (rc) {
-        fail(rc == -2 ? CSM_ENOMEM : CSM_EFORMAT, err, err_len, "%s: %s", path, rc == -2 ? "out of memory" : perr);
+        *code = fail(rc == -2 ? CSM_ENOMEM : CSM_EFORMAT, err, err_len, "%s: %s", path, rc == -2 ? "out of memory" : perr);
         goto fail;
     }
     int64_t n = t->plan.n;
@@ -329,6 +353,7 @@ int csm_table_drive(const csm_table *t, int i, double *armature, double *viscous
     if (coulomb_neg) *coulomb_neg = d[3 * t->n + i];
     return CSM_OK;
 }
+const char *csm_table_checksum(const csm_table *t) { return is_open(t) && t->checksum[0] ? t->checksum : NULL; }
 size_t csm_table_coefficients(const csm_table *t) { return is_open(t) ? t->coefficients : 0; }
 int csm_table_readers(const csm_table *t) { return is_open(t) ? t->readers : 0; }
 size_t csm_table_pool_misses(const csm_table *t) { return is_open(t) ? atomic_load(&((csm_table *)t)->misses) : 0; }

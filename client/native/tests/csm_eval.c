@@ -1,6 +1,6 @@
 /* csm_eval TABLE: evaluate cases read from stdin (see cases.h) and print each result: "ok", then each output
  * array as hexadecimal floats on a line; or "error <code name> <message>". Exit 2 when the table cannot be
- * opened (the message on stderr). */
+ * opened ("<code name>: <message>" on stderr). */
 #include "cases.h"
 
 int main(int argc, char **argv) {
@@ -9,9 +9,10 @@ int main(int argc, char **argv) {
         return 2;
     }
     char err[512];
-    csm_table *t = csm_table_open(argv[1], err, sizeof err);
-    if (!t) {
-        fprintf(stderr, "%s\n", err);
+    csm_table *t = NULL;
+    int open_rc = csm_table_load(argv[1], 0, &t, err, sizeof err);
+    if (open_rc != CSM_OK) {
+        fprintf(stderr, "%s: %s\n", csm_strerror(open_rc), err);
         return 2;
     }
     int n = csm_table_dof(t);

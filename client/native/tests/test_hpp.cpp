@@ -119,8 +119,16 @@ int main(int argc, char **argv) {
     try {
         csm::Table missing("/nonexistent.csm");
         CHECK(false, "a missing file opened");
+    } catch (const csm::Error &e) {  // a file that cannot be read is CSM_EIO, naming the path and the reason
+        CHECK(e.code() == CSM_EIO, e.what());
+        CHECK(std::string(e.what()) == "CSM_EIO: /nonexistent.csm: cannot open table file: No such file or directory",
+              e.what());
+    }
+    try {
+        csm::Table truncated(argv[2]);  // a text file, not a table
+        CHECK(false, "a text file opened as a table");
     } catch (const csm::Error &e) {
-        CHECK(std::string(e.what()).find("cannot open") != std::string::npos, e.what());
+        CHECK(e.code() == CSM_EFORMAT, e.what());
     }
     if (failures) return 1;
     std::cout << "csm.hpp: ros2_control-shaped calls, batches and errors: ok\n";

@@ -13,7 +13,7 @@
 //! is compared with the one `csm_client_checksum` reports, so an answer from another table is never `CSM_OK`.
 
 use std::collections::{BTreeMap, HashMap};
-use std::ffi::{c_char, c_int, CStr};
+use std::ffi::{c_char, c_int, c_void, CStr};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
@@ -243,6 +243,35 @@ enum Route {
     All,
 }
 
+/// libcsm's `csm_table_torque` and `csm_table_rigid_torque` (csm.h's `csm_torque_fn`): the table is opaque here.
+type TorqueFn = unsafe extern "C" fn(
+    *const c_void,
+    usize,
+    *const f64,
+    *const f64,
+    *const f64,
+    *mut f64,
+    *mut c_char,
+    usize,
+) -> c_int;
+
+/// The deadline of torque calls, and the caller's libcsm table that answers when the server does not in time.
+struct Local {
+    deadline: Duration,
+    table: *const c_void,
+    checksum: String,
+    torque: TorqueFn,
+    rigid_torque: TorqueFn,
+    /// the inputs, copied: the caller's outputs may share their memory, which libcsm refuses
+    inputs: Vec<f64>,
+}
+
+/// Which answered: the server, the local table, of which late (no reply by the deadline) and missing.
+const SERVER: usize = 0;
+const LOCAL: usize = 1;
+const LATE: usize = 2;
+const MISSING: usize = 3;
+
 /// One session to the csm service of one robot.
 pub struct CsmClient {
     session: Session,
@@ -257,6 +286,9 @@ pub struct CsmClient {
     dof: usize,
     /// the table of the replies taken, NUL-terminated; csm_client_checksum points here, so it never moves
     checksum: [u8; CHECKSUM_LEN + 1],
+    local: Option<Local>,
+    answers: [u64; 4],
+    last_local: c_int,
 }
 
 /// Append a float64 sequence: LEB128 count, then the values little-endian (zenoh-ext's layout).
@@ -572,6 +604,9 @@ impl CsmClient {
             pinned: pinned.map(str::to_owned),
             dof: 0,
             checksum: [0; CHECKSUM_LEN + 1],
+            local: None,
+            answers: [0; 4],
+            last_local: -1,
         });
         c.await_server(INFO)?;
         // The subscriber's history arrives in its own time; one liveliness query makes the start certain.
@@ -803,6 +838,150 @@ impl CsmClient {
         }
     }
 
+    /// One query to the nearest server, waiting until `by`: its reply's bytes, or `Err(LATE or MISSING)` for the
+    /// local table to answer. A csm server's refusal is the outer error, as without a deadline.
+    fn ask_one_by(&self, ask: &Ask, by: Instant) -> Result<std::result::Result<Vec<u8>, usize>> {
+        let Ok(replies) = self.send(&self.queriers[ask.kind], ask) else {
+            return Ok(Err(MISSING));
+        };
+        // a reply after `by` goes to a channel that is dropped here: no one waits for it
+        match replies.recv_deadline(by) {
+            Ok(Some(reply)) => match reply.result() {
+                Ok(sample) => self.body(ask, sample).map(Ok),
+                Err(e) => match Self::error_text(e) {
+                    (text, true) => Err(Error(CSM_ESERVER, printable(&text, 2000))),
+                    (_, false) => Ok(Err(MISSING)),
+                },
+            },
+            Ok(None) => Ok(Err(LATE)),
+            Err(_) => Ok(Err(MISSING)),
+        }
+    }
+
+    /// The torque of `batch` states from the local table, the inputs copied first (outputs may alias them).
+    fn answer_locally(
+        &mut self,
+        batch: usize,
+        inputs: &[*const f64],
+        tau: *mut f64,
+        rigid: bool,
+    ) -> Result<()> {
+        let n = self.dof;
+        let local = self.local.as_mut().expect("a deadline's table");
+        local.inputs.clear();
+        for &p in inputs {
+            local
+                .inputs
+                .extend_from_slice(unsafe { std::slice::from_raw_parts(p, batch * n) });
+        }
+        let m = batch * n;
+        let (q, rest) = local.inputs.split_at(m);
+        let (qd, qdd) = rest.split_at(m);
+        let f = if rigid {
+            local.rigid_torque
+        } else {
+            local.torque
+        };
+        let mut err = [0 as c_char; 512];
+        let rc = unsafe {
+            f(
+                local.table,
+                batch,
+                q.as_ptr(),
+                qd.as_ptr(),
+                qdd.as_ptr(),
+                tau,
+                err.as_mut_ptr(),
+                err.len(),
+            )
+        };
+        if rc != CSM_OK {
+            let msg = unsafe { CStr::from_ptr(err.as_ptr()) }.to_string_lossy();
+            return Err(Error(rc, format!("the local table: {msg}")));
+        }
+        Ok(())
+    }
+
+    /// Set or clear the deadline (see csm.h's csm_client_set_local).
+    #[allow(clippy::too_many_arguments)]
+    fn set_local(
+        &mut self,
+        deadline: f64,
+        table: *const c_void,
+        checksum: Option<&str>,
+        dof: c_int,
+        torque: Option<TorqueFn>,
+        rigid_torque: Option<TorqueFn>,
+    ) -> Result<()> {
+        if table.is_null() && deadline == 0.0 {
+            self.local = None;
+            return Ok(());
+        }
+        if !(deadline > 0.0 && deadline <= self.timeout) {
+            return Err(Error(
+                CSM_EINVAL,
+                format!(
+                    "deadline {deadline} s, expected more than 0 and at most the client's timeout, {} s (0 with \
+                     no table turns it off)",
+                    self.timeout
+                ),
+            ));
+        }
+        let (Some(torque), Some(rigid_torque)) = (torque, rigid_torque) else {
+            return Err(Error(
+                CSM_EINVAL,
+                "the torque calls are NULL, expected csm_table_torque and csm_table_rigid_torque"
+                    .into(),
+            ));
+        };
+        if table.is_null() {
+            return Err(Error(
+                CSM_EINVAL,
+                "the table is NULL, expected an open csm_table of the server's table".into(),
+            ));
+        }
+        let Some(checksum) = checksum else {
+            return Err(Error(
+                CSM_ECHECKSUM,
+                format!(
+                    "the local table's header states no checksum, so it cannot be shown to be the server's {}",
+                    self.checksum()
+                ),
+            ));
+        };
+        if checksum != self.checksum() {
+            return Err(Error(
+                CSM_ECHECKSUM,
+                format!(
+                    "the local table is {checksum}, but csm/{} answers from {}: a deadline answers from the \
+                     server's table or not at all",
+                    self.robot,
+                    self.checksum()
+                ),
+            ));
+        }
+        if usize::try_from(dof).ok() != Some(self.dof) {
+            return Err(Error(
+                CSM_EINVAL,
+                format!(
+                    "the local table has {dof} joints, the server's {}",
+                    self.dof
+                ),
+            ));
+        }
+        self.local = Some(Local {
+            deadline: Duration::from_secs_f64(deadline),
+            table,
+            checksum: checksum.to_owned(),
+            torque,
+            rigid_torque,
+            inputs: Vec::new(),
+        });
+        self.answers = [0; 4];
+        self.last_local = -1;
+        Ok(())
+    }
+
     /// One query to every server: the first reply from table `want`. Failing that, a csm server's error (the
     /// server of `want` may have refused the query), or another table's reply, for the caller to name the
     /// mismatch.
@@ -1022,12 +1201,51 @@ impl CsmClient {
         }
         // the checksum (a one-byte count and 71 bytes), then each array: a count of at most 10 bytes, the values
         let max_len = 1 + CHECKSUM_LEN + parts.iter().map(|p| 10 + 8 * p.len).sum::<usize>();
-        let raw = self.exchange(Ask {
+        let ask = Ask {
             kind,
             payload: Some(ZBytes::from(query)),
             rigid,
             max_len,
-        })?;
+        };
+        // With a deadline, a torque query goes to the nearest server while the tokens name the local table alone,
+        // or none (every server gone: not waited for, the local table answers), and the local table answers what
+        // is not back in time
+        let by = match &self.local {
+            Some(l) if kind == 0 && l.checksum == self.checksum() => {
+                let w = self.shared.lock();
+                let one = match w.tables.len() {
+                    0 => true,
+                    1 => w.tables.contains_key(&l.checksum),
+                    _ => false,
+                };
+                one.then(|| Instant::now() + l.deadline)
+            }
+            _ => None,
+        };
+        let raw = match by {
+            Some(by) => match self.ask_one_by(&ask, by)? {
+                Ok(raw) => {
+                    self.answers[SERVER] += 1;
+                    self.last_local = 0;
+                    raw
+                }
+                Err(why) => {
+                    self.answer_locally(batch, inputs, outs[0], rigid)?;
+                    self.answers[LOCAL] += 1;
+                    self.answers[why] += 1;
+                    self.last_local = 1;
+                    return Ok(());
+                }
+            },
+            None => {
+                let raw = self.exchange(ask)?;
+                if kind == 0 && self.local.is_some() {
+                    self.answers[SERVER] += 1;
+                    self.last_local = 0;
+                }
+                raw
+            }
+        };
         let (checksum, pos) = reply_checksum(&raw)?;
         let checked = layout(&raw, pos, &parts).and_then(|starts| {
             check_finite(&raw, &starts, &parts, name, &self.robot)?;
@@ -1230,6 +1448,50 @@ macro_rules! entry {
             run(c, $kind, batch, &[$($in),*], &mut [$($out),*], $rigid, err, err_len)
         }
     };
+}
+
+/// # Safety
+/// c is an open client; t an open csm_table (or NULL with deadline_s 0); checksum NUL-terminated or NULL; err
+/// holds err_len bytes or is NULL.
+#[no_mangle]
+#[allow(clippy::too_many_arguments)]
+pub unsafe extern "C" fn csm_client_set_local(
+    c: *mut CsmClient,
+    deadline_s: f64,
+    t: *const c_void,
+    checksum: *const c_char,
+    dof: c_int,
+    torque: Option<TorqueFn>,
+    rigid_torque: Option<TorqueFn>,
+    err: *mut c_char,
+    err_len: usize,
+) -> c_int {
+    let r = match c.as_mut() {
+        None => Err(Error(CSM_EINVAL, "client is NULL".into())),
+        Some(c) => cstr(checksum, "checksum")
+            .and_then(|s| c.set_local(deadline_s, t, s, dof, torque, rigid_torque)),
+    };
+    finish(r, err, err_len)
+}
+
+/// # Safety
+/// c is an open client or NULL; counts holds 4 values or is NULL.
+#[no_mangle]
+pub unsafe extern "C" fn csm_client_answers(c: *const CsmClient, counts: *mut u64) -> c_int {
+    match (c.as_ref(), counts.is_null()) {
+        (Some(c), false) => {
+            std::slice::from_raw_parts_mut(counts, 4).copy_from_slice(&c.answers);
+            CSM_OK
+        }
+        _ => CSM_EINVAL,
+    }
+}
+
+/// # Safety
+/// c is an open client or NULL.
+#[no_mangle]
+pub unsafe extern "C" fn csm_client_last_local(c: *const CsmClient) -> c_int {
+    c.as_ref().map_or(-1, |c| c.last_local)
 }
 
 entry!(csm_client_torque, 0, false, [q, qd, qdd], [tau]);
