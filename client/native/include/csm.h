@@ -72,14 +72,14 @@ void csm_table_close(csm_table *t);
 
 int csm_table_dof(const csm_table *t);
 const char *csm_table_robot(const csm_table *t);
+/* The table's checksum, "sha256:<64 hex>", as its header states it (what servers name the table by; libcsm checks
+ * the plan's own sha256, not this one), or NULL if the header states none. Valid until csm_table_close. */
+const char *csm_table_checksum(const csm_table *t);
 /* Joint i's name (0 <= i < dof), or NULL. */
 const char *csm_table_joint_name(const csm_table *t, int i);
 /* Joint i's valid positions [rad or m]; -inf/inf where unbounded (a periodic revolute joint). */
 int csm_table_range(const csm_table *t, int i, double *lower, double *upper);
 /* Drive parameters of joint i: rotor inertia [kg m^2], viscous [N m s/rad], Coulomb for qd > 0 and qd < 0 [N m]. */
-/* The table's checksum, "sha256:<64 hex>", as its header states it (what servers name the table by; libcsm checks
- * the plan's own sha256, not this one), or NULL if the header states none. Valid until csm_table_close. */
-const char *csm_table_checksum(const csm_table *t);
 int csm_table_drive(const csm_table *t, int i, double *armature, double *viscous, double *coulomb_pos,
                     double *coulomb_neg);
 /* Stored coefficients the table evaluates; workspaces in its pool. */
@@ -205,11 +205,6 @@ int csm_client_accel(csm_client *c, size_t batch, const double *q, const double 
 int csm_client_rigid_accel(csm_client *c, size_t batch, const double *q, const double *qd, const double *tau,
                            double *qdd, char *err, size_t err_len);
 
-#ifdef __cplusplus
-}
-#endif
-
-
 /* ---- A deadline: a controller never goes without an answer ---------------------------------------------------
  * With a deadline set, csm_client_torque and csm_client_rigid_torque wait at most deadline_s [s] for the server's
  * reply; a reply that is later, or missing (the query ended without one, or could not be sent), is answered from
@@ -243,4 +238,9 @@ static inline int csm_client_set_deadline(csm_client *c, double deadline_s, cons
     return csm_client_set_local(c, deadline_s, t, t ? csm_table_checksum(t) : NULL, t ? csm_table_dof(t) : 0,
                                 csm_table_torque, csm_table_rigid_torque, err, err_len);
 }
+
+#ifdef __cplusplus
+}
+#endif
+
 #endif

@@ -226,50 +226,70 @@ static int read_file(const char *path, void **out, size_t *len, char *err, size_
     return 0;
 }
 
-csm_table *csm_table_open(const char *path, char *err, size_t err_len) {
+static int default_readers(void) {
     long cpus = sysconf(_SC_NPROCESSORS_ONLN);
-    int readers = cpus > 2 ? (int)(2 * cpus) : 4;
-    return csm_table_open_readers(path, readers, err, err_len);
+    return cpus > 2 ? (int)(2 * cpus) : 4;
 }
 
+csm_table *csm_table_open(const char *path, char *err, size_t err_len) {
+    return csm_table_open_readers(path, default_readers(), err, err_len);
+}
+
+static csm_table *table_open(const char *path, int readers, int *code, char *err, size_t err_len);
+
 csm_table *csm_table_open_readers(const char *path, int readers, char *err, size_t err_len) {
+    int code;
+    return table_open(path, readers, &code, err, err_len);
+}
+
+int csm_table_load(const char *path, int readers, csm_table **out, char *err, size_t err_len) {
+    if (!out) return fail(CSM_EINVAL, err, err_len, "out is NULL, expected where to store the table");
+    int code = CSM_OK;
+    *out = table_open(path, readers ? readers : default_readers(), &code, err, err_len);
+    return *out ? CSM_OK : code;
+}
+
+/* The open of csm_table_load: NULL with the error code in *code (a file that cannot be read is CSM_EIO, one that is
+ * not a valid table CSM_EFORMAT). */
+static csm_table *table_open(const char *path, int readers, int *code, char *err, size_t err_len) {
     if (!path) {
-        fail(CSM_EINVAL, err, err_len, "path is NULL, expected a table file");
+        *code = fail(CSM_EINVAL, err, err_len, "path is NULL, expected a table file");
         return NULL;
     }
     if (readers < 1 || readers > 4096) {
-        fail(CSM_EINVAL, err, err_len, "readers = %d, expected 1 to 4096", readers);
+        *code = fail(CSM_EINVAL, err, err_len, "readers = %d, expected 1 to 4096", readers);
         return NULL;
     }
     csm_table *t = (csm_table *)calloc(1, sizeof *t);
     if (!t) {
-        fail(CSM_ENOMEM, err, err_len, "out of memory");
+        *code = fail(CSM_ENOMEM, err, err_len, "out of memory");
         return NULL;
     }
     atomic_init(&t->magic, 0);
     atomic_init(&t->active, 0);
     atomic_init(&t->closing, 0);
     atomic_init(&t->misses, 0);
-    if (read_file(path, &t->file, &t->file_len, err, err_len)) goto fail;
+    if ((*code = read_file(path, &t->file, &t->file_len, err, err_len))) goto fail;
     const uint8_t *b = (const uint8_t *)t->file;
     uint64_t header = 0;
     if (t->file_len < 8) {
-        fail(CSM_EFORMAT, err, err_len, "%s: %zu bytes, too short for a table header", path, t->file_len);
+        *code = fail(CSM_EFORMAT, err, err_len, "%s: %zu bytes, too short for a table header", path, t->file_len);
         goto fail;
     }
     memcpy(&header, b, 8);
     if (header > t->file_len - 8 || header > MAX_HEADER || header % 8) {
-        fail(CSM_EFORMAT, err, err_len, "%s: header length %llu, expected a multiple of 8 within the file (%zu bytes)",
+        *code = fail(CSM_EFORMAT, err, err_len, "%s: header length %llu, expected a multiple of 8 within the file (%zu bytes)",
              path, (unsigned long long)header, t->file_len);
         goto fail;
     }
     if (memchr(b + 8, 0, (size_t)header)) {
-        fail(CSM_EFORMAT, err, err_len, "%s: header holds a NUL byte, expected JSON text", path);
+        *code = fail(CSM_EFORMAT, err, err_len, "%s: header holds a NUL byte, expected JSON text", path);
         goto fail;
     }
     size_t start = 8 + (size_t)header;
+    header_checksum((const char *)b + 8, (size_t)header, t->checksum);
     if (t->file_len - start < 16 || memcmp(b + start, CSM_PLAN_MAGIC, 8) != 0) {
-        fail(CSM_EFORMAT, err, err_len,
+        *code = fail(CSM_EFORMAT, err, err_len,
              "%s: no compiled plan at the start of the data buffer; libcsm reads exact tables of format version 3 "
              "and later (rebuild the table with tablegen build, or add a plan with tablegen plan)",
              path);
@@ -302,7 +322,7 @@ csm_table *csm_table_open_readers(const char *path, int readers, char *err, size
     }
     for (int k = 0; k < SUBPLANS; k++)
         if (subplan_build(&t->sub[k], &t->plan, k)) {
-            fail(CSM_ENOMEM, err, err_len, "out of memory");
+            *code = fail(CSM_ENOMEM, err, err_len, "out of memory");
             goto fail;
         }
     /* csm_plan_parse bounds this by CSM_MAX_WORK_BYTES; nothing is allocated for it until a call needs it */
@@ -314,7 +334,7 @@ csm_table *csm_table_open_readers(const char *path, int readers, char *err, size
     t->slots = (char **)calloc((size_t)readers, sizeof(char *));
     t->busy = (atomic_flag *)calloc((size_t)readers, sizeof(atomic_flag));
     if (!t->slots || !t->busy) {
-        fail(CSM_ENOMEM, err, err_len, "out of memory for a pool of %d workspaces", readers);
+        *code = fail(CSM_ENOMEM, err, err_len, "out of memory for a pool of %d workspaces", readers);
         goto fail;
     }
     for (int k = 0; k < readers; k++) atomic_flag_clear(&t->busy[k]);
@@ -334,6 +354,7 @@ static int is_open(const csm_table *t) {
 
 int csm_table_dof(const csm_table *t) { return is_open(t) ? (int)t->n : 0; }
 const char *csm_table_robot(const csm_table *t) { return is_open(t) ? t->plan.robot : NULL; }
+const char *csm_table_checksum(const csm_table *t) { return is_open(t) && t->checksum[0] ? t->checksum : NULL; }
 const char *csm_table_joint_name(const csm_table *t, int i) {
     return is_open(t) && i >= 0 && i < t->n ? t->plan.joints[i] : NULL;
 }
@@ -353,7 +374,6 @@ int csm_table_drive(const csm_table *t, int i, double *armature, double *viscous
     if (coulomb_neg) *coulomb_neg = d[3 * t->n + i];
     return CSM_OK;
 }
-const char *csm_table_checksum(const csm_table *t) { return is_open(t) && t->checksum[0] ? t->checksum : NULL; }
 size_t csm_table_coefficients(const csm_table *t) { return is_open(t) ? t->coefficients : 0; }
 int csm_table_readers(const csm_table *t) { return is_open(t) ? t->readers : 0; }
 size_t csm_table_pool_misses(const csm_table *t) { return is_open(t) ? atomic_load(&((csm_table *)t)->misses) : 0; }
