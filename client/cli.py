@@ -343,12 +343,22 @@ def _simulation_steps(args: argparse.Namespace) -> int:
     return steps
 
 
+def _effort_limits(dyn) -> np.ndarray:
+    """The joints' effort limits [N m or N] of a Table or a Client; 0 where none is given."""
+    joints = getattr(dyn, "joints", None)
+    if joints is None:  # a Client: the server's metadata
+        joints = dyn.meta["joints"]
+    values = [j.get("effort") if isinstance(j, dict) else getattr(j, "effort", None) for j in joints]
+    return np.array([float(v) if isinstance(v, (int, float)) else 0.0 for v in values])
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     import signal
     import threading
     import time
 
     from .simulation import (
+        EffortLimit,
         PDController,
         SimulationError,
         TorqueProfile,
@@ -372,12 +382,6 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     try:
         names = dyn.joint_names
         n = len(names)
-        if args.initial:
-            init = read_series_rows(args.initial, names)
-            q0, qd0 = init["q"], init.get("qd")
-        else:
-            q0 = np.array(_floats(args.q0)) if args.q0 else np.zeros(n)
-            qd0 = np.array(_floats(args.qd0)) if args.qd0 else None
         options = _options(args)
         options["rigid"] = args.rigid
         gravity_options = {k: v for k, v in options.items() if k != "rigid"}
@@ -397,6 +401,24 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         else:
             controller = TorqueProfile.of([0.0], np.zeros((1, n)))
             how = "zero torque"
+        reference = (controller.t, controller.q_ref, controller.qd_ref) if args.track_csv else None
+        if args.initial:
+            init = read_series_rows(args.initial, names)
+            q0, qd0 = init["q"], init.get("qd")
+        else:
+            # tracking, the run starts where the reference does: from zeros, the PD's first torques are
+            # its gains times the distance to the reference (-590 N m on the PUMA's joint_3)
+            start = reference is not None and not args.q0
+            q0 = np.array(_floats(args.q0)) if args.q0 else reference[1][0] if start else np.zeros(n)
+            qd0 = np.array(_floats(args.qd0)) if args.qd0 else reference[2][0] if start else None
+        limits = _effort_limits(dyn)
+        excesses: list = []
+
+        def exceeded(e) -> None:  # at once, so that a long run says so while it runs
+            excesses.append(e)
+            print(f"warning: {e.describe(args.saturate, first=True)}", file=sys.stderr)
+
+        controller = EffortLimit(controller, limits, names, saturate=args.saturate, on_exceed=exceeded)
         nodes = iter_simulation(
             dyn, q0, qd0, controller, dt=args.dt, steps=steps, method=args.method, **options
         )
@@ -412,6 +434,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             "controller": how,
             "rigid": str(args.rigid).lower(),
             "evaluated": "in process" if args.table else "server",
+            "saturate": str(args.saturate).lower(),
         }
         start_ns, started = time.time_ns(), time.perf_counter()
         # Nothing grows with the run: nodes go to the MCAP file as they are made, and a plot keeps every
@@ -455,7 +478,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         traj = Trajectory(
             np.array([x.t for x in plotted]), *(np.stack([getattr(x, f) for x in plotted]) for f in fields)
         )
-        plot_trajectory(args.png, traj, names, f"{robot}: {how}, {args.method}, dt={args.dt:g} s")
+        title = f"{robot}: {how}, {args.method}, dt={args.dt:g} s" + (", saturated" if args.saturate else "")
+        plot_trajectory(args.png, traj, names, title, reference=reference, limits=limits)
     summary = {
         **meta,
         "steps_done": done,
@@ -467,6 +491,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         "topics": topics,
         "png": args.png,
         "error": error,
+        "effort_exceeded": [e._asdict() for e in controller.excesses],
     }
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -478,6 +503,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             _print_vec("final q", np.atleast_2d(last.q)[0], names, "rad or m")
         for path in filter(None, (args.mcap, args.png)):
             print(f"  wrote {path}")
+        for e in controller.excesses:
+            print(f"  past an effort limit: {e.describe(args.saturate)}")
         if error:
             print(f"FAIL: {error}")
     return 1 if error else 0
@@ -692,8 +719,18 @@ def parser() -> argparse.ArgumentParser:
         help="refuse a run of more steps than this, --duration / --dt (1000000)",
     )
     s.add_argument("--method", choices=("rk4", "euler"), default="rk4", help="integrator (rk4)")
-    s.add_argument("--q0", nargs="+", help="initial joint positions [rad or m] (default 0)")
-    s.add_argument("--qd0", nargs="+", help="initial joint velocities [rad/s or m/s] (default 0)")
+    s.add_argument(
+        "--q0",
+        nargs="+",
+        help="initial joint positions [rad or m] (default: the reference's first row with --track-csv, "
+        "else 0)",
+    )
+    s.add_argument(
+        "--qd0",
+        nargs="+",
+        help="initial joint velocities [rad/s or m/s] (default: the reference's first with --track-csv, "
+        "else 0)",
+    )
     s.add_argument(
         "--initial", help="CSV of initial states, q_<joint> (and qd_<joint>) columns, one row each: a batch"
     )
@@ -702,6 +739,12 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--kp", nargs="+", default=["100"], help="PD position gain(s) [N m/rad] (100)")
     s.add_argument("--kd", nargs="+", default=["20"], help="PD velocity gain(s) [N m s/rad] (20)")
     s.add_argument("--gravity-compensation", action="store_true", help="PD: add the table's G(q)")
+    s.add_argument(
+        "--saturate",
+        action="store_true",
+        help="clip the commanded torques at the joints' effort limits (a torque past one is warned of, "
+        "saturated or not)",
+    )
     s.add_argument("--rigid", action="store_true", help="the rigid body alone: no rotor inertia, no friction")
     _add_payload_args(s)
     s.add_argument("--mcap", help="write the trajectory here (Foxglove plots /csm/<robot>/simulation)")

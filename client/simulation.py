@@ -33,6 +33,9 @@ from .errors import CsmError, InputError
 __all__ = [
     "MAX_HISTORY_MB",
     "METHODS",
+    "EffortExcess",
+    "EffortLimit",
+    "EffortLimitWarning",
     "Node",
     "PDController",
     "SimulationError",
@@ -42,6 +45,7 @@ __all__ = [
     "iter_simulation",
     "plot_trajectory",
     "simulate",
+    "trajectory_figure",
     "write_trajectory",
 ]
 
@@ -215,6 +219,118 @@ class PDController:
         if self.gravity is not None:
             tau = tau + self.gravity(q)
         return tau
+
+
+class EffortLimitWarning(UserWarning):
+    """A controller commanded a torque past a joint's effort limit."""
+
+
+class EffortExcess(NamedTuple):
+    """How far a controller's torques went past one joint's effort limit.
+
+    Attributes:
+        joint: the joint's name.
+        limit: its effort limit [N m or N].
+        first_t: when a torque first passed it [s].
+        first: that torque [N m or N], as commanded (before any saturation).
+        peak: the commanded torque of largest magnitude [N m or N].
+        peak_t: when it was commanded [s].
+        count: how many of the controller's evaluations passed the limit (RK4 evaluates it four times a
+            step), over every state of a batch.
+    """
+
+    joint: str
+    limit: float
+    first_t: float
+    first: float
+    peak: float
+    peak_t: float
+    count: int
+
+    def describe(self, saturated: bool = False, first: bool = False) -> str:
+        """One line for a person: the joint, the torques and the limit (``first``: as first passed)."""
+        text = (
+            f"{self.joint}: commanded {self.first:.4g} at t={self.first_t:.6g} s, past its effort limit of "
+            f"{self.limit:.4g} [N m or N]"
+        )
+        if not first:
+            text += f"; peak {self.peak:.4g} at t={self.peak_t:.6g} s, {self.count} evaluation(s) past it"
+        return text + ("; saturated at the limit" if saturated else "")
+
+
+class EffortLimit:
+    """A controller whose torques are checked against the joints' effort limits, and saturated if asked.
+
+    Wraps any controller ``u(t, q, qd)``: every torque past a limit is counted per joint
+    (:attr:`excesses`), ``on_exceed`` is called the first time each joint passes its limit, and with
+    ``saturate`` the torque is clipped to ``[-limit, limit]`` before the dynamics see it.
+
+    Args:
+        controller: the controller wrapped.
+        limits: effort limit per joint [N m or N], ``(n,)``; 0, ``inf`` or NaN for no limit (a URDF's 0
+            means none given).
+        joint_names: the joints' names, for messages.
+        saturate: clip torques at the limits.
+        on_exceed: called with an :class:`EffortExcess` the first time a joint passes its limit; by default
+            an :class:`EffortLimitWarning` is issued.
+
+    Raises:
+        InputError: ``limits`` and ``joint_names`` do not have one entry per joint.
+    """
+
+    def __init__(
+        self,
+        controller: Controller,
+        limits: npt.ArrayLike,
+        joint_names: Sequence[str],
+        *,
+        saturate: bool = False,
+        on_exceed: Callable[[EffortExcess], None] | None = None,
+    ):
+        limits = np.array(limits, dtype=np.float64, ndmin=1)
+        if limits.ndim != 1 or len(joint_names) != limits.size:
+            raise InputError(
+                f"{limits.size} effort limit(s) for {len(joint_names)} joint(s): expected one per joint"
+            )
+        self.controller = controller
+        self.limits = np.where(np.isfinite(limits) & (limits > 0), limits, np.inf)
+        self.joint_names = [str(n) for n in joint_names]
+        self.saturate = bool(saturate)
+        self.on_exceed = on_exceed
+        self._found: dict[int, EffortExcess] = {}
+
+    @property
+    def excesses(self) -> list[EffortExcess]:
+        """Each joint whose limit was passed, in joint order."""
+        return [self._found[j] for j in sorted(self._found)]
+
+    def __call__(self, t: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """The controller's torques [N m or N] at time t [s], saturated at the limits if asked."""
+        tau = np.asarray(self.controller(t, q, qd), dtype=np.float64)
+        over = np.abs(tau) > self.limits
+        if not over.any():
+            return tau
+        rows = tau.reshape(-1, tau.shape[-1])
+        for j in np.flatnonzero(over.reshape(-1, tau.shape[-1]).any(axis=0)):
+            column = rows[:, j]
+            hits = np.abs(column) > self.limits[j]
+            worst = float(column[np.argmax(np.abs(column))])
+            old = self._found.get(j)
+            if old is None:
+                first = float(column[np.argmax(hits)])
+                self._found[j] = new = EffortExcess(
+                    self.joint_names[j], float(self.limits[j]), t, first, worst, t, int(hits.sum())
+                )
+                if self.on_exceed is not None:
+                    self.on_exceed(new)
+                else:
+                    import warnings
+
+                    warnings.warn(new.describe(self.saturate, first=True), EffortLimitWarning, stacklevel=2)
+            else:
+                peak, peak_t = (worst, t) if abs(worst) > abs(old.peak) else (old.peak, old.peak_t)
+                self._found[j] = old._replace(peak=peak, peak_t=peak_t, count=old.count + int(hits.sum()))
+        return np.clip(tau, -self.limits, self.limits) if self.saturate else tau
 
 
 def iter_simulation(
@@ -503,8 +619,51 @@ def write_trajectory(
     return w.topics
 
 
-def plot_trajectory(path: str | Path, traj: Trajectory, joint_names: Sequence[str], title: str = "") -> None:
-    """Plot q, qd and tau per joint against time to a PNG (matplotlib, the ``plot`` extra).
+def plot_trajectory(
+    path: str | Path,
+    traj: Trajectory,
+    joint_names: Sequence[str],
+    title: str = "",
+    *,
+    reference: tuple[npt.ArrayLike, npt.ArrayLike, npt.ArrayLike | None] | None = None,
+    limits: npt.ArrayLike | None = None,
+) -> None:
+    """Plot q, qd and tau against time to a PNG (``plot`` extra): a row each, a column a joint.
+
+    The states of a batch get colours of their own (a colour bar past ten states), a reference is drawn
+    dashed in black on q and qd, and effort limits dotted in red on tau. The legend sits below the axes,
+    where it covers no curve.
+
+    Args:
+        path: the PNG to write.
+        traj: the trajectory, one state or a batch.
+        joint_names: the joints, in the trajectory's order.
+        title: the figure's title.
+        reference: ``(t [s], q_ref, qd_ref)`` tracked, ``(m,)`` and ``(m, n)`` each; ``qd_ref`` may be
+            ``None``.
+        limits: effort limit per joint [N m or N]; 0, ``inf`` or NaN for none.
+
+    Raises:
+        CsmError: matplotlib is not installed.
+    """
+    fig = trajectory_figure(traj, joint_names, title, reference=reference, limits=limits)
+    try:
+        fig.savefig(path, dpi=100)
+    finally:
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)
+
+
+def trajectory_figure(
+    traj: Trajectory,
+    joint_names: Sequence[str],
+    title: str = "",
+    *,
+    reference: tuple[npt.ArrayLike, npt.ArrayLike, npt.ArrayLike | None] | None = None,
+    limits: npt.ArrayLike | None = None,
+):
+    """The matplotlib figure :func:`plot_trajectory` writes (the caller closes it).
 
     Raises:
         CsmError: matplotlib is not installed.
@@ -516,27 +675,66 @@ def plot_trajectory(path: str | Path, traj: Trajectory, joint_names: Sequence[st
         import matplotlib.pyplot as plt
     except ImportError:
         raise CsmError("a PNG plot needs matplotlib: pip install 'csm[plot]'") from None
+    from matplotlib.lines import Line2D
+
+    n = len(joint_names)
     rows = (("q", "q [rad or m]"), ("qd", "qd [rad/s or m/s]"), ("tau", "tau [N m or N]"))
-    fig, axes = plt.subplots(len(rows), 1, sharex=True, figsize=(9, 8), constrained_layout=True)
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     members = _members(traj)
-    for ax, (name, label) in zip(axes, rows, strict=True):
-        for b, m in enumerate(members):
-            values = getattr(m, name)
-            for j, joint in enumerate(joint_names):
-                ax.plot(
-                    m.t,
-                    values[:, j],
-                    color=colors[j % len(colors)],
-                    lw=1.0,
-                    alpha=1.0 if len(members) == 1 else 0.6,
-                    label=joint if b == 0 else None,
-                )
-        ax.set_ylabel(label)
-        ax.grid(True, alpha=0.3)
-    axes[0].legend(loc="upper right", fontsize="small", ncol=min(len(joint_names), 6))
-    axes[-1].set_xlabel("t [s]")
+    many = len(members) > 10
+    if len(members) == 1:
+        colors = [plt.rcParams["axes.prop_cycle"].by_key()["color"][0]]
+    else:
+        cmap = plt.get_cmap("viridis" if many else "tab10")
+        colors = [cmap(b / max(1, len(members) - 1)) if many else cmap(b) for b in range(len(members))]
+    width = min(3.0 * n + 1.0, 40.0)
+    fig, axes = plt.subplots(
+        len(rows), n, sharex=True, squeeze=False, figsize=(width, 7.5), layout="constrained"
+    )
+    ref: dict[str, np.ndarray | None] = {}
+    if reference is not None:
+        rt, rq, rqd = reference
+        rt = np.asarray(rt, dtype=np.float64)
+        # over the plotted span, where the reference is held before its first row and after its last
+        span = np.unique(np.concatenate([rt[(rt >= traj.t[0]) & (rt <= traj.t[-1])], traj.t[[0, -1]]]))
+
+        def along(v):
+            v = None if v is None else np.asarray(v, dtype=np.float64)
+            return None if v is None else np.stack([np.interp(span, rt, v[:, j]) for j in range(n)], 1)
+
+        ref = {"q": along(rq), "qd": along(rqd)}
+    lims = None if limits is None else np.asarray(limits, dtype=np.float64)
+    for r, (name, label) in enumerate(rows):
+        for j, joint in enumerate(joint_names):
+            ax = axes[r, j]
+            for b, m in enumerate(members):
+                ax.plot(m.t, getattr(m, name)[:, j], color=colors[b], lw=1.2, alpha=0.9)
+            if ref.get(name) is not None:
+                ax.plot(span, ref[name][:, j], color="black", lw=1.0, ls="--")
+            if name == "tau" and lims is not None and np.isfinite(lims[j]) and lims[j] > 0:
+                for sign in (-1, 1):
+                    ax.axhline(sign * lims[j], color="tab:red", lw=1.0, ls=":")
+            if r == 0:
+                ax.set_title(joint, fontsize="medium")
+            if j == 0:
+                ax.set_ylabel(label)
+            if r == len(rows) - 1:
+                ax.set_xlabel("t [s]")
+            ax.grid(True, alpha=0.3)
+            ax.tick_params(labelsize="small")
+    handles: list = []
+    if len(members) == 1:
+        handles.append(Line2D([], [], color=colors[0], lw=1.2, label="simulated"))
+    elif not many:
+        handles += [Line2D([], [], color=c, lw=1.2, label=f"state {b}") for b, c in enumerate(colors)]
+    else:
+        bar = plt.cm.ScalarMappable(plt.Normalize(0, len(members) - 1), plt.get_cmap("viridis"))
+        fig.colorbar(bar, ax=axes[:, -1].tolist(), label="state of the batch", shrink=0.8)
+    if ref:
+        handles.append(Line2D([], [], color="black", lw=1.0, ls="--", label="reference"))
+    if lims is not None and (np.isfinite(lims) & (lims > 0)).any():
+        handles.append(Line2D([], [], color="tab:red", lw=1.0, ls=":", label="effort limit"))
+    if handles:
+        fig.legend(handles=handles, loc="outside lower center", ncol=min(len(handles), 8), fontsize="small")
     if title:
         fig.suptitle(title)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    return fig

@@ -190,7 +190,8 @@ def test_simulate_cli_writes_a_plottable_mcap_and_a_png(puma_table, tmp_path):
         kd=20,
         gravity=lambda q: t.gravity(q),
     )
-    want = simulate(t, np.zeros(6), None, c, dt=0.002, steps=150)
+    # tracking, the run starts where the reference does
+    want = simulate(t, c.q_ref[0], c.qd_ref[0], c, dt=0.002, steps=150)
     np.testing.assert_array_equal(np.array([d["q"] for d in docs]), want.q)
     assert summary["final_q"] == want.q[-1].tolist()
 
@@ -467,3 +468,117 @@ def test_a_long_simulation_streams_to_mcap_in_bounded_memory_and_ctrl_c_finishes
     done = int(meta["steps_done"])
     assert list(counts) == [f"/csm/tiny/simulation/{b}" for b in range(8)] and done > 1000
     assert set(counts.values()) == {done + 1} and meta["steps"] == "900000"
+
+
+def test_tracking_starts_from_the_reference_warns_past_effort_limits_and_can_saturate(puma_table, tmp_path):
+    """--q0 defaulted to zeros, not the reference's first row: the PD then commanded torques far past the
+    joints' effort limits at t = 0 (-590 N m on joint_3, limit 90 N m, in the issue), with no warning. The
+    run now starts from the reference; a torque past a limit is warned of, naming the joint, the torque and
+    the limit; --saturate clips at the limits."""
+    t = open_table(puma_table)
+    c = _track_csv(tmp_path / "ref.csv", t, seconds=2.0)  # slow enough to follow within the limits
+    effort = np.array([j.effort for j in t.joints])
+    base = ["simulate", "--table", puma_table, "--duration", "0.1", "--dt", "0.002"]
+    base += ["--track-csv", tmp_path / "ref.csv", "--json"]
+
+    def run(*extra):
+        out = tmp_path / f"run{len(list(tmp_path.glob('*.mcap')))}.mcap"
+        r = run_cli("client", *base, "--mcap", out, *extra)
+        assert r.returncode == 0, r.stderr
+        with open(out, "rb") as f:
+            docs = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages()]
+        return r, json.loads(r.stdout), np.array([d["q"] for d in docs]), np.array([d["tau"] for d in docs])
+
+    r, summary, q, tau = run("--gravity-compensation")
+    np.testing.assert_array_equal(q[0], c.q_ref[0])  # from the reference, not from zeros
+    assert summary["effort_exceeded"] == [] and "warning" not in r.stderr, r.stderr
+    assert np.abs(tau).max(axis=0).max() < effort.min()
+    # from zeros, as before: far from the reference, past the limits, and said so per joint
+    r, summary, q, tau = run("--q0", *["0"] * 6)
+    np.testing.assert_array_equal(q[0], np.zeros(6))
+    over = {e["joint"]: e for e in summary["effort_exceeded"]}
+    names = t.joint_names
+    assert over and {n for n, x in zip(names, (np.abs(tau) > effort).any(0), strict=True) if x} <= set(over)
+    for name, e in over.items():
+        j = names.index(name)
+        assert e["limit"] == effort[j] and abs(e["first"]) > effort[j] and abs(e["peak"]) >= abs(e["first"])
+        said = f"{name}: commanded {e['first']:.4g} at t={e['first_t']:.6g} s, past its effort limit of "
+        assert f"warning: {said}{effort[j]:.4g}" in r.stderr, r.stderr
+    assert (np.abs(tau[0]) > effort).any()  # the torques the dynamics got: past the limits
+    # saturated: the same warnings, and no torque past a limit reaches the dynamics
+    r, saturated, q, tau = run("--q0", *["0"] * 6, "--saturate")
+    assert [e["joint"] for e in saturated["effort_exceeded"]] == list(over)
+    assert "saturated at the limit" in r.stderr and saturated["saturate"] == "true"
+    assert (np.abs(tau) <= effort).all() and np.isclose(np.abs(tau[0]), effort).any()
+
+
+def test_effort_limits_warn_once_per_joint_and_saturate_in_the_library(puma_table):
+    from csm.client.simulation import EffortLimit, EffortLimitWarning
+
+    t = open_table(puma_table)
+    effort = np.array([j.effort for j in t.joints])
+    push = TorqueProfile.of([0.0, 0.01], np.array([np.zeros(6), np.r_[0, 0, -3 * effort[2], 0, 0, 0]]))
+    limited = EffortLimit(push, effort, t.joint_names)
+    with pytest.warns(
+        EffortLimitWarning, match=r"joint_3: commanded -\d+.* past its effort limit of 90"
+    ) as w:
+        simulate(t, np.full(6, 0.3), None, limited, dt=0.001, steps=20)
+    assert len(w) == 1  # once per joint, however many steps
+    (e,) = limited.excesses
+    assert e.joint == "joint_3" and e.limit == effort[2] and e.peak == -3 * effort[2] and e.count > 10
+    assert e.first_t > 0 and -effort[2] > e.first > e.peak
+    clipped = EffortLimit(push, effort, t.joint_names, saturate=True, on_exceed=lambda e: None)
+    traj = simulate(t, np.full(6, 0.3), None, clipped, dt=0.001, steps=20)
+    assert traj.tau[:, 2].min() == -effort[2] and clipped.excesses[0].peak == -3 * effort[2]
+    with pytest.raises(InputError, match="5 effort limit"):
+        EffortLimit(push, effort[:5], t.joint_names)
+
+
+def test_the_plot_overlays_the_reference_keeps_its_legend_off_the_curves_and_tells_states_apart(
+    puma_table, tmp_path
+):
+    """The PNG had no reference, its legend sat on the first axes' curves, and a batch's states had the
+    joints' colours, so they could not be told apart."""
+    import matplotlib.pyplot as plt
+    from csm.client.simulation import trajectory_figure
+
+    t = open_table(puma_table)
+    c = tracking(t, t.dof, 0.2, gravity=lambda q: t.gravity(q))
+    q0 = np.stack([c.q_ref[0] + d for d in (-0.05, 0.0, 0.05)])
+    traj = simulate(t, q0, None, c, dt=0.002, steps=100)
+    effort = [j.effort for j in t.joints]
+    fig = trajectory_figure(traj, t.joint_names, "batch", reference=(c.t, c.q_ref, c.qd_ref), limits=effort)
+    try:
+        fig.canvas.draw()
+        axes = np.array(fig.axes).reshape(3, t.dof)
+        (legend,) = fig.legends
+        box = legend.get_window_extent()
+        for ax in axes.flat:  # the legend covers no axes, so no curve
+            assert not box.overlaps(ax.get_window_extent()), ax.get_title()
+        labels = [x.get_text() for x in legend.get_texts()]
+        assert labels == ["state 0", "state 1", "state 2", "reference", "effort limit"]
+        for r, name in enumerate(("q", "qd")):
+            for j, ax in enumerate(axes[r]):
+                states = [ln for ln in ax.get_lines() if ln.get_linestyle() == "-"]
+                (ref,) = [ln for ln in ax.get_lines() if ln.get_linestyle() == "--"]
+                assert len({tuple(ln.get_color()) for ln in states}) == 3  # a colour per state
+                x, y = ref.get_data()
+                want = getattr(c, f"{name}_ref")[:, j]
+                np.testing.assert_allclose(y, np.interp(x, c.t, want))
+                assert x[0] == 0.0 and x[-1] == traj.t[-1]
+        for j, ax in enumerate(axes[2]):
+            limit_lines = [ln for ln in ax.get_lines() if ln.get_linestyle() == ":"]
+            assert sorted(ln.get_ydata()[0] for ln in limit_lines) == [-effort[j], effort[j]]
+    finally:
+        plt.close(fig)
+    # and through the command line, for a batch
+    init = tmp_path / "init.csv"
+    np.savetxt(init, q0, delimiter=",", header=",".join(f"q_{n}" for n in t.joint_names), comments="")
+    _track_csv(tmp_path / "ref.csv", t, 0.2)
+    png = tmp_path / "batch.png"
+    r = run_cli(
+        "client", "simulate", "--table", puma_table, "--duration", "0.2", "--dt", "0.002",
+        "--track-csv", tmp_path / "ref.csv", "--initial", init, "--png", png,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
