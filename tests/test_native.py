@@ -458,6 +458,25 @@ def test_client_errors_are_named(native, served, puma_table):
     assert rc == 2 and "not one key-expression chunk" in err
 
 
+def test_client_with_nothing_at_its_endpoint_is_csm_econnect_at_once(native):
+    """No server or router listening where a client-mode session connects: the session cannot be opened.
+
+    That is CSM_ECONNECT, at once, naming the endpoint; a reachable Zenoh network without a server for the
+    robot is CSM_ETIMEOUT after the timeout (test_client_errors_are_named).
+    """
+    import time
+
+    from tests.conftest import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    start = time.monotonic()
+    rc, _, _, err = ask(native, "tiny", endpoint, [])
+    assert time.monotonic() - start < 4.0  # the 5 s timeout is not waited for
+    assert rc == 2
+    want = f"CSM_ECONNECT: cannot open Zenoh session: Unable to connect to any of [Single({endpoint})]!"
+    assert err.strip() == want  # and no path of the machine that built the library
+
+
 def test_client_connects_with_a_zenoh_configuration_file(native, served, tmp_path):
     """The configuration says where and how (mode, endpoints, scouting): what TLS and access control need."""
     import json

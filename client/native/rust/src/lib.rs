@@ -483,7 +483,14 @@ fn write_err(err: *mut c_char, err_len: usize, msg: &str) {
 }
 
 fn zerr(code: c_int, what: &str) -> impl Fn(zenoh::Error) -> Error + '_ {
-    move |e| Error(code, format!("{what}: {e}"))
+    move |e| {
+        // zenoh's errors end with " at <its source file>.rs:<line>.": a path on the machine that built the library
+        let mut text = e.to_string();
+        if let Some(i) = text.rfind(" at ").filter(|&i| text[i..].contains(".rs:")) {
+            text.truncate(i);
+        }
+        Error(code, format!("{what}: {}", text.trim_end()))
+    }
 }
 
 fn kind_name(kind: usize) -> &'static str {
