@@ -710,15 +710,21 @@ def trajectory_figure(
                 ax.plot(m.t, getattr(m, name)[:, j], color=colors[b], lw=1.2, alpha=0.9)
             if ref.get(name) is not None:
                 ax.plot(span, ref[name][:, j], color="black", lw=1.0, ls="--")
+            xlabel = "t [s]"
             if name == "tau" and lims is not None and np.isfinite(lims[j]) and lims[j] > 0:
+                lo, hi = ax.get_ylim()
                 for sign in (-1, 1):
                     ax.axhline(sign * lims[j], color="tab:red", lw=1.0, ls=":")
+                # limits far past the torques would flatten the curves: they are then said, not drawn in view
+                if lims[j] > 3 * max(abs(lo), abs(hi)):
+                    ax.set_ylim(lo, hi)
+                    xlabel = f"t [s]; effort limit ±{lims[j]:.3g}, off scale"
             if r == 0:
                 ax.set_title(joint, fontsize="medium")
             if j == 0:
                 ax.set_ylabel(label)
             if r == len(rows) - 1:
-                ax.set_xlabel("t [s]")
+                ax.set_xlabel(xlabel, fontsize="small" if xlabel != "t [s]" else None)
             ax.grid(True, alpha=0.3)
             ax.tick_params(labelsize="small")
     handles: list = []
