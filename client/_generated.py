@@ -282,6 +282,10 @@ def _check_digest(lib: ctypes.CDLL, digest: str, path: Path) -> None:
     f.restype = ctypes.c_char_p
     if f().decode() != digest:
         raise CacheError(f"{path} was generated from another plan")
+    usable = lib.csm_gen_usable
+    usable.restype = ctypes.c_int
+    if not usable():
+        raise OSError("this CPU has no AVX2 and FMA, which the generated kernel is built for")
 
 
 def _bind(lib: ctypes.CDLL) -> dict:

@@ -7,16 +7,20 @@
   ((joint, harmonic) for a harmonic axis), so that groups on the same joints share it;
 - one sine and cosine per joint, by one polynomial (:data:`SINCOS_LIMIT`); libm's only for a state with
   a position beyond it;
-- per coefficient entry the interpreter's four interleaved sums, combined in its order, and the torque
-  summed in its order: the results differ from the interpreter's only by the sine and cosine's rounding;
+- each entry one sum from +0.0 of its terms in one fixed order (shorter products first), each term fused
+  (``fma``: a + c x rounded once); the entries are grouped in blocks of 8 that use the same products, and
+  each product is read once per block; the torque is then summed in the interpreter's order. Results agree
+  with the interpreter's to round-off (the summation order differs);
 - the same domain, axis range and finiteness checks as the interpreter, with its return codes.
 
-With ``vector=True`` (the cache's build, GCC or Clang on x86-64) torque has a batch function across blocks
-of 8 states in GCC vector types, built for AVX-512, AVX2 and plain x86-64 and chosen at load
-(``target_clones``), and one state's sines and cosines are evaluated across joints the same way. Both use
-IEEE operations element by element and the code is compiled with ``-ffp-contract=off``, so that a state
-gives the same bits alone and in any batch. With ``vector=False`` the output is C99 with no dependency but
-libm (``csm-tablegen codegen``).
+With ``vector=True`` (the cache's build, GCC or Clang on x86-64 with AVX2 and FMA: ``PFX_usable``) one
+state's entries are evaluated 8 at a time with AVX-512 (a block's entries in the lanes of one vector, each
+product broadcast once), and the batch torque across blocks of 8 states in GCC vector types, built for
+AVX-512 and for AVX2 and chosen at load. Every path does the same IEEE operations for each entry (the
+padding of a block adds 0 x to a sum from +0.0, which changes no bit) and the code is compiled with
+``-ffp-contract=off``, so that a state gives the same bits alone and in any batch. With ``vector=False``
+the output is C99 with no dependency but libm (``csm-tablegen codegen``; ``fma`` is libm's unless the
+compiler may use the CPU's, e.g. ``-mfma`` or ``-march=native``).
 
 Functions, with ``PFX`` the prefix; states are C-contiguous rows of ``n`` doubles; ``bad`` receives the
 failing state and the joint or axis (2 int64); the return code is the interpreter's: 0, 1 a position outside
@@ -58,12 +62,14 @@ __all__ = [
 ]
 
 #: Changes whenever the generated code would: part of every cache key.
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
 #: Positions [rad] up to this magnitude take the polynomial sine and cosine; a state with one beyond takes
 #: libm's (Cody-Waite reduction by pi/2 in three parts is exact to here).
 SINCOS_LIMIT = 1e6
 #: States per block of the vector batch function, as the interpreter's CSM_BLOCK.
 BLOCK = 8
+#: Independent sums per entry (a term's place in its block, modulo this): their additions overlap.
+SPLIT = 1
 
 _HARMONIC, _POLYNOMIAL = 1, 2
 # The generator's own text: a cached kernel from any other version of it is never taken for this one's.
@@ -115,6 +121,8 @@ class _Model:
     def __init__(self, plan):
         if len(plan.records) != len(plan._keep):
             raise Unsupported("a multilinear group (a grid table) has no straight-line form")
+        if getattr(plan, "lagrangian", False):  # its C comes from J's derivatives, which this does not write
+            raise Unsupported("the lagrangian representation (C from J) has no straight-line form")
         self.n = n = int(plan.n)
         self.tri = n * (n + 1) // 2
         self.width = n + self.tri + n * self.tri
@@ -202,6 +210,57 @@ class _Model:
         self.powers[t] = max(self.powers.get(t, 0), digit)
         return ("p", t, digit)
 
+    def key_order(self) -> dict:
+        """Every product key (and () for a constant) in the order entries sum their terms: shorter first."""
+        if not hasattr(self, "_order"):
+            keys = {key for terms in self.slots.values() for _, key in terms}
+            self._order = {k: i for i, k in enumerate(sorted(keys, key=lambda k: (len(k), k)))}
+        return self._order
+
+    def ordered(self, terms: list) -> list:
+        """A slot's terms in :meth:`key_order` (a key given twice: in the plan's order)."""
+        order = self.key_order()
+        return sorted(terms, key=lambda t: order[t[1]])
+
+    def layout(self):
+        """The one-state blocks: (blocks of :data:`BLOCK` entries, each block's columns).
+
+        Entries that use the same products are put together; a block's columns are the (key, occurrence)
+        pairs any of its entries uses, in key order, each a (key, coefficients by lane, sum) with the sum
+        the column's place modulo :data:`SPLIT` (independent sums: their additions overlap).
+        """
+        if hasattr(self, "_layout"):
+            return self._layout
+        order = self.key_order()
+        sets = {s: sorted({order[k] for _, k in terms}) for s, terms in self.slots.items()}
+        slots = sorted((s for s in self.slots if self.slots[s]), key=lambda s: (sets[s], s))
+        blocks = [slots[i : i + BLOCK] for i in range(0, len(slots), BLOCK)]
+        columns, self._split = [], {}
+        keys = sorted(order, key=order.get)
+        for block in blocks:
+            cols: dict = {}
+            for lane, s in enumerate(block):
+                seen: dict = {}
+                for c, key in self.ordered(self.slots[s]):
+                    occ = seen[key] = seen.get(key, -1) + 1
+                    cols.setdefault((order[key], occ), [0.0] * BLOCK)[lane] = c
+            place = {col: i % SPLIT for i, col in enumerate(sorted(cols))}
+            columns.append([(keys[col[0]], vec, place[col]) for col, vec in sorted(cols.items())])
+            for s in block:
+                seen = {}
+                out = []
+                for c, key in self.ordered(self.slots[s]):
+                    occ = seen[key] = seen.get(key, -1) + 1
+                    out.append((c, key, place[(order[key], occ)]))
+                self._split[s] = out
+        self._layout = (blocks, columns)
+        return self._layout
+
+    def split(self, slot: int) -> list:
+        """A slot's terms in key order, each with the sum (of :data:`SPLIT`) it goes to: (c, key, sum)."""
+        self.layout()
+        return self._split.get(slot, [])
+
     def checks(self) -> list[tuple[int, int, float, float]]:
         """The axes whose range the interpreter checks: (axis, joint, lower - slack, upper + slack)."""
         out = []
@@ -214,6 +273,14 @@ class _Model:
             slack = 1e-9 * (span if span > 1.0 else 1.0)
             out.append((a, joint, lower - slack, upper + slack))
         return out
+
+
+def _combine(chains: dict) -> str:
+    """The sums by place combined as ((0 + 1) + (2 + 3)); an absent sum is +0.0, which adds nothing."""
+    left = [chains[r] for r in (0, 1) if r in chains]
+    right = [chains[r] for r in (2, 3) if r in chains]
+    parts = [f"({' + '.join(x)})" if len(x) > 1 else x[0] for x in (left, right) if x]
+    return " + ".join(parts) if len(parts) > 1 else parts[0]
 
 
 def _wname(key) -> str:
@@ -247,8 +314,55 @@ class _Body:
         """Where :meth:`emit` leaves each slot's value."""
         return {slot: f"E_[{slot}]" for slot in self.slots}
 
-    def emit(self, into: str | None = None) -> list[str]:
-        """The statements; the entries go to a local array, or to the array ``into`` points to."""
+    def emit_blocks(self) -> tuple[list[str], list[str], dict]:
+        """One state's entries in vectors of :data:`BLOCK` entries: (coefficient table, statements, names).
+
+        In :meth:`_Model.layout`'s blocks: each product is broadcast once and fused, times a vector of its
+        coefficients in the block (0 where an entry does not use it), into the block's sum that the column
+        belongs to, in :meth:`_Model.key_order`. Each lane so makes its entry's sums as :meth:`emit`'s
+        chains do, from +0.0; the padding adds +-0 * b, which never changes a sum that starts from +0.0 (a
+        non-finite b makes the entry's own term, and so the result, non-finite too). The statements store
+        the blocks to ``A``; the names say where each entry is (``A_[...]``).
+        """
+        m = self.m
+        blocks, columns = m.layout()
+        keys = sorted(m.key_order(), key=m.key_order().get)
+        table, updates = [], {k: [] for k in keys}
+        for b, cols in enumerate(columns):
+            for key, vec, r in cols:
+                updates[key].append((b, r, len(table)))
+                table.append(
+                    "{" + ", ".join("0" if v == 0 and math.copysign(1, v) > 0 else _lit(v) for v in vec) + "}"
+                )
+        lines = self.emit(into=None, entries=False)
+        names = self._names
+        used = [sorted({r for _, _, r in cols}) for cols in columns]
+        lines += [f"V8_ a{b}_{r} = ZV8_;" for b in range(len(blocks)) for r in used[b]]
+        for key in keys:
+            if not updates[key]:
+                continue
+            if key:
+                value = names[key] if len(key) > 1 else _wname(key[0])
+                lines.append(f"{{ V8_ x = BC8_({value}); REG_(x);")
+                lines += [f"  a{b}_{r} = _mm512_fmadd_pd(KB_[{k}], x, a{b}_{r});" for b, r, k in updates[key]]
+                lines.append("}")
+            else:
+                lines += [f"a{b}_{r} = a{b}_{r} + KB_[{k}];" for b, r, k in updates[key]]
+        for b in range(len(blocks)):
+            total = _combine({r: f"a{b}_{r}" for r in used[b]})
+            lines.append(f"{{ const V8_ t = {total}; memcpy(A + {BLOCK * b}, &t, sizeof t); }}")
+        where = {
+            s: f"A_[{BLOCK * b + lane}]" for b, block in enumerate(blocks) for lane, s in enumerate(block)
+        }
+        self.blocks_size = max(BLOCK * len(blocks), 1)
+        return table, lines, where
+
+    def emit(self, into: str | None = None, entries: bool = True) -> list[str]:
+        """The statements; the entries go to a local array, or to the array ``into`` points to.
+
+        With ``entries`` False: only the axis weights and the products (``self._names``), for
+        :meth:`emit_blocks`.
+        """
         m, out = self.m, []
         for t in self.trig:
             top = max(k[2] for k in self.weights if k[0] in "cs" and k[1] == t)
@@ -276,32 +390,56 @@ class _Body:
             names[key] = name
             out.append(f"{name} = {a} * {_wname(key[-1])};")
         self.vars = {}
+        self._names = names
+        if not entries:
+            out.insert(0, f"T_ Bs_[{max(len(self.prods), 1)}], *B_ = Bs_;")
+            out.insert(1, "LAUNDER_(B_);")
+            return out
         if into:
             out.insert(0, f"T_ Bs_[{max(len(self.prods), 1)}], *B_ = Bs_, *E_ = {into};")
         else:
             out.insert(0, f"T_ Bs_[{max(len(self.prods), 1)}], Es_[{self.m.width}], *B_ = Bs_, *E_ = Es_;")
         out.insert(1, "LAUNDER_(B_); LAUNDER_(E_);")
-        for slot, terms in self.slots.items():
-
-            def term(c, key):
-                if not key:
-                    return _lit(c)
-                return f"{_lit(c)} * {names[key] if len(key) > 1 else _wname(key[0])}"
-
-            cnt = len(terms)
-            full = 4 * (cnt // 4)
-            acc = [[term(*terms[k]) for k in range(j, full, 4)] for j in range(4)]
-            acc[0] += [term(*terms[k]) for k in range(full, cnt)]
-            chains = [" + ".join(a) for a in acc]
-            if cnt >= 4:
-                expr = f"(({chains[0]}) + ({chains[1]})) + (({chains[2]}) + ({chains[3]}))"
-            else:
-                expr = chains[0] if cnt else "0.0"
-            if all(not key for _, key in terms):  # a constant: a double, or a vector of it
-                expr = f"K_({expr})"
-            name = f"E_[{slot}]"
-            self.vars[slot] = name
-            out.append(f"{name} = {expr};")
+        # Block by block (_Model.layout), column by column: each product is read once per block and fused
+        # into the sum of every entry of the block that has the term. Each entry so makes the SPLIT chains
+        # emit_blocks' lanes make, from +0.0, in key order, each term fused (a + c x rounded once), combined
+        # alike: the same bits, where emit_blocks' padding (0 x) never changes one.
+        blocks, columns = m.layout()
+        for block, cols in zip(blocks, columns, strict=True):
+            mine = [s for s in block if s in self.slots]
+            if not mine:
+                continue
+            out.append("{")
+            acc = {}
+            for s in mine:
+                for r in sorted({r for _, _, r in m.split(s)}):
+                    acc[(s, r)] = f"e{s}_{r}"
+            out.append(" ".join(f"T_ {v} = ZERO_;" for v in acc.values()))
+            todo = {s: list(m.split(s)) for s in mine}
+            for key, _, r in cols:
+                users = []
+                for s in mine:
+                    if todo[s] and todo[s][0][1] == key and todo[s][0][2] == r:
+                        users.append((s, todo[s].pop(0)[0]))
+                if not users:
+                    continue
+                if key:
+                    x = names[key] if len(key) > 1 else _wname(key[0])
+                    out.append(f"{{ T_ x = {x}; REG_(x);")
+                    out += [f"  e{s}_{r} = FMA_({_lit(c)}, x, e{s}_{r});" for s, c in users]
+                    out.append("}")
+                else:
+                    out += [f"e{s}_{r} = e{s}_{r} + {_lit(c)};" for s, c in users]
+            for s in mine:
+                assert not todo[s], (s, todo[s])
+                total = _combine({r: v for (t, r), v in acc.items() if t == s})
+                out.append(f"E_[{s}] = {total};")
+                self.vars[s] = f"E_[{s}]"
+            out.append("}")
+        for slot, terms in self.slots.items():  # entries of no terms
+            if not terms:
+                out.append(f"E_[{slot}] = K_(0.0);")
+                self.vars[slot] = f"E_[{slot}]"
         return out
 
 
@@ -345,14 +483,14 @@ def _velocity_sums(m: _Model, vars_: dict, lines: list[str], name: str = "h") ->
     return sums
 
 
-def _torque_lines(m: _Model, body: _Body, emit: bool = True) -> list[str]:
+def _torque_lines(m: _Model, body: _Body, names: dict | None = None) -> list[str]:
     """tau_i in the kernel's order: G, then J qdd row by row, then the velocity sum; then drives.
 
-    With ``emit`` False the entries are already in ``E_`` (:meth:`_Body.names`).
+    With ``names`` the entries are already computed, entry s at ``names[s]``.
     """
     n = m.n
-    lines = body.emit() if emit else []
-    v = body.vars if emit else body.names()
+    lines = body.emit() if names is None else []
+    v = body.vars if names is None else names
     sums = _velocity_sums(m, v, lines)
     acc: list[list[str]] = [[v[i]] if i in v else [] for i in range(n)]
     for i, j in _pairs(n):
@@ -387,6 +525,7 @@ _TYPES_SCALAR = """\
 #define T_ double
 #define ZERO_ 0.0
 #define K_(x) (x)
+#define FMA_(a, x, b) fma((a), (x), (b))
 #define CLAMP_(x, lo, hi) ((x) < (lo) ? (lo) : ((x) > (hi) ? (hi) : (x)))
 #define COUL_(v, cp, cn) ((v) > 0 ? (cp) : ((v) < 0 ? (cn) : 0.0))
 """
@@ -395,11 +534,12 @@ _TYPES_VECTOR = """\
 #define T_ VT_
 #define ZERO_ ZV_
 #define K_(x) BC_(x)
+#define FMA_(a, x, b) FMAV_(BC_(a), (x), (b))
 #define CLAMP_(x, lo, hi) vclamp_((x), (lo), (hi))
 #define COUL_(v, cp, cn) SEL_((v) > 0, BC_(cp), SEL_((v) < 0, BC_(cn), ZV_))
 """
 
-_UNDEF = "#undef T_\n#undef ZERO_\n#undef K_\n#undef CLAMP_\n#undef COUL_\n"
+_UNDEF = "#undef T_\n#undef ZERO_\n#undef K_\n#undef FMA_\n#undef CLAMP_\n#undef COUL_\n"
 
 # The sine and cosine of x, |x| <= SINCOS_LIMIT, by one arithmetic for a double and for a vector (the same
 # bits): k = x 2/pi rounded to an integer (by the 1.5 * 2^52 shift), r = x - k pi/2 in three parts (Cephes'
@@ -449,6 +589,7 @@ static inline __attribute__((always_inline)) V{L}_ vclamp{L}_(V{L}_ x, double lo
 
 _VECTOR_PRELUDE = (
     "#if defined(__GNUC__) && defined(__x86_64__) && defined(__linux__)\n#define CSM_GEN_VECTOR 1\n"
+    "#include <immintrin.h>\n"
     + "".join(
         _VECTOR_TYPES.format(L=lanes, B=8 * lanes, Z=", ".join(["0.0"] * lanes))
         + _SINCOS.replace("static inline void", "static inline __attribute__((always_inline)) void")
@@ -460,11 +601,12 @@ _VECTOR_PRELUDE = (
 
 # The generic names the vector torque body is written in, for vectors of L states.
 _VECTOR_NAMES = (
-    "#define VT_ V{L}_\n#define VL_ {L}\n#define ZV_ ZV{L}_\n#define BC_(x) BC{L}_(x)\n"
+    "#define VT_ V{L}_\n#define VL_ {L}\n#define ZV_ ZV{L}_\n#define BC_(x) BC{L}_(x)\n#define FMAV_ {F}\n"
     "#define SEL_(m, a, b) SEL{L}_(m, a, b)\n#define vclamp_ vclamp{L}_\n#define sincosv_ sincos{L}_"
 )
 _VECTOR_UNDEF = (
-    "#undef VT_\n#undef VL_\n#undef ZV_\n#undef BC_\n#undef SEL_\n#undef vclamp_\n#undef sincosv_\n"
+    "#undef VT_\n#undef VL_\n#undef ZV_\n#undef BC_\n#undef FMAV_\n"
+    "#undef SEL_\n#undef vclamp_\n#undef sincosv_\n"
 )
 
 # The scratch arrays' pointers, hidden from the optimizer: it then cannot forward every stored value into a
@@ -477,6 +619,13 @@ _LAUNDER = """\
 #else
 #define LAUNDER_(p) (void)(p)
 #define NOINLINE_
+#endif
+/* A product read once into a register for all the terms of a block: otherwise the compiler folds the load
+ * into each term and broadcasts each coefficient apart (two instructions a term instead of one). */
+#if defined(__GNUC__) && defined(__x86_64__)
+#define REG_(x) __asm__("" : "+v"(x))
+#else
+#define REG_(x) (void)(x)
 #endif
 """
 
@@ -533,6 +682,8 @@ int {prefix}_accel(int64_t b, const double *q, const double *qd, const double *t
     int64_t *bad);
 /* the sha256 of the plan this was generated from (hex) */
 const char *{prefix}_digest(void);
+/* 1: this CPU runs this code (always, for this portable C) */
+int {prefix}_usable(void);
 
 #endif
 """
@@ -567,10 +718,6 @@ def generate(plan, prefix: str = "csm_gen", *, vector: bool = False, include: st
         out.append(f'#include "{include}"')
     out.append("")
     out.append(f"#define NJ_ {n}")
-    dlo = ", ".join(_lit(x) for x in m.domain[:, 0])
-    dhi = ", ".join(_lit(x) for x in m.domain[:, 1])
-    out.append(f"static const double DLO_[NJ_] = {{{dlo}}};")
-    out.append(f"static const double DHI_[NJ_] = {{{dhi}}};")
     arm = ", ".join(_lit(x) for x in m.drives[0])
     out.append(f"static const double ARM_[NJ_] = {{{arm}}};")
     out.append(_LAUNDER)
@@ -582,9 +729,13 @@ def generate(plan, prefix: str = "csm_gen", *, vector: bool = False, include: st
     trig_joints = sorted({t[1] for t in trig})
 
     # checks: the domain of every joint, then the range of every "error" axis, as the interpreter orders them
-    out.append("static int check_(const double *q, int64_t *axis) {")
-    out.append("    for (int j = 0; j < NJ_; j++)")
-    out.append("        if (!(q[j] >= DLO_[j] && q[j] <= DHI_[j])) { *axis = j; return 4; }")
+    out.append("static inline int check_(const double *q, int64_t *axis) {")
+    for j in range(n):  # straight-line, literal bounds: an unbounded joint only refuses NaN
+        lo, hi = float(m.domain[j, 0]), float(m.domain[j, 1])
+        conds = [f"q[{j}] >= {_lit(lo)}" for _ in [0] if lo != -math.inf]
+        conds += [f"q[{j}] <= {_lit(hi)}" for _ in [0] if hi != math.inf]
+        cond = " && ".join(conds) if conds else f"q[{j}] == q[{j}]"
+        out.append(f"    if (!({cond})) {{ *axis = {j}; return 4; }}")
     for a, joint, lo, hi in m.checks():
         out.append(
             f"    if (q[{joint}] < {_lit(lo)} || q[{joint}] > {_lit(hi)}) {{ *axis = {a}; return 1; }}"
@@ -672,37 +823,78 @@ def generate(plan, prefix: str = "csm_gen", *, vector: bool = False, include: st
     # ---- every entry of one state, once in the code: for torque, packed and accel
     out.append(_TYPES_SCALAR)
     body = _Body(m, all_slots)
-    fn(
-        "NOINLINE_ void entries1_(const double *q, double *E)",
-        scalar_prologue(body.joints, False, False, body.trig) + body.emit("E"),
-    )
-    tl = _torque_lines(m, body, emit=False)
+    prologue = scalar_prologue(body.joints, False, False, body.trig)
+    velocities = [f"const double qd_{j} = qd[{j}], qdd_{j} = qdd[{j}];" for j in range(n)]
+
+    def one_state(names: dict, call: str) -> tuple[list[str], list[str]]:
+        """torque1_'s and packed1_'s statements from an entries call that leaves entry s at names[s]."""
+        torque = call + velocities + _torque_lines(m, body, names=names)
+        torque += [f"tau[{i}] = tau{i};" for i in range(n)]
+        packed = [*call, f"memset(out, 0, sizeof(double) * {width});"]
+        packed += [f"out[{slot}] = {v};" for slot, v in names.items() if v != "0.0"]
+        return _used(torque), _used(packed)
+
+    scalar = one_state(body.names(), [f"double E_[{width}];", "entries1_(q, E_);"])
+    if vector:
+        # the entries in vectors of 8 with AVX-512; else one at a time (AVX2 and FMA: the cache refuses a
+        # CPU without them). The same operations, so the same bits, either way
+        table, lines, where = body.emit_blocks()
+        for slot, terms in body.slots.items():
+            if not terms:
+                where[slot] = "0.0"  # as the batch's constant 0.0 entry: the same products with it
+        out.append("#ifdef CSM_GEN_VECTOR")
+        out.append(f"static const V8_ KB_[{max(len(table), 1)}] = {{")
+        out.extend(f"    {row}," for row in table or ["{0}"])
+        out.append("};")
+        fn(
+            '__attribute__((target("avx512f"))) static NOINLINE_ void entries_(const double *q, double *A)',
+            prologue + lines,
+            attrs="",
+        )
+        out.append('__attribute__((target("avx2,fma")))')
+        fn("NOINLINE_ void entries1_(const double *q, double *E)", prologue + body.emit("E"))
+        out.append("static int one512_;")
+        out.append("__attribute__((constructor)) static void one_pick_(void) {")
+        out.append("    __builtin_cpu_init();")
+        out.append('    one512_ = __builtin_cpu_supports("avx512f");')
+        out.append("}")
+        vec = one_state(where, [f"double A_[{body.blocks_size}];", "entries_(q, A_);"])
+        for name, sig, k in (
+            ("torque1_", "const double *q, const double *qd, const double *qdd, int rigid, double *tau", 0),
+            ("packed1_", "const double *q, double *out", 1),
+        ):
+            out.append(f"static void {name}({sig}) {{")
+            out.append("    if (one512_) {")
+            out.extend("        " + x for x in vec[k])
+            out.append("        return;")
+            out.append("    }")
+            out.extend("    " + x for x in scalar[k])
+            out.append("}")
+        out.append("#else")
+    fn("NOINLINE_ void entries1_(const double *q, double *E)", prologue + body.emit("E"))
     fn(
         "void torque1_(const double *q, const double *qd, const double *qdd, int rigid, double *tau)",
-        [f"double E_[{width}];", "entries1_(q, E_);"]
-        + [f"const double qd_{j} = qd[{j}], qdd_{j} = qdd[{j}];" for j in range(n)]
-        + tl
-        + [f"tau[{i}] = tau{i};" for i in range(n)],
+        scalar[0],
     )
-    # ---- packed, inertia, gravity, coriolis: one state
-    fn(
-        "void packed1_(const double *q, double *out)",
-        [f"memset(out, 0, sizeof(double) * {width});", "entries1_(q, out);"],
-    )
-    body = _Body(m, range(n, n + tri))
-    lines = scalar_prologue(body.joints, False, False, body.trig) + body.emit()
+    fn("void packed1_(const double *q, double *out)", scalar[1])
+    if vector:
+        out.append("#endif")
+    # ---- inertia, gravity, coriolis: one state, from the packed entries (not the hot path: no more code)
+    pk = {slot: f"pk[{slot}]" for slot in body.slots}
+    head = [f"double pk[{width}];", "packed1_(q, pk);"]
+    lines = list(head)
     for i in range(n):
         for j in range(i, n):
-            v = body.vars.get(_slot_j(n, i, j), "0.0")
+            v = pk.get(_slot_j(n, i, j), "0.0")
             lines.append(f"out[{i * n + j}] = {v};" + (f" out[{j * n + i}] = {v};" if i != j else ""))
     fn("void inertia1_(const double *q, double *out)", lines)
-    body = _Body(m, range(n))
-    lines = scalar_prologue(body.joints, False, False, body.trig) + body.emit()
-    lines += [f"out[{i}] = {body.vars.get(i, '0.0')};" for i in range(n)]
-    fn("void gravity1_(const double *q, double *out)", lines)
-    body = _Body(m, range(n + tri, width))
-    lines = scalar_prologue(body.joints, True, False, body.trig) + body.emit()
-    sums = _velocity_sums(m, body.vars, lines)
+    fn(
+        "void gravity1_(const double *q, double *out)",
+        head + [f"out[{i}] = {pk.get(i, '0.0')};" for i in range(n)],
+    )
+    lines = head + [f"const double qd_{j} = qd[{j}];" for j in range(n)]
+    cor = {s: v for s, v in pk.items() if s >= n + tri}
+    sums = _velocity_sums(m, cor, lines)
     lines += [f"out[{i}] = {f'h{i}' if sums[i] is not None else '0.0'};" for i in range(n)]
     fn("void coriolis1_(const double *q, const double *qd, double *out)", lines)
     out.append(_UNDEF)
@@ -774,10 +966,11 @@ def generate(plan, prefix: str = "csm_gen", *, vector: bool = False, include: st
         )
         lines = _used(lines)
         out.append("#ifdef CSM_GEN_VECTOR")
-        for lanes, isa in ((8, "avx512f"), (4, "avx2")):
-            out.append(_VECTOR_NAMES.format(L=lanes))
+        for lanes, isa, fma in ((8, "avx512f", "_mm512_fmadd_pd"), (4, "avx2", "_mm256_fmadd_pd")):
+            out.append(_VECTOR_NAMES.format(L=lanes, F=fma))
             out.append(_TYPES_VECTOR)
-            out.append(f'__attribute__((target("{isa}"))) static void torque{lanes}_{isa}_{sig} {{')
+            target = "avx512f" if lanes == 8 else "avx2,fma"
+            out.append(f'__attribute__((target("{target}"))) static void torque{lanes}_{isa}_{sig} {{')
             out.extend("    " + x for x in lines)
             out.append("}")
             out.append(_UNDEF + _VECTOR_UNDEF)
@@ -794,7 +987,10 @@ def generate(plan, prefix: str = "csm_gen", *, vector: bool = False, include: st
         out.append("__attribute__((constructor)) static void torque8_pick_(void) {")
         out.append("    __builtin_cpu_init();")
         out.append('    if (__builtin_cpu_supports("avx512f")) torque8_best_ = torque8_avx512f_;')
-        out.append('    else if (__builtin_cpu_supports("avx2")) torque8_best_ = torque8_avx2_;')
+        out.append(
+            '    else if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) '
+            "torque8_best_ = torque8_avx2_;"
+        )
         out.append("}")
         out.append("#endif")
 
@@ -937,4 +1133,14 @@ int PFX_accel(int64_t b, const double *q, const double *qd, const double *tau, i
 }
 
 const char *PFX_digest(void) { return "DIGEST_"; }
+
+/* Whether this CPU runs this code: the vector build takes AVX2 and FMA (1 for the portable C). */
+int PFX_usable(void) {
+#ifdef CSM_GEN_VECTOR
+    __builtin_cpu_init();
+    return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+#else
+    return 1;
+#endif
+}
 """
