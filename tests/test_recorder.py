@@ -170,7 +170,7 @@ def test_an_overloaded_recorder_still_hands_data_to_the_os_every_flush_interval(
     import time
 
     # Chunks far larger than two seconds of records: only flushes can hand anything to the OS.
-    rec = Recorder(RecorderConfig(tmp_path, flush_seconds=0.05, queue_size=20_000, chunk_size=1 << 30))
+    rec = Recorder(RecorderConfig(tmp_path, flush_seconds=0.05, queue_size=2_000, chunk_size=1 << 30))
     stop = threading.Event()
 
     def flood():  # faster than the recorder can write: its queue never empties
