@@ -350,13 +350,14 @@ def run_loop(
     name: str,
     pd_gains: tuple[np.ndarray, np.ndarray] | None = None,
     paced: bool = False,
+    spin: bool = False,
 ) -> LoopRun:
     """Track ``ref`` for ``steps`` ticks of ``m.opt.timestep`` from the reference's initial state.
 
     With a feed-forward, ``tau = feedforward(q, qd, qdd_ref + Kp e + Kd edot)`` (computed torque, gains from
     :func:`gains`); without one, ``tau = Kp e + Kd edot`` with the torque-level ``pd_gains``. ``paced`` runs
     one tick per timestep of wall time, as a real controller does (a tick that overran makes the next one
-    start when it ends, counted in ``late_ticks``).
+    start when it ends, counted in ``late_ticks``); ``spin``: pace by spinning on the clock, not sleeping.
     """
     import mujoco
 
@@ -391,27 +392,32 @@ def run_loop(
         out_t[k], out_ref[k], out_q[k], out_tau[k] = t, q_ref, q, tau
         busy[k] = time.perf_counter() - t_tick
         if paced:
-            next_tick = _pace(next_tick, dt)
+            next_tick = _pace(next_tick, dt, spin)
             late += next_tick is None
             next_tick = next_tick or time.perf_counter()
     return LoopRun(name, out_t, out_ref, out_q, out_tau, rtt, busy, wall_ns, late)
 
 
-def _pace(last: float, dt: float) -> float | None:
-    """Sleep until ``last + dt`` (perf_counter seconds) and return it; ``None`` if that time has passed.
+def _pace(last: float, dt: float, spin: bool = False) -> float | None:
+    """Wait until ``last + dt`` (perf_counter seconds) and return it; ``None`` if that time has passed.
 
     A tick that overran is not made up with a burst of queries: the next one is due ``dt`` after it ends,
-    as a controller that skips a tick does.
+    as a controller that skips a tick does. ``spin``: wait by reading the clock until then, not by sleeping
+    (a sleeping thread wakes when the scheduler gets to it, which on a loaded machine is often late).
     """
     due = last + dt
     delay = due - time.perf_counter()
     if delay <= 0:
         return None
-    time.sleep(delay)
+    if spin:
+        while time.perf_counter() < due:
+            pass
+    else:
+        time.sleep(delay)
     return due
 
 
-def paced_echo(endpoint: str, request: bytes, steps: int, dt: float = DT) -> np.ndarray:
+def paced_echo(endpoint: str, request: bytes, steps: int, dt: float = DT, spin: bool = False) -> np.ndarray:
     """Round trips [s] of ``steps`` queries to ``bench.echo``, one per ``dt`` of wall time."""
     import zenoh
     from csm.client.config import zenoh_config
@@ -430,8 +436,43 @@ def paced_echo(endpoint: str, request: bytes, steps: int, dt: float = DT) -> np.
                 r.ok.payload.to_bytes()
                 break
             rtt[k] = time.perf_counter() - t0
-            next_tick = _pace(next_tick, dt) or time.perf_counter()
+            next_tick = _pace(next_tick, dt, spin) or time.perf_counter()
     return rtt
+
+
+def cpp_controller(
+    binary: Path,
+    setup: Setup,
+    endpoint: str,
+    seconds: float,
+    work: Path,
+    deadline: float = 0.0,
+    spin: bool = False,
+) -> dict:
+    """Run the C++ twin (``client/native/examples/closed_loop.cpp``) on this setup's plain model; its figures.
+
+    The model goes to it as MuJoCo's own binary file (``mj_saveModel``): the same compiled model, drives and
+    options as the Python runs; the reference as four lines of numbers.
+
+    Returns:
+        Its JSON line: round trips [us], replies later than 1 ms, who answered, tracking RMS and max [rad].
+    """
+    import subprocess
+
+    import mujoco
+
+    mjb, ref = work / f"{setup.spec.urdf}.mjb", work / "reference.txt"
+    mujoco.mj_saveModel(setup.model, str(mjb), None)
+    r = setup.ref
+    rows = (r.center, r.amplitude, r.freq, r.phase)
+    ref.write_text("".join(" ".join(repr(float(x)) for x in row) + "\n" for row in rows))
+    args = [str(binary), str(mjb), str(setup.table_path), endpoint, repr(seconds), str(ref), repr(deadline)]
+    res = subprocess.run(
+        [*args, "spin" if spin else "sleep"], capture_output=True, text=True, timeout=seconds * 10 + 60
+    )
+    if res.returncode:
+        raise RuntimeError(f"{binary.name} failed ({res.returncode}): {res.stderr.strip()}")
+    return json.loads(res.stdout.splitlines()[-1])
 
 
 def latency(rtt: np.ndarray, deadline: float = DT) -> dict:
@@ -553,7 +594,17 @@ RUNS = {
 }
 
 
-def figures(robot: str, seconds: float, echo_seconds: float, work: Path, gravity=None) -> dict:
+def figures(
+    robot: str,
+    seconds: float,
+    echo_seconds: float,
+    work: Path,
+    gravity=None,
+    *,
+    cpp: Path | None = None,
+    spin: bool = False,
+    deadline: float | None = None,
+) -> dict:
     """Every run of the bench; see the module's description.
 
     Args:
@@ -562,7 +613,12 @@ def figures(robot: str, seconds: float, echo_seconds: float, work: Path, gravity
         echo_seconds: the paced echo's duration [s].
         work: where the table and the recording (``rec/``) go.
         gravity: a gravity vector [m/s^2] in the base frame for MuJoCo and csm's queries, or ``None``.
+        cpp: the C++ twin's binary (``closed_loop`` of libcsm's examples), run paced as the Python one is.
+        spin: pace every paced run (Python, C++, echo) by spinning on the clock instead of sleeping.
+        deadline: also run both controllers with this deadline [s] and the table in process.
     """
+    import os
+
     from csm.client import Client, Payload, replay, use_compact_runtime, wire
 
     from bench.run import Proc, _port, _server
@@ -581,6 +637,8 @@ def figures(robot: str, seconds: float, echo_seconds: float, work: Path, gravity
     payload = Payload(PAYLOAD["mass"], com=PAYLOAD["com"], inertia=PAYLOAD["inertia"])
     n = setup.table.dof
     sent = 0
+    load = {"start": os.getloadavg()}
+    extra: dict[str, dict] = {}
     try:
         with (
             CoulombFriction(setup.table.drives),
@@ -599,8 +657,10 @@ def figures(robot: str, seconds: float, echo_seconds: float, work: Path, gravity
             csm_payload(setup.ref.center, np.zeros(n), np.zeros(n))
             sent += 2
             plain, loaded = setup.model, setup.payload_model
+            cpu0 = time.thread_time()
+            runs["csm"] = run_loop(plain, setup.ref, steps, csm, name=RUNS["csm"], paced=True, spin=spin)
+            cpu_tick = (time.thread_time() - cpu0) / steps
             for key, model, ff, paced in (
-                ("csm", plain, csm, True),
                 ("mj_inverse", plain, mj_inverse(plain), False),
                 ("pd", plain, None, False),
                 ("payload_csm", loaded, csm_payload, False),
@@ -610,6 +670,33 @@ def figures(robot: str, seconds: float, echo_seconds: float, work: Path, gravity
                 pd = pd_torque_gains(setup) if ff is None else None
                 runs[key] = run_loop(model, setup.ref, steps, ff, name=RUNS[key], pd_gains=pd, paced=paced)
             sent += 3 * steps
+        if deadline is not None:
+            with (
+                CoulombFriction(setup.table.drives),
+                Client(
+                    setup.table.robot,
+                    ep,
+                    multicast_scouting=False,
+                    timeout=10,
+                    deadline=deadline,
+                    local=setup.table,
+                ) as c,
+            ):
+                c.torque(setup.ref.center, np.zeros(n), np.zeros(n), gravity=gravity)
+                c.torque(setup.ref.center, np.zeros(n), np.zeros(n), gravity=gravity)
+
+                def in_time(q, qd, qdd):
+                    return c.torque(q, qd, qdd, gravity=gravity)
+
+                run = run_loop(plain, setup.ref, steps, in_time, name="csm, deadline", paced=True, spin=spin)
+                extra["csm_deadline"] = {**latency(run.rtt), "answers": c.stats, **run.summary()}
+                sent += 2 + steps
+        if cpp is not None and gravity is None:  # the twin takes the table's gravity
+            for key, d in (("cpp", 0.0), ("cpp_deadline", deadline)):
+                if d is not None:
+                    got = cpp_controller(cpp, setup, ep, seconds, work, d, spin)
+                    extra[key] = got
+                    sent += 20 + steps - got["answers"]["missing"]
     finally:
         server.stop()
     report = replay([rec], setup.table)
@@ -619,9 +706,14 @@ def figures(robot: str, seconds: float, echo_seconds: float, work: Path, gravity
     ep_e = f"tcp/127.0.0.1:{_port()}"
     echo = Proc(["bench.echo", "--listen", ep_e, "--reply-bytes", str(reply_len)])
     try:
-        echo_rtt = paced_echo(ep_e, request, round(echo_seconds / DT))
+        echo_rtt = paced_echo(ep_e, request, round(echo_seconds / DT), spin=spin)
     finally:
         echo.stop()
+    load["end"] = os.getloadavg()
+    lat = {"csm": latency(runs["csm"].rtt)}
+    for k, v in extra.items():
+        lat[k] = {key: v[key] for key in ("p50_us", "p99_us", "p99.9_us", "max_us", "missed", "n")}
+    lat["echo"] = latency(echo_rtt)
     res = {
         "robot": robot,
         "seconds": seconds,
@@ -632,7 +724,11 @@ def figures(robot: str, seconds: float, echo_seconds: float, work: Path, gravity
         "payload_csm_vs_mj_inverse_rad": float(
             np.max(np.abs(runs["payload_csm"].error - runs["payload_mj_inverse"].error))
         ),
-        "latency": {"csm": latency(runs["csm"].rtt), "echo": latency(echo_rtt)},
+        "latency": lat,
+        "pacing": "spin" if spin else "sleep",
+        "load_average": load,
+        "controllers": extra,
+        "python_cpu_per_tick_us": cpu_tick * 1e6,
         "late_ticks": runs["csm"].late_ticks,
         "tick_work_us": {
             "p50": float(np.median(runs["csm"].busy - runs["csm"].rtt) * 1e6),
@@ -668,13 +764,36 @@ def report_text(res: dict) -> str:
         "| paced at 1 kHz, wall time | p50 [us] | p99 [us] | p99.9 [us] | max [us] | replies > 1 ms |",
         "|---|---|---|---|---|---|",
     ]
+    labels = {
+        "csm": "csm server, Python controller",
+        "csm_deadline": "csm server, Python controller, deadline",
+        "cpp": "csm server, C++ controller",
+        "cpp_deadline": "csm server, C++ controller, deadline",
+        "echo": "bare Zenoh echo, paced the same",
+    }
     for k, v in res["latency"].items():
-        label = "csm server, Python controller" if k == "csm" else "bare Zenoh echo, paced the same"
+        label = labels[k]
         lines.append(
             f"| {label} | {v['p50_us']:.0f} | {v['p99_us']:.0f} | {v['p99.9_us']:.0f} | {v['max_us']:.0f} | "
             f"{v['missed']} of {v['n']} ({100 * v['missed'] / v['n']:.2f}%) |"
         )
     r = res["replay"]
+    echo_p99 = res["latency"]["echo"]["p99_us"]
+    ratios = ", ".join(f"{k} {v['p99_us'] / echo_p99:.2f}x" for k, v in res["latency"].items() if k != "echo")
+    where = f"load average {res['load_average']['start'][0]:.1f} at the start"
+    la = res["load_average"]
+    lines += [
+        "",
+        f"pacing: {res['pacing']}; p99 against the paced echo's: {ratios}; {where}, {la['end'][0]:.1f} at "
+        "the end; the Python controller's thread CPU per tick "
+        f"{res['python_cpu_per_tick_us']:.0f} us",
+    ]
+    for k, v in res["controllers"].items():
+        a = v["answers"]
+        lines.append(
+            f"{labels[k]}: answered by the server {a['server']}, by the local table {a['local']}; "
+            f"tracking RMS {v['rms_rad']:.3g} rad, max {v['max_rad']:.3g} rad"
+        )
     lines += [
         "",
         f"ticks of the paced csm run that overran their 1 ms: {res['late_ticks']}; the controller's own work "
@@ -697,6 +816,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, help="keep the table and the recording (rec/) in this directory")
     p.add_argument("--mcap", type=Path, help="write every run, tick by tick, to this MCAP file (Foxglove)")
     p.add_argument("--json", type=Path, help="write the figures as JSON")
+    p.add_argument(
+        "--cpp", type=Path, help="the C++ twin's binary (closed_loop, libcsm's examples), run paced too"
+    )
+    p.add_argument("--spin", action="store_true", help="pace by spinning on the clock, not sleeping")
+    p.add_argument("--deadline", type=float, help="also run both controllers with this deadline [s]")
     args = p.parse_args(argv)
 
     def ticks(seconds: float) -> int:
@@ -710,7 +834,16 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as d:
         work = args.out or Path(d)
         work.mkdir(parents=True, exist_ok=True)
-        res, runs = figures(args.robot, args.seconds, echo_seconds, work, args.gravity)
+        res, runs = figures(
+            args.robot,
+            args.seconds,
+            echo_seconds,
+            work,
+            args.gravity,
+            cpp=args.cpp,
+            spin=args.spin,
+            deadline=args.deadline,
+        )
     if args.mcap:
         write_runs(args.mcap, args.robot, runs)
     print(report_text(res))
