@@ -1,20 +1,33 @@
 """libcsm from the tests: building it with CMake, and its evaluation cases (``client/native/tests/cases.h``).
 
+Built once, before the tests, with its progress shown (the Zenoh client's first cargo build takes minutes)::
+
+    python -m tests.native            # into build/native; tests/test_native.py then reuses it
+
+``CSM_CARGO_DIR`` names cargo's target directory (default ``build/native/cargo``), ``CSM_NATIVE_BUILD`` a
+build the tests take as it is (one under the sanitizers, say).
+
 A case is the kind, the batch ``B``, then each input array and, in expected files, each output array, as
 hexadecimal floats, so that bits survive the text.
 """
 
 from __future__ import annotations
 
+import fcntl
 import os
+import re
 import shutil
 import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCE = ROOT / "client" / "native"
+#: Where ``python -m tests.native`` builds, and where the tests build when it has not (incrementally).
+BUILD_DIR = ROOT / "build" / "native"
 
 #: kind -> (inputs, outputs), each a list of powers of n per state.
 KINDS = {
@@ -35,16 +48,83 @@ def cmake_available() -> bool:
     return all(shutil.which(t) for t in ("cmake", "cc", "c++"))
 
 
-def build(build_dir: Path) -> Path:
-    """Configure and build libcsm and its tests into ``build_dir``; returns it."""
+#: Lines of an up-to-date build, not shown as progress.
+_QUIET = re.compile(r"^\[\s*\d+%\] Built target |^g?make(\[\d+\])?: (Entering|Leaving) directory")
+
+
+def build(build_dir: Path, progress=None) -> Path:
+    """Configure and build libcsm, its Zenoh client (with cargo on the PATH) and its tests in ``build_dir``.
+
+    Incremental: a build that is up to date takes seconds. ``progress``: a text stream with a file descriptor
+    (sys.stderr, say) that gets CMake's and cargo's lines as they come (None: quiet). Concurrent builds of one
+    directory wait for each other. Returns ``build_dir``.
+    """
+    build_dir = Path(build_dir)
+    build_dir.mkdir(parents=True, exist_ok=True)
     args = ["cmake", "-S", str(SOURCE), "-B", str(build_dir), "-DCMAKE_BUILD_TYPE=Release"]
     if os.environ.get("CSM_CARGO_DIR"):  # reuse a cargo target directory (the client's first build is long)
-        args.append(f"-DCSM_CARGO_DIR={os.environ['CSM_CARGO_DIR']}")
-    subprocess.run(args, check=True, capture_output=True)
-    res = subprocess.run(["cmake", "--build", str(build_dir), "-j2"], capture_output=True, text=True)
-    if res.returncode:
-        raise RuntimeError(f"libcsm build failed:\n{res.stdout[-4000:]}\n{res.stderr[-4000:]}")
+        args.append(f"-DCSM_CARGO_DIR={os.path.abspath(os.environ['CSM_CARGO_DIR'])}")
+    with open(build_dir / ".build.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        res = subprocess.run(args, capture_output=True, text=True)
+        if res.returncode:
+            raise RuntimeError(f"libcsm configure failed:\n{res.stdout[-4000:]}\n{res.stderr[-4000:]}")
+        # cargo's "Compiling <crate>" lines are its progress when stderr is not a terminal
+        with subprocess.Popen(
+            ["cmake", "--build", str(build_dir), "-j2"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            bufsize=1,
+        ) as proc:
+            tail: list[str] = []
+            for line in proc.stdout:
+                tail = [*tail[-200:], line]
+                if progress is not None and not _QUIET.search(line):
+                    progress.write(f"  {line}")
+                    progress.flush()
+        if proc.returncode:
+            raise RuntimeError(f"libcsm build failed:\n{''.join(tail)[-8000:]}")
+        # and the client's Rust tests, which ctest runs (cargo test): compiled here, not silently in a test
+        cache = (build_dir / "CMakeCache.txt").read_text()
+        if "CSM_WITH_CLIENT:BOOL=ON" in cache:
+            manifest = SOURCE / "rust" / "Cargo.toml"
+            cargo_dir = re.search(r"^CSM_CARGO_DIR:PATH=(.*)$", cache, re.M).group(1)
+            res = subprocess.run(
+                ["cargo", "test", "--release", "--locked", "--no-run", "--manifest-path", str(manifest)],
+                env={**os.environ, "CARGO_TARGET_DIR": cargo_dir},
+                stdout=progress or subprocess.DEVNULL,
+                stderr=subprocess.STDOUT if progress else subprocess.PIPE,
+                text=True,
+            )
+            if res.returncode:
+                raise RuntimeError(f"cargo test --no-run failed:\n{(res.stderr or '')[-8000:]}")
     return build_dir
+
+
+def main(argv: list[str]) -> int:
+    """``python -m tests.native [BUILD_DIR]``: build libcsm and its Zenoh client once, showing progress."""
+    if len(argv) > 1 or argv[:1] in (["-h"], ["--help"]):
+        print("usage: python -m tests.native [BUILD_DIR]  (default build/native; CSM_CARGO_DIR: cargo's)")
+        return 2
+    if not cmake_available():
+        print("tests.native: no cmake, cc and c++ on the PATH; tests/test_native.py will be skipped")
+        return 0
+    build_dir = Path(argv[0]) if argv else BUILD_DIR
+    if not shutil.which("cargo"):
+        print("tests.native: no cargo on the PATH: libcsm without its Zenoh client (those tests skip)")
+    print(
+        f"tests.native: building libcsm in {build_dir} (a first build of the client takes minutes)",
+        flush=True,
+    )
+    start = time.monotonic()
+    try:
+        build(build_dir, progress=sys.stdout)
+    except RuntimeError as e:
+        print(f"tests.native: {e}", file=sys.stderr)
+        return 1
+    print(f"tests.native: built in {time.monotonic() - start:.0f} s", flush=True)
+    return 0
 
 
 def python_outputs(table, kind: str, inputs: list[np.ndarray]) -> list[np.ndarray]:
@@ -94,3 +174,7 @@ def parse_outputs(text: str, kind: str, b: int, n: int) -> list[np.ndarray] | st
         values = np.array([float.fromhex(x) for x in line.split()])
         outs.append(values.reshape((b,) + (n,) * power))
     return outs
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import struct
 import subprocess
+import sys
 from hashlib import sha256
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from hypothesis import HealthCheck, given, settings
 from tests.chains import chain_table, chains
 from tests.conftest import run_cli
 from tests.native import (
+    BUILD_DIR,
     KINDS,
     SOURCE,
     build,
@@ -39,10 +41,14 @@ DATA = SOURCE.parents[1] / "tests" / "data"
 
 
 @pytest.fixture(scope="module")
-def native(tmp_path_factory):
+def native(request):
     if os.environ.get("CSM_NATIVE_BUILD"):  # one built already (under the sanitizers, say)
         return Path(os.environ["CSM_NATIVE_BUILD"])
-    return build(tmp_path_factory.mktemp("native-build"))
+    # what python -m tests.native built, brought up to date; a first build shows its progress, not minutes of
+    # silence
+    capture = request.config.pluginmanager.getplugin("capturemanager")
+    with capture.global_and_fixture_disabled():
+        return build(BUILD_DIR, progress=sys.stderr)
 
 
 def evaluate(native, table_path, cases: list[tuple[str, list[np.ndarray]]]):
