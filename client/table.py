@@ -19,7 +19,7 @@ from typing import NamedTuple
 import numpy as np
 import numpy.typing as npt
 
-from . import _compiled
+from . import _compiled, _lagrange
 from ._rigid import (
     MOTIONS,
     Stage,
@@ -84,7 +84,8 @@ class Terms(NamedTuple):
         G: gravity torque [N m], shape ``([B,] n)``.
         J: joint-space mass matrix, rotor inertia included [kg m^2], shape ``([B,] n, n)``.
         C: velocity-product matrices [kg m^2], shape ``([B,] n, n, n)``; the velocity torque of joint
-            ``i`` is ``qd @ C[i] @ qd``.
+            ``i`` is ``qd @ C[i] @ qd``. A table of the lagrangian representation forms them from J, as its
+            Christoffel symbols ``C_ijk = 1/2 (d_k J_ij + d_j J_ik - d_i J_jk)``.
         drives: rotor inertia and friction parameters; friction adds ``drives.friction(qd)`` to tau.
     """
 
@@ -127,6 +128,11 @@ class Table:
         self.groups = tuple(g for g in groups if g.factor == (None, None) and g.quantity != KINEMATICS)
         #: The kinematic terms of the payload joint's frame (format version 4 with a payload link), or ``()``.
         self.kinematics = tuple(g for g in groups if g.quantity == KINEMATICS)
+        #: How the table holds its velocity terms: ``"stored"`` (C_i sampled) or ``"lagrangian"`` (from J's
+        #: coefficients, ``c = Jdot qd - 1/2 grad(qd^T J qd)``, C_i as J's Christoffel symbols; see
+        #: ``client/_lagrange.py``).
+        self.representation: str = meta.get("representation", "stored")
+        self._lagrange_groups: list | None = None  # J's groups in coefficient form, for the numpy reference
         #: The gravity vector the table was built for [m/s^2], in the base frame.
         self.gravity_vector = np.array(meta.get("gravity", (0.0, 0.0, -9.81)), dtype=np.float64)
         #: Whether any gravity vector can be given (the table holds G per unit gravity vector).
@@ -434,9 +440,26 @@ class Table:
         with np.errstate(over="ignore", invalid="ignore"):
             for g in self.groups:
                 out[g.quantity][:, g.entries] = evaluate_group(g.axes, g.values, q, cache)
+            if self.representation == "lagrangian":  # C_i: the Christoffel symbols of J
+                _, dm = _lagrange.mass_and_derivatives(self._j_coefficients(), n, q)
+                out["C"] = _lagrange.christoffel(dm, n).reshape(q.shape[0], -1)
         for k in QUANTITIES:
             _check_finite(k, out[k])
         return out
+
+    def _j_coefficients(self) -> list:
+        """J's groups as ``(entries, axes, Coefficients)``, for the lagrangian representation's C."""
+        if self._lagrange_groups is None:
+            self._lagrange_groups = [
+                (
+                    g.entries,
+                    g.axes,
+                    g.coefficients if g.coefficients is not None else _compiled.coefficients(g),
+                )
+                for g in self.groups
+                if g.quantity == "J"
+            ]
+        return self._lagrange_groups
 
     def _check_domain(self, q: np.ndarray) -> None:
         bad = (q < self._domain_bounds[:, 0]) | (q > self._domain_bounds[:, 1])
@@ -658,7 +681,8 @@ class Table:
         if qa.shape != qda.shape:
             raise InputError(f"q and qd shapes differ: {np.shape(q)}, {np.shape(qd)}")
         t = self.variant(payload, None)
-        only_c = t._only("C")
+        # the lagrangian representation's velocity terms come from J: its torque at qdd = 0 is h all the same
+        only_c = t._only("J" if self.representation == "lagrangian" else "C")
         generated = getattr(t._plan, "quantity", None)
         if generated is not None:
             h = generated("coriolis", qa, qda)
@@ -887,6 +911,7 @@ class Table:
             "nbytes": self.nbytes,
             "domain": [list(d) if d else None for d in self.domain],
             "evaluator": {"kind": self.evaluator, "reason": self.evaluator_reason},
+            "representation": self.representation,
         }
 
 
@@ -962,6 +987,9 @@ def _with_plan(table: Table, plan: np.ndarray, compiled: bool | None) -> Table:
 
     if stored["robot"] != table.robot:
         raise differ("robot", stored["robot"], table.robot)
+    if stored["lagrangian"] != (table.representation == "lagrangian"):
+        got = "lagrangian" if stored["lagrangian"] else "stored"
+        raise differ("representation", got, table.representation)
     if stored["joints"] != own.names:
         raise differ("joints", stored["joints"], own.names)
     for key, expected in (

@@ -56,10 +56,12 @@ __all__ = [
 ]
 
 FORMAT = "csm-table"
-FORMAT_VERSION = 4
+FORMAT_VERSION = 5
 #: Versions this reader opens: 1 (no gravity basis, no payload terms), 2 (no compiled plan), 3 (payload terms
-#: per unit inertial parameter, which this reader no longer combines) and 4 (kinematic terms for payloads).
-READABLE_VERSIONS = (1, 2, 3, 4)
+#: per unit inertial parameter, which this reader no longer combines), 4 (kinematic terms for payloads) and 5
+#: (the header's ``representation``: ``stored``, or ``lagrangian``, with no C terms, the velocity terms then
+#: coming from J's coefficients).
+READABLE_VERSIONS = (1, 2, 3, 4, 5)
 QUANTITIES = ("G", "J", "C")
 #: The kinematic terms of a table with a payload link: the Jacobian and orientation of the payload joint's
 #: frame (see ``client/_rigid.py``).

@@ -12,12 +12,14 @@ from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
+from csm.client import _compiled
 from csm.client.table import FORMAT, FORMAT_VERSION, PLAN_TENSOR, Table, write_table
 
 from .errors import BuildError, VerificationError
 from .grid import MODES, GroupPlan, detect_dependencies, plan_groups
 from .kinematics import KinematicSampler, joint_motion, kinematic_groups
 from .model import RobotModel
+from .representation import REPRESENTATIONS, c_samples, choose, j_coefficients
 from .sampler import Sampler, sample_points
 from .verify import VerifyResult, verify_table
 from .verify import verify_payloads as verify_payloads_of
@@ -195,6 +197,7 @@ def build_table(
     payload_link: str | None = None,
     verify_payloads: int = 100,
     gravity_basis: bool | None = None,
+    representation: str = "auto",
 ) -> BuildReport:
     """Build a table for ``robot`` and write it to ``out``.
 
@@ -225,6 +228,10 @@ def build_table(
         verify_payloads: with a payload link, random payloads and gravity vectors checked before writing.
         gravity_basis: hold G per unit gravity vector, so that any gravity vector can be given at run time
             (``None``: in exact mode, where it adds about a tenth; a grid table would gain an axis).
+        representation: ``stored`` (C_i sampled), ``lagrangian`` (exact mode: no C; the velocity terms from
+            J's coefficients) or ``auto``: in exact mode the one whose evaluation costs fewer operations,
+            C's cost counted from J's coefficients (``tablegen/representation.py``), so that C is sampled
+            only for a stored table; in grid mode stored.
 
     Raises:
         BuildError: invalid option.
@@ -240,6 +247,12 @@ def build_table(
         )
     if verify_samples < 1:
         raise BuildError(f"verify_samples {verify_samples} must be at least 1")
+    if representation not in REPRESENTATIONS:
+        raise BuildError(f"representation {representation!r} not one of {REPRESENTATIONS}")
+    if representation == "lagrangian" and (mode != "exact" or robot.dof < 2):
+        raise BuildError(
+            f"the lagrangian representation needs exact mode and 2 joints or more ({mode} mode, {robot.dof})"
+        )
     tol = DEFAULT_TOLERANCE[mode] if tolerance is None else float(tolerance)
     if not tol > 0:
         raise BuildError(f"tolerance {tolerance} must be positive")
@@ -266,11 +279,23 @@ def build_table(
         payload_info["motion"], payload_info["axis"] = joint_motion(kin, payload_info["joint"], ref)
         kin_plans = kinematic_groups(kin, robot.joints, mode, points, extrapolate, seed=seed)
 
-    # One sampling pass per model and distinct set of axes: groups that share axes share samples.
+    # One sampling pass per model and distinct set of axes: groups that share axes share samples. C's groups
+    # come last, and only for a stored table: J's coefficients say first which representation is cheaper.
+    c_plans = [g for f, m, g in plans if not f and g.quantity == "C"]
+    if representation == "auto" and mode != "exact":
+        representation = "stored"
     by_axes: dict[tuple, list] = {}
     for f, m, g in plans:
-        by_axes.setdefault((id(m), g.axes), [m]).append((f, g))
-    total = sum(int(np.prod([a.points for a in axes], dtype=np.int64)) for _, axes in by_axes)
+        if f or g.quantity != "C":
+            by_axes.setdefault((id(m), g.axes), [m]).append((f, g))
+    c_by_axes: dict[tuple, list] = {}
+    for g in c_plans:
+        c_by_axes.setdefault((id(robot), g.axes), [robot]).append(({}, g))
+
+    def points_of(groups: dict) -> int:
+        return sum(int(np.prod([a.points for a in axes], dtype=np.int64)) for _, axes in groups)
+
+    total = points_of(by_axes) + (0 if representation == "lagrangian" else points_of(c_by_axes))
     total += sum(int(np.prod([a.points for a in p.axes], dtype=np.int64)) for p in kin_plans)
     bar = None
     if progress:
@@ -280,9 +305,13 @@ def build_table(
     offsets = np.cumsum([0, robot.dof, robot.dof * (robot.dof + 1) // 2])
     tensors: dict[str, np.ndarray] = {}
     terms = []
-    try:
-        for (_, axes), (model, *group_plans) in by_axes.items():
-            samples = sample_points(model, _grid(axes, ref), workers, bar.update if bar else None)
+    own: dict[str, list] = {"G": [], "J": []}  # the robot's G and J in coefficient form, for the choice
+
+    def sample(groups: dict, velocity: bool) -> None:
+        for (_, axes), (model, *group_plans) in groups.items():
+            samples = sample_points(
+                model, _grid(axes, ref), workers, bar.update if bar else None, velocity=velocity
+            )
             shape = tuple(a.points for a in axes)
             for factor, p in group_plans:
                 cols = offsets["GJC".index(p.quantity)] + np.asarray(p.entries)
@@ -298,7 +327,42 @@ def build_table(
                 term = {"quantity": p.quantity, "entries": entries, "axes": [a.to_json() for a in p.axes]}
                 if factor:
                     term["factor"] = factor
+                elif mode == "exact" and p.quantity in own:
+                    coef = j_coefficients(p, tensors[name])
+                    own[p.quantity].append((np.asarray(p.entries), p.axes, coef))
                 terms.append({**term, "tensor": name})
+
+    choice = None
+    try:
+        sample(by_axes, velocity=False)
+        if representation == "auto":
+            try:
+                choice = choose("auto", robot.dof, own["G"], own["J"], c_plans)
+            except (_compiled.Unsupported, np.linalg.LinAlgError):
+                choice = None  # no coefficient form: the stored representation, as a grid table has
+            representation = choice.representation if choice is not None else "stored"
+        if representation == "stored" and mode == "exact" and own["J"]:
+            # C from J's coefficients, the Christoffel symbols: no Coriolis matrix sampled
+            for (_, axes), (_, *group_plans) in c_by_axes.items():
+                qs = _grid(axes, ref)
+                for _, p in group_plans:
+                    values = c_samples(own["J"], robot.dof, qs, p.entries)
+                    shape = tuple(a.points for a in axes)
+                    tensors[p.tensor] = np.ascontiguousarray(
+                        values.reshape(*shape, len(p.entries)), dtype=dtype
+                    )
+                    term = {
+                        "quantity": "C",
+                        "entries": list(p.entries),
+                        "axes": [a.to_json() for a in p.axes],
+                    }
+                    terms.append({**term, "tensor": p.tensor})
+            total -= points_of(c_by_axes)
+        elif representation == "stored":
+            sample(c_by_axes, velocity=True)
+        else:  # what was sampled: no C
+            total -= points_of(c_by_axes)
+            plans = [(f, m, g) for f, m, g in plans if f or g.quantity != "C"]
         for p in kin_plans:
             values = kin.many(_grid(p.axes, ref))[:, list(p.entries)]
             shape = tuple(a.points for a in p.axes)
@@ -325,6 +389,7 @@ def build_table(
         "mode": mode,
         "terms": terms,
         "gravity_basis": bool(gravity_basis),
+        "representation": representation,
         "payload": payload_info,
         "tolerance": {"relative": tol, "absolute": (tol * effort).tolist()},
         "drives": robot.drives.to_json([j.name for j in robot.joints]),

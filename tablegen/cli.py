@@ -62,6 +62,7 @@ RECORDED_OPTIONS = {
     "payload_link": "--payload-link",
     "verify_payloads": "--verify-payloads",
     "gravity_basis": "--gravity-basis",
+    "representation": "--representation",
     "allow_nonphysical": "--allow-nonphysical",
     "lock": "--lock",
     "drives": "--drives",
@@ -99,6 +100,12 @@ def recorded_command(args: argparse.Namespace) -> str:
     return " ".join(shlex.quote(w) for w in words)
 
 
+def _representation(name: str) -> str:
+    if name == "lagrangian":
+        return "lagrangian (velocity terms from J's coefficients: Jdot qd - 1/2 grad(qd^T J qd); no C stored)"
+    return "stored (C_i sampled)"
+
+
 def cmd_build(args: argparse.Namespace) -> int:
     from .build import build_table
     from .model import load_urdf
@@ -126,6 +133,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         payload_link=args.payload_link,
         verify_payloads=args.verify_payloads,
         gravity_basis=args.gravity_basis,
+        representation=args.representation,
     )
     t = open_table(rep.path)
     print(f"wrote {rep.path} for {robot.name!r} ({robot.dof} joints, {args.mode} mode)")
@@ -144,6 +152,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         print(f"  drives: {robot.drive_source['file']}")
     if robot.locked:
         print(f"  locked: {', '.join(f'{k}={v:g}' for k, v in robot.locked.items())}")
+    print(f"  representation: {_representation(t.representation)}")
     print(f"  points sampled: {rep.points}")
     print(f"  size: {_fmt_bytes(rep.nbytes)} of data")
     print(f"  build time: {rep.seconds:.2f} s")
@@ -243,6 +252,7 @@ def cmd_info(args: argparse.Namespace) -> int:
         print("  compiled plan: none (libcsm needs one: tablegen plan adds it to an exact table)")
     why = "format version 1" if m.get("version") == 1 else "built without --gravity-basis"
     print(f"  gravity basis: {'yes, any gravity vector' if table.gravity_basis else f'no ({why})'}")
+    print(f"  representation: {_representation(table.representation)}")
     if table.payload_link:
         pl = table.payload_link
         print(
@@ -419,6 +429,13 @@ def parser() -> argparse.ArgumentParser:
         action=argparse.BooleanOptionalAction,
         default=None,
         help="accept any gravity vector at run time (default: in exact mode; a grid table gains an axis)",
+    )
+    b.add_argument(
+        "--representation",
+        choices=("auto", "stored", "lagrangian"),
+        default="auto",
+        help="velocity terms: stored (C_i sampled), lagrangian (from J's coefficients, exact mode), or auto "
+        "(default: whichever evaluates in fewer operations)",
     )
     b.add_argument(
         "--allow-nonphysical",

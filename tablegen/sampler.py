@@ -23,10 +23,13 @@ class Sampler:
 
     ``C_i`` is the symmetric part of Pinocchio's Coriolis matrix stack: the Coriolis matrix is linear in the
     velocity, so ``Gamma[:, :, k] = computeCoriolisMatrix(q, e_k)`` and ``C_i = (Gamma_i + Gamma_i^T) / 2``.
+    With ``velocity=False`` the C_i are left zero (n Coriolis matrices a point fewer): a table of the
+    lagrangian representation takes them from J.
     """
 
-    def __init__(self, robot: RobotModel):
+    def __init__(self, robot: RobotModel, velocity: bool = True):
         self.robot = robot
+        self.velocity = velocity
         self.data = robot.model.createData()
         n = robot.dof
         self.n = n
@@ -46,6 +49,9 @@ class Sampler:
         jm = pin.crba(m, d, pq)  # upper triangle only
         tri = len(self._triu[0])
         out[n : n + tri] = jm[self._triu]
+        if not self.velocity:
+            out[n + tri :] = 0.0
+            return out
         gamma = np.empty((n, n, n))
         for k in range(n):
             gamma[:, :, k] = pin.computeCoriolisMatrix(m, d, pq, self._eye[k])
@@ -61,9 +67,9 @@ class Sampler:
 _worker: Sampler | None = None
 
 
-def _init_worker(robot: RobotModel) -> None:
+def _init_worker(robot: RobotModel, velocity: bool = True) -> None:
     global _worker
-    _worker = Sampler(robot)
+    _worker = Sampler(robot, velocity)
 
 
 def _run_chunk(qs: np.ndarray) -> np.ndarray:
@@ -77,6 +83,7 @@ def sample_points(
     workers: int | None = None,
     progress: Callable[[int], None] | None = None,
     chunk: int = 512,
+    velocity: bool = True,
 ) -> np.ndarray:
     """Sample the packed coefficients at every row of ``qs``.
 
@@ -86,6 +93,7 @@ def sample_points(
         workers: processes to use; ``None`` means every core, 1 samples in this process.
         progress: called with the number of points finished after each chunk.
         chunk: points per task.
+        velocity: sample the C_i too (else they are zero).
 
     Returns:
         Packed coefficients, shape ``(P, width)``.
@@ -93,7 +101,7 @@ def sample_points(
     workers = workers or os.cpu_count() or 1
     total = len(qs)
     if workers <= 1 or total <= chunk:
-        s = Sampler(robot)
+        s = Sampler(robot, velocity)
         out = np.empty((total, s.width))
         for i in range(0, total, chunk):
             out[i : i + chunk] = s.many(qs[i : i + chunk])
@@ -105,7 +113,7 @@ def sample_points(
     # spawn: no fork of a process that may hold threads (progress bars, zenoh).
     try:
         with ProcessPoolExecutor(
-            workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=(robot,)
+            workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=(robot, velocity)
         ) as ex:
             for r in ex.map(_run_chunk, pieces):
                 results.append(r)

@@ -219,3 +219,67 @@ def test_a_one_joint_lagrangian_plan_is_refused():
         ValueError, match=r"n = 1 joint with the lagrangian representation, expected at least 2"
     ):
         _decode(_flagged(wide_plan(1), 2))
+
+
+# -- tables of the lagrangian representation, built and read ------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def lagrangian_chain(tmp_path_factory):
+    from csm.tablegen import build_table, load_urdf
+
+    urdf = chain_urdf(5, 4, ["revolute", "prismatic", "continuous", "revolute"], [False, True, False, True])
+    d = tmp_path_factory.mktemp("lagrangian")
+    (d / "c.urdf").write_text(urdf)
+    robot = load_urdf(d / "c.urdf", allow_nonphysical=True)
+    report = build_table(robot, d / "c.csm", workers=1, representation="lagrangian", payload_link="auto")
+    return robot, d / "c.csm", report
+
+
+def test_a_lagrangian_table_stores_no_c_and_every_quantity_is_rnea(lagrangian_chain):
+    from csm.client import Payload
+    from csm.tablegen.verify import verify_payloads
+
+    robot, path, report = lagrangian_chain
+    assert report.verification.ok
+    for compiled in (None, False):
+        table = open_table(path, compiled=compiled)
+        assert table.representation == "lagrangian" and table.info()["representation"] == "lagrangian"
+        assert table.meta["version"] == 5 and not any(g.quantity == "C" for g in table.all_groups)
+        assert (table.evaluator == "numpy") == (compiled is False)
+        q, qd, qdd = _states(robot, 12)
+        ref = np.stack([robot.reference_torque(q[s], qd[s], qdd[s]) for s in range(len(q))])
+        scale = max(1.0, float(np.abs(ref).max()))
+        tau = table.torque(q, qd, qdd)
+        assert np.max(np.abs(tau - ref)) < 1e-11 * scale
+        parts = table.gravity(q) + np.einsum("bij,bj->bi", table.inertia(q), qdd) + table.coriolis(q, qd)
+        assert np.max(np.abs(parts + table.friction(qd) - ref)) < 1e-11 * scale
+        c = table.terms(q).C  # formed on request: the Christoffel symbols, whose products are h
+        assert np.max(np.abs(np.einsum("bj,bijk,bk->bi", qd, c, qd) - table.coriolis(q, qd))) < 1e-11 * scale
+        assert np.max(np.abs(table.accel(q, qd, tau) - qdd)) < 1e-7 * max(1.0, float(np.abs(qdd).max()))
+        rigid = np.stack([robot.reference_torque(q[s], qd[s], qdd[s], rigid=True) for s in range(len(q))])
+        assert np.max(np.abs(table.torque(q, qd, qdd, rigid=True) - rigid)) < 1e-11 * scale
+        # payloads and gravity vectors: the kinematic terms and G per unit gravity, beside J's velocity terms
+        assert verify_payloads(table, robot, samples=10, seed=2).ok
+        loaded = table.torque(q, qd, qdd, payload=Payload(0.8, [0.0, 0.01, 0.02]), gravity=[1.0, -2.0, -9.0])
+        assert np.isfinite(loaded).all()
+
+
+def test_auto_keeps_the_puma_on_stored_c_and_takes_the_lagrangian_where_cheaper(puma_table, lagrangian_chain):
+    from csm.tablegen.representation import choose
+
+    table = open_table(puma_table)
+    assert table.representation == "stored"
+    rec = table._plan.records
+    j = [(g.entries, g.axes, c) for g, _, _, c in rec if g.quantity == "J"]
+    g = [(g.entries, g.axes, c) for g, _, _, c in rec if g.quantity == "G"]
+    from csm.tablegen.grid import GroupPlan
+
+    c_plans = [
+        GroupPlan("C", tuple(int(e) for e in x.entries), x.axes) for x in table.groups if x.quantity == "C"
+    ]
+    choice = choose("auto", table.dof, g, j, c_plans)
+    assert choice.representation == "stored" and choice.stored.flops < choice.lagrangian.flops
+    # the stored C's count, known from J before any C is sampled, is the table's own
+    real = sum(len(c.vals) for x, _, _, c in rec if x.quantity == "C")
+    assert abs(choice.stored.coefficients - sum(len(c.vals) for x, _, _, c in rec)) <= 0.1 * real

@@ -117,8 +117,10 @@ static void subplan_free(subplan *s) {
     free(s->groups);
 }
 
-/* Whether a group of this quantity code belongs to a subplan. */
-static int in_subplan(int which, int64_t quantity) {
+/* Whether a group of this quantity code belongs to a subplan. A lagrangian plan has no C: its velocity terms
+ * come from J's groups, so ONLY_C (coriolis) is J's groups, which the kernel then evaluates for h. */
+static int in_subplan(int which, int64_t quantity, int64_t lagrangian) {
+    if (which == ONLY_C && lagrangian) return quantity == 1;
     switch (which) {
     case ALL: return quantity <= 2;
     case WITH_PAYLOAD: return quantity <= CSM_KINEMATICS;
@@ -133,7 +135,7 @@ static int subplan_build(subplan *s, const csm_plan *p, int which) {
     int64_t n = p->n, tri = n * (n + 1) / 2, own = n + tri + n * tri, count = 0, ints = 1;
     int64_t offsets[CSM_QUANTITIES] = {0, n, n + tri, own, own + 6 * n + 9, own + 7 * n + 9, own + 8 * n + 9};
     for (int64_t g = 0; g < p->n_groups; g++)
-        if (in_subplan(which, p->groups[g].quantity)) {
+        if (in_subplan(which, p->groups[g].quantity, p->lagrangian)) {
             count++;
             ints += 4 + p->groups[g].d;
         }
@@ -145,7 +147,7 @@ static int subplan_build(subplan *s, const csm_plan *p, int which) {
     int64_t at = 0, k = 0;
     for (int64_t g = 0; g < p->n_groups; g++) {
         const csm_plan_group *gr = p->groups + g;
-        if (!in_subplan(which, gr->quantity)) continue;
+        if (!in_subplan(which, gr->quantity, p->lagrangian)) continue;
         s->gstart[k] = at;
         s->gi[at++] = offsets[gr->quantity];
         s->gi[at++] = gr->e;
@@ -159,7 +161,9 @@ static int subplan_build(subplan *s, const csm_plan *p, int which) {
         gp[3] = (uint64_t)(uintptr_t)gr->colptr;
         gp[4] = (uint64_t)(uintptr_t)gr->rowidx;
         gp[5] = 0; /* float64 */
-        gp[6] = 0; /* corners of the group before: multilinear groups only */
+        /* on a coefficient group: a lagrangian J group, which also gives the velocity terms (C, or Jdot qd and
+         * grad(qd^T J qd)); not for inertia, which needs J's values alone */
+        gp[6] = p->lagrangian && gr->quantity == 1 && which != ONLY_J;
         k++;
     }
     return 0;
