@@ -1233,3 +1233,43 @@ def test_native_deadline_answers_from_libcsm_through_a_stalled_server(native, pu
     # the same bits whoever answered: the server's table and libcsm's are one table
     q, qd, qdd = (np.array(a) for a in zip(*states, strict=True))
     np.testing.assert_array_equal(taus.view(np.uint64), table.torque(q, qd, qdd).view(np.uint64))
+
+
+def test_the_cpp_controller_on_mujoco_tracks_as_the_python_one(native, tmp_path):
+    # The C++ twin of bench.closed_loop: the same MuJoCo model (saved by Python, run by MuJoCo's C library
+    # from the mujoco wheel), the same reference and gains, torques from the server or, past the deadline,
+    # libcsm.
+    mujoco = pytest.importorskip("mujoco")
+    from csm.client import Client
+
+    from bench.closed_loop import CoulombFriction, build, cpp_controller, run_loop
+    from tests.conftest import ServerProcess
+
+    cargo = Path(os.environ.get("CSM_CARGO_DIR", native / "cargo")) / "release"
+    if not (cargo / "libcsm_client.so").exists():
+        pytest.skip("libcsm was built without its Zenoh client (no cargo)")
+    mj = Path(mujoco.__file__).parent
+    lib = sorted(mj.glob("libmujoco.so*"))[0]
+    exe = tmp_path / "closed_loop"
+    source = SOURCE / "examples" / "closed_loop.cpp"
+    includes = [f"-I{SOURCE / 'include'}", f"-I{mj / 'include'}"]
+    libs = [f"-L{native}", "-lcsm", str(cargo / "libcsm_client.so"), str(lib)]
+    libs.append(f"-Wl,-rpath,{native}:{cargo}:{mj}")
+    subprocess.run(["c++", "-std=c++17", "-O2", str(source), "-o", str(exe), *includes, *libs], check=True)
+    setup = build("ur5", tmp_path, verify_samples=20)
+    server = ServerProcess([setup.table_path]).wait_ready()
+    try:
+        with CoulombFriction(setup.table.drives):
+            with Client(setup.table.robot, server.endpoint, multicast_scouting=False, timeout=5) as c:
+                python = run_loop(setup.model, setup.ref, 2000, c.torque, name="csm").summary()
+        cpp = cpp_controller(exe, setup, server.endpoint, 2.0, tmp_path, deadline=0.8e-3)
+    finally:
+        server.kill()
+    assert cpp["n"] == 2000
+    a = cpp["answers"]
+    assert a["server"] + a["local"] == 2020 and a["local"] == a["late"] + a["missing"], a  # 20 to warm up
+    # whoever answered, the same torques to the bit, so the same run: the worst error is the Python run's
+    # exactly (the RMS differs only by the order of its sum)
+    assert cpp["max_rad"] == python["max_rad"], (cpp, python)
+    assert abs(cpp["rms_rad"] - python["rms_rad"]) <= 1e-13 * python["rms_rad"], (cpp, python)
+    assert python["max_rad"] < 1e-3

@@ -138,7 +138,7 @@ int main(int argc, char **argv) {
         auto ans = client.answers();
         std::printf("{\"n\": %zu, \"p50_us\": %.1f, \"p99_us\": %.1f, \"p99.9_us\": %.1f, \"max_us\": %.1f, \"missed\": %ld, "
                     "\"late_ticks\": %ld, \"pacing\": \"%s\", \"deadline_s\": %g, \"answers\": {\"server\": %llu, "
-                    "\"local\": %llu, \"late\": %llu, \"missing\": %llu}, \"rms_rad\": %.6g, \"max_rad\": %.6g}\n",
+                    "\"local\": %llu, \"late\": %llu, \"missing\": %llu}, \"rms_rad\": %.17g, \"max_rad\": %.17g}\n",
                     rtt.size(), percentile(rtt, 50), percentile(rtt, 99), percentile(rtt, 99.9),
                     *std::max_element(rtt.begin(), rtt.end()), missed, late_ticks, spin ? "spin" : "sleep", deadline,
                     ans.server, ans.local, ans.late, ans.missing, std::sqrt(sq / static_cast<double>(steps * n)), worst);
