@@ -281,7 +281,8 @@ def list_robots(
     asked for once (a liveliness query, which says when the servers reached have answered): in peer mode
     behind a router, the query alone sees only the router's own tokens. Until a first server is found the
     listing waits up to ``timeout``, as a query waits for a server (with multicast scouting, peers are found
-    over time); after it, it goes on while tokens keep arriving, :data:`SETTLE` seconds from the last one.
+    over time); after it, it goes on while tokens keep arriving, :data:`SETTLE` seconds from the last one,
+    at most ``timeout`` past the query's end.
 
     Args:
         connect: endpoint(s) to connect to, e.g. a router's ``tcp/10.0.0.1:7447``.
@@ -391,11 +392,13 @@ def list_robots(
                 f"servers may be missing. Raise the timeout (now {timeout:g} s, --timeout); a session takes "
                 "in thousands of tokens slowly (Zenoh 1.10: about 5 s for 5,000 under one robot)"
             )
+        # tokens that never stop coming (a flood, declared and undeclared) end the listing a timeout on
+        latest = max(deadline, time.monotonic()) + timeout
         with lock:
             while True:
                 now = time.monotonic()
                 if tokens:  # found: on while tokens keep coming
-                    left = last[0] + SETTLE - now
+                    left = min(last[0] + SETTLE, latest) - now
                 else:  # none yet: up to the timeout, as a query waits for a server
                     left = deadline - now
                 if left <= 0:

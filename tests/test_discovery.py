@@ -629,3 +629,39 @@ def test_list_without_connect_waits_for_a_server_as_a_query_does(puma_table):
                 p.communicate()
         if server is not None:
             server.stop()
+
+
+def test_a_listing_ends_though_tokens_never_stop_coming(router):
+    """A listing goes on while tokens keep coming: a session that declares a new token every 50 ms, for
+    ever, must not hold it past a timeout after its query."""
+    import threading
+
+    import zenoh
+    from csm.client import zenoh_config
+
+    stop = threading.Event()
+
+    def flood():
+        with zenoh.open(
+            zenoh_config(mode="client", connect=[router.endpoint], multicast_scouting=False)
+        ) as s:
+            held = []  # a token dropped is undeclared
+            while not stop.wait(0.05) and len(held) < 1000:
+                i = len(held)
+                held.append(
+                    s.liveliness().declare_token(f"csm/live/tiny/2/{TINY_DIGEST}/{i + 1:x}/flood-{i}")
+                )
+                if i % 2:
+                    held[-1].undeclare()
+
+    thread = threading.Thread(target=flood, daemon=True)
+    thread.start()
+    try:
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        listed = list_robots(router.endpoint, mode="client", multicast_scouting=False, timeout=1.0)
+        took = time.monotonic() - t0
+        assert listed_servers(listed)["tiny"] > 0 and 1.0 <= took < 5, took
+    finally:
+        stop.set()
+        thread.join(10)
