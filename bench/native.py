@@ -277,7 +277,10 @@ def main(argv: list[str] | None = None) -> int:
         command = [str(build / "bench_native"), str(table), str(urdf), str(args.rounds)]
         if "path" in kernel:
             command.append(kernel["path"])
-        out = subprocess.run(command, check=True, capture_output=True, text=True).stdout
+        # libcsm's column is its interpreter: csm_table_open would otherwise load the generated kernel that
+        # generated_kernel() just cached, which the generated column times on its own
+        env = {**os.environ, "CSM_KERNEL": "interpreted"}
+        out = subprocess.run(command, check=True, capture_output=True, text=True, env=env).stdout
         rows = [json.loads(line) for line in out.splitlines()]
         results[name] = rows
     head = "| robot | csm call | vs Pinocchio C++ | one state | ratio | batch of 1000, per state | ratio |"

@@ -457,6 +457,66 @@ def attach(table) -> None:
     _switch(table, base, count)
 
 
+def stored_plan_sha256(path) -> str | None:
+    """The sha256 a table file's stored plan states for itself (hex), as libcsm reads it; None without one."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+            if len(head) < 8:
+                return None
+            f.seek(8 + int.from_bytes(head, "little"))
+            plan = f.read(48)
+    except (OSError, ValueError, OverflowError):
+        return None
+    if len(plan) < 48 or plan[:8] != b"CSMPLAN1":
+        return None
+    return plan[16:48].hex()
+
+
+def plan_record(plan_sha256: str) -> Path:
+    """Where libcsm finds the kernel of a table whose stored plan has this sha256 (in this user's cache)."""
+    return _private_dir(cache_dir()) / f"plan-{plan_sha256}.json"
+
+
+def publish(table, loaded: Loaded) -> Path | None:
+    """Record ``loaded`` as the kernel of ``table``'s stored plan, for libcsm (``csm_table_open``).
+
+    Only when the table's stored plan is exactly the plan the kernel was generated from (its encoding has the
+    sha256 the file states): libcsm then runs the same function as its interpreter would. The record names
+    the library and its sha256, which libcsm checks, with the owner and mode of both, before it loads it.
+    Returns the record's path, or None (no stored plan, another plan, or a cache that fails a check).
+    """
+    sha = stored_plan_sha256(table.path)
+    if sha is None:
+        return None
+    try:
+        enc = table.compiled_plan()
+        if enc is None or hashlib.sha256(bytes(enc)[48:]).hexdigest() != sha:
+            return None
+        path = plan_record(sha)
+        lib_record = json.loads(_private_file(loaded.path.with_suffix(".json")))
+        record = {
+            "plan_sha256": sha,
+            "library": loaded.path.name,
+            "sha256": lib_record["sha256"],
+            "digest": loaded.digest,
+        }
+        text = json.dumps(record, sort_keys=True)
+        try:
+            if _private_file(path).decode() == text:
+                return path
+        except CacheError:
+            pass
+        fd, tmp = tempfile.mkstemp(suffix=".json", dir=path.parent)
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+        return path
+    except (OSError, ValueError, KeyError) as e:
+        log.warning("csm: %s: the kernel is not recorded for libcsm: %s", table.path, e)
+        return None
+
+
 def _fall_back(table, e: Exception) -> None:
     """The interpreter serves ``table``, and ``evaluator_reason`` says why; a failure is logged."""
     if isinstance(e, codegen.Unsupported):
@@ -476,6 +536,7 @@ def _switch(table, base, count: int) -> None:
     if table._plan is not base:  # the table was given another plan meanwhile: leave it
         return
     table._plan = GeneratedPlan(base, loaded)
+    publish(table, loaded)
     how_long = f"{loaded.seconds * 1e3:.0f} ms" if loaded.seconds < 1 else f"{loaded.seconds:.1f} s"
     table.evaluator_reason = (
         f"generated kernel, {count:,} coefficients, "

@@ -123,8 +123,6 @@ class _Model:
             raise Unsupported("a multilinear group (a grid table) has no straight-line form")
         if getattr(plan, "lagrangian", False):  # its C comes from J's derivatives, which this does not write
             raise Unsupported("the lagrangian representation (C from J) has no straight-line form")
-        if getattr(plan, "lagrangian", False):  # its C comes from J's derivatives, which this does not write
-            raise Unsupported("the lagrangian representation (C from J) has no straight-line form")
         self.n = n = int(plan.n)
         self.tri = n * (n + 1) // 2
         self.width = n + self.tri + n * self.tri

@@ -214,10 +214,14 @@ def cmd_codegen(args: argparse.Namespace) -> int:
 
     from csm.client import codegen
 
+    if args.cache:
+        return _codegen_cache(args)
     os.environ["CSM_KERNEL"] = "interpreted"  # the table's plan is all this needs: nothing is compiled here
     table = open_table(args.table)
     if table._plan is None:
         raise TablegenError(f"{args.table}: no plan to generate from ({table.evaluator_reason})")
+    if not args.output:
+        raise TablegenError("codegen needs -o DIR (or --cache)")
     prefix = args.prefix or "csm_" + codegen.c_identifier(table.robot).lower()
     try:
         source = codegen.generate(table._plan, prefix, include=f"{prefix}.h")
@@ -231,6 +235,26 @@ def cmd_codegen(args: argparse.Namespace) -> int:
         f"{out / (prefix + '.c')}: {_fmt_bytes(len(source))} of C99 for {table.robot} "
         f"({codegen.estimate(table._plan):,} coefficients), {out / (prefix + '.h')}: its functions"
     )
+    return 0
+
+
+def _codegen_cache(args: argparse.Namespace) -> int:
+    """Compile the table's kernel into this user's cache (as a first open does), for libcsm to load."""
+    import os
+
+    from csm.client import _generated
+
+    os.environ["CSM_KERNEL"] = "generated"  # compile now, whatever the size bound, and wait for it
+    table = open_table(args.table)
+    if table.evaluator != "generated":
+        raise TablegenError(f"{args.table}: {table.evaluator_reason}")
+    record = _generated.publish(table, table._plan.loaded_kernel)
+    if record is None:
+        raise TablegenError(
+            f"{args.table}: the kernel is cached for Python, but the table's stored plan is not the plan it "
+            "was generated from, so libcsm uses its interpreter (rebuild the table's plan with tablegen plan)"
+        )
+    print(f"{args.table}: {table.evaluator_reason}; libcsm finds it through {record}")
     return 0
 
 
@@ -491,7 +515,12 @@ def parser() -> argparse.ArgumentParser:
         "codegen", help="write a table's kernel as standalone C99 (a .c and a .h, no dependency but libm)"
     )
     cg.add_argument("table", help="an exact table (coefficient form)")
-    cg.add_argument("-o", "--output", required=True, help="directory to write PREFIX.c and PREFIX.h into")
+    cg.add_argument("-o", "--output", help="directory to write PREFIX.c and PREFIX.h into")
+    cg.add_argument(
+        "--cache",
+        action="store_true",
+        help="instead, compile the table's kernel into this user's cache, where libcsm finds it",
+    )
     cg.add_argument("--prefix", help="the functions' prefix, a C identifier (default: csm_<robot>)")
     cg.set_defaults(func=cmd_codegen)
     i = sub.add_parser("info", help="print a table's metadata")

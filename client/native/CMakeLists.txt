@@ -29,13 +29,13 @@ option(CSM_BUILD_EXAMPLES "Build the examples" ON)
 # The Python extension's flags: the same arithmetic, so the same bits (no contraction into FMA).
 set(CSM_KERNEL_FLAGS -O3 -ffp-contract=off)
 
-add_library(csm SHARED src/table.c ${CSM_KERNEL_DIR}/csm_kernel.c ${CSM_KERNEL_DIR}/csm_plan.c)
+add_library(csm SHARED src/table.c src/generated.c ${CSM_KERNEL_DIR}/csm_kernel.c ${CSM_KERNEL_DIR}/csm_plan.c)
 add_library(csm::csm ALIAS csm)
 target_include_directories(csm
   PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/include> $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}>
   PRIVATE ${CSM_KERNEL_DIR})
 target_compile_options(csm PRIVATE ${CSM_KERNEL_FLAGS} -Wall -Wextra)
-target_link_libraries(csm PRIVATE m)
+target_link_libraries(csm PRIVATE m ${CMAKE_DL_LIBS})
 set_target_properties(csm PROPERTIES VERSION ${PROJECT_VERSION} SOVERSION ${CSM_SOVERSION}
   C_VISIBILITY_PRESET default)
 target_link_options(csm PRIVATE $<${CSM_STRIP}:-s>)

@@ -89,6 +89,16 @@ int csm_table_readers(const csm_table *t);
 size_t csm_table_pool_misses(const csm_table *t);
 /* The bytes of one workspace (what each concurrent caller's first call allocates). */
 size_t csm_table_workspace_bytes(const csm_table *t);
+/* Which evaluator serves the table's own torques (csm_table_torque, csm_table_rigid_torque, and csm_table_torque_with
+ * without a payload or gravity vector): "generated" (the table's own straight-line C, client/codegen.py) or
+ * "interpreted"; and why, in words. csm_table_open loads the generated kernel from this user's cache, which the
+ * Python client fills (open_table, or `csm-tablegen codegen --cache TABLE`; libcsm does not compile), after
+ * checking the cache directory (this user's, 0700), the record and the library (regular files of this user's,
+ * 0600) and the library's recorded sha256; else the interpreter serves. CSM_KERNEL=interpreted (or numpy)
+ * keeps the interpreter; CSM_KERNEL=generated loads a kernel beyond the size bound too. The two agree to
+ * round-off, with the same errors. Other calls use the interpreter. */
+const char *csm_table_evaluator(const csm_table *t);
+const char *csm_table_evaluator_reason(const csm_table *t);
 
 /* tau = G + J qdd + [qd^T C_i qd]_i + friction(qd), J with the rotor inertia: B states. */
 int csm_table_torque(const csm_table *t, size_t batch, const double *q, const double *qd, const double *qdd,

@@ -17,6 +17,7 @@
 #include "csm.h"
 #include "csm_kernel.h"
 #include "csm_plan.h"
+#include "generated.h"
 
 #define MAX_HEADER (100u * 1024u * 1024u)
 #define CSM_PI 3.14159265358979323846
@@ -57,6 +58,8 @@ struct csm_table {
                         * the holder of busy[k] */
     atomic_flag *busy;
     atomic_size_t misses;
+    csm_generated *gen;          /* the table's generated kernel (its robot's own torque), or NULL */
+    char evaluator_reason[600]; /* csm_table_evaluator_reason */
 };
 
 /* A payload and gravity vector prepared for one open table (csm_table_prepare). */
@@ -174,6 +177,7 @@ static int subplan_build(subplan *s, const csm_plan *p, int which) {
 static size_t work_extra(int64_t n) { return (size_t)(CSM_BLOCK * n); }
 
 static void table_free(csm_table *t) {
+    csm_generated_close(t->gen);
     for (int k = 0; k < SUBPLANS; k++) subplan_free(&t->sub[k]);
     csm_plan_release(&t->plan);
     free(t->file);
@@ -228,6 +232,27 @@ static int read_file(const char *path, void **out, size_t *len, char *err, size_
     *out = buf;
     *len = size;
     return 0;
+}
+
+/* The table's generated kernel from this user's cache, as CSM_KERNEL says (generated.c), else the interpreter;
+ * evaluator_reason says which, and why. */
+static void attach_generated(csm_table *t, const uint8_t *plan_sha256) {
+    int mode = csm_generated_mode();
+    char why[500];
+    if (mode == CSM_GEN_INTERPRETED || mode == CSM_GEN_NUMPY) {
+        snprintf(t->evaluator_reason, sizeof t->evaluator_reason, "interpreter: CSM_KERNEL=%s",
+                 mode == CSM_GEN_NUMPY ? "numpy (libcsm has no numpy evaluator)" : "interpreted");
+        return;
+    }
+    if (mode == CSM_GEN_AUTO && t->coefficients > CSM_GEN_MAX_COEFFICIENTS) {
+        snprintf(t->evaluator_reason, sizeof t->evaluator_reason,
+                 "interpreter: %zu coefficients, more than the generated kernel's bound of %d (CSM_KERNEL=generated "
+                 "loads one anyway)",
+                 t->coefficients, CSM_GEN_MAX_COEFFICIENTS);
+        return;
+    }
+    t->gen = csm_generated_open(plan_sha256, why, sizeof why);
+    snprintf(t->evaluator_reason, sizeof t->evaluator_reason, "%s%s", t->gen ? "" : "interpreter: ", why);
 }
 
 static int default_readers(void) {
@@ -342,6 +367,7 @@ static csm_table *table_open(const char *path, int readers, int *code, char *err
         goto fail;
     }
     for (int k = 0; k < readers; k++) atomic_flag_clear(&t->busy[k]);
+    attach_generated(t, b + start + 16); /* the sha256 the stored plan states, which csm_plan_parse checked */
     t->serial = atomic_fetch_add(&serials, 1);
     atomic_store(&t->magic, TABLE_MAGIC);
     return t;
@@ -382,6 +408,10 @@ size_t csm_table_coefficients(const csm_table *t) { return is_open(t) ? t->coeff
 int csm_table_readers(const csm_table *t) { return is_open(t) ? t->readers : 0; }
 size_t csm_table_pool_misses(const csm_table *t) { return is_open(t) ? atomic_load(&((csm_table *)t)->misses) : 0; }
 size_t csm_table_workspace_bytes(const csm_table *t) { return is_open(t) ? t->work_bytes : 0; }
+const char *csm_table_evaluator(const csm_table *t) {
+    return !is_open(t) ? NULL : t->gen ? "generated" : "interpreted";
+}
+const char *csm_table_evaluator_reason(const csm_table *t) { return is_open(t) ? t->evaluator_reason : NULL; }
 
 /* ---- evaluation ------------------------------------------------------------------------------------------ */
 
@@ -569,6 +599,13 @@ static int torque_of(const csm_table *t, int which, size_t batch, const double *
                                     s->n_groups, s->gi, s->gstart, s->groups, t->max_corners, t->max_entries,
                                     p->drives, rigid, pl->payload ? pl->stage : NULL, pl->gravity ? pl->g : NULL,
                                     tau, bs, ba, work);
+    }
+    if (which == ALL && t->gen) { /* the same checks, codes and (state, axis) as the interpreter's */
+        int64_t bad[2] = {0, 0};
+        int rc = t->gen->torque((int64_t)batch, t->n, q, qd, qdd, rigid, tau, bad);
+        *bs = bad[0];
+        *ba = bad[1];
+        return rc;
     }
     const subplan *s = &t->sub[which];
     return csm_torque_ws((int64_t)batch, t->n, t->n, q, qd, qdd, p->domain, p->n_axes, p->axd, p->axi, s->n_groups,

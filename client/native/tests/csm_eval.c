@@ -1,6 +1,6 @@
 /* csm_eval TABLE: evaluate cases read from stdin (see cases.h) and print each result: "ok", then each output
  * array as hexadecimal floats on a line; or "error <code name> <message>". Exit 2 when the table cannot be
- * opened ("<code name>: <message>" on stderr). */
+ * opened ("<code name>: <message>" on stderr). On stderr first: "evaluator <name>: <reason>". */
 #include "cases.h"
 
 int main(int argc, char **argv) {
@@ -15,6 +15,7 @@ int main(int argc, char **argv) {
         fprintf(stderr, "%s: %s\n", csm_strerror(open_rc), err);
         return 2;
     }
+    fprintf(stderr, "evaluator %s: %s\n", csm_table_evaluator(t), csm_table_evaluator_reason(t));
     int n = csm_table_dof(t);
     char name[64];
     size_t b;

@@ -1,0 +1,265 @@
+/* libcsm's generated kernels: a table's own straight-line C (client/codegen.py), compiled by the Python client
+ * into this user's cache, loaded here after the same checks the Python client makes.
+ *
+ * libcsm does not compile: the generator is Python. `open_table` in Python (and `csm-tablegen codegen --cache
+ * TABLE`) compiles a table's kernel into the cache and records it under the sha256 its stored plan states
+ * (plan-<sha256>.json: the library's file name, its sha256 and the plan digest it was generated from), only
+ * when that stored plan is exactly the plan the kernel was generated from. Here: the cache directory must be a
+ * directory (not a link) owned by this user with no access for others; the record and the library must be
+ * regular files (not links) of this user's, with no access for others; the library's bytes must have the recorded
+ * sha256, and those very bytes are loaded (from an anonymous memory file, so a file swapped after the check is
+ * never loaded). Nothing that comes with a table is loaded: a table is data. Anything else -- no record, a check
+ * that fails, a CPU the kernel is not built for -- leaves the interpreter serving, and says why. */
+#define _GNU_SOURCE
+#include <dlfcn.h>
+#include <errno.h>
+#include <fcntl.h>
+#include <pwd.h>
+#include <stdarg.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/mman.h>
+#include <sys/stat.h>
+#include <unistd.h>
+
+#include "csm_plan.h"
+#include "generated.h"
+
+#define MAX_RECORD 4096
+#define MAX_LIBRARY (256u << 20)
+
+static void say(char *reason, size_t len, const char *fmt, ...) {
+    va_list ap;
+    va_start(ap, fmt);
+    vsnprintf(reason, len, fmt, ap);
+    va_end(ap);
+}
+
+/* CSM_KERNEL as the Python client reads it: generated, interpreted, numpy; anything else is auto. */
+int csm_generated_mode(void) {
+    const char *v = getenv("CSM_KERNEL");
+    if (!v) return CSM_GEN_AUTO;
+    char low[16];
+    size_t k = 0;
+    while (*v == ' ' || *v == '\t') v++;
+    for (; *v && k < sizeof low - 1; v++) low[k++] = (char)(*v >= 'A' && *v <= 'Z' ? *v + 32 : *v);
+    while (k && (low[k - 1] == ' ' || low[k - 1] == '\t' || low[k - 1] == '\n')) k--;
+    low[k] = 0;
+    if (!strcmp(low, "generated")) return CSM_GEN_GENERATED;
+    if (!strcmp(low, "interpreted")) return CSM_GEN_INTERPRETED;
+    if (!strcmp(low, "numpy")) return CSM_GEN_NUMPY;
+    return CSM_GEN_AUTO;
+}
+
+/* The cache directory as client/_generated.py's cache_dir() names it. */
+static int cache_dir(char *out, size_t len) {
+    const char *explicit_dir = getenv("CSM_CACHE_DIR");
+    if (explicit_dir && *explicit_dir) return snprintf(out, len, "%s", explicit_dir) < (int)len ? 0 : -1;
+    const char *xdg = getenv("XDG_CACHE_HOME");
+    if (xdg && xdg[0] == '/') return snprintf(out, len, "%s/csm/kernels", xdg) < (int)len ? 0 : -1;
+    const char *home = getenv("HOME");
+    if (!home || !*home) {
+        struct passwd *pw = getpwuid(geteuid());
+        home = pw ? pw->pw_dir : NULL;
+    }
+    if (!home) return -1;
+    return snprintf(out, len, "%s/.cache/csm/kernels", home) < (int)len ? 0 : -1;
+}
+
+/* A cache file's bytes, read once through one descriptor: a regular file (not a link) of this user's, closed to
+ * others, of at most max bytes. Returns 0, or -1 with the reason. */
+static int private_file(const char *path, size_t max, char **data, size_t *size, char *reason, size_t rlen) {
+    int fd = open(path, O_RDONLY | O_NOFOLLOW | O_CLOEXEC | O_NONBLOCK);
+    if (fd < 0) {
+        say(reason, rlen, "%s: %s", path, strerror(errno));
+        return -1;
+    }
+    struct stat st;
+    int rc = -1;
+    if (fstat(fd, &st) != 0)
+        say(reason, rlen, "%s: %s", path, strerror(errno));
+    else if (!S_ISREG(st.st_mode))
+        say(reason, rlen, "%s is not a regular file", path);
+    else if (st.st_uid != geteuid())
+        say(reason, rlen, "%s is owned by uid %u, not this user (%u)", path, (unsigned)st.st_uid, (unsigned)geteuid());
+    else if (st.st_mode & 077)
+        say(reason, rlen, "%s has mode %04o, expected 0600", path, (unsigned)(st.st_mode & 07777));
+    else if ((size_t)st.st_size > max)
+        say(reason, rlen, "%s: %lld bytes, more than a cache file has (%zu)", path, (long long)st.st_size, max);
+    else {
+        size_t n = (size_t)st.st_size, got = 0;
+        char *buf = (char *)malloc(n + 1);
+        if (!buf) {
+            say(reason, rlen, "%s: out of memory", path);
+        } else {
+            while (got < n) {
+                ssize_t r = read(fd, buf + got, n - got);
+                if (r < 0 && errno == EINTR) continue;
+                if (r <= 0) break;
+                got += (size_t)r;
+            }
+            if (got != n) {
+                say(reason, rlen, "%s: read %zu of %zu bytes", path, got, n);
+                free(buf);
+            } else {
+                buf[n] = 0;
+                *data = buf;
+                *size = n;
+                rc = 0;
+            }
+        }
+    }
+    close(fd);
+    return rc;
+}
+
+/* The string value of "key" in the record json.dumps wrote (flat, string values of [0-9a-z.]): 0, or -1. */
+static int field(const char *json, const char *key, char *out, size_t len) {
+    char pat[40];
+    snprintf(pat, sizeof pat, "\"%s\": \"", key);
+    const char *a = strstr(json, pat);
+    if (!a || strstr(a + 1, pat)) return -1; /* absent, or given twice */
+    a += strlen(pat);
+    size_t k = 0;
+    for (; a[k] && a[k] != '"'; k++) {
+        char c = a[k];
+        if (!((c >= '0' && c <= '9') || (c >= 'a' && c <= 'z') || c == '.') || k + 1 >= len) return -1;
+        out[k] = c;
+    }
+    if (a[k] != '"') return -1;
+    out[k] = 0;
+    return 0;
+}
+
+static void hex(const uint8_t *b, size_t n, char *out) {
+    static const char d[] = "0123456789abcdef";
+    for (size_t i = 0; i < n; i++) {
+        out[2 * i] = d[b[i] >> 4];
+        out[2 * i + 1] = d[b[i] & 15];
+    }
+    out[2 * n] = 0;
+}
+
+/* Whether name is a cache library's: 40 hex digits and ".so" (no directory, no "..") */
+static int library_name(const char *name) {
+    size_t n = strlen(name);
+    if (n != 43 || strcmp(name + 40, ".so")) return 0;
+    for (size_t i = 0; i < 40; i++)
+        if (!((name[i] >= '0' && name[i] <= '9') || (name[i] >= 'a' && name[i] <= 'f'))) return 0;
+    return 1;
+}
+
+void csm_generated_close(csm_generated *g) {
+    if (!g) return;
+    if (g->handle) dlclose(g->handle);
+    if (g->fd >= 0) close(g->fd); /* after dlclose: the loader knows the library by its /proc path */
+    free(g);
+}
+
+csm_generated *csm_generated_open(const uint8_t plan_sha256[32], char *reason, size_t rlen) {
+    char dir[4096], path[4200], sha[65], want[65], lib_name[64], lib_sha[65], digest[65];
+    hex(plan_sha256, 32, want);
+    if (cache_dir(dir, sizeof dir)) {
+        say(reason, rlen, "no cache directory (neither CSM_CACHE_DIR, XDG_CACHE_HOME nor HOME is set)");
+        return NULL;
+    }
+    struct stat st;
+    if (lstat(dir, &st) != 0) {
+        say(reason, rlen, "no generated kernel in the cache %s (%s): open the table from Python, or run "
+                          "csm-tablegen codegen --cache TABLE",
+            dir, strerror(errno));
+        return NULL;
+    }
+    if (!S_ISDIR(st.st_mode)) {
+        say(reason, rlen, "cache directory %s is not a directory (a symbolic link or a file)", dir);
+        return NULL;
+    }
+    if (st.st_uid != geteuid()) {
+        say(reason, rlen, "cache directory %s is owned by uid %u, not this user (%u)", dir, (unsigned)st.st_uid,
+            (unsigned)geteuid());
+        return NULL;
+    }
+    if (st.st_mode & 077) {
+        say(reason, rlen, "cache directory %s has mode %04o, expected 0700", dir, (unsigned)(st.st_mode & 07777));
+        return NULL;
+    }
+    snprintf(path, sizeof path, "%s/plan-%s.json", dir, want);
+    char *rec = NULL, *lib = NULL;
+    size_t rec_len = 0, lib_len = 0;
+    csm_generated *g = NULL;
+    if (access(path, F_OK) != 0) {
+        say(reason, rlen, "no generated kernel in the cache for this table's plan: open the table from Python, or "
+                          "run csm-tablegen codegen --cache TABLE");
+        return NULL;
+    }
+    if (private_file(path, MAX_RECORD, &rec, &rec_len, reason, rlen)) goto out;
+    if (field(rec, "plan_sha256", sha, sizeof sha) || strcmp(sha, want) || field(rec, "library", lib_name, sizeof lib_name) ||
+        !library_name(lib_name) || field(rec, "sha256", lib_sha, sizeof lib_sha) || strlen(lib_sha) != 64 ||
+        field(rec, "digest", digest, sizeof digest) || strlen(digest) != 64) {
+        say(reason, rlen, "%s is not a kernel record for this plan", path);
+        goto out;
+    }
+    snprintf(path, sizeof path, "%s/%s", dir, lib_name);
+    if (private_file(path, MAX_LIBRARY, &lib, &lib_len, reason, rlen)) goto out;
+    uint8_t got[32];
+    char got_hex[65];
+    csm_sha256(lib, lib_len, got);
+    hex(got, 32, got_hex);
+    if (strcmp(got_hex, lib_sha)) {
+        say(reason, rlen, "%s: sha256 %s is not the recorded %s", path, got_hex, lib_sha);
+        goto out;
+    }
+    g = (csm_generated *)calloc(1, sizeof *g);
+    if (!g) {
+        say(reason, rlen, "out of memory");
+        goto out;
+    }
+    g->fd = memfd_create("csm-kernel", MFD_CLOEXEC);
+    if (g->fd < 0) {
+        say(reason, rlen, "memfd_create: %s", strerror(errno));
+        goto fail;
+    }
+    for (size_t done = 0; done < lib_len;) {
+        ssize_t w = write(g->fd, lib + done, lib_len - done);
+        if (w < 0 && errno == EINTR) continue;
+        if (w <= 0) {
+            say(reason, rlen, "memfd write: %s", strerror(errno));
+            goto fail;
+        }
+        done += (size_t)w;
+    }
+    char proc[64];
+    snprintf(proc, sizeof proc, "/proc/self/fd/%d", g->fd);
+    g->handle = dlopen(proc, RTLD_NOW | RTLD_LOCAL);
+    if (!g->handle) {
+        const char *e = dlerror();
+        say(reason, rlen, "%s: %s", path, e ? e : "dlopen failed");
+        goto fail;
+    }
+    const char *(*dig)(void) = (const char *(*)(void))dlsym(g->handle, "csm_gen_digest");
+    int (*usable)(void) = (int (*)(void))dlsym(g->handle, "csm_gen_usable");
+    g->torque = (csm_gen_torque_fn)dlsym(g->handle, "csm_gen_torque");
+    if (!dig || !usable || !g->torque) {
+        say(reason, rlen, "%s is not a generated kernel of this version", path);
+        goto fail;
+    }
+    if (strcmp(dig(), digest)) {
+        say(reason, rlen, "%s was generated from another plan", path);
+        goto fail;
+    }
+    if (!usable()) {
+        say(reason, rlen, "this CPU has no AVX2 and FMA, which the generated kernel is built for");
+        goto fail;
+    }
+    say(reason, rlen, "generated kernel, loaded from the cache (%s)", lib_name);
+    goto out;
+fail:
+    csm_generated_close(g);
+    g = NULL;
+out:
+    free(rec);
+    free(lib);
+    return g;
+}
