@@ -1273,3 +1273,100 @@ def test_the_cpp_controller_on_mujoco_tracks_as_the_python_one(native, tmp_path)
     assert cpp["max_rad"] == python["max_rad"], (cpp, python)
     assert abs(cpp["rms_rad"] - python["rms_rad"]) <= 1e-13 * python["rms_rad"], (cpp, python)
     assert python["max_rad"] < 1e-3
+
+
+def _libcsm_torques(native, path, env: dict, q, qd, qdd):
+    """csm_eval's evaluator line and its torque, rigid torque, and the error of an overflowing state."""
+    huge = qd.copy()
+    huge[1] = 1e200
+    cases = [("torque", [q, qd, qdd]), ("rigid_torque", [q, qd, qdd]), ("torque", [q, huge, qdd])]
+    res = subprocess.run(
+        [str(native / "csm_eval"), str(path)],
+        input="".join(case_text(k, i) for k, i in cases),
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, **env},
+    )
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    tau = parse_outputs("\n".join(lines[0:2]), "torque", len(q), q.shape[1])[0]
+    rigid = parse_outputs("\n".join(lines[2:4]), "rigid_torque", len(q), q.shape[1])[0]
+    return res.stderr.splitlines()[0], tau, rigid, lines[4]
+
+
+def test_libcsm_loads_the_generated_kernel_from_the_users_cache_and_checks_it(native, puma_table, tmp_path):
+    """csm_table_open serves a table's torques from the kernel the Python client compiled into this user's
+    cache (the same bits as Python's generated kernel, the interpreter's to round-off, the same errors), and
+    from the interpreter when CSM_KERNEL says so or when the cache, its record or its library fails a check."""
+    import hashlib
+    import json
+    import shutil
+
+    cache = tmp_path / "kernels"
+    env = {"CSM_CACHE_DIR": str(cache), "CSM_KERNEL": ""}
+    table = open_table(puma_table)
+    rng = np.random.default_rng(21)
+    q, qd, qdd = (rng.uniform(-3, 3, (11, 6)) for _ in range(3))
+    # nothing compiled yet: the interpreter, saying how to fill the cache
+    line, want, want_rigid, want_err = _libcsm_torques(native, puma_table, env, q, qd, qdd)
+    assert line.startswith("evaluator interpreted: interpreter: no generated kernel in the cache"), line
+    assert "csm-tablegen codegen --cache" in line
+    fill = {**os.environ, "CSM_CACHE_DIR": str(cache)}
+    res = run_cli("tablegen", "codegen", "--cache", puma_table, timeout=600, env=fill)
+    assert res.returncode == 0, res.stderr
+    line, tau, rigid, err = _libcsm_torques(native, puma_table, env, q, qd, qdd)
+    assert line.startswith("evaluator generated: generated kernel, loaded from the cache"), line
+    os.environ["CSM_CACHE_DIR"], saved = str(cache), os.environ.get("CSM_CACHE_DIR")
+    os.environ["CSM_KERNEL"] = "generated"
+    try:
+        gen = open_table(puma_table)
+    finally:
+        os.environ["CSM_KERNEL"] = "interpreted"
+        os.environ.pop("CSM_CACHE_DIR") if saved is None else os.environ.update(CSM_CACHE_DIR=saved)
+    assert gen.evaluator == "generated"
+    np.testing.assert_array_equal(tau, gen.torque(q, qd, qdd))  # one kernel: Python's and libcsm's bits
+    np.testing.assert_array_equal(rigid, gen.torque(q, qd, qdd, rigid=True))
+    scale = np.abs(want).max()
+    assert np.abs(tau - want).max() <= 1e-12 * scale and np.abs(rigid - want_rigid).max() <= 1e-12 * scale
+    assert not np.array_equal(tau, want)  # truly another evaluator (its summation order differs)
+    assert err == want_err and "CSM_ERESULT" in err and "state 1" in err  # the interpreter's error, message
+    assert table.evaluator == "compiled"
+    line = _libcsm_torques(native, puma_table, {**env, "CSM_KERNEL": "interpreted"}, q, qd, qdd)[0]
+    assert line == "evaluator interpreted: interpreter: CSM_KERNEL=interpreted"
+
+    (record,) = cache.glob("plan-*.json")
+    lib = cache / json.loads(record.read_text())["library"]
+    assert record.name == f"plan-{bytes(table.compiled_plan())[16:48].hex()}.json"
+
+    def refused(why: str):
+        line = _libcsm_torques(native, puma_table, env, q, qd, qdd)[0]
+        assert line.startswith("evaluator interpreted: interpreter: ") and why in line, line
+
+    good = lib.read_bytes()
+    lib.chmod(0o644)  # readable by others
+    refused("has mode 0644, expected 0600")
+    lib.chmod(0o600)
+    lib.write_bytes(good[:-1] + bytes([good[-1] ^ 1]))  # one bit of the library, mode and owner kept
+    refused(f"is not the recorded {hashlib.sha256(good).hexdigest()}")
+    lib.write_bytes(good)
+    cache.chmod(0o755)
+    refused("has mode 0755, expected 0700")
+    cache.chmod(0o700)
+    moved = tmp_path / "elsewhere.so"
+    shutil.copy(lib, moved)
+    lib.unlink()
+    lib.symlink_to(moved)  # a link, even to the same bytes
+    refused("Too many levels of symbolic links")
+    lib.unlink()
+    lib.write_bytes(good)
+    lib.chmod(0o600)
+    text = record.read_text()
+    record.write_text(text.replace(lib.name, "../" + lib.name))  # a record naming a file outside the cache
+    refused("is not a kernel record for this plan")
+    record.write_text(text)
+    if os.geteuid() == 0:  # making a directory another user's takes root
+        os.chown(cache, 12345, 12345)
+        refused("is owned by uid 12345, not this user (0)")
+        os.chown(cache, 0, 0)
+    assert _libcsm_torques(native, puma_table, env, q, qd, qdd)[0].startswith("evaluator generated")
