@@ -103,7 +103,7 @@ def workspace_bytes(n: int, n_axes: int, maxp: int, max_corners: int, max_entrie
     na, b = max(n_axes, 1), _BLOCK
     words = 2 * b * max_corners + b * max_entries + 3 * b * na * maxp + b * na  # corners, sums, weights
     words += b * width + tri + b * n + 2 * n * n  # packed terms, pairs, positions, J and its factor
-    words += 3 * max_corners + 2 * na * maxp  # lagrangian groups: rows, weight derivatives
+    words += 3 * b * max_corners + 2 * b * na * maxp  # lagrangian groups: rows, weight derivatives
     return 8 * words
 
 

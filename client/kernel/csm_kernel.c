@@ -151,7 +151,7 @@ typedef struct {
     int64_t block; /* states per block: 1, or BLOCK */
     /* lagrangian groups (below), one state at a time: each row's basis product P, its derivative along qd D
      * and its weight S in qd^T M qd, [3][max_corners]; the axis weights' derivatives dw and dw * qd of the
-     * joint, [2][n_axes][maxp]; the weights qd_i qd_j of qd^T M qd (doubled off the diagonal), [tri] (the
+     * joint, [2][n_axes][maxp] (a block: [3][max_corners][BLOCK], [2][n_axes][maxp][BLOCK]); the weights qd_i qd_j of qd^T M qd (doubled off the diagonal), [tri] (the
      * pairs of the caller, which fills them only after eval_block) */
     double *lrows, *ldw, *lud, *lpairs;
 } scratch_t;
@@ -385,6 +385,146 @@ static void lagrangian_group(const int64_t *h, const uint64_t *gp, int64_t n, co
     }
 }
 
+/* lagrangian_group with velocities for a full block of states at once, state-minor (x[.][s]), from the block's
+ * state-minor weights sc->wt: the same operations in the same order for each state, so that a state has the same
+ * bits alone and in a batch. Lanes past m have weights 1 and velocity 0; their results are never read. */
+WIDE static void lagrangian_block(const int64_t *h, const uint64_t *gp, int64_t m, int64_t n, const double *axd,
+                                  const int64_t *axi, const double *qd, int64_t qstride, double *out, int64_t width,
+                                  scratch_t *sc, int64_t max_corners) {
+    int64_t offset = h[0], e = h[1], d = h[2], nrows = h[3 + d], maxp = sc->maxp, tri = n * (n + 1) / 2;
+    const double *v = (const double *)gp[0];
+    const int64_t *ent = (const int64_t *)gp[1];
+    const int32_t *factors = (const int32_t *)gp[2], *colptr = (const int32_t *)gp[3], *rowidx = (const int32_t *)gp[4];
+    double *restrict pr = sc->lrows, *restrict dr = pr + max_corners * BLOCK, *restrict sr = dr + max_corners * BLOCK;
+    double *restrict dw = sc->ldw, *restrict ud = sc->lud;
+    const double *restrict wt = sc->wt;
+    int64_t joint[MAX_AXES];
+    double qv[MAX_AXES][BLOCK];
+    for (int64_t c = 0; c < d; c++) {
+        int64_t a = h[3 + c], np = axi[5 * a + 2];
+        joint[c] = axi[5 * a];
+        for (int s = 0; s < BLOCK; s++) qv[c][s] = s < m ? qd[s * qstride + joint[c]] : 0.0;
+        const double *wa = wt + a * maxp * BLOCK;
+        double *da = dw + a * maxp * BLOCK, *ua = ud + a * maxp * BLOCK;
+        for (int s = 0; s < BLOCK; s++) da[s] = 0.0;
+        if (axi[5 * a + 1] == RULE_HARMONIC) {
+            for (int64_t k = 1; 2 * k < np; k++)
+                for (int s = 0; s < BLOCK; s++) {
+                    da[(2 * k - 1) * BLOCK + s] = -(double)k * wa[2 * k * BLOCK + s];
+                    da[2 * k * BLOCK + s] = (double)k * wa[(2 * k - 1) * BLOCK + s];
+                }
+        } else {
+            double scale = (double)(np - 1) / (axd[2 * a + 1] - axd[2 * a]);
+            for (int64_t k = 1; k < np; k++)
+                for (int s = 0; s < BLOCK; s++) da[k * BLOCK + s] = (double)k * wa[(k - 1) * BLOCK + s] * scale;
+        }
+        for (int64_t k = 0; k < np; k++)
+            for (int s = 0; s < BLOCK; s++) ua[k * BLOCK + s] = da[k * BLOCK + s] * qv[c][s];
+    }
+    double p[(MAX_AXES + 1) * BLOCK], dp[(MAX_AXES + 1) * BLOCK];
+    for (int s = 0; s < BLOCK; s++) p[s] = 1.0, dp[s] = 0.0;
+    for (int64_t r = 0; r < nrows; r++) {
+        double *pr_r = pr + r * BLOCK, *dr_r = dr + r * BLOCK, *sr_r = sr + r * BLOCK;
+        if (d == 0) {
+            for (int s = 0; s < BLOCK; s++) pr_r[s] = 1.0, dr_r[s] = sr_r[s] = 0.0;
+            continue;
+        }
+        const int32_t *f = factors + r * (d + 1);
+        for (int64_t c = f[0]; c < d - 1; c++) {
+            const double *w = wt + (int64_t)f[1 + c] * BLOCK, *u = ud + (int64_t)f[1 + c] * BLOCK;
+            for (int s = 0; s < BLOCK; s++) {
+                double wv = w[s];
+                p[(c + 1) * BLOCK + s] = p[c * BLOCK + s] * wv;
+                dp[(c + 1) * BLOCK + s] = dp[c * BLOCK + s] * wv + p[c * BLOCK + s] * u[s];
+            }
+        }
+        const double *w = wt + (int64_t)f[d] * BLOCK, *u = ud + (int64_t)f[d] * BLOCK;
+        const double *pl = p + (d - 1) * BLOCK, *dpl = dp + (d - 1) * BLOCK;
+        for (int s = 0; s < BLOCK; s++) {
+            pr_r[s] = pl[s] * w[s];
+            dr_r[s] = dpl[s] * w[s] + pl[s] * u[s];
+            sr_r[s] = 0.0;
+        }
+    }
+    for (int64_t i = 0; i < e; i++) {
+        int64_t ii = 0, q0 = ent[i];
+        while (q0 >= n - ii) q0 -= n - ii, ii++; /* the packed entry's row and column */
+        int64_t jj = ii + q0;
+        double we[BLOCK];
+        for (int s = 0; s < BLOCK; s++)
+            we[s] = s < m ? qd[s * qstride + ii] * qd[s * qstride + jj] * (ii == jj ? 1.0 : 2.0) : 0.0;
+        double a0[BLOCK] = {0.0}, a1[BLOCK] = {0.0}, a2[BLOCK] = {0.0}, a3[BLOCK] = {0.0};
+        double b0[BLOCK] = {0.0}, b1[BLOCK] = {0.0}, b2[BLOCK] = {0.0}, b3[BLOCK] = {0.0};
+        int32_t k = colptr[i], k1 = colptr[i + 1];
+        for (; k + 4 <= k1; k += 4) {
+            int64_t r0 = (int64_t)rowidx[k] * BLOCK, r1 = (int64_t)rowidx[k + 1] * BLOCK;
+            int64_t r2 = (int64_t)rowidx[k + 2] * BLOCK, r3 = (int64_t)rowidx[k + 3] * BLOCK;
+            double c0 = v[k], c1 = v[k + 1], c2 = v[k + 2], c3 = v[k + 3];
+            for (int s = 0; s < BLOCK; s++) {
+                a0[s] += c0 * pr[r0 + s];
+                a1[s] += c1 * pr[r1 + s];
+                a2[s] += c2 * pr[r2 + s];
+                a3[s] += c3 * pr[r3 + s];
+                b0[s] += c0 * dr[r0 + s];
+                b1[s] += c1 * dr[r1 + s];
+                b2[s] += c2 * dr[r2 + s];
+                b3[s] += c3 * dr[r3 + s];
+                sr[r0 + s] += c0 * we[s];
+                sr[r1 + s] += c1 * we[s];
+                sr[r2 + s] += c2 * we[s];
+                sr[r3 + s] += c3 * we[s];
+            }
+        }
+        for (; k < k1; k++) {
+            int64_t r = (int64_t)rowidx[k] * BLOCK;
+            double c = v[k];
+            for (int s = 0; s < BLOCK; s++) {
+                a0[s] += c * pr[r + s];
+                b0[s] += c * dr[r + s];
+                sr[r + s] += c * we[s];
+            }
+        }
+        for (int64_t s = 0; s < m; s++) {
+            out[s * width + offset + ent[i]] = (a0[s] + a1[s]) + (a2[s] + a3[s]);
+            out[s * width + n + tri + ent[i]] = (b0[s] + b1[s]) + (b2[s] + b3[s]);
+        }
+    }
+    if (d == 0) return;
+    double adj[(MAX_AXES + 1) * BLOCK], gd[MAX_AXES * BLOCK], gl[BLOCK], al[BLOCK];
+    for (int64_t c = 0; c < (d + 1) * BLOCK; c++) adj[c] = 0.0;
+    for (int64_t c = 0; c < d * BLOCK; c++) gd[c] = 0.0;
+    for (int s = 0; s < BLOCK; s++) gl[s] = al[s] = 0.0, p[s] = 1.0;
+    for (int64_t r = nrows - 1; r >= 0; r--) {
+        const int32_t *f = factors + r * (d + 1);
+        int64_t from = r == nrows - 1 ? 0 : factors[(r + 1) * (d + 1)];
+        for (int64_t c = from; c < d - 1; c++) {
+            const double *w = wt + (int64_t)f[1 + c] * BLOCK;
+            for (int s = 0; s < BLOCK; s++) p[(c + 1) * BLOCK + s] = p[c * BLOCK + s] * w[s];
+        }
+        const double *sv = sr + r * BLOCK, *w = wt + (int64_t)f[d] * BLOCK, *da = dw + (int64_t)f[d] * BLOCK;
+        const double *pl = p + (d - 1) * BLOCK;
+        for (int s = 0; s < BLOCK; s++) {
+            gl[s] += sv[s] * pl[s] * da[s];
+            al[s] += sv[s] * w[s];
+        }
+        int64_t stop = r ? f[0] : 0;
+        if (stop < d - 1) {
+            for (int s = 0; s < BLOCK; s++) adj[(d - 1) * BLOCK + s] = al[s], al[s] = 0.0;
+            for (int64_t c = d - 1; c > stop; c--) {
+                const double *wb = wt + (int64_t)f[c] * BLOCK, *db = dw + (int64_t)f[c] * BLOCK;
+                for (int s = 0; s < BLOCK; s++) {
+                    gd[(c - 1) * BLOCK + s] += adj[c * BLOCK + s] * p[(c - 1) * BLOCK + s] * db[s];
+                    adj[(c - 1) * BLOCK + s] += adj[c * BLOCK + s] * wb[s];
+                    adj[c * BLOCK + s] = 0.0;
+                }
+            }
+        }
+    }
+    for (int s = 0; s < BLOCK; s++) gd[(d - 1) * BLOCK + s] += gl[s];
+    for (int64_t c = 0; c < d; c++)
+        for (int64_t s = 0; s < m; s++) out[s * width + n + 2 * tri + joint[c]] += gd[c * BLOCK + s];
+}
+
 /* The C slot of a packed row (n tri values, d_k M_e at k * tri + e) into C_i, in place: C_i[j][k] at
  * i * tri + e(j, k). C_i[jk], C_j[ik] and C_k[ij] need only d_i M_jk, d_j M_ik and d_k M_ij, which sit where
  * they go, so each unordered triple i <= j <= k is turned at once. */
@@ -483,7 +623,11 @@ WIDE static int eval_block(int64_t m, int64_t n, const double *q, const double *
         const double *v = (const double *)gp[0];
         const int64_t *ent = (const int64_t *)gp[1];
         const int32_t *factors = (const int32_t *)gp[2];
-        if (factors && gp[6]) { /* a lagrangian J group, one state at a time */
+        if (factors && gp[6]) { /* a lagrangian J group: a block of states at once, or one at a time */
+            if (qd && sc->block > 1) {
+                lagrangian_block(h, gp, m, n, axd, axi, qd, qstride, out, width, sc, max_corners);
+                continue;
+            }
             for (int64_t s = 0; s < m; s++) {
                 const double *qds = qd ? qd + s * qstride : NULL;
                 if (qds) {
@@ -634,10 +778,10 @@ static void scratch_init(scratch_t *sc, void *work, int64_t b, int64_t n, int64_
     p += sizeof(double) * (size_t)tri;
     *qb = (double *)p; /* BLOCK n, then the 2 n^2 of a mass matrix and its factor (accel) */
     p += sizeof(double) * (size_t)(BLOCK * n + 2 * n * n);
-    sc->lrows = (double *)p; /* then the lagrangian groups' scratch */
-    p += sizeof(double) * (size_t)(3 * max_corners);
+    sc->lrows = (double *)p; /* then the lagrangian groups' scratch, for a block */
+    p += sizeof(double) * (size_t)(3 * BLOCK * max_corners);
     sc->ldw = (double *)p;
-    p += sizeof(double) * (size_t)(na * maxp);
+    p += sizeof(double) * (size_t)(BLOCK * na * maxp);
     sc->lud = (double *)p;
     sc->lpairs = *pairs; /* eval_block is done with it before the velocity terms take it */
 }
@@ -651,7 +795,7 @@ static size_t work_bytes(int64_t n, int64_t n_axes, const int64_t *axi, int64_t 
     int64_t tri = n * (n + 1) / 2, width = n + tri + n * tri + extra;
     int64_t words = 2 * BLOCK * max_corners + BLOCK * max_entries + 3 * BLOCK * na * maxp + BLOCK * na +
                     BLOCK * width + tri + BLOCK * n + 2 * n * n;
-    words += 3 * max_corners + 2 * na * maxp; /* lagrangian groups */
+    words += 3 * BLOCK * max_corners + 2 * BLOCK * na * maxp; /* lagrangian groups */
     return sizeof(double) * (size_t)words;
 }
 
