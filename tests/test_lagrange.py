@@ -283,3 +283,54 @@ def test_auto_keeps_the_puma_on_stored_c_and_takes_the_lagrangian_where_cheaper(
     # the stored C's count, known from J before any C is sampled, is the table's own
     real = sum(len(c.vals) for x, _, _, c in rec if x.quantity == "C")
     assert abs(choice.stored.coefficients - sum(len(c.vals) for x, _, _, c in rec)) <= 0.1 * real
+
+
+# -- libcsm on a lagrangian table: the same kernel, the Python bits ----------------------------------------
+
+
+@pytest.fixture(scope="module")
+def native(tmp_path_factory):
+    import os
+    from pathlib import Path
+
+    from tests.native import build, cmake_available
+
+    if not cmake_available():
+        pytest.skip("needs cmake and a C/C++ compiler")
+    if os.environ.get("CSM_NATIVE_BUILD"):  # one built already
+        return Path(os.environ["CSM_NATIVE_BUILD"])
+    return build(tmp_path_factory.mktemp("native-build"))
+
+
+@pytest.mark.timeout(1500)
+def test_libcsm_gives_the_python_bits_on_a_lagrangian_table(native, lagrangian_chain):
+    from tests.test_native import assert_same_bits
+
+    assert_same_bits(native, lagrangian_chain[1], batches=(1, 3, 17))
+
+
+@pytest.mark.timeout(1500)
+def test_libcsm_payloads_and_gravity_vectors_on_a_lagrangian_table(native, lagrangian_chain):
+    from csm.tablegen.verify import random_gravity, random_payload, random_states
+
+    from tests.test_native import payload_torques
+
+    path = lagrangian_chain[1]
+    table = open_table(path)
+    rng = np.random.default_rng(3)
+    cases = []
+    for b in (1, 11):
+        q, qd, qdd = random_states(table, b, seed=b)
+        for payload, gravity, rigid in (
+            (random_payload(rng), None, False),
+            (None, random_gravity(rng), False),
+            (random_payload(rng), random_gravity(rng), True),
+            (None, None, False),
+        ):
+            cases.append((payload, gravity, rigid, q, qd, qdd))
+    for case, got in zip(cases, payload_torques(native, path, cases), strict=True):
+        payload, gravity, rigid, q, qd, qdd = case
+        want = table.torque(q, qd, qdd, payload=payload, gravity=gravity, rigid=rigid)
+        assert not isinstance(got, str), got
+        scale = max(1.0, float(np.abs(want).max()))
+        assert np.max(np.abs(got.reshape(want.shape) - want)) <= 1e-12 * scale
