@@ -135,6 +135,13 @@ def cmd_torque(args: argparse.Namespace) -> int:
             print(json.dumps({"robot": c.robot, "tau": tau.tolist(), "checksum": c.checksum}))
         else:
             _print_vec("tau", tau, c.joint_names, "N m")
+            # What a first reader takes for the rigid body is the full torque: say what it includes.
+            print(
+                "the rigid body alone"
+                if args.rigid
+                else "the rigid body, plus the table's rotor inertia and drive friction"
+                " (--rigid: without them)"
+            )
             print(f"table {c.checksum}")
     return 0
 

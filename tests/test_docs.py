@@ -275,15 +275,20 @@ def test_blocks_that_query_a_server_say_which():
             assert b.mark("server"), f"{b.id} queries a server but has no docs-test server mark"
 
 
-def test_the_ci_extracts_the_readme_quickstart():
-    """`.ci/run` runs the block after the line it looks for: that block is the README's first."""
+def test_the_ci_runs_the_readme_quickstart():
+    """`.ci/run` runs the README's first block, cut out by its own ``sed``: that cut is this test's block."""
     ci = (ROOT / ".ci" / "run").read_text()
-    assert "Set up, build the PUMA 560 table" in ci
-    readme = (ROOT / "README.md").read_text().splitlines()
-    start = next(i for i, line in enumerate(readme) if line.startswith("Set up, build the PUMA 560 table"))
-    first = next(b for b in doc_blocks([ROOT / "README.md"]) if b.lang in RUN)
-    assert first.line > start and all(not ln.startswith("```") for ln in readme[start : first.line - 1])
-    assert SETUP in first.text, "the test replaces the README's set-up step; keep the two in step"
+    cut = re.search(r"sed -n '(/\^Set up, build the PUMA 560 table/[^']*)' README\.md \| sed '1d;\$d'", ci)
+    assert cut, "the README's first command is no longer cut out by .ci/run as this test expects"
+    extracted = subprocess.run(
+        ["bash", "-c", f"sed -n '{cut.group(1)}' README.md | sed '1d;$d'"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    assert extracted == _quickstart().text
+    assert SETUP in extracted, "the test replaces the README's set-up step; keep the two in step"
 
 
 def _quickstart() -> Block:
@@ -315,3 +320,21 @@ def test_quickstart_gives_the_clients_exit_status(docs_work: Path):
     r = run_block(_quickstart(), docs_work, prelude=other, strict=False)  # as .ci/run runs it
     assert r.returncode == 2, r.stdout[-4000:]
     assert "error: " in r.stdout and "exit status 2" in r.stdout, r.stdout[-4000:]
+
+
+def test_the_cli_says_what_the_quickstart_torque_includes(server_factory, puma_table):
+    """The README's quickstart numbers, and the line the CLI prints beside them: joint 1's 27.2 N m is the
+    drives' friction, against -0.40 N m for the rigid body."""
+    from .conftest import run_cli
+
+    server = server_factory([puma_table])
+    state = ["--q", "0", "0.7854", "-3.1416", "0", "0.7854", "0", "--qd", "0.5", *"00000", "--qdd", "0", "1"]
+    state += ["0"] * 4
+    ask = ["torque", "--connect", server.endpoint, "--robot", "puma560", "--timeout", "20", *state]
+    full, rigid = run_cli("client", *ask), run_cli("client", *ask, "--rigid")
+    assert full.returncode == 0 and rigid.returncode == 0, full.stderr + rigid.stderr
+    assert "joint_1           27.2279338" in full.stdout and "joint_1          -0.404361586" in rigid.stdout
+    assert "plus the table's rotor inertia and drive friction (--rigid: without them)" in full.stdout
+    assert "the rigid body alone" in rigid.stdout
+    readme = (ROOT / "README.md").read_text()
+    assert "27.2279338" in readme and "-0.40 N m" in readme
