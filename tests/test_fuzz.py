@@ -30,7 +30,8 @@ SEED = int(os.environ.get("CSM_FUZZ_SEED", "1000"))
 INTERESTING = [
     -(2**63), -(2**31), -1, 0, 1, 2, 3, 7, 31, 32, 33, 40, 61, 64, 65, 2**31, 2**63, 10**400,
     -1.0, -0.0, 0.5, 1e-300, 1e300, -1e300, 1e308, True, False, None, "", "*", "a/b", "$*", "x#y",
-    "F32", "F64", "I64", "linear", "harmonic", "polynomial", "G", "J", "C", [], {}, [0], [[0]],
+    "F32", "F64", "I64", "linear", "harmonic", "polynomial", "G", "J", "C", "stored", "lagrangian", [], {},
+    [0], [[0]],
 ]  # fmt: skip
 
 
@@ -186,13 +187,26 @@ def sources(tmp_path_factory):
     p = d / "payload.csm"  # with the kinematic terms of a payload link
     build_table(robot, p, workers=1, verify_samples=10, payload_link="auto", verify_payloads=2)
     out.append(p.read_bytes())
+    p = d / "lagrangian.csm"  # no C: the velocity terms from J's coefficients (plan flag 2)
+    build_table(
+        robot,
+        p,
+        workers=1,
+        verify_samples=10,
+        payload_link="auto",
+        verify_payloads=2,
+        representation="lagrangian",
+    )
+    out.append(p.read_bytes())
     return out
 
 
 HELD = Payload(1.5, [0.01, 0.0, 0.02], [0.002, 0.0, 0.0, 0.003, 0.0, 0.002])
 
 
-@pytest.mark.parametrize("source", [0, 1, 2, 3], ids=["exact", "grid-f64", "grid-f32", "exact-payload"])
+@pytest.mark.parametrize(
+    "source", [0, 1, 2, 3, 4], ids=["exact", "grid-f64", "grid-f32", "exact-payload", "exact-lagrangian"]
+)
 def test_mutants_are_refused_or_evaluate_like_the_reference(sources, source, tmp_path):
     index, meta, data = split(sources[source])
     rng = random.Random(SEED + source)
