@@ -2,12 +2,14 @@
 
 - ``puma560.track.csv``: a reference trajectory for ``csm simulate --track-csv`` (columns ``t``,
   ``q_<joint>``): the PUMA 560 swinging joints 2, 3 and 5 about the nominal pose, 2 s.
-- ``puma560.initial.csv``: three initial states for ``csm simulate --initial`` (``q_<joint>``, ``qd_<joint>``).
+- ``puma560.initial.csv``: three initial states for ``csm simulate --initial`` (``q_<joint>``,
+  ``qd_<joint>``).
 - ``puma560.torque.csv``: a torque profile for ``csm simulate --torque-csv`` (``t``, ``tau_<joint>``): the
   gravity torque of the nominal pose, then 5 N m more on joint 2 from t = 0.5 s.
 - ``puma560.measured.csv``: torques of the PUMA 560 carrying a 2.5 kg payload at 200 random states, for
   ``csm identify`` (``q_``, ``qd_``, ``qdd_``, ``tau_<joint>``), computed by Pinocchio with the payload's
-  inertia added to the last link, drive friction and rotor inertia included.
+  inertia added to the last link (its frame is the table's payload link ``tool0``), drive friction and
+  rotor inertia included.
 
 Units: t [s], q [rad], qd [rad/s], qdd [rad/s^2], tau [N m]. Everything is seeded, so a rerun gives the
 same files.
@@ -36,6 +38,7 @@ def _write(name: str, header: list[str], rows) -> None:
 
 
 def track() -> None:
+    """The reference trajectory: 201 rows, every 10 ms [s, rad]."""
     t = np.linspace(0.0, 2.0, 201)
     q = np.tile(NOMINAL, (len(t), 1))
     for j, amp in ((1, 0.3), (2, 0.4), (4, 0.5)):
@@ -44,15 +47,16 @@ def track() -> None:
 
 
 def initial() -> None:
-    q = np.array([NOMINAL, NOMINAL + [0, 0.2, -0.2, 0, 0, 0], NOMINAL + [0.5, -0.2, 0.3, 0.1, -0.3, 0]])
+    """Three initial states [rad, rad/s]: the nominal pose, two others, one of them moving."""
+    q = NOMINAL + np.array([[0.0] * 6, [0, 0.2, -0.2, 0, 0, 0], [0.5, -0.2, 0.3, 0.1, -0.3, 0]])
     qd = np.zeros_like(q)
     qd[2, 0] = 0.5
-    _write("puma560.initial.csv", [f"q_{j}" for j in JOINTS] + [f"qd_{j}" for j in JOINTS], np.hstack([q, qd]))
+    header = [f"q_{j}" for j in JOINTS] + [f"qd_{j}" for j in JOINTS]
+    _write("puma560.initial.csv", header, np.hstack([q, qd]))
 
 
 def _model():
     import pinocchio as pin
-
     from csm.tablegen import load_urdf
 
     robot = load_urdf(DATA / "puma560.urdf", allow_nonphysical=True)
@@ -60,6 +64,7 @@ def _model():
 
 
 def torque() -> None:
+    """The torque profile [s, N m]: linear between rows, so a step is two rows 0.1 ms apart."""
     pin, robot = _model()
     m = robot.model
     g = pin.computeGeneralizedGravity(m, m.createData(), NOMINAL)
@@ -72,6 +77,7 @@ def torque() -> None:
 
 
 def measured() -> None:
+    """Pinocchio's torques with the payload [rad, rad/s, rad/s^2, N m]."""
     pin, robot = _model()
     m = robot.model.copy()
     mass, com, (ixx, ixy, ixz, iyy, iyz, izz) = PAYLOAD
