@@ -128,9 +128,10 @@ def _sparse_coefficients(axes, values: np.ndarray):
     flat = c.reshape(-1, values.shape[-1])
     keep = np.abs(flat) > _ZERO * max(float(np.abs(flat).max(initial=0.0)), 1e-300)
     rows = np.flatnonzero(keep.any(axis=1)).astype(np.int64)
-    rowptr = np.concatenate([[0], np.cumsum(keep[rows].sum(axis=1))]).astype(np.int64)
-    cols = np.concatenate([np.flatnonzero(keep[r]) for r in rows] or [np.zeros(0)]).astype(np.int64)
-    vals = np.ascontiguousarray(flat[keep[:, :] & np.isin(np.arange(len(flat)), rows)[:, None]])
+    used = keep[rows]
+    rowptr = np.concatenate([[0], np.cumsum(used.sum(axis=1))]).astype(np.int64)
+    cols = np.nonzero(used)[1].astype(np.int64)  # row by row, as the rows' own nonzeros in order
+    vals = np.ascontiguousarray(flat[keep])  # row-major: the same order (a row with none kept adds none)
     return vals, rows, rowptr, cols
 
 
