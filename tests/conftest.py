@@ -228,9 +228,17 @@ def raw_get(server, key, payload, encoding=None, parameters=None):
 
 
 os.environ.setdefault("PYTHONUNBUFFERED", "1")
+
+
 # One cargo target directory for every libcsm build of a run (tests/native.py's, the docs' blocks): the Zenoh
 # client is compiled once, by python -m tests.native, not once per build directory.
-os.environ.setdefault("CSM_CARGO_DIR", str(ROOT / "build" / "native" / "cargo"))
+def _native_cargo_dir() -> str:
+    from tests.native import cargo_dir
+
+    return str(cargo_dir())
+
+
+os.environ.setdefault("CSM_CARGO_DIR", _native_cargo_dir())
 
 
 ROUTER = """

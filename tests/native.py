@@ -48,6 +48,16 @@ def cmake_available() -> bool:
     return all(shutil.which(t) for t in ("cmake", "cc", "c++"))
 
 
+def cargo_dir() -> Path:
+    """cargo's target directory for libcsm builds: ``CSM_CARGO_DIR``, else the one :data:`BUILD_DIR` was
+    configured with, else ``build/native/cargo``."""
+    if os.environ.get("CSM_CARGO_DIR"):
+        return Path(os.environ["CSM_CARGO_DIR"]).absolute()
+    cache = BUILD_DIR / "CMakeCache.txt"
+    m = re.search(r"^CSM_CARGO_DIR:PATH=(.+)$", cache.read_text(), re.M) if cache.exists() else None
+    return Path(m.group(1)) if m else BUILD_DIR / "cargo"
+
+
 #: Lines of an up-to-date build, not shown as progress.
 _QUIET = re.compile(r"^\[\s*\d+%\] Built target |^g?make(\[\d+\])?: (Entering|Leaving) directory")
 
