@@ -284,15 +284,24 @@ class Client:
             session.close()
 
     def _wait_for_server(self) -> None:
+        # A server that connects after this client declares its queryables one at a time (info last, then its
+        # token): the first query, info, waits for its own key's route too, or it would go nowhere and end at
+        # once. One deadline for both.
         deadline = time.monotonic() + self.timeout
-        q = self._queriers["torque"]
-        while not q.matching_status.matching:
-            if time.monotonic() > deadline:
-                raise QueryTimeoutError(
-                    f"no csm server for robot {self.robot!r} (key csm/{self.robot}/torque) reachable within "
-                    f"{self.timeout:g} s"
-                )
-            time.sleep(0.005)
+        for kind in ("torque", "info"):
+            q = self._queriers[kind]
+            while not q.matching_status.matching:
+                if time.monotonic() > deadline:
+                    if kind == "torque":
+                        raise QueryTimeoutError(
+                            f"no csm server for robot {self.robot!r} (key csm/{self.robot}/torque) reachable "
+                            f"within {self.timeout:g} s"
+                        )
+                    raise QueryTimeoutError(
+                        f"csm/{self.robot}/torque is served, but nothing serves csm/{self.robot}/info within "
+                        f"{self.timeout:g} s: expected a csm server, which serves both"
+                    )
+                time.sleep(0.005)
 
     def _check(self, checksum: str) -> None:
         if self.pinned is not None and checksum != self.pinned:
@@ -321,13 +330,16 @@ class Client:
             self._await_server(kind)
         if 0 < tried <= self.retries:
             self._await_route(querier)
-        for attempt in range(tried, self.retries + 1):
+        attempt, sent, taken, resent = tried, time.monotonic(), True, 0
+        while attempt <= self.retries:
             # A retry asks every server and takes the first answer: the one that did not answer may be cut
             # off, and the router keeps routing to it until its session's lease runs out.
             ask = querier if attempt == 0 else self._all_querier(kind)
+            taken = False
             try:
                 other = None
                 for reply in ask.get(payload=payload, encoding=encoding, parameters=parameters):
+                    taken = True
                     ok = reply.ok
                     if ok is not None:
                         body = ok.payload.to_bytes()
@@ -344,13 +356,46 @@ class Client:
                     return other  # no server of the pinned table answered: the caller names the mismatch
             except zenoh.ZError as e:
                 raise ServiceError(f"query csm/{self.robot}/{kind} failed: {e}") from e
+            # Not even Zenoh's timeout: no queryable took the query, which ended at once. A server that has
+            # just connected declares its queryables one at a time, so the route may be a moment away: the
+            # same attempt goes again once there is one, within its timeout.
+            if not taken and self._route_back(ask, sent + self.timeout, resent):
+                resent += 1
+                continue
             if attempt < self.retries:
-                self._await_route(querier)
+                if taken:
+                    self._await_route(querier)
+                else:  # the route was waited for just now, a whole timeout: the retry goes at once
+                    self.retried += 1
+            attempt, sent = attempt + 1, time.monotonic()
         waited = time.monotonic() - t0
+        why = ""
+        if not taken:
+            why = (
+                "; every query ended without a reply"
+                if querier.matching_status.matching
+                else f"; nothing serves csm/{self.robot}/{kind}"
+            )
         raise QueryTimeoutError(
             f"no reply from csm/{self.robot}/{kind} after {waited:.3f} s "
-            f"({self.retries + 1} attempt(s), timeout {self.timeout:g} s each)"
+            f"({self.retries + 1} attempt(s), timeout {self.timeout:g} s each){why}"
         )
+
+    @staticmethod
+    def _route_back(querier, until: float, resent: int) -> bool:
+        """After a query that no queryable took: whether ``querier`` has a route before ``until``.
+
+        ``until`` is monotonic [s]; the query has gone again ``resent`` times already.
+
+        It pauses first, longer each time (1 ms, doubling up to 50 ms): a queryable that ends queries
+        without replying (they end at once too) is then asked some twenty times a second, not in a spin.
+        """
+        time.sleep(max(0.0, min(0.001 * 2 ** min(resent, 6), 0.05, until - time.monotonic())))
+        while time.monotonic() < until:
+            if querier.matching_status.matching:
+                return True
+            time.sleep(0.001)
+        return False
 
     def _all_querier(self, kind: str):
         """A querier that asks every server, for when servers of this robot serve different tables."""

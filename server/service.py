@@ -154,8 +154,14 @@ class RobotService:
         )
         self._bulk_thread.start()
         self.token: ServerToken = server_token(session, table.robot, table.dof, table.checksum)
+        # The other servers of this robot, followed, to warn of any that serves another table under the same
+        # name. Before any queryable: info reports them, and a client may ask it the moment it is declared.
+        self._session = session
+        self._warned: set[tuple[str, str]] = set()
+        self._watch = ServerWatch(session, table.robot, self._others_changed, exclude=self.token.server)
         # Each query kind on the robot's key, and again on this server's own key, so that a client can send
-        # each server its share of a large batch (Client.torque(..., spread=True)).
+        # each server its share of a large batch (Client.torque(..., spread=True)). Info goes last: a client
+        # that sees it routed (its first query) sees every other kind routed too.
         own = f"{self.prefix}/server/{self.token.server}"
         self._queryables = [
             session.declare_queryable(
@@ -164,12 +170,9 @@ class RobotService:
             for kind in (*wire.FIELDS, "info")
             for prefix in (self.prefix, own)
         ]
-        # Discovery: a liveliness token for this table, declared once it is served; and the other servers
-        # of this robot, followed, to warn of any that serves another table under the same name.
-        self._session = session
-        self._warned: set[tuple[str, str]] = set()
+        # Discovery: a liveliness token for this table, declared last, once every queryable is: a token says
+        # the server answers every kind (close undeclares it first).
         self._token = session.liveliness().declare_token(self.token.key)
-        self._watch = ServerWatch(session, table.robot, self._others_changed, exclude=self.token.server)
 
     @property
     def table(self) -> Table:
@@ -251,8 +254,12 @@ class RobotService:
         return old
 
     def close(self, timeout: float = 60.0) -> None:
-        """Undeclare the queryables, then answer the large queries still waiting (within ``timeout`` [s])."""
-        for q in (*self._queryables, self._token):
+        """Undeclare the token and the queryables, then answer the large queries still waiting.
+
+        Those get ``timeout`` [s]. The token goes first, as it came last: a client never sees it while a
+        queryable is missing.
+        """
+        for q in (self._token, *self._queryables):
             try:
                 q.undeclare()
             except zenoh.ZError:  # the session is already closed

@@ -586,15 +586,13 @@ def test_list_without_connect_waits_for_a_server_as_a_query_does(puma_table):
     common = ["--no-multicast-scouting", "--timeout", "30"]
     commands = [
         ["list", "--listen", f"tcp/127.0.0.1:{ports[0]}", *common, "--json"],
-        # --retries: a server that connects after the client declares its queryables one by one, and the
-        # client's first query (info) can come between the torque key's and the info key's
+        # no --retries: the server connects after the client and declares its queryables one by one, and
+        # the client's first query (info) waits for the info key's route, not only the torque key's
         [
             "torque",
             "--listen",
             f"tcp/127.0.0.1:{ports[1]}",
             *common,
-            "--retries",
-            "3",
             "--robot",
             "puma560",
             "--q",
@@ -665,3 +663,67 @@ def test_a_listing_ends_though_tokens_never_stop_coming(router):
     finally:
         stop.set()
         thread.join(10)
+
+
+@pytest.mark.parametrize("topology", ["peer", "router"])
+def test_a_client_started_before_its_server_waits_for_every_queryable_it_asks(topology, puma_table):
+    """A server that connects after the client declares its queryables one at a time. The client waited only
+    for the torque key's, asked info at once, and failed with "no reply from csm/puma560/info after 0.000 s"
+    (8 in 10 starts in peer mode, 10 in 10 behind a router); or the server answered that info with an internal
+    error, its watch of the other servers not yet made. Here the client starts first, waiting on its session
+    (listening, or connected to a router), and a real server (RobotService on a Zenoh session of its own)
+    connects after it, many times over."""
+    import threading
+
+    import zenoh
+    from csm.client import zenoh_config
+    from csm.server.service import RobotService
+
+    from .conftest import free_port
+
+    table = open_table(puma_table)
+    q = np.full(6, 0.1)
+    router = RouterProcess() if topology == "router" else None
+    failures, took = [], []
+    try:
+        for _ in range(12):
+            if router is None:  # the client listens and the server connects to it, as csm torque --listen
+                endpoint = f"tcp/127.0.0.1:{free_port()}"
+                mine = zenoh_config(mode="peer", listen=[endpoint], multicast_scouting=False)
+            else:
+                endpoint = router.endpoint
+                mine = zenoh_config(mode="client", connect=[endpoint], multicast_scouting=False)
+            got: dict = {}
+
+            def start(session, got=got):
+                t0 = time.monotonic()
+                try:
+                    with Client("puma560", session=session, timeout=5) as c:
+                        got["tau"] = c.torque(q, q, q)
+                        got["terms"] = c.terms(q).J  # every kind is served once info is
+                except Exception as e:  # the test's report names it
+                    got["error"] = f"{type(e).__name__}: {e}"
+                took.append(time.monotonic() - t0)
+
+            with zenoh.open(mine) as session:
+                thread = threading.Thread(target=start, args=(session,))
+                thread.start()
+                time.sleep(0.05)  # the client waits for a server now
+                theirs = zenoh_config(
+                    mode="peer" if router is None else "client", connect=[endpoint], multicast_scouting=False
+                )
+                with zenoh.open(theirs) as server_session:
+                    service = RobotService(server_session, table)
+                    thread.join(30)
+                    service.close()
+            assert not thread.is_alive()
+            if "error" in got:
+                failures.append(got["error"])
+            else:
+                np.testing.assert_array_equal(got["tau"], table.torque(q, q, q))
+                np.testing.assert_array_equal(got["terms"], table.terms(q).J)
+    finally:
+        if router is not None:
+            router.stop()
+    assert not failures, f"{len(failures)} of 12 starts failed: {failures[:3]}"
+    assert max(took) < 3, took  # found at once, not after a timeout
