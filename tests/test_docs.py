@@ -99,6 +99,8 @@ def _params():
 
 
 def _can_isolate() -> bool:
+    if os.environ.get("CSM_DOCS_NO_NAMESPACE"):  # the fallback, tried on a machine with namespaces
+        return False
     if os.geteuid() != 0 or not shutil.which("unshare") or not shutil.which("ip"):
         return False
     r = subprocess.run(["unshare", "-n", "ip", "link", "set", "lo", "up"], capture_output=True)
