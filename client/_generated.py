@@ -21,6 +21,7 @@ import hashlib
 import json
 import logging
 import os
+import shlex
 import shutil
 import stat
 import subprocess
@@ -160,7 +161,12 @@ class Loaded:
 
 
 def _key(digest: str, cc: str, identity: str) -> str:
-    return hashlib.sha256(f"{digest}\n{cc}\n{identity}\n{' '.join(FLAGS)}\n".encode()).hexdigest()[:40]
+    return hashlib.sha256(f"{digest}\n{cc}\n{identity}\n{' '.join(flags())}\n".encode()).hexdigest()[:40]
+
+
+def flags() -> tuple[str, ...]:
+    """:data:`FLAGS`, then ``CSM_KERNEL_CFLAGS`` (split as a shell would; the sanitizer run's): in the key."""
+    return FLAGS + tuple(shlex.split(os.environ.get("CSM_KERNEL_CFLAGS", "")))
 
 
 class _Entry(NamedTuple):
@@ -238,7 +244,7 @@ def _load(plan) -> Loaded:
         # processes compiling one plan at once could leave one's library beside the other's record, which
         # no later open would load. The same source and compiler give the same bytes.
         res = subprocess.run(
-            [cc, *FLAGS, "-o", out_tmp, "-x", "c", "-", "-x", "none", "-lm"],
+            [cc, *flags(), "-o", out_tmp, "-x", "c", "-", "-x", "none", "-lm"],
             input=source,
             capture_output=True,
             text=True,
@@ -256,7 +262,7 @@ def _load(plan) -> Loaded:
             "sha256": hashlib.sha256(data).hexdigest(),
             "digest": digest,
             "compiler": identity,
-            "flags": list(FLAGS),
+            "flags": list(flags()),
             "source_bytes": len(source),
             "coefficients": codegen.estimate(plan),
             "compile_seconds": round(seconds, 3),

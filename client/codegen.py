@@ -344,7 +344,7 @@ class _Body:
             if key:
                 value = names[key] if len(key) > 1 else _wname(key[0])
                 lines.append(f"{{ V8_ x = BC8_({value}); REG_(x);")
-                lines += [f"  a{b}_{r} = _mm512_fmadd_pd(KB_[{k}], x, a{b}_{r});" for b, r, k in updates[key]]
+                lines += [f"  a{b}_{r} = FMA8_(KB_[{k}], x, a{b}_{r});" for b, r, k in updates[key]]
                 lines.append("}")
             else:
                 lines += [f"a{b}_{r} = a{b}_{r} + KB_[{k}];" for b, r, k in updates[key]]
@@ -589,7 +589,11 @@ static inline __attribute__((always_inline)) V{L}_ vclamp{L}_(V{L}_ x, double lo
 
 _VECTOR_PRELUDE = (
     "#if defined(__GNUC__) && defined(__x86_64__) && defined(__linux__)\n#define CSM_GEN_VECTOR 1\n"
-    "#include <immintrin.h>\n"
+    # fused multiply-adds of vectors: GCC's builtins (immintrin.h alone costs 0.7 s of every compile)
+    "#if defined(__clang__)\n#include <immintrin.h>\n"
+    "#define FMA8_ _mm512_fmadd_pd\n#define FMA4_ _mm256_fmadd_pd\n"
+    "#else\n#define FMA8_(a, b, c) __builtin_ia32_vfmaddpd512_mask((a), (b), (c), (unsigned char)-1, 4)\n"
+    "#define FMA4_(a, b, c) __builtin_ia32_vfmaddpd256((a), (b), (c))\n#endif\n"
     + "".join(
         _VECTOR_TYPES.format(L=lanes, B=8 * lanes, Z=", ".join(["0.0"] * lanes))
         + _SINCOS.replace("static inline void", "static inline __attribute__((always_inline)) void")
@@ -966,7 +970,7 @@ def generate(plan, prefix: str = "csm_gen", *, vector: bool = False, include: st
         )
         lines = _used(lines)
         out.append("#ifdef CSM_GEN_VECTOR")
-        for lanes, isa, fma in ((8, "avx512f", "_mm512_fmadd_pd"), (4, "avx2", "_mm256_fmadd_pd")):
+        for lanes, isa, fma in ((8, "avx512f", "FMA8_"), (4, "avx2", "FMA4_")):
             out.append(_VECTOR_NAMES.format(L=lanes, F=fma))
             out.append(_TYPES_VECTOR)
             target = "avx512f" if lanes == 8 else "avx2,fma"

@@ -523,3 +523,72 @@ def test_a_table_too_wide_for_the_kernel_is_left_to_numpy_and_stores_no_plan(tmp
     )
     q = np.full(128, 0.1)
     np.testing.assert_allclose(wide.torque(q, q, q, rigid=True)[:2], wide.terms(q).J[:2] @ q + 1.0)
+
+
+#: Mutants per exact source whose generated kernel is compared with the interpreter's results: each distinct
+#: plan that opens compiles once, about a second of CPU for these tables (``CSM_FUZZ_GENERATED_MUTANTS``).
+GENERATED_MUTANTS = int(os.environ.get("CSM_FUZZ_GENERATED_MUTANTS", "150"))
+
+
+def _alike(a, b, scale: float) -> bool:
+    """The same error type, or finite values equal to 1e-12 of the torques' scale (sums in other orders)."""
+    if isinstance(a, type) or isinstance(b, type):
+        return a is b
+    a, b = np.asarray(a), np.asarray(b)
+    if a.shape != b.shape or not (np.isfinite(a).all() and np.isfinite(b).all()):
+        return False
+    with np.errstate(over="ignore", invalid="ignore"):
+        return bool(np.all(np.abs(a - b) <= 1e-12 * max(scale, np.abs(b).max(initial=0.0), 1e-300)))
+
+
+@pytest.mark.timeout(900)  # a compile per distinct plan: 1 to 3 s each on a loaded 2-core machine
+@pytest.mark.parametrize("source", [0, 3], ids=["exact", "exact-payload"])
+def test_mutants_that_open_evaluate_alike_in_both_kernels(sources, source, tmp_path, monkeypatch):
+    """Every mutant that opens gives, from its own generated kernel (client/codegen.py, compiled into a
+    private cache), the interpreter's values to round-off, or its error; one that the generator does not take
+    says why and is served by the interpreter. The payload mutants differ in their payload terms, which the
+    interpreter evaluates beside the generated torque."""
+    import time
+
+    index, meta, data = split(sources[source])
+    rng = random.Random(SEED + 10 + source)
+    nrng = np.random.default_rng(10 + source)
+    path = tmp_path / "mutant.csm"
+    monkeypatch.setenv("CSM_CACHE_DIR", str(tmp_path / "kernels"))
+    opened = generated = 0
+    plans: set[str] = set()
+    start = time.monotonic()
+    for i in range(GENERATED_MUTANTS):
+        mi, mm, md, pad = mutate(rng, index, meta, data)
+        try:
+            raw = assemble(mi, mm, md, pad)
+        except (TypeError, ValueError):
+            continue
+        path.write_bytes(raw)
+        monkeypatch.setenv("CSM_KERNEL", "interpreted")
+        try:
+            interp = open_table(path)
+        except TableError:
+            continue
+        monkeypatch.setenv("CSM_KERNEL", "generated")  # compiled before the open returns
+        gen = open_table(path)
+        opened += 1
+        if gen.evaluator != "generated":
+            assert gen.evaluator_reason.startswith("interpreter: no generated kernel"), gen.evaluator_reason
+            continue
+        generated += 1
+        plans.add(gen._plan.loaded_kernel.digest)
+        s = states(interp, nrng, 9)
+        want = evaluations(interp, *s)
+        taus = [float(np.abs(w).max(initial=0.0)) for w in want[1:4] if not isinstance(w, type)]
+        scale = max(taus or [0.0])
+        for k, (got, ref) in enumerate(zip(evaluations(gen, *s), want, strict=True)):
+            assert _alike(got, ref, scale), f"mutant {i}, evaluation {k}: generated {got}, interpreter {ref}"
+    took = time.monotonic() - start
+    print(
+        f"\nsource {source}: {GENERATED_MUTANTS} mutants, {opened} opened, {generated} on a generated kernel "
+        f"({len(plans)} distinct plans compiled), {took:.0f} s"
+    )
+    assert generated > GENERATED_MUTANTS // 20 and plans  # the mutants reach the generated code
+    if source == 0:
+        assert len(plans) > 5  # and plans the generator had not seen
