@@ -340,3 +340,28 @@ def test_the_cli_says_what_the_quickstart_torque_includes(server_factory, puma_t
     assert "the rigid body alone" in rigid.stdout
     readme = (ROOT / "README.md").read_text()
     assert "27.2279338" in readme and "-0.40 N m" in readme
+
+
+def _anchors(path: Path) -> set[str]:
+    """GitHub's anchors for a page's headings."""
+    out = set()
+    for m in re.finditer(r"^#+ (.*)$", path.read_text(), re.M):
+        out.add(re.sub(r"[^\w\- ]", "", m.group(1).strip().lower()).replace(" ", "-"))
+    return out
+
+
+def test_links_between_the_pages_resolve():
+    """Every relative link of the README and docs/ names a file that exists, and a heading of it."""
+    bad = []
+    for path in DOCS:
+        text = re.sub(r"```.*?```", "", path.read_text(), flags=re.S)
+        for target in re.findall(r"\]\(([^)\s]+)\)", text):
+            if re.match(r"[a-z]+://", target):
+                continue
+            file, _, anchor = target.partition("#")
+            dest = (path.parent / file).resolve() if file else path
+            if not dest.exists():
+                bad.append(f"{path.relative_to(ROOT)}: {target} (no such file)")
+            elif anchor and dest.suffix == ".md" and anchor not in _anchors(dest):
+                bad.append(f"{path.relative_to(ROOT)}: {target} (no such heading)")
+    assert not bad, "\n".join(bad)
