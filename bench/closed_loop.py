@@ -440,6 +440,22 @@ def paced_echo(endpoint: str, request: bytes, steps: int, dt: float = DT, spin: 
     return rtt
 
 
+def fifo(pid: int, priority: int) -> None:
+    """Put every thread of process ``pid`` under ``SCHED_FIFO`` at ``priority`` (0: back to ``SCHED_OTHER``).
+
+    Threads it starts later inherit the policy. A real-time controller runs so: a sleeping thread that is due
+    then runs at once, instead of waiting for a core behind whatever else the machine runs.
+    """
+    import os
+
+    policy = os.SCHED_FIFO if priority else os.SCHED_OTHER
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            os.sched_setscheduler(int(tid), policy, os.sched_param(priority))
+        except ProcessLookupError:  # a thread that ended meanwhile
+            pass
+
+
 def cpp_controller(
     binary: Path,
     setup: Setup,
@@ -448,11 +464,14 @@ def cpp_controller(
     work: Path,
     deadline: float = 0.0,
     spin: bool = False,
+    priority: int = 0,
 ) -> dict:
     """Run the C++ twin (``client/native/examples/closed_loop.cpp``) on this setup's plain model; its figures.
 
     The model goes to it as MuJoCo's own binary file (``mj_saveModel``): the same compiled model, drives and
     options as the Python runs; the reference as four lines of numbers.
+
+    ``priority``: run it under ``SCHED_FIFO`` at this priority (0: not).
 
     Returns:
         Its JSON line: round trips [us], replies later than 1 ms, who answered, tracking RMS and max [rad].
@@ -467,8 +486,9 @@ def cpp_controller(
     rows = (r.center, r.amplitude, r.freq, r.phase)
     ref.write_text("".join(" ".join(repr(float(x)) for x in row) + "\n" for row in rows))
     args = [str(binary), str(mjb), str(setup.table_path), endpoint, repr(seconds), str(ref), repr(deadline)]
+    rt = ["chrt", "-f", str(priority)] if priority else []
     res = subprocess.run(
-        [*args, "spin" if spin else "sleep"], capture_output=True, text=True, timeout=seconds * 10 + 60
+        [*rt, *args, "spin" if spin else "sleep"], capture_output=True, text=True, timeout=seconds * 10 + 60
     )
     if res.returncode:
         raise RuntimeError(f"{binary.name} failed ({res.returncode}): {res.stderr.strip()}")
@@ -604,6 +624,7 @@ def figures(
     cpp: Path | None = None,
     spin: bool = False,
     deadline: float | None = None,
+    priority: int = 0,
 ) -> dict:
     """Every run of the bench; see the module's description.
 
@@ -616,6 +637,8 @@ def figures(
         cpp: the C++ twin's binary (``closed_loop`` of libcsm's examples), run paced as the Python one is.
         spin: pace every paced run (Python, C++, echo) by spinning on the clock instead of sleeping.
         deadline: also run both controllers with this deadline [s] and the table in process.
+        priority: run the paced runs' processes (the server, both controllers, the echo and its querier) under
+            ``SCHED_FIFO`` at this priority (0: not); the unpaced runs go back to the normal policy.
     """
     import os
 
@@ -633,6 +656,7 @@ def figures(
     steps = round(seconds / DT)
     rec = work / "rec"
     server, ep = _server(setup.table_path, rec)
+    fifo(server.p.pid, priority)
     runs: dict[str, LoopRun] = {}
     payload = Payload(PAYLOAD["mass"], com=PAYLOAD["com"], inertia=PAYLOAD["inertia"])
     n = setup.table.dof
@@ -657,9 +681,12 @@ def figures(
             csm_payload(setup.ref.center, np.zeros(n), np.zeros(n))
             sent += 2
             plain, loaded = setup.model, setup.payload_model
+            fifo(os.getpid(), priority)
             cpu0 = time.thread_time()
             runs["csm"] = run_loop(plain, setup.ref, steps, csm, name=RUNS["csm"], paced=True, spin=spin)
             cpu_tick = (time.thread_time() - cpu0) / steps
+            fifo(os.getpid(), 0)
+            fifo(server.p.pid, 0)  # the unpaced runs go flat out: not ahead of everything else on the machine
             for key, model, ff, paced in (
                 ("mj_inverse", plain, mj_inverse(plain), False),
                 ("pd", plain, None, False),
@@ -670,6 +697,7 @@ def figures(
                 pd = pd_torque_gains(setup) if ff is None else None
                 runs[key] = run_loop(model, setup.ref, steps, ff, name=RUNS[key], pd_gains=pd, paced=paced)
             sent += 3 * steps
+        fifo(server.p.pid, priority)
         if deadline is not None:
             with (
                 CoulombFriction(setup.table.drives),
@@ -688,13 +716,15 @@ def figures(
                 def in_time(q, qd, qdd):
                     return c.torque(q, qd, qdd, gravity=gravity)
 
+                fifo(os.getpid(), priority)
                 run = run_loop(plain, setup.ref, steps, in_time, name="csm, deadline", paced=True, spin=spin)
+                fifo(os.getpid(), 0)
                 extra["csm_deadline"] = {**latency(run.rtt), "answers": c.stats, **run.summary()}
                 sent += 2 + steps
         if cpp is not None and gravity is None:  # the twin takes the table's gravity
             for key, d in (("cpp", 0.0), ("cpp_deadline", deadline)):
                 if d is not None:
-                    got = cpp_controller(cpp, setup, ep, seconds, work, d, spin)
+                    got = cpp_controller(cpp, setup, ep, seconds, work, d, spin, priority)
                     extra[key] = got
                     sent += 20 + steps - got["answers"]["missing"]
     finally:
@@ -706,8 +736,11 @@ def figures(
     ep_e = f"tcp/127.0.0.1:{_port()}"
     echo = Proc(["bench.echo", "--listen", ep_e, "--reply-bytes", str(reply_len)])
     try:
+        fifo(echo.p.pid, priority)
+        fifo(os.getpid(), priority)
         echo_rtt = paced_echo(ep_e, request, round(echo_seconds / DT), spin=spin)
     finally:
+        fifo(os.getpid(), 0)
         echo.stop()
     load["end"] = os.getloadavg()
     lat = {"csm": latency(runs["csm"].rtt)}
@@ -726,6 +759,7 @@ def figures(
         ),
         "latency": lat,
         "pacing": "spin" if spin else "sleep",
+        "sched_fifo_priority": priority,
         "load_average": load,
         "controllers": extra,
         "python_cpu_per_tick_us": cpu_tick * 1e6,
@@ -784,9 +818,9 @@ def report_text(res: dict) -> str:
     la = res["load_average"]
     lines += [
         "",
-        f"pacing: {res['pacing']}; p99 against the paced echo's: {ratios}; {where}, {la['end'][0]:.1f} at "
-        "the end; the Python controller's thread CPU per tick "
-        f"{res['python_cpu_per_tick_us']:.0f} us",
+        f"pacing: {res['pacing']}, SCHED_FIFO priority {res['sched_fifo_priority'] or 'none'}; p99 against "
+        f"the paced echo's: {ratios}; {where}, {la['end'][0]:.1f} at the end; the Python controller's thread "
+        f"CPU per tick {res['python_cpu_per_tick_us']:.0f} us",
     ]
     for k, v in res["controllers"].items():
         a = v["answers"]
@@ -821,6 +855,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--spin", action="store_true", help="pace by spinning on the clock, not sleeping")
     p.add_argument("--deadline", type=float, help="also run both controllers with this deadline [s]")
+    p.add_argument(
+        "--fifo",
+        type=int,
+        default=0,
+        metavar="PRIORITY",
+        help="run the paced runs under SCHED_FIFO (needs root)",
+    )
     args = p.parse_args(argv)
 
     def ticks(seconds: float) -> int:
@@ -843,6 +884,7 @@ def main(argv: list[str] | None = None) -> int:
             cpp=args.cpp,
             spin=args.spin,
             deadline=args.deadline,
+            priority=args.fifo,
         )
     if args.mcap:
         write_runs(args.mcap, args.robot, runs)
