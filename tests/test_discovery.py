@@ -769,5 +769,6 @@ def test_a_query_nothing_takes_waits_its_timeout_for_a_route_and_says_why(puma_t
                 c.inertia(q)
             took = time.monotonic() - t0
             assert 0.5 <= took < 1.5 and 2 <= len(asked) <= 40, (took, len(asked))
+            print(f"a queryable that ends every query: asked {len(asked)} times in {took:.2f} s")
         for h in held:
             h.undeclare()
