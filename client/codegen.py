@@ -461,6 +461,17 @@ def _pairs(n: int):
     return out
 
 
+def _fused(terms: list) -> str:
+    """A sum of (a, x) products (x None: a alone) in order, each product after the first fused into it."""
+    out = None
+    for a, x in terms:
+        if out is None:
+            out = a if x is None else f"{a} * {x}"
+        else:
+            out = f"({out} + {a})" if x is None else f"FMA_({a}, {x}, {out})"
+    return out
+
+
 def _velocity_sums(m: _Model, vars_: dict, lines: list[str], name: str = "h") -> None:
     """h_i = sum over the pairs k of C_ik (qd_i qd_j, doubled off the diagonal), in the kernel's order."""
     n = m.n
@@ -471,9 +482,9 @@ def _velocity_sums(m: _Model, vars_: dict, lines: list[str], name: str = "h") ->
         for k in range(len(_pairs(n))):
             slot = _slot_c(n, i, k)
             if slot in vars_:
-                terms.append(f"{vars_[slot]} * w{k}")
+                terms.append((vars_[slot], f"w{k}"))
                 used.add(k)
-        sums.append(" + ".join(terms) if terms else None)
+        sums.append(_fused(terms) if terms else None)
     for k, (a, b) in enumerate(_pairs(n)):
         if k in used:
             lines.append(f"const T_ w{k} = qd_{a} * qd_{b}" + (";" if a == b else " * 2.0;"))
@@ -492,19 +503,19 @@ def _torque_lines(m: _Model, body: _Body, names: dict | None = None) -> list[str
     lines = body.emit() if names is None else []
     v = body.vars if names is None else names
     sums = _velocity_sums(m, v, lines)
-    acc: list[list[str]] = [[v[i]] if i in v else [] for i in range(n)]
+    acc: list[list] = [[(v[i], None)] if i in v else [] for i in range(n)]
     for i, j in _pairs(n):
         slot = _slot_j(n, i, j)
         if slot not in v:
             continue
-        acc[i].append(f"{v[slot]} * qdd_{j}")
+        acc[i].append((v[slot], f"qdd_{j}"))
         if j != i:
-            acc[j].append(f"{v[slot]} * qdd_{i}")
+            acc[j].append((v[slot], f"qdd_{i}"))
     arm, visc, cpos, cneg = (m.drives[k] for k in range(4))
     for i in range(n):
         if sums[i] is not None:
-            acc[i].append(f"h{i}")
-        x = " + ".join(acc[i]) if acc[i] else "ZERO_"
+            acc[i].append((f"h{i}", None))
+        x = _fused(acc[i]) if acc[i] else "ZERO_"
         lines.append(f"T_ tau{i} = {x};")
     rigid, soft = [], []
     for i in range(n):
@@ -605,11 +616,12 @@ _VECTOR_PRELUDE = (
 
 # The generic names the vector torque body is written in, for vectors of L states.
 _VECTOR_NAMES = (
-    "#define VT_ V{L}_\n#define VL_ {L}\n#define ZV_ ZV{L}_\n#define BC_(x) BC{L}_(x)\n#define FMAV_ {F}\n"
+    "#define VT_ V{L}_\n#define VM_ V{L}L_\n#define VL_ {L}\n#define ZV_ ZV{L}_\n#define BC_(x) BC{L}_(x)\n"
+    "#define FMAV_ {F}\n"
     "#define SEL_(m, a, b) SEL{L}_(m, a, b)\n#define vclamp_ vclamp{L}_\n#define sincosv_ sincos{L}_"
 )
 _VECTOR_UNDEF = (
-    "#undef VT_\n#undef VL_\n#undef ZV_\n#undef BC_\n#undef FMAV_\n"
+    "#undef VT_\n#undef VM_\n#undef VL_\n#undef ZV_\n#undef BC_\n#undef FMAV_\n"
     "#undef SEL_\n#undef vclamp_\n#undef sincosv_\n"
 )
 
@@ -824,6 +836,8 @@ def generate(plan, prefix: str = "csm_gen", *, vector: bool = False, include: st
         out.append("}")
 
     all_slots = set(range(width))
+    if vector:  # the rest for AVX2 and FMA (fma inline), which the loader requires (PFX_usable)
+        out.append('#ifdef CSM_GEN_VECTOR\n#pragma GCC push_options\n#pragma GCC target("avx2,fma")\n#endif')
     # ---- every entry of one state, once in the code: for torque, packed and accel
     out.append(_TYPES_SCALAR)
     body = _Body(m, all_slots)
@@ -857,11 +871,7 @@ def generate(plan, prefix: str = "csm_gen", *, vector: bool = False, include: st
         )
         out.append('__attribute__((target("avx2,fma")))')
         fn("NOINLINE_ void entries1_(const double *q, double *E)", prologue + body.emit("E"))
-        out.append("static int one512_;")
-        out.append("__attribute__((constructor)) static void one_pick_(void) {")
-        out.append("    __builtin_cpu_init();")
-        out.append('    one512_ = __builtin_cpu_supports("avx512f");')
-        out.append("}")
+        out.append("static int one512_; /* set with torque8_best_ */")
         vec = one_state(where, [f"double A_[{body.blocks_size}];", "entries_(q, A_);"])
         for name, sig, k in (
             ("torque1_", "const double *q, const double *qd, const double *qdd, int rigid, double *tau", 0),
@@ -946,6 +956,7 @@ def generate(plan, prefix: str = "csm_gen", *, vector: bool = False, include: st
     if vector:
         body = _Body(m, all_slots)
         need_q = set(body.joints) | {m.trig_by_index[t][1] for t in body.trig}
+        need_q = set(range(n))  # every position, for the checks
         lines = [f"VT_ qd_{j}, qdd_{j};" for j in range(n)] + [f"VT_ q_{j};" for j in sorted(need_q)]
         lines.append(
             "for (int l = 0; l < VL_; l++) { /* lanes past m repeat the first state: finite, never stored */"
@@ -955,15 +966,36 @@ def generate(plan, prefix: str = "csm_gen", *, vector: bool = False, include: st
             load = f"q_{j}[l] = q[r + {j}]; " if j in need_q else ""
             lines.append(f"    {load}qd_{j}[l] = qd[r + {j}]; qdd_{j}[l] = qdd[r + {j}];")
         lines.append("}")
+        # the block's checks, as check_ and big_ make them, lane by lane: any failure, and the block is
+        # evaluated one state at a time (which finds the first failing state, or takes libm's sines)
+        lines.append("VM_ no_ = (VM_)ZV_;")
+        for j in range(n):
+            lo, hi = float(m.domain[j, 0]), float(m.domain[j, 1])
+            conds = [f"(q_{j} >= BC_({_lit(lo)}))" for _ in [0] if lo != -math.inf]
+            conds += [f"(q_{j} <= BC_({_lit(hi)}))" for _ in [0] if hi != math.inf]
+            lines.append(f"no_ |= ~({' & '.join(conds)});" if conds else f"no_ |= q_{j} != q_{j};")
+        for _, joint, lo, hi in m.checks():
+            lines.append(f"no_ |= (q_{joint} < BC_({_lit(lo)})) | (q_{joint} > BC_({_lit(hi)}));")
+        for j in sorted({t[1] for t in m.trig.values()}):
+            lim = _lit(SINCOS_LIMIT)
+            lines.append(f"no_ |= (q_{j} > BC_({lim})) | (q_{j} < BC_(-{lim}));")
+        lines.append("long long any_ = 0;")
+        lines.append("for (int l = 0; l < VL_; l++) any_ |= no_[l];")
+        lines.append("if (any_) return 1;")
         for t in body.trig:
             _, joint, lower, upper, clamp = m.trig_by_index[t]
             x = f"vclamp_(q_{joint}, {_lit(lower)}, {_lit(upper)})" if clamp else f"q_{joint}"
             lines.append(f"VT_ s_{t}, c_{t};")
             lines.append(f"sincosv_({x}, &s_{t}, &c_{t});")
         lines += _torque_lines(m, body)
+        lines.append("VM_ nf_ = (VM_)ZV_;")  # a result that is not finite: x - x is NaN, not 0
+        lines += [f"nf_ |= (tau{i} - tau{i}) != ZV_;" for i in range(n)]
+        lines.append("long long bad_ = 0;")
         lines.append("for (int l = 0; l < m; l++) {")
         lines += [f"    tau[l * NJ_ + {i}] = tau{i}[l];" for i in range(n)]
+        lines.append("    bad_ |= nf_[l];")
         lines.append("}")
+        lines.append("return bad_ ? 2 : 0;")
         sig = (
             "(int64_t m, int64_t stride, const double *q, const double *qd, const double *qdd, int rigid, "
             "double *tau)"
@@ -974,22 +1006,26 @@ def generate(plan, prefix: str = "csm_gen", *, vector: bool = False, include: st
             out.append(_VECTOR_NAMES.format(L=lanes, F=fma))
             out.append(_TYPES_VECTOR)
             target = "avx512f" if lanes == 8 else "avx2,fma"
-            out.append(f'__attribute__((target("{target}"))) static void torque{lanes}_{isa}_{sig} {{')
+            out.append(f'__attribute__((target("{target}"))) static int torque{lanes}_{isa}_{sig} {{')
             out.extend("    " + x for x in lines)
             out.append("}")
             out.append(_UNDEF + _VECTOR_UNDEF)
         out.append(
-            f"static void torque8_avx2_{sig} {{\n"
-            "    torque4_avx2_(m < 4 ? m : 4, stride, q, qd, qdd, rigid, tau);\n"
+            f"static int torque8_avx2_{sig} {{\n"
+            "    int a = torque4_avx2_(m < 4 ? m : 4, stride, q, qd, qdd, rigid, tau), b = 0;\n"
+            "    if (a == 1) return 1;\n"
             "    if (m > 4)\n"
-            "        torque4_avx2_(m - 4, stride, q + 4 * stride, qd + 4 * stride, qdd + 4 * stride, rigid,\n"
-            "                      tau + 4 * NJ_);\n"
+            "        b = torque4_avx2_(m - 4, stride, q + 4 * stride, qd + 4 * stride, qdd + 4 * stride,\n"
+            "                          rigid, tau + 4 * NJ_);\n"
+            "    return b == 1 ? 1 : (a | b) ? 2 : 0;\n"
             "}"
         )
-        out.append(f"typedef void (*torque8_fn_){sig};")
+        out.append("#pragma GCC pop_options")  # the loader's code and the picks: for any x86-64
+        out.append(f"typedef int (*torque8_fn_){sig};")
         out.append("static torque8_fn_ torque8_best_;")
         out.append("__attribute__((constructor)) static void torque8_pick_(void) {")
         out.append("    __builtin_cpu_init();")
+        out.append('    one512_ = __builtin_cpu_supports("avx512f");')
         out.append('    if (__builtin_cpu_supports("avx512f")) torque8_best_ = torque8_avx512f_;')
         out.append(
             '    else if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) '
@@ -1048,16 +1084,20 @@ int PFX_torque(int64_t b, int64_t stride, const double *q, const double *qd, con
                double *tau, int64_t *bad) {
     for (int64_t s0 = 0; s0 < b; s0 += 8) {
         int64_t m = b - s0 < 8 ? b - s0 : 8;
+#ifdef CSM_GEN_VECTOR
+        if (m > 1 && torque8_best_) { /* 1: a check fails or a sine needs libm: one state at a time */
+            int v = torque8_best_(m, stride, q + s0 * stride, qd + s0 * stride, qdd + s0 * stride, rigid,
+                                  tau + s0 * NJ_);
+            if (v == 0) continue;
+            if (v == 2) {
+                for (int64_t r = 0; r < m; r++)
+                    if (!finite_(tau + (s0 + r) * NJ_, NJ_)) { bad[0] = s0 + r; bad[1] = 0; return 5; }
+                continue;
+            }
+        }
+#endif
         int rc = check_block_(s0, m, stride, q, bad);
         if (rc) return rc;
-#ifdef CSM_GEN_VECTOR
-        int big = 0;
-        for (int64_t r = 0; r < m; r++) big |= big_(q + (s0 + r) * stride);
-        if (m > 1 && !big && torque8_best_) {
-            torque8_best_(m, stride, q + s0 * stride, qd + s0 * stride, qdd + s0 * stride, rigid,
-                          tau + s0 * NJ_);
-        } else
-#endif
         for (int64_t r = 0; r < m; r++) {
             int64_t o = (s0 + r) * stride;
             torque1_(q + o, qd + o, qdd + o, rigid, tau + (s0 + r) * NJ_);
