@@ -93,7 +93,9 @@ class Client:
         config: Zenoh json5 configuration file.
         listen: endpoint(s) to listen on.
         multicast_scouting: enable or disable multicast discovery (``None``: Zenoh's default).
-        timeout: per-query timeout, and how long to wait for a server at start [s].
+        timeout: per-query timeout, and how long to wait for a server at start [s]: for the routes of its
+            torque and info keys (a server that has just connected declares them one at a time). A query
+            that no queryable takes goes again once it has a route, within its timeout; that is no retry.
         checksum: pin the table, by its full ``sha256:<64 hex>`` (a prefix raises :class:`InputError`); a
             reply from any other table raises :class:`ChecksumMismatchError`.
         retries: how many times a query that got no reply is sent again (queries are idempotent). Before
