@@ -185,8 +185,9 @@ def test_unknown_robot_and_pinned_checksum(server_factory, puma_table):
     server = server_factory([puma_table])
     with pytest.raises(QueryTimeoutError, match="no csm server for robot 'ur5'"):
         Client("ur5", server.endpoint, multicast_scouting=False, timeout=0.5)
-    with pytest.raises(ChecksumMismatchError, match="pinned sha256:0000"):
-        connect(server, checksum="sha256:0000")
+    other = "sha256:" + "0" * 64
+    with pytest.raises(ChecksumMismatchError, match=f"pinned {other}"):
+        connect(server, checksum=other)
     with connect(server, checksum=open_table(puma_table).checksum) as c:
         c.torque(np.zeros(6), np.zeros(6), np.zeros(6))
 
