@@ -341,8 +341,15 @@ def build_table(
             except (_compiled.Unsupported, np.linalg.LinAlgError):
                 choice = None  # no coefficient form: the stored representation, as a grid table has
             representation = choice.representation if choice is not None else "stored"
-        if representation == "stored" and mode == "exact" and own["J"]:
-            # C from J's coefficients, the Christoffel symbols: no Coriolis matrix sampled
+        j_rows = sum(len(c.digits) for _, _, c in own["J"])
+        if (
+            representation == "stored"
+            and mode == "exact"
+            and own["J"]
+            and points_of(c_by_axes) * j_rows < 5e7
+        ):
+            # C from J's coefficients, the Christoffel symbols: no Coriolis matrix sampled (where that is the
+            # cheaper: every J row's derivatives at each C sample; a 7-joint arm's are Pinocchio's)
             for (_, axes), (_, *group_plans) in c_by_axes.items():
                 qs = _grid(axes, ref)
                 for _, p in group_plans:

@@ -130,9 +130,9 @@ def c_samples(j_groups, n: int, qs: np.ndarray, entries) -> np.ndarray:
         ``(P, len(entries))``, entries of the packed C.
     """
     out = np.empty((len(qs), len(entries)))
-    for s in range(0, len(qs), 2048):  # bounded memory: the derivatives are (P, n, tri)
-        _, dm = _lagrange.mass_and_derivatives(j_groups, n, qs[s : s + 2048])
-        out[s : s + 2048] = _lagrange.christoffel(dm, n).reshape(len(dm), -1)[:, list(entries)]
+    for s in range(0, len(qs), 256):  # bounded memory: each J row's derivatives, (P, rows, d)
+        _, dm = _lagrange.mass_and_derivatives(j_groups, n, qs[s : s + 256])
+        out[s : s + 256] = _lagrange.christoffel(dm, n).reshape(len(dm), -1)[:, list(entries)]
     return out
 
 
