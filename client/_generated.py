@@ -496,9 +496,6 @@ def publish(table, loaded: Loaded) -> Path | None:
     if sha is None:
         return None
     try:
-        enc = table.compiled_plan()
-        if enc is None or hashlib.sha256(bytes(enc)[48:]).hexdigest() != sha:
-            return None
         path = plan_record(sha)
         lib_record = json.loads(_private_file(loaded.path.with_suffix(".json")))
         record = {
@@ -509,10 +506,13 @@ def publish(table, loaded: Loaded) -> Path | None:
         }
         text = json.dumps(record, sort_keys=True)
         try:
-            if _private_file(path).decode() == text:
+            if _private_file(path).decode() == text:  # written before, once the plans were compared
                 return path
         except CacheError:
             pass
+        enc = table.compiled_plan()  # about 40 ms for the UR5: only when the record is written
+        if enc is None or hashlib.sha256(bytes(enc)[48:]).hexdigest() != sha:
+            return None
         fd, tmp = tempfile.mkstemp(suffix=".json", dir=path.parent)
         with os.fdopen(fd, "w") as f:
             f.write(text)
