@@ -664,9 +664,15 @@ int main(int argc, char **argv) {
         return 2;
     }
     char err[256];
+    /* the golden bits are the interpreter's: a generated kernel in this user's cache must not serve here */
+    setenv("CSM_KERNEL", "interpreted", 1);
     csm_table *t = csm_table_open(argv[1], err, sizeof err);
     CHECK(t, "open: %s", err);
     if (!t) return 1;
+    CHECK(!strcmp(csm_table_evaluator(t), "interpreted") &&
+              !strcmp(csm_table_evaluator_reason(t), "interpreter: CSM_KERNEL=interpreted"),
+          "evaluator %s: %s", csm_table_evaluator(t), csm_table_evaluator_reason(t));
+    CHECK(!csm_table_evaluator(NULL) && !csm_table_evaluator_reason(NULL), "a NULL table has no evaluator");
     golden(t, argv[2]);
     no_allocation(t);
     concurrent(argv[1]);
