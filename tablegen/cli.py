@@ -189,7 +189,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
 def cmd_plan(args: argparse.Namespace) -> int:
     import numpy as np
-    from csm.client.table import PLAN_TENSOR, write_table
+    from csm.client.tablefile import PLAN_TENSOR, write_table
 
     table = open_table(args.table)
     plan = table.compiled_plan()
