@@ -490,8 +490,11 @@ def publish(table, loaded: Loaded) -> Path | None:
     Only when the table's stored plan is exactly the plan the kernel was generated from (its encoding has the
     sha256 the file states): libcsm then runs the same function as its interpreter would. The record names
     the library and its sha256, which libcsm checks, with the owner and mode of both, before it loads it.
-    Returns the record's path, or None (no stored plan, another plan, or a cache that fails a check).
+    Returns the record's path, or None (no stored plan, another plan, a cache that fails a check, or a kernel
+    built with ``CSM_KERNEL_CFLAGS``).
     """
+    if os.environ.get("CSM_KERNEL_CFLAGS"):  # e.g. a sanitizer's build, which a plain process cannot load
+        return None
     sha = stored_plan_sha256(table.path)
     if sha is None:
         return None
