@@ -637,8 +637,9 @@ def figures(
         cpp: the C++ twin's binary (``closed_loop`` of libcsm's examples), run paced as the Python one is.
         spin: pace every paced run (Python, C++, echo) by spinning on the clock instead of sleeping.
         deadline: also run both controllers with this deadline [s] and the table in process.
-        priority: run the paced runs' processes (the server, both controllers, the echo and its querier) under
-            ``SCHED_FIFO`` at this priority (0: not); the unpaced runs go back to the normal policy.
+        priority: run the paced runs' processes under ``SCHED_FIFO``: the server and the echo at this
+            priority, the controllers (and the echo's querier) one above it, so that a server thread never
+            holds off a controller's wake-up (0: none of it); the unpaced runs go back to the normal policy.
     """
     import os
 
@@ -681,7 +682,7 @@ def figures(
             csm_payload(setup.ref.center, np.zeros(n), np.zeros(n))
             sent += 2
             plain, loaded = setup.model, setup.payload_model
-            fifo(os.getpid(), priority)
+            fifo(os.getpid(), priority and priority + 1)
             cpu0 = time.thread_time()
             runs["csm"] = run_loop(plain, setup.ref, steps, csm, name=RUNS["csm"], paced=True, spin=spin)
             cpu_tick = (time.thread_time() - cpu0) / steps
@@ -716,7 +717,7 @@ def figures(
                 def in_time(q, qd, qdd):
                     return c.torque(q, qd, qdd, gravity=gravity)
 
-                fifo(os.getpid(), priority)
+                fifo(os.getpid(), priority and priority + 1)
                 run = run_loop(plain, setup.ref, steps, in_time, name="csm, deadline", paced=True, spin=spin)
                 fifo(os.getpid(), 0)
                 extra["csm_deadline"] = {**latency(run.rtt), "answers": c.stats, **run.summary()}
@@ -724,7 +725,7 @@ def figures(
         if cpp is not None and gravity is None:  # the twin takes the table's gravity
             for key, d in (("cpp", 0.0), ("cpp_deadline", deadline)):
                 if d is not None:
-                    got = cpp_controller(cpp, setup, ep, seconds, work, d, spin, priority)
+                    got = cpp_controller(cpp, setup, ep, seconds, work, d, spin, priority and priority + 1)
                     extra[key] = got
                     sent += 20 + steps - got["answers"]["missing"]
     finally:
@@ -737,7 +738,7 @@ def figures(
     echo = Proc(["bench.echo", "--listen", ep_e, "--reply-bytes", str(reply_len)])
     try:
         fifo(echo.p.pid, priority)
-        fifo(os.getpid(), priority)
+        fifo(os.getpid(), priority and priority + 1)
         echo_rtt = paced_echo(ep_e, request, round(echo_seconds / DT), spin=spin)
     finally:
         fifo(os.getpid(), 0)
