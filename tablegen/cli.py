@@ -103,7 +103,7 @@ def recorded_command(args: argparse.Namespace) -> str:
 def _representation(name: str) -> str:
     if name == "lagrangian":
         return "lagrangian (velocity terms from J's coefficients: Jdot qd - 1/2 grad(qd^T J qd); no C stored)"
-    return "stored (C_i sampled)"
+    return "stored (the C_i held as terms)"
 
 
 def cmd_build(args: argparse.Namespace) -> int:
