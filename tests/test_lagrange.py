@@ -334,3 +334,36 @@ def test_libcsm_payloads_and_gravity_vectors_on_a_lagrangian_table(native, lagra
         assert not isinstance(got, str), got
         scale = max(1.0, float(np.abs(want).max()))
         assert np.max(np.abs(got.reshape(want.shape) - want)) <= 1e-12 * scale
+
+
+def test_the_header_validator_refuses_a_representation_that_does_not_hold(
+    lagrangian_chain, puma_table, tmp_path
+):
+    from csm.client import TableError
+
+    from tests.test_fuzz import assemble, split
+
+    def refused(raw: bytes, match: str) -> None:
+        path = tmp_path / "t.csm"
+        path.write_bytes(raw)
+        with pytest.raises(TableError, match=match):
+            open_table(path)
+
+    index, meta, data = split(lagrangian_chain[1].read_bytes())
+    refused(
+        assemble(index, {**meta, "representation": "christoffel"}, data), r"representation = 'christoffel'"
+    )
+    refused(
+        assemble(index, {**meta, "version": 4}, data),
+        r"representation = 'lagrangian', expected stored before",
+    )
+    # a stored header over a plan without C: the plan says lagrangian, the header does not
+    refused(
+        assemble(index, {**meta, "representation": "stored"}, data), r"table plan representation 'lagrangian'"
+    )
+    # C terms in a lagrangian table would be summed on top of J's velocity terms
+    index, meta, data = split(puma_table.read_bytes())
+    refused(
+        assemble(index, {**meta, "representation": "lagrangian"}, data),
+        r"\.quantity = 'C', expected G, J or K",
+    )
