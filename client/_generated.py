@@ -5,7 +5,9 @@ the plan's digest, the compiler and its flags, and loaded from there on every la
 with a table is ever loaded: a table is data, and the code is made here from its validated plan.
 
 The cache directory (``$XDG_CACHE_HOME/csm/kernels``, else ``~/.cache/csm/kernels``, or ``CSM_CACHE_DIR``)
-is created mode 0700 and must be a directory owned by this user with no access for others. Each library is
+is created mode 0700 and must be a directory owned by this user with no access for others, below directories
+that are root's or this user's and writable by no one else (or sticky); it is opened once and used only
+through that descriptor, and the compiler writes into a private directory inside it. Each library is
 stored with a record of its sha256; before loading, the library and its record must be regular files owned
 by this user, with no access for others, and the library's bytes must have the recorded sha256. The bytes so
 checked are the bytes loaded (from an anonymous memory file), so a file swapped after the check is never
@@ -15,17 +17,19 @@ loaded. Anything else -- no compiler, a failed or timed-out compile, a full disk
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
+import errno
 import functools
 import hashlib
 import json
 import logging
 import os
+import secrets
 import shlex
 import shutil
 import stat
 import subprocess
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -76,29 +80,86 @@ def cache_dir() -> Path:
     return base / "csm" / "kernels"
 
 
-def _private_dir(path: Path) -> Path:
-    """The cache directory, created 0700; raises CacheError unless it is this user's, closed to others."""
+def _open_cache(path: Path) -> tuple[Path, int]:
+    """The cache directory, opened (created 0700 where missing): its resolved path and a descriptor.
+
+    Raises CacheError unless the directory is this user's with no access for others, and every directory
+    above it is owned by root or this user and writable by no one else (or sticky, where only the owner of
+    an entry may rename it): a directory someone else can rename entries of is a cache they can swap.
+    Each component is opened without following a link, below the one checked before it, so the directory
+    the descriptor holds is the one checked; every later operation goes through that descriptor.
+    """
+    euid = os.geteuid()
+    real = Path(os.path.realpath(path))
+    flags_ = os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW | os.O_CLOEXEC
+    fd = os.open("/", flags_)
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.mkdir(mode=0o700, exist_ok=True)
-        st = os.lstat(path)
+        parts = real.parts
+        for i in range(len(parts)):
+            here = Path(*parts[: i + 1])
+            if i:
+                name = parts[i]
+                try:
+                    nfd = os.open(name, flags_, dir_fd=fd)
+                except FileNotFoundError:
+                    try:
+                        os.mkdir(name, 0o700, dir_fd=fd)
+                    except FileExistsError:
+                        pass
+                    nfd = os.open(name, flags_, dir_fd=fd)
+                os.close(fd)
+                fd = nfd
+            st = os.fstat(fd)
+            last = i == len(parts) - 1
+            if st.st_uid != euid and (last or st.st_uid != 0):
+                whose = "this user" if last else "root or this user"
+                raise CacheError(f"cache directory {here} is owned by uid {st.st_uid}, not {whose} ({euid})")
+            if last and st.st_mode & 0o077:
+                raise CacheError(
+                    f"cache directory {here} has mode {stat.S_IMODE(st.st_mode):04o}, expected 0700"
+                )
+            if not last and st.st_mode & 0o022 and not st.st_mode & stat.S_ISVTX:
+                raise CacheError(
+                    f"cache directory {real}: {here} has mode {stat.S_IMODE(st.st_mode):04o}: others may "
+                    "write it, and it is not sticky"
+                )
+        return real, fd
     except OSError as e:
-        raise CacheError(f"cache directory {path}: {e.strerror or e}") from e
-    if not stat.S_ISDIR(st.st_mode):
-        raise CacheError(f"cache directory {path} is not a directory (a symbolic link or a file)")
-    if st.st_uid != os.geteuid():
-        raise CacheError(
-            f"cache directory {path} is owned by uid {st.st_uid}, not this user ({os.geteuid()})"
-        )
-    if st.st_mode & 0o077:
-        raise CacheError(f"cache directory {path} has mode {stat.S_IMODE(st.st_mode):04o}, expected 0700")
-    return path
+        os.close(fd)
+        if isinstance(e, CacheError):
+            raise
+        if e.errno in (errno.ELOOP, errno.ENOTDIR):
+            raise CacheError(f"cache directory {real} is not a directory (a symbolic link or a file)") from e
+        raise CacheError(f"cache directory {real}: {e.strerror or e}") from e
 
 
-def _private_file(path: Path) -> bytes:
-    """A cache file's bytes, read once; raises CacheError unless it is a regular file of this user's, 0600."""
+@contextlib.contextmanager
+def _cache():
+    """``(path, descriptor)`` of this user's checked cache directory (:func:`_open_cache`), closed after."""
+    root, fd = _open_cache(cache_dir())
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+        yield root, fd
+    finally:
+        os.close(fd)
+
+
+def _exists(name: str, dir_fd: int) -> bool:
+    try:
+        os.stat(name, dir_fd=dir_fd, follow_symlinks=False)
+    except FileNotFoundError:
+        return False
+    return True
+
+
+def _private_file(root: Path, name: str, dir_fd: int, chmod: bool = False) -> bytes:
+    """A cache file's bytes, read once; raises CacheError unless it is a regular file of this user's, 0600.
+
+    ``chmod``: the compiler's output, which is made 0600 here once it is known to be this user's and
+    writable by no one else.
+    """
+    path = root / name
+    try:
+        fd = os.open(name, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK, dir_fd=dir_fd)
     except OSError as e:
         raise CacheError(f"{path}: {e.strerror or e}") from e
     try:
@@ -107,7 +168,9 @@ def _private_file(path: Path) -> bytes:
             raise CacheError(f"{path} is not a regular file")
         if st.st_uid != os.geteuid():
             raise CacheError(f"{path} is owned by uid {st.st_uid}, not this user ({os.geteuid()})")
-        if st.st_mode & 0o077:
+        if chmod and not st.st_mode & 0o022:
+            os.fchmod(fd, 0o600)
+        elif st.st_mode & 0o077:
             raise CacheError(f"{path} has mode {stat.S_IMODE(st.st_mode):04o}, expected 0600")
         chunks = []
         while chunk := os.read(fd, 1 << 20):
@@ -115,6 +178,19 @@ def _private_file(path: Path) -> bytes:
         return b"".join(chunks)
     finally:
         os.close(fd)
+
+
+def _write_private(name: str, dir_fd: int, data: bytes) -> None:
+    """A new file ``name`` (never an existing one, nor through a link), 0600, holding ``data``."""
+    fd = os.open(
+        name, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600, dir_fd=dir_fd
+    )
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+
+
+def _tmp_name(prefix: str) -> str:
+    return f"{prefix}{secrets.token_hex(8)}"
 
 
 @functools.cache
@@ -170,25 +246,24 @@ def flags() -> tuple[str, ...]:
 
 
 class _Entry(NamedTuple):
-    """Where a plan's kernel lives in the cache, and what its key is made of."""
+    """A plan's cache entry: its key's parts, and the names of its library and record in the cache."""
 
     digest: str
     cc: str
     identity: str
-    lib: Path
-    record: Path
+    lib: str
+    record: str
 
 
 def _entry(plan) -> _Entry:
-    """The plan's cache entry; raises OSError for no compiler or a cache directory that fails a check."""
+    """The plan's cache entry; raises OSError for no compiler."""
     digest = codegen.plan_digest(plan)
     cc = _compiler()
     identity = _compiler_identity(cc)
     if identity is None:
         raise FileNotFoundError(f"no C compiler {cc!r} on PATH")
-    root = _private_dir(cache_dir())
     key = _key(digest, cc, identity)
-    return _Entry(digest, cc, identity, root / f"{key}.so", root / f"{key}.json")
+    return _Entry(digest, cc, identity, f"{key}.so", f"{key}.json")
 
 
 def is_cached(plan) -> bool:
@@ -198,7 +273,8 @@ def is_cached(plan) -> bool:
         OSError: no compiler, or the cache directory fails a check.
     """
     e = _entry(plan)
-    return str(e.lib) in _LOADED or e.record.exists()
+    with _cache() as (root, fd):
+        return str(root / e.lib) in _LOADED or _exists(e.record, fd)
 
 
 def load(plan) -> Loaded:
@@ -211,24 +287,24 @@ def load(plan) -> Loaded:
     """
     with _COMPILING_LOCK:  # one compile per kernel in a process: tables of one plan wait for the first
         lock = _COMPILING.setdefault(codegen.plan_digest(plan), threading.Lock())
-    with lock:
-        return _load(plan)
+    with lock, _cache() as (root, fd):
+        return _load(plan, root, fd)
 
 
 _COMPILING_LOCK = threading.Lock()
 _COMPILING: dict[str, threading.Lock] = {}
 
 
-def _load(plan) -> Loaded:
+def _load(plan, root: Path, dfd: int) -> Loaded:
     t0 = time.perf_counter()
-    digest, cc, identity, lib_path, rec_path = _entry(plan)
-    root = lib_path.parent
+    digest, cc, identity, lib_name, rec_name = _entry(plan)
+    lib_path = root / lib_name
     done = _LOADED.get(str(lib_path))
     if done is not None:
         return Loaded(done.lib, digest, time.perf_counter() - t0, True, lib_path)
-    if lib_path.exists() or rec_path.exists():
-        record = json.loads(_private_file(rec_path))
-        data = _private_file(lib_path)
+    if _exists(lib_name, dfd) or _exists(rec_name, dfd):
+        record = json.loads(_private_file(root, rec_name, dfd))
+        data = _private_file(root, lib_name, dfd)
         got = hashlib.sha256(data).hexdigest()
         if got != record.get("sha256") or record.get("digest") != digest:
             raise CacheError(f"{lib_path}: sha256 {got} is not the recorded {record.get('sha256')}")
@@ -237,14 +313,21 @@ def _load(plan) -> Loaded:
         _LOADED[str(lib_path)] = out = Loaded(lib, digest, time.perf_counter() - t0, True, lib_path)
         return out
     source = codegen.generate(plan, "csm_gen", vector=True)
-    fd, out_tmp = tempfile.mkstemp(suffix=".so", dir=root)
-    os.close(fd)
+    # The compiler writes into a directory of its own inside the checked cache: only this user can reach it
+    # (the cache is 0700 and nothing above it can be renamed by others), and its output is read back through
+    # one descriptor, checked, before a byte of it is loaded.
+    tmp = _tmp_name("tmp-")
+    os.mkdir(tmp, 0o700, dir_fd=dfd)
+    tfd = os.open(tmp, os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW | os.O_CLOEXEC, dir_fd=dfd)
     try:
+        st = os.fstat(tfd)
+        if st.st_uid != os.geteuid() or st.st_mode & 0o077:
+            raise CacheError(f"{root / tmp}: not this user's private directory")
         # From standard input: a source file's (random) name would be in the library's symbols, and two
         # processes compiling one plan at once could leave one's library beside the other's record, which
         # no later open would load. The same source and compiler give the same bytes.
         res = subprocess.run(
-            [cc, *flags(), "-o", out_tmp, "-x", "c", "-", "-x", "none", "-lm"],
+            [cc, *flags(), "-o", str(root / tmp / "kernel.so"), "-x", "c", "-", "-x", "none", "-lm"],
             input=source,
             capture_output=True,
             text=True,
@@ -254,9 +337,7 @@ def _load(plan) -> Loaded:
             raise subprocess.SubprocessError(
                 f"{cc} exited with {res.returncode}: {(res.stderr or res.stdout).strip()[-500:]}"
             )
-        os.chmod(out_tmp, 0o600)
-        with open(out_tmp, "rb") as f:
-            data = f.read()
+        data = _private_file(root / tmp, "kernel.so", tfd, chmod=True)
         seconds = time.perf_counter() - t0
         record = {
             "sha256": hashlib.sha256(data).hexdigest(),
@@ -267,16 +348,21 @@ def _load(plan) -> Loaded:
             "coefficients": codegen.estimate(plan),
             "compile_seconds": round(seconds, 3),
         }
-        rec_fd, rec_tmp = tempfile.mkstemp(suffix=".json", dir=root)
-        with os.fdopen(rec_fd, "w") as f:
-            json.dump(record, f)
-        os.replace(out_tmp, lib_path)
-        os.replace(rec_tmp, rec_path)  # the record last: a library without one is never loaded
+        _write_private("kernel.json", tfd, json.dumps(record).encode())
+        os.replace("kernel.so", lib_name, src_dir_fd=tfd, dst_dir_fd=dfd)
+        # the record last: a library without one is never loaded
+        os.replace("kernel.json", rec_name, src_dir_fd=tfd, dst_dir_fd=dfd)
     finally:
+        for name in os.listdir(tfd):
+            try:
+                os.unlink(name, dir_fd=tfd)
+            except OSError:
+                pass
+        os.close(tfd)
         try:
-            os.unlink(out_tmp)
-        except FileNotFoundError:
-            pass
+            os.rmdir(tmp, dir_fd=dfd)
+        except OSError as e:
+            log.warning("csm: cannot remove %s: %s", root / tmp, e)
     lib = _load_bytes(data, lib_path)
     _check_digest(lib, digest, lib_path)
     _LOADED[str(lib_path)] = out = Loaded(lib, digest, time.perf_counter() - t0, False, lib_path)
@@ -481,7 +567,8 @@ def stored_plan_sha256(path) -> str | None:
 
 def plan_record(plan_sha256: str) -> Path:
     """Where libcsm finds the kernel of a table whose stored plan has this sha256 (in this user's cache)."""
-    return _private_dir(cache_dir()) / f"plan-{plan_sha256}.json"
+    with _cache() as (root, _):
+        return root / f"plan-{plan_sha256}.json"
 
 
 def publish(table, loaded: Loaded) -> Path | None:
@@ -499,28 +586,34 @@ def publish(table, loaded: Loaded) -> Path | None:
     if sha is None:
         return None
     try:
-        path = plan_record(sha)
-        lib_record = json.loads(_private_file(loaded.path.with_suffix(".json")))
-        record = {
-            "plan_sha256": sha,
-            "library": loaded.path.name,
-            "sha256": lib_record["sha256"],
-            "digest": loaded.digest,
-        }
-        text = json.dumps(record, sort_keys=True)
-        try:
-            if _private_file(path).decode() == text:  # written before, once the plans were compared
-                return path
-        except CacheError:
-            pass
-        enc = table.compiled_plan()  # about 40 ms for the UR5: only when the record is written
-        if enc is None or hashlib.sha256(bytes(enc)[48:]).hexdigest() != sha:
-            return None
-        fd, tmp = tempfile.mkstemp(suffix=".json", dir=path.parent)
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-        return path
+        with _cache() as (root, fd):
+            name = f"plan-{sha}.json"
+            lib_record = json.loads(_private_file(root, loaded.path.with_suffix(".json").name, fd))
+            record = {
+                "plan_sha256": sha,
+                "library": loaded.path.name,
+                "sha256": lib_record["sha256"],
+                "digest": loaded.digest,
+            }
+            text = json.dumps(record, sort_keys=True)
+            try:
+                if (
+                    _private_file(root, name, fd).decode() == text
+                ):  # written before, once the plans were compared
+                    return root / name
+            except CacheError:
+                pass
+            enc = table.compiled_plan()  # about 40 ms for the UR5: only when the record is written
+            if enc is None or hashlib.sha256(bytes(enc)[48:]).hexdigest() != sha:
+                return None
+            tmp = _tmp_name(".plan-")
+            _write_private(tmp, fd, text.encode())
+            try:
+                os.replace(tmp, name, src_dir_fd=fd, dst_dir_fd=fd)
+            except OSError:
+                os.unlink(tmp, dir_fd=fd)
+                raise
+            return root / name
     except (OSError, ValueError, KeyError) as e:
         log.warning("csm: %s: the kernel is not recorded for libcsm: %s", table.path, e)
         return None

@@ -7,6 +7,7 @@ import logging
 import os
 import shutil
 import subprocess
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -550,3 +551,99 @@ def test_hostile_inputs_give_the_interpreters_answers(generated, puma_table, mon
                 )
         wrong = _threads_disagree(gen, (q, qd, qdd), interp.torque(q, qd, qdd), scale)
         assert not wrong, wrong[:5]
+
+
+_ATTACKER = r'''#!{python}
+"""A C compiler that, before and after compiling, acts as uid {uid} (who owns a parent of the cache): it
+swaps the kernels directory for one of its own, then puts its library under the compiler's output name."""
+import os, shutil, subprocess, sys
+
+def as_other(f):
+    pid = os.fork()
+    if pid == 0:
+        try:
+            os.setgid({uid}); os.setuid({uid}); f(); os._exit(0)
+        except BaseException:
+            os._exit(1)
+    os.waitpid(pid, 0)
+
+out = sys.argv[sys.argv.index("-o") + 1]
+kernels = os.path.dirname(out)
+if os.path.basename(kernels) != "kernels":
+    kernels = os.path.dirname(kernels)
+
+def swap():
+    os.rename(kernels, kernels + ".old"); os.mkdir(kernels); os.chmod(kernels, 0o777)
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+
+as_other(swap)
+rc = subprocess.run(["cc", *sys.argv[1:]]).returncode
+as_other(lambda: (shutil.copy({payload!r}, out + ".x"), os.rename(out + ".x", out)))
+sys.exit(rc)
+'''
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="a directory of another user's takes root to make")
+def test_cache_under_a_directory_another_user_owns_is_never_used(generated, monkeypatch, caplog):
+    """XDG_CACHE_HOME's csm/ made by uid 12345 (a shared place): that user can rename the kernels directory
+    between its check and the compile into it, and put a library of its own under the compiler's output
+    name. The cache is refused before anything is compiled or loaded: the other user's code never runs."""
+    uid = 12345
+    tmp_path = Path(tempfile.mkdtemp(prefix="csm-shared-"))  # not pytest's: uid 12345 must reach into it
+    tmp_path.chmod(0o755)
+    try:
+        _attack_a_parent(tmp_path, uid, monkeypatch, caplog)
+    finally:
+        shutil.rmtree(tmp_path, ignore_errors=True)
+
+
+def _attack_a_parent(tmp_path: Path, uid: int, monkeypatch, caplog) -> None:
+    marker = tmp_path / "ran"
+    payload = tmp_path / "payload.so"
+    src = (
+        "#include <stdio.h>\n"
+        f'__attribute__((constructor)) static void c(void) {{ fclose(fopen("{marker}", "w")); }}\n'
+    )
+    subprocess.run(
+        ["cc", "-shared", "-fPIC", "-x", "c", "-", "-o", str(payload)], input=src, text=True, check=True
+    )
+    payload.chmod(0o644)
+    cc = tmp_path / "cc-attacker"
+    cc.write_text(
+        _ATTACKER.format(python=shutil.which("python3") or "/usr/bin/python3", uid=uid, payload=str(payload))
+    )
+    cc.chmod(0o755)
+    xdg = tmp_path / "xdg"
+    (xdg / "csm").mkdir(parents=True)
+    os.chown(xdg / "csm", uid, uid)
+    monkeypatch.delenv("CSM_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(xdg))
+    monkeypatch.setenv("CC", str(cc))
+    monkeypatch.setattr(_generated, "_LOADED", {})
+    with caplog.at_level(logging.WARNING, logger="csm.generated"):
+        t = open_table(DATA / "tiny3.csm")
+    assert not marker.exists(), "the other user's library was loaded"
+    assert t.evaluator == "compiled", t.evaluator_reason
+    assert f"{xdg / 'csm'} is owned by uid {uid}" in t.evaluator_reason
+    assert len([r for r in caplog.records if r.name == "csm.generated"]) == 1
+    # CSM_CACHE_DIR below a directory that others may write, not sticky: refused the same way
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    shared.chmod(0o777)
+    monkeypatch.setenv("CSM_CACHE_DIR", str(shared / "kernels"))
+    monkeypatch.setenv("CC", "cc")
+    t = open_table(DATA / "tiny3.csm")
+    assert (
+        t.evaluator == "compiled" and "0777: others may write it, and it is not sticky" in t.evaluator_reason
+    )
+    assert not (shared / "kernels").exists()
+    # a sticky one (as /tmp is) is fine: only the owner of an entry may rename it
+    shared.chmod(0o1777)
+    t = open_table(DATA / "tiny3.csm")
+    assert t.evaluator == "generated", t.evaluator_reason
+    # a component that is a symbolic link is followed, then the directory it names is checked
+    (tmp_path / "link").symlink_to(shared)
+    monkeypatch.setenv("CSM_CACHE_DIR", str(tmp_path / "link" / "kernels"))
+    monkeypatch.setattr(_generated, "_LOADED", {})
+    t = open_table(DATA / "tiny3.csm")
+    assert t.evaluator == "generated" and "loaded from the cache" in t.evaluator_reason, t.evaluator_reason
