@@ -25,6 +25,7 @@ import hashlib
 import json
 import logging
 import os
+import pwd
 import secrets
 import shlex
 import shutil
@@ -71,13 +72,22 @@ class CacheError(OSError):
 
 
 def cache_dir() -> Path:
-    """Where this user's compiled kernels are kept."""
+    """Where this user's compiled kernels are kept (libcsm's ``cache_dir`` names the same directory)."""
     explicit = os.environ.get("CSM_CACHE_DIR")
     if explicit:
         return Path(explicit)
     xdg = os.environ.get("XDG_CACHE_HOME")
-    base = Path(xdg) if xdg and os.path.isabs(xdg) else Path.home() / ".cache"
-    return base / "csm" / "kernels"
+    if xdg and os.path.isabs(xdg):
+        return Path(xdg) / "csm" / "kernels"
+    home = os.environ.get("HOME")
+    if not (home and os.path.isabs(home)):  # as libcsm: an empty or relative HOME is not a home
+        try:
+            home = pwd.getpwuid(os.geteuid()).pw_dir
+        except KeyError:
+            raise CacheError(
+                f"no cache directory: HOME is {home!r} and uid {os.geteuid()} has no home"
+            ) from None
+    return Path(home) / ".cache" / "csm" / "kernels"
 
 
 def _open_cache(path: Path) -> tuple[Path, int]:

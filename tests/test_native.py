@@ -1369,4 +1369,20 @@ def test_libcsm_loads_the_generated_kernel_from_the_users_cache_and_checks_it(na
         os.chown(cache, 12345, 12345)
         refused("is owned by uid 12345, not this user (0)")
         os.chown(cache, 0, 0)
+        # a parent another user owns (who could rename the cache away and put one of theirs in its place)
+        os.chown(tmp_path, 12345, 12345)
+        tmp_path.chmod(0o777)
+        refused(f"cache directory {tmp_path} is owned by uid 12345, not root or this user (0)")
+        os.chown(tmp_path, 0, 0)
+    # a parent others may write, not sticky; sticky (as /tmp) is fine
+    tmp_path.chmod(0o777)
+    refused(f"{tmp_path} has mode 0777: others may write it, and it is not sticky")
+    tmp_path.chmod(0o1777)
+    assert _libcsm_torques(native, puma_table, env, q, qd, qdd)[0].startswith("evaluator generated")
+    tmp_path.chmod(0o700)
+    # a link to the cache is followed, then the directory it names is checked
+    (tmp_path / "link").symlink_to(cache)
+    linked = {**env, "CSM_CACHE_DIR": str(tmp_path / "link")}
+    line = _libcsm_torques(native, puma_table, linked, q, qd, qdd)[0]
+    assert line.startswith("evaluator generated"), line
     assert _libcsm_torques(native, puma_table, env, q, qd, qdd)[0].startswith("evaluator generated")

@@ -5,7 +5,8 @@
  * TABLE`) compiles a table's kernel into the cache and records it under the sha256 its stored plan states
  * (plan-<sha256>.json: the library's file name, its sha256 and the plan digest it was generated from), only
  * when that stored plan is exactly the plan the kernel was generated from. Here: the cache directory must be a
- * directory (not a link) owned by this user with no access for others; the record and the library must be
+ * directory owned by this user with no access for others, below directories that are root's or this user's and
+ * writable by no one else (or sticky), opened once; the record and the library, opened through it, must be
  * regular files (not links) of this user's, with no access for others; the library's bytes must have the recorded
  * sha256, and those very bytes are loaded (from an anonymous memory file, so a file swapped after the check is
  * never loaded). Nothing that comes with a table is loaded: a table is data. Anything else -- no record, a check
@@ -53,25 +54,96 @@ int csm_generated_mode(void) {
     return CSM_GEN_AUTO;
 }
 
-/* The cache directory as client/_generated.py's cache_dir() names it. */
+/* The cache directory as client/_generated.py's cache_dir() names it: CSM_CACHE_DIR, else an absolute
+ * XDG_CACHE_HOME's csm/kernels, else ~/.cache/csm/kernels with HOME when it is absolute, else this user's home
+ * from the password database (getpwuid_r: another thread may be reading it). */
 static int cache_dir(char *out, size_t len) {
     const char *explicit_dir = getenv("CSM_CACHE_DIR");
     if (explicit_dir && *explicit_dir) return snprintf(out, len, "%s", explicit_dir) < (int)len ? 0 : -1;
     const char *xdg = getenv("XDG_CACHE_HOME");
     if (xdg && xdg[0] == '/') return snprintf(out, len, "%s/csm/kernels", xdg) < (int)len ? 0 : -1;
     const char *home = getenv("HOME");
-    if (!home || !*home) {
-        struct passwd *pw = getpwuid(geteuid());
-        home = pw ? pw->pw_dir : NULL;
+    if (home && home[0] == '/') return snprintf(out, len, "%s/.cache/csm/kernels", home) < (int)len ? 0 : -1;
+    char buf[16384];
+    struct passwd pw, *found = NULL;
+    if (getpwuid_r(geteuid(), &pw, buf, sizeof buf, &found) != 0 || !found || !pw.pw_dir || pw.pw_dir[0] != '/')
+        return -1;
+    return snprintf(out, len, "%s/.cache/csm/kernels", pw.pw_dir) < (int)len ? 0 : -1;
+}
+
+/* The cache directory opened: 0 and its descriptor, or -1 with the reason. It must be this user's with no access
+ * for others, and every directory above it root's or this user's and writable by no one else, or sticky (where
+ * only an entry's owner may rename it): a parent another user owns or may write lets them swap the directory after
+ * its check. Each component of its resolved path is opened below the one checked before, without following a
+ * link, so the descriptor holds the directory checked; the record and the library are opened through it. */
+static int open_cache(const char *dir, int *out, char *reason, size_t rlen) {
+    char real[4096];
+    if (!realpath(dir, real)) {
+        say(reason, rlen, "no generated kernel in the cache %s (%s): open the table from Python, or run "
+                          "csm-tablegen codegen --cache TABLE",
+            dir, strerror(errno));
+        return -1;
     }
-    if (!home) return -1;
-    return snprintf(out, len, "%s/.cache/csm/kernels", home) < (int)len ? 0 : -1;
+    const int flags = O_RDONLY | O_DIRECTORY | O_NOFOLLOW | O_CLOEXEC;
+    int fd = open("/", flags);
+    if (fd < 0) {
+        say(reason, rlen, "cache directory %s: /: %s", real, strerror(errno));
+        return -1;
+    }
+    size_t at = 0, end = strlen(real);
+    for (;;) {
+        struct stat st;
+        /* real[0..at) is the directory fd holds ("/" when at is 0 or 1) */
+        char here[4096];
+        snprintf(here, sizeof here, "%.*s", at > 1 ? (int)at : 1, real);
+        int last = at >= end || (at <= 1 && end <= 1);
+        if (fstat(fd, &st) != 0) {
+            say(reason, rlen, "cache directory %s: %s", here, strerror(errno));
+            break;
+        }
+        if (st.st_uid != geteuid() && (last || st.st_uid != 0)) {
+            say(reason, rlen, "cache directory %s is owned by uid %u, not %s (%u)", here, (unsigned)st.st_uid,
+                last ? "this user" : "root or this user", (unsigned)geteuid());
+            break;
+        }
+        if (last && (st.st_mode & 077)) {
+            say(reason, rlen, "cache directory %s has mode %04o, expected 0700", here, (unsigned)(st.st_mode & 07777));
+            break;
+        }
+        if (!last && (st.st_mode & 022) && !(st.st_mode & S_ISVTX)) {
+            say(reason, rlen, "cache directory %s: %s has mode %04o: others may write it, and it is not sticky", real,
+                here, (unsigned)(st.st_mode & 07777));
+            break;
+        }
+        if (last) {
+            *out = fd;
+            return 0;
+        }
+        size_t from = at + 1, to = from;
+        while (to < end && real[to] != '/') to++;
+        char name[4096];
+        snprintf(name, sizeof name, "%.*s", (int)(to - from), real + from);
+        int next = openat(fd, name, flags);
+        if (next < 0) {
+            if (errno == ELOOP || errno == ENOTDIR)
+                say(reason, rlen, "cache directory %s is not a directory (a symbolic link or a file)", real);
+            else
+                say(reason, rlen, "cache directory %s: %.*s: %s", real, (int)to, real, strerror(errno));
+            break;
+        }
+        close(fd);
+        fd = next;
+        at = to;
+    }
+    close(fd);
+    return -1;
 }
 
 /* A cache file's bytes, read once through one descriptor: a regular file (not a link) of this user's, closed to
  * others, of at most max bytes. Returns 0, or -1 with the reason. */
-static int private_file(const char *path, size_t max, char **data, size_t *size, char *reason, size_t rlen) {
-    int fd = open(path, O_RDONLY | O_NOFOLLOW | O_CLOEXEC | O_NONBLOCK);
+static int private_file(int dir, const char *name, const char *path, size_t max, char **data, size_t *size,
+                        char *reason, size_t rlen) {
+    int fd = openat(dir, name, O_RDONLY | O_NOFOLLOW | O_CLOEXEC | O_NONBLOCK);
     if (fd < 0) {
         say(reason, rlen, "%s: %s", path, strerror(errno));
         return -1;
@@ -165,36 +237,21 @@ csm_generated *csm_generated_open(const uint8_t plan_sha256[32], char *reason, s
         say(reason, rlen, "no cache directory (neither CSM_CACHE_DIR, XDG_CACHE_HOME nor HOME is set)");
         return NULL;
     }
-    struct stat st;
-    if (lstat(dir, &st) != 0) {
-        say(reason, rlen, "no generated kernel in the cache %s (%s): open the table from Python, or run "
-                          "csm-tablegen codegen --cache TABLE",
-            dir, strerror(errno));
-        return NULL;
-    }
-    if (!S_ISDIR(st.st_mode)) {
-        say(reason, rlen, "cache directory %s is not a directory (a symbolic link or a file)", dir);
-        return NULL;
-    }
-    if (st.st_uid != geteuid()) {
-        say(reason, rlen, "cache directory %s is owned by uid %u, not this user (%u)", dir, (unsigned)st.st_uid,
-            (unsigned)geteuid());
-        return NULL;
-    }
-    if (st.st_mode & 077) {
-        say(reason, rlen, "cache directory %s has mode %04o, expected 0700", dir, (unsigned)(st.st_mode & 07777));
-        return NULL;
-    }
-    snprintf(path, sizeof path, "%s/plan-%s.json", dir, want);
+    int dfd = -1;
+    if (open_cache(dir, &dfd, reason, rlen)) return NULL;
+    char rec_name[80];
+    snprintf(rec_name, sizeof rec_name, "plan-%s.json", want);
+    snprintf(path, sizeof path, "%s/%s", dir, rec_name);
     char *rec = NULL, *lib = NULL;
     size_t rec_len = 0, lib_len = 0;
     csm_generated *g = NULL;
-    if (access(path, F_OK) != 0) {
+    struct stat st;
+    if (fstatat(dfd, rec_name, &st, AT_SYMLINK_NOFOLLOW) != 0) {
         say(reason, rlen, "no generated kernel in the cache for this table's plan: open the table from Python, or "
                           "run csm-tablegen codegen --cache TABLE");
-        return NULL;
+        goto out;
     }
-    if (private_file(path, MAX_RECORD, &rec, &rec_len, reason, rlen)) goto out;
+    if (private_file(dfd, rec_name, path, MAX_RECORD, &rec, &rec_len, reason, rlen)) goto out;
     if (field(rec, "plan_sha256", sha, sizeof sha) || strcmp(sha, want) || field(rec, "library", lib_name, sizeof lib_name) ||
         !library_name(lib_name) || field(rec, "sha256", lib_sha, sizeof lib_sha) || strlen(lib_sha) != 64 ||
         field(rec, "digest", digest, sizeof digest) || strlen(digest) != 64) {
@@ -202,7 +259,7 @@ csm_generated *csm_generated_open(const uint8_t plan_sha256[32], char *reason, s
         goto out;
     }
     snprintf(path, sizeof path, "%s/%s", dir, lib_name);
-    if (private_file(path, MAX_LIBRARY, &lib, &lib_len, reason, rlen)) goto out;
+    if (private_file(dfd, lib_name, path, MAX_LIBRARY, &lib, &lib_len, reason, rlen)) goto out;
     uint8_t got[32];
     char got_hex[65];
     csm_sha256(lib, lib_len, got);
@@ -259,6 +316,7 @@ fail:
     csm_generated_close(g);
     g = NULL;
 out:
+    close(dfd);
     free(rec);
     free(lib);
     return g;
