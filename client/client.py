@@ -609,6 +609,8 @@ class Client:
                 tau = _F8_FROM(tau) if tau is not None else self._torque_reply(body, 1)
                 self.last_answer = "server"
                 self._answers["server"] += 1
+                if options not in self._local_fns:  # a new payload or gravity: ready before a fault needs it
+                    self._local_for(options, payload, gravity)
                 return tau
             text = _error_text(reply)
             if text.startswith("csm "):  # the server's refusal: the local table would refuse it too
