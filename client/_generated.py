@@ -240,14 +240,22 @@ _LOADED: dict[str, Loaded] = {}
 
 
 class Loaded:
-    """A compiled table kernel: ``lib``, ``digest``, ``seconds`` (to compile or load it), ``cached``."""
+    """A compiled table kernel: ``lib``, ``digest``, ``seconds``, ``cached``, ``path``, ``plan_sha256``.
 
-    def __init__(self, lib: ctypes.CDLL, digest: str, seconds: float, cached: bool, path: Path):
+    ``seconds``: to compile or load it; ``plan_sha256``: the stored plan's sha256 it was generated for (hex;
+    empty for none).
+    """
+
+    def __init__(
+        self, lib: ctypes.CDLL, digest: str, seconds: float, cached: bool, path: Path, plan_sha256: str = ""
+    ):
         self.lib, self.digest, self.seconds, self.cached, self.path = lib, digest, seconds, cached, path
+        self.plan_sha256 = plan_sha256
 
 
-def _key(digest: str, cc: str, identity: str) -> str:
-    return hashlib.sha256(f"{digest}\n{cc}\n{identity}\n{' '.join(flags())}\n".encode()).hexdigest()[:40]
+def _key(digest: str, cc: str, identity: str, plan_sha256: str) -> str:
+    text = f"{digest}\n{cc}\n{identity}\n{' '.join(flags())}\n{plan_sha256}\n"
+    return hashlib.sha256(text.encode()).hexdigest()[:40]
 
 
 def flags() -> tuple[str, ...]:
@@ -265,30 +273,33 @@ class _Entry(NamedTuple):
     record: str
 
 
-def _entry(plan) -> _Entry:
-    """The plan's cache entry; raises OSError for no compiler."""
+def _entry(plan, plan_sha256: str) -> _Entry:
+    """The plan's cache entry (for a table whose stored plan has ``plan_sha256``); OSError: no compiler."""
     digest = codegen.plan_digest(plan)
     cc = _compiler()
     identity = _compiler_identity(cc)
     if identity is None:
         raise FileNotFoundError(f"no C compiler {cc!r} on PATH")
-    key = _key(digest, cc, identity)
+    key = _key(digest, cc, identity, plan_sha256)
     return _Entry(digest, cc, identity, f"{key}.so", f"{key}.json")
 
 
-def is_cached(plan) -> bool:
+def is_cached(plan, plan_sha256: str = "") -> bool:
     """Whether the plan's kernel is in this user's cache (or loaded), so that :func:`load` takes milliseconds.
 
     Raises:
         OSError: no compiler, or the cache directory fails a check.
     """
-    e = _entry(plan)
+    e = _entry(plan, plan_sha256)
     with _cache() as (root, fd):
         return str(root / e.lib) in _LOADED or _exists(e.record, fd)
 
 
-def load(plan) -> Loaded:
+def load(plan, plan_sha256: str = "") -> Loaded:
     """The plan's compiled kernel, from the cache or compiled into it now.
+
+    ``plan_sha256``: the sha256 (hex) the table's stored plan states, or empty: the kernel returns it from
+    ``csm_gen_plan_sha256``, so that libcsm can tell a kernel made for its table's plan from another's.
 
     Raises:
         codegen.Unsupported: the plan has no straight-line form.
@@ -298,20 +309,20 @@ def load(plan) -> Loaded:
     with _COMPILING_LOCK:  # one compile per kernel in a process: tables of one plan wait for the first
         lock = _COMPILING.setdefault(codegen.plan_digest(plan), threading.Lock())
     with lock, _cache() as (root, fd):
-        return _load(plan, root, fd)
+        return _load(plan, plan_sha256, root, fd)
 
 
 _COMPILING_LOCK = threading.Lock()
 _COMPILING: dict[str, threading.Lock] = {}
 
 
-def _load(plan, root: Path, dfd: int) -> Loaded:
+def _load(plan, plan_sha256: str, root: Path, dfd: int) -> Loaded:
     t0 = time.perf_counter()
-    digest, cc, identity, lib_name, rec_name = _entry(plan)
+    digest, cc, identity, lib_name, rec_name = _entry(plan, plan_sha256)
     lib_path = root / lib_name
     done = _LOADED.get(str(lib_path))
     if done is not None:
-        return Loaded(done.lib, digest, time.perf_counter() - t0, True, lib_path)
+        return Loaded(done.lib, digest, time.perf_counter() - t0, True, lib_path, plan_sha256)
     if _exists(lib_name, dfd) or _exists(rec_name, dfd):
         record = json.loads(_private_file(root, rec_name, dfd))
         data = _private_file(root, lib_name, dfd)
@@ -319,10 +330,11 @@ def _load(plan, root: Path, dfd: int) -> Loaded:
         if got != record.get("sha256") or record.get("digest") != digest:
             raise CacheError(f"{lib_path}: sha256 {got} is not the recorded {record.get('sha256')}")
         lib = _load_bytes(data, lib_path)
-        _check_digest(lib, digest, lib_path)
-        _LOADED[str(lib_path)] = out = Loaded(lib, digest, time.perf_counter() - t0, True, lib_path)
+        _check_digest(lib, plan, digest, plan_sha256, lib_path)
+        seconds = time.perf_counter() - t0
+        _LOADED[str(lib_path)] = out = Loaded(lib, digest, seconds, True, lib_path, plan_sha256)
         return out
-    source = codegen.generate(plan, "csm_gen", vector=True)
+    source = codegen.generate(plan, "csm_gen", vector=True, plan_sha256=plan_sha256)
     # The compiler writes into a directory of its own inside the checked cache: only this user can reach it
     # (the cache is 0700 and nothing above it can be renamed by others), and its output is read back through
     # one descriptor, checked, before a byte of it is loaded.
@@ -352,6 +364,7 @@ def _load(plan, root: Path, dfd: int) -> Loaded:
         record = {
             "sha256": hashlib.sha256(data).hexdigest(),
             "digest": digest,
+            "plan_sha256": plan_sha256,
             "compiler": identity,
             "flags": list(flags()),
             "source_bytes": len(source),
@@ -374,16 +387,27 @@ def _load(plan, root: Path, dfd: int) -> Loaded:
         except OSError as e:
             log.warning("csm: cannot remove %s: %s", root / tmp, e)
     lib = _load_bytes(data, lib_path)
-    _check_digest(lib, digest, lib_path)
-    _LOADED[str(lib_path)] = out = Loaded(lib, digest, time.perf_counter() - t0, False, lib_path)
+    _check_digest(lib, plan, digest, plan_sha256, lib_path)
+    seconds = time.perf_counter() - t0
+    _LOADED[str(lib_path)] = out = Loaded(lib, digest, seconds, False, lib_path, plan_sha256)
     return out
 
 
-def _check_digest(lib: ctypes.CDLL, digest: str, path: Path) -> None:
-    f = lib.csm_gen_digest
-    f.restype = ctypes.c_char_p
+def _check_digest(lib: ctypes.CDLL, plan, digest: str, plan_sha256: str, path: Path) -> None:
+    """Raise unless ``lib`` was generated from this plan, for this stored plan, with ``plan.n`` joints."""
+    try:
+        f, joints, sha = lib.csm_gen_digest, lib.csm_gen_joints, lib.csm_gen_plan_sha256
+    except AttributeError as e:
+        raise CacheError(f"{path} is not a generated kernel of this version") from e
+    f.restype = sha.restype = ctypes.c_char_p
+    joints.restype = ctypes.c_int64
     if f().decode() != digest:
         raise CacheError(f"{path} was generated from another plan")
+    if joints() != plan.n or sha().decode() != plan_sha256:
+        raise CacheError(
+            f"{path} was generated for {joints()} joints and stored plan {sha().decode() or 'none'}, not "
+            f"{plan.n} and {plan_sha256 or 'none'}"
+        )
     usable = lib.csm_gen_usable
     usable.restype = ctypes.c_int
     if not usable():
@@ -541,7 +565,7 @@ def attach(table) -> None:
         return
     try:
         codegen.check_supported(base)
-        cached = is_cached(base)
+        cached = is_cached(base, stored_plan_sha256(table.path) or "")
     except Exception as e:  # whatever fails here, the interpreter serves
         _fall_back(table, e)
         return
@@ -568,7 +592,7 @@ def stored_plan_sha256(path) -> str | None:
                 return None
             f.seek(8 + int.from_bytes(head, "little"))
             plan = f.read(48)
-    except (OSError, ValueError, OverflowError):
+    except (OSError, ValueError, OverflowError, TypeError):
         return None
     if len(plan) < 48 or plan[:8] != b"CSMPLAN1":
         return None
@@ -593,7 +617,7 @@ def publish(table, loaded: Loaded) -> Path | None:
     if os.environ.get("CSM_KERNEL_CFLAGS"):  # e.g. a sanitizer's build, which a plain process cannot load
         return None
     sha = stored_plan_sha256(table.path)
-    if sha is None:
+    if sha is None or loaded.plan_sha256 != sha:  # a kernel generated for another stored plan
         return None
     try:
         with _cache() as (root, fd):
@@ -641,7 +665,7 @@ def _fall_back(table, e: Exception) -> None:
 def _switch(table, base, count: int) -> None:
     """Load (or compile) ``base``'s kernel and serve ``table`` from it; on failure the interpreter stays."""
     try:
-        loaded = load(base)
+        loaded = load(base, stored_plan_sha256(table.path) or "")
     except Exception as e:  # whatever fails here, the interpreter serves
         _fall_back(table, e)
         return

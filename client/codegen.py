@@ -62,7 +62,7 @@ __all__ = [
 ]
 
 #: Changes whenever the generated code would: part of every cache key.
-GENERATOR_VERSION = 3
+GENERATOR_VERSION = 4
 #: Positions [rad] up to this magnitude take the polynomial sine and cosine; a state with one beyond takes
 #: libm's (Cody-Waite reduction by pi/2 in three parts is exact to here).
 SINCOS_LIMIT = 1e6
@@ -698,6 +698,10 @@ int {prefix}_accel(int64_t b, const double *q, const double *qd, const double *t
     int64_t *bad);
 /* the sha256 of the plan this was generated from (hex) */
 const char *{prefix}_digest(void);
+/* the joints n of every state and result row */
+int64_t {prefix}_joints(void);
+/* the sha256 its table's stored plan states (hex; empty for none): a loader checks it against its table */
+const char *{prefix}_plan_sha256(void);
 /* 1: this CPU runs this code (always, for this portable C) */
 int {prefix}_usable(void);
 
@@ -705,7 +709,14 @@ int {prefix}_usable(void);
 """
 
 
-def generate(plan, prefix: str = "csm_gen", *, vector: bool = False, include: str | None = None) -> str:
+def generate(
+    plan,
+    prefix: str = "csm_gen",
+    *,
+    vector: bool = False,
+    include: str | None = None,
+    plan_sha256: str = "",
+) -> str:
     """C source for a table's plan.
 
     Args:
@@ -713,12 +724,16 @@ def generate(plan, prefix: str = "csm_gen", *, vector: bool = False, include: st
         prefix: the functions' prefix (a C identifier).
         vector: add the vector batch torque and the vector sines and cosines (GCC on x86-64 Linux).
         include: a header to include instead of declaring the functions static-free in place.
+        plan_sha256: the sha256 (64 hex digits) the table's stored plan states, which ``PFX_plan_sha256``
+            returns for a loader to compare with its table's; empty for none.
 
     Raises:
         Unsupported: the plan has multilinear groups, or terms other than the robot's own.
     """
     if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", prefix):
         raise ValueError(f"prefix {prefix!r} is not a C identifier")
+    if not re.fullmatch(r"(?:[0-9a-f]{64})?", plan_sha256):
+        raise ValueError(f"plan_sha256 {plan_sha256!r} is not 64 lowercase hex digits")
     m = _Model(plan)
     m.trig_by_index = {v[0]: v for v in m.trig.values()}
     m.poly_by_index = {v[0]: v for v in m.poly.values()}
@@ -1036,6 +1051,7 @@ def generate(plan, prefix: str = "csm_gen", *, vector: bool = False, include: st
 
     # ---- entry points
     entry = _ENTRY.replace("PFX", prefix).replace("WIDTH_", str(width)).replace("DIGEST_", digest)
+    entry = entry.replace("PLANSHA_", plan_sha256)
     for name, row in (("VISC_", m.drives[1]), ("CPOS_", m.drives[2]), ("CNEG_", m.drives[3])):
         entry = entry.replace(name, "{" + ", ".join(_lit(x) for x in row) + "}")
     out.append(entry)
@@ -1177,6 +1193,10 @@ int PFX_accel(int64_t b, const double *q, const double *qd, const double *tau, i
 }
 
 const char *PFX_digest(void) { return "DIGEST_"; }
+
+int64_t PFX_joints(void) { return NJ_; }
+
+const char *PFX_plan_sha256(void) { return "PLANSHA_"; }
 
 /* Whether this CPU runs this code: the vector build takes AVX2 and FMA (1 for the portable C). */
 int PFX_usable(void) {

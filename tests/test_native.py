@@ -1385,4 +1385,24 @@ def test_libcsm_loads_the_generated_kernel_from_the_users_cache_and_checks_it(na
     linked = {**env, "CSM_CACHE_DIR": str(tmp_path / "link")}
     line = _libcsm_torques(native, puma_table, linked, q, qd, qdd)[0]
     assert line.startswith("evaluator generated"), line
+    # a record naming another plan's kernel (2 joints), with that library's sha256 and digest: it ran for this
+    # 6-joint table, reading 2 of each state's 6 joints and writing into rows of 6
+    os.environ["CSM_CACHE_DIR"], saved = str(cache), os.environ.get("CSM_CACHE_DIR")
+    os.environ["CSM_KERNEL"] = "generated"
+    try:
+        other = open_table(DATA / "tiny.csm")
+    finally:
+        os.environ["CSM_KERNEL"] = "interpreted"
+        os.environ.pop("CSM_CACHE_DIR") if saved is None else os.environ.update(CSM_CACHE_DIR=saved)
+    assert other.evaluator == "generated", other.evaluator_reason
+    other_lib = other._plan.loaded_kernel.path
+    wrong = json.loads(text)
+    wrong.update(
+        library=other_lib.name,
+        sha256=hashlib.sha256(other_lib.read_bytes()).hexdigest(),
+        digest=other._plan.loaded_kernel.digest,
+    )
+    record.write_text(json.dumps(wrong, sort_keys=True))
+    refused(f"{other_lib.name} was generated for 2 joints and stored plan none, not this table's 6")
+    record.write_text(text)
     assert _libcsm_torques(native, puma_table, env, q, qd, qdd)[0].startswith("evaluator generated")

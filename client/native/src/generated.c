@@ -230,7 +230,7 @@ void csm_generated_close(csm_generated *g) {
     free(g);
 }
 
-csm_generated *csm_generated_open(const uint8_t plan_sha256[32], char *reason, size_t rlen) {
+csm_generated *csm_generated_open(const uint8_t plan_sha256[32], int64_t joints, char *reason, size_t rlen) {
     char dir[4096], path[4200], sha[65], want[65], lib_name[64], lib_sha[65], digest[65];
     hex(plan_sha256, 32, want);
     if (cache_dir(dir, sizeof dir)) {
@@ -297,13 +297,22 @@ csm_generated *csm_generated_open(const uint8_t plan_sha256[32], char *reason, s
     }
     const char *(*dig)(void) = (const char *(*)(void))dlsym(g->handle, "csm_gen_digest");
     int (*usable)(void) = (int (*)(void))dlsym(g->handle, "csm_gen_usable");
+    int64_t (*gen_joints)(void) = (int64_t (*)(void))dlsym(g->handle, "csm_gen_joints");
+    const char *(*gen_plan)(void) = (const char *(*)(void))dlsym(g->handle, "csm_gen_plan_sha256");
     g->torque = (csm_gen_torque_fn)dlsym(g->handle, "csm_gen_torque");
-    if (!dig || !usable || !g->torque) {
+    if (!dig || !usable || !gen_joints || !gen_plan || !g->torque) {
         say(reason, rlen, "%s is not a generated kernel of this version", path);
         goto fail;
     }
     if (strcmp(dig(), digest)) {
         say(reason, rlen, "%s was generated from another plan", path);
+        goto fail;
+    }
+    /* The record is not the only link between table and library: the library names the stored plan it was
+     * generated for and its joints, which must be this table's (a kernel of other joints writes past tau). */
+    if (gen_joints() != joints || strcmp(gen_plan(), want)) {
+        say(reason, rlen, "%s was generated for %lld joints and stored plan %.64s, not this table's %lld and %s", path,
+            (long long)gen_joints(), *gen_plan() ? gen_plan() : "none", (long long)joints, want);
         goto fail;
     }
     if (!usable()) {

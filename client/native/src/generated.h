@@ -20,9 +20,9 @@ typedef struct {
 } csm_generated;
 
 int csm_generated_mode(void);
-/* The kernel recorded in this user's cache for a stored plan of this sha256, checked and loaded; or NULL, with
- * the reason the interpreter serves. */
-csm_generated *csm_generated_open(const uint8_t plan_sha256[32], char *reason, size_t reason_len);
+/* The kernel recorded in this user's cache for a stored plan of this sha256 and joints, checked (the library must
+ * name this stored plan and these joints) and loaded; or NULL, with the reason the interpreter serves. */
+csm_generated *csm_generated_open(const uint8_t plan_sha256[32], int64_t joints, char *reason, size_t reason_len);
 void csm_generated_close(csm_generated *g);
 
 #endif

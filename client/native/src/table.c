@@ -251,7 +251,7 @@ static void attach_generated(csm_table *t, const uint8_t *plan_sha256) {
                  t->coefficients, CSM_GEN_MAX_COEFFICIENTS);
         return;
     }
-    t->gen = csm_generated_open(plan_sha256, why, sizeof why);
+    t->gen = csm_generated_open(plan_sha256, t->n, why, sizeof why);
     snprintf(t->evaluator_reason, sizeof t->evaluator_reason, "%s%s", t->gen ? "" : "interpreter: ", why);
 }
 
