@@ -218,6 +218,29 @@ def _compiler() -> str:
     return os.environ.get("CC") or "cc"
 
 
+def _check_elf(data: bytes, path: Path) -> None:
+    """Raise CacheError unless ``data`` is an ELF shared object whose loadable segments are all within it.
+
+    64-bit, little-endian, its program headers and every PT_LOAD segment within its bytes: the loader maps a
+    segment past the end of a truncated file, and touching that page is SIGBUS.
+    """
+    n = len(data)
+    if n < 64 or data[:7] != b"\x7fELF\x02\x01\x01" or int.from_bytes(data[16:18], "little") != 3:
+        raise CacheError(f"{path} is not a 64-bit little-endian ELF shared object ({n} bytes)")
+    phoff = int.from_bytes(data[32:40], "little")
+    phentsize = int.from_bytes(data[54:56], "little")
+    phnum = int.from_bytes(data[56:58], "little")
+    if phentsize != 56 or phnum == 0 or phoff > n or phnum * 56 > n - phoff:
+        raise CacheError(f"{path}: its program headers are not within its {n} bytes")
+    for k in range(phnum):
+        h = data[phoff + 56 * k : phoff + 56 * (k + 1)]
+        if int.from_bytes(h[0:4], "little") != 1:  # PT_LOAD
+            continue
+        offset, filesz = int.from_bytes(h[8:16], "little"), int.from_bytes(h[32:40], "little")
+        if offset > n or filesz > n - offset:
+            raise CacheError(f"{path}: a segment of {filesz} bytes at {offset} is past its end ({n} bytes)")
+
+
 def _load_bytes(data: bytes, fallback: Path) -> ctypes.CDLL:
     """Load exactly these bytes as a shared library (from an anonymous memory file where there is one).
 
@@ -329,6 +352,7 @@ def _load(plan, plan_sha256: str, root: Path, dfd: int) -> Loaded:
         got = hashlib.sha256(data).hexdigest()
         if got != record.get("sha256") or record.get("digest") != digest:
             raise CacheError(f"{lib_path}: sha256 {got} is not the recorded {record.get('sha256')}")
+        _check_elf(data, lib_path)
         lib = _load_bytes(data, lib_path)
         _check_digest(lib, plan, digest, plan_sha256, lib_path)
         seconds = time.perf_counter() - t0
@@ -386,6 +410,7 @@ def _load(plan, plan_sha256: str, root: Path, dfd: int) -> Loaded:
             os.rmdir(tmp, dir_fd=dfd)
         except OSError as e:
             log.warning("csm: cannot remove %s: %s", root / tmp, e)
+    _check_elf(data, lib_path)
     lib = _load_bytes(data, lib_path)
     _check_digest(lib, plan, digest, plan_sha256, lib_path)
     seconds = time.perf_counter() - t0

@@ -7,6 +7,7 @@ import logging
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -647,3 +648,37 @@ def _attack_a_parent(tmp_path: Path, uid: int, monkeypatch, caplog) -> None:
     monkeypatch.setattr(_generated, "_LOADED", {})
     t = open_table(DATA / "tiny3.csm")
     assert t.evaluator == "generated" and "loaded from the cache" in t.evaluator_reason, t.evaluator_reason
+
+
+def test_truncated_library_with_its_sha256_recorded_is_refused_before_it_is_loaded(generated, tmp_path):
+    """A cache library cut short, its record given the short bytes' sha256: the loader mapped a segment past
+    the file's end and died of SIGBUS on touching it. Its program headers are checked first (in a process of
+    its own, so that a crash is a failure and not the end of the run)."""
+    import hashlib
+    import json
+
+    path = str(DATA / "tiny.csm")
+    first = open_table(path)
+    name = first._plan.loaded_kernel.path.stem
+    for size in (1000, 40, 8000):
+        own = _copy_cache(generated, tmp_path / str(size))
+        lib, rec = own / f"{name}.so", own / f"{name}.json"
+        short = lib.read_bytes()[:size]
+        lib.write_bytes(short)
+        record = json.loads(rec.read_text())
+        record["sha256"] = hashlib.sha256(short).hexdigest()
+        rec.write_text(json.dumps(record))
+        res = subprocess.run(
+            [
+                sys.executable,
+                "-c",
+                f"from csm.client import open_table; print(open_table({path!r}).evaluator_reason)",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            env={**os.environ, "CSM_CACHE_DIR": str(own)},
+        )
+        assert res.returncode == 0, (size, res.returncode, res.stderr[-500:])
+        assert res.stdout.startswith("interpreter: the generated kernel is unavailable"), res.stdout
+        assert "past its end" in res.stdout or "not within its" in res.stdout or "not a 64-bit" in res.stdout

@@ -1405,4 +1405,11 @@ def test_libcsm_loads_the_generated_kernel_from_the_users_cache_and_checks_it(na
     record.write_text(json.dumps(wrong, sort_keys=True))
     refused(f"{other_lib.name} was generated for 2 joints and stored plan none, not this table's 6")
     record.write_text(text)
+    # the library cut short, its record given the short bytes' sha256: dlopen died of SIGBUS
+    short = good[:1000]
+    lib.write_bytes(short)
+    record.write_text(text.replace(json.loads(text)["sha256"], hashlib.sha256(short).hexdigest()))
+    refused("is past its end (1000 bytes)")
+    lib.write_bytes(good)
+    record.write_text(text)
     assert _libcsm_torques(native, puma_table, env, q, qd, qdd)[0].startswith("evaluator generated")

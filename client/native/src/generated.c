@@ -223,6 +223,38 @@ static int library_name(const char *name) {
     return 1;
 }
 
+static uint64_t le(const uint8_t *b, int bytes) {
+    uint64_t v = 0;
+    for (int i = bytes - 1; i >= 0; i--) v = v << 8 | b[i];
+    return v;
+}
+
+/* Whether the bytes are a 64-bit little-endian ELF shared object whose program headers and loadable segments lie
+ * within them (0), or -1 with the reason: the loader maps a segment past the end of a truncated file, and touching
+ * that page is SIGBUS. */
+static int check_elf(const uint8_t *b, size_t n, const char *path, char *reason, size_t rlen) {
+    if (n < 64 || memcmp(b, "\x7f" "ELF\x02\x01\x01", 7) || le(b + 16, 2) != 3) {
+        say(reason, rlen, "%s is not a 64-bit little-endian ELF shared object (%zu bytes)", path, n);
+        return -1;
+    }
+    uint64_t phoff = le(b + 32, 8), phentsize = le(b + 54, 2), phnum = le(b + 56, 2);
+    if (phentsize != 56 || !phnum || phoff > n || phnum * 56 > n - phoff) {
+        say(reason, rlen, "%s: its program headers are not within its %zu bytes", path, n);
+        return -1;
+    }
+    for (uint64_t k = 0; k < phnum; k++) {
+        const uint8_t *h = b + phoff + 56 * k;
+        if (le(h, 4) != 1) continue; /* PT_LOAD */
+        uint64_t offset = le(h + 8, 8), filesz = le(h + 32, 8);
+        if (offset > n || filesz > n - offset) {
+            say(reason, rlen, "%s: a segment of %llu bytes at %llu is past its end (%zu bytes)", path,
+                (unsigned long long)filesz, (unsigned long long)offset, n);
+            return -1;
+        }
+    }
+    return 0;
+}
+
 void csm_generated_close(csm_generated *g) {
     if (!g) return;
     if (g->handle) dlclose(g->handle);
@@ -268,6 +300,7 @@ csm_generated *csm_generated_open(const uint8_t plan_sha256[32], int64_t joints,
         say(reason, rlen, "%s: sha256 %s is not the recorded %s", path, got_hex, lib_sha);
         goto out;
     }
+    if (check_elf((const uint8_t *)lib, lib_len, path, reason, rlen)) goto out;
     g = (csm_generated *)calloc(1, sizeof *g);
     if (!g) {
         say(reason, rlen, "out of memory");
