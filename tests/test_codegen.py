@@ -682,3 +682,18 @@ def test_truncated_library_with_its_sha256_recorded_is_refused_before_it_is_load
         assert res.returncode == 0, (size, res.returncode, res.stderr[-500:])
         assert res.stdout.startswith("interpreter: the generated kernel is unavailable"), res.stdout
         assert "past its end" in res.stdout or "not within its" in res.stdout or "not a 64-bit" in res.stdout
+
+
+def test_empty_or_relative_home_gives_the_password_databases_home(monkeypatch):
+    """HOME="" named ``.cache/csm/kernels`` below the working directory in Python, and libcsm the password
+    database's home: the two caches differed. Both now take an absolute HOME only."""
+    import pwd
+
+    want = Path(pwd.getpwuid(os.geteuid()).pw_dir) / ".cache" / "csm" / "kernels"
+    monkeypatch.delenv("CSM_CACHE_DIR", raising=False)
+    monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
+    for home in ("", "relative/home"):
+        monkeypatch.setenv("HOME", home)
+        assert _generated.cache_dir() == want, home
+    monkeypatch.setenv("HOME", "/elsewhere")
+    assert _generated.cache_dir() == Path("/elsewhere/.cache/csm/kernels")

@@ -1405,6 +1405,22 @@ def test_libcsm_loads_the_generated_kernel_from_the_users_cache_and_checks_it(na
     record.write_text(json.dumps(wrong, sort_keys=True))
     refused(f"{other_lib.name} was generated for 2 joints and stored plan none, not this table's 6")
     record.write_text(text)
+    # an empty or relative HOME: the password database's home, as in Python (a relative one was taken as is)
+    import pwd
+
+    bare = {k: v for k, v in os.environ.items() if k not in ("CSM_CACHE_DIR", "XDG_CACHE_HOME")}
+    homes = {}
+    for home in ("", "relative/home", pwd.getpwuid(os.geteuid()).pw_dir):
+        res = subprocess.run(
+            [str(native / "csm_eval"), str(puma_table)],
+            input="",
+            capture_output=True,
+            text=True,
+            timeout=60,
+            env={**bare, "HOME": home, "CSM_KERNEL": ""},
+        )
+        homes[home] = res.stderr.splitlines()[0]
+    assert len(set(homes.values())) == 1, homes
     # the library cut short, its record given the short bytes' sha256: dlopen died of SIGBUS
     short = good[:1000]
     lib.write_bytes(short)
