@@ -457,7 +457,8 @@ def _bind(lib: ctypes.CDLL) -> dict:
 
 
 def _f64(a) -> np.ndarray:
-    return np.ascontiguousarray(a, dtype=np.float64)
+    # aligned as well as contiguous: the generated code loads doubles, and a misaligned load is undefined
+    return np.require(a, dtype=np.float64, requirements=["C_CONTIGUOUS", "ALIGNED"])
 
 
 class GeneratedPlan:
