@@ -123,7 +123,8 @@ def designed_tables() -> str:
         for name, urdf in (("PUMA 560", "puma560.urdf"), ("Yang/Tzeng design", "yang_tzeng.urdf")):
             path = Path(d) / "t.csm"
             robot = load_urdf(ROOT / "data" / urdf, allow_nonphysical=True, drives=None)
-            build_table(robot, path, verify_samples=100, verify_payloads=0)
+            # the seed's CSM: G, J and C_i stored, whichever representation auto would choose
+            build_table(robot, path, verify_samples=100, verify_payloads=0, representation="stored")
             table = open_table(path)
             q, qd, qdd = np.random.default_rng(0).uniform(-1.5, 1.5, (3, table.dof))
             with count() as ops:

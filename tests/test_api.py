@@ -22,7 +22,8 @@ def test_public_names_resolve(package):
 def test_runtime_packages_do_not_load_pinocchio(package):
     code = (
         f"import sys, {package}, {package}.cli, {package}.__main__\n"
-        "bad = sorted(m for m in sys.modules if m.split('.')[0] == 'pinocchio' or m.startswith('csm.tablegen'))\n"
+        "bad = sorted(m for m in sys.modules\n"
+        "             if m.split('.')[0] == 'pinocchio' or m.startswith('csm.tablegen'))\n"
         "print(bad); sys.exit(1 if bad else 0)\n"
     )
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)

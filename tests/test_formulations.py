@@ -101,7 +101,7 @@ def test_the_yang_tzeng_design_leaves_a_table_of_a_few_numbers(tmp_path):
 
     root = dh.__file__.rsplit("/bench/", 1)[0]
     robot = load_urdf(f"{root}/data/yang_tzeng.urdf", drives=None)
-    build_table(robot, tmp_path / "yt.csm", workers=1, verify_samples=200)
+    build_table(robot, tmp_path / "yt.csm", workers=1, verify_samples=200, representation="stored")
     table = open_table(tmp_path / "yt.csm")
     assert all(not g.axes and not np.abs(g.values).any() for g in table.groups if g.quantity == "G")
     joints = {a.joint for g in table.groups for a in g.axes}

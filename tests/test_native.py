@@ -1298,7 +1298,7 @@ def _libcsm_torques(native, path, env: dict, q, qd, qdd):
 def test_libcsm_loads_the_generated_kernel_from_the_users_cache_and_checks_it(native, puma_table, tmp_path):
     """csm_table_open serves a table's torques from the kernel the Python client compiled into this user's
     cache (the same bits as Python's generated kernel, the interpreter's to round-off, the same errors), and
-    from the interpreter when CSM_KERNEL says so or when the cache, its record or its library fails a check."""
+    from the interpreter when CSM_KERNEL says so or the cache, its record or its library fails a check."""
     import hashlib
     import json
     import shutil

@@ -60,6 +60,11 @@ def table_torque(table, q, qd, qdd):
     """
     from .scalar import cos, sin
 
+    if table.meta.get("representation", "stored") != "stored":
+        raise ValueError(
+            f"table_torque counts the stored representation (G, J and C_i), not "
+            f"{table.meta.get('representation')!r}: build with representation='stored'"
+        )
     plan = table._plan
     n = table.dof
     basis = []
