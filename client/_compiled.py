@@ -37,6 +37,11 @@ _RULES = {"linear": 0, "harmonic": 1, "polynomial": 2}
 _EXTRAP = {"error": 0, "clamp": 1, "extend": 2}
 
 
+def _f64(a) -> np.ndarray:
+    """``a`` as float64, C-contiguous and aligned (the kernel loads doubles; a misaligned load is undefined)."""
+    return np.require(a, dtype=np.float64, requirements=["C_CONTIGUOUS", "ALIGNED"])
+
+
 def available() -> bool:
     """Whether the compiled evaluator is built and not disabled with ``CSM_KERNEL=numpy``."""
     return _kernel is not None and os.environ.get("CSM_KERNEL", "").lower() != "numpy"
@@ -333,7 +338,7 @@ class Plan:
             stage: the 18 float64 values of the payload and gravity vector (``Stage.vector``).
         """
         out = copy.copy(self)
-        stage = np.ascontiguousarray(stage, dtype=np.float64)
+        stage = _f64(stage)
         header = np.array(self.header).view(_Header)
         header[13] = _addr(stage)
         header.plan = out
@@ -358,7 +363,7 @@ class Plan:
         for i, v in values.items():
             k = self._slots[i]
             old = self._keep[k][0]
-            v = np.ascontiguousarray(v, dtype=np.float64)
+            v = _f64(v)
             if v.shape != old.shape or (old.dtype != np.float64 and len(self._keep[k]) == 5):
                 raise ValueError(f"group {i}: values of shape {v.shape}, expected {old.shape}")
             out._keep[k] = [v, *self._keep[k][1:]]
@@ -401,7 +406,7 @@ class Plan:
 
     def packed(self, q: np.ndarray) -> np.ndarray:
         """Packed coefficients ``[G, triu(J), triu(C_i)...]`` at ``q`` ``(B, n)``, shape ``(B, width)``."""
-        q = np.ascontiguousarray(q, dtype=np.float64)
+        q = _f64(q)
         out = np.empty((q.shape[0], self.width))
         err = _kernel.packed(self.header, q, out)
         if err is not None:
@@ -418,7 +423,7 @@ class Plan:
 
     def terms_reply(self, head: bytes, q: np.ndarray) -> bytes:
         """The binary terms reply at validated positions ``(B, n)``: ``head``, then G, J, C and drives."""
-        q = np.ascontiguousarray(q, dtype=np.float64)
+        q = _f64(q)
         out = _kernel.terms_reply(self.header, bytes(head), q)
         if isinstance(out, tuple):
             self._raise(out, q, "a model term")
@@ -426,13 +431,13 @@ class Plan:
 
     def torque(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, rigid: bool) -> np.ndarray:
         """Joint torques for validated float64 states, shape ``(n,)`` or ``(B, n)``; tau has that shape."""
-        q = np.ascontiguousarray(q, dtype=np.float64)
+        q = _f64(q)
         tau = np.empty(q.shape)
         err = _kernel.torque(
             self.header,
             q,
-            np.ascontiguousarray(qd, dtype=np.float64),
-            np.ascontiguousarray(qdd, dtype=np.float64),
+            _f64(qd),
+            _f64(qdd),
             tau,
             rigid,
         )
@@ -448,13 +453,13 @@ class Plan:
             stage that overflowed (0 G + h + friction, 1 tau - G - h - friction, 2 qdd), or 6 for a mass
             matrix that is not positive definite. A range error is raised here.
         """
-        q = np.ascontiguousarray(q, dtype=np.float64)
+        q = _f64(q)
         qdd = np.empty(q.shape)
         err = _kernel.accel(
             self.header,
             q,
-            np.ascontiguousarray(qd, dtype=np.float64),
-            np.ascontiguousarray(tau, dtype=np.float64),
+            _f64(qd),
+            _f64(tau),
             qdd,
             rigid,
         )
@@ -464,7 +469,7 @@ class Plan:
 
     def torque_rows(self, states: np.ndarray, rigid: bool) -> np.ndarray:
         """Joint torques for validated float64 states of shape ``(B, 3, n)``, rows ``[q, qd, qdd]``."""
-        states = np.ascontiguousarray(states, dtype=np.float64)
+        states = _f64(states)
         tau = np.empty((states.shape[0], self.n))
         err = _kernel.torque_rows(self.header, states, tau, rigid)
         if err is not None:
