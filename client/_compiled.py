@@ -38,7 +38,7 @@ _EXTRAP = {"error": 0, "clamp": 1, "extend": 2}
 
 
 def _f64(a) -> np.ndarray:
-    """``a`` as float64, C-contiguous and aligned (the kernel loads doubles; a misaligned load is undefined)."""
+    """``a`` as float64, C-contiguous and aligned: the kernel loads doubles (misaligned is undefined)."""
     return np.require(a, dtype=np.float64, requirements=["C_CONTIGUOUS", "ALIGNED"])
 
 
