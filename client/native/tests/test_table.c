@@ -585,7 +585,7 @@ static void *close_it(void *arg) {
 }
 
 /* Closing a table while another thread evaluates it: close waits for the call, which finishes with the right
- * values; a call that starts while close waits is refused, and so is a second close. Without the wait the call
+ * values; a call that starts while close waits is refused. Without the wait the call
  * reads freed memory (ASan). */
 static void close_while_evaluating(const char *path) {
     char err[256];
@@ -604,10 +604,10 @@ static void close_while_evaluating(const char *path) {
     struct timespec pause = {0, 2000000};
     nanosleep(&pause, NULL);
     int refused = 0, seen = 0;
-    pthread_t second;
+    /* No second close from another thread here: one that starts after the first has freed the table reads
+     * freed memory, as any use after close does, and ThreadSanitizer rightly reports the two as unordered. */
     if (!atomic_load(&c.done)) {
         pthread_create(&closer, NULL, close_it, t);
-        pthread_create(&second, NULL, close_it, t); /* a second close meanwhile returns at once, never frees */
         /* close is now waiting for the worker's call, which holds the table for a good while yet */
         for (int i = 0; i < 2000 && !refused && !atomic_load(&c.done); i++) {
             int rc = csm_table_torque(t, 0, q, q, q, tau, err, sizeof err);
@@ -616,7 +616,6 @@ static void close_while_evaluating(const char *path) {
             if (!refused) nanosleep(&(struct timespec){0, 100000}, NULL);
         }
         pthread_join(closer, NULL);
-        pthread_join(second, NULL);
     } else {
         csm_table_close(t);
     }
