@@ -311,23 +311,11 @@ def test_libcsm_gives_the_python_bits_on_a_lagrangian_table(native, lagrangian_c
 
 @pytest.mark.timeout(1500)
 def test_libcsm_payloads_and_gravity_vectors_on_a_lagrangian_table(native, lagrangian_chain):
-    from csm.tablegen.verify import random_gravity, random_payload, random_states
-
-    from tests.test_native import payload_torques
+    from tests.test_native import payload_cases, payload_torques
 
     path = lagrangian_chain[1]
     table = open_table(path)
-    rng = np.random.default_rng(3)
-    cases = []
-    for b in (1, 11):
-        q, qd, qdd = random_states(table, b, seed=b)
-        for payload, gravity, rigid in (
-            (random_payload(rng), None, False),
-            (None, random_gravity(rng), False),
-            (random_payload(rng), random_gravity(rng), True),
-            (None, None, False),
-        ):
-            cases.append((payload, gravity, rigid, q, qd, qdd))
+    cases = payload_cases(table)
     for case, got in zip(cases, payload_torques(native, path, cases), strict=True):
         payload, gravity, rigid, q, qd, qdd = case
         want = table.torque(q, qd, qdd, payload=payload, gravity=gravity, rigid=rigid)

@@ -97,6 +97,25 @@ def test_random_chains_have_the_python_bits(native, tmp_path_factory, chain):
     assert_same_bits(native, path, batches=(1, 9))
 
 
+def payload_cases(table) -> list:
+    """(payload, gravity, rigid, q, qd, qdd) cases for :func:`payload_torques`: batches of 1 and 11 states,
+    each with a payload, a gravity vector, both (rigid), and neither."""
+    from csm.tablegen.verify import random_gravity, random_payload, random_states
+
+    rng = np.random.default_rng(3)
+    cases = []
+    for b in (1, 11):
+        q, qd, qdd = random_states(table, b, seed=b)
+        for payload, gravity, rigid in (
+            (random_payload(rng), None, False),
+            (None, random_gravity(rng), False),
+            (random_payload(rng), random_gravity(rng), True),
+            (None, None, False),
+        ):
+            cases.append((payload, gravity, rigid, q, qd, qdd))
+    return cases
+
+
 def payload_torques(native, path, cases):
     """``csm_table_payload_torque`` on cases ``(payload or None, gravity or None, rigid, q, qd, qdd)``."""
     text = ""
@@ -127,22 +146,10 @@ def payload_torques(native, path, cases):
 @settings(max_examples=3, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(chain=chains(min_joints=2, max_joints=5))
 def test_payloads_and_gravity_vectors_match_python(native, puma_payload_table, tmp_path_factory, chain):
-    from csm.tablegen.verify import random_gravity, random_payload, random_states
-
     _, chain_path = chain_table(tmp_path_factory, chain, payload_link="auto", verify_payloads=2)
     for path in (puma_payload_table, chain_path):
         table = open_table(path)
-        rng = np.random.default_rng(3)
-        cases = []
-        for b in (1, 11):
-            q, qd, qdd = random_states(table, b, seed=b)
-            for payload, gravity, rigid in (
-                (random_payload(rng), None, False),
-                (None, random_gravity(rng), False),
-                (random_payload(rng), random_gravity(rng), True),
-                (None, None, False),
-            ):
-                cases.append((payload, gravity, rigid, q, qd, qdd))
+        cases = payload_cases(table)
         for case, got in zip(cases, payload_torques(native, path, cases), strict=True):
             payload, gravity, rigid, q, qd, qdd = case
             want = table.torque(q, qd, qdd, payload=payload, gravity=gravity, rigid=rigid)
