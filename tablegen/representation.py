@@ -87,12 +87,7 @@ def stored_c_cost(j_groups, c_plans, n: int) -> list[tuple]:
         n: joints.
     """
     tri = n * (n + 1) // 2
-    pk = np.zeros((n, n), dtype=np.int64)
-    p = 0
-    for i in range(n):
-        for j in range(i, n):
-            pk[i, j] = pk[j, i] = p
-            p += 1
+    pk = _lagrange._pack_index(n)
     iu = np.triu_indices(n)
     dm = _derivatives(j_groups, n)
     empty: dict = {}
