@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import fnmatch
 import json
 import os
 import re
@@ -17,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import tomllib
 
 from .conftest import ROOT, free_port
 
@@ -68,6 +70,7 @@ def test_the_wheel_has_the_kernel_installs_under_csm_alone_and_serves_from_a_fre
     names = zipfile.ZipFile(wheel).namelist()
     assert [n for n in names if re.fullmatch(r"csm/client/_kernel\..+\.so", n)], names
     assert {n.split("/")[0] for n in names} == {"csm", f"csm-{version('csm')}.dist-info"}
+    assert {"csm/client/kernel/csm_kernel.h", "csm/client/kernel/csm_plan.h"} <= set(names)
 
     venv = tmp_path / "venv"
     _run([sys.executable, "-m", "venv", "--without-pip", venv], env=env)
@@ -115,3 +118,26 @@ def test_the_wheel_has_the_kernel_installs_under_csm_alone_and_serves_from_a_fre
     finally:
         server.terminate()
         server.communicate(timeout=30)
+
+
+def test_the_package_ships_every_header_the_kernel_includes():
+    """An sdist carried the kernel's .c files but not its headers, so its build could not compile the
+    extension, which is optional: the install would then quietly serve from the numpy reference."""
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    (ext,) = config["ext-modules"]
+    package = ext["name"].rsplit(".", 1)[0]
+    base = ROOT / config["package-dir"][package]
+    patterns = config.get("package-data", {}).get(package, [])
+    todo, seen = [ROOT / s for s in ext["sources"]], set()
+    while todo:
+        source = todo.pop()
+        for name in re.findall(r'^#include "([^"]+)"', source.read_text(), re.M):
+            header = (source.parent / name).resolve()
+            assert header.is_file(), f"{source.name} includes {name}, which is not there"
+            if header not in seen:
+                seen.add(header)
+                todo.append(header)
+    assert seen, "the kernel's sources include no header of their own"
+    for header in sorted(seen):
+        rel = header.relative_to(base).as_posix()
+        assert any(fnmatch.fnmatch(rel, p) for p in patterns), f"{rel} is not in {package}'s package-data"
