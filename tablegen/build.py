@@ -8,19 +8,21 @@ import os
 import time
 from datetime import datetime, timezone
 from pathlib import Path
+from types import SimpleNamespace
 from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
 from csm.client import _compiled
 from csm.client.table import FORMAT, FORMAT_VERSION, PLAN_TENSOR, Table, write_table
+from csm.client.tablefile import term_groups
 
 from .errors import BuildError, VerificationError
 from .grid import MODES, GroupPlan, detect_dependencies, plan_groups
 from .kinematics import KinematicSampler, joint_motion, kinematic_groups
 from .model import RobotModel
-from .representation import REPRESENTATIONS, c_samples, choose, j_coefficients
-from .sampler import Sampler, sample_points
+from .representation import REPRESENTATIONS, c_samples, choose
+from .sampler import Sampler, SamplingPool
 from .verify import VerifyResult, verify_table
 from .verify import verify_payloads as verify_payloads_of
 
@@ -161,6 +163,35 @@ def _grid(axes, ref: np.ndarray) -> np.ndarray:
     return qs
 
 
+def _coefficient_form(axes, entries, values: np.ndarray):
+    """A harmonic or polynomial group's coefficient form (``client._compiled.Coefficients``), or ``None``.
+
+    ``None`` for a multilinear group, which has none, or one the compiled plan cannot hold (its own compile
+    says why, when the table is made).
+    """
+    if any(a.rule == "linear" for a in axes):
+        return None
+    try:
+        return _compiled.coefficients(SimpleNamespace(values=values, axes=axes, entries=entries))
+    except (_compiled.Unsupported, np.linalg.LinAlgError):
+        return None
+
+
+def _memory_table(meta: dict, tensors: dict[str, np.ndarray], forms: dict) -> Table:
+    """The table a build has made, in memory, its groups in the coefficient forms ``forms`` (by tensor name).
+
+    As ``Table.from_arrays``, but each group's basis inversion is the one the build made already: the table
+    that is verified is the one whose plan is written, compiled once.
+    """
+    meta = {**meta, "checksum": meta.get("checksum", "sha256:unwritten")}
+    groups = term_groups(Path("<memory>"), meta, tensors)
+    return Table(
+        Path("<memory>"),
+        meta,
+        tuple(dataclasses.replace(g, coefficients=forms.get(g.tensor)) for g in groups),
+    )
+
+
 def _provenance(command: str, points: int) -> dict:
     """The header's ``build`` entry: what made the table, and nothing that differs between identical builds.
 
@@ -207,7 +238,9 @@ def build_table(
         mode: ``exact`` (harmonic and polynomial axes, reproduces RNEA to round-off) or ``grid``
             (classic CSM: multilinear on ``points`` nodes per axis).
         points: nodes per axis in grid mode.
-        workers: sampling processes; ``None`` means every core.
+        workers: sampling processes; ``None`` means every core for a sampling pass whose points would take
+            longer than ``tablegen.sampler.POOL_SECONDS`` in one process, else this process (starting
+            workers costs more than a few seconds of sampling saves). The table is the same either way.
         tolerance: declared tolerance as a fraction of ``max(1, effort limit)`` per joint; defaults to
             :data:`DEFAULT_TOLERANCE` for the mode.
         extrapolate: what open (prismatic, or limited grid) axes do outside their range: ``error``
@@ -304,13 +337,15 @@ def build_table(
         bar = tqdm(total=total, unit="pt", desc=f"sampling {robot.name}", leave=False)
     offsets = np.cumsum([0, robot.dof, robot.dof * (robot.dof + 1) // 2])
     tensors: dict[str, np.ndarray] = {}
+    forms: dict = {}  # each coefficient group's form, by tensor name: inverted once, for the choice and plan
     terms = []
     own: dict[str, list] = {"G": [], "J": []}  # the robot's G and J in coefficient form, for the choice
 
     def sample(groups: dict, velocity: bool) -> None:
         for (_, axes), (model, *group_plans) in groups.items():
-            samples = sample_points(
-                model, _grid(axes, ref), workers, bar.update if bar else None, velocity=velocity
+            mass = any(p.quantity != "G" for _, p in group_plans)  # unit gravity terms: G alone, no crba
+            samples = pool.sample(
+                model, _grid(axes, ref), bar.update if bar else None, velocity=velocity, mass=mass
             )
             shape = tuple(a.points for a in axes)
             for factor, p in group_plans:
@@ -327,25 +362,31 @@ def build_table(
                 term = {"quantity": p.quantity, "entries": entries, "axes": [a.to_json() for a in p.axes]}
                 if factor:
                     term["factor"] = factor
-                elif mode == "exact" and p.quantity in own:
-                    coef = j_coefficients(p, tensors[name])
-                    own[p.quantity].append((np.asarray(p.entries), p.axes, coef))
+                if mode == "exact":
+                    forms[name] = _coefficient_form(p.axes, entries, tensors[name])
+                    if not factor and p.quantity in own:
+                        own[p.quantity].append((np.asarray(p.entries), p.axes, forms[name]))
                 terms.append({**term, "tensor": name})
 
     choice = None
+    pool = SamplingPool([m for _, m, _ in variants], workers)
     try:
         sample(by_axes, velocity=False)
+        missing = any(c is None for q in own.values() for _, _, c in q)
         if representation == "auto":
             try:
+                if missing:
+                    raise _compiled.Unsupported("a group has no coefficient form")
                 choice = choose("auto", robot.dof, own["G"], own["J"], c_plans)
             except (_compiled.Unsupported, np.linalg.LinAlgError):
                 choice = None  # no coefficient form: the stored representation, as a grid table has
             representation = choice.representation if choice is not None else "stored"
-        j_rows = sum(len(c.digits) for _, _, c in own["J"])
+        j_rows = 0 if missing else sum(len(c.digits) for _, _, c in own["J"])
         if (
             representation == "stored"
             and mode == "exact"
             and own["J"]
+            and not missing
             and points_of(c_by_axes) * j_rows < 5e7
         ):
             # C from J's coefficients, the Christoffel symbols: no Coriolis matrix sampled (where that is the
@@ -358,6 +399,7 @@ def build_table(
                     tensors[p.tensor] = np.ascontiguousarray(
                         values.reshape(*shape, len(p.entries)), dtype=dtype
                     )
+                    forms[p.tensor] = _coefficient_form(p.axes, list(p.entries), tensors[p.tensor])
                     term = {
                         "quantity": "C",
                         "entries": list(p.entries),
@@ -374,6 +416,8 @@ def build_table(
             values = kin.many(_grid(p.axes, ref))[:, list(p.entries)]
             shape = tuple(a.points for a in p.axes)
             tensors[p.tensor] = np.ascontiguousarray(values.reshape(*shape, len(p.entries)), dtype=dtype)
+            if mode == "exact":
+                forms[p.tensor] = _coefficient_form(p.axes, list(p.entries), tensors[p.tensor])
             terms.append(
                 {"quantity": p.quantity, "entries": list(p.entries), "axes": [a.to_json() for a in p.axes]}
                 | {"tensor": p.tensor}
@@ -381,6 +425,7 @@ def build_table(
             if bar:
                 bar.update(len(values))
     finally:
+        pool.close()
         if bar:
             bar.close()
 
@@ -410,12 +455,13 @@ def build_table(
         },
         "build": _provenance(command, total),
     }
-    check = verify_table(Table.from_arrays(meta, tensors), robot, samples=verify_samples, seed=seed)
+    # One table, compiled once, is verified and gives the plan written: the plan is made of the groups
+    # verified, and neither depends on the verification's entries in the header.
+    table = _memory_table(meta, tensors, forms)
+    check = verify_table(table, robot, samples=verify_samples, seed=seed)
     meta["verification"] = check.to_json()
     if verify_payloads > 0 and (payload_info or gravity_basis):  # payloads and gravity, against Pinocchio
-        combined = verify_payloads_of(
-            Table.from_arrays(meta, tensors), robot, samples=verify_payloads, seed=seed
-        )
+        combined = verify_payloads_of(table, robot, samples=verify_payloads, seed=seed)
         meta["verification_payloads"] = combined.to_json()
         if not combined.ok and mode == "exact":  # a grid table's error grows with the payload: recorded only
             check = combined
@@ -430,7 +476,7 @@ def build_table(
             f"max error {check.max_abs[worst]:.3g} > {check.tolerance[worst]:.3g} "
             f"({tol:g} x max(1, effort limit)); not written. Use more --points or a larger --tolerance."
         )
-    plan = Table.from_arrays(meta, tensors).compiled_plan()  # what native programs evaluate
+    plan = table.compiled_plan()  # what native programs evaluate
     if plan is not None:
         tensors[PLAN_TENSOR] = plan
     checksum = write_table(out, meta, tensors)

@@ -71,6 +71,42 @@ def test_terms_match_pinocchio_at_random_configurations(puma_table, puma_robot):
     assert s.width == 153
 
 
+def test_a_sampling_pool_gives_this_process_s_samples_and_starts_its_workers_once(puma_robot):
+    """Workers give the same bits as this process; one pool serves every pass of a build, models and all."""
+    import dataclasses
+
+    import pinocchio as pin
+    from csm.tablegen.sampler import SamplingPool
+
+    other = puma_robot.model.copy()
+    other.gravity = pin.Motion(np.array([1.0, 0.0, 0.0]), np.zeros(3))
+    unit = dataclasses.replace(puma_robot, model=other)
+    qs = np.random.default_rng(3).uniform(-3, 3, size=(300, 6))
+    with SamplingPool([puma_robot, unit], workers=1) as local:
+        want = local.sample(puma_robot, qs, chunk=64)
+        want_unit = local.sample(unit, qs, chunk=64, velocity=False, mass=False)
+    assert local._executor is None
+    n, tri = 6, 21
+    assert np.any(want[:, n + tri :]) and not np.any(want_unit[:, n:])  # G alone: no crba, no Coriolis
+    assert not np.array_equal(want[:, :n], want_unit[:, :n])
+    with SamplingPool([puma_robot, unit], workers=2) as pool:
+        got = pool.sample(puma_robot, qs, chunk=64)
+        started = pool._executor
+        assert started is not None
+        got_unit = pool.sample(unit, qs, chunk=64, velocity=False, mass=False)
+        assert pool._executor is started
+    assert pool._executor is None
+    assert np.array_equal(got, want) and np.array_equal(got_unit, want_unit)
+    # told nothing, a pass this small is sampled here: starting workers would cost more than it saves
+    with SamplingPool([puma_robot], workers=None) as auto:
+        assert np.array_equal(auto.sample(puma_robot, qs, chunk=64), want)
+        assert auto._executor is None
+    with pytest.raises(BuildError, match="not one of the sampling pool's"):
+        SamplingPool([puma_robot]).sample(unit, qs)
+    with pytest.raises(BuildError, match="workers -1"):
+        SamplingPool([puma_robot], workers=-1)
+
+
 def test_dependencies_of_the_puma(puma_robot):
     deps = detect_dependencies(Sampler(puma_robot), puma_robot.joints)
     n = 6
