@@ -1,0 +1,141 @@
+"""Segmented tables against Pinocchio's rnea: real models, sampled and fitted, evaluated by the pass over
+segments."""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from csm.client import _segments
+from csm.client.errors import InputError
+from csm.tablegen import BuildError, ModelError, load_urdf
+from csm.tablegen.segments import build_segmented, cuts
+
+from .chains import chain_urdf
+from .conftest import exact_bound
+from .test_models import LOCK_PANDA, shipped_urdf
+
+
+@pytest.fixture(scope="module")
+def xarm7():
+    return load_urdf(shipped_urdf("xarm7.urdf"), allow_nonphysical=True)
+
+
+@pytest.fixture(scope="module")
+def panda():
+    return load_urdf(shipped_urdf("panda.urdf"), lock=LOCK_PANDA, allow_nonphysical=True)
+
+
+@pytest.fixture(scope="module")
+def chain12(tmp_path_factory):
+    # revolute, continuous and prismatic joints, fixed spacers between some
+    types = ["revolute", "continuous", "revolute", "prismatic"] * 3
+    d = tmp_path_factory.mktemp("chain12")
+    (d / "c.urdf").write_text(chain_urdf(12, 12, types, [i % 3 == 1 for i in range(12)], name="chain12"))
+    return load_urdf(d / "c.urdf", allow_nonphysical=True)
+
+
+def _states(robot, count, seed):
+    rng = np.random.default_rng(seed)
+    lo = np.array([j.lower for j in robot.joints])
+    hi = np.array([j.upper for j in robot.joints])
+    n = robot.dof
+    return rng.uniform(lo, hi, (count, n)), rng.uniform(-3, 3, (count, n)), rng.uniform(-10, 10, (count, n))
+
+
+def _rnea(robot, q, qd, qdd, gravity=None):
+    model = robot.model.copy()
+    if gravity is not None:
+        model.gravity = pin.Motion(np.asarray(gravity, float), np.zeros(3))
+    data = model.createData()
+    return np.stack([pin.rnea(model, data, robot.pin_q(q[s]), qd[s], qdd[s]) for s in range(len(q))])
+
+
+def _check(robot, table, count=40, seed=1, gravity=None):
+    q, qd, qdd = _states(robot, count, seed)
+    ref = _rnea(robot, q, qd, qdd, gravity)
+    got = _segments.torque(table, q, qd, qdd, gravity=gravity)
+    err = np.abs(got - ref).max(axis=0)
+    assert np.all(err <= exact_bound(robot)), (err, np.abs(ref).max())
+    return err
+
+
+@pytest.mark.parametrize("length", [1, 2, 3])
+@pytest.mark.parametrize("terms", _segments.VELOCITY_TERMS)
+def test_xarm7_is_exact_for_every_segment_length(xarm7, length, terms):
+    table, stats = build_segmented(xarm7, length, terms)
+    assert [len(s.joints) for s in table.segments] == [min(length, 7 - i) for i in range(0, 7, length)]
+    assert stats.points == sum(5 ** len(s.joints) for s in table.segments)
+    _check(xarm7, table)
+
+
+def test_panda_fingers_locked_is_exact_with_its_own_and_another_gravity(panda):
+    assert panda.dof == 7
+    table, _ = build_segmented(panda, 2)
+    _check(panda, table)
+    _check(panda, table, gravity=[1.5, -3.0, -9.0], seed=2)
+    # no gravity at rest: nothing
+    z = np.zeros((1, 7))
+    q = _states(panda, 1, 3)[0]
+    np.testing.assert_array_equal(_segments.torque(table, q, z, z, gravity=np.zeros(3)), 0.0)
+
+
+@pytest.mark.parametrize(("length", "terms"), [(1, "derived"), (3, "derived"), (4, "derived"), (2, "stored")])
+def test_random_12_joint_chain_is_exact(chain12, length, terms):
+    table, stats = build_segmented(chain12, length, terms)
+    assert stats.seconds < 60
+    _check(chain12, table, count=30)
+
+
+def test_uneven_cuts(xarm7):
+    table, _ = build_segmented(xarm7, [3, 1, 2, 1])
+    assert [s.joints for s in table.segments] == [(0, 1, 2), (3,), (4, 5), (6,)]
+    assert table.segments[-1].tip is None
+    _check(xarm7, table, seed=5)
+
+
+def test_the_base_twist_is_a_quasi_velocity(xarm7, monkeypatch):
+    """Without the Euler-Poincare term ``v x* (M nu)_base`` the derived velocity terms are wrong."""
+    table, _ = build_segmented(xarm7, 2)
+    q, qd, qdd = _states(xarm7, 10, 4)
+    ref = _rnea(xarm7, q, qd, qdd)
+    np.testing.assert_allclose(_segments.torque(table, q, qd, qdd), ref, rtol=0, atol=1e-9)
+    monkeypatch.setattr(_segments, "force_cross", lambda v, f: np.zeros_like(f))
+    assert np.abs(_segments.torque(table, q, qd, qdd) - ref).max() > 1e-3
+
+
+def test_equal_entries_are_stored_once(xarm7):
+    table, _ = build_segmented(xarm7, 2)
+    mass = table.segments[1].mass
+    # packed triu of 8 x 8: (0, 0), (1, 1), (2, 2) are the segment's mass; (0, 1) is zero
+    diag = [0, 8, 15]
+    assert len(set(mass.source[diag])) == 1 and np.all(mass.sign[diag] == 1)
+    assert mass.sign[1] == 0
+    assert mass.stored < mass.width
+    m = mass.evaluate(np.zeros((1, 7)), 7)
+    total = sum(xarm7.model.inertias[j + 1].mass for j in table.segments[1].joints)
+    np.testing.assert_allclose(m[0, diag], total, rtol=1e-13)
+
+
+def test_counts_grow_with_segment_length(xarm7):
+    counts = [_segments.count(build_segmented(xarm7, k)[0]) for k in (1, 2, 3)]
+    assert counts[0].coefficients < counts[1].coefficients < counts[2].coefficients
+    assert counts[0].link_flops > counts[1].link_flops > counts[2].link_flops
+    assert all(c.uses > c.coefficients for c in counts)  # the derived mass matrix is used three times
+
+
+def test_bad_input_is_refused(xarm7, tmp_path):
+    with pytest.raises(BuildError, match="segment length 0"):
+        cuts(7, 0)
+    with pytest.raises(BuildError, match=r"sum to the 7 joints"):
+        cuts(7, [3, 3])
+    with pytest.raises(BuildError, match="velocity terms 'christoffel'"):
+        build_segmented(xarm7, 2, "christoffel")
+    table, _ = build_segmented(xarm7, 3)
+    with pytest.raises(InputError, match=r"qd has shape \(1, 6\); expected \(7,\)"):
+        _segments.torque(table, np.zeros(7), np.zeros(6), np.zeros(7))
+    with pytest.raises(InputError, match="qdd is not finite"):
+        _segments.torque(table, np.zeros(7), np.zeros(7), np.full(7, np.nan))
+    with pytest.raises(InputError, match="gravity"):
+        _segments.torque(table, np.zeros(7), np.zeros(7), np.zeros(7), gravity=[0, 0])
+    hand = load_urdf(shipped_urdf("allegro_right_hand.urdf"), allow_nonphysical=True)
+    with pytest.raises(ModelError, match="serial chain"):
+        build_segmented(hand, 2)
