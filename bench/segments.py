@@ -1,0 +1,221 @@
+"""Segmented tables beside the whole-arm lagrangian table: counts, size, build time, exactness, one state's
+work.
+
+`python -m bench.segments`.
+
+For each robot (the xArm7 and the Panda with its fingers locked from ``example-robot-data``, and a random
+12-joint chain) and each segment length (1 to 4 joints) and velocity-term representation (``derived`` from the
+mass matrix, ``stored`` quadratic forms), the segmented tables of ``tablegen/segments.py`` are built and
+evaluated by ``client/_segments.py``'s numpy pass; the whole-arm table of the lagrangian representation
+(``csm-tablegen build --representation lagrangian``) is built beside them for comparison (not for the chain:
+its J would be sampled on 5^11 points).
+
+Printed per row: coefficients, bytes, build time (wall and CPU), the worst error against Pinocchio's ``rnea``
+over random states as a fraction of the effort limit, the operation count of one state (coefficient uses, the
+coefficient evaluation's and the linking pass's multiplications and additions), the measured one-state time
+(the numpy pass; for the whole-arm table its compiled interpreter called from Python) in thread CPU time
+beside Python's ``pin.rnea``, and two estimates against C++ ``rnea``: an interpreter at ``--ns-per-use`` per
+coefficient use plus ``--ns-per-flop`` per linking operation, and generated code at ``--ns-per-flop`` per
+operation. C++ ``rnea`` is ``--rnea-ns`` for 7 joints (the xArm7, measured in bench.native), scaled by n / 7.
+
+    python -m bench.segments [--robots xarm7 panda chain12] [--lengths 1 2 3 4] [--states 200] [--no-whole]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROBOTS = ("xarm7", "panda", "chain12")
+LOCK_PANDA = {"panda_finger_joint1": 0.02, "panda_finger_joint2": 0.02}
+
+
+def _shipped(name: str) -> Path:
+    from importlib import metadata
+
+    dist = metadata.distribution("example-robot-data")
+    for f in dist.files:
+        if str(f).endswith(f"/{name}"):
+            return Path(dist.locate_file(f))
+    raise LookupError(name)
+
+
+def load(name: str, work: Path):
+    """The robot ``name`` of :data:`ROBOTS`, rigid (no friction), rotor inertia from its URDF."""
+    from csm.tablegen import load_urdf
+
+    if name == "xarm7":
+        return load_urdf(_shipped("xarm7.urdf"), allow_nonphysical=True, drives=None)
+    if name == "panda":
+        return load_urdf(_shipped("panda.urdf"), lock=LOCK_PANDA, allow_nonphysical=True, drives=None)
+    if name == "chain12":
+        from tests.chains import chain_urdf
+
+        path = work / "chain12.urdf"
+        fixed = [i % 3 == 1 for i in range(12)]
+        path.write_text(chain_urdf(12, 12, ["revolute"] * 12, fixed, name="chain12"))
+        return load_urdf(path, allow_nonphysical=True, drives=None)
+    raise SystemExit(f"robot {name!r} not one of {ROBOTS}")
+
+
+def states(robot, count: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    lo = np.array([j.lower for j in robot.joints])
+    hi = np.array([j.upper for j in robot.joints])
+    n = robot.dof
+    return rng.uniform(lo, hi, (count, n)), rng.uniform(-3, 3, (count, n)), rng.uniform(-10, 10, (count, n))
+
+
+def _timed(fn, rounds: int) -> tuple[float, float]:
+    """Median thread CPU time and wall time of ``fn()`` [ns]."""
+    cpu, wall = [], []
+    fn()
+    for _ in range(rounds):
+        c0, w0 = time.thread_time_ns(), time.perf_counter_ns()
+        fn()
+        cpu.append(time.thread_time_ns() - c0)
+        wall.append(time.perf_counter_ns() - w0)
+    return statistics.median(cpu), statistics.median(wall)
+
+
+def _effort(robot) -> np.ndarray:
+    return np.array([max(1.0, j.effort) for j in robot.joints])
+
+
+def segmented_row(robot, length: int, terms: str, q, qd, qdd, ref, rounds: int) -> dict:
+    from csm.client import _segments
+    from csm.tablegen.segments import build_segmented
+
+    table, stats = build_segmented(robot, length, terms)
+    err = np.abs(_segments.torque(table, q, qd, qdd) - ref).max(axis=0)
+    c = _segments.count(table)
+    one = (q[:1], qd[:1], qdd[:1])
+    cpu, wall = _timed(lambda: _segments.torque(table, *one), rounds)
+    return {
+        "representation": f"segments of {length}, {terms}",
+        "coefficients": c.coefficients,
+        "bytes": table.nbytes,
+        "build_s": stats.seconds,
+        "build_cpu_s": stats.cpu_seconds,
+        "err_of_effort": float((err / _effort(robot)).max()),
+        "err": float(err.max()),
+        "uses": c.uses,
+        "coefficient_flops": c.coefficient_flops,
+        "link_flops": c.link_flops,
+        "measured": "numpy pass",
+        "cpu_ns": cpu,
+        "wall_ns": wall,
+    }
+
+
+def whole_row(robot, work: Path, q, qd, qdd, ref, rounds: int) -> dict:
+    from csm.client import _lagrange
+    from csm.client.table import open_table
+    from csm.tablegen import build_table
+
+    from .lagrangian import _groups
+
+    path = work / f"{robot.name}.lagrangian.csm"
+    c0 = time.process_time()
+    rep = build_table(
+        robot, path, workers=1, verify_samples=50, verify_payloads=0, representation="lagrangian"
+    )
+    cpu_build = time.process_time() - c0
+    table = open_table(path)
+    groups = _groups(table)
+    cost = _lagrange.cost(groups, table.dof, True)
+    nnz = {k: sum(g[4] for g in groups if g[0] == k) for k in ("G", "J")}
+    err = np.abs(table.torque(q, qd, qdd, rigid=True) - ref).max(axis=0)
+    cpu, wall = _timed(lambda: table.torque(q[0], qd[0], qdd[0], rigid=True), rounds)
+    return {
+        "representation": "whole arm, lagrangian",
+        "coefficients": cost.coefficients,
+        "bytes": path.stat().st_size,
+        "build_s": rep.seconds,
+        "build_cpu_s": cpu_build,
+        "err_of_effort": float((err / _effort(robot)).max()),
+        "err": float(err.max()),
+        "uses": 3 * nnz["J"] + nnz["G"],
+        "coefficient_flops": cost.flops,
+        "link_flops": 0,
+        "measured": "interpreter from Python",
+        "cpu_ns": cpu,
+        "wall_ns": wall,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.segments", description=__doc__.splitlines()[0])
+    p.add_argument("--robots", nargs="*", default=list(ROBOTS), choices=ROBOTS)
+    p.add_argument("--lengths", nargs="*", type=int, default=[1, 2, 3, 4])
+    p.add_argument("--terms", nargs="*", default=["derived", "stored"], choices=["derived", "stored"])
+    p.add_argument("--states", type=int, default=200, help="random states checked against rnea")
+    p.add_argument("--rounds", type=int, default=30, help="timing rounds; the median is reported")
+    p.add_argument("--no-whole", action="store_true", help="skip the whole-arm lagrangian tables")
+    p.add_argument("--rnea-ns", type=float, default=814.0, help="C++ rnea for 7 joints [ns] (FACTS: xArm7)")
+    p.add_argument("--ns-per-use", type=float, default=4.0, help="the interpreter's cost per coefficient use")
+    p.add_argument("--ns-per-flop", type=float, default=0.3, help="compiled straight-line code per operation")
+    p.add_argument("--json", type=Path, help="write the rows as JSON")
+    args = p.parse_args(argv)
+    import pinocchio as pin
+
+    work = Path(tempfile.mkdtemp(prefix="csm-segments-bench-"))
+    rows = []
+    for name in args.robots:
+        robot = load(name, work)
+        q, qd, qdd = states(robot, args.states)
+        data = robot.model.createData()
+        ref = np.stack([robot.rnea(q[s], qd[s], qdd[s], data) for s in range(len(q))])
+        pq = robot.pin_q(q[0])
+        rnea_cpu, rnea_wall = _timed(
+            lambda m=robot.model, d=data, x=pq, v=qd[0], a=qdd[0]: pin.rnea(m, d, x, v, a), 1000
+        )
+        cpp = args.rnea_ns * robot.dof / 7
+        found = []
+        if not args.no_whole and name != "chain12":
+            found.append(whole_row(robot, work, q, qd, qdd, ref, args.rounds))
+        for length in args.lengths:
+            for terms in args.terms:
+                found.append(segmented_row(robot, length, terms, q, qd, qdd, ref, args.rounds))
+        for r in found:
+            r.update(
+                robot=name, n=robot.dof, py_rnea_cpu_ns=rnea_cpu, py_rnea_wall_ns=rnea_wall, cpp_rnea_ns=cpp
+            )
+            interp = args.ns_per_use * r["uses"] + args.ns_per_flop * r["link_flops"]
+            gen = args.ns_per_flop * (r["coefficient_flops"] + r["link_flops"])
+            r.update(interp_est_ns=interp, generated_est_ns=gen)
+            rows.append(r)
+        print(
+            f"# {name}: {robot.dof} joints; Python pin.rnea {rnea_cpu:.0f} ns CPU, {rnea_wall:.0f} ns wall",
+            file=sys.stderr,
+        )
+    print(
+        "| robot | representation | coefficients | bytes | build wall / CPU | worst error / effort | uses | "
+        "flops coef + link | one state measured, CPU (wall) | vs Python rnea | "
+        "est. interpreter vs C++ rnea | est. generated vs C++ rnea |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(
+            f"| {r['robot']} | {r['representation']} | {r['coefficients']:,} | {r['bytes'] / 1e3:,.1f} KB | "
+            f"{r['build_s']:.2f} / {r['build_cpu_s']:.2f} s | {r['err_of_effort']:.1e} | {r['uses']:,} | "
+            f"{r['coefficient_flops']:,} + {r['link_flops']:,} | "
+            f"{r['cpu_ns'] / 1e3:.0f} us ({r['wall_ns'] / 1e3:.0f}) {r['measured']} | "
+            f"{r['cpu_ns'] / r['py_rnea_cpu_ns']:.0f}x | "
+            f"{r['interp_est_ns'] / 1e3:.1f} us, {r['interp_est_ns'] / r['cpp_rnea_ns']:.1f}x | "
+            f"{r['generated_est_ns'] / 1e3:.1f} us, {r['generated_est_ns'] / r['cpp_rnea_ns']:.1f}x |"
+        )
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
