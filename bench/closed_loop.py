@@ -12,12 +12,12 @@ the model that is simulated), or no ID at all (PD only). The table's drives are 
 ``dof_armature``, viscous friction ``dof_damping``, and the Coulomb friction as a passive force with
 csm's law (see :class:`CoulombFriction`).
 
-    python -m bench.closed_loop [--robot ur5|panda] [--seconds 60] [--echo-seconds 60] [--gravity GX GY GZ]
+    python -m bench.closed_loop [--robot ur5|panda] [--seconds 60] [--echo-seconds 15] [--gravity GX GY GZ]
         [--out DIR] [--mcap FILE] [--json FILE]
 
 prints the tracking error of each feed-forward over the same reference, the payload runs, the round trips
-of the csm run paced at 1 kHz in wall time beside a bare Zenoh echo paced the same way, and the replay of
-every recorded query against the table.
+of the csm run paced at 1 kHz in wall time beside a bare Zenoh echo paced the same way (in blocks between
+the run's own, so that both see the same load), and the replay of every recorded query against the table.
 """
 
 from __future__ import annotations
@@ -42,6 +42,8 @@ DT = 1e-3
 #: Natural frequency [rad/s] and damping ratio of the error dynamics the gains place.
 OMEGA, ZETA = 2 * np.pi * 5.0, 1.0
 #: The payload of the payload runs: 2 kg, 6 cm out along the flange's z axis (the payload link's frame).
+#: Ticks of a paced run between two blocks of the paced echo measured beside it.
+BLOCK = 1000
 PAYLOAD = {"mass": 2.0, "com": [0.0, 0.0, 0.06], "inertia": [4e-3, 0.0, 0.0, 4e-3, 0.0, 2e-3]}
 
 
@@ -351,6 +353,8 @@ def run_loop(
     pd_gains: tuple[np.ndarray, np.ndarray] | None = None,
     paced: bool = False,
     spin: bool = False,
+    between: Callable[[], None] | None = None,
+    every: int = 1000,
 ) -> LoopRun:
     """Track ``ref`` for ``steps`` ticks of ``m.opt.timestep`` from the reference's initial state.
 
@@ -358,6 +362,9 @@ def run_loop(
     :func:`gains`); without one, ``tau = Kp e + Kd edot`` with the torque-level ``pd_gains``. ``paced`` runs
     one tick per timestep of wall time, as a real controller does (a tick that overran makes the next one
     start when it ends, counted in ``late_ticks``); ``spin``: pace by spinning on the clock, not sleeping.
+    ``between``: called after every ``every`` ticks (not after the last), the pacing starting again when it
+    returns: a baseline measured in blocks between the run's own, under the same load. The simulation does
+    not see the wall time, so the run's figures are the same with it or without.
     """
     import mujoco
 
@@ -395,6 +402,9 @@ def run_loop(
             next_tick = _pace(next_tick, dt, spin)
             late += next_tick is None
             next_tick = next_tick or time.perf_counter()
+        if between is not None and (k + 1) % every == 0 and k + 1 < steps:
+            between()
+            next_tick = time.perf_counter()
     return LoopRun(name, out_t, out_ref, out_q, out_tau, rtt, busy, wall_ns, late)
 
 
@@ -417,27 +427,61 @@ def _pace(last: float, dt: float, spin: bool = False) -> float | None:
     return due
 
 
-def paced_echo(endpoint: str, request: bytes, steps: int, dt: float = DT, spin: bool = False) -> np.ndarray:
-    """Round trips [s] of ``steps`` queries to ``bench.echo``, one per ``dt`` of wall time."""
-    import zenoh
-    from csm.client.config import zenoh_config
+class PacedEcho:
+    """A querier of ``bench.echo``, paced at one query per ``dt`` of wall time, in blocks.
 
-    rtt = np.empty(steps)
-    conf = zenoh_config(mode="peer", connect=[endpoint], multicast_scouting=False)
-    with zenoh.open(conf) as s, s.declare_querier("bench/echo", timeout=5) as querier:
-        while not querier.matching_status.matching:
+    Each :meth:`block` appends its round trips to :attr:`rtt`, so that blocks taken between a controller's own
+    (``run_loop(between=...)``) measure the transport under the load the controller saw, side by side.
+    """
+
+    def __init__(self, endpoint: str, request: bytes, dt: float = DT, spin: bool = False):
+        import zenoh
+        from csm.client.config import zenoh_config
+
+        self.request, self.dt, self.spin = request, dt, spin
+        self.rtt: list[float] = []
+        conf = zenoh_config(mode="peer", connect=[endpoint], multicast_scouting=False)
+        self._session = zenoh.open(conf)
+        self._querier = self._session.declare_querier("bench/echo", timeout=5)
+        self._encoding = zenoh.Encoding.ZENOH_SERIALIZED
+        while not self._querier.matching_status.matching:
             time.sleep(0.01)
-        for _ in querier.get(payload=request, encoding=zenoh.Encoding.ZENOH_SERIALIZED):
+        for _ in self._querier.get(payload=request, encoding=self._encoding):
             pass  # warm up
+
+    def block(self, steps: int) -> None:
+        """``steps`` paced queries; their round trips [s] go to :attr:`rtt`."""
+        get, request, encoding, rtt = self._querier.get, self.request, self._encoding, self.rtt
         next_tick = time.perf_counter()
-        for k in range(steps):
+        for _ in range(steps):
             t0 = time.perf_counter()
-            for r in querier.get(payload=request, encoding=zenoh.Encoding.ZENOH_SERIALIZED):
+            for r in get(payload=request, encoding=encoding):
                 r.ok.payload.to_bytes()
                 break
-            rtt[k] = time.perf_counter() - t0
-            next_tick = _pace(next_tick, dt, spin) or time.perf_counter()
-    return rtt
+            rtt.append(time.perf_counter() - t0)
+            next_tick = _pace(next_tick, self.dt, self.spin) or time.perf_counter()
+
+    def take(self) -> np.ndarray:
+        """The round trips [s] since the last take."""
+        out, self.rtt = np.array(self.rtt), []
+        return out
+
+    def close(self) -> None:
+        self._querier.undeclare()
+        self._session.close()
+
+    def __enter__(self) -> PacedEcho:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def paced_echo(endpoint: str, request: bytes, steps: int, dt: float = DT, spin: bool = False) -> np.ndarray:
+    """Round trips [s] of ``steps`` queries to ``bench.echo``, one per ``dt`` of wall time."""
+    with PacedEcho(endpoint, request, dt, spin) as echo:
+        echo.block(steps)
+        return echo.take()
 
 
 def fifo(pid: int, priority: int) -> None:
@@ -465,13 +509,19 @@ def cpp_controller(
     deadline: float = 0.0,
     spin: bool = False,
     priority: int = 0,
+    *,
+    gravity=None,
+    between: Callable[[], None] | None = None,
+    every: int = BLOCK,
 ) -> dict:
     """Run the C++ twin (``client/native/examples/closed_loop.cpp``) on this setup's plain model; its figures.
 
     The model goes to it as MuJoCo's own binary file (``mj_saveModel``): the same compiled model, drives and
-    options as the Python runs; the reference as four lines of numbers.
+    options (its gravity included) as the Python runs; the reference as four lines of numbers.
 
-    ``priority``: run it under ``SCHED_FIFO`` at this priority (0: not).
+    ``priority``: run it under ``SCHED_FIFO`` at this priority (0: not). ``gravity``: the model's gravity
+    vector [m/s^2], when it is not the table's (the twin corrects the server's torque for it in process).
+    ``between``: called while the twin waits, after every ``every`` of its ticks (its ``--block``).
 
     Returns:
         Its JSON line: round trips [us], replies later than 1 ms, who answered, tracking RMS and max [rad].
@@ -486,13 +536,29 @@ def cpp_controller(
     rows = (r.center, r.amplitude, r.freq, r.phase)
     ref.write_text("".join(" ".join(repr(float(x)) for x in row) + "\n" for row in rows))
     args = [str(binary), str(mjb), str(setup.table_path), endpoint, repr(seconds), str(ref), repr(deadline)]
+    args.append("spin" if spin else "sleep")
+    if gravity is not None:
+        args += ["--gravity", *(repr(float(g)) for g in gravity)]
+    if between is not None:
+        args += ["--block", str(every)]
     rt = ["chrt", "-f", str(priority)] if priority else []
-    res = subprocess.run(
-        [*rt, *args, "spin" if spin else "sleep"], capture_output=True, text=True, timeout=seconds * 10 + 60
-    )
-    if res.returncode:
-        raise RuntimeError(f"{binary.name} failed ({res.returncode}): {res.stderr.strip()}")
-    return json.loads(res.stdout.splitlines()[-1])
+    with subprocess.Popen(
+        [*rt, *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    ) as p:
+        lines = []
+        for line in p.stdout:
+            if line.strip() == "pause" and between is not None:
+                between()
+                p.stdin.write("go\n")
+                p.stdin.flush()
+            else:
+                lines.append(line)
+        p.stdin.close()
+        err = p.stderr.read()
+        code = p.wait(timeout=seconds * 10 + 60)
+    if code or not lines:
+        raise RuntimeError(f"{binary.name} failed ({code}): {err.strip()}")
+    return json.loads(lines[-1])
 
 
 def latency(rtt: np.ndarray, deadline: float = DT) -> dict:
@@ -628,10 +694,13 @@ def figures(
 ) -> dict:
     """Every run of the bench; see the module's description.
 
+    Every paced run (Python, C++, with and without the deadline) is measured side by side with the bare echo:
+    after each :data:`BLOCK` of its ticks, a block of paced echo queries, so that both see the same load.
+
     Args:
         robot: a key of :data:`ROBOTS`.
         seconds: simulated time of each run [s].
-        echo_seconds: the paced echo's duration [s].
+        echo_seconds: the paced echo's time beside each paced run [s], in blocks between its own.
         work: where the table and the recording (``rec/``) go.
         gravity: a gravity vector [m/s^2] in the base frame for MuJoCo and csm's queries, or ``None``.
         cpp: the C++ twin's binary (``closed_loop`` of libcsm's examples), run paced as the Python one is.
@@ -655,16 +724,33 @@ def figures(
         for m in (setup.model, setup.payload_model):
             m.opt.gravity[:] = gravity
     steps = round(seconds / DT)
+    blocks = max(1, -(-steps // BLOCK))  # the paced run's blocks; an echo block after each but the last
+    echo_block = max(1, round(echo_seconds / DT / max(1, blocks - 1)))
     rec = work / "rec"
+    n = setup.table.dof
+    z = np.zeros((1, n))
+    request = wire.encode_torque_request(z, z, z)
+    reply_len = len(wire.encode_torque_reply("sha256:" + "0" * 64, np.zeros(n)))
+    ep_e = f"tcp/127.0.0.1:{_port()}"
     server, ep = _server(setup.table_path, rec)
-    fifo(server.p.pid, priority)
+    echo_server = Proc(["bench.echo", "--listen", ep_e, "--reply-bytes", str(reply_len)])
+    for pid in (server.p.pid, echo_server.p.pid):
+        fifo(pid, priority)
     runs: dict[str, LoopRun] = {}
     payload = Payload(PAYLOAD["mass"], com=PAYLOAD["com"], inertia=PAYLOAD["inertia"])
-    n = setup.table.dof
     sent = 0
     load = {"start": os.getloadavg()}
     extra: dict[str, dict] = {}
+    echoes: dict[str, np.ndarray] = {}
+    echo_cpu = [0.0]
     try:
+        echo = PacedEcho(ep_e, request, spin=spin)
+
+        def echo_between() -> None:
+            c0 = time.thread_time()
+            echo.block(echo_block)
+            echo_cpu[0] += time.thread_time() - c0
+
         with (
             CoulombFriction(setup.table.drives),
             # a generous timeout: on a loaded machine a stall of seconds would end the whole run
@@ -684,8 +770,19 @@ def figures(
             plain, loaded = setup.model, setup.payload_model
             fifo(os.getpid(), priority and priority + 1)
             cpu0 = time.thread_time()
-            runs["csm"] = run_loop(plain, setup.ref, steps, csm, name=RUNS["csm"], paced=True, spin=spin)
-            cpu_tick = (time.thread_time() - cpu0) / steps
+            runs["csm"] = run_loop(
+                plain,
+                setup.ref,
+                steps,
+                csm,
+                name=RUNS["csm"],
+                paced=True,
+                spin=spin,
+                between=echo_between,
+                every=BLOCK,
+            )
+            cpu_tick = (time.thread_time() - cpu0 - echo_cpu[0]) / steps
+            echoes["csm"] = echo.take()
             fifo(os.getpid(), 0)
             fifo(server.p.pid, 0)  # the unpaced runs go flat out: not ahead of everything else on the machine
             for key, model, ff, paced in (
@@ -718,36 +815,62 @@ def figures(
                     return c.torque(q, qd, qdd, gravity=gravity)
 
                 fifo(os.getpid(), priority and priority + 1)
-                run = run_loop(plain, setup.ref, steps, in_time, name="csm, deadline", paced=True, spin=spin)
+                run = run_loop(
+                    plain,
+                    setup.ref,
+                    steps,
+                    in_time,
+                    name="csm, deadline",
+                    paced=True,
+                    spin=spin,
+                    between=echo_between,
+                    every=BLOCK,
+                )
                 fifo(os.getpid(), 0)
+                echoes["csm_deadline"] = echo.take()
                 extra["csm_deadline"] = {**latency(run.rtt), "answers": c.stats, **run.summary()}
                 sent += 2 + steps
-        if cpp is not None and gravity is None:  # the twin takes the table's gravity
+        if cpp is not None:
             for key, d in (("cpp", 0.0), ("cpp_deadline", deadline)):
                 if d is not None:
-                    got = cpp_controller(cpp, setup, ep, seconds, work, d, spin, priority and priority + 1)
+                    fifo(
+                        os.getpid(), priority and priority + 1
+                    )  # the echo's querier, between the twin's blocks
+                    got = cpp_controller(
+                        cpp,
+                        setup,
+                        ep,
+                        seconds,
+                        work,
+                        d,
+                        spin,
+                        priority and priority + 1,
+                        gravity=gravity,
+                        between=echo_between,
+                    )
+                    fifo(os.getpid(), 0)
+                    echoes[key] = echo.take()
                     extra[key] = got
                     sent += 20 + steps - got["answers"]["missing"]
-    finally:
-        server.stop()
-    report = replay([rec], setup.table)
-    z = np.zeros((1, n))
-    request = wire.encode_torque_request(z, z, z)
-    reply_len = len(wire.encode_torque_reply("sha256:" + "0" * 64, np.zeros(n)))
-    ep_e = f"tcp/127.0.0.1:{_port()}"
-    echo = Proc(["bench.echo", "--listen", ep_e, "--reply-bytes", str(reply_len)])
-    try:
-        fifo(echo.p.pid, priority)
-        fifo(os.getpid(), priority and priority + 1)
-        echo_rtt = paced_echo(ep_e, request, round(echo_seconds / DT), spin=spin)
+        echo.close()
     finally:
         fifo(os.getpid(), 0)
-        echo.stop()
+        server.stop()
+        echo_server.stop()
+    report = replay([rec], setup.table)
     load["end"] = os.getloadavg()
     lat = {"csm": latency(runs["csm"].rtt)}
     for k, v in extra.items():
         lat[k] = {key: v[key] for key in ("p50_us", "p99_us", "p99.9_us", "max_us", "missed", "n")}
-    lat["echo"] = latency(echo_rtt)
+    for k, v in lat.items():
+        e = latency(echoes[k])
+        v["echo"] = e
+        v["p99_vs_echo"] = v["p99_us"] / e["p99_us"]
+    lat["echo"] = latency(np.concatenate(list(echoes.values())))
+    py = runs["csm"].summary()
+    for k in ("cpp", "cpp_deadline"):
+        if k in extra:  # the twin against the Python run: the same torques, so the same tracking
+            extra[k]["max_rad_vs_python"] = abs(extra[k]["max_rad"] - py["max_rad"])
     res = {
         "robot": robot,
         "seconds": seconds,
@@ -760,6 +883,7 @@ def figures(
         ),
         "latency": lat,
         "pacing": "spin" if spin else "sleep",
+        "echo_blocks": {"every_ticks": BLOCK, "echo_ticks": echo_block},
         "sched_fifo_priority": priority,
         "load_average": load,
         "controllers": extra,
@@ -796,31 +920,38 @@ def report_text(res: dict) -> str:
         f"{res['csm_vs_mj_inverse_rad']:.1e} rad "
         f"(with the payload: {res['payload_csm_vs_mj_inverse_rad']:.1e} rad)",
         "",
-        "| paced at 1 kHz, wall time | p50 [us] | p99 [us] | p99.9 [us] | max [us] | replies > 1 ms |",
-        "|---|---|---|---|---|---|",
+        "| paced at 1 kHz, wall time | p50 [us] | p99 [us] | p99.9 [us] | max [us] | replies > 1 ms "
+        "| p99 / echo's beside it |",
+        "|---|---|---|---|---|---|---|",
     ]
     labels = {
         "csm": "csm server, Python controller",
         "csm_deadline": "csm server, Python controller, deadline",
         "cpp": "csm server, C++ controller",
         "cpp_deadline": "csm server, C++ controller, deadline",
-        "echo": "bare Zenoh echo, paced the same",
+        "echo": "bare Zenoh echo, in blocks beside them",
     }
-    for k, v in res["latency"].items():
-        label = labels[k]
-        lines.append(
+
+    def row(label: str, v: dict, ratio: str) -> str:
+        return (
             f"| {label} | {v['p50_us']:.0f} | {v['p99_us']:.0f} | {v['p99.9_us']:.0f} | {v['max_us']:.0f} | "
-            f"{v['missed']} of {v['n']} ({100 * v['missed'] / v['n']:.2f}%) |"
+            f"{v['missed']} of {v['n']} ({100 * v['missed'] / v['n']:.2f}%) | {ratio} |"
         )
+
+    for k, v in res["latency"].items():
+        if k == "echo":
+            lines.append(row(labels[k], v, ""))
+            continue
+        lines.append(row(labels[k], v, f"{v['p99_vs_echo']:.2f}x"))
+        lines.append(row("bare Zenoh echo, beside it", v["echo"], ""))
     r = res["replay"]
-    echo_p99 = res["latency"]["echo"]["p99_us"]
-    ratios = ", ".join(f"{k} {v['p99_us'] / echo_p99:.2f}x" for k, v in res["latency"].items() if k != "echo")
-    where = f"load average {res['load_average']['start'][0]:.1f} at the start"
     la = res["load_average"]
+    eb = res["echo_blocks"]
     lines += [
         "",
-        f"pacing: {res['pacing']}, SCHED_FIFO priority {res['sched_fifo_priority'] or 'none'}; p99 against "
-        f"the paced echo's: {ratios}; {where}, {la['end'][0]:.1f} at the end; the Python controller's thread "
+        f"pacing: {res['pacing']}, SCHED_FIFO priority {res['sched_fifo_priority'] or 'none'}; the echo "
+        f"paced for {eb['echo_ticks']} ticks after every {eb['every_ticks']} of each run's; load average "
+        f"{la['start'][0]:.1f} at the start, {la['end'][0]:.1f} at the end; the Python controller's thread "
         f"CPU per tick {res['python_cpu_per_tick_us']:.0f} us",
     ]
     for k, v in res["controllers"].items():
@@ -828,6 +959,11 @@ def report_text(res: dict) -> str:
         lines.append(
             f"{labels[k]}: answered by the server {a['server']}, by the local table {a['local']}; "
             f"tracking RMS {v['rms_rad']:.3g} rad, max {v['max_rad']:.3g} rad"
+            + (
+                f" ({v['max_rad_vs_python']:.1e} rad from the Python run's)"
+                if "max_rad_vs_python" in v
+                else ""
+            )
         )
     lines += [
         "",
@@ -844,7 +980,12 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.closed_loop", description=__doc__.splitlines()[0])
     p.add_argument("--robot", choices=sorted(ROBOTS), default="ur5")
     p.add_argument("--seconds", type=float, default=60.0, help="simulated time of each run [s] (60)")
-    p.add_argument("--echo-seconds", type=float, default=None, help="paced echo run [s] (as --seconds)")
+    p.add_argument(
+        "--echo-seconds",
+        type=float,
+        default=None,
+        help="the paced echo beside each paced run, in blocks between its own [s] (a quarter of --seconds)",
+    )
     p.add_argument(
         "--gravity", type=float, nargs=3, metavar=("GX", "GY", "GZ"), help="tilted gravity [m/s^2]"
     )
@@ -870,7 +1011,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if ticks(args.seconds) < 1:
         p.error(f"--seconds {args.seconds}: expected a finite duration of at least one tick, {DT} s")
-    echo_seconds = args.seconds if args.echo_seconds is None else args.echo_seconds
+    echo_seconds = args.seconds / 4 if args.echo_seconds is None else args.echo_seconds
     if ticks(echo_seconds) < 1:
         p.error(f"--echo-seconds {echo_seconds}: expected a finite duration of at least one tick, {DT} s")
     with tempfile.TemporaryDirectory() as d:

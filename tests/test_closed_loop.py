@@ -145,3 +145,33 @@ def test_a_payload_without_its_link_is_refused_and_the_friction_callback_is_rest
             assert mujoco.get_mjcb_passive() is inner
         assert mujoco.get_mjcb_passive() is outer
     assert mujoco.get_mjcb_passive() is None
+
+
+def test_a_baseline_measured_between_the_blocks_of_a_paced_run_leaves_its_simulation_as_it_is(ur5, tmp_path):
+    # bench.closed_loop measures the bare echo in blocks between a paced run's own, under the same load: the
+    # run's simulation does not see the wall time, so it is the same run with the blocks or without.
+    from bench.closed_loop import PacedEcho, latency
+    from bench.run import Proc, _port
+
+    ep = f"tcp/127.0.0.1:{_port()}"
+    echo_server = Proc(["bench.echo", "--listen", ep, "--reply-bytes", "64"])
+    try:
+        with PacedEcho(ep, b"\x00" * 32) as echo, CoulombFriction(ur5.table.drives):
+            calls = []
+
+            def between():
+                calls.append(len(echo.rtt))
+                echo.block(20)
+
+            with_blocks = run_loop(
+                ur5.model, ur5.ref, 300, ur5.table.torque, name="csm", paced=True, between=between, every=100
+            )
+            rtt = echo.take()
+            without = run_loop(ur5.model, ur5.ref, 300, ur5.table.torque, name="csm")
+    finally:
+        echo_server.stop()
+    assert calls == [0, 20]  # after ticks 100 and 200, not after the last
+    assert len(rtt) == 40 and np.all(rtt > 0) and echo.rtt == []
+    np.testing.assert_array_equal(with_blocks.q, without.q)
+    np.testing.assert_array_equal(with_blocks.tau, without.tau)
+    assert latency(rtt)["n"] == 40
