@@ -15,7 +15,6 @@ cheaper.
 
 from __future__ import annotations
 
-from collections import defaultdict
 from types import SimpleNamespace
 
 import numpy as np
@@ -47,39 +46,68 @@ def j_coefficients(plan, values: np.ndarray):
     return _compiled.coefficients(SimpleNamespace(values=values, axes=plan.axes, entries=plan.entries))
 
 
-def _derivatives(j_groups, n: int) -> dict:
-    """``d_k J_e`` as ``{(k, e): {key: coefficient}}``.
+def _derivatives(j_groups, n: int):
+    """Every J coefficient's derivative along each joint of its group: ``d_k J_e``'s terms, as arrays.
 
-    A key is the ``(joint, basis index)`` of each factor that is not 1, in joint order.
+    Returns:
+        ``(joint, entry, key, value, keys)``: for each term, the joint ``k`` it is the derivative along, the
+        packed J entry ``e``, the index of its basis product in ``keys`` ``(K, n)`` (each joint's basis index,
+        0 where the factor is 1) and its coefficient. A term is ``c f`` of one coefficient ``c`` (``f`` from
+        ``d cos(mx) = -m sin(mx)``, ``d sin(mx) = m cos(mx)``, ``d t^m = m t^(m-1) (N - 1) / span``): the
+        derivative along one axis maps distinct basis indices to distinct ones, so no two coefficients of an
+        entry meet in one term.
     """
-    out: dict = defaultdict(lambda: defaultdict(float))
+    joint, entry, digits, value = [], [], [], []
     for entries, axes, coef in j_groups:
-        joints = [a.joint for a in axes]
-        colptr = np.asarray(coef.colptr)
-        for i, e in enumerate(entries):
-            for k in range(int(colptr[i]), int(colptr[i + 1])):
-                row = [int(x) for x in coef.digits[int(coef.rowidx[k])]]
-                c = float(coef.vals[k])
-                for a, ax in enumerate(axes):
-                    t = row[a]
-                    if t == 0:
-                        continue
-                    if ax.rule == "harmonic":  # cos(mx) at 2m - 1, sin(mx) at 2m
-                        m = (t + 1) // 2
-                        nt, f = (t + 1, -m) if t % 2 else (t - 1, m)
-                    else:
-                        nt, f = t - 1, t * (ax.points - 1) / (ax.upper - ax.lower)
-                    key = tuple(
-                        (joints[b], nt if b == a else row[b])
-                        for b in range(len(axes))
-                        if (nt if b == a else row[b])
-                    )
-                    out[(joints[a], int(e))][key] += c * f
-    return out
+        vals = np.asarray(coef.vals, dtype=np.float64)
+        if not axes or not len(vals):
+            continue
+        col = np.repeat(np.arange(len(entries)), np.diff(np.asarray(coef.colptr, dtype=np.int64)))
+        e = np.asarray(entries, dtype=np.int64)[col]
+        rows = np.asarray(coef.digits, dtype=np.int64)[np.asarray(coef.rowidx, dtype=np.int64)]
+        full = np.zeros((len(vals), n), dtype=np.int64)
+        full[:, [a.joint for a in axes]] = rows
+        for a, ax in enumerate(axes):
+            sel = rows[:, a] != 0
+            t = rows[sel, a]
+            if ax.rule == "harmonic":  # cos(mx) at 2m - 1, sin(mx) at 2m
+                odd = t % 2 == 1
+                m = (t + 1) // 2
+                nt, f = np.where(odd, t + 1, t - 1), np.where(odd, -m, m)
+            else:
+                nt, f = t - 1, t * (ax.points - 1) / (ax.upper - ax.lower)
+            moved = full[sel]
+            moved[:, ax.joint] = nt
+            joint.append(np.full(len(t), ax.joint, dtype=np.int64))
+            entry.append(e[sel])
+            digits.append(moved)
+            value.append(vals[sel] * f)
+    if not joint:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty, empty, np.zeros(0), np.zeros((0, n), dtype=np.int64)
+    digits = np.concatenate(digits)
+    base = int(digits.max()) + 1
+    if base**n < 2**62:  # each basis product as one integer: a sort of integers, not of rows
+        codes = digits @ (base ** np.arange(n, dtype=np.int64))
+        _, first, key = np.unique(codes, return_index=True, return_inverse=True)
+        keys = digits[first]
+    else:
+        keys, key = np.unique(digits, axis=0, return_inverse=True)
+    return np.concatenate(joint), np.concatenate(entry), key.ravel(), np.concatenate(value), keys
+
+
+def _ranges(starts: np.ndarray, stops: np.ndarray) -> np.ndarray:
+    """The indices ``starts[i]:stops[i]`` of every ``i``, concatenated."""
+    lengths = stops - starts
+    out = np.arange(int(lengths.sum()), dtype=np.int64)
+    return out - np.repeat(np.cumsum(lengths) - lengths - starts, lengths)
 
 
 def stored_c_cost(j_groups, c_plans, n: int) -> list[tuple]:
     """Each stored C group's ``(quantity, d, nrows, edges, nnz)``, from J's coefficients (nothing sampled).
+
+    ``C_ijk = 1/2 (d_k J_ij + d_j J_ik - d_i J_jk)``, each coefficient summed over the three in that order,
+    and kept above ``1e-14`` of the group's largest, as the compiled plan keeps a sampled group's.
 
     Args:
         j_groups: J's groups as ``(entries, axes, Coefficients)``.
@@ -89,29 +117,39 @@ def stored_c_cost(j_groups, c_plans, n: int) -> list[tuple]:
     tri = n * (n + 1) // 2
     pk = _lagrange._pack_index(n)
     iu = np.triu_indices(n)
-    dm = _derivatives(j_groups, n)
-    empty: dict = {}
+    joint, entry, key, value, keys = _derivatives(j_groups, n)
+    order = np.argsort(joint * tri + entry, kind="stable")
+    sid = (joint * tri + entry)[order]
+    key, value = key[order], value[order]
     out = []
     for plan in c_plans:
         joints = [a.joint for a in plan.axes]
-        coefficients = []
-        for e in plan.entries:
-            i, q = divmod(int(e), tri)
-            j, k = int(iu[0][q]), int(iu[1][q])
-            total: dict = defaultdict(float)
-            for src, sign in (((k, pk[i, j]), 0.5), ((j, pk[i, k]), 0.5), ((i, pk[j, k]), -0.5)):
-                for key, v in dm.get((src[0], int(src[1])), empty).items():
-                    total[key] += sign * v
-            coefficients.append(total)
-        biggest = max((abs(v) for c in coefficients for v in c.values()), default=0.0)
-        keep = [
-            {key: v for key, v in c.items() if abs(v) > _ZERO * max(biggest, 1e-300)} for c in coefficients
-        ]
-        rows = sorted({key for c in keep for key in c}, key=lambda key: [dict(key).get(j, 0) for j in joints])
-        digits = np.array([[dict(key).get(j, 0) for j in joints] for key in rows], dtype=np.int64).reshape(
-            len(rows), len(joints)
-        )
-        out.append(("C", len(joints), len(rows), edges(digits), sum(len(c) for c in keep)))
+        e = np.asarray(plan.entries, dtype=np.int64)
+        i, q = np.divmod(e, tri)
+        j, k = iu[0][q], iu[1][q]
+        # the three sources of each entry, in order: d_k J_ij, d_j J_ik, d_i J_jk
+        src = np.stack([k * tri + pk[i, j], j * tri + pk[i, k], i * tri + pk[j, k]], axis=1).ravel()
+        starts, stops = np.searchsorted(sid, src, "left"), np.searchsorted(sid, src, "right")
+        at = _ranges(starts, stops)
+        count = stops - starts
+        pos = np.repeat(np.repeat(np.arange(len(e)), 3), count)
+        source = np.repeat(np.tile(np.arange(3), len(e)), count)
+        sign = np.array([0.5, 0.5, -0.5])[source]
+        terms = sign * value[at]
+        by = np.lexsort((source, key[at], pos))  # entry, then basis product, then source
+        pos, code, terms = pos[by], key[at][by], terms[by]
+        first = np.flatnonzero(np.concatenate([[True], (pos[1:] != pos[:-1]) | (code[1:] != code[:-1])]))
+        if len(terms):
+            sums = np.add.reduceat(terms, first)
+            codes = code[first]
+        else:
+            sums, codes = np.zeros(0), np.zeros(0, dtype=np.int64)
+        biggest = float(np.abs(sums).max(initial=0.0))
+        kept = np.abs(sums) > _ZERO * max(biggest, 1e-300)
+        used = np.unique(codes[kept])
+        digits = keys[used][:, joints].reshape(len(used), len(joints))
+        digits = digits[np.lexsort(digits.T[::-1])] if len(joints) else digits
+        out.append(("C", len(joints), len(used), edges(digits), int(kept.sum())))
     return out
 
 
