@@ -175,6 +175,28 @@ def test_build_refuses_a_table_over_its_tolerance_and_writes_nothing(puma_robot,
     assert sorted(p.name for p in tmp_path.iterdir()) == ["g.csm"]
 
 
+@pytest.mark.parametrize("representation", ["stored", "lagrangian"])
+def test_an_exact_build_verifies_the_coefficient_forms_it_writes(
+    puma_robot, tmp_path, monkeypatch, representation
+):
+    """The build inverts each group once, and verifies and writes that form: a wrong one is refused."""
+    from csm.tablegen import build as build_module
+
+    right = build_module._coefficient_form
+
+    def wrong(axes, entries, values):
+        form = right(axes, entries, values)
+        if form is not None and len(axes) >= 2 and len(form.vals):
+            form = form._replace(vals=form.vals * (1 + 1e-6))  # one part in a million of every coefficient
+        return form
+
+    monkeypatch.setattr(build_module, "_coefficient_form", wrong)
+    out = tmp_path / "x.csm"
+    with pytest.raises(VerificationError, match="misses its tolerance"):
+        build_table(puma_robot, out, workers=1, verify_samples=50, representation=representation)
+    assert not out.exists()
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
