@@ -12,6 +12,10 @@ alone, stored as exact coefficients (``tablegen/segments.py`` samples and fits t
 - ``tip``: the placement of the next segment's base ``B_{s+1}`` in ``B_s`` (rotation ``R`` row-major, then
   position ``p`` [m]) and the Jacobian ``K`` ``(6, m)`` of that frame relative to ``B_s``, in its own
   coordinates (absent on the last segment);
+- ``coupling`` (the first segment only): its base is the robot's, which does not move but for gravity's
+  ``a_0 = [-g, 0]``, so of ``M_0``'s base rows and columns only the linear coupling ``M_0[6:, :3]``
+  (row-major, ``m x 3``) is needed; it is stored on its own (value only, no derivatives) and ``M_0``'s base
+  entries not;
 - ``bias`` (only in the ``stored`` velocity representation): the segment's velocity terms as quadratic forms
   ``h_i = nu^T C_i nu`` in ``nu = [v_base, qd_s]``, packed ``(6 + m) x triu``.
 
@@ -104,8 +108,8 @@ class Block:
         With ``derivatives``, also their derivatives along each joint ``(B, n, width)`` [per rad or m].
         """
         b = q.shape[0]
-        u = np.zeros((b, self.stored))
-        du = np.zeros((b, n, self.stored)) if derivatives else None
+        u = np.zeros((b, max(self.stored, 1)))  # an all-zero block's entries point at a zero column
+        du = np.zeros((b, n, max(self.stored, 1))) if derivatives else None
         for entries, axes, coef in self.groups:
             dense = _dense(coef, len(entries))
             p, dp = _lagrange.group_rows(axes, np.asarray(coef.digits), q)
@@ -134,10 +138,11 @@ class Segment:
     mass: Block
     tip: Block | None
     bias: Block | None = None
+    coupling: Block | None = None
 
     @property
     def blocks(self) -> tuple[Block, ...]:
-        return tuple(b for b in (self.mass, self.tip, self.bias) if b is not None)
+        return tuple(b for b in (self.mass, self.tip, self.bias, self.coupling) if b is not None)
 
 
 @dataclass(frozen=True)
@@ -294,7 +299,10 @@ def torque(table: Segmented, q, qd, qdd, gravity=None) -> np.ndarray:
             mass, dmass = seg.mass.evaluate(q, n), None
         nu = np.concatenate([v, qd[:, j]], axis=1)
         nudot = np.concatenate([a, qdd[:, j]], axis=1)
-        out = np.einsum("bij,bj->bi", _unpack(mass, wdt), nudot)
+        full = _unpack(mass, wdt)
+        if seg.coupling is not None:  # a fixed base: only the joint rows are wanted
+            full[:, 6:, :3] = seg.coupling.evaluate(q, n).reshape(b, len(j), 3)
+        out = np.einsum("bij,bj->bi", full, nudot)
         out += _velocity_terms(seg, q, nu, mass, dmass, n)
         if tip is not None:
             r, p, k = tip
@@ -361,6 +369,7 @@ def count(table: Segmented) -> Count:
             (seg.mass, 3 if derived else 1, 10 if derived else 1, 6 if derived else 2),
             (seg.tip, 1, 1, 2),
             (seg.bias, 1, 1, 2),
+            (seg.coupling, 1, 1, 2),
         ):
             if blk is None:
                 continue

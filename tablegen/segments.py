@@ -221,8 +221,24 @@ def _fit(axes, values: np.ndarray) -> Block:
     return Block(e_count, tuple(groups), source, sign, len(unique))
 
 
+def _fixed_base(mass: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """The first segment's packed mass samples with its base entries zero, and its coupling ``M[6:, :3]``."""
+    w = 6 + m
+    iu = np.triu_indices(w)
+    coupling = np.empty((len(mass), m, 3))
+    for e, (i, k) in enumerate(zip(*iu, strict=True)):
+        if i < 3 and k >= 6:
+            coupling[:, k - 6, i] = mass[:, e]
+    kept = mass.copy()
+    kept[:, iu[0] < 6] = 0.0
+    return kept, coupling.reshape(len(mass), 3 * m)
+
+
 def build_segmented(
-    robot: RobotModel, length: int | Sequence[int], velocity_terms: str = "derived"
+    robot: RobotModel,
+    length: int | Sequence[int],
+    velocity_terms: str = "derived",
+    fixed_base: bool = True,
 ) -> tuple[Segmented, BuildStats]:
     """Sample and fit the segmented tables of a serial chain.
 
@@ -231,6 +247,8 @@ def build_segmented(
         length: joints per segment, or each segment's length.
         velocity_terms: one of ``client._segments.VELOCITY_TERMS``: ``derived`` stores the mass matrix and
             the tip only, ``stored`` also the velocity terms' quadratic forms.
+        fixed_base: store of the first segment only what a fixed base needs (its joint rows and its gravity
+            coupling), not its whole floating-base mass matrix.
 
     Raises:
         BuildError: a bad length or representation.
@@ -251,9 +269,19 @@ def build_segmented(
         grid = np.array(list(itertools.product(*[a.nodes for a in axes])))
         points += len(grid)
         sampled = _sample(seg, frame, grid, velocity_terms == "stored")
+        if s == 0 and fixed_base:
+            sampled["mass"], sampled["coupling"] = _fixed_base(sampled["mass"], len(joints))
+            if "bias" in sampled:  # the joints' rows, in the joints' velocities
+                w = 6 + len(joints)
+                iu = np.triu_indices(w)
+                bias = sampled["bias"].reshape(len(grid), w, len(iu[0]))
+                bias[:, :6] = 0.0
+                bias[:, :, iu[0] < 6] = 0.0
         shape = [a.points for a in axes]
         blocks = {k: _fit(axes, v.reshape(*shape, v.shape[1])) for k, v in sampled.items()}
-        segments.append(Segment(joints, blocks["mass"], blocks.get("tip"), blocks.get("bias")))
+        segments.append(
+            Segment(joints, blocks["mass"], blocks.get("tip"), blocks.get("bias"), blocks.get("coupling"))
+        )
     base = model.jointPlacements[1].rotation.copy()
     table = Segmented(n, tuple(segments), velocity_terms, base, np.array(model.gravity.linear))
     return table, BuildStats(time.perf_counter() - t0, time.process_time() - c0, points)

@@ -85,6 +85,19 @@ def test_random_12_joint_chain_is_exact(chain12, length, terms):
     _check(chain12, table, count=30)
 
 
+def test_a_floating_first_segment_is_exact_too_and_costs_more(xarm7):
+    fixed, _ = build_segmented(xarm7, 3)
+    floating, _ = build_segmented(xarm7, 3, fixed_base=False)
+    assert fixed.segments[0].coupling is not None and floating.segments[0].coupling is None
+    assert fixed.segments[0].mass.stored < floating.segments[0].mass.stored
+    assert _segments.count(fixed).uses < _segments.count(floating).uses
+    _check(xarm7, floating)
+    # one joint turning about a fixed axis: no velocity terms at all
+    stored, _ = build_segmented(xarm7, 1, "stored")
+    assert stored.segments[0].bias.stored == 0
+    _check(xarm7, stored, seed=6)
+
+
 def test_uneven_cuts(xarm7):
     table, _ = build_segmented(xarm7, [3, 1, 2, 1])
     assert [s.joints for s in table.segments] == [(0, 1, 2), (3,), (4, 5), (6,)]
