@@ -16,7 +16,11 @@ coefficient evaluation's and the linking pass's multiplications and additions), 
 (the numpy pass; for the whole-arm table its compiled interpreter called from Python) in thread CPU time
 beside Python's ``pin.rnea``, and two estimates against C++ ``rnea``: an interpreter at ``--ns-per-use`` per
 coefficient use plus ``--ns-per-flop`` per linking operation, and generated code at ``--ns-per-flop`` per
-operation. C++ ``rnea`` is ``--rnea-ns`` for 7 joints (the xArm7, measured in bench.native), scaled by n / 7.
+operation; and the interpreter again at the ns per coefficient use measured in this run on the whole-arm
+table (its one-state CPU time over its uses, Python's call included, so an upper bound; the last robot's for
+the chain). C++ ``rnea`` is ``--rnea-ns`` for 7 joints (the xArm7, measured in bench.native), scaled by n / 7.
+The operations are also given against recursive Newton-Euler's own count, the seed review's 852 + 738 for
+6 joints (``bench/formulations``), scaled by n / 6.
 
     python -m bench.segments [--robots xarm7 panda chain12] [--lengths 1 2 3 4] [--states 200] [--no-whole]
 """
@@ -34,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 ROBOTS = ("xarm7", "panda", "chain12")
+RNE_FLOPS_PER_JOINT = (852 + 738) / 6  # the seed review's recursive Newton-Euler, n = 6
 LOCK_PANDA = {"panda_finger_joint1": 0.02, "panda_finger_joint2": 0.02}
 
 
@@ -151,6 +156,13 @@ def whole_row(robot, work: Path, q, qd, qdd, ref, rounds: int) -> dict:
     }
 
 
+def _measured(r: dict) -> str:
+    if "interp_measured_est_ns" not in r:
+        return ""
+    t = r["interp_measured_est_ns"]
+    return f"{t / 1e3:.1f} us, {t / r['cpp_rnea_ns']:.1f}x at {r['measured_ns_per_use']:.2f} ns"
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.segments", description=__doc__.splitlines()[0])
     p.add_argument("--robots", nargs="*", default=list(ROBOTS), choices=ROBOTS)
@@ -168,6 +180,7 @@ def main(argv: list[str] | None = None) -> int:
 
     work = Path(tempfile.mkdtemp(prefix="csm-segments-bench-"))
     rows = []
+    measured_use = None
     for name in args.robots:
         robot = load(name, work)
         q, qd, qdd = states(robot, args.states)
@@ -185,6 +198,12 @@ def main(argv: list[str] | None = None) -> int:
             for terms in args.terms:
                 found.append(segmented_row(robot, length, terms, q, qd, qdd, ref, args.rounds))
         for r in found:
+            if r["representation"].startswith("whole"):
+                measured_use = r["cpu_ns"] / r["uses"]
+        for r in found:
+            r.update(measured_ns_per_use=measured_use)
+            if measured_use is not None:
+                r["interp_measured_est_ns"] = measured_use * r["uses"] + args.ns_per_flop * r["link_flops"]
             r.update(
                 robot=name, n=robot.dof, py_rnea_cpu_ns=rnea_cpu, py_rnea_wall_ns=rnea_wall, cpp_rnea_ns=cpp
             )
@@ -198,18 +217,21 @@ def main(argv: list[str] | None = None) -> int:
         )
     print(
         "| robot | representation | coefficients | bytes | build wall / CPU | worst error / effort | uses | "
-        "flops coef + link | one state measured, CPU (wall) | vs Python rnea | "
-        "est. interpreter vs C++ rnea | est. generated vs C++ rnea |"
+        "flops coef + link | vs RNE's | one state measured, CPU (wall) | vs Python rnea | "
+        f"est. interpreter ({args.ns_per_use:g} ns/use) vs C++ rnea | est. interpreter (measured ns/use) | "
+        "est. generated vs C++ rnea |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['robot']} | {r['representation']} | {r['coefficients']:,} | {r['bytes'] / 1e3:,.1f} KB | "
             f"{r['build_s']:.2f} / {r['build_cpu_s']:.2f} s | {r['err_of_effort']:.1e} | {r['uses']:,} | "
             f"{r['coefficient_flops']:,} + {r['link_flops']:,} | "
+            f"{(r['coefficient_flops'] + r['link_flops']) / (RNE_FLOPS_PER_JOINT * r['n']):.1f}x | "
             f"{r['cpu_ns'] / 1e3:.0f} us ({r['wall_ns'] / 1e3:.0f}) {r['measured']} | "
             f"{r['cpu_ns'] / r['py_rnea_cpu_ns']:.0f}x | "
             f"{r['interp_est_ns'] / 1e3:.1f} us, {r['interp_est_ns'] / r['cpp_rnea_ns']:.1f}x | "
+            f"{_measured(r)} | "
             f"{r['generated_est_ns'] / 1e3:.1f} us, {r['generated_est_ns'] / r['cpp_rnea_ns']:.1f}x |"
         )
     if args.json:
