@@ -12,15 +12,15 @@ its J would be sampled on 5^11 points).
 
 Printed per row: coefficients, bytes, build time (wall and CPU), the worst error against Pinocchio's ``rnea``
 over random states as a fraction of the effort limit, the operation count of one state (coefficient uses, the
-coefficient evaluation's and the linking pass's multiplications and additions), the measured one-state time
-(the numpy pass; for the whole-arm table its compiled interpreter called from Python) in thread CPU time
-beside Python's ``pin.rnea``, and two estimates against C++ ``rnea``: an interpreter at ``--ns-per-use`` per
-coefficient use plus ``--ns-per-flop`` per linking operation, and generated code at ``--ns-per-flop`` per
-operation; and the interpreter again at the ns per coefficient use measured in this run on the whole-arm
-table (its one-state CPU time over its uses, Python's call included, so an upper bound; the last robot's for
-the chain). C++ ``rnea`` is ``--rnea-ns`` for 7 joints (the xArm7, measured in bench.native), scaled by n / 7.
-The operations are also given against recursive Newton-Euler's own count, the seed review's 852 + 738 for
-6 joints (``bench/formulations``), scaled by n / 6.
+coefficient evaluation's and the linking pass's multiplications and additions), and that count against
+recursive Newton-Euler's own, the seed review's 852 + 738 for 6 joints (``bench/formulations``) scaled by
+n / 6. Then the measured one-state time (the numpy pass; for the whole-arm table its compiled interpreter
+called from Python) in thread CPU time beside Python's ``pin.rnea``, and per state in one batch of
+``--states``. Then three estimates against C++ ``rnea``: an interpreter at ``--ns-per-use`` per coefficient
+use plus ``--ns-per-flop`` per linking operation; the same at the ns per coefficient use measured in this run
+on the whole-arm table (its one-state CPU time over its uses, Python's call included, so an upper bound; the
+last robot's for the chain); and generated code at ``--ns-per-flop`` per operation. C++ ``rnea`` is
+``--rnea-ns`` for 7 joints (the xArm7, measured in bench.native), scaled by n / 7.
 
     python -m bench.segments [--robots xarm7 panda chain12] [--lengths 1 2 3 4] [--states 200] [--no-whole]
 """
@@ -103,6 +103,7 @@ def segmented_row(robot, length: int, terms: str, q, qd, qdd, ref, rounds: int) 
     c = _segments.count(table)
     one = (q[:1], qd[:1], qdd[:1])
     cpu, wall = _timed(lambda: _segments.torque(table, *one), rounds)
+    batch_cpu, _ = _timed(lambda: _segments.torque(table, q, qd, qdd), max(1, rounds // 10))
     return {
         "representation": f"segments of {length}, {terms}",
         "coefficients": c.coefficients,
@@ -117,6 +118,7 @@ def segmented_row(robot, length: int, terms: str, q, qd, qdd, ref, rounds: int) 
         "measured": "numpy pass",
         "cpu_ns": cpu,
         "wall_ns": wall,
+        "batch_cpu_ns_per_state": batch_cpu / len(q),
     }
 
 
@@ -139,6 +141,7 @@ def whole_row(robot, work: Path, q, qd, qdd, ref, rounds: int) -> dict:
     nnz = {k: sum(g[4] for g in groups if g[0] == k) for k in ("G", "J")}
     err = np.abs(table.torque(q, qd, qdd, rigid=True) - ref).max(axis=0)
     cpu, wall = _timed(lambda: table.torque(q[0], qd[0], qdd[0], rigid=True), rounds)
+    batch_cpu, _ = _timed(lambda: table.torque(q, qd, qdd, rigid=True), max(1, rounds // 10))
     return {
         "representation": "whole arm, lagrangian",
         "coefficients": cost.coefficients,
@@ -153,6 +156,7 @@ def whole_row(robot, work: Path, q, qd, qdd, ref, rounds: int) -> dict:
         "measured": "interpreter from Python",
         "cpu_ns": cpu,
         "wall_ns": wall,
+        "batch_cpu_ns_per_state": batch_cpu / len(q),
     }
 
 
@@ -217,11 +221,11 @@ def main(argv: list[str] | None = None) -> int:
         )
     print(
         "| robot | representation | coefficients | bytes | build wall / CPU | worst error / effort | uses | "
-        "flops coef + link | vs RNE's | one state measured, CPU (wall) | vs Python rnea | "
+        "flops coef + link | vs RNE's | one state measured, CPU (wall) | vs Python rnea | batch, per state | "
         f"est. interpreter ({args.ns_per_use:g} ns/use) vs C++ rnea | est. interpreter (measured ns/use) | "
         "est. generated vs C++ rnea |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['robot']} | {r['representation']} | {r['coefficients']:,} | {r['bytes'] / 1e3:,.1f} KB | "
@@ -230,6 +234,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{(r['coefficient_flops'] + r['link_flops']) / (RNE_FLOPS_PER_JOINT * r['n']):.1f}x | "
             f"{r['cpu_ns'] / 1e3:.0f} us ({r['wall_ns'] / 1e3:.0f}) {r['measured']} | "
             f"{r['cpu_ns'] / r['py_rnea_cpu_ns']:.0f}x | "
+            f"{r['batch_cpu_ns_per_state'] / 1e3:.1f} us | "
             f"{r['interp_est_ns'] / 1e3:.1f} us, {r['interp_est_ns'] / r['cpp_rnea_ns']:.1f}x | "
             f"{_measured(r)} | "
             f"{r['generated_est_ns'] / 1e3:.1f} us, {r['generated_est_ns'] / r['cpp_rnea_ns']:.1f}x |"

@@ -1,6 +1,8 @@
 """Segmented tables against Pinocchio's rnea: real models, sampled and fitted, evaluated by the pass over
 segments."""
 
+import json
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -10,7 +12,7 @@ from csm.tablegen import BuildError, ModelError, load_urdf
 from csm.tablegen.segments import build_segmented, cuts
 
 from .chains import chain_urdf
-from .conftest import exact_bound
+from .conftest import exact_bound, run_cli
 from .test_models import LOCK_PANDA, shipped_urdf
 
 
@@ -152,3 +154,16 @@ def test_bad_input_is_refused(xarm7, tmp_path):
     hand = load_urdf(shipped_urdf("allegro_right_hand.urdf"), allow_nonphysical=True)
     with pytest.raises(ModelError, match="serial chain"):
         build_segmented(hand, 2)
+
+
+def test_the_bench_runs(tmp_path):
+    out = tmp_path / "rows.json"
+    args = ["--robots", "xarm7", "--lengths", "1", "2", "--states", "20", "--rounds", "2", "--no-whole"]
+    r = run_cli("bench.segments", *args, "--json", out)
+    assert r.returncode == 0, r.stdout + r.stderr
+    rows = json.loads(out.read_text())
+    assert [x["representation"] for x in rows] == [
+        f"segments of {k}, {t}" for k in (1, 2) for t in ("derived", "stored")
+    ]
+    assert all(x["err_of_effort"] < 1e-9 and x["coefficients"] > 0 for x in rows)
+    assert "| xarm7 | segments of 2, derived |" in r.stdout
