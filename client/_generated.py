@@ -276,8 +276,28 @@ class Loaded:
         self.plan_sha256 = plan_sha256
 
 
+@functools.lru_cache(maxsize=1)
+def vector_cpu() -> bool:
+    """Whether this CPU runs the vector build: x86-64 with AVX2 and FMA, or not x86-64 at all.
+
+    Otherwise the cache builds the portable C (``codegen.generate(vector=False)``), one state at a time.
+    """
+    if os.uname().machine not in ("x86_64", "amd64"):
+        return True
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    have = set(line.split(":", 1)[1].split())
+                    return {"avx2", "fma"} <= have
+    except OSError:
+        pass
+    return True  # unknown: the library's csm_gen_usable decides at load
+
+
 def _key(digest: str, cc: str, identity: str, plan_sha256: str) -> str:
-    text = f"{digest}\n{cc}\n{identity}\n{' '.join(flags())}\n{plan_sha256}\n"
+    build = "vector" if vector_cpu() else "portable"
+    text = f"{digest}\n{cc}\n{identity}\n{' '.join(flags())}\n{plan_sha256}\n{build}\n"
     return hashlib.sha256(text.encode()).hexdigest()[:40]
 
 
@@ -358,7 +378,7 @@ def _load(plan, plan_sha256: str, root: Path, dfd: int) -> Loaded:
         seconds = time.perf_counter() - t0
         _LOADED[str(lib_path)] = out = Loaded(lib, digest, seconds, True, lib_path, plan_sha256)
         return out
-    source = codegen.generate(plan, "csm_gen", vector=True, plan_sha256=plan_sha256)
+    source = codegen.generate(plan, "csm_gen", vector=vector_cpu(), plan_sha256=plan_sha256)
     # The compiler writes into a directory of its own inside the checked cache: only this user can reach it
     # (the cache is 0700 and nothing above it can be renamed by others), and its output is read back through
     # one descriptor, checked, before a byte of it is loaded.

@@ -9,14 +9,22 @@
   a position beyond it;
 - each entry one sum from +0.0 of its terms in one fixed order (shorter products first), each term fused
   (``fma``: a + c x rounded once); the entries are grouped in blocks of 8 that use the same products, and
-  each product is read once per block; the torque is then summed in the interpreter's order. Results agree
-  with the interpreter's to round-off (the summation order differs);
+  each product is read once per block; the torque then sums the entries in the order of those blocks
+  (``tau_i = g_i + h_i``: ``g_i`` G_i and the J qdd terms, ``h_i`` the C qd qd terms, :class:`_Chains`), so
+  that the batch adds each entry in as its block makes it and stores none. Results agree with the
+  interpreter's to round-off (the summation order differs);
 - the same domain, axis range and finiteness checks as the interpreter, with its return codes.
 
-With ``vector=True`` (the cache's build, GCC or Clang on x86-64 with AVX2 and FMA: ``PFX_usable``) one
-state's entries are evaluated 8 at a time with AVX-512 (a block's entries in the lanes of one vector, each
-product broadcast once), and the batch torque across blocks of 8 states in GCC vector types, built for
-AVX-512 and for AVX2 and chosen at load. Every path does the same IEEE operations for each entry (the
+With ``vector=True`` (the cache's build on a CPU with AVX2 and FMA, GCC or Clang on x86-64: ``PFX_usable``)
+one state's entries are evaluated 8 at a time with AVX-512 (a block's entries in the lanes of one vector,
+each product broadcast once), and the batch torque across blocks of 8 states in GCC vector types (the
+products that few blocks use made where they are used, :data:`INLINE_USES`), built for AVX-512 and for AVX2
+and chosen when the library loads: AVX-512 where the CPU has it, else AVX2 and FMA (batches of 4 states, one
+state's entries one at a time). The environment variable ``CSM_GEN_ISA`` (``avx512``, ``avx2`` or
+``scalar``: one state at a time, no vector code) chooses a lower one, never one the CPU lacks; anything
+else is ignored; ``PFX_isa()`` names the one that serves. A CPU without AVX2 and FMA gets the portable C
+(``vector=False``) from the cache instead (``client/_generated.py``). Every path does the same IEEE
+operations for each entry, so all give the same bits (``tests/test_codegen.py``; the
 padding of a block adds 0 x to a sum from +0.0, which changes no bit) and the code is compiled with
 ``-ffp-contract=off``, so that a state gives the same bits alone and in any batch. With ``vector=False``
 the output is C99 with no dependency but libm (``csm-tablegen codegen``; ``fma`` is libm's unless the
@@ -38,6 +46,7 @@ that is not positive definite.
 - ``int PFX_accel(b, q, qd, tau, int rigid, double *qdd, bad)``: forward dynamics by Cholesky on the
   generated J; code 5 sets ``bad[1]`` to the stage that overflowed (0 G + h + friction, 1 tau - G - h -
   friction, 2 qdd).
+- ``const char *PFX_isa(void)``: ``"avx512"``, ``"avx2"`` or ``"scalar"``, the code that serves.
 """
 
 from __future__ import annotations
@@ -62,12 +71,15 @@ __all__ = [
 ]
 
 #: Changes whenever the generated code would: part of every cache key.
-GENERATOR_VERSION = 4
+GENERATOR_VERSION = 5
 #: Positions [rad] up to this magnitude take the polynomial sine and cosine; a state with one beyond takes
 #: libm's (Cody-Waite reduction by pi/2 in three parts is exact to here).
 SINCOS_LIMIT = 1e6
 #: States per block of the vector batch function, as the interpreter's CSM_BLOCK.
 BLOCK = 8
+#: A product that at most this many blocks of the batch use (counting the longer products made from it) is
+#: made at each use there, not stored.
+INLINE_USES = 8
 #: Independent sums per entry (a term's place in its block, modulo this): their additions overlap.
 SPLIT = 1
 
@@ -256,6 +268,11 @@ class _Model:
         self._layout = (blocks, columns)
         return self._layout
 
+    def order(self) -> list[int]:
+        """Every slot in the order the torque sums them: :meth:`layout`'s blocks, then entries of no terms."""
+        blocks, _ = self.layout()
+        return [s for block in blocks for s in block] + sorted(s for s in self.slots if not self.slots[s])
+
     def split(self, slot: int) -> list:
         """A slot's terms in key order, each with the sum (of :data:`SPLIT`) it goes to: (c, key, sum)."""
         self.layout()
@@ -310,6 +327,22 @@ class _Body:
         self.prods = prods
         self.joints = sorted({model.poly_by_index[t][1] for t in self.polys})  # trig1_ reads the others
 
+    def inline_products(self) -> set:
+        """The products the batch makes where it uses them, not stored (the same multiply: the same bits).
+
+        Those that, with the longer products made from them, at most :data:`INLINE_USES` blocks use: a
+        multiply at each use costs less than a store and its loads.
+        """
+        _, columns = self.m.layout()
+        uses: dict = {}
+        for cols in columns:
+            for key in {key for key, _, _ in cols}:
+                uses[key] = uses.get(key, 0) + 1
+        children: dict = {}
+        for key in self.prods:
+            children[key[:-1]] = children.get(key[:-1], 0) + 1
+        return {key for key in self.prods if uses.get(key, 0) + children.get(key, 0) <= INLINE_USES}
+
     def names(self) -> dict:
         """Where :meth:`emit` leaves each slot's value."""
         return {slot: f"E_[{slot}]" for slot in self.slots}
@@ -357,11 +390,12 @@ class _Body:
         self.blocks_size = max(BLOCK * len(blocks), 1)
         return table, lines, where
 
-    def emit(self, into: str | None = None, entries: bool = True) -> list[str]:
+    def emit(self, into: str | None = None, entries: bool = True, fold: _Chains | None = None) -> list[str]:
         """The statements; the entries go to a local array, or to the array ``into`` points to.
 
         With ``entries`` False: only the axis weights and the products (``self._names``), for
-        :meth:`emit_blocks`.
+        :meth:`emit_blocks`. With ``fold``: no entry is stored; each is added into the torque's sums
+        (:class:`_Chains`) as its block makes it.
         """
         m, out = self.m, []
         for t in self.trig:
@@ -380,13 +414,18 @@ class _Body:
             for h in range(2, top + 1):
                 prev = f"p{t}_{h - 1}" if h > 2 else f"t{t}"
                 out.append(f"const T_ p{t}_{h} = {prev} * t{t};")
-        names = {}
+        names, stored = {}, 0
+        inline = self.inline_products() if fold is not None else set()
         for key in sorted(self.prods, key=len):
             head = key[:-1]
             a = names[head] if len(head) > 1 else _wname(head[0])
+            if key in inline:  # made where it is used: one multiply there, not a store and loads
+                names[key] = f"({a} * {_wname(key[-1])})"
+                continue
             # in a local array, not in names: the values stay in memory (L1) and the compiler's register
             # allocation stays linear in the code's size
-            name = f"B_[{len(names)}]"
+            name = f"B_[{stored}]"
+            stored += 1
             names[key] = name
             out.append(f"{name} = {a} * {_wname(key[-1])};")
         self.vars = {}
@@ -395,11 +434,16 @@ class _Body:
             out.insert(0, f"T_ Bs_[{max(len(self.prods), 1)}], *B_ = Bs_;")
             out.insert(1, "LAUNDER_(B_);")
             return out
-        if into:
+        if fold is not None:
+            out.insert(0, f"T_ Bs_[{max(stored, 1)}], *B_ = Bs_;")
+            out.insert(1, "LAUNDER_(B_);")
+            out += fold.declare()
+        elif into:
             out.insert(0, f"T_ Bs_[{max(len(self.prods), 1)}], *B_ = Bs_, *E_ = {into};")
         else:
             out.insert(0, f"T_ Bs_[{max(len(self.prods), 1)}], Es_[{self.m.width}], *B_ = Bs_, *E_ = Es_;")
-        out.insert(1, "LAUNDER_(B_); LAUNDER_(E_);")
+        if fold is None:
+            out.insert(1, "LAUNDER_(B_); LAUNDER_(E_);")
         # Block by block (_Model.layout), column by column: each product is read once per block and fused
         # into the sum of every entry of the block that has the term. Each entry so makes the SPLIT chains
         # emit_blocks' lanes make, from +0.0, in key order, each term fused (a + c x rounded once), combined
@@ -433,11 +477,18 @@ class _Body:
             for s in mine:
                 assert not todo[s], (s, todo[s])
                 total = _combine({r: v for (t, r), v in acc.items() if t == s})
+                if fold is not None:
+                    out.append(f"const T_ E{s} = {total};")
+                    out += fold.add(s, f"E{s}")
+                    continue
                 out.append(f"E_[{s}] = {total};")
                 self.vars[s] = f"E_[{s}]"
             out.append("}")
         for slot, terms in self.slots.items():  # entries of no terms
             if not terms:
+                if fold is not None:
+                    out += fold.add(slot, "ZERO_")
+                    continue
                 out.append(f"E_[{slot}] = K_(0.0);")
                 self.vars[slot] = f"E_[{slot}]"
         return out
@@ -494,29 +545,81 @@ def _velocity_sums(m: _Model, vars_: dict, lines: list[str], name: str = "h") ->
     return sums
 
 
-def _torque_lines(m: _Model, body: _Body, names: dict | None = None) -> list[str]:
-    """tau_i in the kernel's order: G, then J qdd row by row, then the velocity sum; then drives.
+class _Chains:
+    """The torque's sums, fed entry by entry in :meth:`_Model.order`: the same order on every path.
 
-    With ``names`` the entries are already computed, entry s at ``names[s]``.
+    tau_i = g_i + h_i: g_i sums G_i and J_ij qdd_j (J_ji qdd_j below the diagonal), h_i the C_ik w_k (w_k =
+    qd_a qd_b, doubled off the diagonal), each in the order its entries come; the first term of a sum is
+    its value (a product, unfused), each later one fused into it.
+    """
+
+    def __init__(self, m: _Model, slots):
+        self.m, n = m, m.n
+        self.tri = m.tri
+        self.slots = set(slots)
+        self.started: set = set()
+        self.names = {}
+        for i in range(n):
+            self.names[i] = [(f"g{i}", i, None)]
+        for i, j in _pairs(n):
+            t = [(f"g{i}", _slot_j(n, i, j), f"qdd_{j}")]
+            if j != i:
+                t.append((f"g{j}", _slot_j(n, i, j), f"qdd_{i}"))
+            self.names[_slot_j(n, i, j)] = t
+        for i in range(n):
+            for k in range(self.tri):
+                self.names[_slot_c(n, i, k)] = [(f"h{i}", _slot_c(n, i, k), f"w{k}")]
+        self.sums = {x for s in self.slots for x, _, _ in self.names.get(s, [])}
+
+    def declare(self) -> list[str]:
+        """The velocity products and the sums, before the first :meth:`add`."""
+        out = []
+        for k, (a, b) in enumerate(_pairs(self.m.n)):
+            if f"w{k}" in {w for s in self.slots for _, _, w in self.names.get(s, [])}:
+                out.append(f"const T_ w{k} = qd_{a} * qd_{b}" + (";" if a == b else " * 2.0;"))
+        if self.sums:
+            out.append("T_ " + ", ".join(sorted(self.sums)) + ";")
+        return out
+
+    def add(self, slot: int, value: str) -> list[str]:
+        """Entry ``slot`` (its value in ``value``) added into the sums that it is a term of."""
+        out = []
+        for name, _, x in self.names.get(slot, []):
+            if name not in self.started:
+                self.started.add(name)
+                out.append(f"{name} = {value};" if x is None else f"{name} = {value} * {x};")
+            else:
+                out.append(
+                    f"{name} = {name} + {value};" if x is None else f"{name} = FMA_({value}, {x}, {name});"
+                )
+        return out
+
+    def total(self, i: int) -> str:
+        g, h = f"g{i}" in self.started, f"h{i}" in self.started
+        if g and h:
+            return f"g{i} + h{i}"
+        return f"g{i}" if g else (f"h{i}" if h else "ZERO_")
+
+
+def _torque_lines(m: _Model, body: _Body, names: dict | None = None) -> list[str]:
+    """tau_i by :class:`_Chains` in :meth:`_Model.order`; then the rotor inertia or the friction.
+
+    With ``names`` the entries are already computed, entry s at ``names[s]``; without, each entry is added
+    into the sums as it is made (the batch: no entry is stored).
     """
     n = m.n
-    lines = body.emit() if names is None else []
-    v = body.vars if names is None else names
-    sums = _velocity_sums(m, v, lines)
-    acc: list[list] = [[(v[i], None)] if i in v else [] for i in range(n)]
-    for i, j in _pairs(n):
-        slot = _slot_j(n, i, j)
-        if slot not in v:
-            continue
-        acc[i].append((v[slot], f"qdd_{j}"))
-        if j != i:
-            acc[j].append((v[slot], f"qdd_{i}"))
+    if names is None:
+        chains = _Chains(m, body.slots)
+        lines = body.emit(fold=chains)
+    else:
+        chains = _Chains(m, names)
+        lines = chains.declare()
+        for s in m.order():
+            if s in names:
+                lines += chains.add(s, names[s])
     arm, visc, cpos, cneg = (m.drives[k] for k in range(4))
     for i in range(n):
-        if sums[i] is not None:
-            acc[i].append((f"h{i}", None))
-        x = _fused(acc[i]) if acc[i] else "ZERO_"
-        lines.append(f"T_ tau{i} = {x};")
+        lines.append(f"T_ tau{i} = {chains.total(i)};")
     rigid, soft = [], []
     for i in range(n):
         if arm[i] != 0.0:
@@ -587,7 +690,7 @@ static const V{L}_ ZV{L}_ = {{{Z}}};
 #define BC{L}_(x) ((x) - ZV{L}_)
 #define SEL{L}_(m, a, b) ((V{L}_)((((V{L}L_)(a)) & (m)) | (((V{L}L_)(b)) & ~(m))))
 #define SEL_(m, a, b) SEL{L}_(m, a, b)
-#define ONE01_(m) (-__builtin_convertvector((m), V{L}_))
+#define ONE01_(m) ((V{L}_)((V{L}L_)BC{L}_(1.0) & (m)))
 #define T_ V{L}_
 #define M_ V{L}L_
 #define NAME_ sincos{L}_
@@ -617,12 +720,12 @@ _VECTOR_PRELUDE = (
 # The generic names the vector torque body is written in, for vectors of L states.
 _VECTOR_NAMES = (
     "#define VT_ V{L}_\n#define VM_ V{L}L_\n#define VL_ {L}\n#define ZV_ ZV{L}_\n#define BC_(x) BC{L}_(x)\n"
-    "#define FMAV_ {F}\n"
+    "#define FMAV_ {F}\n#define LANES_(a, j) {LANES}\n"
     "#define SEL_(m, a, b) SEL{L}_(m, a, b)\n#define vclamp_ vclamp{L}_\n#define sincosv_ sincos{L}_"
 )
 _VECTOR_UNDEF = (
     "#undef VT_\n#undef VM_\n#undef VL_\n#undef ZV_\n#undef BC_\n#undef FMAV_\n"
-    "#undef SEL_\n#undef vclamp_\n#undef sincosv_\n"
+    "#undef SEL_\n#undef vclamp_\n#undef sincosv_\n#undef LANES_\n"
 )
 
 # The scratch arrays' pointers, hidden from the optimizer: it then cannot forward every stored value into a
@@ -704,6 +807,8 @@ int64_t {prefix}_joints(void);
 const char *{prefix}_plan_sha256(void);
 /* 1: this CPU runs this code (always, for this portable C) */
 int {prefix}_usable(void);
+/* the code that serves: "scalar" for this portable C */
+const char *{prefix}_isa(void);
 
 #endif
 """
@@ -743,6 +848,7 @@ def generate(
         f"/* {plan.robot}: csm table kernel generated from plan sha256 {digest} (client/codegen.py). */",
         "#include <math.h>",
         "#include <stdint.h>",
+        "#include <stdlib.h>",
         "#include <string.h>",
     ]
     if include:
@@ -972,15 +1078,12 @@ def generate(
         body = _Body(m, all_slots)
         need_q = set(body.joints) | {m.trig_by_index[t][1] for t in body.trig}
         need_q = set(range(n))  # every position, for the checks
-        lines = [f"VT_ qd_{j}, qdd_{j};" for j in range(n)] + [f"VT_ q_{j};" for j in sorted(need_q)]
-        lines.append(
-            "for (int l = 0; l < VL_; l++) { /* lanes past m repeat the first state: finite, never stored */"
-        )
-        lines.append("    const int64_t r = (l < m ? l : 0) * stride;")
+        # each lane's row: lanes past m repeat the first state (finite, never stored); each vector made from
+        # its lanes' doubles (not stored lane by lane and read back whole, which stalls on the store buffer)
+        lines = ["int64_t o_[VL_];", "for (int l = 0; l < VL_; l++) o_[l] = (l < m ? l : 0) * stride;"]
         for j in range(n):
-            load = f"q_{j}[l] = q[r + {j}]; " if j in need_q else ""
-            lines.append(f"    {load}qd_{j}[l] = qd[r + {j}]; qdd_{j}[l] = qdd[r + {j}];")
-        lines.append("}")
+            lines.append(f"const VT_ qd_{j} = LANES_(qd, {j}), qdd_{j} = LANES_(qdd, {j});")
+        lines += [f"const VT_ q_{j} = LANES_(q, {j});" for j in sorted(need_q)]
         # the block's checks, as check_ and big_ make them, lane by lane: any failure, and the block is
         # evaluated one state at a time (which finds the first failing state, or takes libm's sines)
         lines.append("VM_ no_ = (VM_)ZV_;")
@@ -1018,7 +1121,8 @@ def generate(
         lines = _used(lines)
         out.append("#ifdef CSM_GEN_VECTOR")
         for lanes, isa, fma in ((8, "avx512f", "FMA8_"), (4, "avx2", "FMA4_")):
-            out.append(_VECTOR_NAMES.format(L=lanes, F=fma))
+            each = ", ".join(f"(a)[o_[{lane}] + (j)]" for lane in range(lanes))
+            out.append(_VECTOR_NAMES.format(L=lanes, F=fma, LANES=f"((VT_){{{each}}})"))
             out.append(_TYPES_VECTOR)
             target = "avx512f" if lanes == 8 else "avx2,fma"
             out.append(f'__attribute__((target("{target}"))) static int torque{lanes}_{isa}_{sig} {{')
@@ -1038,15 +1142,7 @@ def generate(
         out.append("#pragma GCC pop_options")  # the loader's code and the picks: for any x86-64
         out.append(f"typedef int (*torque8_fn_){sig};")
         out.append("static torque8_fn_ torque8_best_;")
-        out.append("__attribute__((constructor)) static void torque8_pick_(void) {")
-        out.append("    __builtin_cpu_init();")
-        out.append('    one512_ = __builtin_cpu_supports("avx512f");')
-        out.append('    if (__builtin_cpu_supports("avx512f")) torque8_best_ = torque8_avx512f_;')
-        out.append(
-            '    else if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) '
-            "torque8_best_ = torque8_avx2_;"
-        )
-        out.append("}")
+        out.append(_PICK)
         out.append("#endif")
 
     # ---- entry points
@@ -1057,6 +1153,22 @@ def generate(
     out.append(entry)
     return "\n".join(out) + "\n"
 
+
+# The ISA, chosen when the library loads: the best the CPU has, or a lower one that CSM_GEN_ISA names.
+_PICK = r"""static int isa_; /* 2 AVX-512, 1 AVX2 and FMA, 0 scalar: one state at a time */
+__attribute__((constructor)) static void torque8_pick_(void) {
+    __builtin_cpu_init();
+    int best = __builtin_cpu_supports("avx512f") ? 2
+               : (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) ? 1 : 0;
+    const char *want = getenv("CSM_GEN_ISA");
+    if (want) {
+        int w = !strcmp(want, "avx512") ? 2 : !strcmp(want, "avx2") ? 1 : !strcmp(want, "scalar") ? 0 : 2;
+        if (w < best) best = w;
+    }
+    isa_ = best;
+    one512_ = best == 2;
+    torque8_best_ = best == 2 ? torque8_avx512f_ : best == 1 ? torque8_avx2_ : 0;
+}"""
 
 _DECL = re.compile(r"^const double ((?:[a-z]+_\d+ = [^,;]+(?:, )?)+);$")
 
@@ -1195,6 +1307,16 @@ int PFX_accel(int64_t b, const double *q, const double *qd, const double *tau, i
 const char *PFX_digest(void) { return "DIGEST_"; }
 
 int64_t PFX_joints(void) { return NJ_; }
+
+/* The code that serves: "avx512", "avx2" (batches of 4 states, one state's entries one at a time) or "scalar"
+ * (one state at a time; always, for the portable C). */
+const char *PFX_isa(void) {
+#ifdef CSM_GEN_VECTOR
+    return isa_ == 2 ? "avx512" : isa_ == 1 ? "avx2" : "scalar";
+#else
+    return "scalar";
+#endif
+}
 
 const char *PFX_plan_sha256(void) { return "PLANSHA_"; }
 

@@ -114,6 +114,58 @@ def test_generated_bits_do_not_depend_on_batch(path, generated, puma_table, monk
             assert np.array_equal(rows, alone)
 
 
+_ISA_RUN = """
+import sys
+import numpy as np
+from csm.client.table import open_table
+t = open_table(sys.argv[1])
+assert t.evaluator == "generated", t.evaluator_reason
+isa = t._plan.loaded_kernel.lib.csm_gen_isa
+isa.restype = __import__("ctypes").c_char_p
+q, qd, qdd = (np.load(sys.argv[2])[k] for k in range(3))
+out = [t._plan.torque(q, qd, qdd, rigid) for rigid in (False, True)]
+out += [t._plan.torque(q[s : s + 1], qd[s : s + 1], qdd[s : s + 1], True) for s in range(len(q))]
+np.save(sys.argv[3], np.concatenate([o.ravel() for o in out]))
+print(isa().decode())
+"""
+
+
+def test_every_isa_gives_the_same_bits(generated, puma_table, tmp_path):
+    """CSM_GEN_ISA=avx512|avx2|scalar forces a lower path than the CPU's best (each in a process of its own:
+    the choice is made when the library loads); every path gives the same bits, alone and in batches."""
+    t = open_table(puma_table)
+    assert t.evaluator == "generated"
+    q, qd, qdd = _states(t, 37, seed=5)
+    np.save(tmp_path / "states.npy", np.stack([q, qd, qdd]))
+    cpu = _generated.vector_cpu()
+    got = {}
+    for isa in ("avx512", "avx2", "scalar", ""):
+        res = subprocess.run(
+            [
+                sys.executable,
+                "-c",
+                _ISA_RUN,
+                str(puma_table),
+                str(tmp_path / "states.npy"),
+                str(tmp_path / f"out-{isa}"),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env={**os.environ, "CSM_GEN_ISA": isa},
+        )
+        assert res.returncode == 0, res.stderr[-2000:]
+        got[isa] = (res.stdout.strip(), np.load(tmp_path / f"out-{isa}.npy"))
+    best = got[""][0]
+    assert best in ("avx512", "avx2", "scalar") and (cpu or best == "scalar")
+    order = ["scalar", "avx2", "avx512"]
+    for isa in ("avx512", "avx2", "scalar"):
+        served, bits = got[isa]
+        assert served == order[min(order.index(isa), order.index(best))], (isa, served)
+        assert np.array_equal(bits.view(np.uint64), got[""][1].view(np.uint64)), isa
+    assert got["scalar"][0] == "scalar"
+
+
 def test_generated_errors_are_the_interpreters(generated, monkeypatch):
     gen, interp, _ = _three(DATA / "tiny.csm", monkeypatch)
     q, qd, qdd = _states(gen, 12)
