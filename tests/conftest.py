@@ -288,3 +288,73 @@ class RouterProcess:
                 self.proc.kill()
                 self.proc.wait()
         self.proc.stdout.close()
+
+
+# -- libcsm built beside the tests ------------------------------------------------------------------------
+# The Zenoh client's first cargo build takes minutes. The modules with tests that need libcsm run last, and
+# its build (python -m tests.native, into tests.native.BUILD_DIR) starts in the background when the session
+# starts, so that the other tests run meanwhile. A test that needs libcsm waits for it first, showing its
+# progress; a build that failed fails those tests, with its output, through their fixture's own build.
+_LIBCSM_MODULES = ("test_docs", "test_lagrange", "test_native")
+_background: dict = {}
+
+
+def _module(item) -> str:
+    module = getattr(item, "module", None)
+    return module.__name__.rpartition(".")[2] if module is not None else ""
+
+
+def _late(item) -> bool:
+    """Whether a test's module has tests that need libcsm: it runs after the others."""
+    return _module(item) in _LIBCSM_MODULES
+
+
+def _needs_libcsm(item) -> bool:
+    """Whether a test builds or uses libcsm: a libcsm test, or one on a ``native`` fixture, or a docs
+    block that builds ``client/native``."""
+    if _module(item) == "test_native" or "native" in getattr(item, "fixturenames", ()):
+        return True
+    block = getattr(item, "callspec", None) and item.callspec.params.get("block")
+    return "client/native" in getattr(block, "text", "")
+
+
+@pytest.hookimpl(trylast=True)  # after -k and -m deselect
+def pytest_collection_modifyitems(session, config, items):
+    if not any(_needs_libcsm(i) for i in items):
+        return
+    items[:] = [i for i in items if not _late(i)] + [i for i in items if _late(i)]
+    from tests.native import BUILD_DIR, cmake_available, log_path, start_background
+
+    if config.option.collectonly or os.environ.get("CSM_NATIVE_BUILD") or not cmake_available():
+        return
+    _background.update(proc=start_background(BUILD_DIR), log=log_path(BUILD_DIR))
+
+
+def _wait_for_background(config) -> None:
+    """Before the first test that needs libcsm: the background build's output, as it comes, to its end."""
+    proc = _background.get("proc")
+    if proc is None:
+        return
+    capture = config.pluginmanager.getplugin("capturemanager")
+    with capture.global_and_fixture_disabled(), open(_background["log"]) as log:
+        sys.stderr.write(f"\nlibcsm's build, beside the tests so far ({_background['log']}):\n")
+        while True:
+            done = proc.poll() is not None
+            sys.stderr.writelines(log)
+            sys.stderr.flush()
+            if done:
+                del _background["proc"]
+                return
+            time.sleep(0.5)
+
+
+def pytest_runtest_setup(item):
+    if _needs_libcsm(item):
+        _wait_for_background(item.config)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    proc = _background.pop("proc", None)
+    if proc is not None and proc.poll() is None:  # a session that stopped before its libcsm tests
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait()

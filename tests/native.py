@@ -4,6 +4,9 @@ Built once, before the tests, with its progress shown (the Zenoh client's first 
 
     python -m tests.native            # into build/native; tests/test_native.py then reuses it
 
+``python -m pytest`` starts this build itself, in the background (:func:`start_background`), when it
+runs tests that need libcsm: it runs them last and waits for the build before the first of them.
+
 ``CSM_CARGO_DIR`` names cargo's target directory (default ``build/native/cargo``), ``CSM_NATIVE_BUILD`` a
 build the tests take as it is (one under the sanitizers, say).
 
@@ -110,6 +113,34 @@ def build(build_dir: Path, progress=None) -> Path:
             if res.returncode:
                 raise RuntimeError(f"cargo test --no-run failed:\n{(res.stderr or '')[-8000:]}")
     return build_dir
+
+
+#: The background build's niceness: the tests beside it keep the CPU they need for their timing.
+BACKGROUND_NICE = 10
+
+
+def log_path(build_dir: Path) -> Path:
+    """Where :func:`start_background` writes a build's progress: ``<build_dir>.log`` beside it."""
+    build_dir = Path(build_dir)
+    return build_dir.with_name(build_dir.name + ".log")
+
+
+def start_background(build_dir: Path = BUILD_DIR) -> subprocess.Popen:
+    """Start ``python -m tests.native build_dir`` in a process group of its own, its progress into
+    :func:`log_path`, so that the tests that do not need libcsm run while cargo builds. A :func:`build` of the
+    same directory (the tests' fixture) waits for it on the directory's lock, then finds it up to date."""
+    log = log_path(build_dir)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "w") as out:
+        return subprocess.Popen(
+            [sys.executable, "-m", "tests.native", str(build_dir)],
+            cwd=ROOT,
+            stdin=subprocess.DEVNULL,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            preexec_fn=lambda: os.nice(BACKGROUND_NICE),
+        )
 
 
 def main(argv: list[str]) -> int:
