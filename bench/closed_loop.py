@@ -721,6 +721,7 @@ def figures(
     setup = build(robot, work)
     build_s = time.perf_counter() - t0
     if gravity is not None:
+        gravity = np.array(gravity, dtype=np.float64)  # an array: the client's options are then encoded once
         for m in (setup.model, setup.payload_model):
             m.opt.gravity[:] = gravity
     steps = round(seconds / DT)
@@ -874,7 +875,7 @@ def figures(
     res = {
         "robot": robot,
         "seconds": seconds,
-        "gravity": None if gravity is None else list(gravity),
+        "gravity": None if gravity is None else gravity.tolist(),
         "build_s": build_s,
         "tracking": {k: {"label": r.name, **r.summary()} for k, r in runs.items()},
         "csm_vs_mj_inverse_rad": float(np.max(np.abs(runs["csm"].error - runs["mj_inverse"].error))),

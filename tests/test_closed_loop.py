@@ -175,3 +175,58 @@ def test_a_baseline_measured_between_the_blocks_of_a_paced_run_leaves_its_simula
     np.testing.assert_array_equal(with_blocks.q, without.q)
     np.testing.assert_array_equal(with_blocks.tau, without.tau)
     assert latency(rtt)["n"] == 40
+
+
+@pytest.mark.timeout(
+    1500
+)  # a first build of libcsm's Zenoh client takes minutes (tests/test_native.py's too)
+def test_the_cpp_controller_under_a_tilted_gravity_tracks_as_the_python_one(ur5, tmp_path, server_factory):
+    # libcsm's client sends no gravity vector: the C++ twin corrects the server's torque (the table's gravity)
+    # by G(q; g) - G(q; g_table) from the table in process. Python sends the vector with each query.
+    import copy
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import mujoco
+
+    from bench.closed_loop import Reference, Setup, cpp_controller
+    from tests.native import BUILD_DIR, SOURCE, build, cargo_dir, cmake_available
+
+    if not cmake_available():
+        pytest.skip("needs cmake and a C/C++ compiler")
+    native = build(BUILD_DIR, progress=sys.stderr)
+    client = cargo_dir() / "release" / "libcsm_client.so"
+    if not client.exists():
+        pytest.skip("libcsm was built without its Zenoh client (no cargo)")
+    mj = Path(mujoco.__file__).parent
+    exe = tmp_path / "closed_loop"
+    source = SOURCE / "examples" / "closed_loop.cpp"
+    includes = [f"-I{SOURCE / 'include'}", f"-I{mj / 'include'}"]
+    libs = [f"-L{native}", "-lcsm", str(client), str(sorted(mj.glob("libmujoco.so*"))[0])]
+    libs.append(f"-Wl,-rpath,{native}:{client.parent}:{mj}")
+    subprocess.run(["c++", "-std=c++17", "-O2", str(source), "-o", str(exe), *includes, *libs], check=True)
+    g = np.array([1.5, -0.8, -9.65])  # tilted, about 10 degrees, from the table's (0, 0, -9.81)
+    model = copy.copy(ur5.model)  # the UR5's, tilted
+    model.opt.gravity[:] = g
+    tilted = Setup(ur5.spec, ur5.table_path, ur5.table, model, ur5.payload_model, Reference.of(ur5.spec))
+    server = server_factory([ur5.table_path])
+    with CoulombFriction(ur5.table.drives):
+        with Client(ur5.table.robot, server.endpoint, multicast_scouting=False, timeout=5) as c:
+            python = run_loop(
+                model, ur5.ref, STEPS, lambda q, qd, qdd: c.torque(q, qd, qdd, gravity=g), name="g"
+            )
+        ideal = run_loop(model, ur5.ref, STEPS, mj_inverse(model), name="mj_inverse")
+    cpp = cpp_controller(exe, tilted, server.endpoint, STEPS * 1e-3, tmp_path, gravity=g)
+    blind = cpp_controller(exe, tilted, server.endpoint, STEPS * 1e-3, tmp_path)  # without --gravity
+    assert server.stop() == 0
+    assert cpp["gravity"] == g.tolist() and cpp["n"] == STEPS
+    assert np.max(np.abs(python.error - ideal.error)) <= 1e-9
+    py = python.summary()
+    assert abs(cpp["max_rad"] - py["max_rad"]) <= 1e-9 and abs(cpp["rms_rad"] - py["rms_rad"]) <= 1e-9, (
+        cpp,
+        py,
+    )
+    assert py["max_rad"] < 1e-3
+    # the positive control: the twin given the table's gravity on the tilted robot tracks far worse
+    assert blind["max_rad"] > 10 * py["max_rad"], (blind, py)

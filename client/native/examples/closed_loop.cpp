@@ -1,13 +1,19 @@
 // The C++ twin of bench/closed_loop.py: a computed-torque controller on MuJoCo at 1 kHz, paced in wall time, fed
 // forward by the csm server over Zenoh (libcsm's client), optionally with a deadline and the table in process.
 //
-//   closed_loop MODEL.mjb TABLE.csm ENDPOINT SECONDS REFERENCE [DEADLINE_S [sleep|spin]]
+//   closed_loop MODEL.mjb TABLE.csm ENDPOINT SECONDS REFERENCE [DEADLINE_S [sleep|spin]] [--gravity GX GY GZ]
+//       [--block TICKS]
 //
 // MODEL.mjb: the MuJoCo model bench/closed_loop.py builds (the URDF without meshes, the table's armature and
 // viscous damping, Euler steps of 1 ms), saved with mujoco.mj_saveModel; the Coulomb friction is added here with
 // csm's law from the table's drives, as the Python example's CoulombFriction does. REFERENCE: four lines of n
 // numbers, the centre [rad], amplitude [rad], frequency [Hz] and phase [rad] of q_ref = c + a sin(2 pi f t + p).
 // DEADLINE_S: 0 for none. sleep|spin: pace by sleeping until the next tick, or by spinning on the clock.
+// --gravity: the model's gravity vector [m/s^2] in the base frame, when it is not the table's. libcsm's client sends
+// no gravity vector, so the server's torque (the table's gravity) is corrected in process by the difference of the
+// gravity torques, G(q; g) - G(q; g_table), both from the table (csm_table_prepare): exact, as G is linear in g.
+// --block TICKS: after every TICKS ticks print "pause" and wait for a line on stdin before the next tick, the
+// pacing starting again then (a baseline measured in between, under the same load; the simulation is unchanged).
 // Prints one JSON line: round trips [us] (p50, p99, p99.9, max), replies later than 1 ms, who answered, and the
 // tracking error RMS and max [rad].
 #include <mujoco/mujoco.h>
@@ -44,13 +50,35 @@ static double percentile(std::vector<double> v, double p) {
 }
 
 int main(int argc, char **argv) {
+    const char *usage =
+        "usage: closed_loop MODEL.mjb TABLE.csm ENDPOINT SECONDS REFERENCE [DEADLINE_S [sleep|spin]] "
+        "[--gravity GX GY GZ] [--block TICKS]\n";
     if (argc < 6) {
-        std::fprintf(stderr, "usage: closed_loop MODEL.mjb TABLE.csm ENDPOINT SECONDS REFERENCE [DEADLINE_S [sleep|spin]]\n");
+        std::fprintf(stderr, "%s", usage);
         return 2;
     }
     const double seconds = std::atof(argv[4]);
-    const double deadline = argc > 6 ? std::atof(argv[6]) : 0.0;
-    const bool spin = argc > 7 && std::strcmp(argv[7], "spin") == 0;
+    double deadline = 0.0;
+    bool spin = false, tilted = false;
+    double gravity[3] = {0, 0, 0};
+    long block = 0;
+    for (int i = 6, positional = 0; i < argc; i++) {
+        if (std::strcmp(argv[i], "--gravity") == 0 && i + 3 < argc) {
+            for (int k = 0; k < 3; k++) gravity[k] = std::atof(argv[++i]);
+            tilted = true;
+        } else if (std::strcmp(argv[i], "--block") == 0 && i + 1 < argc) {
+            block = std::atol(argv[++i]);
+        } else if (positional == 0 && argv[i][0] != '-') {
+            deadline = std::atof(argv[i]);
+            positional++;
+        } else if (positional == 1 && (std::strcmp(argv[i], "spin") == 0 || std::strcmp(argv[i], "sleep") == 0)) {
+            spin = std::strcmp(argv[i], "spin") == 0;
+            positional++;
+        } else {
+            std::fprintf(stderr, "closed_loop: unexpected argument %s\n%s", argv[i], usage);
+            return 2;
+        }
+    }
     char err[1000];
     mjModel *m = mj_loadModel(argv[1], nullptr);
     if (!m) {
@@ -73,6 +101,16 @@ int main(int argc, char **argv) {
             csm_table_drive(table.get(), i, &arm, &visc, &coulomb_pos[i], &coulomb_neg[i]);
         }
         mjcb_passive = coulomb;
+        csm::Payload tilt(nullptr);
+        if (tilted) tilt = table.prepare(nullptr, gravity);
+        std::vector<double> g_tilt(n), g_table(n), zero(n, 0.0);
+        // tau for gravity g from the server's tau for the table's: + G(q; g) - G(q; g_table), in process
+        auto regravitate = [&](const std::vector<double> &q, std::vector<double> &tau) {
+            if (!tilted) return;
+            table.torque(q, zero, zero, g_tilt, tilt, true);
+            table.gravity(q, g_table);
+            for (int i = 0; i < n; i++) tau[i] += g_tilt[i] - g_table[i];
+        };
         std::vector<double> ref[4];
         std::ifstream in(argv[5]);
         for (auto &r : ref) {
@@ -119,6 +157,7 @@ int main(int argc, char **argv) {
             }
             auto t0 = clock::now();
             client.torque(q, qd, a, tau);
+            regravitate(q, tau);
             rtt.push_back(std::chrono::duration<double, std::micro>(clock::now() - t0).count());
             local += client.last_local();
             std::copy(tau.begin(), tau.end(), d->qfrc_applied);
@@ -133,14 +172,25 @@ int main(int argc, char **argv) {
             } else {
                 std::this_thread::sleep_until(next);
             }
+            if (block > 0 && (k + 1) % block == 0 && k + 1 < steps) {
+                std::printf("pause\n");
+                std::fflush(stdout);
+                char line[64];
+                if (!std::fgets(line, sizeof line, stdin)) {
+                    std::fprintf(stderr, "closed_loop: stdin closed during a pause\n");
+                    return 1;
+                }
+                next = clock::now();
+            }
         }
         long missed = std::count_if(rtt.begin(), rtt.end(), [](double us) { return us > 1000.0; });
         auto ans = client.answers();
         std::printf("{\"n\": %zu, \"p50_us\": %.1f, \"p99_us\": %.1f, \"p99.9_us\": %.1f, \"max_us\": %.1f, \"missed\": %ld, "
-                    "\"late_ticks\": %ld, \"pacing\": \"%s\", \"deadline_s\": %g, \"answers\": {\"server\": %llu, "
+                    "\"late_ticks\": %ld, \"pacing\": \"%s\", \"deadline_s\": %g, \"gravity\": [%.17g, %.17g, %.17g], \"answers\": {\"server\": %llu, "
                     "\"local\": %llu, \"late\": %llu, \"missing\": %llu}, \"rms_rad\": %.17g, \"max_rad\": %.17g}\n",
                     rtt.size(), percentile(rtt, 50), percentile(rtt, 99), percentile(rtt, 99.9),
                     *std::max_element(rtt.begin(), rtt.end()), missed, late_ticks, spin ? "spin" : "sleep", deadline,
+                    m->opt.gravity[0], m->opt.gravity[1], m->opt.gravity[2],
                     ans.server, ans.local, ans.late, ans.missing, std::sqrt(sq / static_cast<double>(steps * n)), worst);
         (void)local;
         mj_deleteData(d);
