@@ -10,19 +10,22 @@ evaluated by ``client/_segments.py``'s numpy pass; the whole-arm table of the la
 (``csm-tablegen build --representation lagrangian``) is built beside them for comparison (not for the chain:
 its J would be sampled on 5^11 points).
 
-Printed per row: coefficients, bytes, build time (wall and CPU), the worst error against Pinocchio's ``rnea``
-over random states as a fraction of the effort limit, the operation count of one state (coefficient uses, the
-coefficient evaluation's and the linking pass's multiplications and additions), and that count against
-recursive Newton-Euler's own, the seed review's 852 + 738 for 6 joints (``bench/formulations``) scaled by
-n / 6. Then the measured one-state time (the numpy pass; for the whole-arm table its compiled interpreter
-called from Python) in thread CPU time beside Python's ``pin.rnea``, and per state in one batch of
-``--states``. Then three estimates against C++ ``rnea``: an interpreter at ``--ns-per-use`` per coefficient
-use plus ``--ns-per-flop`` per linking operation; the same at the ns per coefficient use measured in this run
-on the whole-arm table (its one-state CPU time over its uses, Python's call included, so an upper bound; the
-last robot's for the chain); and generated code at ``--ns-per-flop`` per operation. C++ ``rnea`` is
-``--rnea-ns`` for 7 joints (the xArm7, measured in bench.native), scaled by n / 7.
+Printed, in two tables per row: coefficients, bytes, build time (wall and CPU), the worst error against
+Pinocchio's ``rnea`` over random states as a fraction of the effort limit, the operation count of one state
+(coefficient uses, the coefficient evaluation's and the linking pass's multiplications and additions), and
+that count against recursive Newton-Euler's own, the seed review's 852 + 738 for 6 joints
+(``bench/formulations``) scaled by n / 6. Then times: one state measured (the numpy pass; for the whole-arm
+table its compiled interpreter called from Python) in thread CPU time, and per state in one batch of
+``--states``; the segmented tables generated as straight-line C (``bench/_segments_c.py``, ``gcc -O2
+-march=native``), checked against ``rnea`` and timed in C in thread CPU time, beside Pinocchio's C++ ``rnea``
+timed the same way in the same run (built against the pin wheel into ``--work``; without ``g++``,
+``--rnea-ns`` scaled by n / 7); and three estimates from the counts: an interpreter at ``--ns-per-use`` per
+coefficient use plus ``--ns-per-flop`` per linking operation, the same at the ns per use measured on the
+whole-arm table in this run (its one-state CPU time from Python over its uses, an upper bound; the last
+robot's for the chain), and generated code at ``--ns-per-flop`` per operation.
 
     python -m bench.segments [--robots xarm7 panda chain12] [--lengths 1 2 3 4] [--states 200] [--no-whole]
+        [--no-c] [--work DIR]
 """
 
 from __future__ import annotations
@@ -30,7 +33,6 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -53,21 +55,24 @@ def _shipped(name: str) -> Path:
 
 
 def load(name: str, work: Path):
-    """The robot ``name`` of :data:`ROBOTS`, rigid (no friction), rotor inertia from its URDF."""
+    """The robot ``name`` of :data:`ROBOTS`, rigid (no friction), rotor inertia from its URDF: ``(robot, urdf,
+    lock)``."""
     from csm.tablegen import load_urdf
 
+    lock = None
     if name == "xarm7":
-        return load_urdf(_shipped("xarm7.urdf"), allow_nonphysical=True, drives=None)
-    if name == "panda":
-        return load_urdf(_shipped("panda.urdf"), lock=LOCK_PANDA, allow_nonphysical=True, drives=None)
-    if name == "chain12":
+        path = _shipped("xarm7.urdf")
+    elif name == "panda":
+        path, lock = _shipped("panda.urdf"), LOCK_PANDA
+    elif name == "chain12":
         from tests.chains import chain_urdf
 
         path = work / "chain12.urdf"
         fixed = [i % 3 == 1 for i in range(12)]
         path.write_text(chain_urdf(12, 12, ["revolute"] * 12, fixed, name="chain12"))
-        return load_urdf(path, allow_nonphysical=True, drives=None)
-    raise SystemExit(f"robot {name!r} not one of {ROBOTS}")
+    else:
+        raise SystemExit(f"robot {name!r} not one of {ROBOTS}")
+    return load_urdf(path, lock=lock, allow_nonphysical=True, drives=None), path, lock
 
 
 def states(robot, count: int, seed: int = 0):
@@ -92,6 +97,25 @@ def _timed(fn, rounds: int) -> tuple[float, float]:
 
 def _effort(robot) -> np.ndarray:
     return np.array([max(1.0, j.effort) for j in robot.joints])
+
+
+def compiled_columns(table, robot, q, qd, qdd, ref, work: Path) -> dict:
+    """The generated C prototype's compile time, size, error over ``q`` and median one-state time."""
+    from . import _segments_c
+
+    t0 = time.perf_counter()
+    c = _segments_c.Compiled(table, work)
+    compile_s = time.perf_counter() - t0
+    g = np.array(robot.model.gravity.linear)
+    got = np.stack([c.torque(q[s], qd[s], qdd[s], g) for s in range(len(q))])
+    err = np.abs(got - ref).max(axis=0)
+    ns = statistics.median(c.time_ns(q[s], qd[s], qdd[s], g) for s in range(7))
+    return {
+        "c_compile_s": compile_s,
+        "c_source_bytes": c.source_bytes,
+        "c_err_of_effort": float((err / _effort(robot)).max()),
+        "c_ns": ns,
+    }
 
 
 def segmented_row(robot, length: int, terms: str, q, qd, qdd, ref, rounds: int) -> dict:
@@ -119,6 +143,7 @@ def segmented_row(robot, length: int, terms: str, q, qd, qdd, ref, rounds: int) 
         "cpu_ns": cpu,
         "wall_ns": wall,
         "batch_cpu_ns_per_state": batch_cpu / len(q),
+        "table": table,
     }
 
 
@@ -175,18 +200,25 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--states", type=int, default=200, help="random states checked against rnea")
     p.add_argument("--rounds", type=int, default=30, help="timing rounds; the median is reported")
     p.add_argument("--no-whole", action="store_true", help="skip the whole-arm lagrangian tables")
-    p.add_argument("--rnea-ns", type=float, default=814.0, help="C++ rnea for 7 joints [ns] (FACTS: xArm7)")
+    p.add_argument("--no-c", action="store_true", help="skip the generated C prototype and C++ rnea")
+    p.add_argument("--work", type=Path, help="keep the compiled prototypes and the rnea timer here")
+    p.add_argument("--rnea-ns", type=float, default=814.0, help="C++ rnea for 7 joints [ns] without g++")
     p.add_argument("--ns-per-use", type=float, default=4.0, help="the interpreter's cost per coefficient use")
     p.add_argument("--ns-per-flop", type=float, default=0.3, help="compiled straight-line code per operation")
     p.add_argument("--json", type=Path, help="write the rows as JSON")
     args = p.parse_args(argv)
     import pinocchio as pin
 
-    work = Path(tempfile.mkdtemp(prefix="csm-segments-bench-"))
+    from . import _segments_c
+
+    work = args.work or Path(tempfile.mkdtemp(prefix="csm-segments-bench-"))
+    work.mkdir(parents=True, exist_ok=True)
+    use_c = not args.no_c and _segments_c.available()
+    timer = _segments_c.rnea_timer(work) if use_c else None
     rows = []
     measured_use = None
     for name in args.robots:
-        robot = load(name, work)
+        robot, urdf, lock = load(name, work)
         q, qd, qdd = states(robot, args.states)
         data = robot.model.createData()
         ref = np.stack([robot.rnea(q[s], qd[s], qdd[s], data) for s in range(len(q))])
@@ -194,13 +226,17 @@ def main(argv: list[str] | None = None) -> int:
         rnea_cpu, rnea_wall = _timed(
             lambda m=robot.model, d=data, x=pq, v=qd[0], a=qdd[0]: pin.rnea(m, d, x, v, a), 1000
         )
-        cpp = args.rnea_ns * robot.dof / 7
+        cpp = _segments_c.rnea_ns(timer, urdf, lock) if timer else args.rnea_ns * robot.dof / 7
         found = []
         if not args.no_whole and name != "chain12":
             found.append(whole_row(robot, work, q, qd, qdd, ref, args.rounds))
         for length in args.lengths:
             for terms in args.terms:
-                found.append(segmented_row(robot, length, terms, q, qd, qdd, ref, args.rounds))
+                r = segmented_row(robot, length, terms, q, qd, qdd, ref, args.rounds)
+                table = r.pop("table")
+                if use_c:
+                    r.update(compiled_columns(table, robot, q[:50], qd[:50], qdd[:50], ref[:50], work / "c"))
+                found.append(r)
         for r in found:
             if r["representation"].startswith("whole"):
                 measured_use = r["cpu_ns"] / r["uses"]
@@ -208,36 +244,51 @@ def main(argv: list[str] | None = None) -> int:
             r.update(measured_ns_per_use=measured_use)
             if measured_use is not None:
                 r["interp_measured_est_ns"] = measured_use * r["uses"] + args.ns_per_flop * r["link_flops"]
-            r.update(
-                robot=name, n=robot.dof, py_rnea_cpu_ns=rnea_cpu, py_rnea_wall_ns=rnea_wall, cpp_rnea_ns=cpp
-            )
-            interp = args.ns_per_use * r["uses"] + args.ns_per_flop * r["link_flops"]
-            gen = args.ns_per_flop * (r["coefficient_flops"] + r["link_flops"])
-            r.update(interp_est_ns=interp, generated_est_ns=gen)
+            r.update(robot=name, n=robot.dof, py_rnea_cpu_ns=rnea_cpu, py_rnea_wall_ns=rnea_wall)
+            r.update(cpp_rnea_ns=cpp, cpp_rnea_measured=timer is not None)
+            r["interp_est_ns"] = args.ns_per_use * r["uses"] + args.ns_per_flop * r["link_flops"]
+            r["generated_est_ns"] = args.ns_per_flop * (r["coefficient_flops"] + r["link_flops"])
             rows.append(r)
+        how = "measured" if timer else f"{args.rnea_ns:g} ns x n / 7"
         print(
-            f"# {name}: {robot.dof} joints; Python pin.rnea {rnea_cpu:.0f} ns CPU, {rnea_wall:.0f} ns wall",
-            file=sys.stderr,
+            f"# {name}: {robot.dof} joints; C++ rnea {cpp:.0f} ns ({how}); Python pin.rnea {rnea_cpu:.0f} ns "
+            f"CPU, {rnea_wall:.0f} ns wall",
         )
+    print()
     print(
         "| robot | representation | coefficients | bytes | build wall / CPU | worst error / effort | uses | "
-        "flops coef + link | vs RNE's | one state measured, CPU (wall) | vs Python rnea | batch, per state | "
-        f"est. interpreter ({args.ns_per_use:g} ns/use) vs C++ rnea | est. interpreter (measured ns/use) | "
-        "est. generated vs C++ rnea |"
+        "flops coef + link | vs RNE's count |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
+        flops = r["coefficient_flops"] + r["link_flops"]
         print(
             f"| {r['robot']} | {r['representation']} | {r['coefficients']:,} | {r['bytes'] / 1e3:,.1f} KB | "
             f"{r['build_s']:.2f} / {r['build_cpu_s']:.2f} s | {r['err_of_effort']:.1e} | {r['uses']:,} | "
             f"{r['coefficient_flops']:,} + {r['link_flops']:,} | "
-            f"{(r['coefficient_flops'] + r['link_flops']) / (RNE_FLOPS_PER_JOINT * r['n']):.1f}x | "
-            f"{r['cpu_ns'] / 1e3:.0f} us ({r['wall_ns'] / 1e3:.0f}) {r['measured']} | "
-            f"{r['cpu_ns'] / r['py_rnea_cpu_ns']:.0f}x | "
-            f"{r['batch_cpu_ns_per_state'] / 1e3:.1f} us | "
-            f"{r['interp_est_ns'] / 1e3:.1f} us, {r['interp_est_ns'] / r['cpp_rnea_ns']:.1f}x | "
-            f"{_measured(r)} | "
-            f"{r['generated_est_ns'] / 1e3:.1f} us, {r['generated_est_ns'] / r['cpp_rnea_ns']:.1f}x |"
+            f"{flops / (RNE_FLOPS_PER_JOINT * r['n']):.1f}x |"
+        )
+    print()
+    print(
+        "| robot | representation | measured one state, CPU (wall) | batch, per state | "
+        "generated C: one state, vs C++ rnea (compile, source, error / effort) | "
+        f"est. interpreter at {args.ns_per_use:g} ns/use | est. interpreter at measured ns/use | "
+        f"est. generated at {args.ns_per_flop:g} ns/flop |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        cpp = r["cpp_rnea_ns"]
+        c = (
+            f"{r['c_ns']:.0f} ns, {r['c_ns'] / cpp:.2f}x ({r['c_compile_s']:.1f} s, "
+            f"{r['c_source_bytes'] / 1e3:.0f} KB, {r['c_err_of_effort']:.0e})"
+            if "c_ns" in r
+            else ""
+        )
+        print(
+            f"| {r['robot']} | {r['representation']} | {r['cpu_ns'] / 1e3:.0f} us ({r['wall_ns'] / 1e3:.0f}) "
+            f"{r['measured']} | {r['batch_cpu_ns_per_state'] / 1e3:.1f} us | {c} | "
+            f"{r['interp_est_ns'] / 1e3:.1f} us, {r['interp_est_ns'] / cpp:.1f}x | {_measured(r)} | "
+            f"{r['generated_est_ns'] / 1e3:.1f} us, {r['generated_est_ns'] / cpp:.1f}x |"
         )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2))

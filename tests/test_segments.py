@@ -2,6 +2,7 @@
 segments."""
 
 import json
+import shutil
 
 import numpy as np
 import pinocchio as pin
@@ -158,7 +159,19 @@ def test_bad_input_is_refused(xarm7, tmp_path):
 
 def test_the_bench_runs(tmp_path):
     out = tmp_path / "rows.json"
-    args = ["--robots", "xarm7", "--lengths", "1", "2", "--states", "20", "--rounds", "2", "--no-whole"]
+    args = [
+        "--robots",
+        "xarm7",
+        "--lengths",
+        "1",
+        "2",
+        "--states",
+        "20",
+        "--rounds",
+        "2",
+        "--no-whole",
+        "--no-c",
+    ]
     r = run_cli("bench.segments", *args, "--json", out)
     assert r.returncode == 0, r.stdout + r.stderr
     rows = json.loads(out.read_text())
@@ -167,3 +180,18 @@ def test_the_bench_runs(tmp_path):
     ]
     assert all(x["err_of_effort"] < 1e-9 and x["coefficients"] > 0 for x in rows)
     assert "| xarm7 | segments of 2, derived |" in r.stdout
+
+
+@pytest.mark.skipif(shutil.which("gcc") is None, reason="no gcc")
+@pytest.mark.parametrize(("length", "terms"), [(2, "derived"), (1, "stored")])
+def test_the_generated_c_prototype_is_exact(xarm7, length, terms, tmp_path):
+    from bench import _segments_c
+
+    table, _ = build_segmented(xarm7, length, terms)
+    c = _segments_c.Compiled(table, tmp_path)
+    q, qd, qdd = _states(xarm7, 20, 8)
+    g = np.array([0.5, 2.0, -9.0])
+    ref = _rnea(xarm7, q, qd, qdd, gravity=g)
+    got = np.stack([c.torque(q[s], qd[s], qdd[s], g) for s in range(len(q))])
+    assert np.all(np.abs(got - ref).max(axis=0) <= exact_bound(xarm7))
+    assert c.time_ns(q[0], qd[0], qdd[0], g, reps=100) > 0
