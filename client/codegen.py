@@ -80,6 +80,8 @@ BLOCK = 8
 #: A product that at most this many blocks of the batch use (counting the longer products made from it) is
 #: made at each use there, not stored.
 INLINE_USES = 8
+#: Blocks of entries the batch evaluates together (:func:`_grouped`).
+GROUP = 3
 #: Independent sums per entry (a term's place in its block, modulo this): their additions overlap.
 SPLIT = 1
 
@@ -333,7 +335,7 @@ class _Body:
         Those that, with the longer products made from them, at most :data:`INLINE_USES` blocks use: a
         multiply at each use costs less than a store and its loads.
         """
-        _, columns = self.m.layout()
+        _, columns = _grouped(self.m, *self.m.layout())
         uses: dict = {}
         for cols in columns:
             for key in {key for key, _, _ in cols}:
@@ -449,6 +451,8 @@ class _Body:
         # emit_blocks' lanes make, from +0.0, in key order, each term fused (a + c x rounded once), combined
         # alike: the same bits, where emit_blocks' padding (0 x) never changes one.
         blocks, columns = m.layout()
+        if fold is not None:  # the batch: GROUP blocks at a time, each product read once for all of them
+            blocks, columns = _grouped(m, blocks, columns)
         for block, cols in zip(blocks, columns, strict=True):
             mine = [s for s in block if s in self.slots]
             if not mine:
@@ -460,12 +464,15 @@ class _Body:
                     acc[(s, r)] = f"e{s}_{r}"
             out.append(" ".join(f"T_ {v} = ZERO_;" for v in acc.values()))
             todo = {s: list(m.split(s)) for s in mine}
-            for key, _, r in cols:
+            pending = [(key, r) for key, _, r in cols]
+            while pending:  # a column again while an entry's next term is its (a key given twice)
+                key, r = pending[0]
                 users = []
                 for s in mine:
                     if todo[s] and todo[s][0][1] == key and todo[s][0][2] == r:
                         users.append((s, todo[s].pop(0)[0]))
                 if not users:
+                    pending.pop(0)
                     continue
                 if key:
                     x = names[key] if len(key) > 1 else _wname(key[0])
@@ -492,6 +499,24 @@ class _Body:
                 out.append(f"E_[{slot}] = K_(0.0);")
                 self.vars[slot] = f"E_[{slot}]"
         return out
+
+
+def _grouped(m: _Model, blocks: list, columns: list) -> tuple[list, list]:
+    """:meth:`_Model.layout`'s blocks, :data:`GROUP` at a time: their entries, their columns merged.
+
+    The columns in key order: each entry still sums its terms in key order (the same bits); a product used by
+    several of the blocks is read once for them all, and more sums are in flight at once.
+    """
+    order = m.key_order()
+    out_blocks, out_columns = [], []
+    for i in range(0, len(blocks), GROUP):
+        out_blocks.append([s for block in blocks[i : i + GROUP] for s in block])
+        seen: dict = {}
+        for cols in columns[i : i + GROUP]:
+            for key, vec, r in cols:
+                seen.setdefault((order[key], r), (key, vec, r))
+        out_columns.append([seen[k] for k in sorted(seen)])
+    return out_blocks, out_columns
 
 
 def _slot_j(n: int, i: int, j: int) -> int:
