@@ -582,10 +582,14 @@ class Table:
         return tau[0] if single else tau
 
     def _only(self, quantity: str) -> Table:
-        """This table with the groups of one quantity alone: evaluating it costs only what they do."""
+        """This table with the groups of one quantity alone: evaluating it costs only what they do.
+
+        ``"M"`` is J's groups for the mass matrix alone: of a lagrangian table, without the derivatives of J
+        that its velocity terms take (``"J"``, for :meth:`coriolis`).
+        """
         sub = self._quantity_tables.get(quantity)
         if sub is None:
-            groups = tuple(g for g in self.groups if g.quantity == quantity)
+            groups = tuple(g for g in self.groups if g.quantity == ("J" if quantity == "M" else quantity))
             if self._gravity is not None and quantity == "G":  # G's form, weighed: nothing compiled
                 form, values = self._gravity
                 sub = copy.copy(self)  # of the robot's terms alone: a payload's are added by the caller
@@ -597,7 +601,8 @@ class Table:
             elif self._gravity is not None:
                 sub = self._base._only(quantity)
             else:
-                sub = Table(self.path, self.meta, groups, self._compiled, domain_of=self)
+                meta = {**self.meta, "representation": "stored"} if quantity == "M" else self.meta
+                sub = Table(self.path, meta, groups, self._compiled, domain_of=self)
             self._quantity_tables[quantity] = sub
         return sub
 
@@ -614,7 +619,7 @@ class Table:
         qa, single = as_states("q", q, self.dof, self._names)
         t = self.variant(payload, None)
         generated = getattr(t._plan, "quantity", None)
-        j = generated("inertia", qa) if generated else t._only("J")._inertia(qa)
+        j = generated("inertia", qa) if generated else t._only("M")._inertia(qa)
         if t._stage is not None:
             j = j + t._payload_part("J", qa)
         return j[0] if single else j
@@ -764,7 +769,7 @@ class Table:
             rest = tau - robot.torque(q, qd, zero, rigid=rigid) - self._payload_part("h", q, qd)
             rest -= self._payload_part("G", q)
         _check_finite("tau - G - h - friction", rest)
-        j = robot._only("J")._inertia(q) + self._payload_part("J", q)
+        j = robot._only("M")._inertia(q) + self._payload_part("J", q)
         if rigid:
             j = j - np.diag(self.drives.armature)
         j = np.ascontiguousarray(j)
@@ -789,7 +794,7 @@ class Table:
             return qdd
         code, state, stage = err
         if code == 6:
-            j = self._only("J")._inertia(q[state : state + 1])
+            j = self._only("M")._inertia(q[state : state + 1])
             if rigid:
                 j = j - np.diag(self.drives.armature)
             _not_positive_definite(j, 0, state)

@@ -265,6 +265,26 @@ def test_a_lagrangian_table_stores_no_c_and_every_quantity_is_rnea(lagrangian_ch
         assert np.isfinite(loaded).all()
 
 
+def test_a_lagrangian_table_s_inertia_is_j_alone_in_the_same_bits(lagrangian_chain):
+    """The mass matrix of a lagrangian table takes no derivatives of J: a plain plan, J's bits as before."""
+    import pinocchio as pin
+
+    robot, path, _ = lagrangian_chain
+    table = open_table(path)
+    if table._plan is None:
+        pytest.skip("the compiled evaluator is not built")
+    q, _, _ = _states(robot, 9, seed=4)
+    j = table.inertia(q)
+    assert not table._only("M")._plan.lagrangian and table._only("J")._plan.lagrangian
+    assert np.array_equal(j, table._only("J")._inertia(q))  # the lagrangian plan's J, derivatives and all
+    assert np.array_equal(np.stack([table.inertia(x) for x in q]), j)  # one state, or a batch
+    data = robot.model.createData()
+    for s in range(len(q)):
+        m = pin.crba(robot.model, data, robot.pin_q(q[s]))
+        m = np.triu(m) + np.triu(m, 1).T
+        assert np.max(np.abs(j[s] - m)) < 1e-11 * max(1.0, float(np.abs(m).max()))
+
+
 def test_auto_keeps_the_puma_on_stored_c_and_takes_the_lagrangian_where_cheaper(puma_table, lagrangian_chain):
     from csm.tablegen.representation import choose
 
