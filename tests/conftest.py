@@ -294,35 +294,49 @@ class RouterProcess:
 # The Zenoh client's first cargo build takes minutes. The modules with tests that need libcsm run last, and
 # its build (python -m tests.native, into tests.native.BUILD_DIR) starts in the background when the session
 # starts, so that the other tests run meanwhile. A test that needs libcsm waits for it first, showing its
-# progress; a build that failed fails those tests, with its output, through their fixture's own build.
-_LIBCSM_MODULES = ("test_docs", "test_lagrange", "test_native")
+# progress; a build that failed fails those tests, with its output, through their own build (tests.native's
+# build() of the same directory). A test needs libcsm when it or its module's fixtures use tests.native (as
+# tests/test_native.py does), it takes a ``native`` fixture, or it is a docs block that builds client/native.
 _background: dict = {}
 
 
-def _module(item) -> str:
-    module = getattr(item, "module", None)
-    return module.__name__.rpartition(".")[2] if module is not None else ""
+def _source(obj) -> str:
+    import inspect
+
+    try:
+        return inspect.getsource(obj)
+    except (OSError, TypeError):
+        return ""
 
 
 def _late(item) -> bool:
     """Whether a test's module has tests that need libcsm: it runs after the others."""
-    return _module(item) in _LIBCSM_MODULES
+    module = getattr(item, "module", None)
+    if module is None:
+        return False
+    if not hasattr(module, "_csm_needs_libcsm"):
+        docs = module.__name__.rpartition(".")[2] == "test_docs"  # blocks, some of which build libcsm
+        module._csm_needs_libcsm = docs or "tests.native" in _source(module)
+    return module._csm_needs_libcsm
 
 
 def _needs_libcsm(item) -> bool:
-    """Whether a test builds or uses libcsm: a libcsm test, or one on a ``native`` fixture, or a docs
-    block that builds ``client/native``."""
-    if _module(item) == "test_native" or "native" in getattr(item, "fixturenames", ()):
+    """Whether a test builds or uses libcsm (see above)."""
+    if not _late(item):
+        return False
+    if item.module.__name__.rpartition(".")[2] == "test_native" or "native" in item.fixturenames:
         return True
     block = getattr(item, "callspec", None) and item.callspec.params.get("block")
-    return "client/native" in getattr(block, "text", "")
+    return "client/native" in getattr(block, "text", "") or "tests.native" in _source(item.function)
 
 
 @pytest.hookimpl(trylast=True)  # after -k and -m deselect
 def pytest_collection_modifyitems(session, config, items):
     if not any(_needs_libcsm(i) for i in items):
         return
-    items[:] = [i for i in items if not _late(i)] + [i for i in items if _late(i)]
+    # the late modules in their order, tests/test_native.py (libcsm's own tests, all of them waiting) last
+    last = [i for i in items if i.module.__name__.rpartition(".")[2] == "test_native"]
+    items[:] = [i for i in items if not _late(i)] + [i for i in items if _late(i) and i not in last] + last
     from tests.native import BUILD_DIR, cmake_available, log_path, start_background
 
     if config.option.collectonly or os.environ.get("CSM_NATIVE_BUILD") or not cmake_available():
