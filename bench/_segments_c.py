@@ -332,9 +332,13 @@ class Compiled:
         key = hashlib.sha256(src.encode()).hexdigest()[:16]
         work.mkdir(parents=True, exist_ok=True)
         c, so = work / f"seg_{key}.c", work / f"seg_{key}.so"
-        c.write_text(src)
-        cmd = ["gcc", "-O2", "-march=native", "-fPIC", "-shared", "-o", str(so), str(c), "-lm"]
-        subprocess.run(cmd, check=True, capture_output=True)
+        self.cached = so.exists()
+        if not self.cached:
+            c.write_text(src)
+            tmp = so.with_suffix(".tmp.so")
+            cmd = ["gcc", "-O2", "-march=native", "-fPIC", "-shared", "-o", str(tmp), str(c), "-lm"]
+            subprocess.run(cmd, check=True, capture_output=True)
+            tmp.replace(so)
         self.source_bytes = len(src)
         self.n = table.n
         self._lib = ctypes.CDLL(str(so))

@@ -111,7 +111,7 @@ def compiled_columns(table, robot, q, qd, qdd, ref, work: Path) -> dict:
     err = np.abs(got - ref).max(axis=0)
     ns = statistics.median(c.time_ns(q[s], qd[s], qdd[s], g) for s in range(7))
     return {
-        "c_compile_s": compile_s,
+        "c_compile_s": None if c.cached else compile_s,
         "c_source_bytes": c.source_bytes,
         "c_err_of_effort": float((err / _effort(robot)).max()),
         "c_ns": ns,
@@ -185,6 +185,10 @@ def whole_row(robot, work: Path, q, qd, qdd, ref, rounds: int) -> dict:
     }
 
 
+def _compile(r: dict) -> str:
+    return "cached" if r["c_compile_s"] is None else f"{r['c_compile_s']:.1f} s"
+
+
 def _measured(r: dict) -> str:
     if "interp_measured_est_ns" not in r:
         return ""
@@ -201,6 +205,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=30, help="timing rounds; the median is reported")
     p.add_argument("--no-whole", action="store_true", help="skip the whole-arm lagrangian tables")
     p.add_argument("--no-c", action="store_true", help="skip the generated C prototype and C++ rnea")
+    p.add_argument(
+        "--c-max-coefficients",
+        type=int,
+        default=10_000,
+        help="generate C only for tables of at most this many coefficients (gcc takes minutes on more)",
+    )
     p.add_argument("--work", type=Path, help="keep the compiled prototypes and the rnea timer here")
     p.add_argument("--rnea-ns", type=float, default=814.0, help="C++ rnea for 7 joints [ns] without g++")
     p.add_argument("--ns-per-use", type=float, default=4.0, help="the interpreter's cost per coefficient use")
@@ -234,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
             for terms in args.terms:
                 r = segmented_row(robot, length, terms, q, qd, qdd, ref, args.rounds)
                 table = r.pop("table")
-                if use_c:
+                if use_c and r["coefficients"] <= args.c_max_coefficients:
                     r.update(compiled_columns(table, robot, q[:50], qd[:50], qdd[:50], ref[:50], work / "c"))
                 found.append(r)
         for r in found:
@@ -279,10 +289,14 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         cpp = r["cpp_rnea_ns"]
         c = (
-            f"{r['c_ns']:.0f} ns, {r['c_ns'] / cpp:.2f}x ({r['c_compile_s']:.1f} s, "
+            f"{r['c_ns']:.0f} ns, {r['c_ns'] / cpp:.2f}x ({_compile(r)}, "
             f"{r['c_source_bytes'] / 1e3:.0f} KB, {r['c_err_of_effort']:.0e})"
             if "c_ns" in r
-            else ""
+            else (
+                "not generated: over --c-max-coefficients"
+                if use_c and "whole" not in r["representation"]
+                else ""
+            )
         )
         print(
             f"| {r['robot']} | {r['representation']} | {r['cpu_ns'] / 1e3:.0f} us ({r['wall_ns'] / 1e3:.0f}) "
