@@ -415,7 +415,12 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--points", type=int, default=DEFAULT_POINTS, help=f"grid mode nodes per axis ({DEFAULT_POINTS})"
     )
-    b.add_argument("--workers", type=int, default=None, help="sampling processes (default: all cores)")
+    b.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="sampling processes (default: every core for large grids, else none)",
+    )
     b.add_argument(
         "--tolerance",
         type=float,
