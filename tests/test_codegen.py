@@ -749,3 +749,102 @@ def test_empty_or_relative_home_gives_the_password_databases_home(monkeypatch):
         assert _generated.cache_dir() == want, home
     monkeypatch.setenv("HOME", "/elsewhere")
     assert _generated.cache_dir() == Path("/elsewhere/.cache/csm/kernels")
+
+
+_LIBCSM_TERMS = """
+import ctypes
+import sys
+import numpy as np
+lib = ctypes.CDLL(sys.argv[1])
+P, S = ctypes.c_void_p, ctypes.c_size_t
+lib.csm_table_open.restype = P
+lib.csm_table_open.argtypes = [ctypes.c_char_p, ctypes.c_char_p, S]
+lib.csm_table_evaluator.restype = ctypes.c_char_p
+lib.csm_table_evaluator.argtypes = [P]
+lib.csm_table_close.argtypes = [P]
+err = ctypes.create_string_buffer(512)
+t = lib.csm_table_open(sys.argv[2].encode(), err, 512)
+assert t, err.value
+q, qd, tau = np.load(sys.argv[3])
+b, n = q.shape
+ptr = lambda a: a.ctypes.data_as(P)
+out, errors = {}, {}
+calls = {
+    "inertia": (lib.csm_table_inertia, [q], (b, n, n)),
+    "gravity": (lib.csm_table_gravity, [q], (b, n)),
+    "coriolis": (lib.csm_table_coriolis, [q, qd], (b, n)),
+    "accel": (lib.csm_table_accel, [q, qd, tau], (b, n)),
+    "rigid accel": (lib.csm_table_rigid_accel, [q, qd, tau], (b, n)),
+}
+bad = q.copy()
+bad[5, 2] = np.nan  # outside every joint's domain: an error naming state 5
+huge = qd.copy()
+huge[3] = 1e200  # h overflows in state 3
+for name, (f, args, shape) in calls.items():
+    f.restype = ctypes.c_int
+    res = np.zeros(shape)
+    rc = f(P(t), S(b), *[ptr(np.ascontiguousarray(a)) for a in args], ptr(res), err, S(512))
+    assert rc == 0, (name, err.value)
+    out[name] = res
+    res = np.zeros(shape)
+    rc = f(P(t), S(b), *[ptr(a) for a in [bad] + args[1:]], ptr(res), err, S(512))
+    errors[name] = (rc, err.value.decode())
+    if len(args) > 1:
+        rc = f(P(t), S(b), *[ptr(a) for a in [q, huge] + args[2:]], ptr(res), err, S(512))
+        errors[name + " overflow"] = (rc, err.value.decode())
+np.savez(sys.argv[4], **out)
+print(lib.csm_table_evaluator(P(t)).decode())
+print(repr(errors))
+lib.csm_table_close(P(t))
+"""
+
+
+def test_libcsm_terms_and_accel_use_the_generated_kernel(generated, puma_table, tmp_path):
+    """libcsm's inertia, gravity, coriolis and accel are the generated kernel's (Python's bits), the
+    interpreter's to 1e-12, with the interpreter's errors; with CSM_KERNEL=interpreted, the interpreter's."""
+    import ast
+
+    from tests.native import BUILD_DIR, build
+
+    native = build(BUILD_DIR)
+    gen = open_table(puma_table)
+    assert gen.evaluator == "generated"
+    q, qd, _ = _states(gen, 19, seed=7)
+    tau = gen.torque(q, qd, np.zeros_like(q)) + 1.0
+    np.save(tmp_path / "in.npy", np.stack([q, qd, tau]))
+    runs = {}
+    for mode in ("generated", "interpreted"):
+        res = subprocess.run(
+            [
+                sys.executable,
+                "-c",
+                _LIBCSM_TERMS,
+                str(native / "libcsm.so"),
+                str(puma_table),
+                str(tmp_path / "in.npy"),
+                str(tmp_path / f"{mode}.npz"),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env={**os.environ, "CSM_KERNEL": "" if mode == "generated" else mode},
+        )
+        assert res.returncode == 0, res.stderr[-2000:]
+        evaluator, errors = res.stdout.splitlines()
+        assert evaluator == mode
+        runs[mode] = (dict(np.load(tmp_path / f"{mode}.npz")), ast.literal_eval(errors))
+    mine = {
+        "inertia": gen.inertia(q),
+        "gravity": gen.gravity(q),
+        "coriolis": gen.coriolis(q, qd),
+        "accel": gen.accel(q, qd, tau),
+        "rigid accel": gen.accel(q, qd, tau, rigid=True),
+    }
+    (out, errors), (ref, ref_errors) = runs["generated"], runs["interpreted"]
+    for name, want in mine.items():
+        assert np.array_equal(out[name], want), name  # one kernel: Python's and libcsm's bits
+        assert np.abs(out[name] - ref[name]).max() <= 1e-12 * np.abs(ref[name]).max(), name
+    assert errors == ref_errors
+    assert all(rc != 0 for rc, _ in errors.values()) and "q[5, 2]" in errors["inertia"][1], errors
+    for name in ("coriolis overflow", "accel overflow", "rigid accel overflow"):
+        assert errors[name][1].startswith("state 3: "), errors[name]

@@ -96,7 +96,8 @@ size_t csm_table_workspace_bytes(const csm_table *t);
  * checking the cache directory (this user's, 0700), the record and the library (regular files of this user's,
  * 0600) and the library's recorded sha256; else the interpreter serves. CSM_KERNEL=interpreted (or numpy)
  * keeps the interpreter; CSM_KERNEL=generated loads a kernel beyond the size bound too. The two agree to
- * round-off, with the same errors. Other calls use the interpreter. */
+ * round-off, with the same errors. csm_table_inertia, csm_table_gravity, csm_table_coriolis and the accel calls use
+ * the same kernel; the others (terms, friction, payloads and gravity vectors) use the interpreter. */
 const char *csm_table_evaluator(const csm_table *t);
 const char *csm_table_evaluator_reason(const csm_table *t);
 

@@ -333,7 +333,12 @@ csm_generated *csm_generated_open(const uint8_t plan_sha256[32], int64_t joints,
     int64_t (*gen_joints)(void) = (int64_t (*)(void))dlsym(g->handle, "csm_gen_joints");
     const char *(*gen_plan)(void) = (const char *(*)(void))dlsym(g->handle, "csm_gen_plan_sha256");
     g->torque = (csm_gen_torque_fn)dlsym(g->handle, "csm_gen_torque");
-    if (!dig || !usable || !gen_joints || !gen_plan || !g->torque) {
+    g->inertia = (csm_gen_term_fn)dlsym(g->handle, "csm_gen_inertia");
+    g->gravity = (csm_gen_term_fn)dlsym(g->handle, "csm_gen_gravity");
+    g->coriolis = (csm_gen_coriolis_fn)dlsym(g->handle, "csm_gen_coriolis");
+    g->accel = (csm_gen_accel_fn)dlsym(g->handle, "csm_gen_accel");
+    if (!dig || !usable || !gen_joints || !gen_plan || !g->torque || !g->inertia || !g->gravity || !g->coriolis ||
+        !g->accel) {
         say(reason, rlen, "%s is not a generated kernel of this version", path);
         goto fail;
     }

@@ -13,10 +13,19 @@ enum { CSM_GEN_AUTO, CSM_GEN_GENERATED, CSM_GEN_INTERPRETED, CSM_GEN_NUMPY };
 typedef int (*csm_gen_torque_fn)(int64_t b, int64_t stride, const double *q, const double *qd, const double *qdd,
                                  int rigid, double *tau, int64_t *bad);
 
+/* inertia (b, n, n) and gravity (b, n) */
+typedef int (*csm_gen_term_fn)(int64_t b, const double *q, double *out, int64_t *bad);
+typedef int (*csm_gen_coriolis_fn)(int64_t b, const double *q, const double *qd, double *h, int64_t *bad);
+typedef int (*csm_gen_accel_fn)(int64_t b, const double *q, const double *qd, const double *tau, int rigid,
+                                double *qdd, int64_t *bad);
+
 typedef struct {
     void *handle;
     int fd;
     csm_gen_torque_fn torque;
+    csm_gen_term_fn inertia, gravity;
+    csm_gen_coriolis_fn coriolis;
+    csm_gen_accel_fn accel;
 } csm_generated;
 
 int csm_generated_mode(void);

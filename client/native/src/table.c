@@ -809,6 +809,15 @@ static int packed_call(const csm_table *t, int which, size_t batch, const double
         finish(t, &l);
         return CSM_OK;
     }
+    /* inertia and gravity from the generated kernel: the same checks, codes and (state, axis) as the interpreter's */
+    csm_gen_term_fn gen = !t->gen ? NULL : which == ONLY_J ? t->gen->inertia : which == ONLY_G ? t->gen->gravity : NULL;
+    if (gen) {
+        int64_t bad[2] = {0, 0};
+        rc = gen((int64_t)batch, q, (double *)out[0].p, bad);
+        if (rc) rc = kernel_error(t, rc, batch, bad[0], bad[1], q, "a model term", err, err_len);
+        finish(t, &l);
+        return rc;
+    }
     const csm_plan *p = &t->plan;
     double *pk = csm_work_packed(l.mem, p->n_axes, p->axi, t->max_corners, t->max_entries);
     int64_t bs = 0, ba = 0;
@@ -876,6 +885,13 @@ int csm_table_coriolis(const csm_table *t, size_t batch, const double *q, const 
         finish(t, &l);
         return CSM_OK;
     }
+    if (t->gen) { /* the generated kernel's h: the same checks, codes and (state, axis) as the interpreter's */
+        int64_t bad[2] = {0, 0};
+        rc = t->gen->coriolis((int64_t)batch, q, qd, h, bad);
+        if (rc) rc = kernel_error(t, rc, batch, bad[0], bad[1], q, "tau", err, err_len);
+        finish(t, &l);
+        return rc;
+    }
     /* C's groups alone, rigid, at qdd = 0: h, block by block with a block of zero accelerations */
     double *zero = extra(t, &l);
     memset(zero, 0, sizeof(double) * (size_t)(CSM_BLOCK * t->n));
@@ -924,7 +940,13 @@ static int accel_call(const csm_table *t, size_t batch, const double *q, const d
     const csm_plan *p = &t->plan;
     const subplan *s = &t->sub[ALL];
     int64_t bs = 0, ba = 0;
-    rc = csm_accel_ws((int64_t)batch, t->n, q, qd, tau, p->domain, p->n_axes, p->axd, p->axi, s->n_groups, s->gi,
+    if (t->gen) { /* the same checks, codes, (state, stage) and so errors as the interpreter's */
+        int64_t bad[2] = {0, 0};
+        rc = t->gen->accel((int64_t)batch, q, qd, tau, rigid, qdd, bad);
+        bs = bad[0];
+        ba = bad[1];
+    } else
+        rc = csm_accel_ws((int64_t)batch, t->n, q, qd, tau, p->domain, p->n_axes, p->axd, p->axi, s->n_groups, s->gi,
                       s->gstart, s->groups, t->max_corners, t->max_entries, p->drives, rigid, qdd, &bs, &ba, l.mem);
     if (rc == 5) {
         static const char *what[3] = {"G + h + friction", "tau - G - h - friction", "qdd"};
