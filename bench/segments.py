@@ -4,11 +4,11 @@ work.
 `python -m bench.segments`.
 
 For each robot (the xArm7 and the Panda with its fingers locked from ``example-robot-data``, and a random
-12-joint chain) and each segment length (1 to 4 joints) and velocity-term representation (``derived`` from the
-mass matrix, ``stored`` quadratic forms), the segmented tables of ``tablegen/segments.py`` are built and
-evaluated by ``client/_segments.py``'s numpy pass; the whole-arm table of the lagrangian representation
-(``csm-tablegen build --representation lagrangian``) is built beside them for comparison (not for the chain:
-its J would be sampled on 5^11 points).
+12-joint chain; on request the PUMA 560 and the UR5) and each segment length (1 to 4 joints) and
+velocity-term representation (``derived`` from the mass matrix, ``stored`` quadratic forms), the segmented
+tables of ``tablegen/segments.py`` are built and evaluated by ``client/_segments.py``'s numpy pass; the
+whole-arm table of the lagrangian representation (``csm-tablegen build --representation lagrangian``) is
+built beside them for comparison (not for the chain: its J would be sampled on 5^11 points).
 
 Printed, in two tables per row: coefficients, bytes, build time (wall and CPU), the worst error against
 Pinocchio's ``rnea`` over random states as a fraction of the effort limit, the operation count of one state
@@ -24,8 +24,8 @@ coefficient use plus ``--ns-per-flop`` per linking operation, the same at the ns
 whole-arm table in this run (its one-state CPU time from Python over its uses, an upper bound; the last
 robot's for the chain), and generated code at ``--ns-per-flop`` per operation.
 
-    python -m bench.segments [--robots xarm7 panda chain12] [--lengths 1 2 3 4] [--states 200] [--no-whole]
-        [--no-c] [--work DIR]
+    python -m bench.segments [--robots xarm7 panda chain12 puma560 ur5] [--lengths 1 2 3 4] [--states 200]
+        [--no-whole] [--no-c] [--work DIR]
 """
 
 from __future__ import annotations
@@ -39,7 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
-ROBOTS = ("xarm7", "panda", "chain12")
+ROBOTS = ("xarm7", "panda", "chain12", "puma560", "ur5")
+DEFAULT_ROBOTS = ("xarm7", "panda", "chain12")
 RNE_FLOPS_PER_JOINT = (852 + 738) / 6  # the seed review's recursive Newton-Euler, n = 6
 LOCK_PANDA = {"panda_finger_joint1": 0.02, "panda_finger_joint2": 0.02}
 
@@ -62,6 +63,10 @@ def load(name: str, work: Path):
     lock = None
     if name == "xarm7":
         path = _shipped("xarm7.urdf")
+    elif name == "puma560":
+        path = Path(__file__).resolve().parents[1] / "data" / "puma560.urdf"
+    elif name == "ur5":
+        path = _shipped("ur5_robot.urdf")
     elif name == "panda":
         path, lock = _shipped("panda.urdf"), LOCK_PANDA
     elif name == "chain12":
@@ -198,7 +203,7 @@ def _measured(r: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.segments", description=__doc__.splitlines()[0])
-    p.add_argument("--robots", nargs="*", default=list(ROBOTS), choices=ROBOTS)
+    p.add_argument("--robots", nargs="*", default=list(DEFAULT_ROBOTS), choices=ROBOTS)
     p.add_argument("--lengths", nargs="*", type=int, default=[1, 2, 3, 4])
     p.add_argument("--terms", nargs="*", default=["derived", "stored"], choices=["derived", "stored"])
     p.add_argument("--states", type=int, default=200, help="random states checked against rnea")
