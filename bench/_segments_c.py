@@ -167,6 +167,18 @@ double csm_seg_bench(long reps, const double *q, const double *qd, const double 
   (void)sink;
   return ((t1.tv_sec - t0.tv_sec)*1e9 + (t1.tv_nsec - t0.tv_nsec))/(double)reps;
 }
+
+double csm_seg_batch(long count, long reps, const double *q, const double *qd, const double *qdd,
+                     const double *g, double *tau) {
+  /* count states of NJ each, row-major, reps times: thread CPU ns per state */
+  struct timespec t0, t1;
+  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &t0);
+  for (long r = 0; r < reps; r++)
+    for (long s = 0; s < count; s++)
+      csm_seg_torque(q + s*NJ, qd + s*NJ, qdd + s*NJ, g, tau + s*NJ);
+  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &t1);
+  return ((t1.tv_sec - t0.tv_sec)*1e9 + (t1.tv_nsec - t0.tv_nsec))/(double)(reps*count);
+}
 """
 
 
@@ -347,6 +359,8 @@ class Compiled:
         self._lib.csm_seg_torque.restype = None
         self._lib.csm_seg_bench.argtypes = [ctypes.c_long] + [vec] * 5
         self._lib.csm_seg_bench.restype = ctypes.c_double
+        self._lib.csm_seg_batch.argtypes = [ctypes.c_long, ctypes.c_long] + [vec] * 5
+        self._lib.csm_seg_batch.restype = ctypes.c_double
 
     def torque(self, q, qd, qdd, gravity) -> np.ndarray:
         """One state's joint torques [N m or N]."""
@@ -360,6 +374,12 @@ class Compiled:
         tau = np.zeros(self.n)
         args = [np.ascontiguousarray(x, dtype=np.float64) for x in (q, qd, qdd, gravity)]
         return float(self._lib.csm_seg_bench(reps, *args, tau))
+
+    def batch_ns(self, q, qd, qdd, gravity, reps: int = 20) -> float:
+        """Thread CPU time per state of the states ``(B, n)`` evaluated one after another in C [ns]."""
+        tau = np.zeros(np.shape(q))
+        args = [np.ascontiguousarray(x, dtype=np.float64) for x in (q, qd, qdd, gravity)]
+        return float(self._lib.csm_seg_batch(len(tau), reps, *args, tau))
 
 
 RNEA_CPP = r"""

@@ -105,7 +105,8 @@ def _effort(robot) -> np.ndarray:
 
 
 def compiled_columns(table, robot, q, qd, qdd, ref, work: Path) -> dict:
-    """The generated C prototype's compile time, size, error over ``q`` and median one-state time."""
+    """The generated C prototype's compile time, size, error over ``q``, median one-state time and time per
+    state over the states ``q`` one after another."""
     from . import _segments_c
 
     t0 = time.perf_counter()
@@ -115,11 +116,13 @@ def compiled_columns(table, robot, q, qd, qdd, ref, work: Path) -> dict:
     got = np.stack([c.torque(q[s], qd[s], qdd[s], g) for s in range(len(q))])
     err = np.abs(got - ref).max(axis=0)
     ns = statistics.median(c.time_ns(q[s], qd[s], qdd[s], g) for s in range(7))
+    batch = statistics.median(c.batch_ns(q, qd, qdd, g) for _ in range(5))
     return {
         "c_compile_s": None if c.cached else compile_s,
         "c_source_bytes": c.source_bytes,
         "c_err_of_effort": float((err / _effort(robot)).max()),
         "c_ns": ns,
+        "c_batch_ns": batch,
     }
 
 
@@ -250,7 +253,9 @@ def main(argv: list[str] | None = None) -> int:
                 r = segmented_row(robot, length, terms, q, qd, qdd, ref, args.rounds)
                 table = r.pop("table")
                 if use_c and r["coefficients"] <= args.c_max_coefficients:
-                    r.update(compiled_columns(table, robot, q[:50], qd[:50], qdd[:50], ref[:50], work / "c"))
+                    r.update(
+                        compiled_columns(table, robot, q[:100], qd[:100], qdd[:100], ref[:100], work / "c")
+                    )
                 found.append(r)
         for r in found:
             if r["representation"].startswith("whole"):
@@ -286,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(
         "| robot | representation | measured one state, CPU (wall) | batch, per state | "
-        "generated C: one state, vs C++ rnea (compile, source, error / effort) | "
+        "generated C: one state, vs C++ rnea; per state over 100 (compile, source, error / effort) | "
         f"est. interpreter at {args.ns_per_use:g} ns/use | est. interpreter at measured ns/use | "
         f"est. generated at {args.ns_per_flop:g} ns/flop |"
     )
@@ -294,7 +299,8 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         cpp = r["cpp_rnea_ns"]
         c = (
-            f"{r['c_ns']:.0f} ns, {r['c_ns'] / cpp:.2f}x ({_compile(r)}, "
+            f"{r['c_ns']:.0f} ns, {r['c_ns'] / cpp:.2f}x; 100 states: {r['c_batch_ns']:.0f} ns a state "
+            f"({_compile(r)}, "
             f"{r['c_source_bytes'] / 1e3:.0f} KB, {r['c_err_of_effort']:.0e})"
             if "c_ns" in r
             else (
