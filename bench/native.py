@@ -13,6 +13,7 @@ cmeel-urdfdom-headers==3.0.0` (the `native-bench` extra).
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
 import re
@@ -79,7 +80,10 @@ def generated_kernel(table: Path, cache: Path) -> dict:
     again = open_table(table)
     reopen_s = time.perf_counter() - t0
     record = json.loads((cache / (again._plan.loaded_kernel.path.stem + ".json")).read_text())
+    isa = again._plan.loaded_kernel.lib.csm_gen_isa
+    isa.restype = ctypes.c_char_p
     return {
+        "isa": isa().decode(),
         "path": str(again._plan.loaded_kernel.path),
         "coefficients": count,
         "source_bytes": record["source_bytes"],
@@ -214,17 +218,17 @@ def _print_generated(results: dict, kernels: dict) -> None:
     print()
     print(
         "| generated kernel | coefficients | C source | library | first open (compile) | reopen "
-        "| interpreter open |"
+        "| interpreter open | ISA |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for name, k in kernels.items():
         if "fallback" in k:
-            print(f"| {name} | {k['coefficients']:,} | falls back: {k['fallback']} | | | | |")
+            print(f"| {name} | {k['coefficients']:,} | falls back: {k['fallback']} | | | | | |")
             continue
         print(
             f"| {name} | {k['coefficients']:,} | {k['source_bytes'] / 1e3:.0f} KB "
             f"| {k['library_bytes'] / 1e3:.0f} KB | {k['first_open_s']:.1f} s | {k['reopen_s'] * 1e3:.0f} ms "
-            f"| {k['interpreter_open_s'] * 1e3:.0f} ms |"
+            f"| {k['interpreter_open_s'] * 1e3:.0f} ms | {k['isa']} |"
         )
 
 
