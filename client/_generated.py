@@ -4,6 +4,11 @@ A table's plan is generated as C, compiled once with the system's C compiler int
 the plan's digest, the compiler and its flags, and loaded from there on every later open. Nothing that comes
 with a table is ever loaded: a table is data, and the code is made here from its validated plan.
 
+On a CPU with AVX2 and FMA (or not x86-64) the library is the vector build, which picks AVX-512, AVX2 or one
+state at a time when it loads (``CSM_GEN_ISA=avx512|avx2|scalar`` chooses a lower one; ``csm_gen_isa()``
+names it; all give the same bits); on an x86-64 CPU without them, the portable C (:func:`vector_cpu`), which
+the cache key tells apart.
+
 The cache directory (``$XDG_CACHE_HOME/csm/kernels``, else ``~/.cache/csm/kernels``, or ``CSM_CACHE_DIR``)
 is created mode 0700 and must be a directory owned by this user with no access for others, below directories
 that are root's or this user's and writable by no one else (or sticky); it is opened once and used only
