@@ -3,6 +3,7 @@ numpy reference, the same bits in any batch, the same errors, and a cache that l
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import os
 import shutil
@@ -115,13 +116,14 @@ def test_generated_bits_do_not_depend_on_batch(path, generated, puma_table, monk
 
 
 _ISA_RUN = """
+import ctypes
 import sys
 import numpy as np
 from csm.client.table import open_table
 t = open_table(sys.argv[1])
 assert t.evaluator == "generated", t.evaluator_reason
 isa = t._plan.loaded_kernel.lib.csm_gen_isa
-isa.restype = __import__("ctypes").c_char_p
+isa.restype = ctypes.c_char_p
 q, qd, qdd = (np.load(sys.argv[2])[k] for k in range(3))
 out = [t._plan.torque(q, qd, qdd, rigid) for rigid in (False, True)]
 out += [t._plan.torque(q[s : s + 1], qd[s : s + 1], qdd[s : s + 1], True) for s in range(len(q))]
@@ -164,6 +166,26 @@ def test_every_isa_gives_the_same_bits(generated, puma_table, tmp_path):
         assert served == order[min(order.index(isa), order.index(best))], (isa, served)
         assert np.array_equal(bits.view(np.uint64), got[""][1].view(np.uint64)), isa
     assert got["scalar"][0] == "scalar"
+
+
+def test_a_cpu_without_avx2_gets_the_portable_c_with_the_same_bits(generated, puma_table, monkeypatch):
+    """Where the CPU has no AVX2 and FMA, the cache builds the portable C (under a key of its own), which
+    gives the vector build's bits."""
+    vector = open_table(puma_table)
+    assert vector.evaluator == "generated"
+    q, qd, qdd = _states(vector, 21, seed=9)
+    monkeypatch.setattr(_generated, "vector_cpu", lambda: False)
+    portable = open_table(puma_table)
+    assert portable.evaluator == "generated", portable.evaluator_reason
+    lib = portable._plan.loaded_kernel
+    assert lib.path != vector._plan.loaded_kernel.path
+    lib.lib.csm_gen_isa.restype = ctypes.c_char_p
+    assert lib.lib.csm_gen_isa() == b"scalar"
+    for rigid in (False, True):
+        want = vector._plan.torque(q, qd, qdd, rigid)
+        assert np.array_equal(portable._plan.torque(q, qd, qdd, rigid), want)
+    assert np.array_equal(portable.inertia(q), vector.inertia(q))
+    assert np.array_equal(portable.accel(q, qd, qdd), vector.accel(q, qd, qdd))
 
 
 def test_generated_errors_are_the_interpreters(generated, monkeypatch):
