@@ -957,9 +957,14 @@ def report_text(res: dict) -> str:
     ]
     for k, v in res["controllers"].items():
         a = v["answers"]
+        # the counters count from the deadline on: a controller without one has none
+        who = (
+            f"answered by the server {a['server']}, by the local table {a['local']}; "
+            if any(a.values())
+            else ""
+        )
         lines.append(
-            f"{labels[k]}: answered by the server {a['server']}, by the local table {a['local']}; "
-            f"tracking RMS {v['rms_rad']:.3g} rad, max {v['max_rad']:.3g} rad"
+            f"{labels[k]}: {who}tracking RMS {v['rms_rad']:.3g} rad, max {v['max_rad']:.3g} rad"
             + (
                 f" ({v['max_rad_vs_python']:.1e} rad from the Python run's)"
                 if "max_rad_vs_python" in v
