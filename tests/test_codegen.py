@@ -821,6 +821,10 @@ lib.csm_table_close(P(t))
 """
 
 
+@pytest.mark.skipif(
+    bool(os.environ.get("CSM_KERNEL_CFLAGS")),
+    reason="a kernel built with CSM_KERNEL_CFLAGS gets no record for libcsm (.ci/sanitize tests it apart)",
+)
 def test_libcsm_terms_and_accel_use_the_generated_kernel(generated, puma_table, tmp_path):
     """libcsm's inertia, gravity, coriolis and accel are the generated kernel's (Python's bits), the
     interpreter's to 1e-12, with the interpreter's errors; with CSM_KERNEL=interpreted, the interpreter's."""
