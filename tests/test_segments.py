@@ -195,3 +195,166 @@ def test_the_generated_c_prototype_is_exact(xarm7, length, terms, tmp_path):
     got = np.stack([c.torque(q[s], qd[s], qdd[s], g) for s in range(len(q))])
     assert np.all(np.abs(got - ref).max(axis=0) <= exact_bound(xarm7))
     assert c.time_ns(q[0], qd[0], qdd[0], g, reps=100) > 0
+
+
+# ---- the C interpreter (client/kernel/csm_segments.c) ----
+
+needs_gcc = pytest.mark.skipif(shutil.which("gcc") is None, reason="no gcc")
+
+
+@pytest.fixture(scope="module")
+def interp(tmp_path_factory):
+    from bench import _segments_interp
+
+    return _segments_interp, _segments_interp.library(tmp_path_factory.mktemp("interp"))
+
+
+@pytest.fixture(scope="module")
+def puma():
+    from .conftest import DATA
+
+    return load_urdf(DATA / "puma560.urdf", allow_nonphysical=True)
+
+
+@pytest.fixture(scope="module")
+def ur5():
+    return load_urdf(shipped_urdf("ur5_robot.urdf"), allow_nonphysical=True)
+
+
+def _relative(got, ref):
+    """The worst error per joint over the states, relative to the joint's largest torque."""
+    return (np.abs(got - ref).max(axis=0) / np.maximum(np.abs(ref).max(axis=0), 1e-300)).max()
+
+
+@needs_gcc
+@pytest.mark.parametrize(
+    ("name", "length", "fixed_base"),
+    [
+        ("xarm7", 1, True),
+        ("xarm7", 2, True),
+        ("xarm7", 3, False),
+        ("xarm7", [3, 1, 2, 1], True),
+        ("panda", 2, True),
+        ("panda", 4, True),
+        ("chain12", 1, True),
+        ("chain12", 2, True),
+        ("chain12", 3, False),
+        ("puma", 2, True),
+        ("ur5", 2, True),
+        ("ur5", 3, True),
+    ],
+)
+def test_the_c_interpreter_is_the_numpy_pass_and_rnea(request, interp, name, length, fixed_base):
+    mod, lib = interp
+    robot = request.getfixturevalue(name)
+    table, _ = build_segmented(robot, length, fixed_base=fixed_base)
+    c = mod.Interpreter(mod.pack(table), lib)
+    q, qd, qdd = _states(robot, 40, 11)
+    g = np.array([0.7, -1.2, -9.5])
+    for gravity in (None, g):
+        ref = _rnea(robot, q, qd, qdd, gravity)
+        numpy_tau = _segments.torque(table, q, qd, qdd, gravity=gravity)
+        batch = c.torque(q, qd, qdd, gravity)
+        one = np.stack([c.torque(q[s], qd[s], qdd[s], gravity) for s in range(len(q))])
+        np.testing.assert_array_equal(one, batch)  # a batch is one state after another
+        assert _relative(batch, numpy_tau) <= 1e-12
+        assert _relative(batch, ref) <= 1e-12
+        assert np.all(np.abs(batch - ref).max(axis=0) <= exact_bound(robot))
+    # the wrong gravity is wrong: the test can fail
+    assert _relative(c.torque(q, qd, qdd, g), _rnea(robot, q, qd, qdd)) > 1e-6
+
+
+@needs_gcc
+def test_the_c_interpreter_refuses_a_non_finite_state_and_stored_velocity_terms(xarm7, interp):
+    mod, lib = interp
+    table, _ = build_segmented(xarm7, 2)
+    c = mod.Interpreter(mod.pack(table), lib)
+    z = np.zeros(7)
+    bad = z.copy()
+    bad[4] = np.nan
+    with pytest.raises(InputError, match=r"qd\[4\] is not finite \(ESTATE\)"):
+        c.torque(z, bad, z)
+    states = np.zeros((3, 7))
+    states[2, 1] = np.inf
+    with pytest.raises(InputError, match=r"qdd\[1\] of state 2 is not finite"):
+        c.torque(np.zeros((3, 7)), np.zeros((3, 7)), states)
+    with pytest.raises(InputError, match=r"gravity\[2\] is not finite"):
+        c.torque(z, z, z, [0.0, 0.0, np.nan])
+    with pytest.raises(InputError, match=r"qd has shape \(6,\)"):
+        c.torque(z, np.zeros(6), z)
+    stored, _ = build_segmented(xarm7, 2, "stored")
+    with pytest.raises(InputError, match="velocity terms 'stored'"):
+        mod.pack(stored)
+
+
+def _corrupt_cases():
+    # (name, edit of the packed arrays, expected code, expected (segment, block))
+    def seg(k):
+        return lambda p: p.segments[k]
+
+    def group(k, blk):  # the block's group on the most joints
+        return lambda p: max(getattr(p.segments[k], blk).groups, key=lambda g: (len(g.joints), len(g.vals)))
+
+    def put(getter, attr, index, value):
+        def edit(p):
+            getattr(getter(p), attr)[index] = value
+
+        return edit
+
+    def setattr_(getter, attr, value):
+        return lambda p: setattr(getter(p), attr, value)
+
+    return [
+        ("rowidx out of range", put(group(1, "mass"), "rowidx", 3, 10_000), "EROWIDX", (1, 0)),
+        ("negative rowidx", put(group(2, "tip"), "rowidx", 0, -1), "EROWIDX", (2, 1)),
+        ("NaN coefficient", put(group(1, "mass"), "vals", 0, np.nan), "ENONFINITE", (1, 0)),
+        ("infinite coupling", put(group(0, "coupling"), "vals", 0, np.inf), "ENONFINITE", (0, 2)),
+        ("NaN base rotation", put(lambda p: p, "base_rotation", 4, np.nan), "ENONFINITE", (-1, -1)),
+        ("NaN gravity", put(lambda p: p, "gravity", 2, np.nan), "ENONFINITE", (-1, -1)),
+        ("entry out of range", put(group(1, "mass"), "entries", 0, 999), "EENTRY", (1, 0)),
+        ("digit out of range", put(group(1, "mass"), "digits", (1, 0), 5), "EDIGIT", (1, 0)),
+        ("source out of range", None, "ESOURCE", (1, 0)),
+        ("sign not +-1 or 0", put(lambda p: p.segments[1].mass, "sign", 0, 2), "ESOURCE", (1, 0)),
+        ("joint outside its segment", put(group(1, "mass"), "joints", 0, 0), "EJOINT", (1, 0)),
+        ("colptr decreasing", put(group(1, "mass"), "colptr", 1, -5), "ECOLPTR", (1, 0)),
+        ("colptr short of nnz", put(group(1, "tip"), "colptr", -1, 0), "ECOLPTR", (1, 1)),
+        ("no rows", setattr_(group(1, "mass"), "n_rows", 0), "EGROUP", (1, 0)),
+        ("too many rows", setattr_(group(1, "mass"), "n_rows", 100_000), "EGROUP", (1, 0)),
+        ("segment of no joints", setattr_(seg(1), "m", 0), "ECOUNT", (1, -1)),
+        ("segment too long", setattr_(seg(1), "m", 99), "ECOUNT", (1, -1)),
+        ("segments overlap", setattr_(seg(2), "first", 1), "ECOVER", (2, -1)),
+        ("segments short of n", None, "ECOVER", (3, -1)),
+        ("joint count", setattr_(lambda p: p, "n", 0), "ECOUNT", (-1, -1)),
+        ("mass width", setattr_(lambda p: p.segments[1].mass, "width", 10), "EWIDTH", (1, 0)),
+        ("coupling off the first segment", None, "EWIDTH", (1, 2)),
+        ("tip on the last segment", None, "EWIDTH", (3, 1)),
+        ("axis kind", put(lambda p: p, "axis_kind", 3, 7), "EAXIS", (-1, -1)),
+        ("even harmonic points", put(lambda p: p, "axis_points", 2, 4), "EAXIS", (-1, -1)),
+    ]
+
+
+@needs_gcc
+@pytest.mark.parametrize(
+    ("what", "edit", "code", "where"), _corrupt_cases(), ids=[c[0] for c in _corrupt_cases()]
+)
+def test_the_c_validator_names_each_corruption(xarm7, interp, what, edit, code, where):
+    mod, lib = interp
+    table, _ = build_segmented(xarm7, 2)  # segments (0, 1), (2, 3), (4, 5), (6,)
+    packed = mod.pack(table)
+    mod.Interpreter(packed, lib)  # the intact arrays pass
+    if what == "source out of range":
+        packed.segments[1].mass.source[int(np.flatnonzero(packed.segments[1].mass.sign)[0])] = 999
+    elif what == "segments short of n":  # an eighth joint, its axis there, that no segment covers
+        packed.n = 8
+        for name, value in (("axis_kind", 0), ("axis_points", 1), ("axis_lower", 0.0), ("axis_scale", 1.0)):
+            setattr(packed, name, np.append(getattr(packed, name), value).astype(getattr(packed, name).dtype))
+    elif what == "coupling off the first segment":
+        packed.segments[1].coupling = packed.segments[0].coupling
+    elif what == "tip on the last segment":
+        packed.segments[3].tip = packed.segments[2].tip
+    else:
+        edit(packed)
+    with pytest.raises(mod.SegmentTableError, match=code) as info:
+        mod.Interpreter(packed, lib)
+    assert info.value.code == code
+    assert info.value.where[:2] == where
