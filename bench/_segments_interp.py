@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import os
 import shutil
 import subprocess
 import tempfile
@@ -283,7 +284,10 @@ def _ptr(a: np.ndarray, kind):
 
 def library(work: Path | None = None, flags: tuple[str, ...] = ()) -> ctypes.CDLL:
     """``csm_segments.c`` and the timing loop compiled into a shared library (cached by source and flags in
-    ``work``, a temporary directory by default) and loaded."""
+    ``work``, a temporary directory by default) and loaded; ``CSM_SEGMENTS_CFLAGS`` in the environment adds
+    flags (e.g. ``-fsanitize=address,undefined``, the process started with the sanitizer runtime
+    preloaded)."""
+    flags = (*flags, *os.environ.get("CSM_SEGMENTS_CFLAGS", "").split())
     src = (KERNEL / "csm_segments.c").read_text() + (KERNEL / "csm_segments.h").read_text() + _TIMING
     all_flags = (*FLAGS, *flags)
     key = hashlib.sha256((src + " ".join(all_flags)).encode()).hexdigest()[:16]
