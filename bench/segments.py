@@ -19,13 +19,13 @@ table its compiled interpreter called from Python) in thread CPU time, and per s
 ``--states``; the segmented tables generated as straight-line C (``bench/_segments_c.py``, ``gcc -O2
 -march=native``), checked against ``rnea`` and timed in C in thread CPU time, beside Pinocchio's C++ ``rnea``
 timed the same way in the same run (built against the pin wheel into ``--work``; without ``g++``,
-``--rnea-ns`` scaled by n / 7); and three estimates from the counts: an interpreter at ``--ns-per-use`` per
-coefficient use plus ``--ns-per-flop`` per linking operation, the same at the ns per use measured on the
-whole-arm table in this run (its one-state CPU time from Python over its uses, an upper bound; the last
-robot's for the chain), and generated code at ``--ns-per-flop`` per operation.
+``--rnea-ns`` scaled by n / 7); the C interpreter of segmented tables (``client/kernel/csm_segments.c``
+through ``bench/_segments_interp.py``, ``gcc -O2``, derived velocity terms only), checked against ``rnea``
+and the numpy pass, one state and per state in one batch of ``--states`` timed in C in thread CPU time; and
+an estimate of generated code at ``--ns-per-flop`` per operation.
 
     python -m bench.segments [--robots xarm7 panda chain12 puma560 ur5] [--lengths 1 2 3 4] [--states 200]
-        [--no-whole] [--no-c] [--work DIR]
+        [--no-whole] [--no-c] [--no-interp] [--interp-flags ...] [--work DIR]
 """
 
 from __future__ import annotations
@@ -126,6 +126,30 @@ def compiled_columns(table, robot, q, qd, qdd, ref, work: Path) -> dict:
     }
 
 
+def interp_columns(table, robot, q, qd, qdd, ref, lib) -> dict:
+    """The C interpreter's (``client/kernel/csm_segments.c``) error over the states ``q`` against ``ref`` and
+    the numpy pass, its median one-state time and its time per state in one batch of the states ``q``, both
+    timed in C in thread CPU time."""
+    from csm.client import _segments
+
+    from . import _segments_interp
+
+    c = _segments_interp.Interpreter(_segments_interp.pack(table), lib)
+    got = c.torque(q, qd, qdd)
+    scale = np.maximum(np.abs(ref).max(axis=0), 1e-300)
+    numpy_tau = _segments.torque(table, q, qd, qdd)
+    ns = statistics.median(c.time_ns(q[s], qd[s], qdd[s]) for s in range(7))
+    batch = statistics.median(c.batch_ns(q, qd, qdd, reps=max(1, 20_000 // len(q))) for _ in range(5))
+    return {
+        "interp_err_of_effort": float((np.abs(got - ref).max(axis=0) / _effort(robot)).max()),
+        "interp_rel_err": float((np.abs(got - ref).max(axis=0) / scale).max()),
+        "interp_rel_err_numpy": float((np.abs(got - numpy_tau).max(axis=0) / scale).max()),
+        "interp_ns": ns,
+        "interp_batch_ns": batch,
+        "interp_batch": len(q),
+    }
+
+
 def segmented_row(robot, length: int, terms: str, q, qd, qdd, ref, rounds: int) -> dict:
     from csm.client import _segments
     from csm.tablegen.segments import build_segmented
@@ -197,11 +221,14 @@ def _compile(r: dict) -> str:
     return "cached" if r["c_compile_s"] is None else f"{r['c_compile_s']:.1f} s"
 
 
-def _measured(r: dict) -> str:
-    if "interp_measured_est_ns" not in r:
+def _interp(r: dict) -> str:
+    if "interp_ns" not in r:
         return ""
-    t = r["interp_measured_est_ns"]
-    return f"{t / 1e3:.1f} us, {t / r['cpp_rnea_ns']:.1f}x at {r['measured_ns_per_use']:.2f} ns"
+    cpp = r["cpp_rnea_ns"]
+    return (
+        f"{r['interp_ns']:,.0f} ns, {r['interp_ns'] / cpp:.2f}x | {r['interp_batch_ns']:,.0f} ns, "
+        f"{r['interp_batch_ns'] / cpp:.2f}x | {r['interp_rel_err']:.0e} ({r['interp_rel_err_numpy']:.0e})"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -213,6 +240,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=30, help="timing rounds; the median is reported")
     p.add_argument("--no-whole", action="store_true", help="skip the whole-arm lagrangian tables")
     p.add_argument("--no-c", action="store_true", help="skip the generated C prototype and C++ rnea")
+    p.add_argument("--no-interp", action="store_true", help="skip the C interpreter")
+    p.add_argument(
+        "--interp-flags", nargs="*", default=[], help="extra gcc flags of the C interpreter (after -O2)"
+    )
     p.add_argument(
         "--c-max-coefficients",
         type=int,
@@ -221,7 +252,6 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--work", type=Path, help="keep the compiled prototypes and the rnea timer here")
     p.add_argument("--rnea-ns", type=float, default=814.0, help="C++ rnea for 7 joints [ns] without g++")
-    p.add_argument("--ns-per-use", type=float, default=4.0, help="the interpreter's cost per coefficient use")
     p.add_argument("--ns-per-flop", type=float, default=0.3, help="compiled straight-line code per operation")
     p.add_argument("--json", type=Path, help="write the rows as JSON")
     args = p.parse_args(argv)
@@ -233,8 +263,12 @@ def main(argv: list[str] | None = None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     use_c = not args.no_c and _segments_c.available()
     timer = _segments_c.rnea_timer(work) if use_c else None
+    lib = None
+    if not args.no_interp and _segments_c.available():
+        from . import _segments_interp
+
+        lib = _segments_interp.library(work / "interp", tuple(args.interp_flags))
     rows = []
-    measured_use = None
     for name in args.robots:
         robot, urdf, lock = load(name, work)
         q, qd, qdd = states(robot, args.states)
@@ -252,21 +286,16 @@ def main(argv: list[str] | None = None) -> int:
             for terms in args.terms:
                 r = segmented_row(robot, length, terms, q, qd, qdd, ref, args.rounds)
                 table = r.pop("table")
+                if lib is not None and terms == "derived":
+                    r.update(interp_columns(table, robot, q, qd, qdd, ref, lib))
                 if use_c and r["coefficients"] <= args.c_max_coefficients:
                     r.update(
                         compiled_columns(table, robot, q[:100], qd[:100], qdd[:100], ref[:100], work / "c")
                     )
                 found.append(r)
         for r in found:
-            if r["representation"].startswith("whole"):
-                measured_use = r["cpu_ns"] / r["uses"]
-        for r in found:
-            r.update(measured_ns_per_use=measured_use)
-            if measured_use is not None:
-                r["interp_measured_est_ns"] = measured_use * r["uses"] + args.ns_per_flop * r["link_flops"]
             r.update(robot=name, n=robot.dof, py_rnea_cpu_ns=rnea_cpu, py_rnea_wall_ns=rnea_wall)
             r.update(cpp_rnea_ns=cpp, cpp_rnea_measured=timer is not None)
-            r["interp_est_ns"] = args.ns_per_use * r["uses"] + args.ns_per_flop * r["link_flops"]
             r["generated_est_ns"] = args.ns_per_flop * (r["coefficient_flops"] + r["link_flops"])
             rows.append(r)
         how = "measured" if timer else f"{args.rnea_ns:g} ns x n / 7"
@@ -292,10 +321,11 @@ def main(argv: list[str] | None = None) -> int:
     print(
         "| robot | representation | measured one state, CPU (wall) | batch, per state | "
         "generated C: one state, vs C++ rnea; per state over 100 (compile, source, error / effort) | "
-        f"est. interpreter at {args.ns_per_use:g} ns/use | est. interpreter at measured ns/use | "
+        "C interpreter: one state, vs C++ rnea | C interpreter: per state in a batch, vs C++ rnea | "
+        "C interpreter: error / largest torque vs rnea (vs numpy) | "
         f"est. generated at {args.ns_per_flop:g} ns/flop |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         cpp = r["cpp_rnea_ns"]
         c = (
@@ -312,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"| {r['robot']} | {r['representation']} | {r['cpu_ns'] / 1e3:.0f} us ({r['wall_ns'] / 1e3:.0f}) "
             f"{r['measured']} | {r['batch_cpu_ns_per_state'] / 1e3:.1f} us | {c} | "
-            f"{r['interp_est_ns'] / 1e3:.1f} us, {r['interp_est_ns'] / cpp:.1f}x | {_measured(r)} | "
+            f"{_interp(r) or ' | | '} | "
             f"{r['generated_est_ns'] / 1e3:.1f} us, {r['generated_est_ns'] / cpp:.1f}x |"
         )
     if args.json:

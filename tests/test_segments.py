@@ -180,6 +180,11 @@ def test_the_bench_runs(tmp_path):
     ]
     assert all(x["err_of_effort"] < 1e-9 and x["coefficients"] > 0 for x in rows)
     assert "| xarm7 | segments of 2, derived |" in r.stdout
+    if shutil.which("gcc") is not None:  # the C interpreter, measured, on the derived rows only
+        derived = [x for x in rows if x["representation"].endswith("derived")]
+        assert all(x["interp_ns"] > 0 and x["interp_batch_ns"] > 0 for x in derived)
+        assert all(x["interp_rel_err"] < 1e-12 and x["interp_err_of_effort"] < 1e-9 for x in derived)
+        assert not any("interp_ns" in x for x in rows if x not in derived)
 
 
 @pytest.mark.skipif(shutil.which("gcc") is None, reason="no gcc")
