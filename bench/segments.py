@@ -20,7 +20,8 @@ table its compiled interpreter called from Python) in thread CPU time, and per s
 -march=native``), checked against ``rnea`` and timed in C in thread CPU time, beside Pinocchio's C++ ``rnea``
 timed the same way in the same run (built against the pin wheel into ``--work``; without ``g++``,
 ``--rnea-ns`` scaled by n / 7); the C interpreter of segmented tables (``client/kernel/csm_segments.c``
-through ``bench/_segments_interp.py``, ``gcc -O2``, derived velocity terms only), checked against ``rnea``
+through ``bench/_segments_interp.py``, ``gcc -O3 -ffp-contract=off`` as the extension is built, derived
+velocity terms only), checked against ``rnea``
 and the numpy pass, one state and per state in one batch of ``--states`` timed in C in thread CPU time; and
 an estimate of generated code at ``--ns-per-flop`` per operation.
 
@@ -242,7 +243,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-c", action="store_true", help="skip the generated C prototype and C++ rnea")
     p.add_argument("--no-interp", action="store_true", help="skip the C interpreter")
     p.add_argument(
-        "--interp-flags", nargs="*", default=[], help="extra gcc flags of the C interpreter (after -O2)"
+        "--interp-flags",
+        nargs="*",
+        default=["-O3", "-ffp-contract=off"],
+        help="gcc flags of the C interpreter after -O2 (default: the extension's, pyproject.toml)",
     )
     p.add_argument(
         "--c-max-coefficients",

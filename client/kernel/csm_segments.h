@@ -21,7 +21,8 @@
  * polynomial (basis 1, t, t^2, ... with t = (x - lower) * scale, x clipped to the range [lower, lower +
  * (points - 1) / scale] unless `extend`).
  *
- * Evaluation uses fixed-size stack buffers (limits below), no allocation and no global state; tables must pass
+ * Evaluation uses fixed-size stack buffers sized by the limits below (about 80 KB of stack, whatever the
+ * table), no allocation and no global state; tables must pass
  * csm_seg_validate first (evaluation trusts them). Units: rad or m, rad/s or m/s, N m or N, m/s^2.
  */
 #ifndef CSM_SEGMENTS_H
@@ -103,7 +104,8 @@ const char *csm_seg_strerror(int code);
 int csm_seg_rigid_torque(const csm_seg_table *t, const double *q, const double *qd, const double *qdd,
                          const double *gravity, double *tau, int32_t *bad);
 
-/* count states, row-major (count, n) each; on CSM_SEG_ESTATE, *bad_state the state (the ones before it done). */
+/* count states, row-major (count, n) each, one after another (the same results as csm_seg_rigid_torque, bit for
+ * bit); on CSM_SEG_ESTATE, *bad_state (may be null) is the bad state, the ones before it done. */
 int csm_seg_rigid_torque_batch(const csm_seg_table *t, int64_t count, const double *q, const double *qd,
                                const double *qdd, const double *gravity, double *tau, int64_t *bad_state,
                                int32_t *bad);
