@@ -297,14 +297,22 @@ def main(argv: list[str] | None = None) -> int:
                         compiled_columns(table, robot, q[:100], qd[:100], qdd[:100], ref[:100], work / "c")
                     )
                 found.append(r)
+        cpp_before = cpp
+        if timer:  # again after the robot's rows, under the same load: their mean is the reference
+            cpp_after = _segments_c.rnea_ns(timer, urdf, lock)
+            cpp = 0.5 * (cpp_before + cpp_after)
+        else:
+            cpp_after = cpp
         for r in found:
+            r.update(cpp_rnea_before_ns=cpp_before, cpp_rnea_after_ns=cpp_after)
             r.update(robot=name, n=robot.dof, py_rnea_cpu_ns=rnea_cpu, py_rnea_wall_ns=rnea_wall)
             r.update(cpp_rnea_ns=cpp, cpp_rnea_measured=timer is not None)
             r["generated_est_ns"] = args.ns_per_flop * (r["coefficient_flops"] + r["link_flops"])
             rows.append(r)
         how = "measured" if timer else f"{args.rnea_ns:g} ns x n / 7"
         print(
-            f"# {name}: {robot.dof} joints; C++ rnea {cpp:.0f} ns ({how}); Python pin.rnea {rnea_cpu:.0f} ns "
+            f"# {name}: {robot.dof} joints; C++ rnea {cpp:.0f} ns ({how}; {cpp_before:.0f} before the rows, "
+            f"{cpp_after:.0f} after); Python pin.rnea {rnea_cpu:.0f} ns "
             f"CPU, {rnea_wall:.0f} ns wall",
         )
     print()
