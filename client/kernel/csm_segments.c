@@ -210,24 +210,46 @@ static void mass_values(const csm_seg_segment *sg, const basis_t *bs, const doub
       bj[c] = bs->b[gr->joints[c]];
       dbj[c] = bs->db[gr->joints[c]];
     }
-    for (int32_t r = 0; r < gr->n_rows; r++) {
-      const int32_t *dg = gr->digits + (ptrdiff_t)r * d;
-      double f[CSM_SEG_MAX_M], pre[CSM_SEG_MAX_M + 1];
-      pre[0] = 1.0;
-      for (int32_t c = 0; c < d; c++) {
-        f[c] = bj[c][dg[c]];
-        pre[c + 1] = pre[c] * f[c];
+    if (d == 1) { /* the common small cases unrolled */
+      const double q0 = qdl[0], *b0 = bj[0], *d0 = dbj[0];
+      for (int32_t r = 0; r < gr->n_rows; r++) {
+        const int32_t k0 = gr->digits[r];
+        rows[r] = b0[k0];
+        dp[r][0] = d0[k0];
+        drows[r] = q0 * d0[k0];
+        srows[r] = 0.0;
       }
-      rows[r] = pre[d];
-      double suf = 1.0, dsum = 0.0;
-      for (int32_t c = d - 1; c >= 0; c--) {
-        const double v = pre[c] * suf * dbj[c][dg[c]];
-        dp[r][c] = v;
-        dsum += qdl[c] * v;
-        suf *= f[c];
+    } else if (d == 2) {
+      const double q0 = qdl[0], q1 = qdl[1], *b0 = bj[0], *b1 = bj[1], *d0 = dbj[0], *d1 = dbj[1];
+      for (int32_t r = 0; r < gr->n_rows; r++) {
+        const int32_t k0 = gr->digits[2 * r], k1 = gr->digits[2 * r + 1];
+        const double x0 = d0[k0] * b1[k1], x1 = b0[k0] * d1[k1];
+        rows[r] = b0[k0] * b1[k1];
+        dp[r][0] = x0;
+        dp[r][1] = x1;
+        drows[r] = q0 * x0 + q1 * x1;
+        srows[r] = 0.0;
       }
-      drows[r] = dsum;
-      srows[r] = 0.0;
+    } else {
+      for (int32_t r = 0; r < gr->n_rows; r++) {
+        const int32_t *dg = gr->digits + (ptrdiff_t)r * d;
+        double f[CSM_SEG_MAX_M], pre[CSM_SEG_MAX_M + 1];
+        pre[0] = 1.0;
+        for (int32_t c = 0; c < d; c++) {
+          f[c] = bj[c][dg[c]];
+          pre[c + 1] = pre[c] * f[c];
+        }
+        rows[r] = pre[d];
+        double suf = 1.0, dsum = 0.0;
+        for (int32_t c = d - 1; c >= 0; c--) {
+          const double v = pre[c] * suf * dbj[c][dg[c]];
+          dp[r][c] = v;
+          dsum += qdl[c] * v;
+          suf *= f[c];
+        }
+        drows[r] = dsum;
+        srows[r] = 0.0;
+      }
     }
     for (int32_t i = 0; i < gr->n_entries; i++) {
       const int32_t e = gr->entries[i];
