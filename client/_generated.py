@@ -5,9 +5,10 @@ the plan's digest, the compiler and its flags, and loaded from there on every la
 with a table is ever loaded: a table is data, and the code is made here from its validated plan.
 
 On a CPU with AVX2 and FMA (or not x86-64) the library is the vector build, which picks AVX-512, AVX2 or one
-state at a time when it loads (``CSM_GEN_ISA=avx512|avx2|scalar`` chooses a lower one; ``csm_gen_isa()``
+state at a time when it loads (``CSM_GEN_ISA``, :func:`isa_request`, chooses a lower one; ``csm_gen_isa()``
 names it; all give the same bits); on an x86-64 CPU without them, the portable C (:func:`vector_cpu`), which
-the cache key tells apart.
+the cache key tells apart. A vector build that its own ``csm_gen_usable`` refuses on this CPU (its flags
+could not be read) gives the portable C too, built or loaded from the cache under its own key.
 
 The cache directory (``$XDG_CACHE_HOME/csm/kernels``, else ``~/.cache/csm/kernels``, or ``CSM_CACHE_DIR``)
 is created mode 0700 and must be a directory owned by this user with no access for others, below directories
@@ -44,8 +45,19 @@ from typing import NamedTuple
 import numpy as np
 
 from . import codegen
+from .errors import ConfigError
 
-__all__ = ["FLAGS", "MAX_COEFFICIENTS", "GeneratedPlan", "attach", "cache_dir", "load", "mode"]
+__all__ = [
+    "FLAGS",
+    "ISAS",
+    "MAX_COEFFICIENTS",
+    "GeneratedPlan",
+    "attach",
+    "cache_dir",
+    "isa_request",
+    "load",
+    "mode",
+]
 
 log = logging.getLogger("csm.generated")
 
@@ -66,6 +78,8 @@ FLAGS = (
 MAX_COEFFICIENTS = 20_000
 #: Seconds a compile may take before the interpreter serves instead.
 COMPILE_TIMEOUT = 600.0
+#: The values of ``CSM_GEN_ISA`` (:func:`isa_request`), from the highest.
+ISAS = ("avx512", "avx2", "scalar")
 
 _P = ctypes.c_void_p
 _I64 = ctypes.c_int64
@@ -74,6 +88,28 @@ _INT = ctypes.c_int
 
 class CacheError(OSError):
     """The cache directory or one of its files fails a check."""
+
+
+class Unusable(OSError):
+    """A vector build that this CPU cannot run (its ``csm_gen_usable`` says 0)."""
+
+
+def isa_request() -> str | None:
+    """``CSM_GEN_ISA``: the highest ISA the vector build may use (one of :data:`ISAS`); None: unset or empty.
+
+    ``avx512``: AVX-512 where the CPU has it (the default); ``avx2``: AVX2 and FMA, no AVX-512 instruction
+    in the kernel's code; ``scalar``: one state at a time (``codegen``'s module documentation says exactly
+    what each runs). Never one the CPU lacks. The same bits whichever serves.
+
+    Raises:
+        ConfigError: any other value (spelt exactly so: no other case, no spaces).
+    """
+    value = os.environ.get("CSM_GEN_ISA")
+    if not value:
+        return None
+    if value not in ISAS:
+        raise ConfigError(f"CSM_GEN_ISA={value!r} is not one of {', '.join(ISAS)} (or unset)")
+    return value
 
 
 def cache_dir() -> Path:
@@ -300,8 +336,17 @@ def vector_cpu() -> bool:
     return True  # unknown: the library's csm_gen_usable decides at load
 
 
-def _key(digest: str, cc: str, identity: str, plan_sha256: str) -> str:
-    build = "vector" if vector_cpu() else "portable"
+# Set once this process's CPU has refused a vector build (Unusable): every later kernel is the portable C.
+_VECTOR_UNUSABLE = False
+
+
+def _vector_build() -> bool:
+    """Whether this process builds (and loads) the vector build rather than the portable C."""
+    return vector_cpu() and not _VECTOR_UNUSABLE
+
+
+def _key(digest: str, cc: str, identity: str, plan_sha256: str, vector: bool) -> str:
+    build = "vector" if vector else "portable"
     text = f"{digest}\n{cc}\n{identity}\n{' '.join(flags())}\n{plan_sha256}\n{build}\n"
     return hashlib.sha256(text.encode()).hexdigest()[:40]
 
@@ -321,14 +366,17 @@ class _Entry(NamedTuple):
     record: str
 
 
-def _entry(plan, plan_sha256: str) -> _Entry:
-    """The plan's cache entry (for a table whose stored plan has ``plan_sha256``); OSError: no compiler."""
+def _entry(plan, plan_sha256: str, vector: bool) -> _Entry:
+    """The plan's cache entry (for a table whose stored plan has ``plan_sha256``), of either build.
+
+    ``vector``: the vector build, else the portable C. Raises OSError: no compiler.
+    """
     digest = codegen.plan_digest(plan)
     cc = _compiler()
     identity = _compiler_identity(cc)
     if identity is None:
         raise FileNotFoundError(f"no C compiler {cc!r} on PATH")
-    key = _key(digest, cc, identity, plan_sha256)
+    key = _key(digest, cc, identity, plan_sha256, vector)
     return _Entry(digest, cc, identity, f"{key}.so", f"{key}.json")
 
 
@@ -338,7 +386,7 @@ def is_cached(plan, plan_sha256: str = "") -> bool:
     Raises:
         OSError: no compiler, or the cache directory fails a check.
     """
-    e = _entry(plan, plan_sha256)
+    e = _entry(plan, plan_sha256, _vector_build())
     with _cache() as (root, fd):
         return str(root / e.lib) in _LOADED or _exists(e.record, fd)
 
@@ -349,24 +397,37 @@ def load(plan, plan_sha256: str = "") -> Loaded:
     ``plan_sha256``: the sha256 (hex) the table's stored plan states, or empty: the kernel returns it from
     ``csm_gen_plan_sha256``, so that libcsm can tell a kernel made for its table's plan from another's.
 
+    The vector build where :func:`vector_cpu` says so; if its ``csm_gen_usable`` then refuses this CPU, the
+    portable C (for this and every later load in the process), with one log line.
+
     Raises:
         codegen.Unsupported: the plan has no straight-line form.
+        ConfigError: ``CSM_GEN_ISA`` names no ISA (:func:`isa_request`).
         CacheError: the cache or a file in it fails a check.
         OSError, subprocess.SubprocessError: no compiler, a failed compile, a full disk.
     """
+    global _VECTOR_UNUSABLE
+    isa_request()
     with _COMPILING_LOCK:  # one compile per kernel in a process: tables of one plan wait for the first
         lock = _COMPILING.setdefault(codegen.plan_digest(plan), threading.Lock())
     with lock, _cache() as (root, fd):
-        return _load(plan, plan_sha256, root, fd)
+        vector = _vector_build()
+        if vector:
+            try:
+                return _load(plan, plan_sha256, root, fd, True)
+            except Unusable as e:
+                log.warning("csm: %s: the portable C serves instead", e)
+                _VECTOR_UNUSABLE = True
+        return _load(plan, plan_sha256, root, fd, False)
 
 
 _COMPILING_LOCK = threading.Lock()
 _COMPILING: dict[str, threading.Lock] = {}
 
 
-def _load(plan, plan_sha256: str, root: Path, dfd: int) -> Loaded:
+def _load(plan, plan_sha256: str, root: Path, dfd: int, vector: bool) -> Loaded:
     t0 = time.perf_counter()
-    digest, cc, identity, lib_name, rec_name = _entry(plan, plan_sha256)
+    digest, cc, identity, lib_name, rec_name = _entry(plan, plan_sha256, vector)
     lib_path = root / lib_name
     done = _LOADED.get(str(lib_path))
     if done is not None:
@@ -383,7 +444,7 @@ def _load(plan, plan_sha256: str, root: Path, dfd: int) -> Loaded:
         seconds = time.perf_counter() - t0
         _LOADED[str(lib_path)] = out = Loaded(lib, digest, seconds, True, lib_path, plan_sha256)
         return out
-    source = codegen.generate(plan, "csm_gen", vector=vector_cpu(), plan_sha256=plan_sha256)
+    source = codegen.generate(plan, "csm_gen", vector=vector, plan_sha256=plan_sha256)
     # The compiler writes into a directory of its own inside the checked cache: only this user can reach it
     # (the cache is 0700 and nothing above it can be renamed by others), and its output is read back through
     # one descriptor, checked, before a byte of it is loaded.
@@ -458,10 +519,15 @@ def _check_digest(lib: ctypes.CDLL, plan, digest: str, plan_sha256: str, path: P
             f"{path} was generated for {joints()} joints and stored plan {sha().decode() or 'none'}, not "
             f"{plan.n} and {plan_sha256 or 'none'}"
         )
+    if not _usable(lib):
+        raise Unusable(f"{path}: this CPU has no AVX2 and FMA, which this generated kernel is built for")
+
+
+def _usable(lib: ctypes.CDLL) -> bool:
+    """The library's own ``csm_gen_usable``: whether this CPU runs its code."""
     usable = lib.csm_gen_usable
     usable.restype = ctypes.c_int
-    if not usable():
-        raise OSError("this CPU has no AVX2 and FMA, which the generated kernel is built for")
+    return bool(usable())
 
 
 def _bind(lib: ctypes.CDLL) -> dict:
@@ -599,6 +665,9 @@ def attach(table) -> None:
     ``auto`` (the default): tables of at most :data:`MAX_COEFFICIENTS` coefficients; ``generated``: any table
     in coefficient form. A table the interpreter does not serve (numpy) is left alone. Never raises for a
     compiler or cache problem: the interpreter then serves, with one log line.
+
+    Raises:
+        ConfigError: ``CSM_GEN_ISA`` names no ISA (:func:`isa_request`), unless the interpreter is asked for.
     """
     base = table._plan
     if base is None:
@@ -607,6 +676,7 @@ def attach(table) -> None:
     if how == "interpreted":
         table.evaluator_reason = "interpreter: CSM_KERNEL=interpreted"
         return
+    isa_request()
     count = codegen.estimate(base)
     if how == "auto" and count > MAX_COEFFICIENTS:
         table.evaluator_reason = (

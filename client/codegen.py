@@ -19,11 +19,22 @@ With ``vector=True`` (the cache's build on a CPU with AVX2 and FMA, GCC or Clang
 one state's entries are evaluated 8 at a time with AVX-512 (a block's entries in the lanes of one vector,
 each product broadcast once), and the batch torque across blocks of 8 states in GCC vector types (the
 products that few blocks use made where they are used, :data:`INLINE_USES`), built for AVX-512 and for AVX2
-and chosen when the library loads: AVX-512 where the CPU has it, else AVX2 and FMA (batches of 4 states, one
-state's entries one at a time). The environment variable ``CSM_GEN_ISA`` (``avx512``, ``avx2`` or
-``scalar``: one state at a time, no vector code) chooses a lower one, never one the CPU lacks; anything
-else is ignored; ``PFX_isa()`` names the one that serves. A CPU without AVX2 and FMA gets the portable C
-(``vector=False``) from the cache instead (``client/_generated.py``). Every path does the same IEEE
+and chosen when the library loads, together with one state's sines and cosines: AVX-512 where the CPU has
+it, else AVX2 and FMA (batches of 4 states, one state's entries one at a time, its sines 4 at a time). The
+environment variable ``CSM_GEN_ISA`` chooses a lower one, never one the CPU lacks:
+
+- ``avx512``: the default;
+- ``avx2``: no AVX-512 instruction in the kernel's code;
+- ``scalar``: one state at a time, its entries and its sines one at a time (no vector of states, entries or
+  joints, and no AVX-512); its code is still compiled for AVX2 and FMA, as all of the vector build but the
+  loader's (which is why the vector build requires them), so it has VEX-encoded scalar instructions and
+  such AVX pairs of neighbouring stores or products as the compiler makes. The build with no AVX
+  instruction at all is the portable C (``vector=False``).
+
+Any other value (``AVX2``, ``"avx2 "``) gives the best, with one line on stderr; the Python client refuses
+it before it loads a kernel (``client/_generated.py``). The C library's own functions (``memset``, libm's
+``sin``) choose their code whatever the value. ``PFX_isa()`` names the one that serves. A CPU without AVX2
+and FMA gets the portable C from the cache instead (``client/_generated.py``). Every path does the same IEEE
 operations for each entry, so all give the same bits (``tests/test_codegen.py``; the
 padding of a block adds 0 x to a sum from +0.0, which changes no bit) and the code is compiled with
 ``-ffp-contract=off``, so that a state gives the same bits alone and in any batch. With ``vector=False``
@@ -71,7 +82,7 @@ __all__ = [
 ]
 
 #: Changes whenever the generated code would: part of every cache key.
-GENERATOR_VERSION = 5
+GENERATOR_VERSION = 6
 #: Positions [rad] up to this magnitude take the polynomial sine and cosine; a state with one beyond takes
 #: libm's (Cody-Waite reduction by pi/2 in three parts is exact to here).
 SINCOS_LIMIT = 1e6
@@ -873,6 +884,7 @@ def generate(
         f"/* {plan.robot}: csm table kernel generated from plan sha256 {digest} (client/codegen.py). */",
         "#include <math.h>",
         "#include <stdint.h>",
+        "#include <stdio.h>",
         "#include <stdlib.h>",
         "#include <string.h>",
     ]
@@ -912,9 +924,35 @@ def generate(
     out.append(f"    (void)q;\n    return {cond};")
     out.append("}")
     # one state's sines and cosines
-    if vector:  # one state's sines across joints in AVX-512 or AVX2 where the CPU has them (the same bits)
+    xs = []
+    for _, joint, lower, upper, clamp in trig:
+        if clamp:
+            lo, hi = _lit(lower), _lit(upper)
+            xs.append(f"q[{joint}] < {lo} ? {lo} : (q[{joint}] > {hi} ? {hi} : q[{joint}])")
+        else:
+            xs.append(f"q[{joint}]")
+    if vector:
+        # one state's sines across joints in vectors of 8 (AVX-512) or 4 (AVX2), the one the library chose
+        # when it loaded (isa_, as the rest of the code): the same bits as one at a time
         out.append("#ifdef CSM_GEN_VECTOR")
-        out.append('__attribute__((target_clones("avx512f", "avx2", "default")))')
+        out.append("static int isa_; /* 2 AVX-512, 1 AVX2 and FMA, 0 scalar: set when the library loads */")
+        for lanes, target in ((8, "avx512f"), (4, "avx2,fma")):
+            if not nt:
+                break
+            out.append(
+                f'__attribute__((target("{target}"))) static NOINLINE_ void '
+                f"trig{lanes}_(const double *q, double *S, double *C) {{"
+            )
+            for c0 in range(0, nt, lanes):
+                chunk = xs[c0 : c0 + lanes]
+                out.append("    {")
+                parts = ", ".join(f"({x})" for x in chunk) + ", 0.0" * (lanes - len(chunk))
+                out.append(f"        V{lanes}_ x = {{{parts}}}, s, c;")
+                out.append(f"        sincos{lanes}_(x, &s, &c);")
+                for i in range(len(chunk)):
+                    out.append(f"        S[{c0 + i}] = s[{i}]; C[{c0 + i}] = c[{i}];")
+                out.append("    }")
+            out.append("}")
         out.append("#endif")
     out.append("static void trig1_(const double *q, double *S, double *C) {")
     if nt == 0:
@@ -938,29 +976,13 @@ def generate(
                 out.append(f"        S[{k}] = sin(q[{joint}]); C[{k}] = cos(q[{joint}]);")
         out.append("        return;")
         out.append("    }")
-        xs = []
-        for _, joint, lower, upper, clamp in trig:
-            if clamp:
-                lo, hi = _lit(lower), _lit(upper)
-                xs.append(f"q[{joint}] < {lo} ? {lo} : (q[{joint}] > {hi} ? {hi} : q[{joint}])")
-            else:
-                xs.append(f"q[{joint}]")
         if vector:
             out.append("#ifdef CSM_GEN_VECTOR")
-            for c0 in range(0, nt, BLOCK):
-                chunk = xs[c0 : c0 + BLOCK]
-                out.append("    {")
-                lanes = ", ".join(f"({x})" for x in chunk) + ", 0.0" * (BLOCK - len(chunk))
-                out.append(f"        V8_ x = {{{lanes}}}, s, c;")
-                out.append("        sincos8_(x, &s, &c);")
-                for i in range(len(chunk)):
-                    out.append(f"        S[{c0 + i}] = s[{i}]; C[{c0 + i}] = c[{i}];")
-                out.append("    }")
-            out.append("#else")
-        for k, x in enumerate(xs):
-            out.append(f"    sincos1_({x}, &S[{k}], &C[{k}]);")
-        if vector:
+            out.append("    if (isa_ == 2) { trig8_(q, S, C); return; }")
+            out.append("    if (isa_ == 1) { trig4_(q, S, C); return; }")
             out.append("#endif")
+        for k, x in enumerate(xs):  # for any x86-64: no AVX
+            out.append(f"    sincos1_({x}, &S[{k}], &C[{k}]);")
     out.append("}")
 
     def scalar_prologue(joints, vel: bool, acc: bool, trig_used) -> list[str]:
@@ -1180,15 +1202,20 @@ def generate(
 
 
 # The ISA, chosen when the library loads: the best the CPU has, or a lower one that CSM_GEN_ISA names.
-_PICK = r"""static int isa_; /* 2 AVX-512, 1 AVX2 and FMA, 0 scalar: one state at a time */
+_PICK = r"""/* isa_ (declared before trig1_): 2 AVX-512, 1 AVX2 and FMA, 0 scalar. A CSM_GEN_ISA that names
+ * none of them gives the best, with one line on stderr (the Python client refuses it before it loads). */
 __attribute__((constructor)) static void torque8_pick_(void) {
     __builtin_cpu_init();
     int best = __builtin_cpu_supports("avx512f") ? 2
                : (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) ? 1 : 0;
     const char *want = getenv("CSM_GEN_ISA");
-    if (want) {
-        int w = !strcmp(want, "avx512") ? 2 : !strcmp(want, "avx2") ? 1 : !strcmp(want, "scalar") ? 0 : 2;
-        if (w < best) best = w;
+    if (want && *want) {
+        int w = !strcmp(want, "avx512") ? 2 : !strcmp(want, "avx2") ? 1 : !strcmp(want, "scalar") ? 0 : -1;
+        if (w < 0)
+            fprintf(stderr, "csm: CSM_GEN_ISA=\"%.40s\" is not avx512, avx2 or scalar: the generated kernel "
+                    "uses the best this CPU has\n", want);
+        else if (w < best)
+            best = w;
     }
     isa_ = best;
     one512_ = best == 2;

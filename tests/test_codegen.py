@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from csm.client import _generated, codegen
-from csm.client.errors import CsmError, RangeError, ResultError
+from csm.client.errors import ConfigError, CsmError, RangeError, ResultError
 from csm.client.table import open_table
 
 DATA = Path(__file__).resolve().parent / "data"
@@ -119,7 +119,10 @@ _ISA_RUN = """
 import ctypes
 import sys
 import numpy as np
+from csm.client import _generated
 from csm.client.table import open_table
+if sys.argv[4:] == ["portable"]:  # what a CPU without AVX2 and FMA gets
+    _generated.vector_cpu = lambda: False
 t = open_table(sys.argv[1])
 assert t.evaluator == "generated", t.evaluator_reason
 isa = t._plan.loaded_kernel.lib.csm_gen_isa
@@ -134,14 +137,19 @@ print(isa().decode())
 
 def test_every_isa_gives_the_same_bits(generated, puma_table, tmp_path):
     """CSM_GEN_ISA=avx512|avx2|scalar forces a lower path than the CPU's best (each in a process of its own:
-    the choice is made when the library loads); every path gives the same bits, alone and in batches."""
+    the choice is made when the library loads); every path gives the same bits, alone and in batches, and so
+    does the portable C a CPU without AVX2 and FMA gets (compiled into a cache of its own)."""
     t = open_table(puma_table)
     assert t.evaluator == "generated"
     q, qd, qdd = _states(t, 37, seed=5)
     np.save(tmp_path / "states.npy", np.stack([q, qd, qdd]))
     cpu = _generated.vector_cpu()
     got = {}
-    for isa in ("avx512", "avx2", "scalar", ""):
+    for isa in ("avx512", "avx2", "scalar", "", "portable"):
+        env = {**os.environ, "CSM_GEN_ISA": isa}
+        if isa == "portable":
+            env["CSM_GEN_ISA"] = ""
+            env["CSM_CACHE_DIR"] = str(tmp_path / "portable-cache")
         res = subprocess.run(
             [
                 sys.executable,
@@ -150,14 +158,18 @@ def test_every_isa_gives_the_same_bits(generated, puma_table, tmp_path):
                 str(puma_table),
                 str(tmp_path / "states.npy"),
                 str(tmp_path / f"out-{isa}"),
+                *(["portable"] if isa == "portable" else []),
             ],
             capture_output=True,
             text=True,
             timeout=300,
-            env={**os.environ, "CSM_GEN_ISA": isa},
+            env=env,
         )
         assert res.returncode == 0, res.stderr[-2000:]
         got[isa] = (res.stdout.strip(), np.load(tmp_path / f"out-{isa}.npy"))
+    assert got["portable"][0] == "scalar"
+    assert np.array_equal(got["portable"][1].view(np.uint64), got[""][1].view(np.uint64))
+    assert any((tmp_path / "portable-cache").glob("*.so"))
     best = got[""][0]
     assert best in ("avx512", "avx2", "scalar") and (cpu or best == "scalar")
     order = ["scalar", "avx2", "avx512"]
@@ -166,6 +178,133 @@ def test_every_isa_gives_the_same_bits(generated, puma_table, tmp_path):
         assert served == order[min(order.index(isa), order.index(best))], (isa, served)
         assert np.array_equal(bits.view(np.uint64), got[""][1].view(np.uint64)), isa
     assert got["scalar"][0] == "scalar"
+
+
+def _functions_using(path: Path) -> dict[str, set[str]]:
+    """Each function of a library's code (objdump) and the register files its instructions name."""
+    text = subprocess.run(
+        ["objdump", "-d", "--no-show-raw-insn", str(path)], capture_output=True, text=True, check=True
+    ).stdout
+    out: dict[str, set[str]] = {}
+    fn = None
+    for line in text.splitlines():
+        if line.endswith(">:") and " <" in line:
+            fn = line.split(" <", 1)[1][:-2]
+            out[fn] = set()
+        elif fn and "\t" in line:
+            ins = line.split("\t", 1)[1]
+            out[fn] |= {r for r in ("zmm", "ymm") if "%" + r in ins}
+            if "{%k" in ins or ins.startswith(("kmov", "kor", "kand")):
+                out[fn].add("k")
+            if ins.startswith("v"):
+                out[fn].add("vex")
+    return out
+
+
+@pytest.mark.skipif(
+    os.uname().machine != "x86_64" or shutil.which("objdump") is None, reason="x86-64 code, objdump"
+)
+def test_each_isa_runs_only_its_own_instructions(generated, puma_table):
+    """AVX-512 instructions only in the functions the library calls when it chose AVX-512 (one state's
+    sines too: not by the CPU alone, as a target_clones would), AVX only in those it calls with AVX2 or the
+    scalar path, and none in the code every path runs; the portable C has no AVX at all."""
+    t = open_table(puma_table)
+    assert t.evaluator == "generated"
+    use = _functions_using(t._plan.loaded_kernel.path)
+    avx512 = {"trig8_", "entries_", "torque8_avx512f_"}
+    avx2 = {"trig4_", "torque4_avx2_", "torque8_avx2_"}  # the vector batch and sines of AVX2
+    scalar = {"entries1_", "torque1_", "packed1_", "inertia1_", "gravity1_", "coriolis1_", "accel1_"}
+    wide = {f for f, u in use.items() if u & {"zmm", "k"}}
+    assert wide and wide <= avx512, wide - avx512
+    assert {f for f, u in use.items() if u} <= avx512 | avx2 | scalar
+    for f in ("trig1_", "csm_gen_torque", "csm_gen_packed", "csm_gen_accel", "csm_gen_usable"):
+        assert f in use and not use[f], (f, use[f])
+
+
+def test_a_misspelt_gen_isa_is_refused(generated, puma_table, monkeypatch, tmp_path):
+    """CSM_GEN_ISA other than avx512, avx2 or scalar: the Python client refuses it, naming it and the valid
+    ones; the library itself (as libcsm loads it) uses the best and says so in one line on stderr."""
+    t = open_table(puma_table)
+    assert t.evaluator == "generated"
+    path = t._plan.loaded_kernel.path
+    for bad in ("AVX2", "avx2 ", "sse"):
+        monkeypatch.setenv("CSM_GEN_ISA", bad)
+        with pytest.raises(ConfigError, match=f"CSM_GEN_ISA={bad!r} is not one of avx512, avx2, scalar"):
+            open_table(puma_table)
+        with pytest.raises(ConfigError):
+            _generated.load(t._plan.base)
+    monkeypatch.setenv("CSM_GEN_ISA", "")
+    assert open_table(puma_table).evaluator == "generated"
+    monkeypatch.setenv("CSM_KERNEL", "interpreted")
+    monkeypatch.setenv("CSM_GEN_ISA", "sse")
+    assert open_table(puma_table).evaluator == "compiled"  # no kernel, so nothing to choose
+    run = (
+        "import ctypes, sys\n"
+        "lib = ctypes.CDLL(sys.argv[1])\n"
+        "lib.csm_gen_isa.restype = ctypes.c_char_p\n"
+        "print(lib.csm_gen_isa().decode())\n"
+    )
+    served = {}
+    for value in ("", "sse", "AVX2"):
+        res = subprocess.run(
+            [sys.executable, "-c", run, str(path)],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            env={**os.environ, "CSM_GEN_ISA": value},
+        )
+        assert res.returncode == 0, res.stderr
+        served[value] = res.stdout.strip()
+        lines = res.stderr.splitlines()
+        if value:
+            assert lines == [
+                f'csm: CSM_GEN_ISA="{value}" is not avx512, avx2 or scalar: the generated kernel uses the '
+                "best this CPU has"
+            ]
+        else:
+            assert lines == []
+    assert served["sse"] == served["AVX2"] == served[""]
+
+
+def test_a_vector_build_this_cpu_refuses_gives_the_portable_c(generated, puma_table, monkeypatch, caplog):
+    """Where /proc/cpuinfo says nothing, the vector build is made; if its csm_gen_usable then says the CPU
+    cannot run it, the portable C is built (under its own key) and serves, the same bits, and every later
+    kernel of the process is the portable C."""
+    vector = open_table(puma_table)
+    assert vector.evaluator == "generated"
+    q, qd, qdd = _states(vector, 21, seed=11)
+    monkeypatch.setattr(_generated, "_LOADED", {})  # as in a new process
+    monkeypatch.setattr(_generated, "_VECTOR_UNUSABLE", False)
+    monkeypatch.setattr(_generated, "vector_cpu", lambda: True)
+    asked = []
+
+    def usable(lib):  # a CPU without AVX2 and FMA: the vector build's answer is 0, the portable C's 1
+        lib.csm_gen_isa.restype = ctypes.c_char_p
+        portable = not hasattr(lib, "csm_gen_usable") or lib.csm_gen_isa() == b"scalar"
+        asked.append(portable)
+        return portable
+
+    monkeypatch.setenv("CSM_GEN_ISA", "")
+    monkeypatch.setattr(_generated, "_usable", usable)
+    with caplog.at_level(logging.WARNING, logger="csm.generated"):
+        portable = open_table(puma_table)
+    assert portable.evaluator == "generated", portable.evaluator_reason
+    assert asked == [False, True]
+    assert "no AVX2 and FMA" in caplog.text and "the portable C serves instead" in caplog.text
+    lib = portable._plan.loaded_kernel
+    assert lib.path != vector._plan.loaded_kernel.path
+    lib.lib.csm_gen_isa.restype = ctypes.c_char_p
+    assert lib.lib.csm_gen_isa() == b"scalar"
+    monkeypatch.setattr(_generated, "vector_cpu", lambda: False)
+    sha = _generated.stored_plan_sha256(puma_table) or ""
+    assert _generated.load(portable._plan.base, sha).path == lib.path  # the portable C's own key
+    monkeypatch.setattr(_generated, "vector_cpu", lambda: True)
+    for rigid in (False, True):
+        assert np.array_equal(
+            portable._plan.torque(q, qd, qdd, rigid), vector._plan.torque(q, qd, qdd, rigid)
+        )
+    again = open_table(puma_table)  # the process knows now: straight to the portable C
+    assert again._plan.loaded_kernel.path == lib.path and asked == [False, True]
 
 
 def test_a_cpu_without_avx2_gets_the_portable_c_with_the_same_bits(generated, puma_table, monkeypatch):
