@@ -296,8 +296,12 @@ class RouterProcess:
 # starts, so that the other tests run meanwhile. A test that needs libcsm waits for it first, showing its
 # progress; a build that failed fails those tests, with its output, through their own build (tests.native's
 # build() of the same directory). A test needs libcsm when it or its module's fixtures use tests.native (as
-# tests/test_native.py does), it takes a ``native`` fixture, or it is a docs block that builds client/native.
+# tests/test_native.py does), it takes a ``native`` fixture, or it is a docs block that builds client/native;
+# the timed modules below wait for the build too.
 _background: dict = {}
+#: Modules whose tests hold the machine to rates and latencies (1 kHz loops, flush intervals, network
+#: stalls): they run after the other late modules, once the build is over, never beside cargo.
+_TIMED_MODULES = ("test_deadline", "test_network", "test_recorder", "test_reliability")
 
 
 def _source(obj) -> str:
@@ -314,6 +318,8 @@ def _late(item) -> bool:
     module = getattr(item, "module", None)
     if module is None:
         return False
+    if module.__name__.rpartition(".")[2] in _TIMED_MODULES:
+        return True
     if not hasattr(module, "_csm_needs_libcsm"):
         docs = module.__name__.rpartition(".")[2] == "test_docs"  # blocks, some of which build libcsm
         module._csm_needs_libcsm = docs or "tests.native" in _source(module)
@@ -324,7 +330,8 @@ def _needs_libcsm(item) -> bool:
     """Whether a test builds or uses libcsm (see above)."""
     if not _late(item):
         return False
-    if item.module.__name__.rpartition(".")[2] == "test_native" or "native" in item.fixturenames:
+    name = item.module.__name__.rpartition(".")[2]
+    if name == "test_native" or name in _TIMED_MODULES or "native" in item.fixturenames:
         return True
     block = getattr(item, "callspec", None) and item.callspec.params.get("block")
     return "client/native" in getattr(block, "text", "") or "tests.native" in _source(item.function)
@@ -334,9 +341,13 @@ def _needs_libcsm(item) -> bool:
 def pytest_collection_modifyitems(session, config, items):
     if not any(_needs_libcsm(i) for i in items):
         return
-    # the late modules in their order, tests/test_native.py (libcsm's own tests, all of them waiting) last
-    last = [i for i in items if i.module.__name__.rpartition(".")[2] == "test_native"]
-    items[:] = [i for i in items if not _late(i)] + [i for i in items if _late(i) and i not in last] + last
+
+    # the late modules in their order, then the timed ones, then tests/test_native.py (libcsm's own tests)
+    def rank(item) -> int:
+        name = item.module.__name__.rpartition(".")[2]
+        return 3 if name == "test_native" else 2 if name in _TIMED_MODULES else 1 if _late(item) else 0
+
+    items.sort(key=rank)  # stable: each module's tests stay together, in their order
     from tests.native import BUILD_DIR, cmake_available, log_path, start_background
 
     if config.option.collectonly or os.environ.get("CSM_NATIVE_BUILD") or not cmake_available():
