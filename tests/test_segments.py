@@ -363,3 +363,21 @@ def test_the_c_validator_names_each_corruption(xarm7, interp, what, edit, code, 
         mod.Interpreter(packed, lib)
     assert info.value.code == code
     assert info.value.where[:2] == where
+
+
+@needs_gcc
+def test_the_c_interpreter_clips_a_prismatic_axis_as_the_numpy_pass(chain12, interp):
+    mod, lib = interp
+    table, _ = build_segmented(chain12, 2)
+    packed = mod.pack(table)
+    prismatic = [j for j, joint in enumerate(chain12.joints) if joint.type == "prismatic"]
+    assert prismatic and all(packed.axis_kind[j] == 1 for j in prismatic)  # clipped to the range
+    c = mod.Interpreter(packed, lib)
+    q, qd, qdd = _states(chain12, 10, 12)
+    hi = np.array([j.upper for j in chain12.joints])
+    q[:, prismatic] = hi[prismatic] + 0.3  # beyond the range: the polynomial holds at the bound
+    ref = _segments.torque(table, q, qd, qdd)
+    assert _relative(c.torque(q, qd, qdd), ref) <= 1e-12
+    q2 = q.copy()
+    q2[:, prismatic] = hi[prismatic]
+    assert _relative(c.torque(q2, qd, qdd), ref) <= 1e-12
