@@ -333,7 +333,7 @@ def vector_cpu() -> bool:
                     return {"avx2", "fma"} <= have
     except OSError:
         pass
-    return True  # unknown: the library's csm_gen_usable decides at load
+    return True  # unknown: the library's csm_gen_usable decides at load, and load() falls back
 
 
 # Set once this process's CPU has refused a vector build (Unusable): every later kernel is the portable C.
