@@ -331,7 +331,7 @@ def _needs_libcsm(item) -> bool:
     if not _late(item):
         return False
     name = item.module.__name__.rpartition(".")[2]
-    if name == "test_native" or name in _TIMED_MODULES or "native" in item.fixturenames:
+    if name == "test_native" or "native" in item.fixturenames:
         return True
     block = getattr(item, "callspec", None) and item.callspec.params.get("block")
     return "client/native" in getattr(block, "text", "") or "tests.native" in _source(item.function)
@@ -374,7 +374,7 @@ def _wait_for_background(config) -> None:
 
 
 def pytest_runtest_setup(item):
-    if _needs_libcsm(item):
+    if _needs_libcsm(item) or item.module.__name__.rpartition(".")[2] in _TIMED_MODULES:
         _wait_for_background(item.config)
 
 
