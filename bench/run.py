@@ -17,8 +17,10 @@ Every figure is a ratio against a baseline measured in the same run on the same 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -305,6 +307,31 @@ def in_process(tables: dict[str, tuple[Path, Path, bool]], reps: int) -> dict:
     return out
 
 
+@contextlib.contextmanager
+def _kernel(kind: str | None):
+    """``CSM_KERNEL`` set to ``kind`` (None: left as it is) while a table opens."""
+    saved = os.environ.get("CSM_KERNEL")
+    if kind is not None:
+        os.environ["CSM_KERNEL"] = kind
+    try:
+        yield
+    finally:
+        if saved is None:
+            os.environ.pop("CSM_KERNEL", None)
+        else:
+            os.environ["CSM_KERNEL"] = saved
+
+
+def _compiled_available() -> bool:
+    from csm.client import _compiled
+
+    return _compiled.available()
+
+
+def _cc() -> bool:
+    return bool(shutil.which(os.environ.get("CC", "cc")))
+
+
 def _in_process_one(name: str, path: Path, urdf: Path, reference: bool, reps: int) -> dict:
     import pinocchio as pin
     from csm.client import open_table
@@ -334,24 +361,34 @@ def _in_process_one(name: str, path: Path, urdf: Path, reference: bool, reps: in
         return (time.perf_counter() - t0) / 1000
 
     out = {}
-    for evaluator, compiled in (("compiled", None), ("numpy", False))[: 2 if reference else 1]:
-        t = open_table(path, compiled=compiled)
-        if t.evaluator == evaluator:
-            n_one = reps if evaluator == "compiled" else max(50, reps // 20)
-            base_one = one_at_a_time(rnea, reps)
-            one = one_at_a_time(t.torque, n_one)
-            # Batches alternate with rnea's, and the medians are compared, so that drifts hit both alike.
-            pairs = [(rnea_batch(), batch_of(t)) for _ in range(15 if evaluator == "compiled" else 3)]
-            base_batch, batch = (float(np.median(x)) for x in zip(*pairs, strict=True))
-            out[f"{name}/{evaluator}"] = {
-                "max_error_Nm": float(max(t.meta["verification"]["max_abs"])),
-                "one_us": one * 1e6,
-                "rnea_one_us": base_one * 1e6,
-                "one_ratio": one / base_one,
-                "batch_us": batch * 1e6,
-                "rnea_batch_us": base_batch * 1e6,
-                "batch_ratio": batch / base_batch,
-            }
+    # The interpreter, then the kernel generated for the table (an exact table's, compiled before it serves:
+    # else it switches in the middle of the rounds), then the numpy reference. Each serves as it is asked or
+    # the run stops: a row that quietly went missing let the in-process figures go unchecked.
+    kinds = [("compiled", "interpreted", None), ("generated", "generated", None), ("numpy", None, False)]
+    for evaluator, kernel, compiled in kinds[: 3 if reference else 2]:
+        if evaluator != "numpy" and not _compiled_available():
+            continue  # the extension was not built: the numpy reference alone
+        if evaluator == "generated" and (not _cc() or name.startswith(("grid", "7-DOF"))):
+            continue  # no compiler; grid tables have no generated kernel; the 7-DOF's is over its size bound
+        with _kernel(kernel):
+            t = open_table(path, compiled=compiled)
+        if t.evaluator != evaluator:
+            raise RuntimeError(f"{name}: the {evaluator} evaluator was asked for, {t.evaluator} serves")
+        n_one = max(50, reps // 20) if evaluator == "numpy" else reps
+        base_one = one_at_a_time(rnea, reps)
+        one = one_at_a_time(t.torque, n_one)
+        # Batches alternate with rnea's, and the medians are compared, so that drifts hit both alike.
+        pairs = [(rnea_batch(), batch_of(t)) for _ in range(3 if evaluator == "numpy" else 15)]
+        base_batch, batch = (float(np.median(x)) for x in zip(*pairs, strict=True))
+        out[f"{name}/{evaluator}"] = {
+            "max_error_Nm": float(max(t.meta["verification"]["max_abs"])),
+            "one_us": one * 1e6,
+            "rnea_one_us": base_one * 1e6,
+            "one_ratio": one / base_one,
+            "batch_us": batch * 1e6,
+            "rnea_batch_us": base_batch * 1e6,
+            "batch_ratio": batch / base_batch,
+        }
     return out
 
 

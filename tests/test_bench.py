@@ -16,5 +16,7 @@ def test_quick_benchmark_runs(tmp_path):
     assert set(rt["batches"]) == {"1", "10", "100", "1000"}
     assert len(rt["concurrent"]) == 4
     assert res["recording"]["sent"] > 0 and res["recording"]["lost"] >= 0
-    assert "exact/compiled" in res["in_process"] or "exact/numpy" in res["in_process"]
+    # the interpreter and the generated kernel each measured (a generated kernel used to make the
+    # interpreter's row vanish), and the numpy reference
+    assert {"exact/compiled", "exact/generated", "exact/numpy"} <= set(res["in_process"]), res["in_process"]
     assert "round trip p50, one state" in r.stdout
