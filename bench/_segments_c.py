@@ -336,12 +336,22 @@ def generate(table) -> str:
     return "\n".join(out) + "\n"
 
 
+def _cpu_flags() -> str:
+    """The CPU's feature flags (``/proc/cpuinfo``), which ``-march=native`` builds for."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((line for line in f if line.startswith("flags")), "")
+    except OSError:
+        return ""
+
+
 class Compiled:
     """A generated segmented evaluator, compiled and loaded (``gcc -O2 -march=native``)."""
 
     def __init__(self, table, work: Path):
         src = generate(table)
-        key = hashlib.sha256(src.encode()).hexdigest()[:16]
+        # -march=native: a --work directory shared between machines must not hand one CPU's build to another
+        key = hashlib.sha256((src + _cpu_flags()).encode()).hexdigest()[:16]
         work.mkdir(parents=True, exist_ok=True)
         c, so = work / f"seg_{key}.c", work / f"seg_{key}.so"
         self.cached = so.exists()

@@ -282,6 +282,16 @@ def _ptr(a: np.ndarray, kind):
     return a.ctypes.data_as(kind)
 
 
+_PRIVATE: list[Path] = []
+
+
+def _private_dir() -> Path:
+    """A directory of this process's own (0700, made by ``mkdtemp``), the same for every call."""
+    if not _PRIVATE:
+        _PRIVATE.append(Path(tempfile.mkdtemp(prefix="csm-segments-interp-")))
+    return _PRIVATE[0]
+
+
 def library(work: Path | None = None, flags: tuple[str, ...] = ()) -> ctypes.CDLL:
     """``csm_segments.c`` and the timing loop compiled into a shared library (cached by source and flags in
     ``work``, a temporary directory by default) and loaded; ``CSM_SEGMENTS_CFLAGS`` in the environment adds
@@ -291,7 +301,8 @@ def library(work: Path | None = None, flags: tuple[str, ...] = ()) -> ctypes.CDL
     src = (KERNEL / "csm_segments.c").read_text() + (KERNEL / "csm_segments.h").read_text() + _TIMING
     all_flags = (*FLAGS, *flags)
     key = hashlib.sha256((src + " ".join(all_flags)).encode()).hexdigest()[:16]
-    work = Path(work) if work is not None else Path(tempfile.gettempdir()) / "csm-segments-interp"
+    # No shared default directory: a library another user left at a predictable name in /tmp would be loaded.
+    work = Path(work) if work is not None else _private_dir()
     work.mkdir(parents=True, exist_ok=True)
     so = work / f"csm_segments_{key}.so"
     if not so.exists():
