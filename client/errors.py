@@ -57,7 +57,7 @@ class ResultError(InputError):
 
 
 class ConfigError(CsmError, ValueError):
-    """A Zenoh configuration file or option is invalid."""
+    """A configuration file, option or environment variable is invalid (Zenoh's, or ``CSM_*``)."""
 
 
 class ServiceError(CsmError):
