@@ -44,7 +44,7 @@ def _f64(a) -> np.ndarray:
 
 def available() -> bool:
     """Whether the compiled evaluator is built and not disabled with ``CSM_KERNEL=numpy``."""
-    return _kernel is not None and os.environ.get("CSM_KERNEL", "").lower() != "numpy"
+    return _kernel is not None and os.environ.get("CSM_KERNEL", "").strip().lower() != "numpy"
 
 
 def _none(*args) -> None:

@@ -653,10 +653,21 @@ class GeneratedPlan:
         return out
 
 
+#: What ``CSM_KERNEL`` may say (in any case, spaces around it ignored); unset or empty is ``auto``.
+KERNELS = ("auto", "generated", "interpreted", "numpy")
+
+
 def mode() -> str:
-    """``CSM_KERNEL``: ``generated``, ``interpreted`` or ``numpy``; unset (or anything else): ``auto``."""
-    value = os.environ.get("CSM_KERNEL", "").strip().lower()
-    return value if value in ("generated", "interpreted", "numpy") else "auto"
+    """``CSM_KERNEL``: one of :data:`KERNELS`; unset or empty: ``auto``.
+
+    Raises:
+        ConfigError: any other value (a misspelt one used to mean ``auto`` without a word).
+    """
+    raw = os.environ.get("CSM_KERNEL", "")
+    value = raw.strip().lower() or "auto"
+    if value not in KERNELS:
+        raise ConfigError(f"CSM_KERNEL={raw!r} is not one of {', '.join(KERNELS)} (or unset)")
+    return value
 
 
 def attach(table) -> None:

@@ -1013,3 +1013,14 @@ def test_libcsm_terms_and_accel_use_the_generated_kernel(generated, puma_table, 
     assert all(rc != 0 for rc, _ in errors.values()) and "q[5, 2]" in errors["inertia"][1], errors
     for name in ("coriolis overflow", "accel overflow", "rigid accel overflow"):
         assert errors[name][1].startswith("state 3: "), errors[name]
+
+
+def test_a_misspelt_kernel_choice_is_refused(puma_table, monkeypatch):
+    """CSM_KERNEL=generatd used to mean auto without a word: the one who set it believed the kernel chosen."""
+    for bad in ("generatd", "interpreter", "c"):
+        monkeypatch.setenv("CSM_KERNEL", bad)
+        with pytest.raises(ConfigError, match=f"CSM_KERNEL={bad!r} is not one of auto, generated, interp"):
+            open_table(puma_table)
+    for good, evaluator in ((" Interpreted ", "compiled"), (" NUMPY", "numpy")):
+        monkeypatch.setenv("CSM_KERNEL", good)
+        assert open_table(puma_table).evaluator == evaluator

@@ -51,6 +51,8 @@ int csm_generated_mode(void) {
     if (!strcmp(low, "generated")) return CSM_GEN_GENERATED;
     if (!strcmp(low, "interpreted")) return CSM_GEN_INTERPRETED;
     if (!strcmp(low, "numpy")) return CSM_GEN_NUMPY;
+    if (k && strcmp(low, "auto")) /* the Python client refuses it; a library says so at each open, and goes on */
+        fprintf(stderr, "csm: CSM_KERNEL=\"%s\" is not auto, generated, interpreted or numpy: auto\n", low);
     return CSM_GEN_AUTO;
 }
 
