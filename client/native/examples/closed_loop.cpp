@@ -19,6 +19,7 @@
 #include <mujoco/mujoco.h>
 
 #include <algorithm>
+#include <cerrno>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -49,6 +50,16 @@ static double percentile(std::vector<double> v, double p) {
     return v[lo] + (v[hi] - v[lo]) * (pos - static_cast<double>(lo));
 }
 
+// A whole argument as a finite double (atof took "abc" for 0).
+static bool number(const char *text, double *out) {
+    char *end = nullptr;
+    errno = 0;
+    double v = std::strtod(text, &end);
+    if (end == text || *end != '\0' || errno == ERANGE || !std::isfinite(v)) return false;
+    *out = v;
+    return true;
+}
+
 int main(int argc, char **argv) {
     const char *usage =
         "usage: closed_loop MODEL.mjb TABLE.csm ENDPOINT SECONDS REFERENCE [DEADLINE_S [sleep|spin]] "
@@ -57,19 +68,31 @@ int main(int argc, char **argv) {
         std::fprintf(stderr, "%s", usage);
         return 2;
     }
-    const double seconds = std::atof(argv[4]);
+    double seconds = 0;
+    if (!number(argv[4], &seconds) || seconds <= 0) {
+        std::fprintf(stderr, "closed_loop: SECONDS=%s is not a positive number\n%s", argv[4], usage);
+        return 2;
+    }
     double deadline = 0.0;
     bool spin = false, tilted = false;
     double gravity[3] = {0, 0, 0};
     long block = 0;
     for (int i = 6, positional = 0; i < argc; i++) {
         if (std::strcmp(argv[i], "--gravity") == 0 && i + 3 < argc) {
-            for (int k = 0; k < 3; k++) gravity[k] = std::atof(argv[++i]);
+            for (int k = 0; k < 3; k++, i++) {
+                if (!number(argv[i + 1], &gravity[k])) {
+                    std::fprintf(stderr, "closed_loop: --gravity component %s is not a number\n", argv[i + 1]);
+                    return 2;
+                }
+            }
             tilted = true;
         } else if (std::strcmp(argv[i], "--block") == 0 && i + 1 < argc) {
             block = std::atol(argv[++i]);
         } else if (positional == 0 && argv[i][0] != '-') {
-            deadline = std::atof(argv[i]);
+            if (!number(argv[i], &deadline) || deadline < 0) {
+                std::fprintf(stderr, "closed_loop: DEADLINE_S=%s is not a number >= 0\n%s", argv[i], usage);
+                return 2;
+            }
             positional++;
         } else if (positional == 1 && (std::strcmp(argv[i], "spin") == 0 || std::strcmp(argv[i], "sleep") == 0)) {
             spin = std::strcmp(argv[i], "spin") == 0;
@@ -84,6 +107,14 @@ int main(int argc, char **argv) {
     if (!m) {
         std::fprintf(stderr, "cannot load MuJoCo model %s\n", argv[1]);
         return 2;
+    }
+    for (int k = 0; tilted && k < 3; k++) {  // the correction is for the gravity the physics has, no other
+        if (std::fabs(gravity[k] - m->opt.gravity[k]) > 1e-9 * (1 + std::fabs(gravity[k]))) {
+            std::fprintf(stderr, "closed_loop: --gravity %g %g %g is not the model's gravity %g %g %g\n", gravity[0],
+                         gravity[1], gravity[2], m->opt.gravity[0], m->opt.gravity[1], m->opt.gravity[2]);
+            mj_deleteModel(m);
+            return 2;
+        }
     }
     try {
         csm::Table table(argv[2]);
@@ -155,7 +186,7 @@ int main(int argc, char **argv) {
                 sq += e * e;
                 worst = std::max(worst, std::fabs(e));
             }
-            auto t0 = clock::now();
+            auto t0 = clock::now();  // until the torque is in hand: under --gravity, its correction too (~2 us)
             client.torque(q, qd, a, tau);
             regravitate(q, tau);
             rtt.push_back(std::chrono::duration<double, std::micro>(clock::now() - t0).count());
