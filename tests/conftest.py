@@ -373,13 +373,22 @@ def _wait_for_background(config) -> None:
             time.sleep(0.5)
 
 
-def pytest_runtest_setup(item):
-    if _needs_libcsm(item) or item.module.__name__.rpartition(".")[2] in _TIMED_MODULES:
+@pytest.hookimpl(hookwrapper=True, tryfirst=True)
+def pytest_runtest_protocol(item, nextitem):
+    # Here, outside the test's own protocol, so that the wait is not part of its time under pytest-timeout
+    # (in its setup, a first libcsm test failed at 300 s while cargo was still building).
+    if "proc" in _background and (
+        _needs_libcsm(item) or item.module.__name__.rpartition(".")[2] in _TIMED_MODULES
+    ):
         _wait_for_background(item.config)
+    yield
 
 
 def pytest_sessionfinish(session, exitstatus):
     proc = _background.pop("proc", None)
     if proc is not None and proc.poll() is None:  # a session that stopped before its libcsm tests
-        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            os.killpg(proc.pid, signal.SIGTERM)
+        except ProcessLookupError:  # it ended in between
+            pass
         proc.wait()

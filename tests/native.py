@@ -132,14 +132,15 @@ def start_background(build_dir: Path = BUILD_DIR) -> subprocess.Popen:
     log = log_path(build_dir)
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "w") as out:
+        # niced by nice(1), not a preexec_fn: forking with a function to run is unsafe once threads exist
+        nice = ["nice", "-n", str(BACKGROUND_NICE)] if shutil.which("nice") else []
         return subprocess.Popen(
-            [sys.executable, "-m", "tests.native", str(build_dir)],
+            [*nice, sys.executable, "-m", "tests.native", str(build_dir)],
             cwd=ROOT,
             stdin=subprocess.DEVNULL,
             stdout=out,
             stderr=subprocess.STDOUT,
             start_new_session=True,
-            preexec_fn=lambda: os.nice(BACKGROUND_NICE),
         )
 
 

@@ -293,6 +293,18 @@ def test_the_ci_runs_the_readme_quickstart():
     assert SETUP in extracted, "the test replaces the README's set-up step; keep the two in step"
 
 
+def test_the_ci_runs_the_readme_test_command():
+    """Every step of the README's test command is a line of `.ci/run` (quiet pip aside): a README that says
+    `python -m tests.native && python -m pytest` while CI runs pytest alone would be a command never run."""
+    (block,) = [b for b in doc_blocks([ROOT / "README.md"]) if "-m pytest" in b.text]
+    lines = (ROOT / ".ci" / "run").read_text().splitlines()
+    ci = {" ".join(line.replace(" -q ", " ").split()) for line in lines}
+    steps = [" ".join(step.split()) for step in block.text.replace("\\\n", " ").split("&&")]
+    assert len(steps) >= 2 and steps[-1] == ".venv/bin/python -m pytest", steps
+    assert " && ".join(steps[:2]) in ci, f"{steps[:2]} is not a line of .ci/run"
+    assert all(step in ci for step in steps[2:]), f"{steps[2:]} are not lines of .ci/run"
+
+
 def _quickstart() -> Block:
     return next(b for b in doc_blocks([ROOT / "README.md"]) if b.lang in RUN)
 
