@@ -25,8 +25,8 @@ velocity terms only), checked against ``rnea``
 and the numpy pass, one state and per state in one batch of ``--states`` timed in C in thread CPU time; and
 an estimate of generated code at ``--ns-per-flop`` per operation.
 
-    python -m bench.segments [--robots xarm7 panda chain12 puma560 ur5] [--lengths 1 2 3 4] [--states 200]
-        [--no-whole] [--no-c] [--no-interp] [--interp-flags ...] [--work DIR]
+    python -m bench.segments [--robots xarm7 panda chain12 puma560 ur5 kinova] [--lengths 1 2 3 4]
+        [--states 200] [--no-whole] [--no-c] [--no-interp] [--interp-flags ...] [--work DIR]
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROBOTS = ("xarm7", "panda", "chain12", "puma560", "ur5")
+ROBOTS = ("xarm7", "panda", "chain12", "puma560", "ur5", "kinova")
 DEFAULT_ROBOTS = ("xarm7", "panda", "chain12")
 RNE_FLOPS_PER_JOINT = (852 + 738) / 6  # the seed review's recursive Newton-Euler, n = 6
 LOCK_PANDA = {"panda_finger_joint1": 0.02, "panda_finger_joint2": 0.02}
@@ -70,6 +70,8 @@ def load(name: str, work: Path):
         path = _shipped("ur5_robot.urdf")
     elif name == "panda":
         path, lock = _shipped("panda.urdf"), LOCK_PANDA
+    elif name == "kinova":  # example-robot-data's Kinova is the 6-joint Jaco 2 (j2s6s200), fingers fixed
+        path = _shipped("kinova.urdf")
     elif name == "chain12":
         from tests.chains import chain_urdf
 
