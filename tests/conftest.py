@@ -348,9 +348,11 @@ def pytest_collection_modifyitems(session, config, items):
         return 3 if name == "test_native" else 2 if name in _TIMED_MODULES else 1 if _late(item) else 0
 
     items.sort(key=rank)  # stable: each module's tests stay together, in their order
-    from tests.native import BUILD_DIR, cmake_available, log_path, start_background
+    from tests.native import BUILD_DIR, SOURCE, cmake_available, log_path, start_background
 
     if config.option.collectonly or os.environ.get("CSM_NATIVE_BUILD") or not cmake_available():
+        return
+    if not SOURCE.is_dir():  # a copy of the tests without libcsm's sources (.ci/sanitize's): nothing to build
         return
     _background.update(proc=start_background(BUILD_DIR), log=log_path(BUILD_DIR))
 
