@@ -46,20 +46,12 @@ RNE_FLOPS_PER_JOINT = (852 + 738) / 6  # the seed review's recursive Newton-Eule
 LOCK_PANDA = {"panda_finger_joint1": 0.02, "panda_finger_joint2": 0.02}
 
 
-def _shipped(name: str) -> Path:
-    from importlib import metadata
-
-    dist = metadata.distribution("example-robot-data")
-    for f in dist.files:
-        if str(f).endswith(f"/{name}"):
-            return Path(dist.locate_file(f))
-    raise LookupError(name)
-
-
 def load(name: str, work: Path):
     """The robot ``name`` of :data:`ROBOTS`, rigid (no friction), rotor inertia from its URDF: ``(robot, urdf,
     lock)``."""
     from csm.tablegen import load_urdf
+
+    from .closed_loop import shipped_urdf as _shipped
 
     lock = None
     if name == "xarm7":
