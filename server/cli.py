@@ -148,7 +148,7 @@ def reload_tables(paths: list[str], services: list[RobotService], mmap: bool = F
     for path, service in zip(paths, services, strict=True):
         try:
             t = open_table(path, mmap=mmap)
-        except TableError as e:
+        except (TableError, ClientConfigError) as e:
             log.error("reload failed, still serving %s: %s", ", ".join(s.table.checksum for s in services), e)
             return False
         if t.robot != service.table.robot:
@@ -175,7 +175,7 @@ def serve(args: argparse.Namespace, stop: StopFlag) -> int:
     for path in args.tables:
         try:
             tables.append(open_table(path, mmap=args.mmap))
-        except TableError as e:
+        except (TableError, ClientConfigError) as e:  # a bad file, or a bad CSM_KERNEL / CSM_GEN_ISA
             raise ConfigError(f"refusing to serve: {e}") from e
     names = [t.robot for t in tables]
     dupes = sorted({n for n in names if names.count(n) > 1})

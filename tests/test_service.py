@@ -192,6 +192,13 @@ def test_unknown_robot_and_pinned_checksum(server_factory, puma_table):
         c.torque(np.zeros(6), np.zeros(6), np.zeros(6))
 
 
+def test_server_refuses_a_misspelt_kernel_choice_with_a_message_not_a_traceback(puma_table):
+    env = {**os.environ, "CSM_KERNEL": "generatd"}
+    r = run_cli("server", puma_table, "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting", env=env)
+    assert r.returncode == 2 and "CSM_KERNEL='generatd' is not one of" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr, r.stderr
+
+
 def test_server_refuses_a_corrupt_table(tmp_path, puma_table):
     raw = bytearray(puma_table.read_bytes())
     raw[-1] ^= 1
